@@ -1,0 +1,628 @@
+"""Renderer-agnostic nonlinear least squares over a NumPy black box.
+
+The renderer is seen only through two NumPy-level callables of the unconstrained
+parameters ``theta`` (float64, shape ``(P,)``):
+
+* ``residual_fn(theta) -> r``, the weighted residuals, shape ``(M,)``;
+* ``jacobian_fn(theta) -> (r, J)``, the residuals and their Jacobian, shape
+  ``(M, P)``, computed together because a renderer gets both in one go.
+
+:class:`JaxResidual` turns them into a JAX function that optimistix can
+differentiate, and :func:`solve` runs an optimistix solver on it one step at a
+time, so that it can keep a trace, report progress and stop at a time limit.
+The module also holds the Gauss-Newton uncertainty estimate and the transforms
+between bounded physical parameters and ``theta``.
+
+Importing this module turns on JAX's float64 mode (``jax_enable_x64``): the
+residuals of a converged fit are small differences of pixel values, and the
+tolerances of the solvers are meaningless in float32.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+jax.config.update("jax_enable_x64", True)
+
+ResidualFn = Callable[[np.ndarray], np.ndarray]
+JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+#: Solver names accepted by :func:`solve` and the optimistix classes behind them.
+SOLVERS = {
+    "lm": optx.LevenbergMarquardt,
+    "gn": optx.GaussNewton,
+    "dogleg": optx.Dogleg,
+    "bfgs": optx.BFGS,
+}
+
+#: Relative margin of the interval transforms: the logistic curve's values
+#: ``INTERVAL_MARGIN`` and ``1 - INTERVAL_MARGIN`` are stretched onto the bounds.
+INTERVAL_MARGIN = 1e-6
+
+
+def _loss(r: np.ndarray) -> float:
+    return 0.5 * float(np.dot(r, r))
+
+
+@dataclasses.dataclass
+class _Evaluation:
+    theta: np.ndarray
+    residuals: np.ndarray
+    jacobian: np.ndarray | None
+    loss: float
+
+
+class JaxResidual:
+    """A NumPy-level renderer as a differentiable JAX function of ``theta``.
+
+    Calling the object inside or outside ``jax.jit`` returns the residuals. It is a
+    ``jax.custom_jvp`` function: the primal is a ``jax.pure_callback`` to
+    ``residual_fn``, and the JVP is ``J @ t`` with ``J`` from a second callback to
+    ``jacobian_fn``. ``J`` does not depend on the tangent ``t``, so when JAX
+    linearises the function (as optimistix's Gauss-Newton solvers and BFGS do) the
+    Jacobian callback runs once per linearisation, and materialising the linear
+    operator (``vmap`` over the ``P`` basis vectors) only batches the matrix
+    product. The JVP is linear in ``t``, so reverse mode works by transposition.
+
+    Both callbacks use ``vmap_method="sequential"``: under ``jax.vmap`` over
+    ``theta`` the renderer is called once per ``theta`` and never sees a batch.
+
+    Parameters
+    ----------
+    residual_fn : callable
+        ``residual_fn(theta) -> r`` with ``theta`` of shape ``(P,)`` and ``r`` of
+        shape ``(n_residuals,)``.
+    jacobian_fn : callable
+        ``jacobian_fn(theta) -> (r, J)`` with ``J`` of shape ``(n_residuals, P)``.
+    n_residuals : int or None
+        ``M``, the number of residuals. ``None`` learns it from the first
+        NumPy-level call of :meth:`residuals` or :meth:`jacobian`, which must then
+        come before the object is called from JAX.
+    cache_size : int, optional
+        How many recent residual vectors are kept, keyed on the bytes of
+        ``theta``, so that asking for the residuals at a ``theta`` that was just
+        rendered (for instance by ``jacobian_fn``) does not render again. Only the
+        latest Jacobian is kept. (Default: 4)
+
+    Attributes
+    ----------
+    n_renders : int
+        Calls of ``residual_fn`` so far.
+    n_jacobians : int
+        Calls of ``jacobian_fn`` so far.
+    best : _Evaluation or None
+        The evaluation with the lowest loss ``0.5 * sum(r**2)`` so far, whether
+        it came from ``residual_fn`` or ``jacobian_fn``; non-finite losses never
+        count as best.
+    """
+
+    def __init__(
+        self,
+        residual_fn: ResidualFn,
+        jacobian_fn: JacobianFn,
+        n_residuals: int | None,
+        *,
+        cache_size: int = 4,
+    ):
+        if cache_size < 1:
+            raise ValueError(
+                f"JaxResidual(): cache_size must be at least 1, got {cache_size}"
+            )
+        self.residual_fn = residual_fn
+        self.jacobian_fn = jacobian_fn
+        self.n_residuals = n_residuals
+        self.n_renders = 0
+        self.n_jacobians = 0
+        self.best: _Evaluation | None = None
+        self._cache_size = cache_size
+        self._residual_cache: collections.OrderedDict[bytes, np.ndarray] = (
+            collections.OrderedDict()
+        )
+        self._jacobian_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+
+        self._fn = jax.custom_jvp(self._jax_primal)
+        self._fn.defjvp(self._jax_jvp)
+
+    def __call__(self, theta: jax.Array) -> jax.Array:
+        return self._fn(theta)
+
+    # ---- NumPy level: counting, caching, best so far ----
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        """Return the residuals at ``theta``, rendering only on a cache miss."""
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        key = theta.tobytes()
+        if key in self._residual_cache:
+            self._residual_cache.move_to_end(key)
+            return self._residual_cache[key]
+        self.n_renders += 1
+        r = self._check_residuals(self.residual_fn(theta), "residual_fn")
+        self._remember(theta, key, r, None)
+        return r
+
+    def jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the residuals and Jacobian at ``theta``, rendering on a miss."""
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        key = theta.tobytes()
+        if self._jacobian_cache is not None and self._jacobian_cache[0] == key:
+            return self._jacobian_cache[1:]
+        self.n_jacobians += 1
+        r, jac = self.jacobian_fn(theta)
+        r = self._check_residuals(r, "jacobian_fn")
+        jac = np.asarray(jac, dtype=np.float64)
+        if jac.shape != (r.size, theta.size):
+            raise ValueError(
+                f"jacobian_fn(): returned a Jacobian of shape {jac.shape}; "
+                f"expected (n_residuals, n_params) = {(r.size, theta.size)}"
+            )
+        self._jacobian_cache = (key, r, jac)
+        self._remember(theta, key, r, jac)
+        return r, jac
+
+    def _check_residuals(self, r: np.ndarray, name: str) -> np.ndarray:
+        r = np.asarray(r, dtype=np.float64)
+        if self.n_residuals is None and r.ndim == 1:
+            self.n_residuals = r.size
+        if r.shape != (self.n_residuals,):
+            raise ValueError(
+                f"{name}(): returned residuals of shape {r.shape}; expected "
+                f"({self.n_residuals},)"
+            )
+        return r
+
+    def _remember(
+        self, theta: np.ndarray, key: bytes, r: np.ndarray, jac: np.ndarray | None
+    ) -> None:
+        self._residual_cache[key] = r
+        self._residual_cache.move_to_end(key)
+        while len(self._residual_cache) > self._cache_size:
+            self._residual_cache.popitem(last=False)
+        loss = _loss(r)
+        if np.isfinite(loss) and (self.best is None or loss < self.best.loss):
+            self.best = _Evaluation(theta.copy(), r, jac, loss)
+
+    # ---- JAX level ----
+
+    def _structs(self, theta: jax.Array):
+        if self.n_residuals is None:
+            raise ValueError(
+                "JaxResidual(): n_residuals is unknown; pass it, or call "
+                ".residuals(theta) or .jacobian(theta) once before using JAX"
+            )
+        if theta.ndim != 1:
+            raise ValueError(
+                f"JaxResidual(): theta must be one-dimensional, got shape "
+                f"{theta.shape}"
+            )
+        r = jax.ShapeDtypeStruct((self.n_residuals,), jnp.float64)
+        jac = jax.ShapeDtypeStruct((self.n_residuals, theta.shape[0]), jnp.float64)
+        return r, jac
+
+    def _jax_primal(self, theta: jax.Array) -> jax.Array:
+        r_struct, _ = self._structs(theta)
+        return jax.pure_callback(
+            self.residuals, r_struct, theta, vmap_method="sequential"
+        )
+
+    def _jax_jvp(self, primals, tangents):
+        (theta,), (t,) = primals, tangents
+        structs = self._structs(theta)
+        # Depends on theta only, so linearisation keeps it out of the linear part.
+        r, jac = jax.pure_callback(
+            self.jacobian, structs, theta, vmap_method="sequential"
+        )
+        return r, jac @ t
+
+
+def make_jax_residual(
+    residual_fn: ResidualFn, jacobian_fn: JacobianFn, n_residuals: int
+) -> JaxResidual:
+    """Wrap a NumPy-level renderer as a differentiable JAX function.
+
+    Parameters
+    ----------
+    residual_fn : callable
+        ``residual_fn(theta) -> r``, ``theta`` of shape ``(P,)``, ``r`` of shape
+        ``(n_residuals,)``.
+    jacobian_fn : callable
+        ``jacobian_fn(theta) -> (r, J)``, ``J`` of shape ``(n_residuals, P)``.
+    n_residuals : int
+        The number of residuals ``M``.
+
+    Returns
+    -------
+    JaxResidual
+        ``r(theta)`` usable under ``jax.jit``, ``jax.jvp``, ``jax.grad``,
+        ``jax.jacfwd``/``jacrev`` and ``jax.vmap``, with call counters
+        ``n_renders`` and ``n_jacobians``.
+    """
+    return JaxResidual(residual_fn, jacobian_fn, n_residuals)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveResult:
+    """The outcome of :func:`solve`.
+
+    Attributes
+    ----------
+    theta : ndarray of shape (P,)
+        The best parameters evaluated (lowest loss).
+    loss : float
+        ``0.5 * sum(r**2)`` at ``theta``.
+    steps : int
+        Solver steps taken (accepted or not).
+    converged : bool
+        Whether the solver's own termination test passed.
+    reason : str
+        ``"converged"``, ``"time limit"``, ``"max_steps"``, or optimistix's message
+        for a failed solve.
+    trace : list of dict
+        One ``{"time_s", "step", "loss"}`` per step: seconds since :func:`solve`
+        started (the first step includes JIT compilation), the step number from 1,
+        and the lowest loss evaluated so far.
+    n_renders : int
+        Calls of ``residual_fn``.
+    n_jacobians : int
+        Calls of ``jacobian_fn``.
+    residuals : ndarray of shape (M,)
+        The residuals at ``theta``.
+    jacobian : ndarray of shape (M, P) or None
+        The Jacobian at ``theta``, when ``theta`` was evaluated by
+        ``jacobian_fn`` (always, for the solvers here); ready for
+        :func:`gauss_newton_uncertainty`.
+    """
+
+    theta: np.ndarray
+    loss: float
+    steps: int
+    converged: bool
+    reason: str
+    trace: list[dict]
+    n_renders: int
+    n_jacobians: int
+    residuals: np.ndarray
+    jacobian: np.ndarray | None
+
+
+def solve(
+    residual_fn: ResidualFn,
+    jacobian_fn: JacobianFn,
+    theta0: np.ndarray,
+    *,
+    solver: str = "lm",
+    rtol: float = 1e-6,
+    atol: float = 1e-9,
+    max_steps: int = 100,
+    time_limit: float | None = None,
+    callback: Callable[[int, float, np.ndarray], None] | None = None,
+) -> SolveResult:
+    """Minimise ``0.5 * sum(residual_fn(theta)**2)`` with an optimistix solver.
+
+    The solver's ``init``/``step``/``terminate`` are driven from a Python loop
+    (one jitted step per iteration) rather than by ``optimistix.least_squares``,
+    whose loop is a single ``jax.lax.while_loop``; that is what makes the trace,
+    the progress callback and the time limit possible. Each step evaluates the
+    renderer once, through ``jacobian_fn``. The residuals are evaluated once
+    before the loop, by ``jacobian_fn`` at ``theta0``, to learn ``M``; the first
+    step reuses that evaluation.
+
+    Parameters
+    ----------
+    residual_fn : callable
+        ``residual_fn(theta) -> r``, the weighted residuals, shape ``(M,)``.
+    jacobian_fn : callable
+        ``jacobian_fn(theta) -> (r, J)``, ``J`` of shape ``(M, P)``.
+    theta0 : array_like of shape (P,)
+        The starting point, in unconstrained parameters.
+    solver : {"lm", "gn", "dogleg", "bfgs"}, optional
+        Levenberg-Marquardt, Gauss-Newton, Dogleg, or BFGS on the loss.
+        (Default: "lm")
+    rtol, atol : float, optional
+        optimistix's tolerances: stop when both the step in ``theta`` and the
+        change in residuals (the loss, for BFGS) are below
+        ``atol + rtol * |value|``. (Default: 1e-6, 1e-9)
+    max_steps : int, optional
+        The most solver steps to take. (Default: 100)
+    time_limit : float or None, optional
+        Seconds after which to stop, checked after each step; the best point so
+        far is returned. ``None`` means no limit. (Default: None)
+    callback : callable or None, optional
+        ``callback(step, loss, theta)`` after each step, with the lowest loss so
+        far and its ``theta``, e.g. for a progress bar.
+
+    Returns
+    -------
+    SolveResult
+        The best point evaluated, the per-step trace and the call counts.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(
+            f"solve(): unknown solver {solver!r}; expected one of "
+            + ", ".join(repr(name) for name in SOLVERS)
+        )
+    theta0 = np.asarray(theta0, dtype=np.float64)
+    if theta0.ndim != 1 or not np.all(np.isfinite(theta0)):
+        raise ValueError(
+            f"solve(): theta0 must be a finite one-dimensional array, got {theta0!r}"
+        )
+    if max_steps < 1:
+        raise ValueError(f"solve(): max_steps must be at least 1, got {max_steps}")
+
+    start = time.perf_counter()
+    residual = JaxResidual(residual_fn, jacobian_fn, n_residuals=None)
+    residual.jacobian(theta0)
+    if residual.best is None:
+        raise ValueError("solve(): the residuals at theta0 are not all finite")
+
+    optimiser = SOLVERS[solver](rtol=rtol, atol=atol)
+    if solver == "bfgs":
+
+        def fn(theta, args):
+            r = residual(theta)
+            return 0.5 * jnp.dot(r, r), None
+
+        f_struct = jax.ShapeDtypeStruct((), jnp.float64)
+    else:
+
+        def fn(theta, args):
+            return residual(theta), None
+
+        f_struct = jax.ShapeDtypeStruct((residual.n_residuals,), jnp.float64)
+
+    options: dict = {}
+    tags: frozenset = frozenset()
+    y = jnp.asarray(theta0)
+    state = optimiser.init(fn, y, None, options, f_struct, None, tags)
+    # As optimistix's own loop does: only the array part of the state changes
+    # between steps, so the static part is closed over and the step compiles once.
+    dynamic, static = eqx.partition(state, eqx.is_array)
+
+    @eqx.filter_jit
+    def step(y, dynamic):
+        state = eqx.combine(dynamic, static)
+        y, state, _ = optimiser.step(fn, y, None, options, state, tags)
+        terminate, result = optimiser.terminate(fn, y, None, options, state, tags)
+        finite = jnp.all(jnp.isfinite(y))
+        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
+        return y, eqx.filter(state, eqx.is_array), terminate, result
+
+    trace = []
+    converged = False
+    reason = "max_steps"
+    for n in range(1, max_steps + 1):
+        y, dynamic, terminate, result = step(y, dynamic)
+        best = residual.best
+        elapsed = time.perf_counter() - start
+        trace.append({"time_s": elapsed, "step": n, "loss": best.loss})
+        if callback is not None:
+            callback(n, best.loss, best.theta.copy())
+        if result != optx.RESULTS.successful:
+            reason = optx.RESULTS[result]
+            break
+        if terminate:
+            converged = True
+            reason = "converged"
+            break
+        if time_limit is not None and elapsed >= time_limit:
+            reason = "time limit"
+            break
+
+    best = residual.best
+    return SolveResult(
+        theta=best.theta,
+        loss=best.loss,
+        steps=n,
+        converged=converged,
+        reason=reason,
+        trace=trace,
+        n_renders=residual.n_renders,
+        n_jacobians=residual.n_jacobians,
+        residuals=best.residuals,
+        jacobian=best.jacobian,
+    )
+
+
+# ---- Uncertainty ----
+
+
+def gauss_newton_uncertainty(
+    jacobian: np.ndarray, residuals: np.ndarray, n_dof: int | None = None
+) -> np.ndarray:
+    """Standard errors of least-squares parameters from the Gauss-Newton Hessian.
+
+    The covariance is ``s**2 * pinv(J.T @ J)`` with ``s**2 = sum(r**2) / n_dof``,
+    computed from the SVD of ``J`` (never forming ``J.T @ J``). A parameter
+    with a component along a direction of zero singular value (relative to the
+    largest, at ``max(M, P) * eps``) is not determined by the data and gets
+    ``inf``.
+
+    Parameters
+    ----------
+    jacobian : ndarray of shape (M, P)
+        The Jacobian of the residuals at the solution, in the parameters whose
+        errors are wanted (usually the unconstrained ``theta``).
+    residuals : ndarray of shape (M,)
+        The residuals at the solution.
+    n_dof : int or None, optional
+        Degrees of freedom for the residual variance; ``None`` means ``M - P``.
+
+    Returns
+    -------
+    ndarray of shape (P,)
+        One standard error per parameter (``inf`` where unconstrained).
+    """
+    jacobian = np.asarray(jacobian, dtype=np.float64)
+    residuals = np.asarray(residuals, dtype=np.float64)
+    m, p = jacobian.shape
+    if residuals.shape != (m,):
+        raise ValueError(
+            f"gauss_newton_uncertainty(): residuals of shape {residuals.shape} do "
+            f"not match a Jacobian of shape {jacobian.shape}"
+        )
+    if n_dof is None:
+        n_dof = m - p
+    if n_dof <= 0:
+        raise ValueError(
+            f"gauss_newton_uncertainty(): n_dof must be positive, got {n_dof} "
+            f"({m} residuals, {p} parameters)"
+        )
+    s2 = float(np.dot(residuals, residuals)) / n_dof
+    # With fewer residuals than parameters, the full V holds the null directions.
+    _, sv, vt = np.linalg.svd(jacobian, full_matrices=m < p)
+    sv = np.concatenate([sv, np.zeros(p - sv.size)])
+    rank_tol = max(m, p) * np.finfo(np.float64).eps * sv[0]
+    kept = sv > rank_tol
+    variance = s2 * np.sum((vt[kept] / sv[kept, None]) ** 2, axis=0)
+    # Components below ~1e-8 in a null direction are rounding, not freedom.
+    free = np.any(np.abs(vt[~kept]) > np.sqrt(np.finfo(np.float64).eps), axis=0)
+    return np.where(free, np.inf, np.sqrt(variance))
+
+
+def propagate_uncertainty(
+    sigma_theta: np.ndarray, dphys_dtheta: np.ndarray
+) -> np.ndarray:
+    """Carry standard errors from ``theta`` to physical parameters (delta method).
+
+    Each physical parameter is taken to depend on its own ``theta`` only, so
+    ``sigma_phys = |dphys/dtheta| * sigma_theta`` elementwise (the diagonal of
+    the propagated covariance). An infinite ``sigma_theta`` stays infinite.
+
+    Parameters
+    ----------
+    sigma_theta : array_like
+        Standard errors in ``theta``.
+    dphys_dtheta : array_like
+        The derivative of each physical parameter with respect to its ``theta``
+        at the solution, e.g. from :func:`sigmoid_derivative`.
+
+    Returns
+    -------
+    ndarray
+        Standard errors of the physical parameters.
+    """
+    sigma_theta = np.asarray(sigma_theta, dtype=np.float64)
+    scale = np.abs(np.asarray(dphys_dtheta, dtype=np.float64))
+    with np.errstate(invalid="ignore"):
+        sigma = scale * sigma_theta
+    return np.where(np.isinf(sigma_theta), np.inf, sigma)
+
+
+# ---- Parameter transforms ----
+
+
+def _xp(*arrays):
+    """JAX for JAX inputs (arrays and tracers), NumPy otherwise."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def _expit(xp, theta):
+    # The tanh form neither overflows nor warns for large |theta|.
+    return 0.5 * (1.0 + xp.tanh(0.5 * theta))
+
+
+def logit(x, lo=0.0, hi=1.0):
+    """Map values in ``[lo, hi]`` to unconstrained ``theta`` (inverse of sigmoid).
+
+    The logistic curve is stretched by ``INTERVAL_MARGIN`` (``m = 1e-6``) so
+    that its values ``m`` and ``1 - m`` fall exactly on ``lo`` and ``hi``:
+    ``theta = logit(m + (1 - 2m) u)`` with ``u = (x - lo) / (hi - lo)``. The
+    bounds therefore map to finite values, ``theta = -/+ 13.8155...``, and are
+    reached by :func:`sigmoid` at a finite ``theta`` with a nonzero slope, so a
+    fit whose answer lies on a bound converges there instead of running
+    ``theta`` off to infinity. Values outside ``[lo, hi]`` are clipped first.
+
+    Parameters
+    ----------
+    x : array_like
+        Physical values (NumPy or JAX; the result is of the same kind).
+    lo, hi : float or array_like, optional
+        The bounds, broadcast against ``x``. (Default: 0, 1)
+
+    Returns
+    -------
+    array
+        ``theta``, finite everywhere.
+    """
+    xp = _xp(x, lo, hi)
+    u = xp.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    s = INTERVAL_MARGIN + (1.0 - 2.0 * INTERVAL_MARGIN) * u
+    return xp.log(s) - xp.log1p(-s)
+
+
+def sigmoid(theta, lo=0.0, hi=1.0):
+    """Map unconstrained ``theta`` into ``[lo, hi]`` (inverse of :func:`logit`).
+
+    ``x = lo + (hi - lo) * clip((expit(theta) - m) / (1 - 2m), 0, 1)`` with
+    ``m = INTERVAL_MARGIN``; beyond ``logit``'s image of the bounds the value
+    stays on the bound, so the renderer never sees a value outside the range.
+
+    Parameters
+    ----------
+    theta : array_like
+        Unconstrained values (NumPy or JAX).
+    lo, hi : float or array_like, optional
+        The bounds, broadcast against ``theta``. (Default: 0, 1)
+
+    Returns
+    -------
+    array
+        Physical values in ``[lo, hi]``.
+    """
+    xp = _xp(theta, lo, hi)
+    u = (_expit(xp, theta) - INTERVAL_MARGIN) / (1.0 - 2.0 * INTERVAL_MARGIN)
+    return lo + (hi - lo) * xp.clip(u, 0.0, 1.0)
+
+
+def sigmoid_derivative(theta, lo=0.0, hi=1.0):
+    """The derivative of :func:`sigmoid` with respect to ``theta``.
+
+    Zero where :func:`sigmoid` is clipped to a bound.
+    """
+    xp = _xp(theta, lo, hi)
+    e = _expit(xp, theta)
+    inside = (e >= INTERVAL_MARGIN) & (e <= 1.0 - INTERVAL_MARGIN)
+    slope = (hi - lo) * e * (1.0 - e) / (1.0 - 2.0 * INTERVAL_MARGIN)
+    return xp.where(inside, slope, 0.0)
+
+
+def log_positive(x, lo=0.0, floor=1e-12):
+    """Map values above ``lo`` to unconstrained ``theta = log(x - lo)``.
+
+    Parameters
+    ----------
+    x : array_like
+        Physical values (NumPy or JAX), e.g. a luminance or ``IOR - 1``.
+    lo : float or array_like, optional
+        The lower bound. (Default: 0)
+    floor : float, optional
+        ``x - lo`` is raised to at least ``floor`` so that ``x = lo`` maps to a
+        finite ``theta`` (``log(1e-12) = -27.6``); :func:`exp_positive` returns
+        ``lo + floor`` there. (Default: 1e-12)
+
+    Returns
+    -------
+    array
+        ``theta``, finite everywhere.
+    """
+    xp = _xp(x, lo)
+    return xp.log(xp.maximum(x - lo, floor))
+
+
+def exp_positive(theta, lo=0.0):
+    """Map unconstrained ``theta`` to ``lo + exp(theta)`` (inverse of log_positive)."""
+    xp = _xp(theta, lo)
+    return lo + xp.exp(theta)
+
+
+def exp_positive_derivative(theta):
+    """The derivative of :func:`exp_positive` with respect to ``theta``."""
+    return _xp(theta).exp(theta)
