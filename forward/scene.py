@@ -12,6 +12,9 @@ import numpy as np
 from .rig import Camera, Light, Sample
 
 SAMPLE_ID = "sample"
+#: The scene-level id of the sample's BSDF; all of the sample's shapes refer to
+#: it, so a parameter appears once in ``mi.traverse`` (``material.roughness``).
+MATERIAL_ID = "material"
 
 
 def _look_at(origin, target, up) -> mi.ScalarTransform4f:
@@ -66,9 +69,10 @@ def sample_shapes(sample: Sample, material: dict) -> dict[str, dict]:
     raise ValueError(f"unknown sample shape {sample.shape!r}")
 
 
-def camera_dict(camera: Camera, spp: int = 16) -> dict:
+def camera_dict(camera: Camera, spp: int = 16, crop: tuple[int, int, int, int] | None = None) -> dict:
     """A sensor with a box-filtered linear film (each pixel averages its own
-    area only, as a photo's pixel does)."""
+    area only, as a photo's pixel does). ``crop`` = (x, y, width, height)
+    renders only that window of the image."""
     film = {
         "type": "hdrfilm",
         "width": int(camera.width),
@@ -76,6 +80,9 @@ def camera_dict(camera: Camera, spp: int = 16) -> dict:
         "pixel_format": "rgb",
         "rfilter": {"type": "box"},
     }
+    if crop is not None:
+        x, y, w, h = (int(v) for v in crop)
+        film.update(crop_offset_x=x, crop_offset_y=y, crop_width=w, crop_height=h)
     to_world = _look_at(camera.position, camera.target, camera.up)
     sampler = {"type": "independent", "sample_count": int(spp)}
     if camera.type == "perspective":
@@ -139,6 +146,7 @@ def scene_dict(
     *,
     spp: int = 16,
     max_depth: int = 2,
+    crop: tuple[int, int, int, int] | None = None,
 ) -> dict:
     """The full scene dict. ``material`` is ``{"bsdf": {...}}`` and/or
     ``{"emitter": {...}}``. ``max_depth`` 2 (direct light only) suffices for a
@@ -147,9 +155,12 @@ def scene_dict(
         "type": "scene",
         # prb: Mitsuba's path-replay integrator, differentiable in forward and reverse mode.
         "integrator": {"type": "prb", "max_depth": int(max_depth)},
-        "sensor": camera_dict(camera, spp),
-        **sample_shapes(sample, material),
+        "sensor": camera_dict(camera, spp, crop),
     }
+    if "bsdf" in material:
+        scene[MATERIAL_ID] = material["bsdf"]
+        material = {**material, "bsdf": {"type": "ref", "id": MATERIAL_ID}}
+    scene.update(sample_shapes(sample, material))
     for i, light in enumerate(lights):
         scene[f"light_{i}"] = light_dict(light)
     return scene

@@ -134,14 +134,14 @@ class _Checker:
             self.fail(where, key, f"'{key}' must be one of {', '.join(choices)}, got {value!r}")
         return value
 
-    def file(self, table, key, where, *, required=True):
+    def file(self, table, key, where, *, required=True, must_exist=True):
         value = table.get(key)
         if value is None and not required:
             return None
         if not isinstance(value, str) or not value:
             self.fail(where, key, f"'{key}' must be a file name, got {value!r}")
         path = self.source.parent / value
-        if not path.is_file():
+        if must_exist and not path.is_file():
             self.fail(where, key, f"file '{value}' not found (looked for {path})")
         return path
 
@@ -223,8 +223,11 @@ def _light(c: _Checker, t: dict, where: str) -> Light:
     return dataclasses.replace(d, **values)
 
 
-def load_capture(path: str | Path) -> Capture:
-    """Read a capture directory's ``capture.toml`` (or the file itself)."""
+def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture:
+    """Read a capture directory's ``capture.toml`` (or the file itself).
+
+    ``photos_must_exist=False`` is for rendering a capture's photos anew.
+    """
     path = Path(path)
     source = path / CAPTURE_FILE if path.is_dir() else path
     if not source.is_file():
@@ -245,7 +248,7 @@ def load_capture(path: str | Path) -> Capture:
     for i, t in enumerate(c.tables(data, "photo", "top level")):
         where = f"[[photo]] #{i + 1}"
         c.keys(t, _PHOTO_KEYS, where)
-        file = c.file(t, "file", where)
+        file = c.file(t, "file", where, must_exist=photos_must_exist)
         if file.suffix.lower() not in PHOTO_SUFFIXES:
             c.fail(where, "file", f"'{file.name}': unsupported image type; expected {', '.join(PHOTO_SUFFIXES)}")
         exposure = t.get("exposure", 0.0)

@@ -9,11 +9,13 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
-from ._diagnostics import InputError
+from ._diagnostics import Diagnostic, InputError
 from ._matfile import load_material
 
 COMMANDS = ("fit", "render", "convert", "check")
+SOLVER_CHOICES = ("lm", "gn", "dogleg", "bfgs", "adam")
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -27,13 +29,171 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return status
 
 
+def _fit_names(text: str) -> tuple[str, ...]:
+    from ._fit import FIT_NAMES
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in FIT_NAMES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown parameter {', '.join(unknown) or '(none)'}; choose from {', '.join(FIT_NAMES)}"
+        )
+    return names
+
+
+class _Progress:
+    """A progress line on stderr: phase, step and loss (rich)."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        if not quiet:
+            from rich.console import Console
+            from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(
+                SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=Console(stderr=True)
+            )
+            self.task = self.bar.add_task("fitting", total=None)
+
+    def __enter__(self):
+        if not self.quiet:
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc):
+        if not self.quiet:
+            self.bar.stop()
+
+    def __call__(self, phase: str, step: int, loss: float) -> None:
+        if not self.quiet:
+            self.bar.update(self.task, description=f"fitting [bold]{phase}[/]  step {step}  loss {loss:.3e}")
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    import forward
+
+    from ._capture import load_capture
+    from ._convert import omats1_from_omats2
+    from ._fit import FitOptions, fit_targets
+    from ._matfile import write_material
+    from ._targets import photo_targets
+
+    if args.type not in (None, "common"):
+        raise InputError(
+            Diagnostic("error", f"fitting a {args.type} material is not supported yet; only common", str(args.photos))
+        )
+    if args.solver == "adam":
+        raise InputError(Diagnostic("error", "the adam baseline is not available yet; use lm, gn, dogleg or bfgs", "--solver"))
+    forward.use_variant()
+    capture = load_capture(args.photos)
+    targets = photo_targets(capture, resolution=args.resolution)
+    options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp)
+    with _Progress(args.quiet) as progress:
+        result = fit_targets(capture.sample, targets, options, progress)
+    material = omats1_from_omats2(result.material)
+    write_material(args.out, material)
+    written = [Path(args.out)]
+    if args.report:
+        from ._report import write_report
+
+        written += write_report(Path(args.report), result, targets, capture=str(capture.path))
+    if not args.quiet:
+        values = ", ".join(
+            f"{k} {'(' + ', '.join(f'{c:.3f}' for c in v) + ')' if isinstance(v, list) else f'{v:.3f}'}"
+            for k, v in result.values.items()
+        )
+        left = "; ".join(f"{k}: {why}" for k, why in result.left_out.items()) or "nothing"
+        print(
+            f"Fitted {', '.join(result.fitted)} to {len(targets)} photo(s) in {result.time_s:.1f} s "
+            f"({result.steps} {result.solver} steps, {result.reason}): {values}. "
+            f"Check loss at {options.check_spp} spp: {result.final_loss:.3g} (fit {result.fit_loss:.3g}). "
+            f"Left out: {left}. Wrote {', '.join(map(str, written))}."
+        )
+    return 0
+
+
+def _photo_size(photo) -> tuple[int, int] | None:
+    if photo.camera.width and photo.camera.height:
+        return photo.camera.width, photo.camera.height
+    if photo.file.is_file():
+        from ._photos import read_photo
+
+        h, w = read_photo(photo.file).weight.shape
+        return w, h
+    return None
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import forward
+    import mitsuba as mi
+    import numpy as np
+
+    from forward.scene import scene_dict
+
+    from ._capture import load_capture
+    from ._matfile import read_material
+    from ._photos import write_image
+    from ._scene_material import scene_material
+
+    material = read_material(args.material)
+    capture = load_capture(args.capture, photos_must_exist=False)
+    forward.use_variant()
+    shots = [(p.file.stem, p.camera, p.lights, p, p.file.suffix) for p in capture.photos]
+    if not shots:
+        shots = [("render", capture.camera, capture.lights, None, ".exr")]
+    out = Path(args.out)
+    several = len(shots) > 1 or args.out.endswith("/") or out.is_dir()
+    if several:
+        out.mkdir(parents=True, exist_ok=True)
+    elif out.suffix.lower() not in (".exr", ".png"):
+        raise InputError(Diagnostic("error", "the output image must end in .exr or .png (or be a directory)", str(out)))
+    for stem, camera, lights, photo, suffix in shots:
+        size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
+        if not size or not all(size):
+            raise InputError(
+                Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(capture.path / "capture.toml"))
+            )
+        camera = dataclasses.replace(camera, width=size[0], height=size[1])
+        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, scene_material(material), spp=args.spp))
+        image = np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
+        if photo is not None and photo.exposure != "fit":
+            image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
+        target = out / f"{stem}{suffix.lower() if suffix.lower() in ('.exr', '.png') else '.exr'}" if several else out
+        write_image(target, image)
+        print(f"wrote {target}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="omats-fit",
-        description="Fit OMATS2 materials to photos of a known sample, render and convert OFML materials.",
+        description="Fit OMATS2 materials to photos of a known sample, render and check OFML materials.",
         epilog="'omats-fit PHOTOS_DIR --out OUT.mat' is short for 'omats-fit fit PHOTOS_DIR --out OUT.mat'.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    fit = sub.add_parser("fit", help="fit an OMATS2 material to the photos of a capture directory")
+    fit.add_argument("photos", metavar="PHOTOS_DIR", help="a directory with capture.toml and its photos")
+    fit.add_argument("--out", required=True, metavar="OUT.mat", help="the .mat file to write")
+    fit.add_argument("--report", metavar="REPORT.json", help="also write a JSON report, a loss plot and comparisons")
+    fit.add_argument("--type", choices=("common", "glass", "illuminant"), help="the material type (default: common)")
+    fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
+    fit.add_argument("--solver", choices=SOLVER_CHOICES, default="lm", help="least-squares solver (default: lm)")
+    fit.add_argument("--time-limit", type=float, metavar="S", help="stop after S seconds, keeping the best so far")
+    fit.add_argument("--resolution", type=int, default=128, metavar="PX", help="longest image side fitted (default: 128)")
+    fit.add_argument("--spp", type=int, default=16, help="samples per pixel while fitting (default: 16)")
+    fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    fit.set_defaults(run=_cmd_fit)
+
+    render = sub.add_parser("render", help="render a material as a capture's camera sees it")
+    render.add_argument("material", metavar="MATERIAL.mat")
+    render.add_argument("--capture", required=True, metavar="DIR_OR_TOML")
+    render.add_argument("--out", required=True, metavar="IMAGE.exr|IMAGE.png|DIR/")
+    render.add_argument("--spp", type=int, default=64, help="samples per pixel (default: 64)")
+    render.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
+    render.set_defaults(run=_cmd_render)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
     check.add_argument("files", nargs="+", metavar="FILE.mat")
