@@ -237,8 +237,11 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        line = getattr(exc, "lineno", 1) or 1
-        raise InputError(Diagnostic("error", f"invalid TOML: {exc.msg if hasattr(exc, 'msg') else exc}", str(source), line)) from None
+        # Python 3.11's message ends in "(at line L, column C)"; 3.14 adds attributes.
+        m = re.search(r"\(at line (\d+), column (\d+)\)$", str(exc))
+        line, col = (int(m[1]), int(m[2])) if m else (1, 1)
+        message = str(exc)[: m.start()].strip() if m else str(exc)
+        raise InputError(Diagnostic("error", f"invalid TOML: {message}", str(source), line, col)) from None
     c = _Checker(source, text)
     c.keys(data, {"sample", "camera", "light", "photo"}, "top level")
     sample = _sample(c, c.table(data, "sample", "top level"))

@@ -1,0 +1,218 @@
+"""capture.toml and photos: what is accepted, and a clear error for the rest."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from omats_fit import InputError
+from omats_fit._capture import load_capture
+from omats_fit._photos import read_photo, resample, write_image
+
+RIG = """
+[sample]
+shape = "sphere"
+radius = 1.0
+
+[camera]
+position = [0.0, -4.0, 0.0]
+fov = 30.0
+
+[[light]]
+type = "point"
+position = [3.0, -3.0, 3.0]
+intensity = [20.0, 20.0, 20.0]
+"""
+
+
+def _capture(tmp_path, extra="", photo="front.exr", rig=RIG):
+    (tmp_path / "capture.toml").write_text(textwrap.dedent(rig) + textwrap.dedent(extra) + (f'\n[[photo]]\nfile = "{photo}"\n' if photo else ""))
+    return tmp_path
+
+
+def _exr(path, rgb):
+    write_image(path, np.asarray(rgb, np.float32))
+
+
+def test_valid_capture_with_every_light_type(tmp_path):
+    _exr(tmp_path / "front.exr", np.full((8, 8, 3), 0.5))
+    _exr(tmp_path / "studio.exr", np.full((4, 8, 3), 1.0))
+    extra = """
+    [[light]]
+    type = "directional"
+    direction = [0.0, 1.0, -1.0]
+    irradiance = [3.0, 3.0, 3.0]
+    [[light]]
+    type = "spot"
+    position = [1.0, -2.0, 1.0]
+    target = [0.0, 0.0, 0.0]
+    intensity = [5.0, 5.0, 5.0]
+    [[light]]
+    type = "area"
+    position = [0.0, -3.0, 3.0]
+    target = [0.0, 0.0, 0.0]
+    radiance = [2.0, 2.0, 2.0]
+    [[light]]
+    type = "envmap"
+    file = "studio.exr"
+    scale = 0.5
+    [[light]]
+    type = "constant"
+    radiance = [0.1, 0.1, 0.1]
+    """
+    capture = load_capture(_capture(tmp_path, extra))
+    assert [l.type for l in capture.lights] == ["point", "directional", "spot", "area", "envmap", "constant"]
+    assert capture.photos[0].file == tmp_path / "front.exr"
+    assert capture.photos[0].camera.fov == 30.0
+
+
+def test_per_photo_camera_and_lights(tmp_path):
+    _exr(tmp_path / "a.exr", np.ones((8, 8, 3)))
+    text = RIG + """
+[[photo]]
+file = "a.exr"
+exposure = "fit"
+[photo.camera]
+position = [4.0, 0.0, 0.0]
+[[photo.light]]
+type = "directional"
+direction = [-1.0, 0.0, 0.0]
+irradiance = [1.0, 1.0, 1.0]
+"""
+    (tmp_path / "capture.toml").write_text(text)
+    photo = load_capture(tmp_path).photos[0]
+    assert photo.camera.position == (4.0, 0.0, 0.0) and photo.camera.fov == 30.0  # merged onto the rig's
+    assert [l.type for l in photo.lights] == ["directional"] and photo.exposure == "fit"
+
+
+@pytest.mark.parametrize(
+    "extra, message, marker",
+    [
+        ("[extra]\nx = 1\n", "top level: unknown key 'extra'", "[extra]"),
+        ('\n[[light]]\ntype = "point"\nposition = [0, 0, 1]\nintensity = [1, 1]\n', "'intensity' must be a list of 3 numbers", "intensity = [1, 1]"),
+        ('\n[[light]]\ntype = "laser"\n', "'type' must be one of point, spot", 'type = "laser"'),
+        ('\n[[light]]\ntype = "point"\nposition = [0, 0, 1]\n', "[[light]] #2: missing required key 'intensity'", "[[light]]"),
+        ('\n[[light]]\ntype = "point"\nposition = [0, 0, 1]\nintensity = [1, 1, 1]\ncolour = 2\n', "unknown key 'colour'", "colour"),
+    ],
+)
+def test_bad_capture_keys(tmp_path, extra, message, marker):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    with pytest.raises(InputError) as exc:
+        load_capture(_capture(tmp_path, extra))
+    [d] = exc.value.diagnostics
+    assert message in d.message
+    lines = (tmp_path / "capture.toml").read_text().splitlines()
+    expected = max(i for i, text in enumerate(lines, 1) if marker in text)  # the last one: the bad table's
+    assert d.source.endswith("capture.toml") and d.line == expected
+
+
+def test_unknown_camera_key_names_file_line_and_key(tmp_path):
+    rig = RIG.replace("fov = 30.0", "fov = 30.0\nfvo = 12")
+    with pytest.raises(InputError, match=r"capture.toml:9:1: error: \[camera\]: unknown key 'fvo'"):
+        load_capture(_capture(tmp_path, rig=rig, photo=None))
+
+
+def test_missing_capture_toml(tmp_path):
+    with pytest.raises(InputError, match="no capture.toml in this directory"):
+        load_capture(tmp_path)
+
+
+def test_missing_photo_file(tmp_path):
+    with pytest.raises(InputError, match=r"\[\[photo\]\] #1: file 'front.exr' not found"):
+        load_capture(_capture(tmp_path))
+    # Rendering a capture anew does not need the photos.
+    assert load_capture(tmp_path, photos_must_exist=False).photos[0].file.name == "front.exr"
+
+
+def test_invalid_toml_is_located(tmp_path):
+    (tmp_path / "capture.toml").write_text("[sample]\nshape = \n")
+    with pytest.raises(InputError, match=r"capture.toml:2:\d+: error: invalid TOML"):
+        load_capture(tmp_path)
+
+
+def test_no_light_at_all(tmp_path):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.split("[[light]]")[0]
+    with pytest.raises(InputError, match="the capture has no light"):
+        load_capture(_capture(tmp_path, rig=rig))
+
+
+# -- photos -----------------------------------------------------------------
+
+
+def test_png_is_linearised_and_saturation_has_no_weight(tmp_path):
+    data = np.zeros((4, 4, 3), np.uint8)
+    data[..., :] = 128
+    data[0, 0] = (255, 10, 10)
+    Image.fromarray(data).save(tmp_path / "p.png")
+    photo = read_photo(tmp_path / "p.png")
+    assert photo.rgb[1, 1, 0] == pytest.approx(0.21586, abs=1e-4)  # sRGB 128/255 decoded
+    assert photo.weight[0, 0] == 0 and photo.weight[1:, 1:].min() == 1
+
+
+def test_16_bit_linear_png(tmp_path):
+    data = np.full((4, 4, 3), 32768, np.uint16)
+    Image.fromarray(data[..., 0]).save(tmp_path / "g16.png")  # 16-bit grey
+    photo = read_photo(tmp_path / "g16.png", encoding="linear")
+    assert photo.rgb.shape == (4, 4, 3)
+    assert photo.rgb[0, 0, 0] == pytest.approx(32768 / 65535, abs=1e-5)
+
+
+def test_exif_orientation_is_applied(tmp_path):
+    data = np.zeros((2, 4, 3), np.uint8)
+    data[0, 0] = 200  # bright top-left pixel
+    image = Image.fromarray(data)
+    exif = image.getexif()
+    exif[0x0112] = 6  # rotate 90 degrees clockwise for display
+    image.save(tmp_path / "r.jpg", exif=exif, quality=100)
+    photo = read_photo(tmp_path / "r.jpg")
+    assert photo.rgb.shape[:2] == (4, 2)
+    assert np.unravel_index(np.argmax(photo.rgb[..., 0]), (4, 2)) == (0, 1)  # now top-right
+
+
+def test_all_black_photo(tmp_path):
+    _exr(tmp_path / "b.exr", np.zeros((4, 4, 3)))
+    with pytest.raises(InputError, match="b.exr:1:1: error: image is all black"):
+        read_photo(tmp_path / "b.exr")
+
+
+def test_nan_pixels_in_exr(tmp_path):
+    rgb = np.ones((4, 4, 3), np.float32)
+    rgb[1, 2, 0] = np.nan
+    _exr(tmp_path / "n.exr", rgb)
+    with pytest.raises(InputError, match="1 pixels are NaN or infinite"):
+        read_photo(tmp_path / "n.exr")
+
+
+def test_cmyk_jpeg_is_refused(tmp_path):
+    Image.new("CMYK", (8, 8), (10, 20, 30, 0)).save(tmp_path / "c.jpg")
+    with pytest.raises(InputError, match="CMYK JPEG"):
+        read_photo(tmp_path / "c.jpg")
+
+
+def test_animated_png_is_refused(tmp_path):
+    frames = [Image.new("RGB", (8, 8), (v, v, v)) for v in (50, 150)]
+    frames[0].save(tmp_path / "a.png", save_all=True, append_images=frames[1:])
+    with pytest.raises(InputError, match="animated PNG"):
+        read_photo(tmp_path / "a.png")
+
+
+def test_not_an_image(tmp_path):
+    (tmp_path / "x.png").write_text("hello")
+    with pytest.raises(InputError, match="x.png:1:1: error: cannot read image"):
+        read_photo(tmp_path / "x.png")
+
+
+def test_resample_keeps_mean_and_drops_partial_weight():
+    from omats_fit._photos import PhotoImage
+
+    rgb = np.random.default_rng(0).random((64, 64, 3)).astype(np.float32)
+    weight = np.ones((64, 64), np.float32)
+    weight[0, 0] = 0
+    small = resample(PhotoImage(rgb, weight), 16, 16)
+    assert small.rgb.shape == (16, 16, 3)
+    assert small.rgb.mean() == pytest.approx(rgb.mean(), abs=2e-3)
+    assert small.weight[0, 0] == 0 and small.weight[8, 8] == 1
