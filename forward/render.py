@@ -42,7 +42,7 @@ def omats2_bsdf(values: dict) -> dict:
     d = {"type": "omats2"}
     for name, value in values.items():
         if name in COLOR_PARAMETERS:
-            d[name] = {"type": "rgb", "value": [float(v) for v in value]}
+            d[name] = mi.ScalarColor3f(*(float(v) for v in value))
         else:
             d[name] = float(value)
     return d
@@ -82,7 +82,7 @@ class ViewRenderer:
         for params in self.params:
             for name, value in values.items():
                 key = self._key(params, name)
-                params[key] = type(params[key])(*value) if name in COLOR_PARAMETERS else float(value)
+                params[key] = type(params[key])(*(float(v) for v in value)) if name in COLOR_PARAMETERS else float(value)
             params.update()
 
     def render(self, *, spp: int, seed: int) -> list[np.ndarray]:

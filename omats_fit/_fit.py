@@ -4,23 +4,26 @@ material (the OMATS1 conversion).
 The plan, per fit:
 
 1. A first guess: the base colour from the photos divided by the shading of a
-   white Lambertian sample, then a few starts (metal or dielectric, a few
-   roughnesses) compared by their loss, so the solver does not begin in the
-   wrong basin (a rough metal mistaken for a glossy dielectric).
+   white Lambertian sample, then a few starts (metal or dielectric, three
+   roughnesses, a thin or strong coat) compared by their loss, so the solver
+   does not begin in the wrong basin (a rough metal mistaken for a glossy
+   dielectric).
 2. The core lobe (base colour, metallic, roughness, and the exposure gain where
-   a photo asks for it) is solved by an optimistix least-squares solver.
-3. Each optional lobe (clearcoat, sheen) is screened: a Gauss-Newton step on
-   its weight alone must promise a real improvement, and a fit with it must
-   deliver one; otherwise it is left out, reported, and not written.
-4. A check render at higher spp with a fresh seed gives the final loss.
-
-Residuals are relative: each photo's are divided by its mean brightness and
-by the square root of its pixel count, so photos of any size and exposure count
-the same, and the loss is a mean squared relative error.
+   a photo asks for it) and the optional lobes (clearcoat, sheen) that pass a
+   screen are solved together by an optimistix least-squares solver.
+3. Each optional lobe is screened before that fit (a Gauss-Newton step on its
+   weight alone must promise a real gain) and tested after it by backward
+   elimination (without it, and the rest refitted, the loss must be clearly
+   worse). A lobe that fails either is left out, reported with the reason,
+   and not written.
+4. The chosen model is refined at higher spp with a new seed (less sampling
+   noise to fit), and a check render at higher spp still, with another seed,
+   gives the final loss.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -41,11 +44,14 @@ FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]
 #: Starting values of an optional lobe when it is first freed.
 LOBE_START = {
     "clearcoat": {"clearcoat": 0.5, "clearcoat_roughness": 0.1},
-    "sheen": {"sheen": 0.5, "sheen_color": (0.5, 0.5, 0.5), "sheen_roughness": 0.5},
+    "sheen": {"sheen": 0.02, "sheen_color": (0.6, 0.5, 0.4), "sheen_roughness": 0.5},
 }
 #: A lobe must cut the loss by this fraction to be kept: with 16 spp and common
 #: random numbers, an unneeded lobe still fits a little of the sampling noise.
 LOBE_GAIN = 0.02
+#: Solver tolerances (optimistix's rtol, atol): the sampling noise of a render
+#: makes any finer convergence meaningless.
+SOLVER_RTOL, SOLVER_ATOL = 1e-4, 1e-8
 #: Bounds of the values a fit may reach; clearing the ends by a little keeps
 #: logits finite without moving any value visibly.
 MARGIN = 1e-4
@@ -59,8 +65,10 @@ class FitOptions:
     fit: tuple[str, ...] | None = None
     time_limit: float | None = None
     spp: int = 16
-    check_spp: int = 64
+    refine_spp: int = 64
+    check_spp: int = 256
     max_steps: int = 30
+    refine_steps: int = 6
     seed: int = 1
 
 
@@ -120,29 +128,43 @@ class _Packing:
 
 
 class _Objective:
-    """Residuals and their Jacobian in ``theta`` for one set of free parameters."""
+    """Residuals and their Jacobian in ``theta`` for one set of free parameters.
+
+    A residual compares ``log1p(x / tau)`` of render and photo, with ``tau``
+    the photo's mean brightness in the mask, per channel: near-linear in the body of the
+    sample, logarithmic in highlights, so neither the many mid-tone pixels nor
+    a few highlight pixels (nor their sampling noise) decide the fit alone.
+    Each photo's residuals are scaled by ``1 / sqrt(3 N)`` (N its pixels), so
+    every photo counts the same and the loss is a mean over pixels.
+    """
 
     def __init__(self, renderer: ViewRenderer, targets: Sequence[Target], packing: _Packing, fixed: dict, spp, seed):
         self.renderer, self.targets, self.packing = renderer, list(targets), packing
         self.fixed, self.spp, self.seed = fixed, spp, seed
         self.masks = [t.weight > 0 for t in self.targets]
-        self.scales = [
-            np.sqrt(t.weight[m])[:, None] / (float(np.mean(t.image[m])) * math.sqrt(3 * m.sum()))
-            for t, m in zip(self.targets, self.masks)
-        ]
+        # Per channel, so that the colour of a dark channel (the green of a red
+        # lacquer) is fitted to its own precision; floored for black channels.
+        self.taus = []
+        for t, m in zip(self.targets, self.masks):
+            tau = np.mean(t.image[m], axis=0)
+            self.taus.append(np.maximum(tau, 1e-3 * tau.max()))
+        self.scales = [np.sqrt(t.weight[m] / (3 * m.sum()))[:, None] for t, m in zip(self.targets, self.masks)]
+        self.goals = [np.log1p(t.image[m] / tau) for t, m, tau in zip(self.targets, self.masks, self.taus)]
+        self._last = None
 
     def _set(self, theta) -> float:
         values, gain = self.packing.unpack(theta)
         self.renderer.set({**self.fixed, **values})
         return gain
 
-    def _gains(self, gain: float) -> list[float]:
-        return [gain if t.fit_gain else 1.0 for t in self.targets]
+    def _views(self, gain: float):
+        for t, m, tau, s, goal in zip(self.targets, self.masks, self.taus, self.scales, self.goals):
+            yield t, m, tau, s, goal, (gain if t.fit_gain else 1.0)
 
     def residual_parts(self, images, gain) -> list[np.ndarray]:
         return [
-            ((g * img[m] - t.image[m]) * s).ravel()
-            for img, t, m, s, g in zip(images, self.targets, self.masks, self.scales, self._gains(gain))
+            ((np.log1p(g * img[m] / tau) - goal) * s).ravel()
+            for img, (t, m, tau, s, goal, g) in zip(images, self._views(gain))
         ]
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
@@ -150,26 +172,33 @@ class _Objective:
         return np.concatenate(self.residual_parts(self.renderer.render(spp=self.spp, seed=self.seed), gain))
 
     def jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = np.asarray(theta).tobytes()
+        if self._last is not None and self._last[0] == key:  # asked twice at a solve's start
+            return self._last[1]
         gain = self._set(theta)
         images, jacobians, _ = self.renderer.jacobian(self.packing.names, spp=self.spp, seed=self.seed)
         r = np.concatenate(self.residual_parts(images, gain))
         d = self.packing.derivative(theta)
         blocks = []
-        for img, jac, t, m, s, g in zip(images, jacobians, self.targets, self.masks, self.scales, self._gains(gain)):
-            block = (g * jac[m] * s[:, :, None]).reshape(-1, jac.shape[-1])
-            if self.packing.fit_gain:  # d(g img)/d(log g) = g img, for photos that share the gain
-                column = (g * img[m] * s).ravel() if t.fit_gain else np.zeros(block.shape[0])
+        for img, jac, (t, m, tau, s, _, g) in zip(images, jacobians, self._views(gain)):
+            slope = s / (tau + g * np.maximum(img[m], 0.0))  # d log1p(g x / tau) / d(g x), scaled
+            block = (g * jac[m] * slope[:, :, None]).reshape(-1, jac.shape[-1])
+            if self.packing.fit_gain:  # d(g x)/d(log g) = g x, for the photos that share the gain
+                column = (g * img[m] * slope).ravel() if t.fit_gain else np.zeros(block.shape[0])
                 block = np.column_stack([block, column])
             blocks.append(block * d)
-        return r, np.concatenate(blocks)
+        self._last = (key, (r, np.concatenate(blocks)))
+        return self._last[1]
 
 
 def _loss(r: np.ndarray) -> float:
     return float(np.dot(r, r))
 
 
-def _white_shading(renderer: ViewRenderer, spp: int, seed: int) -> list[np.ndarray]:
-    renderer.set({"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 1.0})
+def _white_shading(renderer: ViewRenderer, values: dict, spp: int, seed: int) -> list[np.ndarray]:
+    """Renders of a white, rough, uncoated dielectric: about the irradiance / pi."""
+    white = {"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 1.0}
+    renderer.set({**values, **white, **{lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in values}})
     return renderer.render(spp=spp, seed=seed)
 
 
@@ -177,7 +206,8 @@ def _base_color_guess(targets, shading) -> tuple[float, float, float]:
     """Albedo where the sample is well lit, below its highlights (40th percentile)."""
     ratios = []
     for t, s in zip(targets, shading):
-        lit = (t.weight > 0) & (s.mean(axis=2) > 0.2 * s.mean(axis=2)[t.weight > 0].max())
+        brightness = s.mean(axis=2)
+        lit = (t.weight > 0) & (brightness > 0.3 * np.percentile(brightness[t.weight > 0], 90))
         ratios.append(t.image[lit] / np.maximum(s[lit], 1e-6))
     ratio = np.concatenate(ratios)
     return tuple(float(v) for v in np.clip(np.percentile(ratio, 40, axis=0), 0.02, 0.98))
@@ -201,10 +231,10 @@ class Fitter:
         if options.fit is not None:
             lobes = {lobe for lobe in lobes if set(LOBES[lobe]) & set(options.fit)}
         # One renderer with every lobe that may be freed; a lobe at weight 0
-        # renders as if absent (its derivative is what the screen needs).
+        # renders as if absent, so pruning needs no new scene.
         start = {"base_color": (0.5, 0.5, 0.5), "metallic": 0.0, "roughness": 0.5}
         for lobe in lobes:
-            start.update({n: 0.0 if n in ("clearcoat", "sheen") else v for n, v in LOBE_START[lobe].items()})
+            start.update(LOBE_START[lobe])
         self.candidate_lobes = [lobe for lobe in ("clearcoat", "sheen") if lobe in lobes]
         self.renderer = ViewRenderer(sample, [t.view for t in self.targets], omats2_bsdf(start))
         self.start_values = start
@@ -219,22 +249,42 @@ class Fitter:
             return None
         return max(self.options.time_limit - (time.perf_counter() - self.t0), 0.0)
 
-    def _objective(self, names, fixed) -> _Objective:
-        return _Objective(self.renderer, self.targets, _Packing(names, self.fit_gain), fixed, self.options.spp, self.options.seed)
+    def _objective(self, names, fixed, spp=None, seed=None) -> _Objective:
+        spp = spp or self.options.spp
+        seed = self.options.seed if seed is None else seed
+        return _Objective(self.renderer, self.targets, _Packing(names, self.fit_gain), fixed, spp, seed)
 
-    def _solve(self, phase: str, names: list[str], values: dict, gain: float):
-        objective = self._objective(names, {k: v for k, v in values.items() if k not in names})
+    def _solve(self, phase: str, names: list[str], values: dict, gain: float, *, spp=None, seed=None, max_steps=None):
+        objective = self._objective(names, {k: v for k, v in values.items() if k not in names}, spp, seed)
         t_start = time.perf_counter() - self.t0
 
         def callback(step, loss, theta):
             self.progress(phase, step, 2 * loss)
 
+        # Moré's scaling: the solver sees theta times the column norms of the
+        # first Jacobian over the residual norm, so Levenberg-Marquardt's damping
+        # starts on an equal footing for every parameter, and a unit step
+        # changes the residuals by about their size (else it creeps or is
+        # rejected for ten steps).
+        theta0 = objective.packing.pack(values, gain)
+        r0, J0 = objective.jacobian(theta0)
+        norms = np.linalg.norm(J0, axis=0) / max(float(np.linalg.norm(r0)), 1e-30)
+        # The floor keeps a barely visible parameter (a sheen colour under a faint
+        # sheen) from being magnified into wild steps.
+        scale = np.maximum(norms, 1e-2 * max(norms.max(), 1e-30))
+
+        def jacobian(y):
+            r, J = objective.jacobian(y / scale)
+            return r, J / scale
+
         result = solve(
-            objective.residuals,
-            objective.jacobian,
-            objective.packing.pack(values, gain),
+            lambda y: objective.residuals(y / scale),
+            jacobian,
+            theta0 * scale,
             solver=self.options.solver,
-            max_steps=self.options.max_steps,
+            rtol=SOLVER_RTOL,
+            atol=SOLVER_ATOL,
+            max_steps=max_steps or self.options.max_steps,
             time_limit=self._remaining(),
             callback=callback,
         )
@@ -243,6 +293,9 @@ class Fitter:
                 {"time_s": t_start + entry["time_s"], "step": self.steps + entry["step"], "loss": 2 * entry["loss"], "phase": phase}
             )
         self.steps += result.steps
+        result = dataclasses.replace(
+            result, theta=result.theta / scale, jacobian=None if result.jacobian is None else result.jacobian * scale
+        )
         fitted, gain = objective.packing.unpack(result.theta)
         return {**values, **fitted}, gain, result, objective
 
@@ -256,73 +309,94 @@ class Fitter:
 
     # -- the plan ----------------------------------------------------------
 
-    def initial_guess(self) -> tuple[dict, float]:
-        shading = _white_shading(self.renderer, self.options.spp, self.options.seed)
+    def initial_guess(self, free: list[str]) -> tuple[dict, float]:
+        """The best of a few starts: metal or dielectric, three roughnesses,
+        and a thin or a strong clear coat when the coat may be fitted."""
+        shading = _white_shading(self.renderer, self.start_values, self.options.spp, self.options.seed)
         base = _base_color_guess(self.targets, shading)
-        gain = 1.0
+        coats = (0.1, 0.6) if "clearcoat" in free else (None,)
         best = None
         for metallic in (0.0, 1.0):
             for roughness in (0.15, 0.4, 0.7):
-                values = {**self.start_values, "base_color": base, "metallic": metallic, "roughness": roughness}
-                loss = self._loss_at(values, gain)
-                if best is None or loss < best[0]:
-                    best = (loss, values)
+                for coat in coats:
+                    values = {**self.start_values, "base_color": base, "metallic": metallic, "roughness": roughness}
+                    if coat is not None:
+                        values["clearcoat"] = coat
+                    loss = self._loss_at(values, 1.0)
+                    if best is None or loss < best[0]:
+                        best = (loss, values)
         self.trace.append({"time_s": time.perf_counter() - self.t0, "step": 0, "loss": best[0], "phase": "start"})
-        return best[1], gain
+        return best[1], 1.0
 
     def _screen(self, lobe: str, values: dict, gain: float) -> str | None:
-        """Why ``lobe`` is not worth fitting, or None if it may be."""
-        weight = lobe  # a lobe's weight parameter bears its name
-        probe = {**values, **LOBE_START[lobe], weight: MARGIN}
-        objective = self._objective([weight], {k: v for k, v in probe.items() if k != weight})
+        """Why ``lobe`` is not worth fitting at all, or None if it may be: a
+        Gauss-Newton step on its weight alone, from a faint lobe, must promise
+        to cut the loss by at least ``LOBE_GAIN``."""
+        probe = {**values, **LOBE_START[lobe]}
+        objective = self._objective([lobe], {k: v for k, v in probe.items() if k != lobe})
         theta = objective.packing.pack(probe, gain)
         r, J = objective.jacobian(theta)
         column = J[:, 0] / objective.packing.derivative(theta)[0]  # d r / d weight
-        norm = float(column @ column)
-        if norm == 0.0 or float(column @ r) >= 0.0:
+        along = float(column @ r)
+        if along >= 0.0:  # only a negative weight would help
             return "no effect on these photos"
-        predicted = (column @ r) ** 2 / norm / max(_loss(r), 1e-30)
+        predicted = along**2 / float(column @ column) / max(float(r @ r), 1e-30)
         if predicted < LOBE_GAIN:
             return f"no effect on these photos (at most {predicted:.1%} of the loss)"
         return None
 
+    def _without(self, lobe, free, values, gain, loss):
+        """Backward elimination: the fit without ``lobe`` (its weight at 0),
+        refitted, must be clearly worse than ``loss`` for the lobe to stay.
+        Returns ``(why, fit)``: the reason to leave it out (None to keep it)
+        and the fit without it."""
+        rest = [n for n in free if n not in LOBES[lobe]]
+        trial = {**values, lobe: 0.0}  # renders as if the lobe were absent
+        if (self._loss_at(trial, gain) - loss) / loss < 1e-3:
+            return "no effect on these photos", (trial, gain, None, None)
+        fit = self._solve(f"without {lobe}", rest, trial, gain)
+        increase = (2 * fit[2].loss - loss) / loss
+        if increase < LOBE_GAIN:
+            return f"no improvement worth its parameters (fits within {max(increase, 0):.1%} without it)", fit
+        return None, fit
+
     def run(self) -> FitResult:
         opts = self.options
-        values, gain = self.initial_guess()
-        core = [n for n in LOBES["core"] if opts.fit is None or n in opts.fit]
-        left_out: dict[str, str] = {}
-        if opts.fit is not None:
-            for n in LOBES["core"]:
-                if n not in opts.fit:
-                    left_out[n] = "not in --fit"
-        values, gain, result, objective = self._solve("core", core, values, gain)
-        free = list(core)
-        for lobe in self.candidate_lobes:
-            names = [n for n in LOBES[lobe] if opts.fit is None or n in opts.fit]
-            if opts.fit is None:
+        free = [n for lobe in ["core", *self.candidate_lobes] for n in LOBES[lobe] if opts.fit is None or n in opts.fit]
+        left_out = {n: "not in --fit" for n in FIT_NAMES if opts.fit is not None and n not in free}
+        values, gain = self.initial_guess(free)
+        lobes = list(self.candidate_lobes)
+        if opts.fit is None:  # a cheap screen first: lobes the photos cannot show
+            for lobe in list(lobes):
                 why = self._screen(lobe, values, gain)
+                if why is not None:
+                    left_out.update({n: why for n in LOBES[lobe]})
+                    free = [n for n in free if n not in LOBES[lobe]]
+                    values[lobe] = 0.0  # renders as if the lobe were absent
+                    lobes.remove(lobe)
+        # The remaining lobes are fitted together, then each is removed in turn
+        # and the rest refitted: a lobe added after the others would find its
+        # effect already absorbed by them.
+        values, gain, result, objective = self._solve("joint", free, values, gain)
+        if opts.fit is None:
+            for lobe in lobes:
+                why, fit = self._without(lobe, free, values, gain, 2 * result.loss)
                 if why is None:
-                    trial = {**values, **LOBE_START[lobe]}
-                    t_values, t_gain, t_result, t_objective = self._solve(lobe, free + names, trial, gain)
-                    if t_result.loss < result.loss * (1 - LOBE_GAIN):
-                        values, gain, result, objective = t_values, t_gain, t_result, t_objective
-                        free += names
-                        continue
-                    why = "no improvement worth its parameters"
+                    continue
                 left_out.update({n: why for n in LOBES[lobe]})
-                values[lobe] = 0.0  # the lobe's weight: renders as if absent
-            else:
-                values.update({k: v for k, v in LOBE_START[lobe].items() if k in names})
-                values, gain, result, objective = self._solve(lobe, free + names, values, gain)
-                free += names
-                for n in LOBES[lobe]:
-                    if n not in names:
-                        left_out[n] = "not in --fit"
+                free = [n for n in free if n not in LOBES[lobe]]
+                values, gain = fit[0], fit[1]
+                if fit[2] is not None:
+                    result, objective = fit[2], fit[3]
+        # Refine at higher spp with a new seed: less sampling noise to fit.
+        values, gain, result, objective = self._solve(
+            "refine", free, values, gain, spp=opts.refine_spp, seed=opts.seed + 1, max_steps=opts.refine_steps
+        )
         return self._finish(values, gain, free, left_out, result, objective)
 
     def _finish(self, values, gain, free, left_out, result, objective) -> FitResult:
         opts = self.options
-        check = self._render(values, spp=opts.check_spp, seed=opts.seed + 1000)
+        check = self._render(values, spp=opts.check_spp, seed=opts.seed + 2)
         final_loss = _loss(np.concatenate(objective.residual_parts(check, gain)))
         self.trace.append({"time_s": time.perf_counter() - self.t0, "step": self.steps, "loss": final_loss, "phase": "check"})
 

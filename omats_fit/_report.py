@@ -60,7 +60,7 @@ def plot_trace(path: Path, trace: list[dict]) -> Path:
         ax.plot(t, loss, "o-" if len(points) > 1 else "o", ms=3, label=phase)
     ax.set_yscale("log")
     ax.set_xlabel("wall time (s)")
-    ax.set_ylabel("loss (mean squared relative error)")
+    ax.set_ylabel("loss (mean squared log error)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from skimage.morphology import binary_erosion, disk
+from skimage.morphology import disk, erosion
 
 from forward.render import View
 from forward.rig import Camera, Sample
@@ -47,7 +47,7 @@ def silhouette_weight(sample: Sample, camera: Camera) -> np.ndarray:
     """1 inside the sample's silhouette, eroded by one pixel (edge pixels mix
     sample and background, and are the most sensitive to calibration error)."""
     inside = coverage(sample, camera, spp=16) >= 0.999
-    return binary_erosion(inside, disk(1)).astype(np.float32)
+    return erosion(inside, disk(1)).astype(np.float32)
 
 
 def _crop_box(weight: np.ndarray, margin: int = 1) -> tuple[int, int, int, int]:
