@@ -49,6 +49,8 @@ LOBE_START = {
 #: A lobe must cut the loss by this fraction to be kept: with 16 spp and common
 #: random numbers, an unneeded lobe still fits a little of the sampling noise.
 LOBE_GAIN = 0.02
+#: Steps of a backward-elimination refit.
+ELIMINATION_STEPS = 10
 #: Solver tolerances (optimistix's rtol, atol): the sampling noise of a render
 #: makes any finer convergence meaningless.
 SOLVER_RTOL, SOLVER_ATOL = 1e-4, 1e-8
@@ -67,7 +69,7 @@ class FitOptions:
     spp: int = 16
     refine_spp: int = 64
     check_spp: int = 256
-    max_steps: int = 30
+    max_steps: int = 20
     refine_steps: int = 6
     seed: int = 1
 
@@ -262,13 +264,11 @@ class Fitter:
             self.progress(phase, step, 2 * loss)
 
         # Moré's scaling: the solver sees theta times the column norms of the
-        # first Jacobian over the residual norm, so Levenberg-Marquardt's damping
-        # starts on an equal footing for every parameter, and a unit step
-        # changes the residuals by about their size (else it creeps or is
-        # rejected for ten steps).
+        # first Jacobian, so J^T J has a unit diagonal and Levenberg-Marquardt's
+        # initial damping (1) is on the scale of the problem for every
+        # parameter; unscaled, it starts as tiny gradient steps and creeps.
         theta0 = objective.packing.pack(values, gain)
-        r0, J0 = objective.jacobian(theta0)
-        norms = np.linalg.norm(J0, axis=0) / max(float(np.linalg.norm(r0)), 1e-30)
+        norms = np.linalg.norm(objective.jacobian(theta0)[1], axis=0)
         # The floor keeps a barely visible parameter (a sheen colour under a faint
         # sheen) from being magnified into wild steps.
         scale = np.maximum(norms, 1e-2 * max(norms.max(), 1e-30))
@@ -354,7 +354,9 @@ class Fitter:
         trial = {**values, lobe: 0.0}  # renders as if the lobe were absent
         if (self._loss_at(trial, gain) - loss) / loss < 1e-3:
             return "no effect on these photos", (trial, gain, None, None)
-        fit = self._solve(f"without {lobe}", rest, trial, gain)
+        # The loss only falls with more steps: if a short refit has not come
+        # within LOBE_GAIN of ``loss``, the lobe is needed.
+        fit = self._solve(f"without {lobe}", rest, trial, gain, max_steps=ELIMINATION_STEPS)
         increase = (2 * fit[2].loss - loss) / loss
         if increase < LOBE_GAIN:
             return f"no improvement worth its parameters (fits within {max(increase, 0):.1%} without it)", fit
