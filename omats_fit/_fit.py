@@ -49,6 +49,9 @@ LOBE_START = {
 #: A lobe must cut the loss by this fraction to be kept: with 16 spp and common
 #: random numbers, an unneeded lobe still fits a little of the sampling noise.
 LOBE_GAIN = 0.02
+#: The screen's bar is lower than LOBE_GAIN: one parameter moved alone, from a
+#: rough start, understates what the lobe can do once fitted with the rest.
+SCREEN_GAIN = 0.005
 #: Steps of a backward-elimination refit.
 ELIMINATION_STEPS = 10
 #: Solver tolerances (optimistix's rtol, atol): the sampling noise of a render
@@ -315,9 +318,11 @@ class Fitter:
         shading = _white_shading(self.renderer, self.start_values, self.options.spp, self.options.seed)
         base = _base_color_guess(self.targets, shading)
         coats = (0.1, 0.6) if "clearcoat" in free else (None,)
+        metals = (0.0, 1.0) if "metallic" in free else (self.start_values["metallic"],)
+        roughnesses = (0.15, 0.4, 0.7) if "roughness" in free else (self.start_values["roughness"],)
         best = None
-        for metallic in (0.0, 1.0):
-            for roughness in (0.15, 0.4, 0.7):
+        for metallic in metals:
+            for roughness in roughnesses:
                 for coat in coats:
                     values = {**self.start_values, "base_color": base, "metallic": metallic, "roughness": roughness}
                     if coat is not None:
@@ -330,8 +335,8 @@ class Fitter:
 
     def _screen(self, lobe: str, values: dict, gain: float) -> str | None:
         """Why ``lobe`` is not worth fitting at all, or None if it may be: a
-        Gauss-Newton step on its weight alone, from a faint lobe, must promise
-        to cut the loss by at least ``LOBE_GAIN``."""
+        Gauss-Newton step on its weight alone must promise to cut the loss by
+        at least ``SCREEN_GAIN``."""
         probe = {**values, **LOBE_START[lobe]}
         objective = self._objective([lobe], {k: v for k, v in probe.items() if k != lobe})
         theta = objective.packing.pack(probe, gain)
@@ -341,7 +346,7 @@ class Fitter:
         if along >= 0.0:  # only a negative weight would help
             return "no effect on these photos"
         predicted = along**2 / float(column @ column) / max(float(r @ r), 1e-30)
-        if predicted < LOBE_GAIN:
+        if predicted < SCREEN_GAIN:
             return f"no effect on these photos (at most {predicted:.1%} of the loss)"
         return None
 
@@ -402,10 +407,13 @@ class Fitter:
         final_loss = _loss(np.concatenate(objective.residual_parts(check, gain)))
         self.trace.append({"time_s": time.perf_counter() - self.t0, "step": self.steps, "loss": final_loss, "phase": "check"})
 
-        # Uncertainty: Gauss-Newton in theta, carried to the reported values.
-        sigma_theta = gauss_newton_uncertainty(result.jacobian, result.residuals)
+        # Uncertainty: Gauss-Newton in the physical values themselves, then
+        # carried to sRGB for colours. (In theta, a value at its bound has a
+        # vanishing column and an infinite error; the Jacobian is taken again at
+        # the values clipped clear of the bounds, where it is well defined.)
         theta = objective.packing.pack(values, gain)
-        sigma = sigma_theta * objective.packing.derivative(theta)
+        r, J = objective.jacobian(theta)
+        sigma = gauss_newton_uncertainty(J / objective.packing.derivative(theta), r)
         uncertainty, reported, i = {}, {}, 0
         for name, size in zip(objective.packing.names, objective.packing.sizes):
             s = sigma[i : i + size]

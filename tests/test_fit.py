@@ -1,0 +1,168 @@
+"""The fit, end to end: synthetic round trips through the command line."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from omats_fit import read_material
+from omats_fit.cli import main
+
+RIG = """
+[sample]
+shape = "sphere"
+radius = 1.0
+
+[camera]
+position = [0.0, -4.0, 0.6]
+fov = 34.0
+width = {size}
+height = {size}
+
+[[light]]
+type = "point"
+position = [3.0, -3.0, 3.0]
+intensity = [20.0, 20.0, 20.0]
+
+[[light]]
+type = "point"
+position = [-3.0, -2.5, 1.0]
+intensity = [8.0, 8.0, 8.0]
+
+[[light]]
+type = "point"
+position = [0.5, -1.5, -3.5]
+intensity = [6.0, 6.0, 6.0]
+
+[[photo]]
+file = "front.exr"
+{photo_extra}
+"""
+
+
+def make_capture(directory: Path, truth: str, *, size: int = 64, photo_extra: str = "", scale: float = 1.0) -> Path:
+    """A capture whose photo is our own render of ``truth`` (a .mat text)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "capture.toml").write_text(RIG.format(size=size, photo_extra=photo_extra))
+    (directory / "truth.mat").write_text(textwrap.dedent(truth))
+    args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", str(directory / "front.exr")]
+    assert main(args + ["--spp", "512"]) == 0
+    if scale != 1.0:  # an unknown camera gain
+        from omats_fit._photos import read_photo, write_image
+
+        write_image(directory / "front.exr", read_photo(directory / "front.exr").rgb * scale)
+    return directory
+
+
+def fit(capture: Path, tmp_path: Path, *extra: str) -> tuple[dict, Path]:
+    out, report = tmp_path / "fit.mat", tmp_path / "fit.json"
+    assert main([str(capture), "--out", str(out), "--report", str(report), "--quiet", *extra]) == 0
+    return json.loads(report.read_text()), out
+
+
+@pytest.fixture(scope="module")
+def lacquer(tmp_path_factory, variant):
+    capture = make_capture(
+        tmp_path_factory.mktemp("lacquer"),
+        """
+        type common
+        dif 0.72 0.06 0.05
+        metallic 0
+        roughness 0.45
+        clearcoat 0.8
+        clearcoat_roughness 0.15
+        """,
+    )
+    out_dir = tmp_path_factory.mktemp("lacquer_fit")
+    report, mat = fit(capture, out_dir)
+    return capture, report, mat, out_dir
+
+
+def test_round_trip_recovers_the_lacquer(lacquer):
+    _, report, _, _ = lacquer
+    m = report["material"]
+    assert m["base_color"] == pytest.approx([0.72, 0.06, 0.05], abs=0.02)
+    assert m["metallic"] == pytest.approx(0.0, abs=0.02)
+    assert m["roughness"] == pytest.approx(0.45, abs=0.03)
+    assert m["clearcoat"] == pytest.approx(0.8, abs=0.05)
+    assert m["clearcoat_roughness"] == pytest.approx(0.15, abs=0.03)
+    # Sheen cannot be seen on this sample: left out, with a reason, not written.
+    assert set(report["left_out"]) == {"sheen", "sheen_color", "sheen_roughness"}
+    assert report["fitted"] == ["base_color", "metallic", "roughness", "clearcoat", "clearcoat_roughness"]
+
+
+def test_report_follows_the_contract(lacquer):
+    _, report, _, out_dir = lacquer
+    for key in ("material", "fitted", "left_out", "uncertainty", "trace", "final_loss", "time_s"):
+        assert key in report
+    assert set(report["uncertainty"]) == set(report["fitted"])
+    assert all(np.all(np.isfinite(v)) and np.all(np.asarray(v) > 0) for v in report["uncertainty"].values())
+    times = [e["time_s"] for e in report["trace"]]
+    assert times == sorted(times) and report["trace"][-1]["loss"] == report["final_loss"]
+    assert report["final_loss"] < report["trace"][0]["loss"] / 3  # the fit improved on its start
+    assert (out_dir / "fit_loss.png").stat().st_size > 1000
+    assert (out_dir / "fit_front.png").stat().st_size > 1000
+
+
+def test_written_mat_is_valid_with_derived_omats1_keys(lacquer):
+    _, report, mat, _ = lacquer
+    assert main(["check", str(mat)]) == 0
+    m = read_material(mat)
+    assert m.material_type == "common"
+    assert m.sheen is None and m.sheen_color is None  # left out: not written
+    assert m.clearcoat == pytest.approx(report["material"]["clearcoat"])
+    assert m.specular_color is not None and m.shininess is not None and m.specular_factor is not None
+
+
+def test_plain_dielectric_leaves_out_the_coat(tmp_path, variant):
+    capture = make_capture(tmp_path / "c", "dif 0.2 0.35 0.6\nmetallic 0\nroughness 0.3\n")
+    report, mat = fit(capture, tmp_path)
+    assert "clearcoat" in report["left_out"] and "sheen" in report["left_out"]
+    assert report["material"]["roughness"] == pytest.approx(0.3, abs=0.03)
+    assert report["material"]["base_color"] == pytest.approx([0.2, 0.35, 0.6], abs=0.02)
+    assert read_material(mat).clearcoat is None
+
+
+def test_rough_metal_is_not_mistaken_for_a_dielectric(tmp_path, variant):
+    capture = make_capture(tmp_path / "c", "dif 0.95 0.7 0.35\nmetallic 1\nroughness 0.5\n")
+    report, _ = fit(capture, tmp_path, "--fit", "base_color,metallic,roughness")
+    assert report["material"]["metallic"] > 0.95
+    assert report["material"]["roughness"] == pytest.approx(0.5, abs=0.03)
+    assert report["material"]["base_color"] == pytest.approx([0.95, 0.7, 0.35], abs=0.03)
+
+
+def test_unknown_exposure_is_fitted_as_one_gain(tmp_path, variant):
+    capture = make_capture(
+        tmp_path / "c", "dif 0.5 0.5 0.5\nmetallic 0\nroughness 0.25\n", photo_extra='exposure = "fit"', scale=3.0
+    )
+    report, mat = fit(capture, tmp_path, "--fit", "base_color,roughness")
+    # With metallic held at 0, the dielectric's F0 = 0.04 highlight fixes the scale.
+    assert report["exposure_gain"] == pytest.approx(3.0, rel=0.1)  # a slow valley: gain against albedo
+    assert report["material"]["base_color"] == pytest.approx([0.5, 0.5, 0.5], abs=0.03)
+    assert report["material"]["roughness"] == pytest.approx(0.25, abs=0.03)
+    assert report["left_out"]["metallic"] == "not in --fit" and read_material(mat).metallic is None
+
+
+def test_existing_output_survives_a_failed_fit(tmp_path, capsys):
+    out = tmp_path / "chair.mat"
+    out.write_text("dif 1 0 0\n")
+    (tmp_path / "photos").mkdir()
+    assert main([str(tmp_path / "photos"), "--out", str(out)]) == 1
+    assert "no capture.toml in this directory" in capsys.readouterr().err
+    assert out.read_text() == "dif 1 0 0\n"
+
+
+def test_capture_without_photos(tmp_path, capsys, variant):
+    (tmp_path / "capture.toml").write_text(RIG.format(size=32, photo_extra="").split("[[photo]]")[0])
+    assert main([str(tmp_path), "--out", str(tmp_path / "o.mat")]) == 1
+    assert "the capture lists no [[photo]]" in capsys.readouterr().err
+
+
+def test_unknown_fit_parameter_is_a_usage_error(tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main([str(tmp_path), "--out", "x.mat", "--fit", "base_color,shininess"])
+    assert exc.value.code == 2
