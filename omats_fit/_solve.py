@@ -10,8 +10,9 @@ parameters ``theta`` (float64, shape ``(P,)``):
 :class:`JaxResidual` turns them into a JAX function that optimistix can
 differentiate, and :func:`solve` runs an optimistix solver on it one step at a
 time, so that it can keep a trace, report progress and stop at a time limit.
-The module also holds the Gauss-Newton uncertainty estimate and the transforms
-between bounded physical parameters and ``theta``.
+Losses are ``0.5 * sum(r**2)`` throughout, as in optimistix. The module also
+holds the Gauss-Newton uncertainty estimate and the transforms between bounded
+physical parameters and ``theta``.
 
 Importing this module turns on JAX's float64 mode (``jax_enable_x64``): the
 residuals of a converged fit are small differences of pixel values, and the
@@ -28,6 +29,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 
@@ -36,21 +38,50 @@ jax.config.update("jax_enable_x64", True)
 ResidualFn = Callable[[np.ndarray], np.ndarray]
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
-#: Solver names accepted by :func:`solve` and the optimistix classes behind them.
-SOLVERS = {
-    "lm": optx.LevenbergMarquardt,
-    "gn": optx.GaussNewton,
-    "dogleg": optx.Dogleg,
-    "bfgs": optx.BFGS,
-}
+#: Solver names accepted by :func:`solve`.
+SOLVER_NAMES = ("lm", "gn", "dogleg", "bfgs")
+
+#: Levenberg-Marquardt grows its trust region (lowers the damping) when a step
+#: achieves this fraction of the predicted reduction. optimistix's default, 0.99,
+#: almost never triggers on a nonlinear problem, so the damping stays near its
+#: initial value and the solve crawls; 0.75 is the classical value (Moré 1978;
+#: Nocedal & Wright, Algorithm 4.1) and cut the steps by half or more on the
+#: test problems.
+LM_GROW_RATIO = 0.75
 
 #: Relative margin of the interval transforms: the logistic curve's values
-#: ``INTERVAL_MARGIN`` and ``1 - INTERVAL_MARGIN`` are stretched onto the bounds.
-INTERVAL_MARGIN = 1e-6
+#: ``INTERVAL_MARGIN`` and ``1 - INTERVAL_MARGIN`` are stretched onto the bounds,
+#: so that a bound is reached at a finite ``theta`` where the slope is still about
+#: 1% of the range per unit of ``theta`` (25% at the centre). A smaller margin
+#: makes that slope smaller, and Levenberg-Marquardt then crawls towards an
+#: answer on a bound; a larger one brings the flat, clipped zone beyond the
+#: bounds (``|theta| > 4.6`` here) within reach of ordinary steps.
+INTERVAL_MARGIN = 1e-2
+
+
+def _make_solver(name: str, rtol: float, atol: float):
+    if name == "lm":
+        lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        search = optx.ClassicalTrustRegion(high_cutoff=LM_GROW_RATIO)
+        return eqx.tree_at(lambda s: s.search, lm, search)
+    # SVD rather than the default QR: a parameter clipped to a bound has a zero
+    # Jacobian column, on which QR returns NaN.
+    if name == "gn":
+        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.SVD())
+    if name == "dogleg":
+        return optx.Dogleg(rtol=rtol, atol=atol, linear_solver=lx.SVD())
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    raise ValueError(
+        f"solve(): unknown solver {name!r}; expected one of "
+        + ", ".join(repr(n) for n in SOLVER_NAMES)
+    )
 
 
 def _loss(r: np.ndarray) -> float:
-    return 0.5 * float(np.dot(r, r))
+    # A wild trial step may overflow; an infinite loss is simply never the best.
+    with np.errstate(over="ignore"):
+        return 0.5 * float(np.dot(r, r))
 
 
 @dataclasses.dataclass
@@ -324,7 +355,13 @@ def solve(
     theta0 : array_like of shape (P,)
         The starting point, in unconstrained parameters.
     solver : {"lm", "gn", "dogleg", "bfgs"}, optional
-        Levenberg-Marquardt, Gauss-Newton, Dogleg, or BFGS on the loss.
+        ``optimistix.LevenbergMarquardt`` (with its trust region grown at
+        ``LM_GROW_RATIO``), ``GaussNewton`` or ``Dogleg`` (both with an SVD
+        linear solve, which tolerates a parameter clipped to a bound), or
+        ``BFGS`` on the loss. Gauss-Newton and Dogleg take the fewest steps on
+        well-posed problems; Levenberg-Marquardt is the most robust, since its
+        damping keeps a step from throwing a parameter far past a bound of
+        :func:`sigmoid`, where it would stay. BFGS needs many more steps.
         (Default: "lm")
     rtol, atol : float, optional
         optimistix's tolerances: stop when both the step in ``theta`` and the
@@ -344,11 +381,7 @@ def solve(
     SolveResult
         The best point evaluated, the per-step trace and the call counts.
     """
-    if solver not in SOLVERS:
-        raise ValueError(
-            f"solve(): unknown solver {solver!r}; expected one of "
-            + ", ".join(repr(name) for name in SOLVERS)
-        )
+    optimiser = _make_solver(solver, rtol, atol)
     theta0 = np.asarray(theta0, dtype=np.float64)
     if theta0.ndim != 1 or not np.all(np.isfinite(theta0)):
         raise ValueError(
@@ -363,8 +396,7 @@ def solve(
     if residual.best is None:
         raise ValueError("solve(): the residuals at theta0 are not all finite")
 
-    optimiser = SOLVERS[solver](rtol=rtol, atol=atol)
-    if solver == "bfgs":
+    if isinstance(optimiser, optx.AbstractMinimiser):
 
         def fn(theta, args):
             r = residual(theta)
@@ -529,16 +561,17 @@ def _expit(xp, theta):
     return 0.5 * (1.0 + xp.tanh(0.5 * theta))
 
 
-def logit(x, lo=0.0, hi=1.0):
+def logit(x, lo=0.0, hi=1.0, margin=INTERVAL_MARGIN):
     """Map values in ``[lo, hi]`` to unconstrained ``theta`` (inverse of sigmoid).
 
-    The logistic curve is stretched by ``INTERVAL_MARGIN`` (``m = 1e-6``) so
-    that its values ``m`` and ``1 - m`` fall exactly on ``lo`` and ``hi``:
-    ``theta = logit(m + (1 - 2m) u)`` with ``u = (x - lo) / (hi - lo)``. The
-    bounds therefore map to finite values, ``theta = -/+ 13.8155...``, and are
-    reached by :func:`sigmoid` at a finite ``theta`` with a nonzero slope, so a
-    fit whose answer lies on a bound converges there instead of running
-    ``theta`` off to infinity. Values outside ``[lo, hi]`` are clipped first.
+    The logistic curve is stretched so that its values ``m`` and ``1 - m``
+    (``m = margin``) fall exactly on ``lo`` and ``hi``:
+    ``theta = log(s / (1 - s))`` with ``s = m + (1 - 2m) (x - lo) / (hi - lo)``.
+    The bounds therefore map to finite values, ``theta = -/+ 4.595`` for the
+    default margin, and :func:`sigmoid` reaches them at a finite ``theta`` with
+    a nonzero slope, so a fit whose answer lies on a bound (a metallic of 0)
+    converges there instead of running ``theta`` off to infinity, as it does
+    with a plain logistic. Values outside ``[lo, hi]`` are clipped first.
 
     Parameters
     ----------
@@ -546,6 +579,9 @@ def logit(x, lo=0.0, hi=1.0):
         Physical values (NumPy or JAX; the result is of the same kind).
     lo, hi : float or array_like, optional
         The bounds, broadcast against ``x``. (Default: 0, 1)
+    margin : float, optional
+        ``m`` above; use the same value in :func:`sigmoid` and
+        :func:`sigmoid_derivative`. (Default: ``INTERVAL_MARGIN``, 0.01)
 
     Returns
     -------
@@ -554,16 +590,18 @@ def logit(x, lo=0.0, hi=1.0):
     """
     xp = _xp(x, lo, hi)
     u = xp.clip((x - lo) / (hi - lo), 0.0, 1.0)
-    s = INTERVAL_MARGIN + (1.0 - 2.0 * INTERVAL_MARGIN) * u
+    s = margin + (1.0 - 2.0 * margin) * u
     return xp.log(s) - xp.log1p(-s)
 
 
-def sigmoid(theta, lo=0.0, hi=1.0):
+def sigmoid(theta, lo=0.0, hi=1.0, margin=INTERVAL_MARGIN):
     """Map unconstrained ``theta`` into ``[lo, hi]`` (inverse of :func:`logit`).
 
     ``x = lo + (hi - lo) * clip((expit(theta) - m) / (1 - 2m), 0, 1)`` with
-    ``m = INTERVAL_MARGIN``; beyond ``logit``'s image of the bounds the value
-    stays on the bound, so the renderer never sees a value outside the range.
+    ``m = margin``. Beyond ``logit``'s image of the bounds the value stays on
+    the bound, so the renderer never sees a value outside the range; there the
+    derivative is zero, and a parameter that a solver throws that far stays on
+    the bound.
 
     Parameters
     ----------
@@ -571,6 +609,8 @@ def sigmoid(theta, lo=0.0, hi=1.0):
         Unconstrained values (NumPy or JAX).
     lo, hi : float or array_like, optional
         The bounds, broadcast against ``theta``. (Default: 0, 1)
+    margin : float, optional
+        As in :func:`logit`. (Default: ``INTERVAL_MARGIN``, 0.01)
 
     Returns
     -------
@@ -578,19 +618,19 @@ def sigmoid(theta, lo=0.0, hi=1.0):
         Physical values in ``[lo, hi]``.
     """
     xp = _xp(theta, lo, hi)
-    u = (_expit(xp, theta) - INTERVAL_MARGIN) / (1.0 - 2.0 * INTERVAL_MARGIN)
+    u = (_expit(xp, theta) - margin) / (1.0 - 2.0 * margin)
     return lo + (hi - lo) * xp.clip(u, 0.0, 1.0)
 
 
-def sigmoid_derivative(theta, lo=0.0, hi=1.0):
+def sigmoid_derivative(theta, lo=0.0, hi=1.0, margin=INTERVAL_MARGIN):
     """The derivative of :func:`sigmoid` with respect to ``theta``.
 
     Zero where :func:`sigmoid` is clipped to a bound.
     """
     xp = _xp(theta, lo, hi)
     e = _expit(xp, theta)
-    inside = (e >= INTERVAL_MARGIN) & (e <= 1.0 - INTERVAL_MARGIN)
-    slope = (hi - lo) * e * (1.0 - e) / (1.0 - 2.0 * INTERVAL_MARGIN)
+    inside = (e >= margin) & (e <= 1.0 - margin)
+    slope = (hi - lo) * e * (1.0 - e) / (1.0 - 2.0 * margin)
     return xp.where(inside, slope, 0.0)
 
 

@@ -1,0 +1,460 @@
+"""Tests for the renderer-agnostic least-squares layer (`omats_fit._solve`).
+
+The "renderer" here is a NumPy black box with call counters, so the tests can
+check how often the solver layer renders, not only what it returns.
+"""
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+import pytest
+
+from omats_fit import _solve
+
+SOLVERS = list(_solve.SOLVER_NAMES)
+# BFGS only sees the loss and its gradient, so it converges far more slowly and
+# its answer is the least precise of the four.
+TOLERANCE = {"lm": 1e-6, "gn": 1e-6, "dogleg": 1e-6, "bfgs": 1e-4}
+
+
+class BlackBox:
+    """A NumPy renderer stand-in that counts its calls.
+
+    ``model(p)`` gives the prediction and ``model_jacobian(p)`` its Jacobian in
+    the physical parameters ``p = to_physical(theta)``; ``derivative(theta)`` is
+    ``dp/dtheta`` (elementwise).
+    """
+
+    def __init__(self, model, model_jacobian, target, to_physical, derivative):
+        self.model = model
+        self.model_jacobian = model_jacobian
+        self.target = target
+        self.to_physical = to_physical
+        self.derivative = derivative
+        self.n_residuals = 0
+        self.n_jacobians = 0
+        self.shapes = []
+        self.evaluated = []  # (theta, loss) of every call
+
+    def residual(self, theta):
+        self.n_residuals += 1
+        self.shapes.append(np.shape(theta))
+        r = self.model(self.to_physical(theta)) - self.target
+        self.evaluated.append((np.array(theta), 0.5 * np.sum(r**2)))
+        return r
+
+    def jacobian(self, theta):
+        self.n_jacobians += 1
+        self.shapes.append(np.shape(theta))
+        p = self.to_physical(theta)
+        r = self.model(p) - self.target
+        self.evaluated.append((np.array(theta), 0.5 * np.sum(r**2)))
+        return r, self.model_jacobian(p) * self.derivative(theta)
+
+
+# ---- y = a exp(-b x) + c, unconstrained ----
+
+X_EXP = np.linspace(0.0, 2.0, 40)
+TRUE_EXP = np.array([2.0, 1.3, 0.5])
+THETA0_EXP = np.array([1.0, 1.0, 0.0])
+
+
+def exp_model(p):
+    a, b, c = p
+    return a * np.exp(-b * X_EXP) + c
+
+
+def exp_model_jacobian(p):
+    a, b, _ = p
+    e = np.exp(-b * X_EXP)
+    return np.stack([e, -a * X_EXP * e, np.ones_like(X_EXP)], axis=1)
+
+
+def exp_black_box():
+    return BlackBox(
+        exp_model,
+        exp_model_jacobian,
+        exp_model(TRUE_EXP),
+        lambda theta: np.asarray(theta),
+        np.ones_like,
+    )
+
+
+def exp_residual_jax(theta):
+    """The same residuals, written in JAX, as the reference for autodiff."""
+    a, b, c = theta
+    return a * jnp.exp(-b * X_EXP) + c - exp_model(TRUE_EXP)
+
+
+# ---- Five parameters: four in intervals (two on a bound), one positive ----
+
+X_FIVE = np.linspace(-1.0, 1.0, 80)
+LO = np.array([0.0, 0.0, 0.5, -1.0])
+HI = np.array([1.0, 1.0, 3.0, 1.0])
+INTERVAL = [0, 1, 2, 4]  # index 3 is positive (log/exp)
+TRUE_FIVE = np.array([0.0, 0.6, 1.7, 0.4, 1.0])  # a on its lower bound, e on its upper
+START_FIVE = np.array([0.5, 0.5, 1.75, 1.0, 0.0])
+
+
+def to_physical(theta):
+    theta = np.asarray(theta)
+    p = np.empty(5)
+    p[INTERVAL] = _solve.sigmoid(theta[INTERVAL], LO, HI)
+    p[3] = _solve.exp_positive(theta[3])
+    return p
+
+
+def to_theta(p):
+    theta = np.empty(5)
+    theta[INTERVAL] = _solve.logit(p[INTERVAL], LO, HI)
+    theta[3] = _solve.log_positive(p[3])
+    return theta
+
+
+def physical_derivative(theta):
+    d = np.empty(5)
+    d[INTERVAL] = _solve.sigmoid_derivative(theta[INTERVAL], LO, HI)
+    d[3] = _solve.exp_positive_derivative(theta[3])
+    return d
+
+
+def five_model(p):
+    a, b, c, d, e = p
+    x = X_FIVE
+    return a + b * np.sin(c * np.pi * x) + d * (1.5 * x**2 - 0.5) + e * x**3
+
+
+def five_model_jacobian(p):
+    _, b, c, _, _ = p
+    x = X_FIVE
+    return np.stack(
+        [
+            np.ones_like(x),
+            np.sin(c * np.pi * x),
+            b * np.pi * x * np.cos(c * np.pi * x),
+            1.5 * x**2 - 0.5,
+            x**3,
+        ],
+        axis=1,
+    )
+
+
+def five_black_box():
+    return BlackBox(
+        five_model,
+        five_model_jacobian,
+        five_model(TRUE_FIVE),
+        to_physical,
+        physical_derivative,
+    )
+
+
+# ---- The JAX bridge ----
+
+
+def test_jax_residual_matches_pure_jax_autodiff():
+    box = exp_black_box()
+    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
+    theta = jnp.array([1.7, 0.8, 0.2])
+    tangent = jnp.array([0.3, -1.0, 2.0])
+
+    np.testing.assert_allclose(r(theta), exp_residual_jax(theta), rtol=1e-14)
+    np.testing.assert_allclose(
+        jax.jacfwd(r)(theta), jax.jacfwd(exp_residual_jax)(theta), rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        jax.jacrev(r)(theta), jax.jacrev(exp_residual_jax)(theta), rtol=1e-12
+    )
+    _, jvp = jax.jvp(r, (theta,), (tangent,))
+    _, jvp_ref = jax.jvp(exp_residual_jax, (theta,), (tangent,))
+    np.testing.assert_allclose(jvp, jvp_ref, rtol=1e-12)
+
+    def loss(f):
+        return lambda t: 0.5 * jnp.sum(f(t) ** 2)
+
+    np.testing.assert_allclose(
+        jax.grad(loss(r))(theta), jax.grad(loss(exp_residual_jax))(theta), rtol=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    "materialise",
+    [
+        pytest.param(lambda r, t: jax.jacfwd(r)(t), id="jacfwd"),
+        pytest.param(lambda r, t: jax.jit(jax.jacfwd(r))(t), id="jit-jacfwd"),
+        pytest.param(lambda r, t: jax.jacrev(r)(t), id="jacrev"),
+        pytest.param(
+            # What optimistix's Gauss-Newton solvers do with jac="fwd", and what
+            # lineax does to materialise the operator: vmap over P basis vectors.
+            lambda r, t: lx.FunctionLinearOperator(
+                jax.linearize(r, t)[1], jax.eval_shape(lambda: t)
+            ).as_matrix(),
+            id="linearize-as_matrix",
+        ),
+    ],
+)
+def test_jacobian_is_rendered_once_not_once_per_parameter(materialise):
+    box = exp_black_box()
+    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
+    theta = jnp.array([1.7, 0.8, 0.2])
+    jac = materialise(r, theta)
+    np.testing.assert_allclose(jac, exp_model_jacobian(theta), rtol=1e-12)
+    assert box.n_jacobians == 1
+    assert box.n_residuals == 0
+    assert r.n_jacobians == 1
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [
+        optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12),
+        optx.GaussNewton(rtol=1e-10, atol=1e-12),
+        optx.Dogleg(rtol=1e-10, atol=1e-12),
+        optx.BFGS(rtol=1e-10, atol=1e-12),
+    ],
+    ids=lambda solver: type(solver).__name__,
+)
+def test_optimistix_solvers_take_the_bridge_with_default_options(solver):
+    box = exp_black_box()
+    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
+    sol = optx.least_squares(
+        lambda theta, args: r(theta), solver, jnp.asarray(THETA0_EXP), max_steps=200
+    )
+    np.testing.assert_allclose(sol.value, TRUE_EXP, atol=1e-6)
+    assert box.n_jacobians == int(sol.stats["num_steps"])
+
+
+def test_vmap_renders_one_theta_at_a_time():
+    box = exp_black_box()
+    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
+    thetas = jnp.array([[1.0, 1.0, 0.0], [2.0, 1.3, 0.5], [0.5, 0.2, 0.1]])
+    out = jax.vmap(r)(thetas)
+    assert out.shape == (3, X_EXP.size)
+    assert box.n_residuals == 3
+    assert box.shapes == [(3,)] * 3
+    np.testing.assert_allclose(out[1], 0.0, atol=1e-15)
+
+
+def test_residual_after_jacobian_is_not_rendered_again():
+    box = exp_black_box()
+    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
+    theta = np.array([1.7, 0.8, 0.2])
+    residuals, _ = r.jacobian(theta)
+    np.testing.assert_array_equal(r(jnp.asarray(theta)), residuals)
+    assert (box.n_residuals, box.n_jacobians) == (0, 1)
+
+    other = jnp.array([1.0, 1.0, 1.0])
+    r(other)
+    r(other)
+    assert (box.n_residuals, box.n_jacobians) == (1, 1)
+    assert r.n_renders == 1
+
+
+def test_wrong_residual_shape_names_the_callable():
+    r = _solve.make_jax_residual(
+        lambda t: np.zeros(7), lambda t: (np.zeros(7), np.zeros((7, 3))), 5
+    )
+    with pytest.raises(ValueError, match=r"residual_fn\(\): .*\(7,\).*\(5,\)"):
+        r.residuals(np.zeros(3))
+
+
+# ---- solve ----
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_solve_recovers_exponential(solver):
+    box = exp_black_box()
+    jacobians_after_step = []
+    result = _solve.solve(
+        box.residual,
+        box.jacobian,
+        THETA0_EXP,
+        solver=solver,
+        rtol=1e-10,
+        atol=1e-12,
+        max_steps=200,
+        callback=lambda step, loss, theta: jacobians_after_step.append(box.n_jacobians),
+    )
+    assert result.converged, result.reason
+    assert result.reason == "converged"
+    np.testing.assert_allclose(result.theta, TRUE_EXP, atol=TOLERANCE[solver])
+
+    # One Jacobian per step: the probe at theta0 is reused by the first step.
+    assert result.n_jacobians == box.n_jacobians <= result.steps + 1
+    per_step = np.diff([1] + jacobians_after_step)
+    assert per_step.max() == 1
+    assert result.n_renders == box.n_residuals == 0
+    assert len(jacobians_after_step) == result.steps
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_solve_recovers_bounded_parameters_on_their_bounds(solver):
+    box = five_black_box()
+    result = _solve.solve(
+        box.residual,
+        box.jacobian,
+        to_theta(START_FIVE),
+        solver=solver,
+        rtol=1e-10,
+        atol=1e-12,
+        max_steps=300,
+    )
+    assert result.converged, result.reason
+    physical = to_physical(result.theta)
+    np.testing.assert_allclose(physical, TRUE_FIVE, atol=TOLERANCE[solver])
+    assert np.all(physical[INTERVAL] >= LO) and np.all(physical[INTERVAL] <= HI)
+    assert result.n_jacobians <= result.steps + 1
+
+
+def test_trace_times_increase_and_end_at_the_reported_loss():
+    box = five_black_box()
+    result = _solve.solve(
+        box.residual, box.jacobian, to_theta(START_FIVE), rtol=1e-10, atol=1e-12
+    )
+    times = [entry["time_s"] for entry in result.trace]
+    losses = [entry["loss"] for entry in result.trace]
+    assert [entry["step"] for entry in result.trace] == list(
+        range(1, result.steps + 1)
+    )
+    assert all(t1 >= t0 for t0, t1 in zip(times, times[1:]))
+    assert all(l1 <= l0 for l0, l1 in zip(losses, losses[1:]))
+    assert losses[-1] == result.loss
+    assert result.loss == pytest.approx(0.5 * np.sum(result.residuals**2), rel=1e-15)
+    np.testing.assert_array_equal(result.jacobian, box.jacobian(result.theta)[1])
+
+
+def test_time_limit_stops_after_the_first_step_with_the_best_so_far():
+    box = five_black_box()
+    theta0 = to_theta(START_FIVE)
+    result = _solve.solve(box.residual, box.jacobian, theta0, time_limit=0.0)
+    assert result.steps == 1
+    assert result.reason == "time limit"
+    assert not result.converged
+    # The first step only evaluates theta0, so that is the best so far.
+    np.testing.assert_array_equal(result.theta, theta0)
+    r0 = box.residual(theta0)
+    assert result.loss == pytest.approx(0.5 * np.sum(r0**2), rel=1e-15)
+
+
+def test_stopping_early_returns_the_lowest_loss_evaluated():
+    box = five_black_box()
+    result = _solve.solve(
+        box.residual, box.jacobian, to_theta(START_FIVE), solver="gn", max_steps=3
+    )
+    assert (result.steps, result.reason) == (3, "max_steps")
+    thetas, losses = zip(*box.evaluated)
+    best = int(np.argmin(losses))
+    assert result.loss == losses[best]
+    np.testing.assert_array_equal(result.theta, thetas[best])
+
+
+def test_solve_rejects_bad_arguments():
+    box = exp_black_box()
+    with pytest.raises(ValueError, match="unknown solver 'adam'; expected one of"):
+        _solve.solve(box.residual, box.jacobian, THETA0_EXP, solver="adam")
+    with pytest.raises(ValueError, match="one-dimensional"):
+        _solve.solve(box.residual, box.jacobian, THETA0_EXP[None, :])
+
+
+# ---- Uncertainty ----
+
+
+def linear_regression(rng, m=50, p=3):
+    design = np.column_stack([np.ones(m), rng.normal(size=(m, p - 1))])
+    y = design @ rng.normal(size=p) + 0.1 * rng.normal(size=m)
+    beta, *_ = np.linalg.lstsq(design, y, rcond=None)
+    return design, y, beta
+
+
+def test_uncertainty_matches_linear_regression_covariance():
+    rng = np.random.RandomState(0)
+    design, y, beta = linear_regression(rng)
+    residuals = design @ beta - y
+    m, p = design.shape
+    # The textbook OLS standard errors: s^2 (X^T X)^-1, s^2 = RSS / (m - p).
+    s2 = residuals @ residuals / (m - p)
+    expected = np.sqrt(np.diag(s2 * np.linalg.inv(design.T @ design)))
+    sigma = _solve.gauss_newton_uncertainty(design, residuals)
+    np.testing.assert_allclose(sigma, expected, rtol=1e-8)
+
+
+def test_uncertainty_is_infinite_for_a_parameter_without_effect():
+    rng = np.random.RandomState(1)
+    design, y, beta = linear_regression(rng)
+    residuals = design @ beta - y
+    with_dead = np.column_stack([design[:, :1], np.zeros(len(y)), design[:, 1:]])
+    n_dof = len(y) - design.shape[1]
+    sigma = _solve.gauss_newton_uncertainty(with_dead, residuals, n_dof=n_dof)
+    assert np.isinf(sigma[1])
+    np.testing.assert_allclose(
+        np.delete(sigma, 1),
+        _solve.gauss_newton_uncertainty(design, residuals),
+        rtol=1e-8,
+    )
+
+
+def test_uncertainty_needs_degrees_of_freedom():
+    with pytest.raises(ValueError, match="n_dof must be positive"):
+        _solve.gauss_newton_uncertainty(np.eye(3), np.zeros(3))
+
+
+def test_propagate_uncertainty_scales_and_keeps_inf():
+    sigma = _solve.propagate_uncertainty(
+        np.array([0.1, 0.2, np.inf]), np.array([-2.0, 0.5, 0.0])
+    )
+    np.testing.assert_allclose(sigma, [0.2, 0.1, np.inf])
+
+
+# ---- Transforms ----
+
+
+@pytest.mark.parametrize("lo, hi", [(0.0, 1.0), (0.5, 3.0), (-1.0, 1.0)])
+def test_interval_transform_round_trips_and_is_finite_on_the_bounds(lo, hi):
+    x = np.concatenate([[lo, hi], np.linspace(lo, hi, 101)])
+    theta = _solve.logit(x, lo, hi)
+    assert np.all(np.isfinite(theta))
+    np.testing.assert_allclose(_solve.sigmoid(theta, lo, hi), x, atol=1e-14 * (hi - lo))
+    assert _solve.sigmoid(theta[0], lo, hi) == pytest.approx(lo, abs=1e-15)
+    assert _solve.sigmoid(theta[1], lo, hi) == pytest.approx(hi, abs=1e-15)
+
+
+def test_sigmoid_never_leaves_its_interval():
+    theta = np.array([-1e6, -50.0, -5.0, 0.0, 5.0, 50.0, 1e6])
+    with np.errstate(all="raise"):
+        x = _solve.sigmoid(theta, 0.5, 3.0)
+        d = _solve.sigmoid_derivative(theta, 0.5, 3.0)
+    assert np.all((x >= 0.5) & (x <= 3.0))
+    assert np.all(np.isfinite(d)) and np.all(d >= 0.0)
+    np.testing.assert_array_equal(x[[0, 1, -2, -1]], [0.5, 0.5, 3.0, 3.0])
+    np.testing.assert_array_equal(d[[0, 1, -2, -1]], 0.0)
+
+
+def test_transform_derivatives_match_jax_autodiff():
+    theta = jnp.linspace(-4.0, 4.0, 9)
+    d_sigmoid = jax.vmap(jax.grad(lambda t: _solve.sigmoid(t, 0.5, 3.0)))(theta)
+    np.testing.assert_allclose(
+        _solve.sigmoid_derivative(np.asarray(theta), 0.5, 3.0), d_sigmoid, rtol=1e-12
+    )
+    d_exp = jax.vmap(jax.grad(lambda t: _solve.exp_positive(t, 1.0)))(theta)
+    np.testing.assert_allclose(
+        _solve.exp_positive_derivative(np.asarray(theta)), d_exp, rtol=1e-14
+    )
+
+
+def test_transforms_keep_the_array_kind():
+    assert isinstance(_solve.sigmoid(np.zeros(3)), np.ndarray)
+    assert isinstance(_solve.sigmoid(jnp.zeros(3)), jax.Array)
+    assert isinstance(_solve.logit(jnp.zeros(3)), jax.Array)
+    assert isinstance(_solve.log_positive(np.ones(3)), np.ndarray)
+
+
+def test_positive_transform_round_trips_and_is_finite_at_its_bound():
+    x = np.array([1.0, 1.0 + 1e-9, 1.5, 3.0, 1e6])
+    theta = _solve.log_positive(x, lo=1.0)
+    assert np.all(np.isfinite(theta))
+    # x = lo comes back as lo + floor.
+    np.testing.assert_allclose(
+        _solve.exp_positive(theta, lo=1.0), x, rtol=1e-14, atol=1e-12
+    )
