@@ -1,7 +1,7 @@
 """Fit benchmark: parameter error and wall time on synthetic captures with a
 known truth (``truth.mat`` beside ``capture.toml``).
 
-    .venv/bin/python benchmarks/bench_fit.py [CAPTURE_DIR ...] [--repeats N] [--solver lm]
+    .venv/bin/python benchmarks/bench_fit.py [CAPTURE_DIR ...] [--repeats N] [--solvers lm,adam]
 
 Prints a table and writes ``benchmarks/results_fit.md``. Each repeat is a full
 fit (sampler seed varied), so the spread shows both timing noise and the
@@ -69,25 +69,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("captures", nargs="*", type=Path, default=[ROOT / "examples" / "red_lacquer"])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--solver", default="lm")
+    parser.add_argument("--solvers", default="lm", help="comma-separated, run side by side")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_fit.md")
     args = parser.parse_args()
     variant = forward.use_variant()
     lines = [
         "# Fit benchmark",
         "",
-        f"`{' '.join(['benchmarks/bench_fit.py', *map(str, args.captures), '--repeats', str(args.repeats), '--solver', args.solver])}`"
+        f"`{' '.join(['benchmarks/bench_fit.py', *map(str, args.captures), '--repeats', str(args.repeats), '--solvers', args.solvers])}`"
         f" on {platform.processor() or platform.machine()}, variant `{variant}`, {args.repeats} repeats (median; max in brackets).",
         "",
-        "| capture | wall time (s) | fitted | parameter: abs. error | check loss |",
-        "|---|---|---|---|---|",
+        "| capture | solver | wall time (s) | fitted | parameter: abs. error | check loss |",
+        "|---|---|---|---|---|---|",
     ]
     for capture_dir in args.captures:
-        r = run(capture_dir, args.repeats, args.solver)
-        errs = ", ".join(f"{n} {r['errors'][n]:.4f} [{r['max_errors'][n]:.4f}]" for n in r["errors"])
-        times = ", ".join(f"{t:.1f}" for t in r["times"])
-        lines.append(f"| {r['capture']} | {r['time_s']:.1f} ({times}) | {', '.join(r['fitted'])} | {errs} | {r['loss']:.4g} |")
-        print(lines[-1], flush=True)
+        for solver in args.solvers.split(","):
+            r = run(capture_dir.resolve(), args.repeats, solver)
+            errs = ", ".join(f"{n} {r['errors'][n]:.4f} [{r['max_errors'][n]:.4f}]" for n in r["errors"])
+            times = ", ".join(f"{t:.1f}" for t in r["times"])
+            lines.append(
+                f"| {r['capture']} | {solver} | {r['time_s']:.1f} ({times}) | {', '.join(r['fitted'])} | {errs} | {r['loss']:.4g} |"
+            )
+            print(lines[-1], flush=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 

@@ -71,7 +71,7 @@ class ViewRenderer:
         ]
         self.params = [mi.traverse(s) for s in self.scenes]
 
-    def _key(self, params: mi.SceneParameters, name: str) -> str:
+    def key(self, params: mi.SceneParameters, name: str) -> str:
         for key in (f"{MATERIAL_ID}.{name}.value", f"{MATERIAL_ID}.{name}"):
             if key in params:
                 return key
@@ -81,7 +81,7 @@ class ViewRenderer:
         """Set material parameters (linear colours) in every scene."""
         for params in self.params:
             for name, value in values.items():
-                key = self._key(params, name)
+                key = self.key(params, name)
                 params[key] = type(params[key])(*(float(v) for v in value)) if name in COLOR_PARAMETERS else float(value)
             params.update()
 
@@ -110,7 +110,7 @@ class ViewRenderer:
             params, integrator = self.params[i], scene.integrator()
             cols = []
             for name in names:
-                key = self._key(params, name)
+                key = self.key(params, name)
                 if name in CHANNEL_SEPARABLE:
                     tangents = [(1.0, 1.0, 1.0)]
                 elif name in COLOR_PARAMETERS:

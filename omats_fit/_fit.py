@@ -33,6 +33,7 @@ import numpy as np
 
 from forward.render import ViewRenderer, omats2_bsdf
 
+from ._adam import ADAM_STEPS, adam_solve
 from ._color import linear_to_srgb
 from ._material import Material
 from ._scene_material import COLOR_NAMES, LOBES
@@ -266,6 +267,14 @@ class Fitter:
         def callback(step, loss, theta):
             self.progress(phase, step, 2 * loss)
 
+        if self.options.solver == "adam":
+            values, gain, result = adam_solve(
+                objective, values, gain, max_steps=max_steps and 10 * max_steps or ADAM_STEPS,
+                time_limit=self._remaining(), callback=callback,
+            )
+            self._record(phase, t_start, result)
+            return values, gain, result, objective
+
         # Moré's scaling: the solver sees theta times the column norms of the
         # first Jacobian, so J^T J has a unit diagonal and Levenberg-Marquardt's
         # initial damping (1) is on the scale of the problem for every
@@ -291,16 +300,19 @@ class Fitter:
             time_limit=self._remaining(),
             callback=callback,
         )
-        for entry in result.trace:
-            self.trace.append(
-                {"time_s": t_start + entry["time_s"], "step": self.steps + entry["step"], "loss": 2 * entry["loss"], "phase": phase}
-            )
-        self.steps += result.steps
+        self._record(phase, t_start, result)
         result = dataclasses.replace(
             result, theta=result.theta / scale, jacobian=None if result.jacobian is None else result.jacobian * scale
         )
         fitted, gain = objective.packing.unpack(result.theta)
         return {**values, **fitted}, gain, result, objective
+
+    def _record(self, phase: str, t_start: float, result) -> None:
+        for entry in result.trace:
+            self.trace.append(
+                {"time_s": t_start + entry["time_s"], "step": self.steps + entry["step"], "loss": 2 * entry["loss"], "phase": phase}
+            )
+        self.steps += result.steps
 
     def _loss_at(self, values: dict, gain: float) -> float:
         objective = self._objective([], values)

@@ -82,8 +82,6 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         raise InputError(
             Diagnostic("error", f"fitting a {args.type} material is not supported yet; only common", str(args.photos))
         )
-    if args.solver == "adam":
-        raise InputError(Diagnostic("error", "the adam baseline is not available yet; use lm, gn, dogleg or bfgs", "--solver"))
     forward.use_variant()
     capture = load_capture(args.photos)
     targets = photo_targets(capture, resolution=args.resolution)
