@@ -119,10 +119,14 @@ def resample(image: PhotoImage, width: int, height: int) -> PhotoImage:
     return PhotoImage(rgb.astype(np.float32), weight)
 
 
-def write_image(path: Path, rgb: np.ndarray) -> None:
-    """Write linear RGB: EXR as it is, PNG sRGB-encoded in 8 bits."""
+def write_image(path: Path, rgb: np.ndarray, *, encoding: str | None = None) -> None:
+    """Write linear RGB: EXR as it is; PNG sRGB-encoded in 8 bits, or with
+    ``encoding="linear"`` linear in 16 bits (as scientific cameras write)."""
     rgb = np.ascontiguousarray(rgb, dtype=np.float32)
-    if path.suffix.lower() == ".png":
+    if path.suffix.lower() == ".png" and encoding == "linear":
+        data = np.round(np.clip(rgb, 0.0, 1.0) * 65535).astype(np.uint16)
+        fmt = oiio.UINT16
+    elif path.suffix.lower() == ".png":
         data = np.round(linear_to_srgb(np.clip(rgb, 0.0, 1.0)) * 255).astype(np.uint8)
         fmt = oiio.UINT8
     else:

@@ -159,7 +159,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         if photo is not None and photo.exposure != "fit":
             image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
         target = out / f"{stem}{suffix.lower() if suffix.lower() in ('.exr', '.png') else '.exr'}" if several else out
-        write_image(target, image)
+        write_image(target, image, encoding=photo.encoding if photo is not None else None)
         print(f"wrote {target}", file=sys.stderr)
     return 0
 

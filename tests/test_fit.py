@@ -166,3 +166,57 @@ def test_unknown_fit_parameter_is_a_usage_error(tmp_path):
     with pytest.raises(SystemExit) as exc:
         main([str(tmp_path), "--out", "x.mat", "--fit", "base_color,shininess"])
     assert exc.value.code == 2
+
+
+PHOTOMETRIC_STEREO = """
+[sample]
+shape = "sphere"
+radius = 1.0
+
+[camera]
+type = "orthographic"
+position = [0.0, 0.0, 5.0]
+up = [0.0, 1.0, 0.0]
+half_width = 1.1
+width = 40
+height = 40
+"""
+
+
+@pytest.mark.slow
+def test_photometric_stereo_set_fits_jointly(tmp_path, variant):
+    # Six linear 16-bit PNGs, each lit by one calibrated directional light.
+    text = PHOTOMETRIC_STEREO
+    for i in range(6):
+        a = 2 * np.pi * i / 6
+        d = [float(-0.6 * np.cos(a)), float(-0.6 * np.sin(a)), -0.8]
+        text += f'\n[[photo]]\nfile = "light_{i}.png"\nencoding = "linear"\n'
+        text += f"[[photo.light]]\ntype = \"directional\"\ndirection = {d}\nirradiance = [2.0, 2.0, 2.0]\n"
+    capture = tmp_path / "ps"
+    capture.mkdir()
+    (capture / "capture.toml").write_text(text)
+    (capture / "truth.mat").write_text("dif 0.3 0.5 0.7\nmetallic 0\nroughness 0.35\n")
+    assert main(["render", str(capture / "truth.mat"), "--capture", str(capture), "--out", f"{capture}/", "--spp", "256"]) == 0
+    assert sorted(p.name for p in capture.glob("*.png")) == [f"light_{i}.png" for i in range(6)]
+    report, _ = fit(capture, tmp_path, "--fit", "base_color,metallic,roughness")
+    assert report["material"]["base_color"] == pytest.approx([0.3, 0.5, 0.7], abs=0.02)
+    assert report["material"]["roughness"] == pytest.approx(0.35, abs=0.03)
+    assert report["material"]["metallic"] == pytest.approx(0.0, abs=0.02)
+
+
+def test_time_limit_keeps_the_best_so_far(lacquer, tmp_path):
+    capture = lacquer[0]
+    report, mat = fit(capture, tmp_path, "--time-limit", "0.5")
+    assert report["stop_reason"] == "time limit"
+    assert report["time_s"] < 10  # stops early; each phase still takes one step, and the check render runs
+    assert main(["check", str(mat)]) == 0
+
+
+def test_aspect_mismatch_is_an_input_error(lacquer, tmp_path, capsys):
+    capture = tmp_path / "c"
+    capture.mkdir()
+    text = (lacquer[0] / "capture.toml").read_text().replace("height = 64", "height = 48")
+    (capture / "capture.toml").write_text(text)
+    (capture / "front.exr").write_bytes((lacquer[0] / "front.exr").read_bytes())
+    assert main([str(capture), "--out", str(tmp_path / "o.mat"), "--quiet"]) == 1
+    assert "front.exr:1:1: error: photo is 64 x 64 px but the camera is 64 x 48" in capsys.readouterr().err
