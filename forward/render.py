@@ -39,7 +39,18 @@ class View:
 def omats2_bsdf(values: dict) -> dict:
     """The ``omats2`` plugin dict; colours are linear. Optional lobes
     (clearcoat, sheen) are built only when their weight is in ``values``."""
-    d = {"type": "omats2"}
+    return plugin_dict("omats2", values)
+
+
+def omats1_bsdf(values: dict) -> dict:
+    """The ``omats1`` (Phong) plugin dict: ``dif``, ``spe`` (linear), ``shi``,
+    ``reflection``, ``tra``."""
+    return plugin_dict("omats1", values)
+
+
+def plugin_dict(plugin: str, values: dict) -> dict:
+    """A BSDF plugin dict from parameter values (colours as 3-tuples)."""
+    d = {"type": plugin}
     for name, value in values.items():
         if name in COLOR_PARAMETERS:
             d[name] = mi.ScalarColor3f(*(float(v) for v in value))

@@ -314,9 +314,10 @@ class Fitter:
             )
         self.steps += result.steps
 
-    def _loss_at(self, values: dict, gain: float) -> float:
+    def loss_at(self, values: dict, gain: float = 1.0, *, spp: int | None = None, seed: int | None = None) -> float:
+        """The loss of ``values`` (unset parameters at their last values)."""
         objective = self._objective([], values)
-        return _loss(np.concatenate(objective.residual_parts(self._render(values), gain)))
+        return _loss(np.concatenate(objective.residual_parts(self._render(values, spp, seed), gain)))
 
     def _render(self, values: dict, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
         self.renderer.set(values)
@@ -339,7 +340,7 @@ class Fitter:
                     values = {**self.start_values, "base_color": base, "metallic": metallic, "roughness": roughness}
                     if coat is not None:
                         values["clearcoat"] = coat
-                    loss = self._loss_at(values, 1.0)
+                    loss = self.loss_at(values, 1.0)
                     if best is None or loss < best[0]:
                         best = (loss, values)
         self.trace.append({"time_s": time.perf_counter() - self.t0, "step": 0, "loss": best[0], "phase": "start"})
@@ -369,7 +370,7 @@ class Fitter:
         and the fit without it."""
         rest = [n for n in free if n not in LOBES[lobe]]
         trial = {**values, lobe: 0.0}  # renders as if the lobe were absent
-        if (self._loss_at(trial, gain) - loss) / loss < 1e-3:
+        if (self.loss_at(trial, gain) - loss) / loss < 1e-3:
             return "no effect on these photos", (trial, gain, None, None)
         # The loss only falls with more steps: if a short refit has not come
         # within LOBE_GAIN of ``loss``, the lobe is needed.

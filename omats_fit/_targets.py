@@ -50,7 +50,7 @@ def silhouette_weight(sample: Sample, camera: Camera) -> np.ndarray:
     return erosion(inside, disk(1)).astype(np.float32)
 
 
-def _crop_box(weight: np.ndarray, margin: int = 1) -> tuple[int, int, int, int]:
+def crop_box(weight: np.ndarray, margin: int = 1) -> tuple[int, int, int, int]:
     ys, xs = np.nonzero(weight)
     h, w = weight.shape
     x0, y0 = max(int(xs.min()) - margin, 0), max(int(ys.min()) - margin, 0)
@@ -79,7 +79,7 @@ def _photo_target(capture: Capture, photo: Photo, resolution: int) -> Target:
             Diagnostic("error", "no usable pixel: the sample is not in view, masked out or saturated", str(photo.file))
         )
     gain = 1.0 if photo.exposure == "fit" else 2.0 ** float(photo.exposure)
-    x, y, cw, ch = crop = _crop_box(weight)
+    x, y, cw, ch = crop = crop_box(weight)
     return Target(
         name=photo.file.stem,
         view=View(camera, photo.lights, crop),

@@ -164,6 +164,75 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mat_inputs(paths: list[str]) -> list[Path]:
+    files = []
+    for name in paths:
+        path = Path(name)
+        if path.is_dir():
+            found = sorted(path.glob("*.mat"))
+            if not found:
+                raise InputError(Diagnostic("error", "no .mat files in this directory", str(path)))
+            files += found
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise InputError(Diagnostic("error", "no such file or directory", str(path)))
+    return files
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    import json
+
+    import forward
+
+    from ._convert import omats2_from_omats1
+    from ._fit import FitOptions
+    from ._io import atomic_write_text
+    from ._matfile import read_material, write_material
+    from ._refit import convert_material
+    from ._scene_material import material_type
+
+    files = _mat_inputs(args.materials)
+    materials = [read_material(f) for f in files]  # every input valid before anything is written
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for f in files:
+        if (out_dir / f.name).resolve() == f.resolve():
+            raise InputError(Diagnostic("error", "--out-dir would overwrite this input; choose another directory", str(f)))
+    forward.use_variant()
+    entries = []
+    for f, m in zip(files, materials):
+        out = out_dir / f.name
+        entry = {"file": str(f), "out": str(out)}
+        if m.metallic is not None and m.roughness is not None:
+            converted, entry["method"] = m, "already OMATS2: copied"
+        elif material_type(m) != "common":
+            converted, entry["method"] = omats2_from_omats1(m), "analytic (only Common materials are refitted)"
+        else:
+            with _Progress(args.quiet) as progress:
+                conversion = convert_material(m, FitOptions(time_limit=args.time_limit), progress)
+            converted = conversion.material
+            r = conversion.fit
+            entry.update(
+                method="rendered as OMATS1 and refitted",
+                fitted=r.fitted,
+                left_out=r.left_out,
+                material=r.values,
+                loss=r.final_loss,
+                analytic={k: getattr(conversion.analytic, k) for k in ("base_color", "metallic", "roughness")},
+                analytic_loss=conversion.analytic_loss,
+                time_s=r.time_s,
+            )
+        write_material(out, converted)
+        entries.append(entry)
+        if not args.quiet:
+            gain = f", loss {entry['loss']:.3g} vs analytic {entry['analytic_loss']:.3g}" if "loss" in entry else ""
+            print(f"{f} -> {out}: {entry['method']}{gain}")
+    if args.report:
+        atomic_write_text(Path(args.report), json.dumps({"materials": entries}, indent=2) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="omats-fit",
@@ -192,6 +261,14 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--spp", type=int, default=64, help="samples per pixel (default: 64)")
     render.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
     render.set_defaults(run=_cmd_render)
+
+    convert = sub.add_parser("convert", help="convert OMATS1 materials to OMATS2 by rendering and refitting")
+    convert.add_argument("materials", nargs="+", metavar="OLD.mat|DIR", help=".mat files, or directories of them")
+    convert.add_argument("--out-dir", required=True, metavar="NEW/", help="where the converted files go (same names)")
+    convert.add_argument("--report", metavar="REPORT.json", help="also write a JSON report with the evidence")
+    convert.add_argument("--time-limit", type=float, metavar="S", help="seconds per material, keeping the best so far")
+    convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    convert.set_defaults(run=_cmd_convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
     check.add_argument("files", nargs="+", metavar="FILE.mat")

@@ -220,3 +220,27 @@ def test_aspect_mismatch_is_an_input_error(lacquer, tmp_path, capsys):
     (capture / "front.exr").write_bytes((lacquer[0] / "front.exr").read_bytes())
     assert main([str(capture), "--out", str(tmp_path / "o.mat"), "--quiet"]) == 1
     assert "front.exr:1:1: error: photo is 64 x 64 px but the camera is 64 x 48" in capsys.readouterr().err
+
+
+def test_convert_refits_an_omats1_material(tmp_path, variant):
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "felt.mat").write_text("dif 0.6 0.3 0.2\nshi 30\n")  # no specular: a matte OMATS1 material
+    report = tmp_path / "convert.json"
+    assert main(["convert", str(old), "--out-dir", str(tmp_path / "new"), "--report", str(report), "--quiet"]) == 0
+    [entry] = json.loads(report.read_text())["materials"]
+    assert entry["method"] == "rendered as OMATS1 and refitted"
+    m = read_material(tmp_path / "new" / "felt.mat")
+    assert m.shininess == 30.0  # the OMATS1 keys stay for older applications
+    # OMATS2 always reflects F0 = 0.04 where a Lambert surface reflects nothing
+    # specular; the refit trades a little metal for it, and stays rough.
+    assert m.metallic < 0.2 and m.roughness > 0.8
+    assert m.base_color == pytest.approx((0.6, 0.3, 0.2), abs=0.05)
+    assert entry["loss"] <= entry["analytic_loss"] * 1.05  # at least as good as the analytic baseline
+
+
+def test_convert_refuses_to_overwrite_its_input(tmp_path, capsys):
+    (tmp_path / "a.mat").write_text("dif 1 1 1\n")
+    assert main(["convert", str(tmp_path / "a.mat"), "--out-dir", str(tmp_path), "--quiet"]) == 1
+    assert "would overwrite this input" in capsys.readouterr().err
+    assert (tmp_path / "a.mat").read_text() == "dif 1 1 1\n"

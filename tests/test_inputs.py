@@ -64,7 +64,7 @@ def test_valid_capture_with_every_light_type(tmp_path):
     radiance = [0.1, 0.1, 0.1]
     """
     capture = load_capture(_capture(tmp_path, extra))
-    assert [l.type for l in capture.lights] == ["point", "directional", "spot", "area", "envmap", "constant"]
+    assert [light.type for light in capture.lights] == ["point", "directional", "spot", "area", "envmap", "constant"]
     assert capture.photos[0].file == tmp_path / "front.exr"
     assert capture.photos[0].camera.fov == 30.0
 
@@ -85,7 +85,7 @@ irradiance = [1.0, 1.0, 1.0]
     (tmp_path / "capture.toml").write_text(text)
     photo = load_capture(tmp_path).photos[0]
     assert photo.camera.position == (4.0, 0.0, 0.0) and photo.camera.fov == 30.0  # merged onto the rig's
-    assert [l.type for l in photo.lights] == ["directional"] and photo.exposure == "fit"
+    assert [light.type for light in photo.lights] == ["directional"] and photo.exposure == "fit"
 
 
 @pytest.mark.parametrize(

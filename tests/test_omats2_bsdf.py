@@ -465,7 +465,6 @@ def test_render_white_metal_matches_roughconductor(variant):
     height-correlated G2 vs Mitsuba's separable G1 G1, a ratio of
     1 + Lambda_i Lambda_o / (1 + Lambda_i + Lambda_o) >= 1 that stays below
     1 % at alpha = 0.09 (0.75 % at the silhouette's grazing pixels)."""
-    import mitsuba as mi
 
     roughness = 0.3
     images = []
