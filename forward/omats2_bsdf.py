@@ -26,6 +26,9 @@ F0_DIELECTRIC = 0.04
 # adjoint into NaN (0 * inf) in reverse mode.
 _COS_EPS = 1e-6
 
+#: ``BSDFContext.component`` when every component is enabled.
+_ALL_COMPONENTS = 0xFFFFFFFF
+
 
 def _schlick_weight(cos_theta):
     """``(1 - cos)^5``, the angular part of Schlick's Fresnel approximation."""
@@ -105,6 +108,52 @@ def _plain(props, name, cls, default):
     return _opaque(cls(props.get(name, default)))
 
 
+def _plain_or_texture(props, name, cls, default):
+    """Property ``name`` as a nested texture, or else as :func:`_plain` makes it."""
+    if name in props and props.type(name) == mi.Properties.Type.Object:
+        return props.get_texture(name)
+    return _plain(props, name, cls, default)
+
+
+def _normal_map(props, name):
+    """The nested normal-map texture ``name``, or None if not given. It must
+    give the perturbed normal (``eval_normal``), as ``omats_map`` does."""
+    if name not in props:
+        return None
+    texture = props.get_texture(name) if props.type(name) == mi.Properties.Type.Object else None
+    if not hasattr(texture, "eval_normal"):
+        raise ValueError(
+            f'omats2: "{name}" must be an "omats_map" texture of kind "normal" '
+            "(it supplies the tangent frame of the mapping)"
+        )
+    return texture
+
+
+def _in_frame(frame, v):
+    """``v`` (local to ``si.sh_frame``) in ``frame``; None is ``si.sh_frame`` itself."""
+    return v if frame is None else frame.to_local(v)
+
+
+def _from_frame(frame, v):
+    return v if frame is None else frame.to_world(v)
+
+
+class _Directions:
+    """``wi``, ``wo`` and the half vector in one lobe's shading frame, with
+    the clamped cosines and ``sin^2``/``cos^2`` of the half vector. Lanes that
+    are not ``active`` use the normal for both directions, so they stay finite."""
+
+    def __init__(self, wi, wo, active):
+        normal = mi.Vector3f(0.0, 0.0, 1.0)
+        self.wi = dr.select(active, wi, normal)
+        self.wo = dr.select(active, wo, normal)
+        self.cos_i = dr.maximum(self.wi.z, _COS_EPS)
+        self.cos_o = dr.maximum(self.wo.z, _COS_EPS)
+        self.h = dr.normalize(self.wi + self.wo)
+        self.sin2_h = dr.square(self.h.x) + dr.square(self.h.y)
+        self.cos2_h = dr.square(self.h.z)
+
+
 class Omats2BSDF(mi.BSDF):
     """OMATS2 material type Common: glTF metallic-roughness, sheen, clearcoat.
 
@@ -129,10 +178,12 @@ class Omats2BSDF(mi.BSDF):
     base_color : rgb or texture, default (1, 1, 1)
         glTF ``baseColorFactor``: the diffuse albedo of the dielectric and F0
         of the metal, linear RGB.
-    metallic : float, default 0
-        Blend from the dielectric (0) to the metal (1).
-    roughness : float, default 0.5
-        Perceptual roughness; OMATS gives no default, 0.5 is ours.
+    metallic : float or texture, default 0
+        Blend from the dielectric (0) to the metal (1). A texture (OMATS
+        ``Metallness_Map``) replaces the value.
+    roughness : float or texture, default 0.5
+        Perceptual roughness; OMATS gives no default, 0.5 is ours. A texture
+        (OMATS ``Roughness_Map``) replaces the value.
     clearcoat : float, optional
         Coat weight. The coat lobe exists only if this property is given.
     clearcoat_roughness : float, default 0
@@ -143,6 +194,20 @@ class Omats2BSDF(mi.BSDF):
         glTF ``sheenColorFactor``.
     sheen_roughness : float, default 0.5
         glTF ``sheenRoughnessFactor``.
+    normal_map : texture, optional
+        OMATS ``Normal_Map``: an ``omats_map`` of kind ``normal``. It tilts the
+        shading frame of the base and sheen lobes, not the coat's.
+    clearcoat_normal_map : texture, optional
+        OMATS ``Clearcoat_Normal_Map`` (an ``omats_map`` of kind ``normal``);
+        only with ``clearcoat``. It tilts the coat's frame, which is otherwise
+        the surface's (never the ``normal_map``'s, spec 2.4).
+    opacity : float or texture, optional
+        Alpha (OMATS ``Opacity_Map``, or ``1 - Transparency``): the surface
+        scatters with weight ``alpha`` and lets light pass straight through
+        with weight ``1 - alpha`` (a null component, like Mitsuba's ``mask``).
+    transparency : float, optional
+        Instead of ``opacity``: ``alpha = 1 - transparency``, fitted under
+        this name.
 
     Notes
     -----
@@ -150,6 +215,12 @@ class Omats2BSDF(mi.BSDF):
     its own name (a texture's under ``base_color.*``). Roughnesses are clamped
     to ``alpha >= ALPHA_MIN`` and ``r >= _sheen_table.SHEEN_R_MIN``, so
     roughness 0 is finite in values and gradients.
+
+    A normal map works like Mitsuba's ``normalmap`` BSDF, per lobe: the
+    lobes it tilts are evaluated in the tilted frame (their cosine factor
+    too), and a direction pair counts only if both directions lie above the
+    surface and above every tilted frame in use. Without normal maps or
+    opacity no frame or null component is built.
 
     The clearcoat attenuation uses the view direction only, so the BSDF is
     not reciprocal when a coat is present; the view direction is ``si.wi`` in
@@ -165,6 +236,8 @@ class Omats2BSDF(mi.BSDF):
     (diffuse) the Lambert and sheen lobes, which are importance-sampled by
     one cosine-weighted lobe; specular and coat sample GGX visible normals.
     One lobe is picked per sample with probabilities estimated from wi.
+    With opacity, component 2 is the null pass-through, picked with
+    probability ``1 - alpha`` (from either side).
 
     Sampling is detached from the parameters: ``pdf``/``eval_pdf`` return a
     density without derivatives and ``sample`` returns a detached direction
@@ -176,22 +249,24 @@ class Omats2BSDF(mi.BSDF):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        if "base_color" in props and props.type("base_color") == mi.Properties.Type.Object:
-            self.base_color = props.get_texture("base_color")
-        else:
-            self.base_color = _plain(props, "base_color", mi.Color3f, 1.0)
-        self.metallic = _plain(props, "metallic", mi.Float, 0.0)
-        self.roughness = _plain(props, "roughness", mi.Float, 0.5)
+        self.base_color = _plain_or_texture(props, "base_color", mi.Color3f, 1.0)
+        self.metallic = _plain_or_texture(props, "metallic", mi.Float, 0.0)
+        self.roughness = _plain_or_texture(props, "roughness", mi.Float, 0.5)
+        self.normal_map = _normal_map(props, "normal_map")
 
         self.has_clearcoat = "clearcoat" in props
+        self.clearcoat_normal_map = None
         if self.has_clearcoat:
             self.clearcoat = _plain(props, "clearcoat", mi.Float, None)
             self.clearcoat_roughness = _plain(props, "clearcoat_roughness", mi.Float, 0.0)
-        elif "clearcoat_roughness" in props:
-            raise ValueError(
-                'omats2: "clearcoat_roughness" was given without "clearcoat"; '
-                'give "clearcoat" (the coat weight) to enable the coat lobe'
-            )
+            self.clearcoat_normal_map = _normal_map(props, "clearcoat_normal_map")
+        else:
+            unused = [k for k in ("clearcoat_roughness", "clearcoat_normal_map") if k in props]
+            if unused:
+                raise ValueError(
+                    f'omats2: "{unused[0]}" was given without "clearcoat"; '
+                    'give "clearcoat" (the coat weight) to enable the coat lobe'
+                )
 
         self.has_sheen = "sheen" in props
         if self.has_sheen:
@@ -208,19 +283,38 @@ class Omats2BSDF(mi.BSDF):
                     'give "sheen" (the sheen strength) to enable the sheen lobe'
                 )
 
+        if "opacity" in props and "transparency" in props:
+            raise ValueError('omats2: give "opacity" (alpha) or "transparency" (1 - alpha), not both')
+        self.opacity_name = next((k for k in ("opacity", "transparency") if k in props), None)
+        self.has_opacity = self.opacity_name is not None
+        if self.opacity_name == "opacity":
+            self.opacity = _plain_or_texture(props, "opacity", mi.Float, None)
+        elif self.opacity_name == "transparency":
+            self.transparency = _plain(props, "transparency", mi.Float, None)
+
         glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
         diffuse = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
         self.m_components = [glossy, diffuse]
         self.m_flags = glossy | diffuse
+        if self.has_opacity:
+            null = mi.BSDFFlags.Null | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+            self.m_components.append(null)
+            self.m_flags = self.m_flags | null
 
     # ---- Parameters ----
 
     def _parameters(self) -> dict:
         names = ["base_color", "metallic", "roughness"]
+        if self.normal_map is not None:
+            names.append("normal_map")
         if self.has_clearcoat:
             names += ["clearcoat", "clearcoat_roughness"]
+            if self.clearcoat_normal_map is not None:
+                names.append("clearcoat_normal_map")
         if self.has_sheen:
             names += ["sheen", "sheen_color", "sheen_roughness"]
+        if self.has_opacity:
+            names.append(self.opacity_name)
         return {name: getattr(self, name) for name in names}
 
     def traverse(self, cb):
@@ -240,10 +334,36 @@ class Omats2BSDF(mi.BSDF):
 
     # ---- Model ----
 
-    def _base_color(self, si, active):
-        if isinstance(self.base_color, mi.Texture):
-            return self.base_color.eval(si, active)
-        return self.base_color
+    def _textured(self, si, active):
+        """``base_color``, ``metallic`` and ``roughness`` at ``si``."""
+        def value(v, color):
+            if isinstance(v, mi.Texture):
+                return v.eval(si, active) if color else v.eval_1(si, active)
+            return v
+
+        return value(self.base_color, True), value(self.metallic, False), value(self.roughness, False)
+
+    def _opacity(self, si, active):
+        """Alpha at ``si``, in [0, 1]."""
+        if self.opacity_name == "transparency":
+            alpha = 1.0 - self.transparency
+        elif isinstance(self.opacity, mi.Texture):
+            alpha = self.opacity.eval_1(si, active)
+        else:
+            alpha = self.opacity
+        return dr.clip(alpha, 0.0, 1.0)
+
+    def _frames(self, si, active):
+        """The shading frames of the base and of the coat lobes, relative to
+        ``si.sh_frame``; None where a lobe uses ``si.sh_frame`` itself."""
+
+        def frame(texture):
+            if texture is None:
+                return None
+            # Isotropic lobes: any tangent about the tilted normal will do.
+            return mi.Frame3f(si.to_local(texture.eval_normal(si, active)))
+
+        return frame(self.normal_map), frame(self.clearcoat_normal_map)
 
     def _sheen_albedo(self, cos_theta):
         """Bilinear lookup of the sheen albedo ``E(cos_theta, sheen_roughness)``."""
@@ -265,24 +385,25 @@ class Omats2BSDF(mi.BSDF):
         """``sheen max3(sheen_color)``: the albedo scaling is ``1 - strength E``."""
         return self.sheen * dr.max(self.sheen_color)
 
-    def _lobe_probabilities(self, ctx, cos_i, base_color, albedo_i):
+    def _lobe_probabilities(self, ctx, cos_i, cos_i_coat, base_color, metallic, albedo_i):
         """One-sample selection probabilities ``(specular, coat, cosine)`` from
-        estimates of each lobe's share of the reflected energy seen from wi."""
+        estimates of each lobe's share of the reflected energy seen from wi
+        (``cos_i`` in the base frame, ``cos_i_coat`` in the coat's)."""
         glossy = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
         diffuse = ctx.is_enabled(mi.BSDFFlags.DiffuseReflection, 1)
         fresnel = _schlick_dielectric(cos_i)
-        w_spec = mi.Float(dr.lerp(fresnel, 1.0, self.metallic) if glossy else 0.0)
+        w_spec = mi.Float(dr.lerp(fresnel, 1.0, metallic) if glossy else 0.0)
         w_cos = mi.Float(0.0)
         if diffuse:
             mean_color = (base_color.x + base_color.y + base_color.z) / 3.0
-            w_cos = (1.0 - self.metallic) * (1.0 - fresnel) * mean_color
+            w_cos = (1.0 - metallic) * (1.0 - fresnel) * mean_color
         if self.has_sheen:
             sheen_albedo = self._sheen_strength() * albedo_i
             s = dr.maximum(1.0 - sheen_albedo, 0.0)
             w_spec, w_cos = w_spec * s, w_cos * s + (sheen_albedo if diffuse else 0.0)
         w_coat = mi.Float(0.0)
         if self.has_clearcoat and glossy:
-            w_coat = self.clearcoat * _schlick_dielectric(cos_i)
+            w_coat = self.clearcoat * _schlick_dielectric(cos_i_coat)
             w_spec, w_cos = w_spec * (1.0 - w_coat), w_cos * (1.0 - w_coat)
         total = w_spec + w_coat + w_cos
         inv = dr.select(total > 0.0, dr.rcp(dr.maximum(total, 1e-12)), 0.0)
@@ -295,80 +416,102 @@ class Omats2BSDF(mi.BSDF):
         active = active & (mi.Frame3f.cos_theta(si.wi) > 0.0) & (mi.Frame3f.cos_theta(wo) > 0.0)
         if not (glossy or diffuse):
             return mi.Color3f(0.0), mi.Float(0.0)
-        normal = mi.Vector3f(0.0, 0.0, 1.0)
-        wi = dr.select(active, si.wi, normal)
-        wo = dr.select(active, wo, normal)
-        cos_i = dr.maximum(wi.z, _COS_EPS)
-        cos_o = dr.maximum(wo.z, _COS_EPS)
-        h = dr.normalize(wi + wo)
-        sin2_h, cos2_h = dr.square(h.x) + dr.square(h.y), dr.square(h.z)
-        fresnel_w = _schlick_weight(dr.dot(wi, h))
-        base_color = self._base_color(si, active)
+        base_frame, coat_frame = self._frames(si, active)
+        wi_b, wo_b = _in_frame(base_frame, si.wi), _in_frame(base_frame, wo)
+        wi_c, wo_c = _in_frame(coat_frame, si.wi), _in_frame(coat_frame, wo)
+        for frame, wi_f, wo_f in ((base_frame, wi_b, wo_b), (coat_frame, wi_c, wo_c)):
+            if frame is not None:
+                active &= (wi_f.z > 0.0) & (wo_f.z > 0.0)
+        b = _Directions(wi_b, wo_b, active)
+        c = b if base_frame is None and coat_frame is None else _Directions(wi_c, wo_c, active)
+        fresnel_w = _schlick_weight(dr.dot(b.wi, b.h))
+        base_color, metallic, roughness = self._textured(si, active)
 
         # Base: glTF appendix B.
-        alpha = _ggx_alpha(self.roughness)
+        alpha = _ggx_alpha(roughness)
         alpha2 = dr.square(alpha)
-        spec = _ggx_d(cos2_h, sin2_h, alpha2) * _ggx_vis(cos_i, cos_o, alpha2)
+        spec = _ggx_d(b.cos2_h, b.sin2_h, alpha2) * _ggx_vis(b.cos_i, b.cos_o, alpha2)
         fresnel = F0_DIELECTRIC + (1.0 - F0_DIELECTRIC) * fresnel_w
         value = mi.Color3f(0.0)
         if diffuse:
-            value += (1.0 - self.metallic) * (1.0 - fresnel) * dr.inv_pi * base_color
+            value += (1.0 - metallic) * (1.0 - fresnel) * dr.inv_pi * base_color
         if glossy:
             metal_fresnel = base_color + (1.0 - base_color) * fresnel_w
-            value += dr.lerp(mi.Color3f(fresnel), metal_fresnel, self.metallic) * spec
+            value += dr.lerp(mi.Color3f(fresnel), metal_fresnel, metallic) * spec
 
         albedo_i = mi.Float(0.0)
         if self.has_sheen:
-            albedo_i = self._sheen_albedo(cos_i)
-            albedo = dr.maximum(albedo_i, self._sheen_albedo(cos_o))
+            albedo_i = self._sheen_albedo(b.cos_i)
+            albedo = dr.maximum(albedo_i, self._sheen_albedo(b.cos_o))
             value *= dr.maximum(1.0 - self._sheen_strength() * albedo, 0.0)
             if diffuse:
                 r = dr.maximum(dr.square(self.sheen_roughness), _sheen_table.SHEEN_R_MIN)
-                sheen = _charlie_d(sin2_h, r) * _charlie_vis(cos_i, cos_o, r)
+                sheen = _charlie_d(b.sin2_h, r) * _charlie_vis(b.cos_i, b.cos_o, r)
                 value += self.sheen * self.sheen_color * sheen
+        value *= b.cos_o
 
         if self.has_clearcoat:
-            cos_v = cos_i if ctx.mode == mi.TransportMode.Radiance else cos_o
+            cos_v = c.cos_i if ctx.mode == mi.TransportMode.Radiance else c.cos_o
             coat_weight = self.clearcoat * _schlick_dielectric(cos_v)
             value *= 1.0 - coat_weight
             if glossy:
                 alpha_c2 = dr.square(_ggx_alpha(self.clearcoat_roughness))
-                coat = _ggx_d(cos2_h, sin2_h, alpha_c2) * _ggx_vis(cos_i, cos_o, alpha_c2)
-                value += coat_weight * coat
+                coat = _ggx_d(c.cos2_h, c.sin2_h, alpha_c2) * _ggx_vis(c.cos_i, c.cos_o, alpha_c2)
+                value += coat_weight * coat * c.cos_o
 
-        value = dr.select(active, value * cos_o, 0.0)
+        opacity = mi.Float(1.0)
+        if self.has_opacity:
+            opacity = self._opacity(si, active)
+            value *= opacity
+        value = dr.select(active, value, 0.0)
         if not with_pdf:
             return value, None
 
         # Sampling is detached from the parameters (see the class notes).
         with dr.suspend_grad():
-            p_spec, p_coat, p_cos = self._lobe_probabilities(ctx, cos_i, base_color, albedo_i)
-            pdf = p_cos * cos_o * dr.inv_pi + p_spec * _vndf_pdf(alpha, wi, wo, h)
+            p_spec, p_coat, p_cos = self._lobe_probabilities(
+                ctx, b.cos_i, c.cos_i, base_color, metallic, albedo_i
+            )
+            pdf = p_cos * b.cos_o * dr.inv_pi + p_spec * _vndf_pdf(alpha, b.wi, b.wo, b.h)
             if self.has_clearcoat:
-                pdf += p_coat * _vndf_pdf(_ggx_alpha(self.clearcoat_roughness), wi, wo, h)
+                pdf += p_coat * _vndf_pdf(_ggx_alpha(self.clearcoat_roughness), c.wi, c.wo, c.h)
+            if self.has_opacity and ctx.is_enabled(mi.BSDFFlags.Null, 2):
+                pdf *= dr.detach(opacity)
             return value, dr.select(active, pdf, 0.0)
 
-    # ---- mi.BSDF interface ----
-
-    def sample(self, ctx, si, sample1, sample2, active=True):
+    def _sample_surface(self, ctx, si, sample1, sample2, active):
+        """``sample`` of the scattering lobes (components 0 and 1)."""
         active = active & (mi.Frame3f.cos_theta(si.wi) > 0.0)
         with dr.suspend_grad():
-            wi = dr.select(active, si.wi, mi.Vector3f(0.0, 0.0, 1.0))
-            cos_i = dr.maximum(wi.z, _COS_EPS)
+            base_frame, coat_frame = self._frames(si, active)
+            wi_b, wi_c = _in_frame(base_frame, si.wi), _in_frame(coat_frame, si.wi)
+            for frame, wi_f in ((base_frame, wi_b), (coat_frame, wi_c)):
+                if frame is not None:
+                    active &= wi_f.z > 0.0
+            normal = mi.Vector3f(0.0, 0.0, 1.0)
+            wi_b, wi_c = dr.select(active, wi_b, normal), dr.select(active, wi_c, normal)
+            cos_i, cos_i_coat = dr.maximum(wi_b.z, _COS_EPS), dr.maximum(wi_c.z, _COS_EPS)
             albedo_i = self._sheen_albedo(cos_i) if self.has_sheen else mi.Float(0.0)
-            base_color = self._base_color(si, active)
-            p_spec, p_coat, _ = self._lobe_probabilities(ctx, cos_i, base_color, albedo_i)
+            base_color, metallic, roughness = self._textured(si, active)
+            p_spec, p_coat, _ = self._lobe_probabilities(
+                ctx, cos_i, cos_i_coat, base_color, metallic, albedo_i
+            )
             pick_spec = sample1 < p_spec
             pick_cos = sample1 >= p_spec + p_coat
+            pick_coat = ~pick_spec & ~pick_cos
 
-            alpha = _ggx_alpha(self.roughness)
+            alpha, wi = _ggx_alpha(roughness), wi_b
             if self.has_clearcoat:
                 alpha = dr.select(pick_spec, alpha, _ggx_alpha(self.clearcoat_roughness))
+                if base_frame is not None or coat_frame is not None:
+                    wi = dr.select(pick_coat, wi_c, wi_b)
             distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True)
             m, _ = distr.sample(wi, sample2)
             wo = dr.select(
                 pick_cos, mi.warp.square_to_cosine_hemisphere(sample2), mi.reflect(wi, m)
             )
+            if base_frame is not None or coat_frame is not None:
+                wo = dr.select(pick_coat, _from_frame(coat_frame, wo), _from_frame(base_frame, wo))
 
         value, pdf = self._eval_pdf(ctx, si, wo, active)
         active &= pdf > 0.0
@@ -385,6 +528,36 @@ class Omats2BSDF(mi.BSDF):
         weight = dr.select(active, value / dr.select(active, pdf, 1.0), 0.0)
         return bs, weight
 
+    # ---- mi.BSDF interface ----
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        if not self.has_opacity:
+            return self._sample_surface(ctx, si, sample1, sample2, active)
+        # Component 2, the null pass-through, as Mitsuba's mask BSDF does it.
+        null = ctx.is_enabled(mi.BSDFFlags.Null, 2)
+        surface = ctx.component == _ALL_COMPONENTS or ctx.component < 2
+        opacity = self._opacity(si, active)
+        if null and surface:
+            alpha = dr.detach(opacity)
+        else:
+            alpha = mi.Float(1.0 if surface else 0.0)
+        pick_surface = sample1 < alpha
+        bs, weight = self._sample_surface(
+            ctx, si, sample1 / dr.maximum(alpha, 1e-12), sample2, active & pick_surface
+        )
+        through = active & ~pick_surface
+        bs.wo = dr.select(through, -si.wi, bs.wo)
+        bs.pdf = dr.select(through, 1.0 - alpha, bs.pdf)
+        bs.eta = 1.0
+        bs.sampled_component = dr.select(through, mi.UInt32(2), bs.sampled_component)
+        bs.sampled_type = dr.select(through, mi.UInt32(+mi.BSDFFlags.Null), bs.sampled_type)
+        # (1 - opacity) / (1 - alpha): 1, carrying the derivative of the null
+        # weight; the denominator is guarded where the lane is not a pass-through,
+        # so a zero adjoint cannot meet an infinite derivative there.
+        through_weight = (1.0 - opacity) / dr.select(through, 1.0 - alpha, 1.0)
+        weight = dr.select(through, mi.Color3f(through_weight), weight)
+        return bs, weight
+
     def eval(self, ctx, si, wo, active=True):
         return self._eval_pdf(ctx, si, wo, active, with_pdf=False)[0]
 
@@ -393,6 +566,11 @@ class Omats2BSDF(mi.BSDF):
 
     def eval_pdf(self, ctx, si, wo, active=True):
         return self._eval_pdf(ctx, si, wo, active)
+
+    def eval_null_transmission(self, si, active=True):
+        if not self.has_opacity:
+            return mi.Color3f(0.0)
+        return mi.Color3f(1.0 - self._opacity(si, active))
 
 
 mi.register_bsdf("omats2", lambda props: Omats2BSDF(props))

@@ -272,6 +272,4 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
                 exposure=exposure,
             )
         )
-    if not any(p.lights for p in photos) and not lights:
-        c.fail("top level", "light", "the capture has no light: add a [[light]] table", line=1)
     return Capture(source.parent, sample, camera, lights, tuple(photos))

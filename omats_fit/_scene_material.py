@@ -16,6 +16,7 @@ from forward.render import omats2_bsdf
 from ._color import srgb_to_linear
 from ._convert import omats2_from_omats1
 from ._material import Material
+from ._material import MAP_ROLES_BY_NAME, Mapping
 
 #: OMATS2 Common parameters by lobe; the ``core`` lobe is always present.
 LOBES: dict[str, tuple[str, ...]] = {
@@ -76,3 +77,91 @@ def scene_material(m: Material, extra_lobes=()) -> dict:
         }
     names = [n for lobe in used_lobes(m, extra_lobes) for n in LOBES[lobe]]
     return {"bsdf": omats2_bsdf(linear_values(m, names))}
+
+
+def texture_properties(
+    material: Material,
+    resolve_image,
+    *,
+    lobes=None,
+    to_object=None,
+    default_mapping: Mapping | None = None,
+) -> dict:
+    """The ``omats2`` properties for the texture maps of ``material``.
+
+    Each map becomes an ``omats_map`` texture dict that replaces the plain
+    property (``base_color``, ``metallic``, ``roughness``, ``opacity``) or adds
+    one (``normal_map``, ``clearcoat_normal_map``), with the material's mapping
+    method and the transformation of the map's group (``n*`` and
+    ``clearcoat_*`` fall back to the plain keys, spec section 4).
+
+    Parameters
+    ----------
+    material : Material
+        The material; only its maps, mapping and transformations are read.
+    resolve_image : callable
+        ``resolve_image(ofml_name, file_types) -> Path``: the image file of a
+        map's first file name, given its file types (``("png",)``).
+    lobes : iterable of str, optional
+        The lobes the BSDF is built with (:func:`used_lobes`, the default):
+        the clearcoat normal map is returned only with the ``clearcoat`` lobe,
+        since ``omats2`` refuses it without the coat.
+    to_object : array_like of shape (4, 4), optional
+        World to mapping coordinates, e.g. a translation by minus the
+        sample's centre (see :mod:`forward.textures`). Default: identity.
+    default_mapping : Mapping, optional
+        The mapping when the material names none. The spec gives no default;
+        ours is block mapping ``auto xyx``, which covers every side of any
+        sample shape.
+
+    Returns
+    -------
+    dict
+        Property name to texture dict; empty for a material without maps.
+        The alpha channel of an RGBA ``Base_Color_Map`` becomes ``opacity``
+        unless an ``Opacity_Map`` is given (spec 2.4).
+    """
+    # forward.textures defines a Mitsuba class: import it once a variant is set.
+    from forward.textures import has_alpha, omats_map
+
+    # omats2 property and image kind (forward.textures.KINDS) of each map.
+    # Emissive_Color_Map belongs to the Illuminant emitter, not to omats2.
+    map_properties = (
+        ("base_color_map", "base_color", "color"),
+        ("metallic_map", "metallic", "gray"),
+        ("roughness_map", "roughness", "gray"),
+        ("normal_map", "normal_map", "normal"),
+        ("clearcoat_normal_map", "clearcoat_normal_map", "normal"),
+        ("opacity_map", "opacity", "gray"),
+    )
+    mapping = material.mapping or default_mapping or Mapping("auto", variant="xyx")
+    lobes = set(used_lobes(material) if lobes is None else lobes)
+
+    def image(role):
+        texture_map = getattr(material, role)
+        return resolve_image(texture_map.file_names[0], tuple(texture_map.file_types))
+
+    def texture(path, role, kind):
+        t = material.effective_transform(MAP_ROLES_BY_NAME[role].transform_group)
+        return omats_map(
+            path,
+            kind=kind,
+            mapping=mapping.method,
+            normal=mapping.vector if mapping.method == "prj" else None,
+            variant=mapping.variant if mapping.method == "auto" else None,
+            rotate=t.rotate,
+            offset=t.offset,
+            scale=t.scale,
+            to_object=to_object,
+        )
+
+    props = {}
+    for role, name, kind in map_properties:
+        if getattr(material, role) is None or (role == "clearcoat_normal_map" and "clearcoat" not in lobes):
+            continue
+        props[name] = texture(image(role), role, kind)
+    if material.base_color_map is not None and material.opacity_map is None:
+        path = image("base_color_map")
+        if has_alpha(path):
+            props["opacity"] = texture(path, "base_color_map", "alpha")
+    return props

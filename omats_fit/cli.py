@@ -78,23 +78,30 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from ._matfile import write_material
     from ._targets import photo_targets
 
-    if args.type not in (None, "common"):
-        raise InputError(
-            Diagnostic("error", f"fitting a {args.type} material is not supported yet; only common", str(args.photos))
-        )
+    from ._illuminant import fit_illuminant, looks_emissive
+
+    if args.type == "glass":
+        raise InputError(Diagnostic("error", "fitting a glass material is not supported yet; use --type common or illuminant", str(args.photos)))
     forward.use_variant()
     capture = load_capture(args.photos)
     targets = photo_targets(capture, resolution=args.resolution)
     options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp)
-    with _Progress(args.quiet) as progress:
-        result = fit_targets(capture.sample, targets, options, progress)
-    material = omats1_from_omats2(result.material)
+    kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
+    if kind == "illuminant":
+        result = fit_illuminant(capture.sample, targets, options)
+        material = result.material
+    else:
+        if not any(t.view.lights for t in targets):
+            raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
+        with _Progress(args.quiet) as progress:
+            result = fit_targets(capture.sample, targets, options, progress)
+        material = omats1_from_omats2(result.material)
     write_material(args.out, material)
     written = [Path(args.out)]
     if args.report:
         from ._report import write_report
 
-        written += write_report(Path(args.report), result, targets, capture=str(capture.path))
+        written += write_report(Path(args.report), result, targets, capture=str(capture.path), material_type=kind)
     if not args.quiet:
         values = ", ".join(
             f"{k} {'(' + ', '.join(f'{c:.3f}' for c in v) + ')' if isinstance(v, list) else f'{v:.3f}'}"
@@ -245,7 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("photos", metavar="PHOTOS_DIR", help="a directory with capture.toml and its photos")
     fit.add_argument("--out", required=True, metavar="OUT.mat", help="the .mat file to write")
     fit.add_argument("--report", metavar="REPORT.json", help="also write a JSON report, a loss plot and comparisons")
-    fit.add_argument("--type", choices=("common", "glass", "illuminant"), help="the material type (default: common)")
+    fit.add_argument("--type", choices=("common", "glass", "illuminant"), help="the material type (default: from the photos)")
     fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
     fit.add_argument("--solver", choices=SOLVER_CHOICES, default="lm", help="least-squares solver (default: lm)")
     fit.add_argument("--time-limit", type=float, metavar="S", help="stop after S seconds, keeping the best so far")

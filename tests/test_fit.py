@@ -244,3 +244,27 @@ def test_convert_refuses_to_overwrite_its_input(tmp_path, capsys):
     assert main(["convert", str(tmp_path / "a.mat"), "--out-dir", str(tmp_path), "--quiet"]) == 1
     assert "would overwrite this input" in capsys.readouterr().err
     assert (tmp_path / "a.mat").read_text() == "dif 1 1 1\n"
+
+
+def test_illuminant_is_recognised_and_fitted(tmp_path, variant):
+    text = RIG.format(size=32, photo_extra="").split("[[light]]")[0] + '[[photo]]\nfile = "front.exr"\n'
+    capture = tmp_path / "lamp"
+    capture.mkdir()
+    (capture / "capture.toml").write_text(text)
+    (capture / "truth.mat").write_text("type illuminant\nemission 1 0.9 0.7\nluminance 300\n")
+    assert main(["render", str(capture / "truth.mat"), "--capture", str(capture), "--out", str(capture / "front.exr")]) == 0
+    report, mat = fit(capture, tmp_path)  # no --type: an unlit sample that is seen must emit
+    assert report["material_type"] == "illuminant"
+    assert report["material"]["luminance"] == pytest.approx(300, rel=1e-3)
+    assert report["material"]["emissive_color"] == pytest.approx([1.0, 0.9, 0.7], abs=1e-3)
+    assert read_material(mat).material_type == "illuminant"
+
+
+def test_common_fit_needs_a_light(tmp_path, capsys, variant):
+    text = RIG.format(size=32, photo_extra="").split("[[light]]")[0] + '[[photo]]\nfile = "front.exr"\n'
+    (tmp_path / "capture.toml").write_text(text)
+    from omats_fit._photos import write_image
+
+    write_image(tmp_path / "front.exr", np.full((32, 32, 3), 0.5, np.float32))
+    assert main([str(tmp_path), "--out", str(tmp_path / "o.mat"), "--type", "common", "--quiet"]) == 1
+    assert "the capture has no light" in capsys.readouterr().err

@@ -133,11 +133,12 @@ def test_invalid_toml_is_located(tmp_path):
         load_capture(tmp_path)
 
 
-def test_no_light_at_all(tmp_path):
+def test_a_capture_may_have_no_light(tmp_path):
+    # An Illuminant sample needs none; the fit decides what that means.
     _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
     rig = RIG.split("[[light]]")[0]
-    with pytest.raises(InputError, match="the capture has no light"):
-        load_capture(_capture(tmp_path, rig=rig))
+    capture = load_capture(_capture(tmp_path, rig=rig))
+    assert capture.lights == () and capture.photos[0].lights == ()
 
 
 # -- photos -----------------------------------------------------------------

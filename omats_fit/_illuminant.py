@@ -1,0 +1,85 @@
+"""Illuminant materials: fitted in closed form, and told apart from Common ones.
+
+An Illuminant surface emits a uniform radiance and reflects nothing, so the
+camera sees that radiance directly: its least-squares estimate is the mean of
+the photos' pixels, per channel. ``forward.materials.illuminant_emitter``
+maps ``(Emissive_Color, Luminance)`` to radiance as
+``color * luminance / (683 Y(color))``; we invert it with the colour scaled to a
+maximum channel of 1 and ``luminance = 683 Y(radiance)`` (cd/m^2).
+
+Spec 2.3 leaves the type to heuristics when unset. Ours is physical: a surface
+that sends the camera more light than a white Lambertian would under the rig's
+lights (an albedo above 1) must be emitting.
+"""
+
+from __future__ import annotations
+
+import time
+
+import mitsuba as mi
+import numpy as np
+
+from forward.materials import LUMINOUS_EFFICACY, RGB_TO_Y
+from forward.render import ViewRenderer
+from forward.scene import scene_dict
+
+from ._color import linear_to_srgb
+from ._fit import FIT_NAMES, FitOptions, FitResult, _Objective, _Packing, _white_shading
+from ._material import Material
+from ._scene_material import scene_material
+from ._targets import Target
+
+#: The albedo a reflecting sample would need, above which it is taken to emit.
+EMITTING_ALBEDO = 1.05
+
+
+def looks_emissive(sample, targets: list[Target], spp: int = 16) -> bool:
+    """Whether the photos need an albedo above :data:`EMITTING_ALBEDO`."""
+    if not any(t.view.lights for t in targets):
+        return True  # lit by nothing, yet seen
+    renderer = ViewRenderer(sample, [t.view for t in targets], {"type": "omats2"})
+    shading = _white_shading(renderer, {}, spp, seed=0)
+    ratios = [
+        t.image[t.weight > 0].mean(axis=1) / np.maximum(s[t.weight > 0].mean(axis=1), 1e-9)
+        for t, s in zip(targets, shading)
+    ]
+    return float(np.median(np.concatenate(ratios))) > EMITTING_ALBEDO
+
+
+def fit_illuminant(sample, targets: list[Target], options: FitOptions = FitOptions()) -> FitResult:
+    """The Illuminant whose radiance best matches the photos (closed form)."""
+    t0 = time.perf_counter()
+    pixels = np.concatenate([t.image[t.weight > 0] for t in targets])
+    radiance = pixels.mean(axis=0)
+    sem = pixels.std(axis=0) / np.sqrt(len(pixels))
+    y = float(np.dot(RGB_TO_Y, radiance))
+    luminance = LUMINOUS_EFFICACY * y
+    color_linear = radiance / max(float(radiance.max()), 1e-30)
+    values = {"emissive_color": [float(c) for c in linear_to_srgb(color_linear)], "luminance": luminance}
+    material = Material(material_type="illuminant", emissive_color=tuple(values["emissive_color"]), luminance=luminance)
+
+    # The check: render the fitted emitter in every view, compare as the Common fit does.
+    renders = []
+    for t in targets:
+        scene = scene_dict(sample, t.view.camera, t.view.lights, scene_material(material), spp=options.check_spp, crop=t.view.crop)
+        renders.append(np.array(mi.render(mi.load_dict(scene), spp=options.check_spp, seed=options.seed + 2), dtype=np.float64))
+    objective = _Objective(None, targets, _Packing([], False), {}, options.check_spp, options.seed)
+    r = np.concatenate(objective.residual_parts(renders, 1.0))
+    loss = float(r @ r)
+    elapsed = time.perf_counter() - t0
+    return FitResult(
+        material=material,
+        fitted=["emissive_color", "luminance"],
+        left_out={n: "an Illuminant does not use it" for n in FIT_NAMES},
+        values=values,
+        uncertainty={"luminance": float(LUMINOUS_EFFICACY * np.dot(RGB_TO_Y, sem))},
+        trace=[{"time_s": elapsed, "step": 1, "loss": loss, "phase": "closed form"}],
+        fit_loss=loss,
+        final_loss=loss,
+        time_s=elapsed,
+        gain=None,
+        solver="closed form",
+        steps=1,
+        reason="converged",
+        renders=renders,
+    )
