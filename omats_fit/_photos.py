@@ -45,12 +45,26 @@ def _is_animated_png(path: Path) -> bool:
     return actl != -1 and (idat == -1 or actl < idat)
 
 
+def _jpeg_frame_marker(path: Path) -> int | None:
+    """The JPEG's start-of-frame marker (0xC0 ... 0xCF), walking the segments."""
+    data = path.read_bytes()
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # DHT, JPG, DAC are not frames
+            return marker
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
+
+
 def read_photo(path: Path, *, encoding: str | None = None) -> PhotoImage:
     """Read one photo at its own resolution."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".png" and _is_animated_png(path):
         raise _error(path, "animated PNG: a photo must be a single image")
+    if suffix in (".jpg", ".jpeg") and (_jpeg_frame_marker(path) or 0) >= 0xC9:
+        raise _error(path, "arithmetic-coded JPEG: photos must use Huffman coding (spec 2.2)")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise _error(path, f"cannot read image: {oiio.geterror().strip() or 'unknown format'}")

@@ -194,6 +194,17 @@ def test_cmyk_jpeg_is_refused(tmp_path):
         read_photo(tmp_path / "c.jpg")
 
 
+def test_arithmetic_coded_jpeg_is_refused(tmp_path):
+    Image.new("RGB", (8, 8), (100, 50, 25)).save(tmp_path / "h.jpg")
+    assert read_photo(tmp_path / "h.jpg").rgb.shape == (8, 8, 3)  # Huffman (SOF0): fine
+    data = bytearray((tmp_path / "h.jpg").read_bytes())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 1] = 0xC9  # the same frame, declared arithmetic-coded (SOF9)
+    (tmp_path / "a.jpg").write_bytes(bytes(data))
+    with pytest.raises(InputError, match="arithmetic-coded JPEG"):
+        read_photo(tmp_path / "a.jpg")
+
+
 def test_animated_png_is_refused(tmp_path):
     frames = [Image.new("RGB", (8, 8), (v, v, v)) for v in (50, 150)]
     frames[0].save(tmp_path / "a.png", save_all=True, append_images=frames[1:])
