@@ -55,6 +55,8 @@ LOBE_GAIN = 0.02
 SCREEN_GAIN = 0.005
 #: Steps of a backward-elimination refit.
 ELIMINATION_STEPS = 10
+#: Stop a phase when 3 steps together gained less than 0.1 % of the loss.
+STALL = (3, 1e-3)
 #: Solver tolerances (optimistix's rtol, atol): the sampling noise of a render
 #: makes any finer convergence meaningless.
 SOLVER_RTOL, SOLVER_ATOL = 1e-4, 1e-8
@@ -299,6 +301,7 @@ class Fitter:
             max_steps=max_steps or self.options.max_steps,
             time_limit=self._remaining(),
             callback=callback,
+            stall=STALL,
         )
         self._record(phase, t_start, result)
         result = dataclasses.replace(

@@ -335,6 +335,7 @@ def solve(
     max_steps: int = 100,
     time_limit: float | None = None,
     callback: Callable[[int, float, np.ndarray], None] | None = None,
+    stall: tuple[int, float] | None = None,
 ) -> SolveResult:
     """Minimise ``0.5 * sum(residual_fn(theta)**2)`` with an optimistix solver.
 
@@ -375,6 +376,11 @@ def solve(
     callback : callable or None, optional
         ``callback(step, loss, theta)`` after each step, with the lowest loss so
         far and its ``theta``, e.g. for a progress bar.
+    stall : (int, float) or None, optional
+        ``(k, rtol)``: also stop, as converged, when the lowest loss has fallen by
+        less than ``rtol`` (relative) over the last ``k`` steps: for objectives
+        with sampling noise, where optimistix's own test asks for more
+        precision than the noise allows. ``None`` turns this off. (Default: None)
 
     Returns
     -------
@@ -444,6 +450,12 @@ def solve(
             converged = True
             reason = "converged"
             break
+        if stall is not None and n > stall[0]:
+            earlier = trace[-1 - stall[0]]["loss"]
+            if earlier - best.loss <= stall[1] * earlier:
+                converged = True
+                reason = "converged (stalled)"
+                break
         if time_limit is not None and elapsed >= time_limit:
             reason = "time limit"
             break

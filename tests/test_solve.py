@@ -458,3 +458,20 @@ def test_positive_transform_round_trips_and_is_finite_at_its_bound():
     np.testing.assert_allclose(
         _solve.exp_positive(theta, lo=1.0), x, rtol=1e-14, atol=1e-12
     )
+
+
+def test_stall_stops_a_solve_that_no_longer_gains():
+    # Noisy targets: the exact fit leaves a residual floor. With a loose stall
+    # test the solve stops (as converged) once three steps gain under 10 %,
+    # which is before optimistix's own tight test would.
+    noise = 0.05 * np.random.default_rng(3).standard_normal(X_EXP.size)
+    box = exp_black_box()
+    box.target = box.target + noise
+    loose = _solve.solve(box.residual, box.jacobian, THETA0_EXP, stall=(3, 0.1), rtol=1e-12, atol=1e-14)
+    box.n_jacobians = 0
+    tight = _solve.solve(box.residual, box.jacobian, THETA0_EXP, rtol=1e-12, atol=1e-14, max_steps=60)
+    assert loose.reason == "converged (stalled)" and loose.converged
+    assert loose.steps < tight.steps
+    trace = [e["loss"] for e in loose.trace]
+    assert trace[-4] - trace[-1] <= 0.1 * trace[-4]  # the rule that stopped it
+    assert loose.loss == pytest.approx(tight.loss, rel=0.1)  # and little was lost by stopping
