@@ -218,9 +218,11 @@ class Omats2BSDF(mi.BSDF):
 
     A normal map works like Mitsuba's ``normalmap`` BSDF, per lobe: the
     lobes it tilts are evaluated in the tilted frame (their cosine factor
-    too), and a direction pair counts only if both directions lie above the
-    surface and above every tilted frame in use. Without normal maps or
-    opacity no frame or null component is built.
+    too), and a lobe counts only where both directions lie above the surface
+    and above the lobe's frame. Where the view lies below the coat's tilted
+    frame, the coat reflects nothing but still attenuates the base (its
+    Fresnel weight is then ``clearcoat``). Without normal maps or opacity no
+    frame or null component is built.
 
     The clearcoat attenuation uses the view direction only, so the BSDF is
     not reciprocal when a coat is present; the view direction is ``si.wi`` in
@@ -385,10 +387,12 @@ class Omats2BSDF(mi.BSDF):
         """``sheen max3(sheen_color)``: the albedo scaling is ``1 - strength E``."""
         return self.sheen * dr.max(self.sheen_color)
 
-    def _lobe_probabilities(self, ctx, cos_i, cos_i_coat, base_color, metallic, albedo_i):
+    def _lobe_probabilities(self, ctx, cos_i, cos_i_coat, base_color, metallic, albedo_i, base_ok=None, coat_ok=None):
         """One-sample selection probabilities ``(specular, coat, cosine)`` from
         estimates of each lobe's share of the reflected energy seen from wi
-        (``cos_i`` in the base frame, ``cos_i_coat`` in the coat's)."""
+        (``cos_i`` in the base frame, ``cos_i_coat`` in the coat's). Where wi
+        lies below a tilted frame (``base_ok``/``coat_ok`` false), its lobes
+        are not picked."""
         glossy = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
         diffuse = ctx.is_enabled(mi.BSDFFlags.DiffuseReflection, 1)
         fresnel = _schlick_dielectric(cos_i)
@@ -401,9 +405,13 @@ class Omats2BSDF(mi.BSDF):
             sheen_albedo = self._sheen_strength() * albedo_i
             s = dr.maximum(1.0 - sheen_albedo, 0.0)
             w_spec, w_cos = w_spec * s, w_cos * s + (sheen_albedo if diffuse else 0.0)
+        if base_ok is not None:
+            w_spec, w_cos = dr.select(base_ok, w_spec, 0.0), dr.select(base_ok, w_cos, 0.0)
         w_coat = mi.Float(0.0)
         if self.has_clearcoat and glossy:
             w_coat = self.clearcoat * _schlick_dielectric(cos_i_coat)
+            if coat_ok is not None:
+                w_coat = dr.select(coat_ok, w_coat, 0.0)
             w_spec, w_cos = w_spec * (1.0 - w_coat), w_cos * (1.0 - w_coat)
         total = w_spec + w_coat + w_cos
         inv = dr.select(total > 0.0, dr.rcp(dr.maximum(total, 1e-12)), 0.0)
@@ -419,11 +427,13 @@ class Omats2BSDF(mi.BSDF):
         base_frame, coat_frame = self._frames(si, active)
         wi_b, wo_b = _in_frame(base_frame, si.wi), _in_frame(base_frame, wo)
         wi_c, wo_c = _in_frame(coat_frame, si.wi), _in_frame(coat_frame, wo)
-        for frame, wi_f, wo_f in ((base_frame, wi_b, wo_b), (coat_frame, wi_c, wo_c)):
-            if frame is not None:
-                active &= (wi_f.z > 0.0) & (wo_f.z > 0.0)
-        b = _Directions(wi_b, wo_b, active)
-        c = b if base_frame is None and coat_frame is None else _Directions(wi_c, wo_c, active)
+        # Each lobe counts where both directions lie above its own frame.
+        base_ok = None if base_frame is None else wi_b.z > 0.0
+        coat_ok = None if coat_frame is None else wi_c.z > 0.0
+        active_b = active if base_frame is None else active & base_ok & (wo_b.z > 0.0)
+        active_c = active if coat_frame is None else active & coat_ok & (wo_c.z > 0.0)
+        b = _Directions(wi_b, wo_b, active_b)
+        c = b if base_frame is None and coat_frame is None else _Directions(wi_c, wo_c, active_c)
         fresnel_w = _schlick_weight(dr.dot(b.wi, b.h))
         base_color, metallic, roughness = self._textured(si, active)
 
@@ -449,15 +459,23 @@ class Omats2BSDF(mi.BSDF):
                 sheen = _charlie_d(b.sin2_h, r) * _charlie_vis(b.cos_i, b.cos_o, r)
                 value += self.sheen * self.sheen_color * sheen
         value *= b.cos_o
+        if base_frame is not None:
+            value = dr.select(active_b, value, 0.0)
 
         if self.has_clearcoat:
-            cos_v = c.cos_i if ctx.mode == mi.TransportMode.Radiance else c.cos_o
+            if coat_frame is None:
+                cos_v = c.cos_i if ctx.mode == mi.TransportMode.Radiance else c.cos_o
+            else:
+                # Unmasked: the coat still attenuates the base where the view
+                # lies below the coat's frame (Fresnel 1 there).
+                cos_v = dr.maximum((wi_c if ctx.mode == mi.TransportMode.Radiance else wo_c).z, _COS_EPS)
             coat_weight = self.clearcoat * _schlick_dielectric(cos_v)
             value *= 1.0 - coat_weight
             if glossy:
                 alpha_c2 = dr.square(_ggx_alpha(self.clearcoat_roughness))
                 coat = _ggx_d(c.cos2_h, c.sin2_h, alpha_c2) * _ggx_vis(c.cos_i, c.cos_o, alpha_c2)
-                value += coat_weight * coat * c.cos_o
+                coat = coat_weight * coat * c.cos_o
+                value += coat if coat_frame is None else dr.select(active_c, coat, 0.0)
 
         opacity = mi.Float(1.0)
         if self.has_opacity:
@@ -470,11 +488,14 @@ class Omats2BSDF(mi.BSDF):
         # Sampling is detached from the parameters (see the class notes).
         with dr.suspend_grad():
             p_spec, p_coat, p_cos = self._lobe_probabilities(
-                ctx, b.cos_i, c.cos_i, base_color, metallic, albedo_i
+                ctx, b.cos_i, c.cos_i, base_color, metallic, albedo_i, base_ok, coat_ok
             )
             pdf = p_cos * b.cos_o * dr.inv_pi + p_spec * _vndf_pdf(alpha, b.wi, b.wo, b.h)
+            if base_frame is not None:
+                pdf = dr.select(active_b, pdf, 0.0)
             if self.has_clearcoat:
-                pdf += p_coat * _vndf_pdf(_ggx_alpha(self.clearcoat_roughness), c.wi, c.wo, c.h)
+                pdf_c = p_coat * _vndf_pdf(_ggx_alpha(self.clearcoat_roughness), c.wi, c.wo, c.h)
+                pdf += pdf_c if coat_frame is None else dr.select(active_c, pdf_c, 0.0)
             if self.has_opacity and ctx.is_enabled(mi.BSDFFlags.Null, 2):
                 pdf *= dr.detach(opacity)
             return value, dr.select(active, pdf, 0.0)
@@ -485,16 +506,17 @@ class Omats2BSDF(mi.BSDF):
         with dr.suspend_grad():
             base_frame, coat_frame = self._frames(si, active)
             wi_b, wi_c = _in_frame(base_frame, si.wi), _in_frame(coat_frame, si.wi)
-            for frame, wi_f in ((base_frame, wi_b), (coat_frame, wi_c)):
-                if frame is not None:
-                    active &= wi_f.z > 0.0
+            base_ok = None if base_frame is None else wi_b.z > 0.0
+            coat_ok = None if coat_frame is None else wi_c.z > 0.0
             normal = mi.Vector3f(0.0, 0.0, 1.0)
+            wi_b = wi_b if base_ok is None else dr.select(base_ok, wi_b, normal)
+            wi_c = wi_c if coat_ok is None else dr.select(coat_ok, wi_c, normal)
             wi_b, wi_c = dr.select(active, wi_b, normal), dr.select(active, wi_c, normal)
             cos_i, cos_i_coat = dr.maximum(wi_b.z, _COS_EPS), dr.maximum(wi_c.z, _COS_EPS)
             albedo_i = self._sheen_albedo(cos_i) if self.has_sheen else mi.Float(0.0)
             base_color, metallic, roughness = self._textured(si, active)
             p_spec, p_coat, _ = self._lobe_probabilities(
-                ctx, cos_i, cos_i_coat, base_color, metallic, albedo_i
+                ctx, cos_i, cos_i_coat, base_color, metallic, albedo_i, base_ok, coat_ok
             )
             pick_spec = sample1 < p_spec
             pick_cos = sample1 >= p_spec + p_coat

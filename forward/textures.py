@@ -343,10 +343,12 @@ class OmatsMapTexture(mi.Texture):
             ``t`` (OMATS UV space, v up) and the world-space ``dp/dt_u``, ``dp/dt_v``.
         """
         uv, du, dv = self.mapping_uv(si, active)
-        (m00, m01), (m10, m11) = self.matrix
-        t = mi.Point2f(m00 * uv.x + m01 * uv.y + self.shift[0], m10 * uv.x + m11 * uv.y + self.shift[1])
-        (i00, i01), (i10, i11) = self.inverse
-        return t, du * i00 + dv * i10, du * i01 + dv * i11
+        # Python floats: a NumPy scalar would convert the Dr.Jit operand to NumPy.
+        (m00, m01), (m10, m11) = self.matrix.tolist()
+        c0, c1 = self.shift.tolist()
+        t = mi.Point2f(m00 * uv.x + m01 * uv.y + c0, m10 * uv.x + m11 * uv.y + c1)
+        (i00, i01), (i10, i11) = self.inverse.tolist()
+        return t, du, dv
 
     def _lookup(self, si, active):
         t, _, _ = self.uv(si, active)

@@ -16,9 +16,10 @@ The plan, per fit:
    elimination (without it, and the rest refitted, the loss must be clearly
    worse). A lobe that fails either is left out, reported with the reason,
    and not written.
-4. The chosen model is refined at higher spp with a new seed (less sampling
-   noise to fit), and a check render at higher spp still, with another seed,
-   gives the final loss.
+4. Steps 1-3 run on the photos at half resolution when they are large enough;
+   the chosen model is then refined at full resolution and higher spp with a
+   new seed (less sampling noise to fit), and a check render at higher spp
+   still, with another seed, gives the final loss.
 """
 
 from __future__ import annotations
@@ -221,6 +222,14 @@ def _base_color_guess(targets, shading) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.clip(np.percentile(ratio, 40, axis=0), 0.02, 0.98))
 
 
+@dataclass
+class _Stage:
+    """Targets at one resolution and the renderer of their views."""
+
+    targets: list[Target]
+    renderer: ViewRenderer
+
+
 class Fitter:
     """Fits a Common material to targets; see the module docstring."""
 
@@ -230,11 +239,11 @@ class Fitter:
         targets: Sequence[Target],
         options: FitOptions = FitOptions(),
         progress: Callable[[str, int, float], None] | None = None,
+        coarse_targets: Sequence[Target] | None = None,
     ):
-        self.targets = list(targets)
         self.options = options
         self.progress = progress or (lambda phase, step, loss: None)
-        self.fit_gain = any(t.fit_gain for t in self.targets)
+        self.fit_gain = any(t.fit_gain for t in targets)
         lobes = set(LOBES) - {"core"}
         if options.fit is not None:
             lobes = {lobe for lobe in lobes if set(LOBES[lobe]) & set(options.fit)}
@@ -244,11 +253,26 @@ class Fitter:
         for lobe in lobes:
             start.update(LOBE_START[lobe])
         self.candidate_lobes = [lobe for lobe in ("clearcoat", "sheen") if lobe in lobes]
-        self.renderer = ViewRenderer(sample, [t.view for t in self.targets], omats2_bsdf(start))
         self.start_values = start
+        # Coarse to fine: the model is chosen on the coarse targets (if any), then
+        # refined and checked on the fine ones.
+        self.fine = _Stage(list(targets), ViewRenderer(sample, [t.view for t in targets], omats2_bsdf(start)))
+        self.coarse = self.fine
+        if coarse_targets is not None:
+            views = [t.view for t in coarse_targets]
+            self.coarse = _Stage(list(coarse_targets), ViewRenderer(sample, views, omats2_bsdf(start)))
+        self.stage = self.coarse
         self.trace: list[dict] = []
         self.t0 = time.perf_counter()
         self.steps = 0
+
+    @property
+    def renderer(self) -> ViewRenderer:
+        return self.stage.renderer
+
+    @property
+    def targets(self) -> list[Target]:
+        return self.stage.targets
 
     # -- helpers -----------------------------------------------------------
 
@@ -411,7 +435,9 @@ class Fitter:
                 values, gain = fit[0], fit[1]
                 if fit[2] is not None:
                     result, objective = fit[2], fit[3]
-        # Refine at higher spp with a new seed: less sampling noise to fit.
+        # Refine at full resolution and higher spp, with a new seed: less
+        # sampling noise to fit.
+        self.stage = self.fine
         values, gain, result, objective = self._solve(
             "refine", free, values, gain, spp=opts.refine_spp, seed=opts.seed + 1, max_steps=opts.refine_steps
         )
@@ -469,6 +495,7 @@ class Fitter:
         )
 
 
-def fit_targets(sample, targets, options: FitOptions = FitOptions(), progress=None) -> FitResult:
-    """Fit a Common OMATS2 material to ``targets``."""
-    return Fitter(sample, targets, options, progress).run()
+def fit_targets(sample, targets, options: FitOptions = FitOptions(), progress=None, coarse_targets=None) -> FitResult:
+    """Fit a Common OMATS2 material to ``targets`` (choosing the model on
+    ``coarse_targets``, the same photos at a lower resolution, when given)."""
+    return Fitter(sample, targets, options, progress, coarse_targets).run()

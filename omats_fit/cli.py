@@ -93,8 +93,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     else:
         if not any(t.view.lights for t in targets):
             raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
+        # Coarse to fine: the model is chosen at half resolution when that still
+        # leaves the sample 48 px or more across.
+        coarse = photo_targets(capture, resolution=args.resolution // 2) if args.resolution >= 96 else None
         with _Progress(args.quiet) as progress:
-            result = fit_targets(capture.sample, targets, options, progress)
+            result = fit_targets(capture.sample, targets, options, progress, coarse)
         material = omats1_from_omats2(result.material)
     write_material(args.out, material)
     written = [Path(args.out)]

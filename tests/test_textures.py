@@ -361,9 +361,9 @@ def test_imported_uvs_of_an_obj_render_in_place(tx, tmp_path):
     _assert_quadrants(image, np.stack([(y + 1) / 2 + 0.5, (1 - x) / 2], axis=1))
 
 
-def _sphere_scene(bsdf, *, res=24, spp=8, env=False):
-    """A unit sphere seen from 5 m under a key and a rim light (and a constant
-    environment if asked); prb with direct light only."""
+def _sphere_scene(bsdf, *, res=24, spp=8, env=False, max_depth=2, shape=None):
+    """A unit sphere (or ``shape``) seen from 5 m under a key and a rim light
+    (and a constant environment if asked); prb with direct light only by default."""
     import mitsuba as mi
 
     def point(position, intensity):
@@ -371,7 +371,7 @@ def _sphere_scene(bsdf, *, res=24, spp=8, env=False):
 
     d = {
         "type": "scene",
-        "integrator": {"type": "prb", "max_depth": 2},
+        "integrator": {"type": "prb", "max_depth": max_depth},
         "sensor": {
             "type": "perspective",
             "fov": 28,
@@ -379,7 +379,7 @@ def _sphere_scene(bsdf, *, res=24, spp=8, env=False):
             "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgb", "rfilter": {"type": "box"}},
             "sampler": {"type": "independent", "sample_count": spp},
         },
-        "sample": {"type": "sphere", "bsdf": bsdf},
+        "sample": {**(shape or {"type": "sphere"}), "bsdf": bsdf},
         "key": point([3.0, -4.0, 2.5], 30.0),
         "rim": point([-3.0, 3.5, 1.0], 20.0),
     }
@@ -428,22 +428,27 @@ def test_constant_maps_render_like_plain_values(tx, tmp_path):
 
 
 def test_opacity_blends_with_a_pass_through(tx, tmp_path):
-    """Under a constant environment: opacity 0 shows only the environment,
-    opacity 1 is the opaque material, and transparency 0.5 averages the two."""
+    """A square facing the camera, under a constant environment: opacity 0
+    shows only the environment, opacity 1 is the opaque material, and
+    transparency 0.25 blends the two, 0.75 opaque + 0.25 environment (in
+    expectation: the pass-through is picked at random)."""
     import mitsuba as mi
 
     params = {"base_color": (0.8, 0.3, 0.1), "roughness": 0.4}
-    scene = lambda **extra: _sphere_scene(_plugin_dict(params, **extra), res=16, env=True)  # noqa: E731
+    square = {"type": "rectangle", "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)}
+    scene = lambda **extra: _sphere_scene(_plugin_dict(params, **extra), res=16, env=True, shape=square)  # noqa: E731
     opaque = _render(scene())
-    background = _render(scene(opacity=tx.omats_map(_constant(tmp_path / "o0.png", 0), kind="gray", mapping="prjz")))
+    background = _render(scene(opacity=tx.omats_map(_constant(tmp_path / "o0.png", 0), kind="gray", mapping="prjx")))
     np.testing.assert_allclose(background, 0.5, atol=1e-6)
-    full = _render(scene(opacity=tx.omats_map(_constant(tmp_path / "o1.png", 255), kind="gray", mapping="prjz")))
+    assert np.abs(opaque - background).max() > 0.1
+    full = _render(scene(opacity=tx.omats_map(_constant(tmp_path / "o1.png", 255), kind="gray", mapping="prjx")))
     assert np.abs(full - opaque).max() < 1e-5
-    half_scene = scene(transparency=0.5)
-    assert "sample.bsdf.transparency" in mi.traverse(half_scene).keys()
-    half = _render(half_scene, spp=256)
-    expected = 0.5 * (_render(scene(), spp=256, seed=1) + background)
-    assert abs(half.mean() - expected.mean()) < 0.01 * expected.mean()
+    blend_scene = scene(transparency=0.25)
+    assert "sample.bsdf.transparency" in mi.traverse(blend_scene).keys()
+    blend = _render(blend_scene, spp=256)
+    expected = 0.75 * _render(scene(), spp=256, seed=1) + 0.25 * background
+    assert abs(blend.mean() - expected.mean()) < 0.005 * expected.mean()
+    np.testing.assert_allclose(blend, expected, atol=0.1)  # per pixel: noise
     with pytest.raises(RuntimeError, match='give "opacity" \\(alpha\\) or "transparency"'):
         mi.load_dict(_plugin_dict(params, opacity=0.5, transparency=0.5))
 
@@ -461,17 +466,21 @@ TILT = np.array([72.0, 0.0, 92.0]) / np.linalg.norm([72.0, 0.0, 92.0])
 
 
 def test_normal_map_frame_follows_the_uv_transformation(tx, tmp_path):
-    """prjz on a surface facing +z: the map's x tilts towards dp/dt_u, which is
-    +x, -y after a 90-degree rotation, -x after mirroring u."""
+    """prjz on a surface facing +z: the map's x tilts towards dp/dt_u and its
+    y towards dp/dt_v. Rotating the UVs by 90 degrees makes them -y and +x;
+    mirroring u or v flips that component alone."""
     import mitsuba as mi
 
+    path = _constant(tmp_path / "xy.png", [200, 170, 220])
+    x, y, z = np.array([72.0, 42.0, 92.0]) / np.linalg.norm([72.0, 42.0, 92.0])
     si = _si([[0.3, 0.2, 0.0]], [0, 0, 1])
     for kwargs, expected in [
-        ({}, TILT),
-        ({"rotate": 90.0}, [0.0, -TILT[0], TILT[2]]),
-        ({"scale": (-1.0, 1.0)}, [-TILT[0], 0.0, TILT[2]]),
+        ({}, [x, y, z]),
+        ({"rotate": 90.0}, [y, -x, z]),
+        ({"scale": (-1.0, 1.0)}, [-x, y, z]),
+        ({"scale": (1.0, -2.0)}, [x, -y, z]),
     ]:
-        tex = mi.load_dict(_tilted(tx, tmp_path, **kwargs))
+        tex = mi.load_dict(tx.omats_map(path, kind="normal", mapping="prjz", **kwargs))
         np.testing.assert_allclose(_np(tex.eval_normal(si))[0], expected, atol=1e-5, err_msg=str(kwargs))
 
 
@@ -485,7 +494,7 @@ def test_normal_maps_rotate_the_whole_bsdf(tx, tmp_path):
     plain = mi.load_dict(_plugin_dict(INTERIOR))
     rng = np.random.default_rng(2)
     wi, wo = _random_hemisphere(rng, 2000), _random_hemisphere(rng, 2000)
-    frame = mi.Frame3f(mi.Vector3f(*TILT))
+    frame = mi.Frame3f(mi.Vector3f(*TILT.tolist()))
     to_tilted = lambda v: _np(frame.to_local(_vectors(v)))  # noqa: E731
     n = len(wi)
     value, pdf = _eval(mapped, _si(np.zeros((n, 3)), [0, 0, 1]), wi, wo)
@@ -548,7 +557,9 @@ def test_sample_weight_is_eval_over_pdf_with_maps(tx, tmp_path):
     np.testing.assert_allclose(pdf[null], 0.3, atol=1e-6)
     value, pdf_eval = _eval(bsdf, _si(np.zeros((n, 3)), [0, 0, 1]), wi, wo)
     ok = ~null & (pdf > 0)
-    assert ok.sum() > 0.8 * (~null).sum()
+    # The tilted frames send some samples below the surface: weight 0, pdf 0.
+    assert ok.sum() > 0.5 * (~null).sum()
+    assert (weight[~null & ~ok] == 0).all()
     np.testing.assert_allclose(pdf[ok], pdf_eval[ok], rtol=1e-4)
     np.testing.assert_allclose(weight[ok], value[ok] / pdf[ok, None], rtol=1e-4, atol=1e-7)
 
