@@ -11,6 +11,7 @@ sampling noise of the answer. Report medians: this machine is shared and noisy.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
@@ -76,7 +77,7 @@ def main() -> None:
     lines = [
         "# Fit benchmark",
         "",
-        f"`{' '.join(['benchmarks/bench_fit.py', *map(str, args.captures), '--repeats', str(args.repeats), '--solvers', args.solvers])}`"
+        f"`{' '.join(['benchmarks/bench_fit.py', *(os.path.relpath(c, ROOT) for c in args.captures), '--repeats', str(args.repeats), '--solvers', args.solvers])}`"
         f" on {platform.processor() or platform.machine()}, variant `{variant}`, {args.repeats} repeats (median; max in brackets).",
         "",
         "| capture | solver | wall time (s) | fitted | parameter: abs. error | check loss |",
