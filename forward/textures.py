@@ -239,21 +239,33 @@ def _vector(v) -> mi.Vector3f:
 class OmatsMapTexture(mi.Texture):
     """An image with an OMATS mapping method and UV transformation.
 
-    .. pluginparameters::
+    Parameters
+    ----------
+    filename : str
+        The image (PNG, JPEG; anything ``mi.Bitmap`` reads).
+    kind : str, default "color"
+        ``color``, ``gray``, ``normal`` or ``alpha``, see :data:`KINDS`.
+        ``eval`` of a ``normal`` map gives the decoded tangent-space normal.
+    mapping : str, default "import"
+        One of :data:`MAPPINGS`.
+    normal : vector
+        The projection plane's normal; ``prj`` only, and required there.
+    variant : str, default "xyx"
+        The block variant (:data:`AUTO_VARIANTS`); ``auto`` only.
+    rotate : float, default 0
+        Degrees, counter-clockwise.
+    offset_u, offset_v : float, default 0
+        The translation.
+    scale_u, scale_v : float, default 1
+        The scaling; non-zero (negative mirrors).
+    to_object : transform, default identity
+        World to mapping coordinates (see the module notes).
 
-    * ``filename`` (str): the image (PNG, JPEG; anything ``mi.Bitmap`` reads).
-    * ``kind`` (str): ``color``, ``gray``, ``normal`` or ``alpha``, see
-      :data:`KINDS`. (Default: ``color``)
-    * ``mapping`` (str): one of :data:`MAPPINGS`. (Default: ``import``)
-    * ``normal`` (vector): the plane normal of ``prj``.
-    * ``variant`` (str): the block variant of ``auto``, one of :data:`AUTO_VARIANTS`.
-    * ``rotate`` (float): degrees. (Default: 0)
-    * ``offset_u``, ``offset_v`` (float): (Default: 0)
-    * ``scale_u``, ``scale_v`` (float): non-zero. (Default: 1)
-    * ``to_object`` (transform): world to mapping coordinates. (Default: identity)
-
-    Lookups are bilinear with repeat wrapping. The texture exposes no
-    parameters to ``traverse``: its texels are data, not fitted.
+    Notes
+    -----
+    Lookups are bilinear with repeat wrapping, on decoded texels (sRGB is
+    decoded before interpolating). The texture exposes no parameters to
+    ``traverse``: its texels are data, not fitted.
     """
 
     def __init__(self, props: mi.Properties):
@@ -298,6 +310,8 @@ class OmatsMapTexture(mi.Texture):
         data = load_image(self.filename, self.kind)
         self.resolution = data.shape[:2]
         self._mean = data.reshape(-1, data.shape[-1]).mean(axis=0)
+        # No hardware textures on CUDA: their interpolation weights have 8
+        # bits, and the LLVM and CUDA variants should render alike.
         self._texture = mi.Texture2f(
             mi.TensorXf(data),
             use_accel=False,
@@ -348,7 +362,7 @@ class OmatsMapTexture(mi.Texture):
         c0, c1 = self.shift.tolist()
         t = mi.Point2f(m00 * uv.x + m01 * uv.y + c0, m10 * uv.x + m11 * uv.y + c1)
         (i00, i01), (i10, i11) = self.inverse.tolist()
-        return t, du, dv
+        return t, du * i00 + dv * i10, du * i01 + dv * i11
 
     def _lookup(self, si, active):
         t, _, _ = self.uv(si, active)

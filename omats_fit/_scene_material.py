@@ -8,15 +8,17 @@ frees them).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from forward.materials import glass_bsdf, illuminant_bsdf, illuminant_emitter
 from forward.render import omats2_bsdf
 
 from ._color import srgb_to_linear
+from ._diagnostics import Diagnostic, InputError
 from ._convert import omats2_from_omats1
-from ._material import Material
-from ._material import MAP_ROLES_BY_NAME, Mapping
+from ._material import MAP_ROLES_BY_NAME, Mapping, Material
 
 #: OMATS2 Common parameters by lobe; the ``core`` lobe is always present.
 LOBES: dict[str, tuple[str, ...]] = {
@@ -58,8 +60,13 @@ def used_lobes(m: Material, extra=()) -> list[str]:
     return lobes
 
 
-def scene_material(m: Material, extra_lobes=()) -> dict:
-    """``{"bsdf": ...}`` or ``{"emitter": ...}`` for the sample's shapes."""
+def scene_material(m: Material, extra_lobes=(), *, resolve_image=None, center=(0.0, 0.0, 0.0)) -> dict:
+    """``{"bsdf": ...}`` or ``{"emitter": ...}`` for the sample's shapes.
+
+    With ``resolve_image`` (see :func:`texture_properties`) a Common
+    material's texture maps are rendered too, mapped in OFML's axes about the
+    sample's ``center``; without it they are left out (the fit has no use for them).
+    """
     kind = material_type(m)
     if kind == "illuminant":
         return {
@@ -75,8 +82,38 @@ def scene_material(m: Material, extra_lobes=()) -> dict:
                 v["base_color"], m.value("refractive_index"), v["roughness"], m.value("transparency")
             )
         }
-    names = [n for lobe in used_lobes(m, extra_lobes) for n in LOBES[lobe]]
-    return {"bsdf": omats2_bsdf(linear_values(m, names))}
+    lobes = used_lobes(m, extra_lobes)
+    values = linear_values(m, [n for lobe in lobes for n in LOBES[lobe]])
+    if (m.transparency or 0.0) > 0.0:
+        values["transparency"] = m.transparency
+    bsdf = omats2_bsdf(values)
+    if resolve_image is not None and m.maps():
+        from forward.textures import Z_UP_TO_OFML  # a Mitsuba plugin module: only once a variant is set
+
+        to_object = Z_UP_TO_OFML @ _translation(-np.asarray(center, float))
+        bsdf.update(texture_properties(m, resolve_image, lobes=lobes, to_object=to_object))
+    return {"bsdf": bsdf}
+
+
+def _translation(offset) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, 3] = offset
+    return t
+
+
+def image_resolver(mat_file: Path):
+    """``resolve_image(name, file_types)`` for maps named in ``mat_file``: the
+    image is ``NAME.TYPE`` (the last component of an OFML name) beside it."""
+    def resolve(name: str, file_types) -> Path:
+        stem = name.split("::")[-1]
+        for file_type in file_types:
+            for candidate in (mat_file.parent / f"{stem}.{file_type}", mat_file.parent / f"{stem.lower()}.{file_type}"):
+                if candidate.is_file():
+                    return candidate
+        wanted = " or ".join(f"{stem}.{t}" for t in file_types)
+        raise InputError(Diagnostic("error", f"texture image {wanted} not found beside the material", str(mat_file)))
+
+    return resolve
 
 
 def texture_properties(

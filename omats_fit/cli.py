@@ -143,9 +143,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from ._capture import load_capture
     from ._matfile import read_material
     from ._photos import write_image
-    from ._scene_material import scene_material
+    from ._scene_material import image_resolver, scene_material
 
     material = read_material(args.material)
+    resolve = image_resolver(Path(args.material))
     capture = load_capture(args.capture, photos_must_exist=False)
     forward.use_variant()
     shots = [(p.file.stem, p.camera, p.lights, p, p.file.suffix) for p in capture.photos]
@@ -164,7 +165,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
                 Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(capture.path / "capture.toml"))
             )
         camera = dataclasses.replace(camera, width=size[0], height=size[1])
-        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, scene_material(material), spp=args.spp))
+        shading = scene_material(material, resolve_image=resolve, center=capture.sample.center)
+        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp))
         image = np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
         if photo is not None and photo.exposure != "fit":
             image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance

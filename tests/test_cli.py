@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from omats_fit.cli import main
@@ -46,3 +47,38 @@ def test_console_script_runs():
         [sys.executable, "-m", "omats_fit", "check", str(EXAMPLES / "chrome.mat")], capture_output=True, text=True
     )
     assert result.returncode == 0, result.stderr
+
+
+def _render_capture(tmp_path):
+    (tmp_path / "capture.toml").write_text(
+        '[sample]\nshape = "plane"\nsize = 2.0\n[camera]\ntype = "orthographic"\nposition = [0.0, 0.0, 4.0]\n'
+        'up = [0.0, 1.0, 0.0]\nhalf_width = 1.0\nwidth = 32\nheight = 32\n'
+        '[[light]]\ntype = "directional"\ndirection = [0.0, 0.0, -1.0]\nirradiance = [3.14159265, 3.14159265, 3.14159265]\n'
+    )
+    return tmp_path
+
+
+def test_render_draws_texture_maps(tmp_path, variant):
+    from PIL import Image
+
+    from omats_fit._photos import read_photo
+
+    capture = _render_capture(tmp_path)
+    half = np.zeros((8, 8, 3), np.uint8)
+    half[:, :4] = (255, 0, 0)  # left half red, right half blue (in image space)
+    half[:, 4:] = (0, 0, 255)
+    Image.fromarray(half).save(tmp_path / "halves.png")
+    (tmp_path / "m.mat").write_text("dif 1 1 1\nmetallic 0\nroughness 1\ntex image png halves\nauto xyx\nscale 0.5 0.5 0\n")
+    assert main(["render", str(tmp_path / "m.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.exr"), "--spp", "16"]) == 0
+    image = read_photo(tmp_path / "r.exr").rgb
+    # One repeat across the 2 m plane: a red half and a blue half, split down the middle.
+    left, right = image[16, 4], image[16, 27]
+    assert {tuple(np.argmax([left, right], axis=1))} <= {(0, 2), (2, 0)}
+    assert max(left[1], right[1]) < 0.05 * max(left.max(), right.max())
+
+
+def test_render_names_a_missing_texture(tmp_path, capsys, variant):
+    capture = _render_capture(tmp_path)
+    (tmp_path / "m.mat").write_text("dif 1 1 1\nmetallic 0\nroughness 1\ntex image png jpg nowhere\n")
+    assert main(["render", str(tmp_path / "m.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.exr")]) == 1
+    assert "m.mat:1:1: error: texture image nowhere.png or nowhere.jpg not found beside the material" in capsys.readouterr().err

@@ -335,8 +335,8 @@ def _assert_quadrants(image, t, margin=0.08):
 
 def test_plane_mapped_quadrants_render_in_place(tx, tmp_path):
     """prjz with scale 0.5 on the [-1, 1]^2 plane: t = (x, y) / 2, so the
-    image appears once, its top-left quadrant at x in [0, 1], y in [0.5, 1]
-    / 2... i.e. the plane shows each quadrant where t predicts it."""
+    image appears once (wrapped at x = 0 and y = 0), each quadrant where t
+    predicts it, with the quadrant's linear (sRGB-decoded) colour."""
     tex = tx.omats_map(_quadrants(tmp_path / "q.png"), mapping="prjz", scale=(0.5, 0.5))
     image, x, y = _top_view({"type": "rectangle"}, {"type": "diffuse", "reflectance": tex})
     _assert_quadrants(image, np.stack([x, y], axis=1) * 0.5)
@@ -436,7 +436,10 @@ def test_opacity_blends_with_a_pass_through(tx, tmp_path):
 
     params = {"base_color": (0.8, 0.3, 0.1), "roughness": 0.4}
     square = {"type": "rectangle", "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)}
-    scene = lambda **extra: _sphere_scene(_plugin_dict(params, **extra), res=16, env=True, shape=square)  # noqa: E731
+
+    def scene(**extra):
+        return _sphere_scene(_plugin_dict(params, **extra), res=16, env=True, shape=square)
+
     opaque = _render(scene())
     background = _render(scene(opacity=tx.omats_map(_constant(tmp_path / "o0.png", 0), kind="gray", mapping="prjx")))
     np.testing.assert_allclose(background, 0.5, atol=1e-6)
@@ -444,7 +447,7 @@ def test_opacity_blends_with_a_pass_through(tx, tmp_path):
     full = _render(scene(opacity=tx.omats_map(_constant(tmp_path / "o1.png", 255), kind="gray", mapping="prjx")))
     assert np.abs(full - opaque).max() < 1e-5
     blend_scene = scene(transparency=0.25)
-    assert "sample.bsdf.transparency" in mi.traverse(blend_scene).keys()
+    assert "sample.bsdf.transparency" in mi.traverse(blend_scene)
     blend = _render(blend_scene, spp=256)
     expected = 0.75 * _render(scene(), spp=256, seed=1) + 0.25 * background
     assert abs(blend.mean() - expected.mean()) < 0.005 * expected.mean()
@@ -495,7 +498,10 @@ def test_normal_maps_rotate_the_whole_bsdf(tx, tmp_path):
     rng = np.random.default_rng(2)
     wi, wo = _random_hemisphere(rng, 2000), _random_hemisphere(rng, 2000)
     frame = mi.Frame3f(mi.Vector3f(*TILT.tolist()))
-    to_tilted = lambda v: _np(frame.to_local(_vectors(v)))  # noqa: E731
+
+    def to_tilted(v):
+        return _np(frame.to_local(_vectors(v)))
+
     n = len(wi)
     value, pdf = _eval(mapped, _si(np.zeros((n, 3)), [0, 0, 1]), wi, wo)
     expected, expected_pdf = _eval(plain, _si(np.zeros((n, 3)), [0, 0, 1]), to_tilted(wi), to_tilted(wo))
@@ -513,11 +519,11 @@ def test_coat_ignores_the_normal_map_and_base_ignores_the_coat_map(tx, tmp_path)
     tilted = _tilted(tx, tmp_path)
     rng = np.random.default_rng(3)
     wi, wo = _random_hemisphere(rng, 2000), _random_hemisphere(rng, 2000)
-    si = lambda: _si(np.zeros((len(wi), 3)), [0, 0, 1])  # noqa: E731
     no_coat = {k: v for k, v in INTERIOR.items() if not k.startswith("clearcoat")}
 
     def f(params, **maps):
-        return _eval(mi.load_dict(_plugin_dict(params, **maps)), si(), wi, wo)[0]
+        si = _si(np.zeros((len(wi), 3)), [0, 0, 1])
+        return _eval(mi.load_dict(_plugin_dict(params, **maps)), si, wi, wo)[0]
 
     cw = INTERIOR["clearcoat"] * (0.04 + 0.96 * (1 - wi[:, 2:]) ** 5)
     coat_mapped = f(INTERIOR, normal_map=tilted) - (1 - cw) * f(no_coat, normal_map=tilted)
@@ -575,7 +581,10 @@ def test_textured_renders_and_gradients_are_finite(tx, tmp_path):
     import mitsuba as mi
 
     rng = np.random.default_rng(5)
-    noise = lambda *shape: (rng.random((8, 8, *shape)) * 255).astype(np.uint8)  # noqa: E731
+
+    def noise(*shape):
+        return (rng.random((8, 8, *shape)) * 255).astype(np.uint8)
+
     normals = noise(3)
     normals[..., 2] = rng.integers(0, 256, (8, 8))  # some below the horizon
     maps = {
@@ -607,6 +616,46 @@ def test_textured_renders_and_gradients_are_finite(tx, tmp_path):
     assert np.isfinite(tangent).all() and np.abs(tangent).max() > 0
     assert all(np.isfinite(g).all() for g in grads)
     assert any(np.abs(g).max() > 0 for g in grads)
+
+
+def test_forward_gradients_with_maps_match_finite_differences(tx, tmp_path):
+    """With normal maps (tilted frames) and a roughness map, forward-mode AD of
+    the plain parameters agrees with central differences (common random
+    numbers, point lights: each sample is smooth in the parameters)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    rng = np.random.default_rng(6)
+    normals = np.stack([rng.integers(90, 166, (8, 8)), rng.integers(90, 166, (8, 8)), np.full((8, 8), 230)], axis=-1)
+    maps = {
+        "normal_map": tx.omats_map(_write(tmp_path / "n.png", normals.astype(np.uint8)), kind="normal", mapping="auto"),
+        "clearcoat_normal_map": _tilted(tx, tmp_path, rotate=45.0),
+        "roughness": tx.omats_map(_write(tmp_path / "r.png", rng.integers(40, 200, (8, 8), dtype=np.uint8)), kind="gray", mapping="prjz"),
+    }
+    params = {k: v for k, v in INTERIOR.items() if k != "roughness"}
+    scene = _sphere_scene(_plugin_dict(params, **maps), res=16, spp=4)
+    sp = mi.traverse(scene)
+    seed, spp, h = 7, 4, 1e-3
+    for name, tangent in [("base_color", (1.0, 0.5, 0.25)), ("clearcoat", 1.0), ("sheen_roughness", 1.0)]:
+        key = f"sample.bsdf.{name}"
+        point = np.array(params[name])
+        value = sp[key]
+        dr.enable_grad(value)
+        sp.update()
+        dr.set_grad(value, type(value)(*tangent) if name in COLORS else tangent)
+        ad = np.array(scene.integrator().render_forward(scene, params=sp, seed=seed, spp=spp))
+        dr.disable_grad(value)
+        images = []
+        for sign in (1, -1):
+            shifted = point + sign * h * np.array(tangent)
+            sp[key] = type(value)(*shifted.tolist()) if name in COLORS else float(shifted)
+            sp.update()
+            images.append(_render(scene, seed=seed, spp=spp))
+        sp[key] = type(value)(*point.tolist()) if name in COLORS else float(point)
+        sp.update()
+        fd = (images[0] - images[1]) / (2 * h)
+        assert np.linalg.norm(fd) > 0, name
+        assert np.linalg.norm(ad - fd) <= 5e-3 * np.linalg.norm(fd), (name, np.linalg.norm(ad - fd) / np.linalg.norm(fd))
 
 
 # ---- from a Material ----
