@@ -61,8 +61,8 @@ STALL = (3, 1e-3)
 #: Solver tolerances (optimistix's rtol, atol): the sampling noise of a render
 #: makes any finer convergence meaningless.
 SOLVER_RTOL, SOLVER_ATOL = 1e-4, 1e-8
-#: Bounds of the values a fit may reach; clearing the ends by a little keeps
-#: logits finite without moving any value visibly.
+#: Values are packed this far inside [0, 1]: a start exactly on a bound would
+#: sit where the interval transform clips and has no derivative.
 MARGIN = 1e-4
 
 
@@ -109,10 +109,6 @@ class _Packing:
         self.names = list(names)
         self.fit_gain = fit_gain
         self.sizes = [3 if n in COLOR_NAMES else 1 for n in self.names]
-
-    @property
-    def size(self) -> int:
-        return sum(self.sizes) + self.fit_gain
 
     def pack(self, values: dict, gain: float = 1.0) -> np.ndarray:
         parts = [np.atleast_1d(np.asarray(values[n], float)) for n in self.names]
@@ -479,7 +475,7 @@ class Fitter:
         )
         return FitResult(
             material=material,
-            fitted=[n for n in free],
+            fitted=list(free),
             left_out=left_out,
             values=reported,
             uncertainty=uncertainty,
