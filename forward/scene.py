@@ -150,7 +150,8 @@ def scene_dict(
 ) -> dict:
     """The full scene dict. ``material`` is ``{"bsdf": {...}}`` and/or
     ``{"emitter": {...}}``. ``max_depth`` 2 (direct light only) suffices for a
-    convex sample; a concave mesh needs 3 or more for interreflections."""
+    convex, opaque sample; a concave mesh needs 3 or more for interreflections,
+    glass or a transparent surface more still."""
     scene = {
         "type": "scene",
         # prb: Mitsuba's path-replay integrator, differentiable in forward and reverse mode.

@@ -3,7 +3,7 @@ tutorials: reverse-mode gradients of the loss through ``mi.render``, an
 ``mi.ad.Adam`` step on the physical parameters, and a clamp to their range.
 
 It minimises the same loss as the least-squares solvers (the log residuals of
-``_fit._Objective``), so the two can be compared step for step and second for
+``_fit.Objective``), so the two can be compared step for step and second for
 second (``benchmarks/bench_fit.py --solver adam``).
 """
 

@@ -13,6 +13,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from forward.rig import CAMERA_TYPES, LIGHT_TYPES, SHAPES, Camera, Light, Sample
 
 from ._diagnostics import Diagnostic, InputError
@@ -61,6 +63,10 @@ class Capture:
     photos: tuple[Photo, ...]
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 class _Checker:
     """Typed access to one TOML table, with errors located in the file."""
 
@@ -96,7 +102,7 @@ class _Checker:
 
     def number(self, table, key, where, default, *, minimum=None, positive=False):
         value = table.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if not _is_number(value):
             self.fail(where, key, f"'{key}' must be a number, got {value!r}")
         if positive and value <= 0:
             self.fail(where, key, f"'{key}' must be positive, got {value!r}")
@@ -117,7 +123,7 @@ class _Checker:
         if (
             not isinstance(value, list)
             or len(value) != 3
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+            or not all(_is_number(v) for v in value)
         ):
             self.fail(where, key, f"'{key}' must be a list of 3 numbers, got {value!r}")
         if nonnegative and min(value) < 0:
@@ -128,10 +134,11 @@ class _Checker:
 
     def choice(self, table, key, where, default, choices):
         value = table.get(key, default)
+        names = [str(c) for c in choices if c is not None]
         if value is None and None not in choices:
-            self.fail(where, key, f"missing required key '{key}' ({' | '.join(choices)})", line=self.locate_table(where))
+            self.fail(where, key, f"missing required key '{key}' ({' | '.join(names)})", line=self.locate_table(where))
         if value not in choices:
-            self.fail(where, key, f"'{key}' must be one of {', '.join(choices)}, got {value!r}")
+            self.fail(where, key, f"'{key}' must be one of {', '.join(names)}, got {value!r}")
         return value
 
     def file(self, table, key, where, *, required=True, must_exist=True):
@@ -141,6 +148,8 @@ class _Checker:
         if not isinstance(value, str) or not value:
             self.fail(where, key, f"'{key}' must be a file name, got {value!r}")
         path = self.source.parent / value
+        if must_exist and path.is_dir():
+            self.fail(where, key, f"'{value}' is a directory, not a file")
         if must_exist and not path.is_file():
             self.fail(where, key, f"file '{value}' not found (looked for {path})")
         return path
@@ -162,6 +171,8 @@ def _sample(c: _Checker, t: dict) -> Sample:
     where = "[sample]"
     c.keys(t, _SAMPLE_KEYS, where)
     shape = c.choice(t, "shape", where, "sphere", SHAPES)
+    if shape == "mesh" and Path(str(t.get("file", ""))).suffix.lower() not in (".obj", ".ply"):
+        c.fail(where, "file", f"a mesh sample must be an .obj or .ply file, got {t.get('file')!r}")
     d = Sample()
     return Sample(
         shape=shape,
@@ -190,8 +201,11 @@ def _camera(c: _Checker, t: dict, where: str, base: Camera) -> Camera:
     )
     if camera.fov >= 180:
         c.fail(where, "fov", f"'fov' must be below 180 degrees, got {camera.fov}")
-    if camera.position == camera.target:
+    view = np.subtract(camera.target, camera.position)
+    if not view.any():
         c.fail(where, "target", "'target' must differ from 'position'")
+    elif np.linalg.norm(np.cross(view, camera.up)) < 1e-9 * np.linalg.norm(view) * np.linalg.norm(camera.up):
+        c.fail(where, "up", "'up' must not be parallel to the viewing direction (target - position)")
     return camera
 
 
@@ -212,14 +226,16 @@ def _light(c: _Checker, t: dict, where: str) -> Light:
         elif key == "to_world":
             m = t.get(key)
             if m is not None:
-                ok = isinstance(m, list) and len(m) == 4 and all(isinstance(r, list) and len(r) == 4 for r in m)
+                ok = isinstance(m, list) and len(m) == 4 and all(
+                    isinstance(r, list) and len(r) == 4 and all(_is_number(v) for v in r) for r in m
+                )
                 if not ok:
                     c.fail(where, key, "'to_world' must be a 4x4 matrix (4 lists of 4 numbers)")
                 values[key] = tuple(tuple(float(v) for v in row) for row in m)
-        elif key in ("cutoff_angle", "beam_width"):
+        else:  # cutoff_angle, beam_width, size, scale
             values[key] = c.number(t, key, where, getattr(d, key), positive=True)
-        else:  # size, scale
-            values[key] = c.number(t, key, where, getattr(d, key), positive=True)
+    if kind in ("spot", "area") and values["position"] == values["target"]:
+        c.fail(where, "target", f"a {kind} light's 'target' must differ from its 'position'")
     return dataclasses.replace(d, **values)
 
 
@@ -255,8 +271,9 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
         if file.suffix.lower() not in PHOTO_SUFFIXES:
             c.fail(where, "file", f"'{file.name}': unsupported image type; expected {', '.join(PHOTO_SUFFIXES)}")
         exposure = t.get("exposure", 0.0)
-        if exposure != "fit":
-            exposure = c.number(t, "exposure", where, 0.0)
+        if exposure != "fit" and not _is_number(exposure):
+            c.fail(where, "exposure", f"'exposure' must be a number (EV) or \"fit\", got {exposure!r}")
+        exposure = exposure if exposure == "fit" else float(exposure)
         photo_lights = lights
         if "light" in t:
             photo_lights = tuple(

@@ -36,13 +36,17 @@ from forward.render import ViewRenderer, omats2_bsdf
 
 from ._adam import ADAM_STEPS, adam_solve
 from ._color import linear_to_srgb
-from ._material import Material
+from ._diagnostics import Diagnostic, InputError
+from ._material import PARAMETERS_BY_NAME, Material
 from ._scene_material import COLOR_NAMES, LOBES
 from ._solve import gauss_newton_uncertainty, logit, sigmoid, sigmoid_derivative, solve
 from ._targets import Target
 
 #: Every parameter the Common fit can free, in packing order.
 FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]
+#: Where the core parameters stay when ``--fit`` leaves them out: the spec's
+#: default base colour; metallic and roughness have none, so ours are written.
+HELD = {"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 0.5}
 #: Starting values of an optional lobe when it is first freed.
 LOBE_START = {
     "clearcoat": {"clearcoat": 0.5, "clearcoat_roughness": 0.1},
@@ -101,7 +105,7 @@ class FitResult:
     renders: list[np.ndarray] = field(repr=False, default_factory=list)
 
 
-class _Packing:
+class Packing:
     """Maps the free parameters (linear colours, values in [0, 1], a gain) to
     the unconstrained vector ``theta`` the solver sees, and back."""
 
@@ -132,7 +136,7 @@ class _Packing:
         return np.append(d, math.exp(float(theta[n]))) if self.fit_gain else d
 
 
-class _Objective:
+class Objective:
     """Residuals and their Jacobian in ``theta`` for one set of free parameters.
 
     A residual compares ``log1p(x / tau)`` of render and photo, with ``tau``
@@ -143,7 +147,7 @@ class _Objective:
     every photo counts the same and the loss is a mean over pixels.
     """
 
-    def __init__(self, renderer: ViewRenderer, targets: Sequence[Target], packing: _Packing, fixed: dict, spp, seed):
+    def __init__(self, renderer: ViewRenderer, targets: Sequence[Target], packing: Packing, fixed: dict, spp, seed):
         self.renderer, self.targets, self.packing = renderer, list(targets), packing
         self.fixed, self.spp, self.seed = fixed, spp, seed
         self.masks = [t.weight > 0 for t in self.targets]
@@ -152,7 +156,7 @@ class _Objective:
         self.taus = []
         for t, m in zip(self.targets, self.masks):
             tau = np.mean(t.image[m], axis=0)
-            self.taus.append(np.maximum(tau, 1e-3 * tau.max()))
+            self.taus.append(np.maximum(tau, max(1e-3 * tau.max(), 1e-12)))
         self.scales = [np.sqrt(t.weight[m] / (3 * m.sum()))[:, None] for t, m in zip(self.targets, self.masks)]
         self.goals = [np.log1p(t.image[m] / tau) for t, m, tau in zip(self.targets, self.masks, self.taus)]
         self._last = None
@@ -188,8 +192,8 @@ class _Objective:
         for img, jac, (t, m, tau, s, _, g) in zip(images, jacobians, self._views(gain)):
             slope = s / (tau + g * np.maximum(img[m], 0.0))  # d log1p(g x / tau) / d(g x), scaled
             block = (g * jac[m] * slope[:, :, None]).reshape(-1, jac.shape[-1])
-            if self.packing.fit_gain:  # d(g x)/d(log g) = g x, for the photos that share the gain
-                column = (g * img[m] * slope).ravel() if t.fit_gain else np.zeros(block.shape[0])
+            if self.packing.fit_gain:  # d(g x)/dg = x, for the photos that share the gain
+                column = (img[m] * slope).ravel() if t.fit_gain else np.zeros(block.shape[0])
                 block = np.column_stack([block, column])
             blocks.append(block * d)
         self._last = (key, (r, np.concatenate(blocks)))
@@ -200,7 +204,7 @@ def _loss(r: np.ndarray) -> float:
     return float(np.dot(r, r))
 
 
-def _white_shading(renderer: ViewRenderer, values: dict, spp: int, seed: int) -> list[np.ndarray]:
+def white_shading(renderer: ViewRenderer, values: dict, spp: int, seed: int) -> list[np.ndarray]:
     """Renders of a white, rough, uncoated dielectric: about the irradiance / pi."""
     white = {"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 1.0}
     renderer.set({**values, **white, **{lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in values}})
@@ -215,6 +219,8 @@ def _base_color_guess(targets, shading) -> tuple[float, float, float]:
         lit = (t.weight > 0) & (brightness > 0.3 * np.percentile(brightness[t.weight > 0], 90))
         ratios.append(t.image[lit] / np.maximum(s[lit], 1e-6))
     ratio = np.concatenate(ratios)
+    if not ratio.size:
+        raise InputError(Diagnostic("error", "the rig's lights do not light the sample's visible side", "capture.toml"))
     return tuple(float(v) for v in np.clip(np.percentile(ratio, 40, axis=0), 0.02, 0.98))
 
 
@@ -245,7 +251,7 @@ class Fitter:
             lobes = {lobe for lobe in lobes if set(LOBES[lobe]) & set(options.fit)}
         # One renderer with every lobe that may be freed; a lobe at weight 0
         # renders as if absent, so pruning needs no new scene.
-        start = {"base_color": (0.5, 0.5, 0.5), "metallic": 0.0, "roughness": 0.5}
+        start = dict(HELD)
         for lobe in lobes:
             start.update(LOBE_START[lobe])
         self.candidate_lobes = [lobe for lobe in ("clearcoat", "sheen") if lobe in lobes]
@@ -277,10 +283,10 @@ class Fitter:
             return None
         return max(self.options.time_limit - (time.perf_counter() - self.t0), 0.0)
 
-    def _objective(self, names, fixed, spp=None, seed=None) -> _Objective:
+    def _objective(self, names, fixed, spp=None, seed=None) -> Objective:
         spp = spp or self.options.spp
         seed = self.options.seed if seed is None else seed
-        return _Objective(self.renderer, self.targets, _Packing(names, self.fit_gain), fixed, spp, seed)
+        return Objective(self.renderer, self.targets, Packing(names, self.fit_gain), fixed, spp, seed)
 
     def _solve(self, phase: str, names: list[str], values: dict, gain: float, *, spp=None, seed=None, max_steps=None):
         objective = self._objective(names, {k: v for k, v in values.items() if k not in names}, spp, seed)
@@ -307,14 +313,19 @@ class Fitter:
         # sheen) from being magnified into wild steps.
         scale = np.maximum(norms, 1e-2 * max(norms.max(), 1e-30))
 
+        y0 = theta0 * scale
+
+        def unscaled(y):  # y0 maps back to theta0 itself, so its Jacobian comes from the cache
+            return theta0 if np.array_equal(y, y0) else y / scale
+
         def jacobian(y):
-            r, J = objective.jacobian(y / scale)
+            r, J = objective.jacobian(unscaled(y))
             return r, J / scale
 
         result = solve(
-            lambda y: objective.residuals(y / scale),
+            lambda y: objective.residuals(unscaled(y)),
             jacobian,
-            theta0 * scale,
+            y0,
             solver=self.options.solver,
             rtol=SOLVER_RTOL,
             atol=SOLVER_ATOL,
@@ -351,8 +362,8 @@ class Fitter:
     def initial_guess(self, free: list[str]) -> tuple[dict, float]:
         """The best of a few starts: metal or dielectric, three roughnesses,
         and a thin or a strong clear coat when the coat may be fitted."""
-        shading = _white_shading(self.renderer, self.start_values, self.options.spp, self.options.seed)
-        base = _base_color_guess(self.targets, shading)
+        shading = white_shading(self.renderer, self.start_values, self.options.spp, self.options.seed)
+        base = _base_color_guess(self.targets, shading) if "base_color" in free else self.start_values["base_color"]
         coats = (0.1, 0.6) if "clearcoat" in free else (None,)
         metals = (0.0, 1.0) if "metallic" in free else (self.start_values["metallic"],)
         roughnesses = (0.15, 0.4, 0.7) if "roughness" in free else (self.start_values["roughness"],)
@@ -373,7 +384,8 @@ class Fitter:
         """Why ``lobe`` is not worth fitting at all, or None if it may be: a
         Gauss-Newton step on its weight alone must promise to cut the loss by
         at least ``SCREEN_GAIN``."""
-        probe = {**values, **LOBE_START[lobe]}
+        # From (almost) no lobe: the alternative the screen weighs it against.
+        probe = {**values, **LOBE_START[lobe], lobe: MARGIN}
         objective = self._objective([lobe], {k: v for k, v in probe.items() if k != lobe})
         theta = objective.packing.pack(probe, gain)
         r, J = objective.jacobian(theta)
@@ -406,7 +418,10 @@ class Fitter:
     def run(self) -> FitResult:
         opts = self.options
         free = [n for lobe in ["core", *self.candidate_lobes] for n in LOBES[lobe] if opts.fit is None or n in opts.fit]
-        left_out = {n: "not in --fit" for n in FIT_NAMES if opts.fit is not None and n not in free}
+        left_out = {}
+        for name in FIT_NAMES:
+            if opts.fit is not None and name not in free and name in HELD:
+                left_out[name] = f"not in --fit (held at {HELD[name]})"
         values, gain = self.initial_guess(free)
         lobes = list(self.candidate_lobes)
         if opts.fit is None:  # a cheap screen first: lobes the photos cannot show
@@ -423,6 +438,8 @@ class Fitter:
         values, gain, result, objective = self._solve("joint", free, values, gain)
         if opts.fit is None:
             for lobe in lobes:
+                if self._remaining() == 0.0:  # out of time: keep what the joint fit chose
+                    break
                 why, fit = self._without(lobe, free, values, gain, 2 * result.loss)
                 if why is None:
                     continue
@@ -434,9 +451,11 @@ class Fitter:
         # Refine at full resolution and higher spp, with a new seed: less
         # sampling noise to fit.
         self.stage = self.fine
-        values, gain, result, objective = self._solve(
-            "refine", free, values, gain, spp=opts.refine_spp, seed=opts.seed + 1, max_steps=opts.refine_steps
-        )
+        if self._remaining() != 0.0 or self.coarse is not self.fine:  # the fine stage needs its own solution
+            values, gain, result, objective = self._solve(
+                "refine", free, values, gain, spp=opts.refine_spp, seed=opts.seed + 1,
+                max_steps=opts.refine_steps if self._remaining() != 0.0 else 1,
+            )
         return self._finish(values, gain, free, left_out, result, objective)
 
     def _finish(self, values, gain, free, left_out, result, objective) -> FitResult:
@@ -464,7 +483,9 @@ class Fitter:
                 uncertainty[name] = float(s[0])
             i += size
         for name in FIT_NAMES:
-            if name in values and name not in left_out:
+            # Fitted values, and held ones the spec has no default for (so the
+            # .mat renders as fitted); lobes left out are not written.
+            if name in free or (name in left_out and name in HELD and PARAMETERS_BY_NAME[name].default is None):
                 v = values[name]
                 reported[name] = [float(c) for c in linear_to_srgb(np.asarray(v))] if name in COLOR_NAMES else float(v)
         if self.fit_gain:

@@ -24,7 +24,7 @@ from forward.render import ViewRenderer
 from forward.scene import scene_dict
 
 from ._color import linear_to_srgb
-from ._fit import FIT_NAMES, FitOptions, FitResult, _Objective, _Packing, _white_shading
+from ._fit import FIT_NAMES, FitOptions, FitResult, Objective, Packing, white_shading
 from ._material import Material
 from ._scene_material import scene_material
 from ._targets import Target
@@ -37,8 +37,10 @@ def looks_emissive(sample, targets: list[Target], spp: int = 16) -> bool:
     """Whether the photos need an albedo above :data:`EMITTING_ALBEDO`."""
     if not any(t.view.lights for t in targets):
         return True  # lit by nothing, yet seen
+    if all(t.fit_gain for t in targets):
+        return False  # an unknown exposure hides the absolute albedo: say --type illuminant
     renderer = ViewRenderer(sample, [t.view for t in targets], {"type": "omats2"})
-    shading = _white_shading(renderer, {}, spp, seed=0)
+    shading = white_shading(renderer, {}, spp, seed=0)
     ratios = [
         t.image[t.weight > 0].mean(axis=1) / np.maximum(s[t.weight > 0].mean(axis=1), 1e-9)
         for t, s in zip(targets, shading)
@@ -49,7 +51,7 @@ def looks_emissive(sample, targets: list[Target], spp: int = 16) -> bool:
 def fit_illuminant(sample, targets: list[Target], options: FitOptions = FitOptions()) -> FitResult:
     """The Illuminant whose radiance best matches the photos (closed form)."""
     t0 = time.perf_counter()
-    pixels = np.concatenate([t.image[t.weight > 0] for t in targets])
+    pixels = np.concatenate([t.image[t.weight > 0] for t in targets]).astype(np.float64)
     radiance = pixels.mean(axis=0)
     sem = pixels.std(axis=0) / np.sqrt(len(pixels))
     y = float(np.dot(RGB_TO_Y, radiance))
@@ -63,7 +65,7 @@ def fit_illuminant(sample, targets: list[Target], options: FitOptions = FitOptio
     for t in targets:
         scene = scene_dict(sample, t.view.camera, t.view.lights, scene_material(material), spp=options.check_spp, crop=t.view.crop)
         renders.append(np.array(mi.render(mi.load_dict(scene), spp=options.check_spp, seed=options.seed + 2), dtype=np.float64))
-    objective = _Objective(None, targets, _Packing([], False), {}, options.check_spp, options.seed)
+    objective = Objective(None, targets, Packing([], False), {}, options.check_spp, options.seed)
     r = np.concatenate(objective.residual_parts(renders, 1.0))
     loss = float(r @ r)
     elapsed = time.perf_counter() - t0

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
-from skimage.transform import resize
+from skimage.transform import resize_local_mean
 
 from ._color import linear_to_srgb, srgb_to_linear
 from ._diagnostics import Diagnostic, InputError
@@ -123,12 +123,13 @@ def check_aspect(path: Path, image: PhotoImage, width: int, height: int) -> None
 
 
 def resample(image: PhotoImage, width: int, height: int) -> PhotoImage:
-    """Resample to (height, width) with anti-aliasing (area averaging when
-    shrinking). A pixel keeps full weight only if every source pixel had it."""
+    """Resample to (height, width) by area averaging, as a box-filtered render
+    of the smaller image would see it. A pixel keeps full weight only if every
+    source pixel under it had it."""
     if image.weight.shape == (height, width):
         return image
-    rgb = resize(image.rgb, (height, width, 3), order=1, anti_aliasing=True, preserve_range=True)
-    coverage = resize(image.weight, (height, width), order=1, anti_aliasing=True, preserve_range=True)
+    rgb = resize_local_mean(image.rgb, (height, width), channel_axis=2)
+    coverage = resize_local_mean(image.weight, (height, width))
     weight = (coverage > 0.999).astype(np.float32)
     return PhotoImage(rgb.astype(np.float32), weight)
 

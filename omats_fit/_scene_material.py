@@ -95,6 +95,14 @@ def scene_material(m: Material, extra_lobes=(), *, resolve_image=None, center=(0
     return {"bsdf": bsdf}
 
 
+def path_depth(m: Material) -> int:
+    """Path depth a render of ``m`` needs: 2 (direct light) for an opaque
+    convex sample; light that passes through glass or a transparent surface
+    crosses several interfaces first."""
+    see_through = material_type(m) == "glass" or (m.transparency or 0.0) > 0.0 or m.opacity_map is not None
+    return 8 if see_through else 2
+
+
 def _translation(offset) -> np.ndarray:
     t = np.eye(4)
     t[:3, 3] = offset

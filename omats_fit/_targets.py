@@ -78,6 +78,8 @@ def _photo_target(capture: Capture, photo: Photo, resolution: int) -> Target:
         raise InputError(
             Diagnostic("error", "no usable pixel: the sample is not in view, masked out or saturated", str(photo.file))
         )
+    if not np.any(image.rgb[weight > 0] > 0):
+        raise InputError(Diagnostic("error", "the sample is black in this photo: there is nothing to fit", str(photo.file)))
     gain = 1.0 if photo.exposure == "fit" else 2.0 ** float(photo.exposure)
     x, y, cw, ch = crop = crop_box(weight)
     return Target(

@@ -7,15 +7,50 @@ problem), 2 usage error. A user's mistake never shows a traceback.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from ._diagnostics import Diagnostic, InputError
 from ._matfile import load_material
+from ._solve import SOLVER_NAMES
+from ._targets import DEFAULT_RESOLUTION
 
 COMMANDS = ("fit", "render", "convert", "check")
-SOLVER_CHOICES = ("lm", "gn", "dogleg", "bfgs", "adam")
+
+
+class UsageError(Exception):
+    """A command line that cannot work, found after parsing: exit 2."""
+
+
+def _output(path: str, what: str) -> Path:
+    """An output file's path, its folder created; refuses a directory."""
+    out = Path(path)
+    if out.is_dir():
+        raise InputError(Diagnostic("error", f"{what} is a directory; give a file name", str(out)))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}")
+    return value
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -75,13 +110,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from ._capture import load_capture
     from ._convert import omats1_from_omats2
     from ._fit import FitOptions, fit_targets
+    from ._illuminant import fit_illuminant, looks_emissive
     from ._matfile import write_material
     from ._targets import photo_targets
 
-    from ._illuminant import fit_illuminant, looks_emissive
-
     if args.type == "glass":
-        raise InputError(Diagnostic("error", "fitting a glass material is not supported yet; use --type common or illuminant", str(args.photos)))
+        raise InputError(
+            Diagnostic("error", "fitting a glass material is not supported yet; use --type common or illuminant", str(args.photos))
+        )
+    out = _output(args.out, "--out")
+    report = _output(args.report, "--report") if args.report else None
     forward.use_variant()
     capture = load_capture(args.photos)
     targets = photo_targets(capture, resolution=args.resolution)
@@ -93,18 +131,20 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     else:
         if not any(t.view.lights for t in targets):
             raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
-        # Coarse to fine: the model is chosen at half resolution when that still
-        # leaves the sample 48 px or more across.
-        coarse = photo_targets(capture, resolution=args.resolution // 2) if args.resolution >= 96 else None
+        # Coarse to fine: the model is chosen at half the fitting resolution when
+        # that is still 48 px or more (and smaller than the photos themselves).
+        coarse = None
+        if args.resolution >= 96 and any(max(t.view.camera.width, t.view.camera.height) > 48 for t in targets):
+            coarse = photo_targets(capture, resolution=args.resolution // 2)
         with _Progress(args.quiet) as progress:
             result = fit_targets(capture.sample, targets, options, progress, coarse)
         material = omats1_from_omats2(result.material)
-    write_material(args.out, material)
-    written = [Path(args.out)]
-    if args.report:
+    write_material(out, material)
+    written = [out]
+    if report:
         from ._report import write_report
 
-        written += write_report(Path(args.report), result, targets, capture=str(capture.path), material_type=kind)
+        written += write_report(report, result, targets, capture=str(capture.path), material_type=kind)
     if not args.quiet:
         values = ", ".join(
             f"{k} {'(' + ', '.join(f'{c:.3f}' for c in v) + ')' if isinstance(v, list) else f'{v:.3f}'}"
@@ -143,21 +183,25 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from ._capture import load_capture
     from ._matfile import read_material
     from ._photos import write_image
-    from ._scene_material import image_resolver, scene_material
+    from ._scene_material import image_resolver, path_depth, scene_material
 
     material = read_material(args.material)
     resolve = image_resolver(Path(args.material))
     capture = load_capture(args.capture, photos_must_exist=False)
-    forward.use_variant()
     shots = [(p.file.stem, p.camera, p.lights, p, p.file.suffix) for p in capture.photos]
     if not shots:
         shots = [("render", capture.camera, capture.lights, None, ".exr")]
     out = Path(args.out)
-    several = len(shots) > 1 or args.out.endswith("/") or out.is_dir()
-    if several:
+    to_directory = args.out.endswith("/") or out.is_dir()
+    if len(shots) > 1 and not to_directory:
+        raise UsageError(f"--out {args.out}: the capture has {len(shots)} photos; give a directory (ending in /)")
+    if not to_directory and out.suffix.lower() not in (".exr", ".png"):
+        raise UsageError(f"--out {args.out}: the image must end in .exr or .png (or give a directory ending in /)")
+    if to_directory:
         out.mkdir(parents=True, exist_ok=True)
-    elif out.suffix.lower() not in (".exr", ".png"):
-        raise InputError(Diagnostic("error", "the output image must end in .exr or .png (or be a directory)", str(out)))
+    else:
+        out = _output(args.out, "--out")
+    forward.use_variant()
     for stem, camera, lights, photo, suffix in shots:
         size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
         if not size or not all(size):
@@ -166,11 +210,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
             )
         camera = dataclasses.replace(camera, width=size[0], height=size[1])
         shading = scene_material(material, resolve_image=resolve, center=capture.sample.center)
-        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp))
+        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp, max_depth=path_depth(material)))
         image = np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
         if photo is not None and photo.exposure != "fit":
             image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
-        target = out / f"{stem}{suffix.lower() if suffix.lower() in ('.exr', '.png') else '.exr'}" if several else out
+        target = out / f"{stem}{suffix.lower() if suffix.lower() in ('.exr', '.png') else '.exr'}" if to_directory else out
         write_image(target, image, encoding=photo.encoding if photo is not None else None)
         print(f"wrote {target}", file=sys.stderr)
     return 0
@@ -208,9 +252,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     materials = [read_material(f) for f in files]  # every input valid before anything is written
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    seen = {}
     for f in files:
         if (out_dir / f.name).resolve() == f.resolve():
             raise InputError(Diagnostic("error", "--out-dir would overwrite this input; choose another directory", str(f)))
+        if f.name in seen:
+            raise InputError(Diagnostic("error", f"another input ({seen[f.name]}) has the same name: one would overwrite the other in --out-dir", str(f)))
+        seen[f.name] = f
     forward.use_variant()
     entries = []
     for f, m in zip(files, materials):
@@ -241,7 +289,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
             gain = f", loss {entry['loss']:.3g} vs analytic {entry['analytic_loss']:.3g}" if "loss" in entry else ""
             print(f"{f} -> {out}: {entry['method']}{gain}")
     if args.report:
-        atomic_write_text(Path(args.report), json.dumps({"materials": entries}, indent=2) + "\n")
+        atomic_write_text(_output(args.report, "--report"), json.dumps({"materials": entries}, indent=2) + "\n")
     return 0
 
 
@@ -259,10 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--report", metavar="REPORT.json", help="also write a JSON report, a loss plot and comparisons")
     fit.add_argument("--type", choices=("common", "glass", "illuminant"), help="the material type (default: from the photos)")
     fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
-    fit.add_argument("--solver", choices=SOLVER_CHOICES, default="lm", help="least-squares solver (default: lm)")
-    fit.add_argument("--time-limit", type=float, metavar="S", help="stop after S seconds, keeping the best so far")
-    fit.add_argument("--resolution", type=int, default=128, metavar="PX", help="longest image side fitted (default: 128)")
-    fit.add_argument("--spp", type=int, default=16, help="samples per pixel while fitting (default: 16)")
+    fit.add_argument("--solver", choices=(*SOLVER_NAMES, "adam"), default="lm", help="least-squares solver, or the adam baseline (default: lm)")
+    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop after S seconds, keeping the best so far")
+    fit.add_argument("--resolution", type=_positive_int, default=DEFAULT_RESOLUTION, metavar="PX",
+                     help=f"longest image side fitted (default: {DEFAULT_RESOLUTION})")
+    fit.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     fit.set_defaults(run=_cmd_fit)
 
@@ -270,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("material", metavar="MATERIAL.mat")
     render.add_argument("--capture", required=True, metavar="DIR_OR_TOML")
     render.add_argument("--out", required=True, metavar="IMAGE.exr|IMAGE.png|DIR/")
-    render.add_argument("--spp", type=int, default=64, help="samples per pixel (default: 64)")
+    render.add_argument("--spp", type=_positive_int, default=64, help="samples per pixel (default: 64)")
     render.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
     render.set_defaults(run=_cmd_render)
 
@@ -278,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("materials", nargs="+", metavar="OLD.mat|DIR", help=".mat files, or directories of them")
     convert.add_argument("--out-dir", required=True, metavar="NEW/", help="where the converted files go (same names)")
     convert.add_argument("--report", metavar="REPORT.json", help="also write a JSON report with the evidence")
-    convert.add_argument("--time-limit", type=float, metavar="S", help="seconds per material, keeping the best so far")
+    convert.add_argument("--time-limit", type=_seconds, metavar="S", help="seconds per material, keeping the best so far")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
     convert.set_defaults(run=_cmd_convert)
 
@@ -292,12 +341,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
         argv.insert(0, "fit")  # the main job needs no sub-command
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         return args.run(args)
+    except UsageError as exc:
+        parser.print_usage(sys.stderr)
+        print(f"omats-fit: error: {exc}", file=sys.stderr)
+        return 2
     except InputError as exc:
         for diagnostic in exc.diagnostics:
             print(diagnostic, file=sys.stderr)
+        return 1
+    except OSError as exc:  # an output that cannot be written
+        print(f"{exc.filename}: error: {exc.strerror}", file=sys.stderr)
+        return 1
+    except RuntimeError as exc:  # Mitsuba refusing a scene: a broken mesh or environment map
+        print(f"omats-fit: error: cannot build the scene: {str(exc).strip().splitlines()[-1]}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("omats-fit: interrupted", file=sys.stderr)

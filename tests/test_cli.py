@@ -82,3 +82,40 @@ def test_render_names_a_missing_texture(tmp_path, capsys, variant):
     (tmp_path / "m.mat").write_text("dif 1 1 1\nmetallic 0\nroughness 1\ntex image png jpg nowhere\n")
     assert main(["render", str(tmp_path / "m.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.exr")]) == 1
     assert "m.mat:1:1: error: texture image nowhere.png or nowhere.jpg not found beside the material" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["fit", "photos", "--out", "o.mat", "--spp", "0"],
+        ["fit", "photos", "--out", "o.mat", "--resolution", "-5"],
+        ["fit", "photos", "--out", "o.mat", "--time-limit", "nan"],
+        ["render", "m.mat", "--capture", "c", "--out", "r.exr", "--spp", "0"],
+    ],
+)
+def test_bad_numbers_are_usage_errors(args):
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 2
+
+
+def test_render_output_must_be_an_image_or_a_directory(tmp_path, capsys, variant):
+    capture = _render_capture(tmp_path)
+    (tmp_path / "m.mat").write_text("dif 1 1 1\n")
+    assert main(["render", str(tmp_path / "m.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.tif")]) == 2
+    assert "must end in .exr or .png" in capsys.readouterr().err
+    several = tmp_path / "several"
+    several.mkdir()
+    text = (capture / "capture.toml").read_text() + '[[photo]]\nfile = "a.exr"\n[[photo]]\nfile = "b.exr"\n'
+    (several / "capture.toml").write_text(text)
+    assert main(["render", str(tmp_path / "m.mat"), "--capture", str(several), "--out", str(tmp_path / "x.exr")]) == 2
+    assert "the capture has 2 photos; give a directory" in capsys.readouterr().err
+    assert not (tmp_path / "x.exr").exists()
+
+
+def test_convert_refuses_two_inputs_of_one_name(tmp_path, capsys):
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "x.mat").write_text("dif 1 1 1\n")
+    assert main(["convert", str(tmp_path / "a" / "x.mat"), str(tmp_path / "b" / "x.mat"), "--out-dir", str(tmp_path / "n")]) == 1
+    assert "has the same name" in capsys.readouterr().err

@@ -141,10 +141,11 @@ def test_unknown_exposure_is_fitted_as_one_gain(tmp_path, variant):
     )
     report, mat = fit(capture, tmp_path, "--fit", "base_color,roughness")
     # With metallic held at 0, the dielectric's F0 = 0.04 highlight fixes the scale.
-    assert report["exposure_gain"] == pytest.approx(3.0, rel=0.1)  # a slow valley: gain against albedo
+    assert report["exposure_gain"] == pytest.approx(3.0, rel=0.02)
     assert report["material"]["base_color"] == pytest.approx([0.5, 0.5, 0.5], abs=0.03)
     assert report["material"]["roughness"] == pytest.approx(0.25, abs=0.03)
-    assert report["left_out"]["metallic"] == "not in --fit" and read_material(mat).metallic is None
+    # Held, not fitted; written all the same, as the spec gives metallic no default.
+    assert report["left_out"]["metallic"] == "not in --fit (held at 0.0)" and read_material(mat).metallic == 0.0
 
 
 def test_existing_output_survives_a_failed_fit(tmp_path, capsys):
@@ -268,3 +269,29 @@ def test_common_fit_needs_a_light(tmp_path, capsys, variant):
     write_image(tmp_path / "front.exr", np.full((32, 32, 3), 0.5, np.float32))
     assert main([str(tmp_path), "--out", str(tmp_path / "o.mat"), "--type", "common", "--quiet"]) == 1
     assert "the capture has no light" in capsys.readouterr().err
+
+
+def test_a_thin_coat_is_kept(tmp_path, variant):
+    capture = make_capture(tmp_path / "c", "dif 0.3 0.5 0.2\nmetallic 0\nroughness 0.6\nclearcoat 0.25\nclearcoat_roughness 0.1\n")
+    report, _ = fit(capture, tmp_path)
+    assert "clearcoat" in report["fitted"]
+    assert report["material"]["clearcoat"] == pytest.approx(0.25, abs=0.05)
+    assert report["material"]["metallic"] == pytest.approx(0.0, abs=0.02)
+
+
+def test_outputs_go_into_new_folders(lacquer, tmp_path):
+    out = tmp_path / "new" / "deeper" / "x.mat"
+    report = tmp_path / "reports" / "x.json"
+    assert main([str(lacquer[0]), "--out", str(out), "--report", str(report), "--quiet", "--time-limit", "0"]) == 0
+    assert out.is_file() and report.is_file() and (report.parent / "x_loss.png").is_file()
+
+
+def test_black_sample_is_an_input_error(tmp_path, capsys, variant):
+    (tmp_path / "capture.toml").write_text(RIG.format(size=32, photo_extra=""))
+    from omats_fit._photos import write_image
+
+    image = np.zeros((32, 32, 3), np.float32)
+    image[0, 0] = 1.0  # a corner of background light, the sample itself black
+    write_image(tmp_path / "front.exr", image)
+    assert main([str(tmp_path), "--out", str(tmp_path / "o.mat"), "--quiet"]) == 1
+    assert "the sample is black in this photo" in capsys.readouterr().err

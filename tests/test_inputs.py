@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import textwrap
 
 import numpy as np
@@ -228,3 +229,43 @@ def test_resample_keeps_mean_and_drops_partial_weight():
     assert small.rgb.shape == (16, 16, 3)
     assert small.rgb.mean() == pytest.approx(rgb.mean(), abs=2e-3)
     assert small.weight[0, 0] == 0 and small.weight[8, 8] == 1
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (('[camera]', '[camera]\nup = [1.0, 0.0, 0.0]'), None),  # fine: up is not parallel
+        (("fov = 30.0", "fov = 30.0\nup = [0.0, -1.0, 0.0]"), "'up' must not be parallel to the viewing direction"),
+        (('shape = "sphere"', 'shape = "mesh"\nfile = "sample.stl"'), "a mesh sample must be an .obj or .ply file"),
+        (('radius = 1.0', 'radius = "big"'), "'radius' must be a number, got 'big'"),
+    ],
+)
+def test_bad_geometry(tmp_path, change, message):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace(*change)
+    if message is None:
+        assert load_capture(_capture(tmp_path, rig=rig)).camera.up == (1.0, 0.0, 0.0)
+        return
+    with pytest.raises(InputError, match=re.escape(message)):
+        load_capture(_capture(tmp_path, rig=rig))
+
+
+def test_bad_photo_keys(tmp_path):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    (tmp_path / "dir.exr").mkdir()
+    cases = [
+        ('encoding = "raw"', "'encoding' must be one of srgb, linear, got 'raw'"),
+        ('exposure = "auto"', "'exposure' must be a number (EV) or \"fit\""),
+    ]
+    for extra, message in cases:
+        (tmp_path / "capture.toml").write_text(RIG + f'\n[[photo]]\nfile = "front.exr"\n{extra}\n')
+        with pytest.raises(InputError, match=re.escape(message)):
+            load_capture(tmp_path)
+    (tmp_path / "capture.toml").write_text(RIG + '\n[[photo]]\nfile = "dir.exr"\n')
+    with pytest.raises(InputError, match="'dir.exr' is a directory, not a file"):
+        load_capture(tmp_path)
+    (tmp_path / "capture.toml").write_text(
+        RIG + '\n[[light]]\ntype = "envmap"\nfile = "front.exr"\nto_world = [["a", 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n'
+    )
+    with pytest.raises(InputError, match="'to_world' must be a 4x4 matrix"):
+        load_capture(tmp_path)
