@@ -25,7 +25,6 @@ The plan, per fit:
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,7 +38,16 @@ from ._color import linear_to_srgb
 from ._diagnostics import Diagnostic, InputError
 from ._material import PARAMETERS_BY_NAME, Material
 from ._scene_material import COLOR_NAMES, LOBES
-from ._solve import gauss_newton_uncertainty, logit, sigmoid, sigmoid_derivative, solve
+from ._solve import (
+    exp_positive,
+    exp_positive_derivative,
+    gauss_newton_uncertainty,
+    log_positive,
+    logit,
+    sigmoid,
+    sigmoid_derivative,
+    solve,
+)
 from ._targets import Target
 
 #: Every parameter the Common fit can free, in packing order.
@@ -117,7 +125,7 @@ class Packing:
     def pack(self, values: dict, gain: float = 1.0) -> np.ndarray:
         parts = [np.atleast_1d(np.asarray(values[n], float)) for n in self.names]
         theta = logit(np.clip(np.concatenate(parts) if parts else np.zeros(0), MARGIN, 1 - MARGIN))
-        return np.append(theta, math.log(gain)) if self.fit_gain else theta
+        return np.append(theta, log_positive(gain)) if self.fit_gain else theta
 
     def unpack(self, theta: np.ndarray) -> tuple[dict, float]:
         n = sum(self.sizes)
@@ -126,14 +134,14 @@ class Packing:
         for name, size in zip(self.names, self.sizes):
             values[name] = tuple(float(v) for v in x[i : i + 3]) if size == 3 else float(x[i])
             i += size
-        gain = math.exp(float(theta[n])) if self.fit_gain else 1.0
+        gain = float(exp_positive(theta[n])) if self.fit_gain else 1.0
         return values, gain
 
     def derivative(self, theta: np.ndarray) -> np.ndarray:
         """d(physical)/d(theta), elementwise; the gain's is the gain itself."""
         n = sum(self.sizes)
         d = sigmoid_derivative(np.asarray(theta[:n]))
-        return np.append(d, math.exp(float(theta[n]))) if self.fit_gain else d
+        return np.append(d, exp_positive_derivative(theta[n])) if self.fit_gain else d
 
 
 class Objective:

@@ -531,35 +531,6 @@ def gauss_newton_uncertainty(
     return np.where(free, np.inf, np.sqrt(variance))
 
 
-def propagate_uncertainty(
-    sigma_theta: np.ndarray, dphys_dtheta: np.ndarray
-) -> np.ndarray:
-    """Carry standard errors from ``theta`` to physical parameters (delta method).
-
-    Each physical parameter is taken to depend on its own ``theta`` only, so
-    ``sigma_phys = |dphys/dtheta| * sigma_theta`` elementwise (the diagonal of
-    the propagated covariance). An infinite ``sigma_theta`` stays infinite.
-
-    Parameters
-    ----------
-    sigma_theta : array_like
-        Standard errors in ``theta``.
-    dphys_dtheta : array_like
-        The derivative of each physical parameter with respect to its ``theta``
-        at the solution, e.g. from :func:`sigmoid_derivative`.
-
-    Returns
-    -------
-    ndarray
-        Standard errors of the physical parameters.
-    """
-    sigma_theta = np.asarray(sigma_theta, dtype=np.float64)
-    scale = np.abs(np.asarray(dphys_dtheta, dtype=np.float64))
-    with np.errstate(invalid="ignore"):
-        sigma = scale * sigma_theta
-    return np.where(np.isinf(sigma_theta), np.inf, sigma)
-
-
 # ---- Parameter transforms ----
 
 

@@ -400,13 +400,6 @@ def test_uncertainty_needs_degrees_of_freedom():
         _solve.gauss_newton_uncertainty(np.eye(3), np.zeros(3))
 
 
-def test_propagate_uncertainty_scales_and_keeps_inf():
-    sigma = _solve.propagate_uncertainty(
-        np.array([0.1, 0.2, np.inf]), np.array([-2.0, 0.5, 0.0])
-    )
-    np.testing.assert_allclose(sigma, [0.2, 0.1, np.inf])
-
-
 # ---- Transforms ----
 
 
