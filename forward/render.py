@@ -2,9 +2,17 @@
 
 :class:`ViewRenderer` keeps one Mitsuba scene per view, loaded once; material
 values are changed in place through ``mi.traverse`` (reloading a scene would
-recompile its kernels). Derivatives come from Dr.Jit forward-mode AD, one
-pass per parameter (``Integrator.render_forward``); colour parameters whose
-channels do not mix (``base_color``) need one pass for all three channels.
+recompile its kernels). Derivatives come from Dr.Jit forward-mode AD: one
+tangent per scalar parameter, except that colour parameters whose channels do
+not mix (``base_color``) need one tangent for all three channels.
+
+:meth:`ViewRenderer.jacobian` computes all tangents of a view in one kernel
+(see :mod:`forward._prb_tangents`), reuses the primal render's radiance as
+PRB's differential state instead of rendering it again, and replays that
+work with ``dr.freeze`` instead of re-tracing it; the plain way, one
+``Integrator.render_forward`` pass per tangent, is
+:meth:`ViewRenderer.jacobian_passes` (the same numbers, about 4x slower:
+``benchmarks/results_jacobian.md``).
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ._prb_tangents import FREEZE_WARN_AFTER, primal_with_state, supports_tangent_pass, view_jacobian
 from .rig import Camera, Light, Sample
 from .scene import MATERIAL_ID, scene_dict
 
@@ -81,6 +90,16 @@ class ViewRenderer:
             for v in self.views
         ]
         self.params = [mi.traverse(s) for s in self.scenes]
+        # One frozen function per scene, so that a recording is only ever
+        # replayed on the scene it was made on: scalar state that Dr.Jit does
+        # not see (film size, integrator depth, which lobes exist) cannot differ.
+        # A recording is made per (parameters, spp); the seed is an opaque input.
+        self._frozen_jacobian = [dr.freeze(view_jacobian, warn_after=FREEZE_WARN_AFTER) for _ in self.scenes]
+
+    #: Compute :meth:`jacobian` with one multi-tangent pass per view, replayed
+    #: with ``dr.freeze``. False: one ``render_forward`` pass per tangent, as
+    #: :meth:`jacobian_passes` (same values; for debugging or comparison).
+    fast_jacobian: bool = True
 
     def key(self, params: mi.SceneParameters, name: str) -> str:
         for key in (f"{MATERIAL_ID}.{name}.value", f"{MATERIAL_ID}.{name}"):
@@ -104,38 +123,80 @@ class ViewRenderer:
             images.append(np.array(image, dtype=np.float64))
         return images
 
-    def jacobian(self, names: Sequence[str], *, spp: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
+    def jacobian(
+        self, names: Sequence[str], *, spp: int, seed: int, grad_spp: int | None = None
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
         """Images and their derivatives with respect to each named parameter.
 
         Returns ``(images, jacobians, columns)``: per view, an image
         (height, width, 3) and a Jacobian (height, width, 3, n_columns); a colour
         parameter contributes three columns (``base_color[0]`` ...).
         Primal and derivative passes use the same seed (common random numbers).
+
+        The derivatives are those of :meth:`jacobian_passes` (one
+        ``render_forward`` pass per tangent), computed in one pass per view:
+        see :func:`view_jacobian`. Its first call for a set of ``names`` and
+        ``spp`` traces and compiles (and records a frozen function); later calls
+        replay it, and see values changed by :meth:`set`. Only the ``prb``
+        integrator and material (BSDF) parameters go this way; anything else,
+        or ``fast_jacobian = False``, falls back to :meth:`jacobian_passes`.
+
+        ``grad_spp`` (default ``spp``) renders the derivatives with fewer (or
+        more) samples than the image. A trade-off, off by default: the
+        Jacobian then costs about ``grad_spp / spp`` as much but is noisier,
+        and, the sample sets differing, its noise no longer matches the image's.
         """
-        columns = []
-        for name in names:
-            columns += [f"{name}[{c}]" for c in range(3)] if name in COLOR_PARAMETERS else [name]
+        grad_spp = spp if grad_spp is None else int(grad_spp)
+        if not (self.fast_jacobian and all(supports_tangent_pass(s) for s in self.scenes)):
+            return self.jacobian_passes(names, spp=spp, seed=seed, grad_spp=grad_spp)
+        images, jacobians = [], []
+        for i, scene in enumerate(self.scenes):
+            tangents = self._tangents(self.params[i], names)
+            sources = tuple((key, t) for _, key, t in tangents)
+            frozen = self._frozen_jacobian[i]
+            args = (scene, sources, spp, grad_spp, dr.opaque(mi.UInt32, seed + 7919 * i))
+            if getattr(frozen, "n_recordings", None) == 0:
+                # A scene's first render initialises state that a recording
+                # cannot keep (Dr.Jit would discard it and trace again).
+                primal_with_state(scene, spp, seed)
+            try:
+                image, *grads = frozen(*args)
+            except RuntimeError:
+                # Some scenes hold state dr.freeze cannot traverse (seen with
+                # directional lights): trace those every call instead.
+                self._frozen_jacobian[i] = view_jacobian
+                image, *grads = view_jacobian(*args)
+            images.append(np.array(image, dtype=np.float64))
+            jacobians.append(_stack_columns(tangents, [np.array(g, dtype=np.float64) for g in grads]))
+        return images, jacobians, _columns(names)
+
+    def jacobian_passes(
+        self, names: Sequence[str], *, spp: int, seed: int, grad_spp: int | None = None
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
+        """:meth:`jacobian` the plain way: ``mi.render`` for the images and one
+        ``Integrator.render_forward`` pass per tangent, traced every call."""
+        grad_spp = spp if grad_spp is None else int(grad_spp)
         images = self.render(spp=spp, seed=seed)
         jacobians = []
         for i, scene in enumerate(self.scenes):
             params, integrator = self.params[i], scene.integrator()
-            cols = []
-            for name in names:
-                key = self.key(params, name)
-                if name in CHANNEL_SEPARABLE:
-                    tangents = [(1.0, 1.0, 1.0)]
-                elif name in COLOR_PARAMETERS:
-                    tangents = [tuple(float(c == k) for k in range(3)) for c in range(3)]
-                else:
-                    tangents = [1.0]
-                for tangent in tangents:
-                    grad = self._forward(scene, params, integrator, key, tangent, spp, seed + 7919 * i)
-                    if name in CHANNEL_SEPARABLE:  # channel c of the image depends on component c only
-                        cols += [grad * (np.arange(3) == c) for c in range(3)]
-                    else:
-                        cols.append(grad)
-            jacobians.append(np.stack(cols, axis=-1))
-        return images, jacobians, columns
+            tangents = self._tangents(params, names)
+            grads = [self._forward(scene, params, integrator, key, t, grad_spp, seed + 7919 * i) for _, key, t in tangents]
+            jacobians.append(_stack_columns(tangents, grads))
+        return images, jacobians, _columns(names)
+
+    def _tangents(self, params: mi.SceneParameters, names: Sequence[str]) -> list[tuple[str, str, float | tuple]]:
+        """``(name, key, tangent)`` per forward-mode tangent, in column order."""
+        out = []
+        for name in names:
+            key = self.key(params, name)
+            if name in CHANNEL_SEPARABLE:
+                out.append((name, key, (1.0, 1.0, 1.0)))
+            elif name in COLOR_PARAMETERS:
+                out += [(name, key, tuple(float(c == k) for k in range(3))) for c in range(3)]
+            else:
+                out.append((name, key, 1.0))
+        return out
 
     @staticmethod
     def _forward(scene, params, integrator, key, tangent, spp, seed) -> np.ndarray:
@@ -149,3 +210,21 @@ class ViewRenderer:
         finally:
             dr.disable_grad(value)
             params.update()
+
+
+def _columns(names: Sequence[str]) -> list[str]:
+    columns = []
+    for name in names:
+        columns += [f"{name}[{c}]" for c in range(3)] if name in COLOR_PARAMETERS else [name]
+    return columns
+
+
+def _stack_columns(tangents, grads) -> np.ndarray:
+    """The Jacobian (height, width, 3, n_columns) from one gradient image per tangent."""
+    cols = []
+    for (name, _, _), grad in zip(tangents, grads):
+        if name in CHANNEL_SEPARABLE:  # channel c of the image depends on component c only
+            cols += [grad * (np.arange(3) == c) for c in range(3)]
+        else:
+            cols.append(grad)
+    return np.stack(cols, axis=-1)
