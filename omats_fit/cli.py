@@ -132,10 +132,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         if not any(t.view.lights for t in targets):
             raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
         # Coarse to fine: the model is chosen at half the fitting resolution when
-        # that is still 48 px or more (and smaller than the photos themselves).
+        # that is still 48 px or more, and smaller than the fitted photos.
+        half = args.resolution // 2
         coarse = None
-        if args.resolution >= 96 and any(max(t.view.camera.width, t.view.camera.height) > 48 for t in targets):
-            coarse = photo_targets(capture, resolution=args.resolution // 2)
+        if half >= 48 and any(max(t.view.camera.width, t.view.camera.height) > half for t in targets):
+            coarse = photo_targets(capture, resolution=half)
         with _Progress(args.quiet) as progress:
             result = fit_targets(capture.sample, targets, options, progress, coarse)
         material = omats1_from_omats2(result.material)
