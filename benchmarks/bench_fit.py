@@ -25,9 +25,8 @@ sys.path.insert(0, str(ROOT))
 
 import forward  # noqa: E402
 from omats_fit._capture import load_capture  # noqa: E402
-from omats_fit._fit import FIT_NAMES, FitOptions, fit_targets  # noqa: E402
+from omats_fit._fit import FIT_NAMES, FitOptions, fit_capture  # noqa: E402
 from omats_fit._matfile import read_material  # noqa: E402
-from omats_fit._targets import photo_targets  # noqa: E402
 
 
 def errors(truth, values: dict) -> dict:
@@ -47,11 +46,10 @@ def errors(truth, values: dict) -> dict:
 def run(capture_dir: Path, repeats: int, solver: str) -> dict:
     truth = read_material(capture_dir / "truth.mat")
     capture = load_capture(capture_dir)
-    targets = photo_targets(capture)
     rows = []
     for k in range(repeats):
-        t0 = time.perf_counter()
-        result = fit_targets(capture.sample, targets, FitOptions(solver=solver, seed=1 + 10 * k))
+        t0 = time.perf_counter()  # as the command line does it: photos read, coarse to fine
+        result, _ = fit_capture(capture, FitOptions(solver=solver, seed=1 + 10 * k))
         rows.append({"time_s": time.perf_counter() - t0, "errors": errors(truth, result.values),
                      "fitted": result.fitted, "loss": result.final_loss})
     names = sorted({n for r in rows for n in r["errors"]})

@@ -48,7 +48,7 @@ from ._solve import (
     sigmoid_derivative,
     solve,
 )
-from ._targets import Target
+from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 
 #: Every parameter the Common fit can free, in packing order.
 FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]
@@ -518,6 +518,18 @@ class Fitter:
             reason=result.reason,
             renders=[img * (gain if t.fit_gain else 1.0) for img, t in zip(check, self.targets)],
         )
+
+
+def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int = DEFAULT_RESOLUTION, progress=None):
+    """Fit a Common material to a capture's photos, coarse to fine: the model is
+    chosen at half the fitting resolution when that is still 48 px or more and
+    smaller than the fitted photos. Returns ``(result, targets)``."""
+    targets = photo_targets(capture, resolution=resolution)
+    half = resolution // 2
+    coarse = None
+    if half >= 48 and any(max(t.view.camera.width, t.view.camera.height) > half for t in targets):
+        coarse = photo_targets(capture, resolution=half)
+    return fit_targets(capture.sample, targets, options, progress, coarse), targets
 
 
 def fit_targets(sample, targets, options: FitOptions = FitOptions(), progress=None, coarse_targets=None) -> FitResult:

@@ -109,7 +109,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     from ._capture import load_capture
     from ._convert import omats1_from_omats2
-    from ._fit import FitOptions, fit_targets
+    from ._fit import FitOptions, fit_capture
     from ._illuminant import fit_illuminant, looks_emissive
     from ._matfile import write_material
     from ._targets import photo_targets
@@ -131,14 +131,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     else:
         if not any(t.view.lights for t in targets):
             raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
-        # Coarse to fine: the model is chosen at half the fitting resolution when
-        # that is still 48 px or more, and smaller than the fitted photos.
-        half = args.resolution // 2
-        coarse = None
-        if half >= 48 and any(max(t.view.camera.width, t.view.camera.height) > half for t in targets):
-            coarse = photo_targets(capture, resolution=half)
         with _Progress(args.quiet) as progress:
-            result = fit_targets(capture.sample, targets, options, progress, coarse)
+            result, targets = fit_capture(capture, options, resolution=args.resolution, progress=progress)
         material = omats1_from_omats2(result.material)
     write_material(out, material)
     written = [out]
