@@ -154,6 +154,15 @@ class _Directions:
         self.cos2_h = dr.square(self.h.z)
 
 
+def _refuse_without(props, weight: str, meaning: str, keys) -> None:
+    """A lobe's parameters mean nothing without its weight: refuse them."""
+    unused = [k for k in keys if k in props]
+    if unused:
+        raise ValueError(
+            f'omats2: "{unused[0]}" was given without "{weight}"; give "{weight}" ({meaning}) to enable that lobe'
+        )
+
+
 class Omats2BSDF(mi.BSDF):
     """OMATS2 material type Common: glTF metallic-roughness, sheen, clearcoat.
 
@@ -263,12 +272,7 @@ class Omats2BSDF(mi.BSDF):
             self.clearcoat_roughness = _plain(props, "clearcoat_roughness", mi.Float, 0.0)
             self.clearcoat_normal_map = _normal_map(props, "clearcoat_normal_map")
         else:
-            unused = [k for k in ("clearcoat_roughness", "clearcoat_normal_map") if k in props]
-            if unused:
-                raise ValueError(
-                    f'omats2: "{unused[0]}" was given without "clearcoat"; '
-                    'give "clearcoat" (the coat weight) to enable the coat lobe'
-                )
+            _refuse_without(props, "clearcoat", "the coat weight", ("clearcoat_roughness", "clearcoat_normal_map"))
 
         self.has_sheen = "sheen" in props
         if self.has_sheen:
@@ -278,12 +282,7 @@ class Omats2BSDF(mi.BSDF):
             # Built here, outside any kernel: kernels only gather from it.
             self._albedo_table = mi.Float(_sheen_table.albedo_table().ravel())
         else:
-            unused = [k for k in ("sheen_color", "sheen_roughness") if k in props]
-            if unused:
-                raise ValueError(
-                    f'omats2: "{unused[0]}" was given without "sheen"; '
-                    'give "sheen" (the sheen strength) to enable the sheen lobe'
-                )
+            _refuse_without(props, "sheen", "the sheen strength", ("sheen_color", "sheen_roughness"))
 
         if "opacity" in props and "transparency" in props:
             raise ValueError('omats2: give "opacity" (alpha) or "transparency" (1 - alpha), not both')

@@ -673,11 +673,10 @@ CORNER_POINTS = [
 
 
 @pytest.mark.parametrize("integrator", ["prb", "direct"])
-def test_corners_are_finite_in_values_and_gradients(variant, integrator):
+def test_corners_are_finite_in_values_and_gradients(variant, integrator, image_and_gradients):
     """At the corners of the parameter box (roughnesses exactly 0 included),
     under point lights and a constant environment, the image and its forward
     and reverse derivatives with respect to every parameter are finite."""
-    import drjit as dr
     import mitsuba as mi
 
     scene = _scene(_plugin_dict(INTERIOR), res=16, spp=8, integrator=integrator, env=True)
@@ -686,18 +685,7 @@ def test_corners_are_finite_in_values_and_gradients(variant, integrator):
     for point in CORNER_POINTS:
         for n, v in point.items():
             _set(params, n, v)
-        for key in keys:
-            dr.enable_grad(params[key])
-        params.update()
-        for key in keys:
-            dr.set_grad(params[key], type(params[key])(1.0))
-        tangent = np.array(scene.integrator().render_forward(scene, params=params, seed=5, spp=8))
-        image = mi.render(scene, params, seed=0, seed_grad=5, spp=8)
-        dr.backward(dr.sum(image, axis=None))
-        grads = [np.array(dr.grad(params[k])) for k in keys]
-        for key in keys:
-            dr.disable_grad(params[key])
-        params.update()
-        assert np.isfinite(np.array(image)).all(), point
+        image, tangent, grads = image_and_gradients(scene, params, keys)
+        assert np.isfinite(image).all(), point
         assert np.isfinite(tangent).all(), point
         assert all(np.isfinite(g).all() for g in grads), point

@@ -573,11 +573,10 @@ def test_sample_weight_is_eval_over_pdf_with_maps(tx, tmp_path):
 # ---- gradients ----
 
 
-def test_textured_renders_and_gradients_are_finite(tx, tmp_path):
+def test_textured_renders_and_gradients_are_finite(tx, tmp_path, image_and_gradients):
     """Every kind of map at once, with noisy content (steep normals too), under
     point lights and an environment: the image and its forward and reverse
     derivatives with respect to the plain parameters are finite and not all 0."""
-    import drjit as dr
     import mitsuba as mi
 
     rng = np.random.default_rng(5)
@@ -600,19 +599,8 @@ def test_textured_renders_and_gradients_are_finite(tx, tmp_path):
     sp = mi.traverse(scene)
     keys = [f"sample.bsdf.{n}" for n in params]
     assert set(keys) <= set(sp.keys())
-    for key in keys:
-        dr.enable_grad(sp[key])
-    sp.update()
-    for key in keys:
-        dr.set_grad(sp[key], type(sp[key])(1.0))
-    tangent = np.array(scene.integrator().render_forward(scene, params=sp, seed=5, spp=8))
-    image = mi.render(scene, sp, seed=0, seed_grad=5, spp=8)
-    dr.backward(dr.sum(image, axis=None))
-    grads = [np.array(dr.grad(sp[k])) for k in keys]
-    for key in keys:
-        dr.disable_grad(sp[key])
-    sp.update()
-    assert np.isfinite(np.array(image)).all()
+    image, tangent, grads = image_and_gradients(scene, sp, keys)
+    assert np.isfinite(image).all()
     assert np.isfinite(tangent).all() and np.abs(tangent).max() > 0
     assert all(np.isfinite(g).all() for g in grads)
     assert any(np.abs(g).max() > 0 for g in grads)
