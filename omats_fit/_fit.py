@@ -16,6 +16,8 @@ The plan, per fit:
    elimination (without it, and the rest refitted, the loss must be clearly
    worse). A lobe that fails either is left out, reported with the reason,
    and not written.
+   A metal that a dielectric fits as well is replaced by the dielectric (a
+   black dielectric and a metal with base colour 0.04 are the same BRDF).
 4. Steps 1-3 run on the photos at half resolution when they are large enough;
    the chosen model is then refined at full resolution and higher spp with a
    new seed (less sampling noise to fit), and a check render at higher spp
@@ -423,6 +425,19 @@ class Fitter:
             return f"no improvement worth its parameters (fits within {max(increase, 0):.1%} without it)", fit
         return None, fit
 
+    def _prefer_dielectric(self, free, values, gain, result, objective):
+        """A black dielectric and a metal of base colour F0 = 0.04 look the
+        same (their BRDFs are equal); so may a dark dielectric and a dark metal
+        nearly. When a dielectric fits as well as the metal found, within
+        ``LOBE_GAIN``, it is the answer: the commoner material, and the one
+        whose derived OMATS1 keys old applications render right."""
+        trial = {**values, "metallic": 0.0, "base_color": tuple(min(c, 0.02) for c in values["base_color"])}
+        rest = [n for n in free if n != "metallic"]  # held at 0: the dielectric's own best
+        alternative = self._solve("as dielectric", rest, trial, gain, max_steps=ELIMINATION_STEPS)
+        if alternative[2].loss <= result.loss * (1 + LOBE_GAIN):
+            return alternative
+        return values, gain, result, objective
+
     def run(self) -> FitResult:
         opts = self.options
         free = [n for lobe in ["core", *self.candidate_lobes] for n in LOBES[lobe] if opts.fit is None or n in opts.fit]
@@ -456,6 +471,8 @@ class Fitter:
                 values, gain = fit[0], fit[1]
                 if fit[2] is not None:
                     result, objective = fit[2], fit[3]
+        if "metallic" in free and values["metallic"] > 0.5 and self._remaining() != 0.0:
+            values, gain, result, objective = self._prefer_dielectric(free, values, gain, result, objective)
         # Refine at full resolution and higher spp, with a new seed: less
         # sampling noise to fit.
         self.stage = self.fine

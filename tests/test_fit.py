@@ -295,3 +295,13 @@ def test_black_sample_is_an_input_error(tmp_path, capsys, variant):
     write_image(tmp_path / "front.exr", image)
     assert main([str(tmp_path), "--out", str(tmp_path / "o.mat"), "--quiet"]) == 1
     assert "the sample is black in this photo" in capsys.readouterr().err
+
+
+def test_black_dielectric_is_not_taken_for_a_dark_metal(tmp_path, variant):
+    # A black dielectric's BRDF equals a metal's of base colour F0 = 0.04: the
+    # fit must settle on the dielectric, whose OMATS1 keys render right.
+    capture = make_capture(tmp_path / "c", "dif 0 0 0\nmetallic 0\nroughness 0.2\n")
+    report, _ = fit(capture, tmp_path, "--fit", "base_color,metallic,roughness")
+    assert report["material"]["metallic"] < 0.05
+    assert max(report["material"]["base_color"]) < 0.05
+    assert report["material"]["roughness"] == pytest.approx(0.2, abs=0.02)
