@@ -219,20 +219,23 @@ class _Parser:
             self.warning(line, token.col, f"{what} '{token.text}' should be written in lower case: '{symbol}'")
         return symbol
 
+    def _one_of(self, key, head, args, line, name, what, choices) -> str | None:
+        """The single argument, a symbol from ``choices``; None after an error."""
+        if not self._count(key, head, args, (name,), line):
+            return None
+        symbol = self._symbol(args[0], line, what)
+        if symbol not in choices:
+            self.error(line, args[0].col, f"unknown {what} '{args[0].text}'; expected one of {', '.join(choices)}")
+            return None
+        return symbol
+
     # -- parameter kinds ---------------------------------------------------
 
     def _parameter(self, p, head, args, line) -> None:
         key = p.key
         if p.kind == "type":
-            if not self._count(key, head, args, ("TYPE",), line):
-                return
-            value = self._symbol(args[0], line, "material type")
-            if value not in MATERIAL_TYPES:
-                self.error(
-                    line,
-                    args[0].col,
-                    f"unknown material type '{args[0].text}'; expected one of {', '.join(MATERIAL_TYPES)}",
-                )
+            value = self._one_of(key, head, args, line, "TYPE", "material type", MATERIAL_TYPES)
+            if value is None:
                 return
         elif p.kind == "rgb":
             names = ("R", "G", "B")
@@ -346,15 +349,8 @@ class _Parser:
                 self.warning(line, head.col, f"'prj': the normal vector should be normalised (its length is {length:.4g})")
             mapping = Mapping("prj", vector=tuple(values))
         elif key == "auto":
-            if not self._count(key, head, args, ("VARIANT",), line):
-                return
-            variant = self._symbol(args[0], line, "block-mapping variant")
-            if variant not in AUTO_VARIANTS:
-                self.error(
-                    line,
-                    args[0].col,
-                    f"unknown block-mapping variant '{args[0].text}'; expected one of {', '.join(AUTO_VARIANTS)}",
-                )
+            variant = self._one_of(key, head, args, line, "VARIANT", "block-mapping variant", AUTO_VARIANTS)
+            if variant is None:
                 return
             mapping = Mapping("auto", variant=variant)
         else:
