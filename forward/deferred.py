@@ -1,0 +1,286 @@
+"""Deferred shading: a deterministic forward model for samples without interreflection.
+
+A convex sample (or one that only shadows itself) sends the camera light that
+bounced once: every pixel is the mean over its subpixels of
+``sum over light samples of f(wi, wo) L(wo) / q(wo)``. Everything except
+``f`` is fixed for a fit, because geometry, camera and lights are known:
+
+1. **Per view, once**: camera rays through k x k stratified subpixel positions
+   of every pixel (the film's box filter), intersected with the scene; the
+   hits on the sample keep their ``SurfaceInteraction`` (position, shading
+   frame, uv for texture maps). Rays that miss or hit a light keep the
+   radiance they see, which is constant: the *background*.
+2. **Per light, once**: point, spot and directional lights are exact (one
+   sample). Area, constant and envmap lights get ``n_light_samples`` fixed
+   directions per hit, half from the emitter's ``sample_direction`` and half
+   from the BSDF's ``sample`` at the starting values, weighted by the
+   balance heuristic (``1 / (N_e p_e + N_b p_b)``, both densities frozen at
+   that time): a quadrature that stays unbiased for any material values and
+   uses the same directions at every solver step (common random numbers).
+   Visibility comes from one ``ray_test`` (or ray cast, for BSDF directions)
+   per sample.
+3. **Per evaluation**: the BSDF plugin's own ``eval`` (``omats2``, ``omats1``,
+   texture maps) on every (hit, direction) pair, times the fixed factor,
+   summed into pixels. There is one BRDF, the plugin's.
+
+The Jacobian is Dr.Jit forward mode, one pass per tangent, over the same few
+kernels. Nothing here is random after construction, so the same values give
+bit-identical images.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .render import View, ViewRenderer, _columns, _stack_columns
+from .rig import Sample
+
+#: Subpixels per pixel side: 2 x 2 positions per pixel resolve silhouettes and
+#: the box filter as well as the fit needs (edge pixels carry no weight).
+DEFAULT_SUBPIXELS = 2
+#: Directions per hit for each area, constant or envmap light (half from the
+#: emitter, half from the BSDF).
+DEFAULT_LIGHT_SAMPLES = 128
+#: Lights that need no quadrature: one sample gives their exact contribution.
+_DELTA_LIGHTS = ("point", "spot", "directional")
+
+
+@dataclass
+class _Lanes:
+    """What one view's shading needs, fixed for the fit: per (hit, light
+    direction) lane, the hit it belongs to, the direction in the hit's local
+    frame, and the factor ``L visibility / q`` the BSDF value is multiplied
+    by; per hit, the pixel it lands in."""
+
+    si: mi.SurfaceInteraction3f  # one per hit
+    hit: mi.UInt32  # per lane: index into ``si``
+    wo: mi.Vector3f  # per lane, local frame
+    factor: mi.Color3f  # per lane
+    pixel: mi.UInt32  # per lane: index of the pixel
+    n_pixels: int
+    shape: tuple[int, int]  # (height, width) of the rendered window
+    background: np.ndarray  # (height, width, 3): what misses and lights add
+    coverage: np.ndarray  # (height, width): fraction of subpixels on the sample
+
+
+class DeferredRenderer(ViewRenderer):
+    """Deferred shading of the sample in every view, with one shared material.
+
+    The interface is :class:`ViewRenderer`'s (``set``, ``render``,
+    ``jacobian``); ``spp`` and ``seed`` are accepted and ignored, since the
+    quadrature is fixed at construction.
+
+    Parameters
+    ----------
+    sample, views, bsdf
+        As for :class:`ViewRenderer`. ``bsdf`` also gives the values at which
+        the BSDF half of each area or environment light's samples is drawn.
+    subpixels : int
+        k: k x k fixed, stratified ray positions per pixel.
+    n_light_samples : int
+        Directions per hit for each area, constant or envmap light.
+    seed : int
+        Seed of those directions.
+    """
+
+    def __init__(
+        self,
+        sample: Sample,
+        views: Sequence[View],
+        bsdf: dict,
+        *,
+        subpixels: int = DEFAULT_SUBPIXELS,
+        n_light_samples: int = DEFAULT_LIGHT_SAMPLES,
+        seed: int = 0,
+    ):
+        super().__init__(sample, views, bsdf, max_depth=2)
+        self.subpixels = int(subpixels)
+        self.n_light_samples = max(2, int(n_light_samples) // 2 * 2)
+        self.lanes = [self._prepare(scene, view, seed + 7919 * i) for i, (scene, view) in enumerate(zip(self.scenes, self.views))]
+
+    @property
+    def n_hits(self) -> int:
+        """Sample hits over all views (the size of the G-buffer)."""
+        return sum(dr.width(lanes.si) for lanes in self.lanes)
+
+    # ---- Construction: the G-buffer and the fixed light samples ----
+
+    def _camera_rays(self, scene: mi.Scene):
+        """Rays through k x k stratified positions of every pixel of the film's
+        window, ordered pixel-major, as ``ADIntegrator.sample_rays`` maps them."""
+        sensor = scene.sensors()[0]
+        film = sensor.film()
+        width, height = (int(v) for v in film.crop_size())
+        k = self.subpixels
+        n = width * height * k * k
+        idx = dr.arange(mi.UInt32, n)
+        pixel = idx // (k * k)
+        sub = idx - pixel * (k * k)
+        pos = mi.Vector2f(mi.Float(pixel % width), mi.Float(pixel // width))
+        offset = (mi.Vector2f(mi.Float(sub % k), mi.Float(sub // k)) + 0.5) / k
+        # Film coordinates relative to the window, as the sensor expects them.
+        pos_adjusted = (pos + offset) / mi.ScalarVector2f(film.crop_size())
+        ray, weight = sensor.sample_ray(
+            time=0.0, sample1=0.5, sample2=pos_adjusted, sample3=mi.Vector2f(0.5), active=True
+        )
+        return ray, weight, pixel, (height, width)
+
+    def _prepare(self, scene: mi.Scene, view: View, seed: int) -> _Lanes:
+        with dr.suspend_grad():
+            ray, weight, pixel, shape = self._camera_rays(scene)
+            n_pixels = shape[0] * shape[1]
+            k2 = self.subpixels**2
+            si = scene.ray_intersect(ray)
+            on_sample = si.is_valid() & ~si.shape.is_emitter()
+            # Background: what a camera ray that misses the sample sees (a light
+            # or the environment); constant for the fit.
+            seen = dr.select(on_sample, 0.0, si.emitter(scene).eval(si, ~on_sample) * weight)
+            background = _pixel_sum(seen, pixel, n_pixels) / k2
+            covered = _pixel_sum(dr.select(on_sample, mi.Color3f(1.0), 0.0), pixel, n_pixels)[:, 0] / k2
+
+            idx = dr.compress(on_sample)
+            hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx))
+            hit_pixel = dr.gather(mi.UInt32, pixel, idx)
+            hit_weight = dr.gather(mi.Spectrum, weight, idx)
+            dr.eval(hits, hit_pixel, hit_weight)
+
+            parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j) for j, emitter in enumerate(scene.emitters())]
+            parts = [p for p in parts if p is not None]
+            if parts:
+                hit = _concat([p[0] for p in parts])
+                wo = _concat([p[1] for p in parts])
+                factor = _concat([p[2] for p in parts])
+            else:
+                hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
+            factor = factor * dr.gather(mi.Spectrum, hit_weight, hit) / k2
+            lane_pixel = dr.gather(mi.UInt32, hit_pixel, hit)
+            dr.eval(hit, wo, factor, lane_pixel)
+        return _Lanes(
+            si=hits, hit=hit, wo=wo, factor=factor, pixel=lane_pixel, n_pixels=n_pixels, shape=shape,
+            background=background.reshape(*shape, 3), coverage=covered.reshape(shape),
+        )
+
+    def _light_lanes(self, scene: mi.Scene, hits: mi.SurfaceInteraction3f, emitter: mi.Emitter, seed: int):
+        """``(hit, wo_local, factor)`` of one light's fixed samples for every hit."""
+        n_hits = dr.width(hits)
+        if n_hits == 0:
+            return None
+        if emitter.is_environment() or not _is_delta(emitter):
+            return self._quadrature_lanes(scene, hits, emitter, seed)
+        hit = dr.arange(mi.UInt32, n_hits)
+        ds, radiance = emitter.sample_direction(hits, mi.Point2f(0.5), True)  # L / pdf, exact for delta lights
+        visible = ~scene.ray_test(hits.spawn_ray_to(ds.p))
+        factor = dr.select(visible & (ds.pdf > 0), radiance, 0.0)
+        return _keep(hit, hits.to_local(ds.d), factor)
+
+    def _quadrature_lanes(self, scene, hits, emitter, seed: int):
+        n_hits, half = dr.width(hits), self.n_light_samples // 2
+        hit = dr.arange(mi.UInt32, n_hits * half) // half
+        si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(seed, dr.width(hit))
+        bsdf, ctx = si.bsdf(), mi.BSDFContext()
+
+        # Emitter samples, and the BSDF's density for them.
+        ds, radiance = emitter.sample_direction(si, sampler.next_2d(), True)
+        wo_e = si.to_local(ds.d)
+        L_e = radiance * ds.pdf
+        visible = ~scene.ray_test(si.spawn_ray_to(ds.p))
+        q_e = half * ds.pdf + half * bsdf.pdf(ctx, si, wo_e)
+        f_e = dr.select(visible & (ds.pdf > 0) & (q_e > 0), L_e / q_e, 0.0)
+
+        # BSDF samples, and the emitter's density for them.
+        bs, _ = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(), True)
+        wo_b = bs.wo
+        ray = si.spawn_ray(si.to_world(wo_b))
+        seen = scene.ray_intersect(ray)
+        sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
+        L_b = dr.select(sees_light, emitter.eval(seen, sees_light), 0.0)
+        ds_b = mi.DirectionSample3f(scene, si=seen, ref=si)
+        q_b = half * emitter.pdf_direction(si, ds_b, sees_light) + half * bs.pdf
+        f_b = dr.select(sees_light & (bs.pdf > 0) & (q_b > 0), L_b / q_b, 0.0)
+
+        hit = _concat([hit, hit])
+        wo = _concat([wo_e, wo_b])
+        factor = _concat([f_e, f_b])
+        return _keep(hit, wo, factor)
+
+    # ---- Evaluation ----
+
+    def _radiance(self, lanes: _Lanes) -> mi.Color3f:
+        """Per pixel, the sample's reflected radiance (no background)."""
+        si = dr.gather(mi.SurfaceInteraction3f, lanes.si, lanes.hit)
+        value = si.bsdf().eval(mi.BSDFContext(), si, lanes.wo) * lanes.factor
+        out = dr.zeros(mi.Color3f, lanes.n_pixels)
+        dr.scatter_reduce(dr.ReduceOp.Add, out, value, lanes.pixel)
+        return out
+
+    def _image(self, lanes: _Lanes, radiance: mi.Color3f) -> np.ndarray:
+        return _numpy(radiance).reshape(*lanes.shape, 3)
+
+    def render(self, *, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
+        """Every view's image: linear RGB arrays (height, width, 3)."""
+        with dr.suspend_grad():
+            return [self._image(lanes, self._radiance(lanes)) + lanes.background for lanes in self.lanes]
+
+    def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
+        """Images and their derivatives with respect to each named parameter:
+        ``(images, jacobians, columns)`` as :meth:`ViewRenderer.jacobian`."""
+        images, jacobians = [], []
+        for params, lanes in zip(self.params, self.lanes):
+            tangents = self._tangents(params, names)
+            with dr.suspend_grad():
+                images.append(self._image(lanes, self._radiance(lanes)) + lanes.background)
+            grads = [self._tangent_image(params, lanes, key, t) for _, key, t in tangents]
+            jacobians.append(_stack_columns(tangents, grads))
+        return images, jacobians, _columns(names)
+
+    jacobian_passes = jacobian
+
+    def _tangent_image(self, params, lanes: _Lanes, key: str, tangent) -> np.ndarray:
+        value = params[key]
+        dr.enable_grad(value)
+        params.update()
+        try:
+            dr.set_grad(value, type(value)(*tangent) if isinstance(tangent, tuple) else tangent)
+            radiance = self._radiance(lanes)
+            dr.forward_to(radiance)
+            return self._image(lanes, dr.grad(radiance))
+        finally:
+            dr.disable_grad(value)
+            params.update()
+
+
+def _is_delta(emitter: mi.Emitter) -> bool:
+    flags = emitter.flags()
+    return bool(flags & (mi.EmitterFlags.DeltaPosition | mi.EmitterFlags.DeltaDirection))
+
+
+def _keep(hit, wo, factor):
+    """The lanes whose factor is not zero (shadowed or unlit ones add nothing)."""
+    keep = dr.compress(dr.any(factor != 0.0))
+    return dr.gather(mi.UInt32, hit, keep), dr.gather(mi.Vector3f, wo, keep), dr.gather(mi.Color3f, factor, keep)
+
+
+def _concat(arrays: list):
+    """Dr.Jit arrays joined along their lanes (``dr.concat`` of 1.5 refuses 3-vectors)."""
+    first = arrays[0]
+    if dr.depth_v(first) == 1:
+        return dr.concat(arrays)
+    return type(first)(*(dr.concat([a[c] for a in arrays]) for c in range(len(first))))
+
+
+def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:
+    out = dr.zeros(mi.Color3f, n_pixels)
+    dr.scatter_reduce(dr.ReduceOp.Add, out, value, pixel)
+    return _numpy(out)
+
+
+def _numpy(color: mi.Color3f) -> np.ndarray:
+    """A Dr.Jit colour array as float64 (n, 3)."""
+    return np.array(color, dtype=np.float64).T
