@@ -20,7 +20,15 @@ Where the spec is silent, this module decides (and the README repeats it):
   ``reflection``, ``refraction`` below 1 (vacuum), a zero ``scale``, a zero
   ``prj`` vector.
 * Files may be UTF-8 (with or without BOM) or, failing that, Latin-1, with LF,
-  CRLF or CR line ends.
+  CRLF or CR line ends. A file is text: UTF-16/UTF-32, NUL bytes and control
+  characters other than tab are errors, and so is a line whose first word is
+  not a key (letters, digits, ``_``).
+* Each kind of diagnostic is listed at most :data:`SHOWN_PER_KIND` times; one
+  last diagnostic counts the rest.
+* :func:`load_material` also checks that each texture map's image is beside
+  the file (``NAME.TYPE``, as :func:`find_texture` looks for it).
+* Numbers are written with the fewest digits that keep them within 1e-4
+  (relative 1e-4 above 1), never with an exponent.
 """
 
 from __future__ import annotations
@@ -49,6 +57,14 @@ _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
 _INTEGER = re.compile(r"[+-]?\d+\Z")
 _TOKEN = re.compile(r"\S+")
 _LINE_END = re.compile(r"\r\n|\r|\n")
+_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
+# C0 controls but tab (line ends never reach a statement), DEL and C1 controls.
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
+# What varies between diagnostics of one kind: quoted text, numbers, code points.
+_VARYING = re.compile(r"'[^']*'|U\+[0-9A-F]+|\d+(?:\.\d+)?")
+
+#: Diagnostics of one kind (one message template) listed before the rest are counted only.
+SHOWN_PER_KIND = 5
 
 _PARAMETER_BY_KEY = {p.key: p for p in PARAMETERS}
 _MAP_BY_KEY = {" ".join(r.key): r for r in MAP_ROLES}
@@ -88,7 +104,7 @@ class ParseResult:
         return not self.errors
 
 
-@dataclass
+@dataclass(slots=True)  # slots: one per word of a possibly huge file
 class _Token:
     text: str
     col: int
@@ -104,6 +120,12 @@ class _Parser:
         self.transforms: dict[str, dict[str, object]] = {g: {} for g in _GROUP_FIELD}
         self.verbatim: list[str] = []
         self.first_seen: dict[str, int] = {}
+        self.positions: dict[str, tuple[int, int]] = {}  # slot -> (line, col) of the key that set it
+        self.kinds: dict[str, tuple[str, str]] = {}  # message -> (severity, template)
+        self.kind_counts: dict[tuple[str, str], int] = {}
+        self.suppressed = {"error": 0, "warning": 0}
+        self.first_suppressed: tuple[int, int] | None = None
+        self.has_control = True  # False skips the search line by line (the caller searched all the text)
         if base is not None:
             self._start_from(base)
 
@@ -121,7 +143,18 @@ class _Parser:
     # -- diagnostics -------------------------------------------------------
 
     def _report(self, severity, line, col, message):
-        self.diagnostics.append(Diagnostic(severity, message, self.source, line, col))
+        # A hostile or generated file can repeat one mistake millions of times:
+        # list a few of each kind and count the rest (see result()).
+        kind = self.kinds.get(message)
+        if kind is None:
+            kind = self.kinds[message] = (severity, _VARYING.sub("_", message))
+        count = self.kind_counts[kind] = self.kind_counts.get(kind, 0) + 1
+        if count <= SHOWN_PER_KIND:
+            self.diagnostics.append(Diagnostic(severity, message, self.source, line, col))
+            return
+        self.suppressed[severity] += 1
+        if self.first_suppressed is None:
+            self.first_suppressed = (line, col)
 
     def error(self, line: int, col: int, message: str) -> None:
         self._report("error", line, col, message)
@@ -133,12 +166,24 @@ class _Parser:
 
     def statement(self, text: str, line: int, col0: int) -> None:
         """Parse one parameter; ``col0`` is the column of ``text[0]``."""
+        control = self.has_control and _CONTROL.search(text)
+        if control:
+            self._control_character(control.group(), line, col0 + control.start())
+            return
         tokens = [_Token(m.group(), col0 + m.start()) for m in _TOKEN.finditer(text)]
         if not tokens:
             return
         head = tokens[0]
         if head.text.startswith("#"):
             self.verbatim.append(text.strip())
+            return
+        if not _KEY.match(head.text):
+            shown = head.text if len(head.text) <= 20 else head.text[:20] + "..."
+            self.error(
+                line, head.col,
+                f"expected a key (letters, digits and '_') followed by its values, got '{shown}'; "
+                "comments start with '#'",
+            )
             return
         key = head.text.lower()
         if key != head.text:
@@ -164,6 +209,15 @@ class _Parser:
             self.warning(line, head.col, f"unknown key '{head.text}' (kept as it is)")
             self.verbatim.append(text.strip())
 
+    def _control_character(self, char: str, line: int, col: int) -> None:
+        if char == "\x00":
+            self.error(line, col, "NUL byte: a .mat file is text, and this looks like a binary file")
+            return
+        hint = "only tab, CR and LF are allowed"
+        if "\x80" <= char <= "\x9f":
+            hint += "; if the file is Windows-1252 text, save it as UTF-8"
+        self.error(line, col, f"control character U+{ord(char):04X} in a text file ({hint})")
+
     def _store(self, slot: str, value: object, line: int, col: int, what: str) -> None:
         if slot in self.first_seen:
             self.warning(
@@ -171,6 +225,7 @@ class _Parser:
             )
         else:
             self.first_seen[slot] = line
+        self.positions[slot] = (line, col)
         if slot.startswith("transform:"):
             _, group, component = slot.split(":")
             self.transforms[group][component] = value
@@ -366,7 +421,20 @@ class _Parser:
             _GROUP_FIELD[g]: Transform(**components) for g, components in self.transforms.items()
         }
         material = Material(**self.values, **transforms, verbatim=tuple(self.verbatim))
-        return ParseResult(material, tuple(self.diagnostics))
+        diagnostics = list(self.diagnostics)
+        if self.first_suppressed is not None:
+            errors, warnings = self.suppressed["error"], self.suppressed["warning"]
+            counts = [f"{n} more {what}{'s' if n != 1 else ''}" for n, what in ((errors, "error"), (warnings, "warning")) if n]
+            diagnostics.append(
+                Diagnostic(
+                    "error" if errors else "warning",
+                    f"{' and '.join(counts)} not shown ({SHOWN_PER_KIND} of each kind are listed; "
+                    "this is where the first one left out is)",
+                    self.source,
+                    *self.first_suppressed,
+                )
+            )
+        return ParseResult(material, tuple(diagnostics))
 
 
 # -- public API ------------------------------------------------------------
@@ -382,15 +450,70 @@ def decode_material_bytes(data: bytes) -> str:
         return data.decode("latin-1")
 
 
+# Files that are often renamed or saved as .mat by mistake, by their first bytes.
+_SIGNATURES = (
+    (b"\x89PNG\r\n\x1a\n", "a PNG image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"GIF8", "a GIF image"),
+    (b"v/1\x01", "an OpenEXR image"),
+    (b"%PDF-", "a PDF document"),
+    (b"PK\x03\x04", "a ZIP archive (or an Office document)"),
+    (b"\x1f\x8b", "a gzip archive"),
+)
+
+
+def _not_text(data: bytes) -> str | None:
+    """Why ``data`` cannot be a material file's text (UTF-16, a known binary
+    format), or None. Other binary data is caught line by line."""
+    for encoding, boms in (("UTF-32", (b"\xff\xfe\x00\x00", b"\x00\x00\xfe\xff")), ("UTF-16", (b"\xff\xfe", b"\xfe\xff"))):
+        if data.startswith(boms):
+            return f"the file is {encoding} text; a .mat file must be UTF-8: save it as UTF-8"
+    # UTF-16 without a BOM: mostly-ASCII text has a NUL in every other byte.
+    sample = data[:4096]
+    pairs = len(sample) // 2
+    if pairs:
+        even, odd = sample[0 : 2 * pairs : 2].count(0), sample[1 : 2 * pairs : 2].count(0)
+        if max(even, odd) > pairs / 2 and min(even, odd) < pairs / 10:
+            return "the file looks like UTF-16 text (a NUL in every other byte); a .mat file must be UTF-8: save it as UTF-8"
+    for signature, what in _SIGNATURES:
+        if data.startswith(signature):
+            return f"this is {what}, not a material definition (a .mat file is text, one 'key values' line per parameter)"
+    return None
+
+
+def _parse_lines(text: str, source: str) -> _Parser:
+    parser = _Parser(source)
+    parser.has_control = _CONTROL.search(text) is not None
+    for number, line in enumerate(_LINE_END.split(text), start=1):
+        parser.statement(line, number, 1)
+    return parser
+
+
 def parse_material(text: str, *, source: str = "<string>") -> ParseResult:
     """Parse a material definition file's text (one parameter per line).
 
     Never raises on bad content: every problem is a diagnostic in the result.
     """
-    parser = _Parser(source)
-    for number, line in enumerate(_LINE_END.split(text), start=1):
-        parser.statement(line, number, 1)
-    return parser.result()
+    return _parse_lines(text, source).result()
+
+
+def find_texture(directory: Path, name: str, file_types) -> Path | None:
+    """The image of texture ``name`` beside a material file in ``directory``:
+    ``NAME.TYPE`` for the last component of the OFML name, as written or in
+    lower case, for each file type in order; None if there is none."""
+    stem = name.split("::")[-1]
+    for file_type in file_types:
+        for candidate in (Path(directory) / f"{stem}.{file_type}", Path(directory) / f"{stem.lower()}.{file_type}"):
+            if candidate.is_file():
+                return candidate
+    return None
+
+
+def missing_texture_message(name: str, file_types) -> str:
+    """The error for a texture :func:`find_texture` does not find."""
+    stem = name.split("::")[-1]
+    wanted = " or ".join(f"{stem}.{t}" for t in file_types)
+    return f"texture image {wanted} not found beside the material"
 
 
 #: Finds the base material of a modifier by its fully qualified name.
@@ -437,19 +560,35 @@ def parse_inline(text: str, *, resolve: Resolver | None = None, source: str = "<
     return parser.result()
 
 
-def load_material(path: str | Path) -> ParseResult:
-    """Read and parse a ``.mat`` file; an unreadable file is an error diagnostic."""
+def load_material(path: str | Path, *, textures: bool = True) -> ParseResult:
+    """Read and parse a ``.mat`` file; an unreadable file is an error diagnostic.
+
+    With ``textures`` (the default), each texture map whose image is not
+    beside the file (see :func:`find_texture`) is an error at its key.
+    """
     path = Path(path)
     try:
-        text = decode_material_bytes(path.read_bytes())
+        data = path.read_bytes()
     except OSError as exc:
         return ParseResult(Material(), (Diagnostic("error", f"cannot read file: {exc.strerror}", str(path)),))
-    return parse_material(text, source=str(path))
+    problem = _not_text(data)
+    if problem is not None:
+        return ParseResult(Material(), (Diagnostic("error", problem, str(path)),))
+    parser = _parse_lines(decode_material_bytes(data), str(path))
+    if textures:
+        for role in sorted(MAP_ROLES, key=lambda r: parser.positions.get(r.name, (0, 0))):  # in line order
+            texture_map = parser.values.get(role.name)
+            # Only the first name: it is the image a render loads.
+            if texture_map is not None and find_texture(path.parent, texture_map.file_names[0], texture_map.file_types) is None:
+                line, col = parser.positions[role.name]
+                parser.error(line, col, missing_texture_message(texture_map.file_names[0], texture_map.file_types))
+    return parser.result()
 
 
-def read_material(path: str | Path) -> Material:
-    """Read a ``.mat`` file; raises :class:`InputError` if it has errors."""
-    result = load_material(path)
+def read_material(path: str | Path, *, textures: bool = True) -> Material:
+    """Read a ``.mat`` file; raises :class:`InputError` if it has errors
+    (with ``textures``, a missing texture image is one; see :func:`load_material`)."""
+    result = load_material(path, textures=textures)
     if not result.ok:
         raise InputError(result.errors)
     return result.material
@@ -473,13 +612,26 @@ class MaterialLibrary:
         raise InputError(Diagnostic("error", f"no file '{file_name}' in {where}", name))
 
 
-def _fmt(x: float) -> str:
+def _fmt(x: float, *, nonzero: bool = False) -> str:
+    """``x`` with the fewest digits that keep it within 1e-4, or within a
+    relative 1e-4 above 1 (``3000.1``, not ``3000.1234``), never with an
+    exponent. With ``nonzero``, a tiny value keeps its first digits instead of
+    becoming 0 (a scale of 0 is invalid)."""
     x = float(x)
-    return str(int(x)) if x.is_integer() and abs(x) < 1e15 else repr(x)
+    if not math.isfinite(x):
+        return repr(x)  # the parser rejects it: write_material() refuses the material
+    magnitude = math.floor(math.log10(abs(x))) if x else 0
+    decimals = 4 - max(magnitude, 0)
+    if nonzero and x and abs(x) < 5e-5:
+        decimals = 4 - magnitude
+    text = f"{x:.{max(decimals, 0)}f}"
+    if "." in text:
+        text = text.rstrip("0").rstrip(".")
+    return "0" if text == "-0" else text
 
 
-def _fmt_all(values) -> str:
-    return " ".join(_fmt(v) for v in values)
+def _fmt_all(values, *, nonzero: bool = False) -> str:
+    return " ".join(_fmt(v, nonzero=nonzero) for v in values)
 
 
 def material_lines(m: Material) -> list[str]:
@@ -516,7 +668,7 @@ def material_lines(m: Material) -> list[str]:
         if t.offset is not None:
             lines.append(f"{prefix}offset {_fmt_all(t.offset)} 0")
         if t.scale is not None:
-            lines.append(f"{prefix}scale {_fmt_all(t.scale)} 0")
+            lines.append(f"{prefix}scale {_fmt_all(t.scale, nonzero=True)} 0")
     lines.extend(m.verbatim)
     return lines
 

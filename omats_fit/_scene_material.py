@@ -19,6 +19,7 @@ from ._color import srgb_to_linear
 from ._diagnostics import Diagnostic, InputError
 from ._convert import omats2_from_omats1
 from ._material import MAP_ROLES_BY_NAME, Mapping, Material
+from ._matfile import find_texture, load_material, missing_texture_message
 
 #: OMATS2 Common parameters by lobe; the ``core`` lobe is always present.
 LOBES: dict[str, tuple[str, ...]] = {
@@ -111,15 +112,18 @@ def _translation(offset) -> np.ndarray:
 
 def image_resolver(mat_file: Path):
     """``resolve_image(name, file_types)`` for maps named in ``mat_file``: the
-    image is ``NAME.TYPE`` (the last component of an OFML name) beside it."""
+    image is ``NAME.TYPE`` (the last component of an OFML name) beside it
+    (:func:`omats_fit._matfile.find_texture`)."""
+    mat_file = Path(mat_file)
+
     def resolve(name: str, file_types) -> Path:
-        stem = name.split("::")[-1]
-        for file_type in file_types:
-            for candidate in (mat_file.parent / f"{stem}.{file_type}", mat_file.parent / f"{stem.lower()}.{file_type}"):
-                if candidate.is_file():
-                    return candidate
-        wanted = " or ".join(f"{stem}.{t}" for t in file_types)
-        raise InputError(Diagnostic("error", f"texture image {wanted} not found beside the material", str(mat_file)))
+        found = find_texture(mat_file.parent, name, file_types)
+        if found is not None:
+            return found
+        message = missing_texture_message(name, file_types)
+        # The loader reports it at the line and column of the key that names it.
+        located = [d for d in load_material(mat_file).errors if d.message == message]
+        raise InputError(located[:1] or Diagnostic("error", message, str(mat_file)))
 
     return resolve
 

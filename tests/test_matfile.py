@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import random
 import string
+import time
 from pathlib import Path
 
 import pytest
@@ -26,6 +29,7 @@ from omats_fit import (
     write_material,
 )
 from omats_fit._material import AUTO_VARIANTS, MAP_ROLES, PARAMETERS
+from omats_fit._matfile import SHOWN_PER_KIND, _fmt, find_texture
 
 EXAMPLES = Path(__file__).parent.parent / "examples" / "materials"
 
@@ -380,16 +384,34 @@ materials = st.builds(
 )
 
 
+def _assert_close(a, b, path="material"):
+    """Equal up to the writer's rounding: 1e-4, or a relative 1e-4 above 1."""
+    if dataclasses.is_dataclass(a):
+        assert type(a) is type(b), path
+        for f in dataclasses.fields(a):
+            _assert_close(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, tuple):
+        assert isinstance(b, tuple) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float):
+        assert abs(a - b) <= 1e-4 * max(1.0, abs(b)), f"{path}: {a} != {b}"
+    else:
+        assert a == b, path
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(materials)
 def test_round_trip_file_and_inline(m):
     text = format_material(m)
     result = parse_material(text)
     assert result.ok, result.errors
-    assert result.material == m
+    _assert_close(result.material, m)
+    assert format_material(result.material) == text  # a second round changes nothing
     assert [w for w in result.warnings if "unknown key" not in w.message and "normalised" not in w.message] == []
     inline = parse_inline(format_inline(m))
-    assert inline.ok and inline.material == m
+    assert inline.ok
+    _assert_close(inline.material, m)
 
 
 def test_write_material_is_atomic_and_validates(tmp_path):
@@ -437,3 +459,182 @@ def test_fuzz_bytes_never_raise(tmp_path_factory, data):
     path = tmp_path_factory.mktemp("fuzz") / "f.mat"
     path.write_bytes(data)
     load_material(path)
+
+
+# -- hostile input: a .mat file is text --------------------------------------
+
+
+def _load(tmp_path, data: bytes, name="f.mat"):
+    path = tmp_path / name
+    path.write_bytes(data)
+    return load_material(path)
+
+
+def test_random_bytes_are_errors_with_line_and_column(tmp_path):
+    result = _load(tmp_path, random.Random(9).randbytes(4000))
+    assert not result.ok
+    assert all(d.severity == "error" for d in result.diagnostics)
+    first = result.errors[0]
+    assert "control character" in first.message or "NUL byte" in first.message
+    assert len({(d.line, d.col) for d in result.errors}) > 1  # located, not all at 1:1
+
+
+def test_png_renamed_to_mat_is_an_error(tmp_path):
+    from PIL import Image
+
+    Image.new("RGB", (4, 4), (200, 10, 10)).save(tmp_path / "red.png")
+    result = _load(tmp_path, (tmp_path / "red.png").read_bytes(), "red.mat")
+    [error] = result.diagnostics
+    assert error.severity == "error" and (error.line, error.col) == (1, 1)
+    assert "this is a PNG image, not a material definition" in error.message
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le", "utf-16-be", "utf-32"])
+def test_utf16_file_is_an_error_asking_for_utf8(tmp_path, encoding):
+    result = _load(tmp_path, "dif 1 1 1\nroughness 0.5\n".encode(encoding))
+    [error] = result.diagnostics
+    assert error.severity == "error" and (error.line, error.col) == (1, 1)
+    assert "UTF-" + encoding[4:6] in error.message and "must be UTF-8" in error.message
+
+
+def test_nul_and_control_characters_are_errors_at_their_column(tmp_path):
+    result = _load(tmp_path, b"dif 1 1 1\nshi 3\x00\nroughness\x1b 0.5\n\tmetallic\t1\n")
+    assert [(d.line, d.col) for d in result.diagnostics] == [(2, 6), (3, 10)]
+    assert "NUL byte" in result.diagnostics[0].message
+    assert "control character U+001B" in result.diagnostics[1].message
+    assert result.material == Material(base_color=(1.0, 1.0, 1.0), metallic=1.0)  # tab is fine
+
+
+def test_control_characters_in_inline_declarations():
+    [error] = parse_inline("$dif 1 1 1;shi 3\x07").diagnostics
+    assert (error.line, error.col) == (1, 17) and "U+0007" in error.message
+
+
+@pytest.mark.parametrize(
+    "line, col, word",
+    [("%%garbage 1 2", 1, "%%garbage"), ("  12.5 3", 3, "12.5"), ("{", 1, "{"), ("dif-x 1", 1, "dif-x"), ("größe 3", 1, "größe")],
+)
+def test_a_line_that_is_not_key_values_is_an_error(line, col, word):
+    result = parse_material("dif 1 1 1\n" + line + "\n", source="m.mat")
+    [error] = result.diagnostics
+    assert (error.severity, error.line, error.col) == ("error", 2, col)
+    assert f"expected a key (letters, digits and '_') followed by its values, got '{word}'" in error.message
+
+
+def test_real_latin1_text_still_reads_but_windows_1252_is_flagged(tmp_path):
+    assert _load(tmp_path, "dif 1 1 1\n# Möbelstoff grün, 5 µm\n".encode("latin-1")).ok
+    [error] = _load(tmp_path, "dif 1 1 1\n# price 5 \u20ac\n".encode("cp1252")).diagnostics
+    assert (error.line, error.col) == (2, 11) and "Windows-1252" in error.message
+
+
+# -- hostile input: a huge file ------------------------------------------------
+
+
+def test_repeated_diagnostics_are_listed_a_few_times_then_counted():
+    text = "dif 1 1 1\n" * 1000 + "".join(f"vendor_{i} 1\n" for i in range(100)) + "roughness 2\n" * 50
+    result = parse_material(text, source="big.mat")
+    shown = result.diagnostics[:-1]
+    assert len(shown) == 3 * SHOWN_PER_KIND
+    summary = result.diagnostics[-1]
+    assert summary.severity == "error"  # errors were left out too
+    assert summary.message.startswith(f"{50 - SHOWN_PER_KIND} more errors and {999 + 100 - 2 * SHOWN_PER_KIND} more warnings not shown")
+    assert (summary.line, summary.col) == (2 + SHOWN_PER_KIND, 1)  # the first one left out
+    assert parse_material("dif 1 1 1\n" * (SHOWN_PER_KIND + 1)).diagnostics[-1].severity == "warning"
+
+
+def test_no_summary_when_nothing_is_left_out():
+    result = parse_material("dif 1 1 1\n" * (SHOWN_PER_KIND + 1))
+    assert len(result.diagnostics) == SHOWN_PER_KIND
+    assert not any("not shown" in d.message for d in result.diagnostics)
+
+
+def test_parse_time_is_linear_in_file_size():
+    lines = ["dif 0.5 0.5 0.5", "Shi 30", "vendor_key 1 2 3", "roughness 2", "tex image png wood", "# comment"]
+    small = "\n".join(lines * 2000)
+    big = "\n".join(lines * 20000)
+
+    def seconds(text):
+        start = time.perf_counter()
+        parse_material(text)
+        return time.perf_counter() - start
+
+    t_small = min(seconds(small) for _ in range(3))
+    t_big = seconds(big)
+    # 10 times the text: about 10 times the time; quadratic would be 100 times.
+    assert t_big < 30 * t_small, (t_small, t_big)
+
+
+# -- numbers are written short ------------------------------------------------
+
+
+def test_numbers_are_written_with_few_digits():
+    m = Material(
+        base_color=(0.7182276571792967, 0.9999999999999999, 9.999999999999557e-05),
+        roughness=0.123456,
+        luminance=3000.123456,
+        shininess=123.456789,
+        refractive_index=1.4500000000000002,
+        transform=Transform(rotate=-0.0, offset=(-1e-7, 2.5), scale=(1e-6, 1e6)),
+    )
+    assert format_material(m).splitlines() == [
+        "dif 0.7182 1 0.0001",
+        "luminance 3000.1",
+        "refraction 1.45",
+        "roughness 0.1235",
+        "shi 123.46",
+        "rotate 0 0 0",
+        "offset 0 2.5 0",
+        "scale 0.000001 1000000 0",  # a tiny scale stays non-zero: 0 is invalid
+    ]
+
+
+@given(st.floats(0.0, 1.0) | st.floats(-1e7, 1e7))
+def test_a_written_number_has_no_exponent_and_keeps_1e4(x):
+    text = _fmt(x)
+    assert "e" not in text.lower()
+    assert abs(float(text) - x) <= 1e-4 * max(1.0, abs(x))
+    assert len(text.split(".")[-1]) <= 4 if "." in text else True
+
+
+# -- textures -------------------------------------------------------------------
+
+
+def test_missing_texture_is_an_error_at_its_key(tmp_path):
+    (tmp_path / "rough.jpg").write_bytes(b"")
+    (tmp_path / "m.mat").write_text("dif 1 1 1\n  bumps png nowhere\nroughness image jpg ::pkg::Rough\ntex image png jpg ::p::gone\n")
+    result = load_material(tmp_path / "m.mat")
+    assert [str(d) for d in result.diagnostics] == [
+        f"{tmp_path / 'm.mat'}:2:3: error: texture image nowhere.png not found beside the material",
+        f"{tmp_path / 'm.mat'}:4:1: error: texture image gone.png or gone.jpg not found beside the material",
+    ]
+    assert find_texture(tmp_path, "::pkg::Rough", ("jpg",)) == tmp_path / "rough.jpg"
+    assert load_material(tmp_path / "m.mat", textures=False).ok
+
+
+def test_render_resolver_reports_a_missing_texture_at_its_key(tmp_path):
+    from omats_fit._scene_material import image_resolver
+
+    (tmp_path / "m.mat").write_text("dif 1 1 1\n\nopacity image png jpg alpha\n")
+    with pytest.raises(InputError) as exc:
+        image_resolver(tmp_path / "m.mat")("alpha", ("png", "jpg"))
+    assert str(exc.value) == f"{tmp_path / 'm.mat'}:3:1: error: texture image alpha.png or alpha.jpg not found beside the material"
+
+
+# Image kinds of spec 2.4: grayscale maps are one channel, normal maps RGB.
+_MAP_MODES = {"metallic_map": "L", "roughness_map": "L", "opacity_map": "L", "normal_map": "RGB", "clearcoat_normal_map": "RGB"}
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.mat")), ids=lambda p: p.name)
+def test_bundled_example_textures_are_shipped(path):
+    from PIL import Image
+
+    result = load_material(path)
+    assert result.errors == []
+    for role, texture_map in result.material.maps().items():
+        image_path = find_texture(path.parent, texture_map.file_names[0], texture_map.file_types)
+        assert image_path is not None, f"{path.name}: {role} {texture_map.file_names[0]} is not shipped"
+        with Image.open(image_path) as image:
+            assert image.format == {"png": "PNG", "jpg": "JPEG"}[image_path.suffix[1:]]
+            w, h = image.size
+            assert w == h and w & (w - 1) == 0 and w <= 256  # small, a power of two (spec 2.2)
+            assert image.mode == _MAP_MODES.get(role, image.mode) and image.mode in ("L", "RGB", "RGBA")
