@@ -212,21 +212,20 @@ class DeferredRenderer(ViewRenderer):
 
     # ---- Evaluation ----
 
-    def _radiance(self, lanes: _Lanes) -> mi.Color3f:
-        """Per pixel, the sample's reflected radiance (no background)."""
+    def _shade(self, lanes: _Lanes) -> mi.Color3f:
+        """Per lane, the BSDF value times its fixed factor."""
         si = dr.gather(mi.SurfaceInteraction3f, lanes.si, lanes.hit)
-        value = si.bsdf().eval(mi.BSDFContext(), si, lanes.wo) * lanes.factor
-        out = dr.zeros(mi.Color3f, lanes.n_pixels)
-        dr.scatter_reduce(dr.ReduceOp.Add, out, value, lanes.pixel)
-        return out
+        return si.bsdf().eval(mi.BSDFContext(), si, lanes.wo) * lanes.factor
 
-    def _image(self, lanes: _Lanes, radiance: mi.Color3f) -> np.ndarray:
-        return _numpy(radiance).reshape(*lanes.shape, 3)
+    def _image(self, lanes: _Lanes, per_lane: mi.Color3f) -> np.ndarray:
+        """Lanes summed into their pixels, (height, width, 3). In NumPy, in
+        lane order: Dr.Jit's parallel atomic sums would not be deterministic."""
+        return _pixel_sum(per_lane, lanes.pixel, lanes.n_pixels).reshape(*lanes.shape, 3)
 
     def render(self, *, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
         """Every view's image: linear RGB arrays (height, width, 3)."""
         with dr.suspend_grad():
-            return [self._image(lanes, self._radiance(lanes)) + lanes.background for lanes in self.lanes]
+            return [self._image(lanes, self._shade(lanes)) + lanes.background for lanes in self.lanes]
 
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
         """Images and their derivatives with respect to each named parameter:
@@ -235,7 +234,7 @@ class DeferredRenderer(ViewRenderer):
         for params, lanes in zip(self.params, self.lanes):
             tangents = self._tangents(params, names)
             with dr.suspend_grad():
-                images.append(self._image(lanes, self._radiance(lanes)) + lanes.background)
+                images.append(self._image(lanes, self._shade(lanes)) + lanes.background)
             grads = [self._tangent_image(params, lanes, key, t) for _, key, t in tangents]
             jacobians.append(_stack_columns(tangents, grads))
         return images, jacobians, _columns(names)
@@ -248,9 +247,9 @@ class DeferredRenderer(ViewRenderer):
         params.update()
         try:
             dr.set_grad(value, type(value)(*tangent) if isinstance(tangent, tuple) else tangent)
-            radiance = self._radiance(lanes)
-            dr.forward_to(radiance)
-            return self._image(lanes, dr.grad(radiance))
+            value = self._shade(lanes)
+            dr.forward_to(value)
+            return self._image(lanes, dr.grad(value))
         finally:
             dr.disable_grad(value)
             params.update()
@@ -276,9 +275,9 @@ def _concat(arrays: list):
 
 
 def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:
-    out = dr.zeros(mi.Color3f, n_pixels)
-    dr.scatter_reduce(dr.ReduceOp.Add, out, value, pixel)
-    return _numpy(out)
+    """Per-lane colours summed per pixel, (n_pixels, 3), deterministically."""
+    index, value = np.asarray(pixel), _numpy(value)
+    return np.stack([np.bincount(index, value[:, c], minlength=n_pixels) for c in range(3)], axis=1)
 
 
 def _numpy(color: mi.Color3f) -> np.ndarray:

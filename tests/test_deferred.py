@@ -1,0 +1,214 @@
+"""Deferred shading (forward/deferred.py) against the path tracer, finite
+differences and itself (determinism)."""
+
+import numpy as np
+import pytest
+
+VALUES = {
+    "base_color": (0.7, 0.35, 0.15),
+    "metallic": 0.3,
+    "roughness": 0.4,
+    "clearcoat": 0.5,
+    "clearcoat_roughness": 0.2,
+    "sheen": 0.4,
+    "sheen_color": (0.9, 0.8, 0.7),
+    "sheen_roughness": 0.5,
+}
+POINT = dict(type="point", position=(3.0, -3.0, 3.0), intensity=(20.0,) * 3)
+LIGHTS = {
+    "point": [POINT, dict(type="point", position=(-3.0, -2.0, 1.0), intensity=(8.0,) * 3)],
+    "spot": [dict(type="spot", position=(2.0, -3.0, 2.0), target=(0.0, 0.0, 0.0), intensity=(20.0,) * 3, cutoff_angle=25.0, beam_width=15.0)],
+    "directional": [dict(type="directional", direction=(-1.0, 1.0, -1.0), irradiance=(3.0,) * 3)],
+    "area": [dict(type="area", position=(2.0, -3.0, 3.0), target=(0.0, 0.0, 0.0), size=1.5, radiance=(8.0,) * 3)],
+    "constant": [dict(type="constant", radiance=(0.5,) * 3)],
+}
+#: Area and environment lights are a fixed quadrature: per-hit noise that
+#: averages out in sums, less so in small blocks (measured p50 0.3 %, p99 2 %
+#: per 4 x 4 block at 128 samples).
+EXACT = ("point", "spot", "directional")
+
+
+def _lights(kind):
+    from forward.rig import Light
+
+    return tuple(Light(**light) for light in LIGHTS[kind])
+
+
+def _sample(shape):
+    from forward.rig import Sample
+
+    return {
+        "sphere": Sample("sphere", radius=1.0),
+        "cube": Sample("cube", size=1.4),
+        "cylinder": Sample("cylinder", radius=0.8, height=1.4),
+        "plane": Sample("plane", size=2.0, normal=(0.0, -1.0, 0.3)),
+    }[shape]
+
+
+def _camera(kind="perspective", size=32):
+    from forward.rig import Camera
+
+    return Camera(type=kind, position=(0.0, -4.0, 1.2), fov=34.0, half_width=1.3, width=size, height=size)
+
+
+def _pair(sample, view, bsdf, spp=1024, **kw):
+    """Deferred and path-traced images of one view."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import ViewRenderer
+
+    deferred = DeferredRenderer(sample, [view], bsdf, **{"subpixels": 4, **kw})
+    path = ViewRenderer(sample, [view], bsdf)
+    reference = np.mean([path.render(spp=spp, seed=s)[0] for s in range(4)], axis=0)
+    return deferred, deferred.render()[0], reference
+
+
+def _blocks(image, n=4):
+    h, w = image.shape[:2]
+    return image[: h // n * n, : w // n * n].reshape(h // n, n, w // n, n, -1).mean(axis=(1, 3))
+
+
+def _compare(deferred, image, reference, block_tol, sum_tol=3e-3):
+    """Channel sums over the pixels the fit uses (inside the silhouette, eroded
+    by a pixel, as the fit's weights), and the 95th percentile of the error of
+    4 x 4 blocks: what remains is subpixel aliasing of sharp highlights and
+    face edges (it falls as 1/k: measured 0.35 %, 0.17 %, 0.07 % in sums at
+    k = 2, 4, 8) and the reference's own noise."""
+    from skimage.morphology import disk, erosion
+
+    whole = erosion(deferred.lanes[0].coverage > 0.999, disk(1)).astype(bool)
+    sums = image[whole].sum(axis=0) / reference[whole].sum(axis=0) - 1
+    assert np.all(np.abs(sums) < sum_tol), sums
+    inside = _blocks(whole[..., None].astype(float))[..., 0] > 0.999
+    a, b = _blocks(image), _blocks(reference)
+    lit = inside[..., None] & (b > 0.02 * b.max())
+    assert lit.sum() > 10
+    error = np.percentile(np.abs(a - b)[lit] / b[lit], 95)
+    assert error < block_tol, error
+
+
+@pytest.mark.parametrize("lights", ["point", "spot", "directional", "area", "constant"])
+def test_matches_path_tracer_under_each_light(variant, lights):
+    from forward.render import View, omats2_bsdf
+
+    view = View(_camera(), _lights(lights))
+    deferred, image, reference = _pair(_sample("sphere"), view, omats2_bsdf(VALUES), n_light_samples=256)
+    _compare(deferred, image, reference, block_tol=1e-2 if lights in EXACT else 3e-2)
+
+
+@pytest.mark.parametrize("shape", ["cube", "cylinder", "plane"])
+@pytest.mark.parametrize("camera", ["perspective", "orthographic"])
+def test_matches_path_tracer_on_each_shape(variant, shape, camera):
+    from forward.render import View, omats2_bsdf
+
+    view = View(_camera(camera), _lights("point"))
+    # The cube's top face is seen at a grazing angle, a strip a few pixels
+    # tall whose edge pixels alias most.
+    _compare(*_pair(_sample(shape), view, omats2_bsdf(VALUES)), block_tol=1.5e-2 if shape == "cube" else 1e-2)
+
+
+def test_matches_path_tracer_on_a_mesh_with_shadows(variant, tmp_path):
+    """An OBJ box under a light from the side: faces that face away are black."""
+    from forward.render import View, omats2_bsdf
+    from forward.rig import Sample
+
+    corners = [(x, y, z) for x in (-0.7, 0.7) for y in (-0.7, 0.7) for z in (-0.7, 0.7)]
+    faces = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
+    obj = tmp_path / "box.obj"
+    obj.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) + "".join(f"f {a} {b} {c}\nf {a} {c} {d}\n" for a, b, c, d in faces))
+    view = View(_camera(), _lights("point"))
+    _compare(*_pair(Sample("mesh", file=obj), view, omats2_bsdf(VALUES)), block_tol=1e-2)
+
+
+def test_omats1_matches_path_tracer(variant):
+    from forward.render import View, omats1_bsdf
+
+    bsdf = omats1_bsdf({"dif": (0.5, 0.3, 0.2), "spe": (0.4, 0.4, 0.4), "shi": 30.0, "reflection": 0.0, "tra": 0.0})
+    view = View(_camera(), _lights("point"))
+    _compare(*_pair(_sample("sphere"), view, bsdf), block_tol=1e-2)
+
+
+def test_texture_map_matches_path_tracer(variant, tmp_path):
+    """A roughness map (an omats_map texture) is read through the hit's uv.
+    A smooth ramp: sharp texture edges would alias like face edges."""
+    from forward.render import View, omats2_bsdf
+    from omats_fit._photos import write_image
+
+    ramp = np.broadcast_to(np.linspace(0.1, 0.9, 16)[None, :, None], (16, 16, 3))
+    write_image(tmp_path / "r.png", ramp, encoding="linear")
+    bsdf = omats2_bsdf({"base_color": (0.6, 0.5, 0.4), "metallic": 0.0})
+    bsdf["roughness"] = {"type": "omats_map", "kind": "gray", "filename": str(tmp_path / "r.png"), "mapping": "import"}
+    view = View(_camera(), _lights("point"))
+    _compare(*_pair(_sample("sphere"), view, bsdf), block_tol=1e-2)
+
+
+@pytest.fixture(scope="module")
+def renderer(variant):
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+
+    views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"), crop=(2, 3, 18, 16))]
+    return DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES), n_light_samples=16)
+
+
+NAMES = ["base_color", "metallic", "roughness", "clearcoat", "clearcoat_roughness", "sheen", "sheen_color", "sheen_roughness"]
+
+
+@pytest.mark.parametrize("where", ["interior", "low", "high"])
+def test_jacobian_matches_central_differences(renderer, where):
+    from forward.render import COLOR_PARAMETERS
+
+    # Near a bound, colour channels differ: max3(sheen_color) has no
+    # derivative where two channels tie.
+    edge = {"interior": None, "low": (0.002, 0.004, 0.003), "high": (0.998, 0.996, 0.997)}[where]
+    values = dict(VALUES)
+    if edge is not None:
+        values.update({n: edge if n in COLOR_PARAMETERS else edge[0] for n in NAMES})
+    renderer.set(values)
+    images, jacobians, columns = renderer.jacobian(NAMES)
+    assert len(columns) == 12
+    h = 1e-3
+    col = 0
+    for name in NAMES:
+        for c in range(3 if name in COLOR_PARAMETERS else 1):
+            def at(delta):
+                v = dict(values)
+                if name in COLOR_PARAMETERS:
+                    v[name] = tuple(x + delta * (i == c) for i, x in enumerate(values[name]))
+                else:
+                    v[name] = values[name] + delta
+                renderer.set(v)
+                return renderer.render()
+            up, down = at(h), at(-h)
+            for view in range(2):
+                fd = (up[view] - down[view]) / (2 * h)
+                analytic = jacobian = jacobians[view][..., col]
+                assert np.all(np.isfinite(jacobian)) and np.all(np.isfinite(images[view]))
+                scale = max(np.abs(fd).max(), 1e-3)
+                assert np.abs(fd - analytic).max() < 2e-2 * scale, (name, c, view)
+            col += 1
+    renderer.set(VALUES)
+
+
+def test_bounds_are_finite(renderer):
+    """Roughness 0, every weight at 0 and at 1, black and white colours."""
+    from forward.render import COLOR_PARAMETERS
+
+    for edge in (0.0, 1.0):
+        renderer.set({n: (edge,) * 3 if n in COLOR_PARAMETERS else edge for n in NAMES})
+        images, jacobians, _ = renderer.jacobian(NAMES)
+        for a in (*images, *jacobians):
+            assert np.all(np.isfinite(a))
+    renderer.set(VALUES)
+
+
+def test_deterministic(renderer):
+    first = renderer.render()
+    renderer.set({**VALUES, "roughness": 0.7})
+    renderer.render()
+    renderer.set(VALUES)
+    for a, b in zip(first, renderer.render()):
+        np.testing.assert_array_equal(a, b)
+    j1 = renderer.jacobian(["roughness"])[1]
+    j2 = renderer.jacobian(["roughness"])[1]
+    for a, b in zip(j1, j2):
+        np.testing.assert_array_equal(a, b)
