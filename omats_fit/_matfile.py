@@ -55,7 +55,6 @@ from ._material import (
 
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
 _INTEGER = re.compile(r"[+-]?\d+\Z")
-_TOKEN = re.compile(r"\S+")
 _LINE_END = re.compile(r"\r\n|\r|\n")
 _KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 # C0 controls but tab (line ends never reach a statement), DEL and C1 controls.
@@ -170,13 +169,19 @@ class _Parser:
         if control:
             self._control_character(control.group(), line, col0 + control.start())
             return
-        tokens = [_Token(m.group(), col0 + m.start()) for m in _TOKEN.finditer(text)]
-        if not tokens:
+        stripped = text.strip()
+        if not stripped:
             return
+        if stripped.startswith("#"):
+            self.verbatim.append(stripped)
+            return
+        # str.split() and find(): several times faster than a regex per word on a huge file.
+        tokens, pos = [], 0
+        for word in stripped.split():
+            pos = text.find(word, pos)
+            tokens.append(_Token(word, col0 + pos))
+            pos += len(word)
         head = tokens[0]
-        if head.text.startswith("#"):
-            self.verbatim.append(text.strip())
-            return
         if not _KEY.match(head.text):
             shown = head.text if len(head.text) <= 20 else head.text[:20] + "..."
             self.error(
