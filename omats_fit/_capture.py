@@ -18,9 +18,32 @@ import numpy as np
 from forward.rig import CAMERA_TYPES, LIGHT_TYPES, SHAPES, Camera, Light, Sample
 
 from ._diagnostics import Diagnostic, InputError
+from ._photos import MAX_PIXELS
 
 CAPTURE_FILE = "capture.toml"
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".hdr")
+
+#: |exposure| in EV at most: 2^64 (1.8e19) is far beyond any real exposure
+#: difference (starlight to sunlight is about 40 EV), so more is a typo; and
+#: 2^EV overflows float64 from EV 1024 on.
+MAX_EV = 64.0
+#: Light quantities (W/sr, W/m^2, W/(sr m^2)) at most: the sun's radiance is
+#: about 2e7 W/(sr m^2); a render of more, squared in the loss, nears float32's
+#: 3.4e38.
+MAX_LIGHT = 1e12
+#: Coordinates (metres) at most: Mitsuba works in float32 (7 digits) and its
+#: cameras see no farther than FAR_CLIP, so a larger rig cannot be rendered.
+MAX_COORDINATE = 1e6
+#: Lengths (metres) and scale factors at least / at most: a micrometre is
+#: below what float32 resolves in a rig a few metres wide.
+MIN_LENGTH, MAX_LENGTH = 1e-6, 1e6
+#: Mitsuba's default far clipping distance (metres): nothing farther is seen.
+FAR_CLIP = 1e4
+#: Narrowest perspective field of view (degrees): long telephoto lenses reach
+#: about 1 degree; below 0.01 neighbouring float32 camera rays coincide.
+MIN_FOV = 0.01
+#: A spot light's cone (degrees): Mitsuba's spot lights one hemisphere at most.
+MAX_CUTOFF = 90.0
 
 _LIGHT_KEYS = {
     "point": {"position", "intensity"},
@@ -64,7 +87,16 @@ class Capture:
 
 
 def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond a float's range
+        return False
+
+
+def _fmt(v) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in v) + ")"
 
 
 class _Checker:
@@ -74,49 +106,66 @@ class _Checker:
         self.source = source
         self.lines = text.splitlines()
 
-    def locate(self, key: str, after: int = 0) -> int:
+    def locate(self, key: str, table: int = 0) -> int:
+        """The line of ``key``: in the table whose header is at line ``table``
+        (up to the next header; the header's line if the key is not there,
+        as for a default), or anywhere when ``table`` is 0 (else line 1)."""
         pattern = re.compile(rf'^\s*(\[+\s*)?"?{re.escape(key)}"?\s*(=|\])')
-        for number, line in enumerate(self.lines[after:], start=after + 1):
+        for number, line in enumerate(self.lines[table:], start=table + 1):
+            if table and re.match(r"^\s*\[", line):
+                return table
             if pattern.match(line):
                 return number
-        return 1
+        return table or 1
 
     def locate_table(self, where: str) -> int:
-        """The line of the n-th ``[[name]]`` header named in ``where``, else 1."""
-        m = re.match(r"\[\[(\w+)\]\] #(\d+)", where)
-        if not m:
-            return 1
-        headers = [i for i, line in enumerate(self.lines, 1) if re.match(rf"^\s*\[\[\s*{m[1]}\s*\]\]", line)]
-        n = int(m[2])
-        return headers[n - 1] if n <= len(headers) else 1
+        """The line of the table header that ``where`` names (``[camera]``,
+        ``[[photo]] #2``, ``[[photo]] #2 [[photo.light]] #1``), else 0."""
+        line = 0
+        for m in re.finditer(r"(\[\[?)([\w.]+)\]\]?(?: #(\d+))?", where):
+            name, n = re.escape(m[2]), int(m[3] or 1)
+            header = rf"^\s*\[\[\s*{name}\s*\]\]" if m[1] == "[[" else rf"^\s*\[\s*{name}\s*\]"
+            found = [i for i, text in enumerate(self.lines[line:], line + 1) if re.match(header, text)]
+            if n > len(found):
+                return line
+            line = found[n - 1]
+        return line
 
     def fail(self, where: str, key: str, message: str, *, line: int | None = None):
-        if line is None:  # search from the table's own header on
-            line = self.locate(key, after=self.locate_table(where) - 1)
-        raise InputError(Diagnostic("error", f"{where}: {message}", str(self.source), line))
+        if line is None:
+            line = self.locate(key, self.locate_table(where))
+        raise InputError(Diagnostic("error", f"{where}: {message}", str(self.source), line or 1))
 
     def keys(self, table: dict, allowed: set[str], where: str) -> None:
         for key in table:
             if key not in allowed:
                 self.fail(where, key, f"unknown key '{key}'; expected one of {', '.join(sorted(allowed))}")
 
-    def number(self, table, key, where, default, *, minimum=None, positive=False):
+    def number(self, table, key, where, default, *, minimum=None, maximum=None, positive=False):
         value = table.get(key, default)
         if not _is_number(value):
             self.fail(where, key, f"'{key}' must be a number, got {value!r}")
         if positive and value <= 0:
             self.fail(where, key, f"'{key}' must be positive, got {value!r}")
         if minimum is not None and value < minimum:
-            self.fail(where, key, f"'{key}' must be at least {minimum}, got {value!r}")
+            self.fail(where, key, f"'{key}' must be at least {minimum:g}, got {value!r}")
+        if maximum is not None and value > maximum:
+            self.fail(where, key, f"'{key}' must be at most {maximum:g}, got {value!r}")
         return float(value)
 
-    def integer(self, table, key, where, default):
+    def length(self, table, key, where, default):
+        """A positive length or scale factor, within what float32 resolves."""
+        return self.number(table, key, where, default, minimum=MIN_LENGTH, maximum=MAX_LENGTH)
+
+    def integer(self, table, key, where, default, *, maximum=None):
         value = table.get(key, default)
         if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
             self.fail(where, key, f"'{key}' must be a positive integer, got {value!r}")
+        if maximum is not None and value > maximum:
+            self.fail(where, key, f"'{key}' must be at most {maximum}, got {value!r}")
         return value
 
-    def vector(self, table, key, where, default, *, nonnegative=False, nonzero=False):
+    def vector(self, table, key, where, default, *, nonnegative=False, nonzero=False, bound=MAX_COORDINATE):
         value = table.get(key, default)
         if value is None:
             self.fail(where, key, f"missing required key '{key}' (a list of 3 numbers)", line=self.locate_table(where))
@@ -128,8 +177,10 @@ class _Checker:
             self.fail(where, key, f"'{key}' must be a list of 3 numbers, got {value!r}")
         if nonnegative and min(value) < 0:
             self.fail(where, key, f"'{key}' must not be negative, got {value!r}")
-        if nonzero and not any(value):
-            self.fail(where, key, f"'{key}' must not be the zero vector")
+        if max(abs(v) for v in value) > bound:
+            self.fail(where, key, f"'{key}' must have components of at most {bound:g} in size, got {value!r}")
+        if nonzero and math.hypot(*value) < MIN_LENGTH:
+            self.fail(where, key, f"'{key}' must not be the zero vector (its length must be at least {MIN_LENGTH:g})")
         return tuple(float(v) for v in value)
 
     def choice(self, table, key, where, default, choices):
@@ -148,9 +199,13 @@ class _Checker:
         if not isinstance(value, str) or not value:
             self.fail(where, key, f"'{key}' must be a file name, got {value!r}")
         path = self.source.parent / value
-        if must_exist and path.is_dir():
+        try:
+            is_dir, is_file = path.is_dir(), path.is_file()
+        except (OSError, ValueError) as exc:  # a name too long, or with a NUL
+            self.fail(where, key, f"'{key}' is not a usable file name: {getattr(exc, 'strerror', None) or exc}")
+        if must_exist and is_dir:
             self.fail(where, key, f"'{value}' is a directory, not a file")
-        if must_exist and not path.is_file():
+        if must_exist and not is_file:
             self.fail(where, key, f"file '{value}' not found (looked for {path})")
         return path
 
@@ -176,14 +231,81 @@ def _sample(c: _Checker, t: dict) -> Sample:
     d = Sample()
     return Sample(
         shape=shape,
-        radius=c.number(t, "radius", where, d.radius, positive=True),
+        radius=c.length(t, "radius", where, d.radius),
         center=c.vector(t, "center", where, list(d.center)),
-        size=c.number(t, "size", where, d.size, positive=True),
-        height=c.number(t, "height", where, d.height, positive=True),
+        size=c.length(t, "size", where, d.size),
+        height=c.length(t, "height", where, d.height),
         normal=c.vector(t, "normal", where, list(d.normal), nonzero=True),
         file=c.file(t, "file", where, required=shape == "mesh"),
-        scale=c.number(t, "scale", where, d.scale, positive=True),
+        scale=c.length(t, "scale", where, d.scale),
     )
+
+
+def _bounding_sphere(sample: Sample) -> tuple[np.ndarray, float] | None:
+    """Centre and radius of a sphere around the sample; None for a mesh (its
+    extent is known only once Mitsuba loads it)."""
+    radius = {
+        "sphere": sample.radius,
+        "cube": sample.size * math.sqrt(3) / 2,
+        "cylinder": math.hypot(sample.radius, sample.height / 2),
+        "plane": sample.size / math.sqrt(2),
+    }.get(sample.shape)
+    return None if radius is None else (np.array(sample.center), radius)
+
+
+def _inside(sample: Sample, point) -> bool:
+    """Whether ``point`` lies inside the (solid) sample; a plane has no inside,
+    and a mesh is not looked into."""
+    d = np.subtract(point, sample.center)
+    if sample.shape == "sphere":
+        return float(np.linalg.norm(d)) < sample.radius
+    if sample.shape == "cube":  # axis-aligned, as forward.scene builds it
+        return float(np.max(np.abs(d))) < sample.size / 2
+    if sample.shape == "cylinder":  # along z
+        return math.hypot(d[0], d[1]) < sample.radius and abs(d[2]) < sample.height / 2
+    return False
+
+
+def _check_view(c: _Checker, camera: Camera, sample: Sample, where: str) -> None:
+    """Refuse a camera inside the sample, or one that cannot see it: the
+    sample's bounding sphere wholly outside the view frustum. The side of the
+    image that ``fov_axis`` (or ``half_width``) does not fix is checked only
+    once the camera's width and height are known."""
+    if _inside(sample, camera.position):
+        c.fail(where, "position", f"the camera at {_fmt(camera.position)} is inside the sample")
+    bounds = _bounding_sphere(sample)
+    if bounds is None:
+        return
+    center, radius = bounds
+    forward = np.subtract(camera.target, camera.position)
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, camera.up)
+    right = right / np.linalg.norm(right)
+    up = np.cross(right, forward)
+    d = center - np.array(camera.position)
+    x, y, z = float(d @ right), float(d @ up), float(d @ forward)
+    aspect = camera.height / camera.width if camera.width and camera.height else None  # height / width
+    outside = z < -radius or float(np.linalg.norm(d)) - radius > FAR_CLIP
+    if camera.type == "perspective":
+        t = math.tan(math.radians(camera.fov / 2))
+        tx, ty = (t, None if aspect is None else t * aspect) if camera.fov_axis == "x" else (
+            None if aspect is None else t / aspect,
+            t,
+        )
+        for offset, tangent in ((x, tx), (y, ty)):
+            if tangent is not None:  # the distance to the side plane of the frustum through the camera
+                outside |= (abs(offset) - z * tangent) / math.hypot(1.0, tangent) > radius
+    else:
+        half = (camera.half_width, None if aspect is None else camera.half_width * aspect)
+        for offset, extent in zip((x, y), half):
+            outside |= extent is not None and abs(offset) > extent + radius
+    if outside:
+        c.fail(
+            where,
+            "target",
+            f"the camera at {_fmt(camera.position)} looking at {_fmt(camera.target)} cannot see the sample "
+            f"(about {_fmt(center)}, radius {radius:g}): it is outside the field of view",
+        )
 
 
 def _camera(c: _Checker, t: dict, where: str, base: Camera) -> Camera:
@@ -193,23 +315,23 @@ def _camera(c: _Checker, t: dict, where: str, base: Camera) -> Camera:
         position=c.vector(t, "position", where, list(base.position)),
         target=c.vector(t, "target", where, list(base.target)),
         up=c.vector(t, "up", where, list(base.up), nonzero=True),
-        fov=c.number(t, "fov", where, base.fov, positive=True),
+        fov=c.number(t, "fov", where, base.fov, minimum=MIN_FOV),
         fov_axis=c.choice(t, "fov_axis", where, base.fov_axis, ("x", "y")),
-        half_width=c.number(t, "half_width", where, base.half_width, positive=True),
-        width=c.integer(t, "width", where, base.width) if "width" in t else base.width,
-        height=c.integer(t, "height", where, base.height) if "height" in t else base.height,
+        half_width=c.length(t, "half_width", where, base.half_width),
+        width=c.integer(t, "width", where, base.width, maximum=MAX_PIXELS) if "width" in t else base.width,
+        height=c.integer(t, "height", where, base.height, maximum=MAX_PIXELS) if "height" in t else base.height,
     )
     if camera.fov >= 180:
         c.fail(where, "fov", f"'fov' must be below 180 degrees, got {camera.fov}")
     view = np.subtract(camera.target, camera.position)
-    if not view.any():
+    if np.linalg.norm(view) < MIN_LENGTH:
         c.fail(where, "target", "'target' must differ from 'position'")
     elif np.linalg.norm(np.cross(view, camera.up)) < 1e-9 * np.linalg.norm(view) * np.linalg.norm(camera.up):
         c.fail(where, "up", "'up' must not be parallel to the viewing direction (target - position)")
     return camera
 
 
-def _light(c: _Checker, t: dict, where: str) -> Light:
+def _light(c: _Checker, t: dict, where: str, sample: Sample) -> Light:
     kind = c.choice(t, "type", where, None, LIGHT_TYPES)
     c.keys(t, _LIGHT_KEYS[kind] | {"type"}, f"{where} (type {kind})")
     d = Light(kind)
@@ -220,7 +342,7 @@ def _light(c: _Checker, t: dict, where: str) -> Light:
         elif key == "direction":
             values[key] = c.vector(t, key, where, None, nonzero=True)
         elif key in ("intensity", "irradiance", "radiance"):
-            values[key] = c.vector(t, key, where, None, nonnegative=True)
+            values[key] = c.vector(t, key, where, None, nonnegative=True, bound=MAX_LIGHT)
         elif key == "file":
             values[key] = c.file(t, key, where)
         elif key == "to_world":
@@ -231,12 +353,52 @@ def _light(c: _Checker, t: dict, where: str) -> Light:
                 )
                 if not ok:
                     c.fail(where, key, "'to_world' must be a 4x4 matrix (4 lists of 4 numbers)")
+                if np.max(np.abs(m)) > MAX_COORDINATE or abs(np.linalg.det(np.array(m, float))) < 1e-12:
+                    c.fail(where, key, f"'to_world' must be invertible, with entries of at most {MAX_COORDINATE:g} in size")
                 values[key] = tuple(tuple(float(v) for v in row) for row in m)
-        else:  # cutoff_angle, beam_width, size, scale
-            values[key] = c.number(t, key, where, getattr(d, key), positive=True)
-    if kind in ("spot", "area") and values["position"] == values["target"]:
+        elif key == "cutoff_angle":
+            values[key] = c.number(t, key, where, d.cutoff_angle, positive=True, maximum=MAX_CUTOFF)
+        elif key == "beam_width":  # read after cutoff_angle, below
+            continue
+        elif key == "scale":  # an envmap's factor on its radiance
+            values[key] = c.number(t, key, where, d.scale, positive=True, maximum=MAX_LIGHT)
+        else:  # size
+            values[key] = c.length(t, key, where, getattr(d, key))
+    if kind == "spot":
+        # Mitsuba's default beam width is 3/4 of the cutoff angle (15 of 20 degrees).
+        cutoff = values["cutoff_angle"]
+        beam = values["beam_width"] = c.number(t, "beam_width", where, 0.75 * cutoff, positive=True)
+        if beam > cutoff:
+            c.fail(where, "beam_width", f"'beam_width' ({beam:g}) must not exceed 'cutoff_angle' ({cutoff:g})")
+    if kind in ("spot", "area") and np.linalg.norm(np.subtract(values["position"], values["target"])) < MIN_LENGTH:
         c.fail(where, "target", f"a {kind} light's 'target' must differ from its 'position'")
+    if "position" in values and _inside(sample, values["position"]):
+        c.fail(where, "position", f"the {kind} light at {_fmt(values['position'])} is inside the sample")
     return dataclasses.replace(d, **values)
+
+
+def _read_toml(source: Path) -> tuple[str, dict]:
+    """The text (a UTF-8 byte order mark dropped, as editors on Windows write
+    it) and its TOML data; an InputError located in the file otherwise."""
+    data = source.read_bytes()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise InputError(
+            Diagnostic("error", f"not UTF-8 text: byte 0x{data[exc.start]:02x} cannot be decoded", str(source), line, col)
+        ) from None
+    try:
+        return text, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        # Python 3.11's message ends in "(at line L, column C)"; 3.14 adds attributes.
+        m = re.search(r"\(at line (\d+), column (\d+)\)$", str(exc))
+        line, col = (int(m[1]), int(m[2])) if m else (1, 1)
+        message = str(exc)[: m.start()].strip() if m else str(exc)
+        raise InputError(Diagnostic("error", f"invalid TOML: {message}", str(source), line, col)) from None
+    except RecursionError:
+        raise InputError(Diagnostic("error", "invalid TOML: arrays or tables nested too deeply", str(source))) from None
 
 
 def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture:
@@ -249,20 +411,14 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
     if not source.is_file():
         what = "directory" if path.is_dir() else "path"
         raise InputError(Diagnostic("error", f"no {CAPTURE_FILE} in this {what}", str(path)))
-    text = source.read_bytes().decode("utf-8", errors="replace")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        # Python 3.11's message ends in "(at line L, column C)"; 3.14 adds attributes.
-        m = re.search(r"\(at line (\d+), column (\d+)\)$", str(exc))
-        line, col = (int(m[1]), int(m[2])) if m else (1, 1)
-        message = str(exc)[: m.start()].strip() if m else str(exc)
-        raise InputError(Diagnostic("error", f"invalid TOML: {message}", str(source), line, col)) from None
+    text, data = _read_toml(source)
     c = _Checker(source, text)
     c.keys(data, {"sample", "camera", "light", "photo"}, "top level")
     sample = _sample(c, c.table(data, "sample", "top level"))
     camera = _camera(c, c.table(data, "camera", "top level"), "[camera]", Camera(width=0, height=0))
-    lights = tuple(_light(c, t, f"[[light]] #{i + 1}") for i, t in enumerate(c.tables(data, "light", "top level")))
+    lights = tuple(
+        _light(c, t, f"[[light]] #{i + 1}", sample) for i, t in enumerate(c.tables(data, "light", "top level"))
+    )
     photos = []
     for i, t in enumerate(c.tables(data, "photo", "top level")):
         where = f"[[photo]] #{i + 1}"
@@ -271,22 +427,30 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
         if file.suffix.lower() not in PHOTO_SUFFIXES:
             c.fail(where, "file", f"'{file.name}': unsupported image type; expected {', '.join(PHOTO_SUFFIXES)}")
         exposure = t.get("exposure", 0.0)
-        if exposure != "fit" and not _is_number(exposure):
-            c.fail(where, "exposure", f"'exposure' must be a number (EV) or \"fit\", got {exposure!r}")
-        exposure = exposure if exposure == "fit" else float(exposure)
+        if exposure != "fit":
+            if not _is_number(exposure):
+                c.fail(where, "exposure", f"'exposure' must be a number (EV) or \"fit\", got {exposure!r}")
+            if abs(exposure) > MAX_EV:
+                c.fail(where, "exposure", f"'exposure' must be within +-{MAX_EV:g} EV, got {exposure!r}")
+            exposure = float(exposure)
         photo_lights = lights
         if "light" in t:
             photo_lights = tuple(
-                _light(c, lt, f"{where} [[photo.light]] #{j + 1}") for j, lt in enumerate(c.tables(t, "light", where))
+                _light(c, lt, f"{where} [[photo.light]] #{j + 1}", sample)
+                for j, lt in enumerate(c.tables(t, "light", where))
             )
+        photo_camera = _camera(c, c.table(t, "camera", where), f"{where} [photo.camera]", camera)
+        _check_view(c, photo_camera, sample, f"{where} [photo.camera]" if "camera" in t else "[camera]")
         photos.append(
             Photo(
                 file=file,
-                camera=_camera(c, c.table(t, "camera", where), f"{where} [photo.camera]", camera),
+                camera=photo_camera,
                 lights=photo_lights,
                 mask=c.file(t, "mask", where, required=False),
                 encoding=c.choice(t, "encoding", where, None, (None, "srgb", "linear")),
                 exposure=exposure,
             )
         )
+    if not photos:  # the rig's camera is the one rendered
+        _check_view(c, camera, sample, "[camera]")
     return Capture(source.parent, sample, camera, lights, tuple(photos))

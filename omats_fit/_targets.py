@@ -15,10 +15,14 @@ from forward.scene import coverage
 
 from ._capture import Capture, Photo
 from ._diagnostics import Diagnostic, InputError
-from ._photos import check_aspect, read_photo, resample
+from ._photos import check_aspect, noise_sd, read_photo, resample
 
 #: Longest image side the fit renders at, by default.
 DEFAULT_RESOLUTION = 128
+#: The shortest image side the fit accepts: the silhouette is eroded by a
+#: pixel and cropped with a margin of one, so a smaller image leaves the sample
+#: a handful of pixels at best, too few to tell shading from highlight.
+MIN_FIT_SIDE = 8
 
 
 @dataclass(frozen=True)
@@ -27,6 +31,16 @@ class Target:
 
     ``image`` and ``weight`` cover ``view.crop`` (x, y, width, height) of the
     ``view.camera`` image. ``fit_gain`` marks photos whose exposure is unknown.
+
+    Censored pixels keep their weight; these say what they mean:
+
+    * ``clipped`` (bool, like ``image``; None for float photos): the channel
+      was at the photo's clip level, so the true value is at least ``image``.
+    * ``floor``: a channel at 0 says only that the true value is at most this
+      (the linear value of one quantisation step, times the exposure gain;
+      0 for float photos).
+    * ``noise``: the noise standard deviation of one pixel of ``image``, in its
+      units (quantisation and sensor noise, see :func:`omats_fit._photos.noise_sd`).
     """
 
     name: str
@@ -34,6 +48,9 @@ class Target:
     image: np.ndarray
     weight: np.ndarray
     fit_gain: bool = False
+    clipped: np.ndarray | None = None
+    floor: float = 0.0
+    noise: float = 0.0
 
 
 def fitting_camera(camera: Camera, width: int, height: int, resolution: int) -> Camera:
@@ -58,41 +75,63 @@ def crop_box(weight: np.ndarray, margin: int = 1) -> tuple[int, int, int, int]:
     return (x0, y0, x1 - x0, y1 - y0)
 
 
+def _error(path, message: str) -> InputError:
+    return InputError(Diagnostic("error", message, str(path)))
+
+
 def _photo_target(capture: Capture, photo: Photo, resolution: int) -> Target:
-    image = read_photo(photo.file, encoding=photo.encoding)
-    h, w = image.weight.shape
+    full = read_photo(photo.file, encoding=photo.encoding)
+    h, w = full.weight.shape
     camera = photo.camera
     if camera.width and camera.height:
-        check_aspect(photo.file, image, camera.width, camera.height)
+        check_aspect(photo.file, full, camera.width, camera.height)
     else:
         camera = dataclasses.replace(camera, width=w, height=h)
     camera = fitting_camera(camera, w, h, resolution)
-    image = resample(image, camera.width, camera.height)
-    weight = image.weight * silhouette_weight(capture.sample, camera)
+    if min(camera.width, camera.height) < MIN_FIT_SIDE:
+        raise _error(
+            photo.file,
+            f"photo is too small: {w} x {h} px, fitted at {camera.width} x {camera.height}; "
+            f"need at least {MIN_FIT_SIDE} px on the shorter side (a larger photo or --resolution)",
+        )
+    image = resample(full, camera.width, camera.height)
+    silhouette = silhouette_weight(capture.sample, camera)
+    if not silhouette.any():
+        raise _error(photo.file, "the sample covers no whole pixel of this photo: it is out of view or too small in it")
+    weight = image.weight * silhouette
     if photo.mask is not None:
-        mask = read_photo(photo.mask, encoding="linear")
+        mask = read_photo(photo.mask, encoding="linear", allow_black=True)
         check_aspect(photo.mask, mask, w, h)
+        if not np.any(mask.rgb[..., 0] > 0.5):
+            raise _error(photo.mask, "the mask excludes every pixel (none is above half of full scale)")
         mask = resample(mask, camera.width, camera.height)
         weight = weight * (mask.rgb[..., 0] > 0.5)
+        if not weight.any():
+            raise _error(photo.mask, "the mask excludes every pixel of the sample")
     if not weight.any():
-        raise InputError(
-            Diagnostic("error", "no usable pixel: the sample is not in view, masked out or saturated", str(photo.file))
-        )
+        raise _error(photo.file, "no usable pixel on the sample")
     if not np.any(image.rgb[weight > 0] > 0):
-        raise InputError(Diagnostic("error", "the sample is black in this photo: there is nothing to fit", str(photo.file)))
+        raise _error(photo.file, "the sample is black in this photo: there is nothing to fit")
     gain = 1.0 if photo.exposure == "fit" else 2.0 ** float(photo.exposure)
     x, y, cw, ch = crop = crop_box(weight)
+    with np.errstate(over="ignore"):  # refused just below
+        target = image.rgb[y : y + ch, x : x + cw] * np.float32(gain)
+    if not np.all(np.isfinite(target)):
+        raise _error(photo.file, f"the photo times 2^exposure ({gain:.3g}) overflows: lower the exposure")
     return Target(
         name=photo.file.stem,
         view=View(camera, photo.lights, crop),
-        image=image.rgb[y : y + ch, x : x + cw] * gain,
+        image=target,
         weight=weight[y : y + ch, x : x + cw],
         fit_gain=photo.exposure == "fit",
+        clipped=None if image.clipped is None else image.clipped[y : y + ch, x : x + cw],
+        floor=image.floor * gain,
+        noise=noise_sd(full, image, weight > 0) * gain,
     )
 
 
 def photo_targets(capture: Capture, *, resolution: int = DEFAULT_RESOLUTION) -> list[Target]:
     """A :class:`Target` for every ``[[photo]]`` of the capture."""
     if not capture.photos:
-        raise InputError(Diagnostic("error", "the capture lists no [[photo]]", str(capture.path / "capture.toml")))
+        raise _error(capture.path / "capture.toml", "the capture lists no [[photo]]")
     return [_photo_target(capture, photo, resolution) for photo in capture.photos]

@@ -145,14 +145,18 @@ def test_a_capture_may_have_no_light(tmp_path):
 # -- photos -----------------------------------------------------------------
 
 
-def test_png_is_linearised_and_saturation_has_no_weight(tmp_path):
+def test_png_is_linearised_and_clipped_channels_are_marked_not_dropped(tmp_path):
     data = np.zeros((4, 4, 3), np.uint8)
     data[..., :] = 128
     data[0, 0] = (255, 10, 10)
+    data[0, 1] = (253, 252, 0)  # 253 / 255 >= 0.99: clipped too
     Image.fromarray(data).save(tmp_path / "p.png")
     photo = read_photo(tmp_path / "p.png")
     assert photo.rgb[1, 1, 0] == pytest.approx(0.21586, abs=1e-4)  # sRGB 128/255 decoded
-    assert photo.weight[0, 0] == 0 and photo.weight[1:, 1:].min() == 1
+    assert photo.weight.min() == 1  # clipped pixels are data: "at least this"
+    assert photo.clipped.shape == (4, 4, 3) and photo.clipped.dtype == bool
+    assert np.argwhere(photo.clipped).tolist() == [[0, 0, 0], [0, 1, 0]]
+    assert photo.floor == pytest.approx((1 / 255) / 12.92)  # sRGB 1/255 decoded: "0 means at most this"
 
 
 def test_16_bit_linear_png(tmp_path):
@@ -269,3 +273,203 @@ def test_bad_photo_keys(tmp_path):
     )
     with pytest.raises(InputError, match="'to_world' must be a 4x4 matrix"):
         load_capture(tmp_path)
+
+
+# -- issue 9: corrupt files, odd capture.toml values, clearer messages -------
+
+
+def _random_photo(path, size=64):
+    data = (np.random.default_rng(1).random((size, size, 3)) * 255).astype(np.uint8)
+    if path.suffix == ".exr":
+        _exr(path, data / 255.0)
+    else:
+        Image.fromarray(data).save(path)
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _bad_marker(path):  # a restart marker in the middle of the scan: libjpeg notices
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 2] = b"\xff\xd5"
+    path.write_bytes(bytes(data))
+
+
+def _bad_filter(path):  # garbage in a PNG's compressed rows
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 64] = np.random.default_rng(2).integers(0, 256, 64, dtype=np.uint8).tobytes()
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "name, damage",
+    [("t.jpg", _truncate), ("t.png", _truncate), ("t.exr", _truncate), ("m.jpg", _bad_marker), ("f.png", _bad_filter)],
+)
+def test_truncated_or_corrupt_photo_is_refused_quietly(tmp_path, capfd, name, damage):
+    path = tmp_path / name
+    _random_photo(path)
+    damage(path)
+    with pytest.raises(InputError, match=re.escape(f"{path}:1:1: error: cannot decode image")) as exc:
+        read_photo(path)
+    assert "\n" not in str(exc.value)  # one line, not libpng's three
+    assert capfd.readouterr().err == ""  # nothing of libpng's or libjpeg's own on the terminal
+
+
+def test_utf8_byte_order_mark_is_accepted(tmp_path):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    _capture(tmp_path)
+    text = (tmp_path / "capture.toml").read_bytes()
+    (tmp_path / "capture.toml").write_bytes(b"\xef\xbb\xbf" + text)
+    assert load_capture(tmp_path).sample.radius == 1.0
+
+
+def test_text_that_is_not_utf8_is_located(tmp_path):
+    (tmp_path / "capture.toml").write_bytes(b'[sample]\nshape = "sph\xe9re"\n')
+    with pytest.raises(InputError, match=r"capture.toml:2:13: error: not UTF-8 text: byte 0xe9"):
+        load_capture(tmp_path)
+
+
+def _line_of(tmp_path, marker):
+    lines = (tmp_path / "capture.toml").read_text().splitlines()
+    return max(i for i, text in enumerate(lines, 1) if marker in text)
+
+
+@pytest.mark.parametrize(
+    "rig_change, extra, message, marker",
+    [
+        (None, "exposure = 200\n", "[[photo]] #1: 'exposure' must be within +-64 EV, got 200", "exposure"),
+        (None, "exposure = 5000\n", "'exposure' must be within +-64 EV, got 5000", "exposure"),
+        (None, "exposure = -1e400\n", "'exposure' must be a number (EV)", "exposure"),
+        (("[20.0, 20.0, 20.0]", "[1e300, 1e300, 1e300]"), "", "[[light]] #1: 'intensity' must have components of at most 1e+12", "intensity"),
+        (("fov = 30.0", "fov = 30.0\nwidth = 0"), "", "[camera]: 'width' must be a positive integer, got 0", "width"),
+        (("fov = 30.0", "fov = 30.0\nheight = 16385"), "", "[camera]: 'height' must be at most 16384, got 16385", "height"),
+        (("fov = 30.0", "fov = 1e-9"), "", "[camera]: 'fov' must be at least 0.01", "fov"),
+        (("radius = 1.0", "radius = 1e-300"), "", "[sample]: 'radius' must be at least 1e-06", "radius"),
+        (("[0.0, -4.0, 0.0]", "[0.0, -1e300, 0.0]"), "", "[camera]: 'position' must have components of at most 1e+06", "position = [0.0, -1e300"),
+    ],
+)
+def test_out_of_range_values_name_the_file_and_line(tmp_path, rig_change, extra, message, marker):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace(*rig_change) if rig_change else RIG
+    (tmp_path / "capture.toml").write_text(rig + f'\n[[photo]]\nfile = "front.exr"\n{extra}')
+    with pytest.raises(InputError) as exc:
+        load_capture(tmp_path)
+    [d] = exc.value.diagnostics
+    assert message in d.message
+    assert d.source == str(tmp_path / "capture.toml") and d.line == _line_of(tmp_path, marker)
+
+
+SPOT = '\n[[light]]\ntype = "spot"\nposition = [1.0, -2.0, 1.0]\nintensity = [5.0, 5.0, 5.0]\n'
+
+
+@pytest.mark.parametrize(
+    "angles, message, marker",
+    [
+        ("cutoff_angle = 0.0\n", "'cutoff_angle' must be positive", "cutoff_angle"),
+        ("cutoff_angle = 120.0\n", "'cutoff_angle' must be at most 90", "cutoff_angle"),
+        ("cutoff_angle = 30.0\nbeam_width = 40.0\n", "'beam_width' (40) must not exceed 'cutoff_angle' (30)", "beam_width"),
+        ("beam_width = -1.0\n", "'beam_width' must be positive", "beam_width"),
+        ("beam_width = 25.0\n", "'beam_width' (25) must not exceed 'cutoff_angle' (20)", "beam_width"),  # the default cutoff
+    ],
+)
+def test_spot_light_angles(tmp_path, angles, message, marker):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    with pytest.raises(InputError) as exc:
+        load_capture(_capture(tmp_path, SPOT + angles))
+    [d] = exc.value.diagnostics
+    assert d.message.startswith("[[light]] #2: ") and message in d.message
+    assert d.line == _line_of(tmp_path, marker)
+
+
+def test_spot_light_beam_defaults_within_its_cutoff(tmp_path):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    spot = load_capture(_capture(tmp_path, SPOT + "cutoff_angle = 10.0\n")).lights[1]
+    assert (spot.cutoff_angle, spot.beam_width) == (10.0, 7.5)  # Mitsuba's default: 3/4 of the cutoff
+    spot = load_capture(_capture(tmp_path, SPOT + "cutoff_angle = 90.0\nbeam_width = 90.0\n")).lights[1]
+    assert (spot.cutoff_angle, spot.beam_width) == (90.0, 90.0)
+
+
+@pytest.mark.parametrize(
+    "rig_change, extra, message, marker",
+    [
+        (("[0.0, -4.0, 0.0]", "[0.0, -0.5, 0.2]"), "", "[camera]: the camera at (0, -0.5, 0.2) is inside the sample", "position = [0.0, -0.5"),
+        (("fov = 30.0", "fov = 30.0\ntarget = [0.0, -8.0, 0.0]"), "", "[camera]: the camera at (0, -4, 0) looking at (0, -8, 0) cannot see the sample", "target"),
+        (("fov = 30.0", "fov = 30.0\ntarget = [3.0, -3.0, 0.0]"), "", "cannot see the sample", "target"),  # 45 degrees off, fov 30
+        (("[3.0, -3.0, 3.0]", "[0.1, 0.2, -0.3]"), "", "[[light]] #1: the point light at (0.1, 0.2, -0.3) is inside the sample", "position = [0.1"),
+        (None, "[photo.camera]\nposition = [0.0, 8.0, 0.0]\ntarget = [0.0, 16.0, 0.0]\n", "[[photo]] #1 [photo.camera]: the camera at (0, 8, 0)", "target = [0.0, 16.0"),
+        (None, '[[photo.light]]\ntype = "spot"\nposition = [0.0, 0.0, 0.5]\nintensity = [1.0, 1.0, 1.0]\n', "[[photo]] #1 [[photo.light]] #1: the spot light at (0, 0, 0.5) is inside", "position = [0.0, 0.0, 0.5]"),
+    ],
+)
+def test_cameras_and_lights_must_be_outside_and_see_the_sample(tmp_path, rig_change, extra, message, marker):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace(*rig_change) if rig_change else RIG
+    (tmp_path / "capture.toml").write_text(rig + f'\n[[photo]]\nfile = "front.exr"\n{extra}')
+    with pytest.raises(InputError) as exc:
+        load_capture(tmp_path)
+    [d] = exc.value.diagnostics
+    assert message in d.message
+    assert d.line == _line_of(tmp_path, marker)
+
+
+@pytest.mark.parametrize(
+    "camera",
+    [
+        "position = [0.0, -4.0, 0.0]\ntarget = [1.3, 0.0, 0.0]",  # the sphere at the image's left edge (fov 30)
+        "position = [0.0, -3.0, 0.0]\ntarget = [0.0, 0.0, 2.5]\nfov = 60.0\nfov_axis = \"y\"",
+        "type = \"orthographic\"\nposition = [1.9, -4.0, 0.0]\nhalf_width = 1.0",
+        "position = [0.0, 0.0, 5.0]\nup = [0.0, 1.0, 0.0]",  # from above
+    ],
+)
+def test_a_camera_that_sees_the_sample_in_part_is_fine(tmp_path, camera):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace("position = [0.0, -4.0, 0.0]\nfov = 30.0", camera)
+    assert load_capture(_capture(tmp_path, rig=rig)).photos[0].camera.position
+
+
+def test_orthographic_camera_beside_the_sample(tmp_path):
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace("position = [0.0, -4.0, 0.0]\nfov = 30.0", 'type = "orthographic"\nposition = [2.1, -4.0, 0.0]\ntarget = [2.1, 0.0, 0.0]\nhalf_width = 1.0')
+    with pytest.raises(InputError, match=r"\[camera\]: .* cannot see the sample"):
+        load_capture(_capture(tmp_path, rig=rig))
+
+
+def test_a_camera_beside_a_sample_above_its_image_is_refused_once_the_size_is_known(tmp_path):
+    # Seen along x the frustum is 30 degrees wide; its height depends on the
+    # image's aspect ratio, so a sample above a wide image is refused only
+    # once width and height are given.
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace("fov = 30.0", "fov = 30.0\ntarget = [0.0, 0.0, -2.0]")
+    assert load_capture(_capture(tmp_path, rig=rig))
+    with pytest.raises(InputError, match="cannot see the sample"):
+        load_capture(_capture(tmp_path, rig=rig.replace("fov = 30.0", "fov = 30.0\nwidth = 400\nheight = 100")))
+
+
+def test_a_tiny_photo_or_resolution_says_so(tmp_path, variant):
+    from omats_fit._targets import photo_targets
+
+    Image.fromarray(np.full((1, 1, 3), 128, np.uint8)).save(tmp_path / "p.png")
+    capture = load_capture(_capture(tmp_path, photo="p.png"))
+    with pytest.raises(InputError, match=r"p.png:1:1: error: photo is too small: 1 x 1 px, fitted at 1 x 1; need at least 8 px"):
+        photo_targets(capture)
+    Image.fromarray(np.full((64, 64, 3), 128, np.uint8)).save(tmp_path / "p.png")
+    with pytest.raises(InputError, match="photo is too small: 64 x 64 px, fitted at 4 x 4"):
+        photo_targets(capture, resolution=4)
+    assert photo_targets(capture, resolution=8)[0].view.camera.width == 8
+
+
+def test_an_all_zero_mask_says_it_excludes_every_pixel(tmp_path, variant):
+    from omats_fit._targets import photo_targets
+
+    Image.fromarray(np.full((32, 32, 3), 128, np.uint8)).save(tmp_path / "p.png")
+    Image.fromarray(np.zeros((32, 32), np.uint8)).save(tmp_path / "m.png")
+    (tmp_path / "capture.toml").write_text(RIG + '\n[[photo]]\nfile = "p.png"\nmask = "m.png"\n')
+    with pytest.raises(InputError, match=r"m.png:1:1: error: the mask excludes every pixel"):
+        photo_targets(load_capture(tmp_path))
+    corner = np.zeros((32, 32), np.uint8)
+    corner[:2, :2] = 255  # off the sample
+    Image.fromarray(corner).save(tmp_path / "m.png")
+    with pytest.raises(InputError, match=r"m.png:1:1: error: the mask excludes every pixel of the sample"):
+        photo_targets(load_capture(tmp_path))
