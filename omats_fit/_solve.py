@@ -166,6 +166,15 @@ class JaxResidual:
     def __call__(self, theta: jax.Array) -> jax.Array:
         return self._fn(theta)
 
+    def reset(self, residual_fn: ResidualFn, jacobian_fn: JacobianFn) -> None:
+        """Point this object at another problem of the same shape: a step
+        compiled around it then serves that problem too (see :func:`solve`)."""
+        self.residual_fn, self.jacobian_fn = residual_fn, jacobian_fn
+        self.n_renders = self.n_jacobians = 0
+        self.best = None
+        self._residual_cache.clear()
+        self._jacobian_cache = None
+
     # ---- NumPy level: counting, caching, best so far ----
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
@@ -336,6 +345,7 @@ def solve(
     time_limit: float | None = None,
     callback: Callable[[int, float, np.ndarray], None] | None = None,
     stall: tuple[int, float] | None = None,
+    x_scale: str | None = None,
 ) -> SolveResult:
     """Minimise ``0.5 * sum(residual_fn(theta)**2)`` with an optimistix solver.
 
@@ -381,13 +391,16 @@ def solve(
         less than ``rtol`` (relative) over the last ``k`` steps: for objectives
         with sampling noise, where optimistix's own test asks for more
         precision than the noise allows. ``None`` turns this off. (Default: None)
+    x_scale : {"jac", None}, optional
+        ``"jac"`` solves in ``theta`` scaled by the column norms of the Jacobian
+        at ``theta0`` (as scipy's ``least_squares(x_scale="jac")``); results are
+        returned in ``theta``. (Default: None)
 
     Returns
     -------
     SolveResult
         The best point evaluated, the per-step trace and the call counts.
     """
-    optimiser = _make_solver(solver, rtol, atol)
     theta0 = np.asarray(theta0, dtype=np.float64)
     if theta0.ndim != 1 or not np.all(np.isfinite(theta0)):
         raise ValueError(
@@ -397,41 +410,33 @@ def solve(
         raise ValueError(f"solve(): max_steps must be at least 1, got {max_steps}")
 
     start = time.perf_counter()
-    residual = JaxResidual(residual_fn, jacobian_fn, n_residuals=None)
-    residual.jacobian(theta0)
-    if residual.best is None:
+    r0, jac0 = jacobian_fn(theta0)
+    r0, jac0 = np.asarray(r0, dtype=np.float64), np.asarray(jac0, dtype=np.float64)
+    if not np.all(np.isfinite(r0)):
         raise ValueError("solve(): the residuals at theta0 are not all finite")
+    scale = _column_scale(jac0) if x_scale == "jac" else np.ones(theta0.size)
+    y0 = theta0 * scale
 
-    if isinstance(optimiser, optx.AbstractMinimiser):
+    def scaled_residuals(y):
+        return residual_fn(y / scale)
 
-        def fn(theta, args):
-            r = residual(theta)
-            return 0.5 * jnp.dot(r, r), None
+    def scaled_jacobian(y):
+        if np.array_equal(y, y0):  # the start, evaluated above
+            return r0, jac0 / scale
+        r, jac = jacobian_fn(y / scale)
+        return r, np.asarray(jac) / scale
 
-        f_struct = jax.ShapeDtypeStruct((), jnp.float64)
-    else:
-
-        def fn(theta, args):
-            return residual(theta), None
-
-        f_struct = jax.ShapeDtypeStruct((residual.n_residuals,), jnp.float64)
-
-    options: dict = {}
-    tags: frozenset = frozenset()
-    y = jnp.asarray(theta0)
-    state = optimiser.init(fn, y, None, options, f_struct, None, tags)
-    # As optimistix's own loop does: only the array part of the state changes
-    # between steps, so the static part is closed over and the step compiles once.
+    cached = _compiled_step(solver, rtol, atol, theta0.size, r0.size)
+    residual, fn = cached.residual, cached.fn
+    residual.reset(scaled_residuals, scaled_jacobian)
+    residual.jacobian(y0)
+    optimiser = cached.optimiser
+    y = jnp.asarray(y0)
+    state = optimiser.init(fn, y, None, {}, cached.f_struct, None, frozenset())
     dynamic, static = eqx.partition(state, eqx.is_array)
-
-    @eqx.filter_jit
-    def step(y, dynamic):
-        state = eqx.combine(dynamic, static)
-        y, state, _ = optimiser.step(fn, y, None, options, state, tags)
-        terminate, result = optimiser.terminate(fn, y, None, options, state, tags)
-        finite = jnp.all(jnp.isfinite(y))
-        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
-        return y, eqx.filter(state, eqx.is_array), terminate, result
+    if cached.step is None:
+        cached.step = _make_step(optimiser, fn, static)
+    step = cached.step
 
     trace = []
     converged = False
@@ -442,7 +447,7 @@ def solve(
         elapsed = time.perf_counter() - start
         trace.append({"time_s": elapsed, "step": n, "loss": best.loss})
         if callback is not None:
-            callback(n, best.loss, best.theta.copy())
+            callback(n, best.loss, best.theta / scale)
         if result != optx.RESULTS.successful:
             reason = optx.RESULTS[result]
             break
@@ -462,7 +467,7 @@ def solve(
 
     best = residual.best
     return SolveResult(
-        theta=best.theta,
+        theta=best.theta / scale,
         loss=best.loss,
         steps=n,
         converged=converged,
@@ -471,8 +476,73 @@ def solve(
         n_renders=residual.n_renders,
         n_jacobians=residual.n_jacobians,
         residuals=best.residuals,
-        jacobian=best.jacobian,
+        jacobian=None if best.jacobian is None else best.jacobian * scale,
     )
+
+
+def _column_scale(jac: np.ndarray) -> np.ndarray:
+    """Moré's scaling: the solver sees ``theta`` times the column norms of the
+    first Jacobian, so ``J^T J`` has a unit diagonal and Levenberg-Marquardt's
+    initial damping is on the scale of every parameter (unscaled, a faint
+    parameter creeps by tiny gradient steps). The floor keeps a barely visible
+    parameter from being magnified into wild steps."""
+    norms = np.linalg.norm(jac, axis=0)
+    return np.maximum(norms, 1e-2 * max(float(norms.max(initial=0.0)), 1e-30))
+
+
+@dataclasses.dataclass
+class _CompiledStep:
+    optimiser: object
+    residual: JaxResidual
+    fn: Callable
+    f_struct: object
+    step: Callable | None
+
+
+#: One compiled solver step per (solver, tolerances, parameters, residuals):
+#: a fit solves many problems of the same shape, and compiling a step costs
+#: about 0.3 s. Each entry's ``residual`` is re-pointed at the problem at hand.
+_STEPS: dict[tuple, _CompiledStep] = {}
+
+
+def _compiled_step(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> _CompiledStep:
+    key = (solver, rtol, atol, n_params, n_residuals)
+    if key in _STEPS:
+        return _STEPS[key]
+    optimiser = _make_solver(solver, rtol, atol)
+    residual = JaxResidual(lambda t: None, lambda t: None, n_residuals=n_residuals)
+    if isinstance(optimiser, optx.AbstractMinimiser):
+
+        def fn(theta, args):
+            r = residual(theta)
+            return 0.5 * jnp.dot(r, r), None
+
+        f_struct = jax.ShapeDtypeStruct((), jnp.float64)
+    else:
+
+        def fn(theta, args):
+            return residual(theta), None
+
+        f_struct = jax.ShapeDtypeStruct((n_residuals,), jnp.float64)
+    _STEPS[key] = _CompiledStep(optimiser, residual, fn, f_struct, None)
+    return _STEPS[key]
+
+
+def _make_step(optimiser, fn, static) -> Callable:
+    """One solver step, jitted. As optimistix's own loop does, only the array
+    part of the state is an argument; the static part (functions, shapes) is
+    the same for every problem of one shape, so it is closed over."""
+
+    @eqx.filter_jit
+    def step(y, dynamic):
+        state = eqx.combine(dynamic, static)
+        y, state, _ = optimiser.step(fn, y, None, {}, state, frozenset())
+        terminate, result = optimiser.terminate(fn, y, None, {}, state, frozenset())
+        finite = jnp.all(jnp.isfinite(y))
+        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
+        return y, eqx.filter(state, eqx.is_array), terminate, result
+
+    return step
 
 
 # ---- Uncertainty ----

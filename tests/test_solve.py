@@ -468,3 +468,41 @@ def test_stall_stops_a_solve_that_no_longer_gains():
     trace = [e["loss"] for e in loose.trace]
     assert trace[-4] - trace[-1] <= 0.1 * trace[-4]  # the rule that stopped it
     assert loose.loss == pytest.approx(tight.loss, rel=0.1)  # and little was lost by stopping
+
+
+@pytest.mark.parametrize("solver", ["lm", "gn"])
+def test_a_compiled_step_serves_every_problem_of_its_shape(solver):
+    """The second problem of one shape reuses the first one's compiled step,
+    and gets exactly what a fresh compilation gives."""
+    import time
+
+    def box_for(target):
+        box = exp_black_box()
+        box.target = exp_model(target)
+        return box
+
+    _solve._STEPS.clear()
+    t0 = time.perf_counter()
+    first = _solve.solve(box_for(TRUE_EXP).residual, box_for(TRUE_EXP).jacobian, THETA0_EXP, solver=solver)
+    t_first = time.perf_counter() - t0
+    other = np.array([1.5, 0.8, 0.2])
+    t0 = time.perf_counter()
+    reused = _solve.solve(box_for(other).residual, box_for(other).jacobian, THETA0_EXP, solver=solver)
+    t_reused = time.perf_counter() - t0
+    assert len(_solve._STEPS) == 1
+    _solve._STEPS.clear()
+    fresh = _solve.solve(box_for(other).residual, box_for(other).jacobian, THETA0_EXP, solver=solver)
+    np.testing.assert_array_equal(reused.theta, fresh.theta)
+    assert reused.steps == fresh.steps
+    np.testing.assert_allclose(first.theta, TRUE_EXP, rtol=1e-6)
+    np.testing.assert_allclose(reused.theta, other, rtol=1e-6)
+    assert t_reused < t_first  # no second compilation
+
+
+def test_jacobian_scaling_gives_the_same_answer():
+    box = exp_black_box()
+    plain = _solve.solve(box.residual, box.jacobian, THETA0_EXP)
+    scaled = _solve.solve(box.residual, box.jacobian, THETA0_EXP, x_scale="jac")
+    np.testing.assert_allclose(scaled.theta, plain.theta, rtol=1e-6)
+    assert scaled.jacobian.shape == plain.jacobian.shape
+    np.testing.assert_allclose(scaled.jacobian, box.jacobian(scaled.theta)[1], rtol=1e-6)
