@@ -24,7 +24,7 @@ from ._material import Material
 from ._scene_material import LOBES, linear_values
 from ._targets import Target, crop_box, silhouette_weight
 
-CONVERT_RIG = Path(__file__).resolve().parent.parent / "configs" / "convert_rig.toml"
+from ._constants import CONVERT_RIG  # omats_fit/data/convert_rig.toml, package data
 #: Samples per pixel of the OMATS1 renders that stand in for photos.
 REFERENCE_SPP = 256
 

@@ -1,28 +1,64 @@
 """The fit report (contract in DESIGN.md): JSON, a plot of loss against run
-time, and per photo a side-by-side image (photo | fitted render | residual)."""
+time, and per photo a labelled comparison (photo | fitted render | residual).
+
+The pictures' names derive from the report's: ``REPORT_loss.png`` and
+``REPORT_<photo>.png``, or ``REPORT_<n>_<photo>.png`` for every photo when two
+photos share a name or one is called ``loss`` (:func:`report_paths`).
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from ._color import linear_to_srgb, srgb_to_linear
+from ._io import atomic_write, atomic_write_text
 
-from ._color import srgb_to_linear  # noqa: E402
-from ._fit import FitResult  # noqa: E402
-from ._io import atomic_write, atomic_write_text  # noqa: E402
-from ._photos import write_image  # noqa: E402
-from ._targets import Target  # noqa: E402
+if TYPE_CHECKING:
+    from ._fit import FitResult
+    from ._targets import Target
+
+#: Colours in reports are sRGB-encoded, as in a .mat file (spec 2.2).
+COLOR_ENCODING = "srgb"
+ROUGHNESS_ENCODING = "perceptual: the GGX alpha is roughness^2 (as in glTF and Mitsuba's principled BSDF)"
+#: Each panel of a comparison image is at least this many pixels wide or high.
+PANEL_PX = 256
+
+
+def report_paths(report: Path, photo_names: list[str]) -> tuple[Path, list[Path]]:
+    """The loss plot's path and each photo's comparison image's path."""
+    report = Path(report)
+    folded = [n.casefold() for n in photo_names]
+    numbered = len(set(folded)) < len(folded) or "loss" in folded
+    names = [f"{i}_{n}" if numbered else n for i, n in enumerate(photo_names, 1)]
+    return report.with_name(f"{report.stem}_loss.png"), [report.with_name(f"{report.stem}_{n}.png") for n in names]
+
+
+def linear_values(values: dict) -> dict:
+    """The material with linear colours and the GGX alphas, for renderers that
+    take those (Mitsuba's plugins, glTF's linear colour factors)."""
+    from ._scene_material import COLOR_NAMES
+
+    linear = {
+        k: [float(c) for c in srgb_to_linear(np.asarray(v))] if k in COLOR_NAMES else v for k, v in values.items()
+    }
+    for name in ("roughness", "clearcoat_roughness", "sheen_roughness"):
+        if name in values:
+            linear[name.replace("roughness", "alpha")] = float(values[name]) ** 2
+    return linear
 
 
 def report_dict(result: FitResult, **extra) -> dict:
     """The report's JSON object."""
+    optional = {name: getattr(result, name) for name in ("renderer", "verdict") if getattr(result, name, None) is not None}
     return {
         "material": result.values,
+        "color_encoding": COLOR_ENCODING,
+        "roughness_encoding": ROUGHNESS_ENCODING,
+        "linear": linear_values(result.values),
         "fitted": result.fitted,
         "left_out": result.left_out,
         "uncertainty": result.uncertainty,
@@ -34,50 +70,125 @@ def report_dict(result: FitResult, **extra) -> dict:
         "steps": result.steps,
         "stop_reason": result.reason,
         **({"exposure_gain": result.gain} if result.gain is not None else {}),
+        **optional,
         **extra,
     }
 
 
-def write_report(path: Path, result: FitResult, targets: list[Target], **extra) -> list[Path]:
-    """Write the JSON report and its pictures; returns every file written."""
+def write_report(path: Path, result: FitResult, targets: list[Target], *, staged=None, **extra) -> list[Path]:
+    """Write the JSON report and its pictures; returns every file written.
+
+    ``staged(final)`` gives the path to write ``final`` to for now
+    (:meth:`omats_fit._outputs.Staging.path`); by default the file itself."""
+    staged = staged or (lambda p: p)
     path = Path(path)
-    atomic_write_text(path, json.dumps(report_dict(result, **extra), indent=2) + "\n")
-    written = [path, plot_trace(path.with_name(path.stem + "_loss.png"), result.trace)]
-    for target, render in zip(targets, result.renders):
-        out = path.with_name(f"{path.stem}_{target.name}.png")
-        write_image(out, side_by_side(target, render))
-        written.append(out)
-    return written
+    loss_plot, comparisons = report_paths(path, [t.name for t in targets])
+    atomic_write_text(staged(path), json.dumps(report_dict(result, **extra), indent=2) + "\n")
+    plot_trace(staged(loss_plot), result.trace)
+    for target, render, out in zip(targets, result.renders, comparisons):
+        plot_comparison(staged(out), target, render)
+    return [path, loss_plot, *comparisons[: len(result.renders)]]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _phase_runs(trace: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The trace cut where its phase changes: (phase, entries) in order."""
+    runs: list[tuple[str, list[dict]]] = []
+    for entry in trace:
+        phase = entry.get("phase", "fit")
+        if not runs or runs[-1][0] != phase:
+            runs.append((phase, []))
+        runs[-1][1].append(entry)
+    return runs
 
 
 def plot_trace(path: Path, trace: list[dict]) -> Path:
-    """Loss against wall time, one colour per phase, log scale."""
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
-    phases = list(dict.fromkeys(e.get("phase", "fit") for e in trace))
-    for phase in phases:
-        points = [(e["time_s"], e["loss"]) for e in trace if e.get("phase", "fit") == phase]
+    """Loss against wall time on a log scale, one colour per phase, each
+    phase's start marked and named (phases differ in resolution and samples
+    per pixel, so the loss may jump between them)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    colors: dict[str, str] = {}
+    for phase, entries in _phase_runs(trace):
+        points = [(e["time_s"], e["loss"]) for e in entries if e["loss"] > 0]
+        if not points:
+            continue
+        if phase not in colors:
+            colors[phase] = f"C{len(colors) % 10}"
         t, loss = zip(*points)
-        ax.plot(t, loss, "o-" if len(points) > 1 else "o", ms=3, label=phase)
+        ax.plot(t, loss, "o-", ms=3, color=colors[phase], label=phase if phase not in ax.get_legend_handles_labels()[1] else None)
+        ax.axvline(t[0], color=colors[phase], ls=":", lw=0.8)
+        ax.annotate(phase, (t[0], 1.0), xycoords=("data", "axes fraction"), rotation=90, va="top", ha="right",
+                    fontsize=7, color=colors[phase], xytext=(-2, -2), textcoords="offset points")
     ax.set_yscale("log")
     ax.set_xlabel("wall time (s)")
     ax.set_ylabel("loss (mean squared log error)")
+    ax.set_title("Loss by phase (phases differ in resolution and samples per pixel)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if colors:
+        ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     plt.close(fig)
     return path
 
 
-def side_by_side(target: Target, render: np.ndarray) -> np.ndarray:
-    """Linear RGB: photo | render | |render - photo| as a heat map (0 to the
-    photo's 99th percentile / 4), all within the fitted window."""
-    photo = target.image
+def residual_map(target: Target, render: np.ndarray) -> np.ndarray:
+    """Each pixel's share of the loss (height, width), NaN outside the mask:
+    the squared residual of the fit's objective averaged over the channels,
+    so that its mean over the photo's pixels is the photo's loss."""
+    from ._fit import Objective, Packing
+
     mask = target.weight > 0
-    error = np.abs(render - photo).mean(axis=2)
-    scale = max(float(np.percentile(photo[mask], 99)) / 4, 1e-6)
-    heat = plt.get_cmap("inferno")(np.clip(error / scale, 0, 1))[..., :3]
-    heat = np.where(mask[..., None], heat, 0.15)
-    # The heat map's colours are display colours: decode so write_image's sRGB encoding restores them.
-    gap = np.ones((photo.shape[0], 2, 3))
-    return np.concatenate([photo, gap, render, gap, srgb_to_linear(heat)], axis=1)
+    residuals = Objective(None, [target], Packing([], False), {}, 0, 0).residual_parts([render], 1.0)[0]
+    per_pixel = np.square(residuals).reshape(-1, 3).sum(axis=1) * mask.sum()
+    heat = np.full(mask.shape, np.nan)
+    heat[mask] = per_pixel
+    return heat
+
+
+def _display(image: np.ndarray, scale: float, k: int) -> np.ndarray:
+    """Linear RGB to sRGB for display, scaled, each pixel k x k."""
+    shown = linear_to_srgb(np.clip(image * scale, 0.0, 1.0))
+    return np.repeat(np.repeat(shown, k, axis=0), k, axis=1)
+
+
+def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
+    """Photo | fitted render | residual heat map with its colour bar, each
+    panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling)."""
+    plt = _pyplot()
+    photo, render = target.image, np.asarray(render)
+    h, w = photo.shape[:2]
+    k = max(1, -(-PANEL_PX // max(h, w)))
+    mask = target.weight > 0
+    bright = float(np.percentile(photo[mask], 99)) if mask.any() else 1.0
+    scale = 1.0 / bright if bright > 1.0 else 1.0  # HDR photos: their 99th percentile shown white
+    heat = residual_map(target, render)
+    panel = 3.2 * max(1.0, max(h, w) * k / (100 * 3.2))
+    fig, axes = plt.subplots(1, 3, figsize=(3 * panel + 1.2, panel * h / w + 0.8), dpi=100, layout="constrained")
+    note = f" (x{scale:.3g} for display)" if scale != 1.0 else ""
+    for ax, image, title in ((axes[0], photo, "photo" + note), (axes[1], render, "fit" + note)):
+        ax.imshow(_display(image, scale, k), interpolation="nearest")
+        ax.set_title(title, fontsize=10)
+    cmap = plt.get_cmap("inferno").with_extremes(bad=(0.5, 0.5, 0.5))
+    top = float(np.nanpercentile(heat, 99.5)) if mask.any() else 1.0
+    shown = axes[2].imshow(np.repeat(np.repeat(heat, k, axis=0), k, axis=1), cmap=cmap, vmin=0.0,
+                           vmax=max(top, 1e-12), interpolation="nearest")
+    axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10)
+    bar = fig.colorbar(shown, ax=axes[2], fraction=0.046, pad=0.03)
+    bar.set_label("squared log error per pixel (loss units); grey: not fitted", fontsize=8)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(target.name, fontsize=10)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    plt.close(fig)
+    return path

@@ -1,46 +1,70 @@
 """The ``omats-fit`` command line (contract in ``shared/DESIGN.md``).
 
 Exit codes: 0 success, 1 invalid input (a message names the file and the
-problem), 2 usage error. A user's mistake never shows a traceback.
+problem), 2 usage error, 3 fitted and written but the photos are not explained
+(the verdict is ``poor_fit``), 130 interrupted. A user's mistake never shows a
+traceback.
+
+Only the standard library and the light modules are imported here; each
+command imports what it needs (JAX, Mitsuba, scikit-image) itself, so that
+``--help``, ``--version`` and ``check`` start at once.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
+from . import __version__
+from ._constants import DEFAULT_RESOLUTION, SOLVER_NAMES
 from ._diagnostics import Diagnostic, InputError
-from ._matfile import load_material
-from ._solve import SOLVER_NAMES
-from ._targets import DEFAULT_RESOLUTION
+from ._outputs import OutputError, OutputPlan, Staging, UsageError, names_a_folder, writable_folder
 
 COMMANDS = ("fit", "render", "convert", "check")
+EXIT_INPUT, EXIT_USAGE, EXIT_POOR_FIT, EXIT_INTERRUPTED = 1, 2, 3, 130
+#: Largest image rendered (pixels): 4096 x 4096. More costs tens of GB.
+MAX_RENDER_PIXELS = 4096 * 4096
+#: Largest fitting resolution (longest side, pixels).
+MAX_RESOLUTION = 4096
+#: Mitsuba's sampler seed is an unsigned 32-bit integer.
+MAX_SEED = 2**32 - 1
+#: Image types `render --out` writes.
+RENDER_SUFFIXES = (".exr", ".png")
 
 
-class UsageError(Exception):
-    """A command line that cannot work, found after parsing: exit 2."""
+class StageError(Exception):
+    """A library (Mitsuba, Dr.Jit, JAX) failed; the message says at what: exit 1."""
 
 
-def _output(path: str, what: str) -> Path:
-    """An output file's path, its folder created; refuses a directory."""
-    out = Path(path)
-    if out.is_dir():
-        raise InputError(Diagnostic("error", f"{what} is a directory; give a file name", str(out)))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return out
+# ---------------------------------------------------------------- arguments
 
 
-def _positive_int(text: str) -> int:
+def _integer(text: str, low: int, high: int | None, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        value = None
+    if value is None or value < low or (high is not None and value > high):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    return _integer(text, 1, None, "a positive integer")
+
+
+def _resolution(text: str) -> int:
+    return _integer(text, 1, MAX_RESOLUTION, f"a number of pixels from 1 to {MAX_RESOLUTION}")
+
+
+def _seed(text: str) -> int:
+    return _integer(text, 0, MAX_SEED, f"an integer from 0 to {MAX_SEED} (2^32 - 1)")
 
 
 def _seconds(text: str) -> float:
@@ -53,17 +77,6 @@ def _seconds(text: str) -> float:
     return value
 
 
-def _cmd_check(args: argparse.Namespace) -> int:
-    status = 0
-    for path in args.files:
-        result = load_material(path)
-        for diagnostic in result.diagnostics:
-            print(diagnostic, file=sys.stdout if diagnostic.severity == "error" else sys.stderr)
-        if not result.ok:
-            status = 1
-    return status
-
-
 def _fit_names(text: str) -> tuple[str, ...]:
     from ._fit import FIT_NAMES
 
@@ -74,6 +87,137 @@ def _fit_names(text: str) -> tuple[str, ...]:
             f"unknown parameter {', '.join(unknown) or '(none)'}; choose from {', '.join(FIT_NAMES)}"
         )
     return names
+
+
+# ---------------------------------------------------------------- failures
+
+
+def _mentions_interrupt(exc: BaseException | None) -> bool:
+    """Whether ``exc`` is, wraps or reports a KeyboardInterrupt (Dr.Jit and
+    JAX callbacks turn one into a RuntimeError that names it)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt) or "KeyboardInterrupt" in str(exc):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+class _Interrupts:
+    """Ctrl-C made reliable. SIGINT raises KeyboardInterrupt as usual and is
+    also remembered: one raised where Python can only print "Exception
+    ignored" (a gc callback, a ``__del__``) is dropped silently, and
+    :meth:`check` stops the run at the next step or before files are written."""
+
+    def __init__(self):
+        self.hit = False
+        self.installed = False
+
+    def __enter__(self) -> _Interrupts:
+        self.hit = False
+        self.installed = (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        )
+        if self.installed:
+            signal.signal(signal.SIGINT, self._handler)
+            self.unraisable, sys.unraisablehook = sys.unraisablehook, self._unraisable
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.installed:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            sys.unraisablehook = self.unraisable
+
+    def _handler(self, signum, frame):
+        self.hit = True
+        raise KeyboardInterrupt
+
+    def _unraisable(self, info) -> None:
+        if not issubclass(info.exc_type, KeyboardInterrupt):
+            self.unraisable(info)
+
+    def check(self) -> None:
+        if self.hit:
+            raise KeyboardInterrupt
+
+
+_INTERRUPTS = _Interrupts()
+
+
+def _last_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[-1].strip() if lines else type(exc).__name__
+
+
+@contextmanager
+def _stage(what: str) -> Iterator[None]:
+    """Turn a RuntimeError from the libraries into a :class:`StageError`
+    that starts with ``what`` (or into the KeyboardInterrupt it carries)."""
+    try:
+        yield
+    except RuntimeError as exc:
+        if _mentions_interrupt(exc):
+            raise KeyboardInterrupt from exc
+        raise StageError(f"{what}: {_last_line(exc)}") from exc
+
+
+# ---------------------------------------------------------------- inputs and outputs
+
+
+def _capture_file(path: str) -> Path:
+    from ._capture import CAPTURE_FILE
+
+    return Path(path) / CAPTURE_FILE if Path(path).is_dir() else Path(path)
+
+
+def _capture_inputs(capture, toml: Path, *, photos: bool = True) -> list[tuple[Path, str]]:
+    """The files a capture reads: its TOML, photos and masks, mesh, environment maps."""
+    inputs = [(toml, f"the capture file {toml.name}"), (capture.sample.file, "the sample's mesh")]
+    lights = list(capture.lights)
+    for p in capture.photos:
+        if photos:
+            inputs.append((p.file, f"the photo {p.file.name}"))
+        inputs.append((p.mask, "a photo's mask"))
+        lights += p.lights
+    inputs += [(light.file, "an environment map") for light in lights]
+    return [(path, what) for path, what in inputs if path is not None]
+
+
+def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, Path | None]:
+    """``--out`` and ``--report`` (with the report's pictures), all checked."""
+    from ._report import report_paths
+
+    plan = OutputPlan(_capture_inputs(capture, toml))
+    out = plan.file(args.out, "--out")
+    if not args.report:
+        return out, None
+    report = plan.file(args.report, "--report")
+    loss_plot, pictures = report_paths(report, [p.file.stem for p in capture.photos])
+    plan.output(loss_plot, f"the loss plot of --report ({loss_plot.name})")
+    for photo, picture in zip(capture.photos, pictures):
+        plan.output(picture, f"the comparison image of {photo.file.name} ({picture.name})")
+    return out, report
+
+
+# ---------------------------------------------------------------- check
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from ._matfile import load_material
+
+    status = 0
+    for path in args.files:
+        result = load_material(path)
+        for diagnostic in sorted(result.diagnostics, key=lambda d: (d.line, d.col)):
+            print(diagnostic)  # errors and warnings on one stream, in file order
+        if not result.ok:
+            status = 1
+    return status
+
+
+# ---------------------------------------------------------------- fit
 
 
 class _Progress:
@@ -100,59 +244,106 @@ class _Progress:
             self.bar.stop()
 
     def __call__(self, phase: str, step: int, loss: float) -> None:
+        _INTERRUPTS.check()
         if not self.quiet:
             self.bar.update(self.task, description=f"fitting [bold]{phase}[/]  step {step}  loss {loss:.3e}")
+
+
+def _load_scenes(capture) -> None:
+    """Load the sample under each photo's lights once (a tiny camera, a plain
+    BSDF), so that a broken mesh or environment map is named before the fit."""
+    import dataclasses
+
+    import mitsuba as mi
+
+    from forward.scene import scene_dict
+
+    camera = dataclasses.replace(capture.camera, width=4, height=4)
+    for lights in dict.fromkeys(p.lights for p in capture.photos) or [capture.lights]:
+        mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+
+
+def _fit(args: argparse.Namespace, capture):
+    """Returns ``(type, result, targets, material to write)``."""
+    from ._convert import omats1_from_omats2
+    from ._fit import FitOptions, fit_capture
+    from ._illuminant import fit_illuminant, looks_emissive
+    from ._targets import photo_targets
+
+    targets = photo_targets(capture, resolution=args.resolution)
+    options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp)
+    kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
+    if kind == "illuminant":
+        result = fit_illuminant(capture.sample, targets, options)
+        return kind, result, targets, result.material
+    if not any(t.view.lights for t in targets):
+        raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
+    with _Progress(args.quiet) as progress:
+        result, targets = fit_capture(capture, options, resolution=args.resolution, progress=progress)
+    return kind, result, targets, omats1_from_omats2(result.material)
+
+
+def _write_fit(out: Path, report: Path | None, material, result, targets, **extra) -> list[Path]:
+    """The .mat file and the report, moved into place together."""
+    from ._matfile import write_material
+    from ._report import write_report
+
+    with Staging() as staging:
+        written = [staging.write(out, lambda path: write_material(path, material))]
+        if report is not None:
+            try:
+                written += write_report(report, result, targets, staged=staging.path, **extra)
+            except OSError as exc:
+                raise OutputError(report, f"cannot write the report: {exc.strerror or exc}") from None
+        _INTERRUPTS.check()
+        staging.commit()
+    return written
+
+
+def _number(value) -> str:
+    """A value rounded to 3 decimals, without trailing zeros."""
+    return f"{round(float(value), 3):.12g}"
+
+
+def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
+    """A few short lines: the material, the verdict, the time and the files."""
+    values = "; ".join(
+        f"{k} {' '.join(map(_number, v)) if isinstance(v, (list, tuple)) else _number(v)}" for k, v in result.values.items()
+    )
+    lines = [f"{kind}: {values}"]
+    verdict = getattr(result, "verdict", None)
+    if verdict:
+        rms = verdict.get("relative_rms")
+        lines.append(f"verdict: {verdict.get('status')}" + (f" (relative RMS {rms:.3g})" if isinstance(rms, (int, float)) else ""))
+        lines += [f"  {note}" for note in verdict.get("notes", [])]
+    wrote = str(written[0]) + (f", report {written[1]} (+ {len(written) - 2} images)" if len(written) > 1 else "")
+    lines.append(f"{len(targets)} photo{'s' if len(targets) != 1 else ''} in {result.time_s:.1f} s; wrote {wrote}")
+    return lines
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
     import forward
 
     from ._capture import load_capture
-    from ._convert import omats1_from_omats2
-    from ._fit import FitOptions, fit_capture
-    from ._illuminant import fit_illuminant, looks_emissive
-    from ._matfile import write_material
-    from ._targets import photo_targets
 
-    if args.type == "glass":
-        raise InputError(
-            Diagnostic("error", "fitting a glass material is not supported yet; use --type common or illuminant", str(args.photos))
-        )
-    out = _output(args.out, "--out")
-    report = _output(args.report, "--report") if args.report else None
-    forward.use_variant()
     capture = load_capture(args.photos)
-    targets = photo_targets(capture, resolution=args.resolution)
-    options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp)
-    kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
-    if kind == "illuminant":
-        result = fit_illuminant(capture.sample, targets, options)
-        material = result.material
-    else:
-        if not any(t.view.lights for t in targets):
-            raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
-        with _Progress(args.quiet) as progress:
-            result, targets = fit_capture(capture, options, resolution=args.resolution, progress=progress)
-        material = omats1_from_omats2(result.material)
-    write_material(out, material)
-    written = [out]
-    if report:
-        from ._report import write_report
-
-        written += write_report(report, result, targets, capture=str(capture.path), material_type=kind)
+    out, report = _fit_outputs(args, capture, _capture_file(args.photos))
+    forward.use_variant()
+    with _stage("cannot build the scene"):
+        _load_scenes(capture)
+    with _stage("the fit failed"):
+        kind, result, targets, material = _fit(args, capture)
+    written = _write_fit(out, report, material, result, targets, capture=str(capture.path), material_type=kind)
     if not args.quiet:
-        values = ", ".join(
-            f"{k} {'(' + ', '.join(f'{c:.3f}' for c in v) + ')' if isinstance(v, list) else f'{v:.3f}'}"
-            for k, v in result.values.items()
-        )
-        left = "; ".join(f"{k}: {why}" for k, why in result.left_out.items()) or "nothing"
-        print(
-            f"Fitted {', '.join(result.fitted)} to {len(targets)} photo(s) in {result.time_s:.1f} s "
-            f"({result.steps} {result.solver} steps, {result.reason}): {values}. "
-            f"Check loss at {options.check_spp} spp: {result.final_loss:.3g} (fit {result.fit_loss:.3g}). "
-            f"Left out: {left}. Wrote {', '.join(map(str, written))}."
-        )
+        print("\n".join(_summary(kind, result, targets, written)))
+    if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":
+        where = f"; see {report}" if report else "; --report shows where"
+        print(f"omats-fit: the fitted material does not explain the photos (verdict: poor_fit){where}", file=sys.stderr)
+        return EXIT_POOR_FIT
     return 0
+
+
+# ---------------------------------------------------------------- render
 
 
 def _photo_size(photo) -> tuple[int, int] | None:
@@ -166,53 +357,129 @@ def _photo_size(photo) -> tuple[int, int] | None:
     return None
 
 
-def _cmd_render(args: argparse.Namespace) -> int:
-    import dataclasses
+def _shot_size(photo, camera, toml: Path) -> tuple[int, int]:
+    """A render's size: the camera's, else its photo's; refuses one too large."""
+    size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
+    if not size or not all(size):
+        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml)))
+    w, h = size
+    if w * h > MAX_RENDER_PIXELS:
+        what = f"the render of {photo.file.name}" if photo is not None else "the render"
+        message = f"{what} would be {w} x {h} = {w * h} pixels; at most {MAX_RENDER_PIXELS} (4096 x 4096) can be rendered"
+        raise InputError(Diagnostic("error", message, str(toml)))
+    return w, h
 
-    import forward
+
+def _render_name(photo, capture) -> Path:
+    """A photo's render in ``--out DIR/``: its path in the capture directory
+    (its own name and suffix, so the capture can be refitted as it stands)."""
+    if photo is None:
+        return Path("render.exr")
+    try:
+        return photo.file.resolve().relative_to(capture.path.resolve())
+    except ValueError:  # a photo outside the capture directory
+        return Path(photo.file.name)
+
+
+def _texture_files(material, mat_file: Path) -> list[Path]:
+    from ._matfile import find_texture
+
+    found = (find_texture(mat_file.parent, name, m.file_types) for m in material.maps().values() for name in m.file_names)
+    return [f for f in found if f is not None]
+
+
+def _render_outputs(args: argparse.Namespace, capture, material, shots) -> list[Path]:
+    """One checked output path per shot. Photos may be overwritten (that is how
+    a synthetic capture is made); the material, its textures and the rest of
+    the capture may not."""
+    plan = OutputPlan(_capture_inputs(capture, _capture_file(args.capture), photos=False))
+    plan.add_input(Path(args.material), "the material")
+    for texture in _texture_files(material, Path(args.material)):
+        plan.add_input(texture, f"the texture {texture.name}")
+    folder = Path(args.out)
+    if not (names_a_folder(args.out) or folder.is_dir()):
+        if len(shots) > 1:
+            raise UsageError(f"--out {args.out}: the capture has {len(shots)} photos; give a directory (ending in /)")
+        if folder.suffix.lower() not in RENDER_SUFFIXES:
+            raise UsageError(f"--out {args.out}: the image must end in .exr or .png (or give a directory ending in /)")
+        return [plan.file(args.out, "--out")]
+    if folder.exists() and not folder.is_dir():
+        raise OutputError(args.out, "is a file, not a folder")
+    writable_folder(folder, args.out)
+    return [plan.output(folder / _render_name(photo, capture), f"the render of {name}") for name, _, _, photo in shots]
+
+
+def _write_jpeg(path: Path, rgb, encoding: str | None) -> None:
+    """An 8-bit JPEG, sRGB-encoded unless the photo's encoding is linear."""
+    import numpy as np
+    import OpenImageIO as oiio
+
+    from ._color import linear_to_srgb
+
+    rgb = np.clip(rgb, 0.0, 1.0)
+    data = np.round((rgb if encoding == "linear" else linear_to_srgb(rgb)) * 255).astype(np.uint8)
+    spec = oiio.ImageSpec(data.shape[1], data.shape[0], data.shape[2], oiio.UINT8)
+    spec.attribute("Compression", "jpeg:95")
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), spec) or not out.write_image(data):
+        raise OSError(f"cannot write JPEG: {(out.geterror() if out else '') or oiio.geterror()}")
+    out.close()
+
+
+def _write_render(path: Path, image, encoding: str | None) -> None:
+    from ._photos import write_image
+
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        _write_jpeg(path, image, encoding)
+    else:
+        write_image(path, image, encoding=encoding)
+
+
+def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
     import mitsuba as mi
     import numpy as np
 
     from forward.scene import scene_dict
 
-    from ._capture import load_capture
-    from ._matfile import read_material
-    from ._photos import write_image
     from ._scene_material import image_resolver, path_depth, scene_material
 
-    material = read_material(args.material)
-    resolve = image_resolver(Path(args.material))
-    capture = load_capture(args.capture, photos_must_exist=False)
-    shots = [(p.file.stem, p.camera, p.lights, p, p.file.suffix) for p in capture.photos]
-    if not shots:
-        shots = [("render", capture.camera, capture.lights, None, ".exr")]
-    out = Path(args.out)
-    to_directory = args.out.endswith("/") or out.is_dir()
-    if len(shots) > 1 and not to_directory:
-        raise UsageError(f"--out {args.out}: the capture has {len(shots)} photos; give a directory (ending in /)")
-    if not to_directory and out.suffix.lower() not in (".exr", ".png"):
-        raise UsageError(f"--out {args.out}: the image must end in .exr or .png (or give a directory ending in /)")
-    if to_directory:
-        out.mkdir(parents=True, exist_ok=True)
-    else:
-        out = _output(args.out, "--out")
-    forward.use_variant()
-    for stem, camera, lights, photo, suffix in shots:
-        size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
-        if not size or not all(size):
-            raise InputError(
-                Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(capture.path / "capture.toml"))
-            )
-        camera = dataclasses.replace(camera, width=size[0], height=size[1])
-        shading = scene_material(material, resolve_image=resolve, center=capture.sample.center)
+    with _stage("cannot build the scene"):
+        shading = scene_material(material, resolve_image=image_resolver(Path(args.material)), center=capture.sample.center)
         scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp, max_depth=path_depth(material)))
-        image = np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
-        if photo is not None and photo.exposure != "fit":
-            image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
-        target = out / f"{stem}{suffix.lower() if suffix.lower() in ('.exr', '.png') else '.exr'}" if to_directory else out
-        write_image(target, image, encoding=photo.encoding if photo is not None else None)
+    with _stage("rendering failed"):
+        return np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import forward
+
+    from ._capture import load_capture
+    from ._matfile import read_material
+
+    material = read_material(args.material)
+    capture = load_capture(args.capture, photos_must_exist=False)
+    shots = [(p.file.name, p.camera, p.lights, p) for p in capture.photos] or [("render", capture.camera, capture.lights, None)]
+    outputs = _render_outputs(args, capture, material, shots)
+    toml = _capture_file(args.capture)
+    sizes = [_shot_size(photo, camera, toml) for _, camera, _, photo in shots]  # every photo read before any is replaced
+    forward.use_variant()
+    with Staging() as staging:
+        for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):
+            image = _render_shot(args, capture, material, dataclasses.replace(camera, width=w, height=h), lights)
+            if photo is not None and photo.exposure != "fit":
+                image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
+            encoding = photo.encoding if photo is not None else None
+            staging.write(target, lambda path: _write_render(path, image, encoding))
+        _INTERRUPTS.check()
+        staging.commit()
+    for target in outputs:
         print(f"wrote {target}", file=sys.stderr)
     return 0
+
+
+# ---------------------------------------------------------------- convert
 
 
 def _mat_inputs(paths: list[str]) -> list[Path]:
@@ -231,22 +498,13 @@ def _mat_inputs(paths: list[str]) -> list[Path]:
     return files
 
 
-def _cmd_convert(args: argparse.Namespace) -> int:
-    import json
-
-    import forward
-
-    from ._convert import omats2_from_omats1
-    from ._fit import FitOptions
-    from ._io import atomic_write_text
-    from ._matfile import read_material, write_material
-    from ._refit import convert_material
-    from ._scene_material import material_type
-
-    files = _mat_inputs(args.materials)
-    materials = [read_material(f) for f in files]  # every input valid before anything is written
+def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path, Path | None]:
+    """``--out-dir`` (one file per input, same name) and ``--report``, checked."""
     out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(args.out_dir, "is a file, not a folder")
+    writable_folder(out_dir, args.out_dir)
+    plan = OutputPlan((f, f"the input {f.name}") for f in files)
     seen = {}
     for f in files:
         if (out_dir / f.name).resolve() == f.resolve():
@@ -254,69 +512,118 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         if f.name in seen:
             raise InputError(Diagnostic("error", f"another input ({seen[f.name]}) has the same name: one would overwrite the other in --out-dir", str(f)))
         seen[f.name] = f
+        plan.output(out_dir / f.name, f"the conversion of {f}")
+    return out_dir, plan.file(args.report, "--report") if args.report else None
+
+
+def _convert_one(m, args: argparse.Namespace) -> tuple[object, dict]:
+    """The converted material and the report's evidence for it."""
+    from ._convert import omats2_from_omats1
+    from ._fit import FitOptions
+    from ._refit import convert_material
+    from ._scene_material import material_type
+
+    if m.metallic is not None and m.roughness is not None:
+        return m, {"method": "already OMATS2: copied"}
+    if material_type(m) != "common":
+        return omats2_from_omats1(m), {"method": "analytic (only Common materials are refitted)"}
+    with _Progress(args.quiet) as progress:
+        conversion = convert_material(m, FitOptions(time_limit=args.time_limit), progress)
+    r = conversion.fit
+    return conversion.material, dict(
+        method="rendered as OMATS1 and refitted",
+        fitted=r.fitted,
+        left_out=r.left_out,
+        material=r.values,
+        loss=r.final_loss,
+        analytic={k: getattr(conversion.analytic, k) for k in ("base_color", "metallic", "roughness")},
+        analytic_loss=conversion.analytic_loss,
+        time_s=r.time_s,
+    )
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    import json
+
+    import forward
+
+    from ._io import atomic_write_text
+    from ._matfile import read_material, write_material
+
+    files = _mat_inputs(args.materials)
+    materials = [read_material(f) for f in files]  # every input valid before anything is written
+    out_dir, report = _convert_outputs(args, files)
     forward.use_variant()
     entries = []
     for f, m in zip(files, materials):
         out = out_dir / f.name
-        entry = {"file": str(f), "out": str(out)}
-        if m.metallic is not None and m.roughness is not None:
-            converted, entry["method"] = m, "already OMATS2: copied"
-        elif material_type(m) != "common":
-            converted, entry["method"] = omats2_from_omats1(m), "analytic (only Common materials are refitted)"
-        else:
-            with _Progress(args.quiet) as progress:
-                conversion = convert_material(m, FitOptions(time_limit=args.time_limit), progress)
-            converted = conversion.material
-            r = conversion.fit
-            entry.update(
-                method="rendered as OMATS1 and refitted",
-                fitted=r.fitted,
-                left_out=r.left_out,
-                material=r.values,
-                loss=r.final_loss,
-                analytic={k: getattr(conversion.analytic, k) for k in ("base_color", "metallic", "roughness")},
-                analytic_loss=conversion.analytic_loss,
-                time_s=r.time_s,
-            )
-        write_material(out, converted)
-        entries.append(entry)
+        with _stage(f"converting {f} failed"):
+            converted, evidence = _convert_one(m, args)
+        _INTERRUPTS.check()
+        try:  # each file as it is done (atomically): a stopped run keeps the finished ones
+            out_dir.mkdir(parents=True, exist_ok=True)
+            write_material(out, converted)
+        except OSError as exc:
+            raise OutputError(out, f"cannot write: {exc.strerror or exc}") from None
+        entries.append({"file": str(f), "out": str(out), **evidence})
         if not args.quiet:
-            gain = f", loss {entry['loss']:.3g} vs analytic {entry['analytic_loss']:.3g}" if "loss" in entry else ""
-            print(f"{f} -> {out}: {entry['method']}{gain}")
-    if args.report:
-        atomic_write_text(_output(args.report, "--report"), json.dumps({"materials": entries}, indent=2) + "\n")
+            gain = f", loss {evidence['loss']:.3g} vs analytic {evidence['analytic_loss']:.3g}" if "loss" in evidence else ""
+            print(f"{f} -> {out}: {evidence['method']}{gain}")
+    if report is not None:
+        with Staging() as staging:
+            staging.write(report, lambda path: atomic_write_text(path, json.dumps({"materials": entries}, indent=2) + "\n"))
+            _INTERRUPTS.check()
+            staging.commit()
     return 0
+
+
+# ---------------------------------------------------------------- parser
+
+
+def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
+    fit.add_argument("photos", metavar="PHOTOS_DIR", help="a directory with capture.toml and its photos")
+    fit.add_argument("--out", required=True, metavar="OUT.mat", help="the .mat file to write")
+    fit.add_argument("--report", metavar="REPORT.json",
+                     help="also write a JSON report, REPORT_loss.png (loss against time) and REPORT_<photo>.png (photo | fit | residual)")
+    fit.add_argument("--type", choices=("common", "illuminant"), help="the material type (default: from the photos)")
+    fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
+    fit.add_argument("--solver", choices=(*SOLVER_NAMES, "adam"), default="lm", help="least-squares solver, or the adam baseline (default: lm)")
+    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop after S seconds, keeping the best so far")
+    fit.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, metavar="PX",
+                     help=f"longest image side fitted, at most {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
+    fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="samples per pixel while fitting (default: 16)")
+    fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+
+
+def _add_render_arguments(render: argparse.ArgumentParser) -> None:
+    render.add_argument("material", metavar="MATERIAL.mat", help="the material to render (its texture images beside it)")
+    render.add_argument("--capture", required=True, metavar="DIR_OR_TOML",
+                        help="a capture directory or its capture.toml: the sample, camera and lights")
+    render.add_argument("--out", required=True, metavar="IMAGE.exr|IMAGE.png|DIR/",
+                        help="the image to write (linear EXR, or sRGB PNG); with DIR/ one image per [[photo]], "
+                             "named and typed like the photo's file, so DIR/ may be the capture itself")
+    render.add_argument("--spp", type=_positive_int, default=64, metavar="N", help="samples per pixel (default: 64)")
+    render.add_argument("--seed", type=_seed, default=0, metavar="N", help=f"sampler seed, 0 to {MAX_SEED} (default: 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="omats-fit",
         description="Fit OMATS2 materials to photos of a known sample, render and check OFML materials.",
-        epilog="'omats-fit PHOTOS_DIR --out OUT.mat' is short for 'omats-fit fit PHOTOS_DIR --out OUT.mat'.",
+        epilog="'omats-fit PHOTOS_DIR --out OUT.mat' is short for 'omats-fit fit PHOTOS_DIR --out OUT.mat'. "
+               "Exit codes: 0 success, 1 invalid input, 2 usage error, 3 fitted but the photos are not explained, "
+               "130 interrupted.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     fit = sub.add_parser("fit", help="fit an OMATS2 material to the photos of a capture directory")
-    fit.add_argument("photos", metavar="PHOTOS_DIR", help="a directory with capture.toml and its photos")
-    fit.add_argument("--out", required=True, metavar="OUT.mat", help="the .mat file to write")
-    fit.add_argument("--report", metavar="REPORT.json", help="also write a JSON report, a loss plot and comparisons")
-    fit.add_argument("--type", choices=("common", "glass", "illuminant"), help="the material type (default: from the photos)")
-    fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
-    fit.add_argument("--solver", choices=(*SOLVER_NAMES, "adam"), default="lm", help="least-squares solver, or the adam baseline (default: lm)")
-    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop after S seconds, keeping the best so far")
-    fit.add_argument("--resolution", type=_positive_int, default=DEFAULT_RESOLUTION, metavar="PX",
-                     help=f"longest image side fitted (default: {DEFAULT_RESOLUTION})")
-    fit.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel while fitting (default: 16)")
-    fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
-    fit.set_defaults(run=_cmd_fit)
+    _add_fit_arguments(fit)
+    fit.set_defaults(run=_cmd_fit, parser=fit)
 
     render = sub.add_parser("render", help="render a material as a capture's camera sees it")
-    render.add_argument("material", metavar="MATERIAL.mat")
-    render.add_argument("--capture", required=True, metavar="DIR_OR_TOML")
-    render.add_argument("--out", required=True, metavar="IMAGE.exr|IMAGE.png|DIR/")
-    render.add_argument("--spp", type=_positive_int, default=64, help="samples per pixel (default: 64)")
-    render.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
-    render.set_defaults(run=_cmd_render)
+    _add_render_arguments(render)
+    render.set_defaults(run=_cmd_render, parser=render)
 
     convert = sub.add_parser("convert", help="convert OMATS1 materials to OMATS2 by rendering and refitting")
     convert.add_argument("materials", nargs="+", metavar="OLD.mat|DIR", help=".mat files, or directories of them")
@@ -324,36 +631,75 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--report", metavar="REPORT.json", help="also write a JSON report with the evidence")
     convert.add_argument("--time-limit", type=_seconds, metavar="S", help="seconds per material, keeping the best so far")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
-    convert.set_defaults(run=_cmd_convert)
+    convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
-    check.add_argument("files", nargs="+", metavar="FILE.mat")
-    check.set_defaults(run=_cmd_check)
+    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check")
+    check.set_defaults(run=_cmd_check, parser=check)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
-        argv.insert(0, "fit")  # the main job needs no sub-command
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _with_command(argv: list[str]) -> list[str]:
+    """``argv`` with ``fit`` in front when its first positional argument is
+    not a command: the main job needs none, and its options may come first
+    (``omats-fit --quiet photos --out x.mat``)."""
+    probe = argparse.ArgumentParser(add_help=False)
+    _add_fit_arguments(probe)
+    takes_value = {s for a in probe._actions if a.nargs != 0 for s in a.option_strings}
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token == "--" or not token.startswith("-"):
+            return argv if token in COMMANDS else ["fit", *argv]
+        i += 2 if token in takes_value else 1
+    return argv
+
+
+# ---------------------------------------------------------------- main
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return args.run(args)
     except UsageError as exc:
-        parser.print_usage(sys.stderr)
-        print(f"omats-fit: error: {exc}", file=sys.stderr)
-        return 2
+        args.parser.print_usage(sys.stderr)
+        print(f"{args.parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except InputError as exc:
         for diagnostic in exc.diagnostics:
             print(diagnostic, file=sys.stderr)
-        return 1
-    except OSError as exc:  # an output that cannot be written
+        return EXIT_INPUT
+    except OutputError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_INPUT
+    except StageError as exc:
+        print(f"omats-fit: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except OSError as exc:  # an input that cannot be read
         print(f"{exc.filename}: error: {exc.strerror}", file=sys.stderr)
-        return 1
-    except RuntimeError as exc:  # Mitsuba refusing a scene: a broken mesh or environment map
-        print(f"omats-fit: error: cannot build the scene: {str(exc).strip().splitlines()[-1]}", file=sys.stderr)
-        return 1
+        return EXIT_INPUT
+    except RuntimeError as exc:
+        if _mentions_interrupt(exc):
+            raise KeyboardInterrupt from exc
+        print(f"omats-fit: error: {type(exc).__name__}: {_last_line(exc)}", file=sys.stderr)
+        return EXIT_INPUT
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(_with_command(list(sys.argv[1:] if argv is None else argv)))
+        with _INTERRUPTS:
+            status = _run(args)
+            _INTERRUPTS.check()
+        return status
+    except Exception as exc:
+        if not _mentions_interrupt(exc):
+            raise
     except KeyboardInterrupt:
-        print("omats-fit: interrupted", file=sys.stderr)
-        return 130
+        pass
+    print("omats-fit: interrupted", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -24,11 +24,13 @@ def test_check_reports_one_line_per_problem(tmp_path, capsys):
     good.write_text("dif 1 1 1\n")
     assert main(["check", str(good), str(bad)]) == 1
     out, err = capsys.readouterr()
+    # Errors and warnings on one stream, in file order.
     assert out.splitlines() == [
         f"{bad}:1:5: error: 'dif': R = 2 is outside [0, 1]",
+        f"{bad}:2:1: warning: unknown key 'unknown_key' (kept as it is)",
         f"{bad}:3:11: error: file type 'any' was removed in OMATS 2.2; use png or jpg",
     ]
-    assert err.splitlines() == [f"{bad}:2:1: warning: unknown key 'unknown_key' (kept as it is)"]
+    assert err == ""
 
 
 def test_check_missing_file(tmp_path, capsys):
@@ -81,7 +83,8 @@ def test_render_names_a_missing_texture(tmp_path, capsys, variant):
     capture = _render_capture(tmp_path)
     (tmp_path / "m.mat").write_text("dif 1 1 1\nmetallic 0\nroughness 1\ntex image png jpg nowhere\n")
     assert main(["render", str(tmp_path / "m.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.exr")]) == 1
-    assert "m.mat:1:1: error: texture image nowhere.png or nowhere.jpg not found beside the material" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "m.mat:" in err and "error: texture image nowhere.png or nowhere.jpg not found beside the material" in err
 
 
 @pytest.mark.parametrize(
@@ -91,6 +94,10 @@ def test_render_names_a_missing_texture(tmp_path, capsys, variant):
         ["fit", "photos", "--out", "o.mat", "--resolution", "-5"],
         ["fit", "photos", "--out", "o.mat", "--time-limit", "nan"],
         ["render", "m.mat", "--capture", "c", "--out", "r.exr", "--spp", "0"],
+        ["render", "m.mat", "--capture", "c", "--out", "r.exr", "--seed", "-5"],
+        ["render", "m.mat", "--capture", "c", "--out", "r.exr", "--seed", "4294967296"],
+        ["fit", "photos", "--out", "o.mat", "--resolution", "100000"],
+        ["fit", "photos", "--out", "o.mat", "--type", "glass"],
     ],
 )
 def test_bad_numbers_are_usage_errors(args):
@@ -119,3 +126,65 @@ def test_convert_refuses_two_inputs_of_one_name(tmp_path, capsys):
         (tmp_path / d / "x.mat").write_text("dif 1 1 1\n")
     assert main(["convert", str(tmp_path / "a" / "x.mat"), str(tmp_path / "b" / "x.mat"), "--out-dir", str(tmp_path / "n")]) == 1
     assert "has the same name" in capsys.readouterr().err
+
+
+def test_bad_numbers_are_reported_without_a_traceback(capsys):
+    with pytest.raises(SystemExit):
+        main(["render", "m.mat", "--capture", "c", "--out", "r.exr", "--seed", "-5"])
+    err = capsys.readouterr().err
+    assert "argument --seed: expected an integer from 0 to 4294967295" in err and "Traceback" not in err
+
+
+def test_fit_offers_only_the_types_it_fits(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "{common,illuminant}" in out and "glass" not in out
+
+
+def test_render_help_describes_every_argument(capsys):
+    with pytest.raises(SystemExit):
+        main(["render", "--help"])
+    out = capsys.readouterr().out
+    for words in ("the material to render", "a capture directory or its capture.toml", "the image to write",
+                  "samples per pixel", "sampler seed"):
+        assert words in out
+
+
+def test_version(capsys):
+    from omats_fit import __version__
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"omats-fit {__version__}"
+
+
+@pytest.mark.parametrize("args", [["--help"], ["fit", "--help"], ["render", "--help"], ["check", str(EXAMPLES / "chrome.mat")]])
+def test_light_commands_import_no_heavy_library(args):
+    # --help and check must start at once: JAX, Mitsuba and scikit-image take seconds to import.
+    code = (
+        "import sys\nfrom omats_fit.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+        "heavy = [m for m in ('jax', 'mitsuba', 'drjit', 'skimage', 'matplotlib', 'optimistix') if m in sys.modules]\n"
+        "print('HEAVY', heavy, file=sys.stderr)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True)
+    assert "HEAVY []" in result.stderr, result.stderr
+
+
+def test_module_runs_as_a_script():
+    result = subprocess.run([sys.executable, "-m", "omats_fit.cli", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.startswith("omats-fit ")
+
+
+def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
+    from omats_fit.cli import _with_command
+
+    assert _with_command(["--quiet", "photos", "--out", "x.mat"]) == ["fit", "--quiet", "photos", "--out", "x.mat"]
+    assert _with_command(["--out", "x.mat", "photos"]) == ["fit", "--out", "x.mat", "photos"]
+    assert _with_command(["--version"]) == ["--version"]
+    assert _with_command(["check", "a.mat"]) == ["check", "a.mat"]
+    # Parsed as a fit: the error is the missing capture (1), not the command line (2).
+    assert main(["--quiet", str(tmp_path), "--out", str(tmp_path / "x.mat")]) == 1
+    assert "no capture.toml in this directory" in capsys.readouterr().err

@@ -1,0 +1,154 @@
+"""Where a command writes: every output is checked before the work starts, and
+a run's files appear together at the end or not at all.
+
+* :class:`OutputPlan` refuses an output that is one of the run's inputs or
+  another of its outputs (by resolved path), and one whose folder cannot be
+  created or written, naming the path the user gave.
+* :class:`Staging` writes each file beside its final place and moves them all
+  into place at the end, so a failed or interrupted run leaves nothing behind
+  (and an older file of the same name untouched).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from ._diagnostics import InputError
+
+
+class UsageError(Exception):
+    """A command line that cannot work, found after parsing: exit 2."""
+
+
+class OutputError(Exception):
+    """An output that cannot be written: exit 1, printed as ``PATH: error: message``."""
+
+    def __init__(self, path: Path | str, message: str):
+        self.path, self.message = str(path), message
+        super().__init__(f"{path}: error: {message}")
+
+
+def names_a_folder(text: str) -> bool:
+    """Whether a path as typed ends in a separator (``out/``): a folder."""
+    return text.endswith(("/", os.sep))
+
+
+def writable_folder(folder: Path, shown: Path | str) -> None:
+    """Refuse unless ``folder`` is a writable folder, or can be created in one.
+    Nothing is created; ``shown`` is the output named in the message."""
+    existing = Path(folder)
+    while not existing.exists() and existing != existing.parent:
+        if existing.is_symlink():  # a dangling link
+            raise OutputError(shown, f"cannot create folder {existing}: it is a broken symbolic link")
+        existing = existing.parent
+    if not existing.is_dir():
+        raise OutputError(shown, f"cannot create a folder there: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise OutputError(shown, f"cannot write to the folder {existing}: permission denied")
+
+
+class OutputPlan:
+    """The files of one run: its inputs, and its outputs checked one by one."""
+
+    def __init__(self, inputs: Iterable[tuple[Path, str]] = ()):
+        self.inputs: dict[Path, str] = {}
+        self.outputs: dict[Path, str] = {}
+        for path, what in inputs:
+            self.add_input(path, what)
+
+    def add_input(self, path: Path | None, what: str) -> None:
+        if path is not None:
+            self.inputs.setdefault(Path(path).resolve(), what)
+
+    def output(self, path: Path | str, what: str) -> Path:
+        """Check one output file (``what`` names it, e.g. ``--out x.mat``);
+        returns its path."""
+        path = Path(path)
+        key = path.resolve()
+        if key in self.inputs:
+            raise UsageError(f"{what} would overwrite {self.inputs[key]} ({path}); choose another path")
+        if key in self.outputs:
+            raise UsageError(f"{what} and {self.outputs[key]} are the same file ({path}); choose another path")
+        if path.is_dir():
+            raise UsageError(f"{what} is a folder ({path}); give a file name")
+        writable_folder(path.parent, path)
+        self.outputs[key] = what
+        return path
+
+    def file(self, text: str, option: str) -> Path:
+        """Check an output file given on the command line as ``option text``."""
+        if names_a_folder(text):
+            raise UsageError(f"{option} {text}: a path ending in '/' names a folder; give a file name")
+        return self.output(Path(text), f"{option} {text}")
+
+
+class Staging:
+    """Files written under temporary names beside their final paths, moved into
+    place by :meth:`commit`; on any exception (Ctrl-C included) they and the
+    folders made for them are removed.
+
+    ``with Staging() as s: write_material(s.path(out), m); ...; s.commit()``
+    """
+
+    def __init__(self):
+        self.moves: list[tuple[Path, Path]] = []
+        self.temporary: list[Path] = []
+        self.made: list[Path] = []
+
+    def __enter__(self) -> Staging:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        for folder in self.temporary:
+            shutil.rmtree(folder, ignore_errors=True)
+        if exc is not None:
+            for folder in reversed(self.made):
+                try:
+                    folder.rmdir()  # only if still empty
+                except OSError:
+                    pass
+
+    def _make_folder(self, folder: Path) -> None:
+        missing = []
+        while not folder.exists() and folder != folder.parent:
+            missing.append(folder)
+            folder = folder.parent
+        for m in reversed(missing):
+            m.mkdir()
+            self.made.append(m)
+
+    def path(self, final: Path) -> Path:
+        """Where to write ``final`` for now (the same file name, in a hidden folder beside it)."""
+        final = Path(final)
+        try:
+            self._make_folder(final.parent)
+            folder = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+        except OSError as exc:
+            raise OutputError(final, f"cannot write: {exc.strerror}") from None
+        self.temporary.append(folder)
+        self.moves.append((folder / final.name, final))
+        return folder / final.name
+
+    def write(self, final: Path, write: Callable[[Path], object]) -> Path:
+        """``write(path)`` to the staged path of ``final``; an error names ``final``."""
+        staged = self.path(final)
+        try:
+            write(staged)
+        except OSError as exc:
+            raise OutputError(final, f"cannot write: {exc.strerror or exc}") from None
+        except InputError as exc:
+            raise OutputError(final, exc.diagnostics[0].message) from None
+        return final
+
+    def commit(self) -> None:
+        """Move every staged file into place."""
+        for staged, final in self.moves:
+            try:
+                os.replace(staged, final)
+            except OSError as exc:
+                raise OutputError(final, f"cannot write: {exc.strerror}") from None
+        self.moves = []
