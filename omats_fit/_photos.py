@@ -237,7 +237,7 @@ def _linear_width(image: PhotoImage, level: np.ndarray, width: float) -> np.ndar
     return srgb_to_linear(hi) - srgb_to_linear(lo)
 
 
-def _sensor_sd(encoded: np.ndarray, usable: np.ndarray) -> float:
+def _sensor_sd(encoded: np.ndarray, usable: np.ndarray) -> float | None:
     """Noise standard deviation of encoded values, from the finest diagonal
     Haar wavelet detail (a - b - c + d) / 2 of 2 x 2 blocks that lie wholly in
     ``usable``: its median absolute value / 0.6745 (Donoho & Johnstone's
@@ -250,24 +250,28 @@ def _sensor_sd(encoded: np.ndarray, usable: np.ndarray) -> float:
     detail = (e[0::2, 0::2] - e[0::2, 1::2] - e[1::2, 0::2] + e[1::2, 1::2]) / 2
     whole = u[0::2, 0::2] & u[0::2, 1::2] & u[1::2, 0::2] & u[1::2, 1::2]
     values = np.abs(detail[whole])
-    return float(np.median(values) / _MAD_PER_SD) if values.size else 0.0
+    return float(np.median(values) / _MAD_PER_SD) if values.size else None
 
 
 def noise_sd(photo: PhotoImage, small: PhotoImage, pixels: np.ndarray) -> float:
     """The noise standard deviation of one pixel of ``small`` (``photo``
     resampled), in its linear units, over its ``pixels`` (bool, the sample).
 
-    Two independent parts, added in quadrature:
+    Two parts, added in quadrature:
 
     * quantisation: one step / sqrt(12) (uniform rounding error), turned into
       linear units at each pixel's level, the median over ``pixels``. It is
       not reduced by resampling: over smooth shading the rounding errors of
       neighbouring pixels are alike and do not average out.
     * sensor noise: estimated from ``photo`` itself at its own resolution in
-      its encoded values (:func:`_sensor_sd`, over the sample's pixels that
-      are neither clipped nor 0), turned into linear units at the median
-      level there, then divided by the square root of the number of photo
+      its encoded values (:func:`_sensor_sd` per channel, over the sample's
+      pixels where that channel is neither clipped nor 0; the mean over the
+      channels), turned into linear units at the median level there, then divided by the square root of the number of photo
       pixels averaged into one pixel of ``small`` (independent noise).
+
+    Where the sensor noise exceeds a step it already holds the rounding
+    error, which is then counted twice: a slight overestimate (at most
+    sqrt(2), where the two are equal).
     """
     if not pixels.any():
         return 0.0
@@ -277,14 +281,16 @@ def noise_sd(photo: PhotoImage, small: PhotoImage, pixels: np.ndarray) -> float:
     h, w = photo.weight.shape
     rows = np.minimum(np.arange(h) * pixels.shape[0] // h, pixels.shape[0] - 1)
     cols = np.minimum(np.arange(w) * pixels.shape[1] // w, pixels.shape[1] - 1)
-    usable = pixels[np.ix_(rows, cols)] & (photo.weight > 0) & (photo.rgb.min(axis=2) > 0)  # nearest-neighbour upsampling
+    on_sample = pixels[np.ix_(rows, cols)] & (photo.weight > 0)  # nearest-neighbour upsampling
+    usable = on_sample[..., None] & (photo.rgb > 0)  # per channel: a 0 or a clipped value is not noisy
     if photo.clipped is not None:
-        usable &= ~photo.clipped.any(axis=2)
+        usable &= ~photo.clipped
     encoded = _encode(photo, photo.rgb)
-    sensor = np.mean([_sensor_sd(encoded[..., k], usable) for k in range(3)])
-    if sensor > 0:
+    sds = [sd for k in range(3) if (sd := _sensor_sd(encoded[..., k], usable[..., k])) is not None]
+    sensor = 0.0
+    if sds:
         median_level = np.median(encoded[usable])
-        sensor = float(_linear_width(photo, median_level, 2 * sensor)) / 2
+        sensor = float(_linear_width(photo, median_level, 2 * float(np.mean(sds)))) / 2
     averaged = (h * w) / (pixels.shape[0] * pixels.shape[1])
     return float(np.hypot(quantisation, sensor / np.sqrt(averaged)))
 

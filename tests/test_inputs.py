@@ -473,3 +473,102 @@ def test_an_all_zero_mask_says_it_excludes_every_pixel(tmp_path, variant):
     Image.fromarray(corner).save(tmp_path / "m.png")
     with pytest.raises(InputError, match=r"m.png:1:1: error: the mask excludes every pixel of the sample"):
         photo_targets(load_capture(tmp_path))
+
+
+# -- issue 8: clipped pixels as censored data ---------------------------------
+
+
+def test_16_bit_linear_png_clip_level_and_floor(tmp_path):
+    data = np.full((4, 4), 30000, np.uint16)
+    data[1, 1] = 65535
+    data[2, 2] = 64880  # 0.99 of 65535 (64879.65) and above: clipped
+    data[3, 3] = 64879  # just below
+    Image.fromarray(data).save(tmp_path / "g16.png")
+    photo = read_photo(tmp_path / "g16.png", encoding="linear")
+    assert photo.floor == pytest.approx(1 / 65535)
+    assert np.argwhere(photo.clipped.all(axis=2)).tolist() == [[1, 1], [2, 2]]  # grey: all three channels
+    assert photo.weight.min() == 1
+
+
+def test_float_photos_have_no_clip_level_or_floor(tmp_path):
+    _exr(tmp_path / "f.exr", np.full((4, 4, 3), 7.5))
+    photo = read_photo(tmp_path / "f.exr")
+    assert photo.clipped is None and photo.floor == 0.0
+
+
+def test_resample_marks_a_channel_clipped_if_any_source_pixel_was():
+    from omats_fit._photos import PhotoImage
+
+    rgb = np.full((8, 8, 3), 0.5, np.float32)
+    clipped = np.zeros((8, 8, 3), bool)
+    clipped[0, 0, 1] = True  # one source pixel's green
+    clipped[5, 6, :] = True
+    small = resample(PhotoImage(rgb, np.ones((8, 8), np.float32), clipped, 0.001), 4, 4)
+    assert small.clipped.shape == (4, 4, 3)
+    assert np.argwhere(small.clipped).tolist() == [[0, 0, 1], [2, 3, 0], [2, 3, 1], [2, 3, 2]]
+    assert small.weight.min() == 1 and small.floor == 0.001  # still weighted; the floor is the photo's
+    # Not at a whole factor: a source pixel straddling two target pixels marks both.
+    odd = resample(PhotoImage(np.full((3, 3, 3), 0.5, np.float32), np.ones((3, 3), np.float32), np.pad(np.ones((1, 1, 3), bool), ((1, 1), (1, 1), (0, 0)))), 2, 2)
+    assert odd.clipped.all()
+
+
+def _sphere_photo(tmp_path, rgb8, extra=""):
+    Image.fromarray(rgb8).save(tmp_path / "p.png")
+    (tmp_path / "capture.toml").write_text(RIG + f'\n[[photo]]\nfile = "p.png"\n{extra}')
+    return load_capture(tmp_path)
+
+
+def test_targets_keep_clipped_pixels_weighted_and_marked(tmp_path, variant):
+    from omats_fit._color import srgb_to_linear
+    from omats_fit._targets import photo_targets
+
+    data = np.full((64, 64, 3), 100, np.uint8)
+    data[28:36, 28:36] = (255, 255, 200)  # a highlight blown out in red and green, on the sample
+    [target] = photo_targets(_sphere_photo(tmp_path, data, "exposure = 1.0\n"), resolution=32)
+    x, y, w, h = target.view.crop
+    assert target.clipped.shape == target.image.shape and target.clipped.dtype == bool
+    highlight = (slice(14 - y, 18 - y), slice(14 - x, 18 - x))
+    assert target.clipped[highlight][..., :2].all() and not target.clipped[highlight][..., 2].any()
+    assert target.weight[highlight].min() == 1  # kept: "at least this" is information
+    assert target.clipped.sum() == 2 * 16
+    assert target.floor == pytest.approx(2.0 * srgb_to_linear(1 / 255))  # times the exposure gain of 1 EV
+
+
+def test_target_noise_from_quantisation_and_sensor(tmp_path, variant):
+    from omats_fit._color import srgb_to_linear
+    from omats_fit._targets import photo_targets
+
+    # A clean 8-bit photo: the noise is the rounding error, a step / sqrt(12), in linear units at its level.
+    level = 128
+    [clean] = photo_targets(_sphere_photo(tmp_path, np.full((64, 64, 3), level, np.uint8)), resolution=64)
+    step = srgb_to_linear((level + 0.5) / 255) - srgb_to_linear((level - 0.5) / 255)
+    assert clean.noise == pytest.approx(step / np.sqrt(12), rel=0.01)
+
+    # A 16-bit linear photo with sensor noise of 0.01: measured from the photo itself.
+    rng = np.random.default_rng(3)
+    noisy = np.clip(0.4 + 0.01 * rng.standard_normal((128, 128)), 0, 1)
+    Image.fromarray(np.round(noisy * 65535).astype(np.uint16)).save(tmp_path / "n.png")
+    (tmp_path / "capture.toml").write_text(RIG + '\n[[photo]]\nfile = "n.png"\nencoding = "linear"\nexposure = -1.0\n')
+    capture = load_capture(tmp_path)
+    [full] = photo_targets(capture, resolution=128)
+    assert full.noise == pytest.approx(0.5 * 0.01, rel=0.1)  # times the gain of -1 EV
+    [half] = photo_targets(capture, resolution=64)  # 4 photo pixels averaged into one
+    assert half.noise == pytest.approx(0.5 * 0.01 / 2, rel=0.1)
+
+
+def test_a_sample_black_in_the_photo_is_still_refused(tmp_path, variant):
+    from omats_fit._targets import photo_targets
+
+    data = np.zeros((64, 64, 3), np.uint8)
+    data[:2] = 255  # only the top rows, clipped, off the sample
+    with pytest.raises(InputError, match="the sample is black in this photo"):
+        photo_targets(_sphere_photo(tmp_path, data))
+
+
+def test_targets_built_elsewhere_need_not_name_the_new_fields():
+    from forward.render import View
+    from forward.rig import Camera
+    from omats_fit._targets import Target
+
+    target = Target("t", View(Camera(), (), (0, 0, 2, 2)), np.zeros((2, 2, 3), np.float32), np.ones((2, 2), np.float32))
+    assert (target.clipped, target.floor, target.noise) == (None, 0.0, 0.0)
