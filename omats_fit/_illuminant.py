@@ -24,7 +24,8 @@ from forward.render import ViewRenderer
 from forward.scene import scene_dict
 
 from ._color import linear_to_srgb
-from ._fit import FIT_NAMES, FitOptions, FitResult, Objective, Packing, white_shading
+from ._fit import FIT_NAMES, FitOptions, FitResult, white_shading
+from ._objective import Objective, Packing, loss_of
 from ._material import Material
 from ._scene_material import scene_material
 from ._targets import Target
@@ -67,7 +68,7 @@ def fit_illuminant(sample, targets: list[Target], options: FitOptions = FitOptio
         renders.append(np.array(mi.render(mi.load_dict(scene), spp=options.check_spp, seed=options.seed + 2), dtype=np.float64))
     objective = Objective(None, targets, Packing([], False), {}, options.check_spp, options.seed)
     r = np.concatenate(objective.residual_parts(renders, 1.0))
-    loss = float(r @ r)
+    loss = loss_of(r)
     elapsed = time.perf_counter() - t0
     return FitResult(
         material=material,

@@ -14,19 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
-from forward.render import View, ViewRenderer, omats1_bsdf
+from forward.deferred import DeferredRenderer
+from forward.render import View, omats1_bsdf
 
 from ._capture import load_capture
 from ._color import srgb_to_linear
 from ._convert import omats2_from_omats1
-from ._fit import FitOptions, FitResult, Fitter
+from ._fit import FitOptions, FitResult, fit_targets, make_renderer
+from ._objective import Objective, Packing
 from ._material import Material
 from ._scene_material import LOBES, linear_values
 from ._targets import Target, crop_box, silhouette_weight
 
 from ._constants import CONVERT_RIG  # omats_fit/data/convert_rig.toml, package data
-#: Samples per pixel of the OMATS1 renders that stand in for photos.
-REFERENCE_SPP = 256
 
 
 def omats1_values(m: Material) -> dict:
@@ -48,8 +48,8 @@ def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, lis
         weight = silhouette_weight(capture.sample, photo.camera)
         views.append(View(photo.camera, photo.lights, crop_box(weight)))
         weights.append(weight)
-    renderer = ViewRenderer(capture.sample, views, omats1_bsdf(omats1_values(m)))
-    images = renderer.render(spp=REFERENCE_SPP, seed=12345)
+    # Deferred shading: exact for the rig's point lights, and deterministic.
+    images = DeferredRenderer(capture.sample, views, omats1_bsdf(omats1_values(m))).render()
     targets = []
     for photo, view, weight, image in zip(capture.photos, views, weights, images):
         x, y, w, h = view.crop
@@ -70,12 +70,11 @@ class Conversion:
 def convert_material(m: Material, options: FitOptions = FitOptions(), progress=None) -> Conversion:
     """Refit ``m``'s OMATS1 look as OMATS2; keep every key it had, add the fitted ones."""
     sample, targets = reference_targets(m)
-    fitter = Fitter(sample, targets, options, progress)
-    result = fitter.run()
+    result = fit_targets(sample, targets, options, progress)
     analytic = omats2_from_omats1(m)
     # The analytic baseline's loss, on the same terms as the fit's final loss.
-    baseline = {**fitter.start_values, **linear_values(analytic, LOBES["core"])}
-    baseline.update({lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in baseline})
-    analytic_loss = fitter.loss_at(baseline, spp=options.check_spp, seed=options.seed + 2)
+    baseline = linear_values(analytic, LOBES["core"])
+    renderer = make_renderer(result.renderer, sample, targets, baseline)
+    analytic_loss = Objective(renderer, targets, Packing([], False), {}, options.check_spp, options.seed + 2).loss_at(baseline)
     fitted = {k: (tuple(v) if isinstance(v, list) else v) for k, v in result.values.items()}
     return Conversion(m.replace(**fitted), result, analytic, analytic_loss)

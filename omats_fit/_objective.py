@@ -1,0 +1,195 @@
+"""The fit's objective: residuals between renders and photos, and their Jacobian
+in the solver's unconstrained parameters.
+
+A residual compares ``log1p(x / tau)`` of render and photo, with ``tau`` the
+photo's mean brightness in the mask, per channel: near-linear in the body of
+the sample, logarithmic in highlights, so neither the many mid-tone pixels nor
+a few highlight pixels decide the fit alone. Each photo's residuals are scaled
+by ``sqrt(weight / (3 N))`` (N its pixels), so every photo counts the same and
+the loss, ``0.5 * sum(r**2)`` as in optimistix, is half a mean over pixels.
+
+Clipped pixels are censored data: a channel at an 8-bit photo's clip level
+says "at least this bright", so it adds a residual only where the render falls
+below it; a channel at 0 in an integer photo says "at most one quantisation
+step", so it adds one only where the render rises above that step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ._scene_material import COLOR_NAMES
+from ._solve import exp_positive, exp_positive_derivative, log_positive, logit, sigmoid, sigmoid_derivative
+from ._targets import Target
+
+#: Values are packed this far inside [0, 1]: a start exactly on a bound would
+#: sit where the interval transform clips and has no derivative.
+MARGIN = 1e-4
+
+
+def loss_of(r: np.ndarray) -> float:
+    """The loss convention of the whole fit (optimistix's): ``0.5 * sum(r**2)``."""
+    return 0.5 * float(np.dot(r, r))
+
+
+class Packing:
+    """Maps the free parameters (linear colours, values in [0, 1], a gain) to
+    the unconstrained vector ``theta`` the solver sees, and back."""
+
+    def __init__(self, names: Sequence[str], fit_gain: bool):
+        self.names = list(names)
+        self.fit_gain = fit_gain
+        self.sizes = [3 if n in COLOR_NAMES else 1 for n in self.names]
+
+    def pack(self, values: dict, gain: float = 1.0) -> np.ndarray:
+        parts = [np.atleast_1d(np.asarray(values[n], float)) for n in self.names]
+        theta = logit(np.clip(np.concatenate(parts) if parts else np.zeros(0), MARGIN, 1 - MARGIN))
+        return np.append(theta, log_positive(gain)) if self.fit_gain else theta
+
+    def unpack(self, theta: np.ndarray) -> tuple[dict, float]:
+        n = sum(self.sizes)
+        x = sigmoid(np.asarray(theta[:n]))
+        values, i = {}, 0
+        for name, size in zip(self.names, self.sizes):
+            values[name] = tuple(float(v) for v in x[i : i + 3]) if size == 3 else float(x[i])
+            i += size
+        gain = float(exp_positive(theta[n])) if self.fit_gain else 1.0
+        return values, gain
+
+    def columns(self, names: Sequence[str]) -> np.ndarray:
+        """The indices in ``theta`` of the named parameters' components."""
+        starts = np.cumsum([0, *self.sizes])
+        return np.concatenate([np.arange(starts[i], starts[i + 1]) for i, n in enumerate(self.names) if n in names] or [np.zeros(0, int)])
+
+    def derivative(self, theta: np.ndarray) -> np.ndarray:
+        """d(physical)/d(theta), elementwise; the gain's is the gain itself."""
+        n = sum(self.sizes)
+        d = sigmoid_derivative(np.asarray(theta[:n]))
+        return np.append(d, exp_positive_derivative(theta[n])) if self.fit_gain else d
+
+
+class PhotoTerms:
+    """What the residuals of one photo compare against, computed once.
+
+    Attributes: ``mask`` (pixels with weight), ``tau`` (per channel), ``scale``
+    (per pixel, a column), ``goal`` (``log1p(photo / tau)``), ``above``
+    (channels whose true value is at least the photo's: clipped), ``below``
+    (channels whose true value is at most ``ceiling``: black in an integer
+    photo) and ``ceiling`` (``log1p(floor / tau)``).
+    """
+
+    def __init__(self, target: Target):
+        self.target = target
+        self.mask = target.weight > 0
+        pixels = target.image[self.mask]
+        # Per channel, so that the colour of a dark channel (the green of a red
+        # lacquer) is fitted to its own precision; floored for black channels.
+        tau = np.mean(pixels, axis=0)
+        self.tau = np.maximum(tau, max(1e-3 * tau.max(), 1e-12))
+        self.scale = np.sqrt(target.weight[self.mask] / (3 * self.mask.sum()))[:, None]
+        self.goal = np.log1p(pixels / self.tau)
+        clipped = getattr(target, "clipped", None)
+        self.above = np.zeros_like(self.goal, bool) if clipped is None else clipped[self.mask]
+        floor = float(getattr(target, "floor", 0.0) or 0.0)
+        self.below = (pixels <= 0.0) & (floor > 0.0) & ~self.above
+        self.ceiling = np.log1p(floor / self.tau) * np.ones_like(self.goal)
+
+    def residual_and_slope(self, image: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (pixels, 3) of ``gain * image`` and d(residual)/d(gain * image)."""
+        x = gain * image[self.mask]
+        z = np.log1p(np.maximum(x, 0.0) / self.tau)
+        d = z - self.goal
+        d = np.where(self.above & (d > 0), 0.0, d)  # brighter than the clip level: consistent
+        d = np.where(self.below, np.maximum(z - self.ceiling, 0.0), d)  # darker than a step: consistent
+        active = d != 0.0
+        slope = np.where(active, self.scale / (self.tau + np.maximum(x, 0.0)), 0.0)
+        return d * self.scale, slope
+
+
+class Objective:
+    """Residuals and their Jacobian in ``theta`` for one set of free parameters.
+
+    Parameters
+    ----------
+    renderer : a renderer of :mod:`forward` (``set``, ``render``, ``jacobian``)
+    targets : sequence of Target
+    packing : Packing
+        The free parameters.
+    fixed : dict
+        Values of the parameters held fixed (linear colours).
+    free : sequence of str, optional
+        The packed parameters that may move (default: all). The others keep a
+        zero Jacobian column, so the solver never moves them: every solve of
+        one fit then has the same shape, and its step compiles once.
+    spp, seed : int
+        Passed to the renderer (the path tracer's; deferred shading ignores them).
+    """
+
+    def __init__(
+        self, renderer, targets: Sequence[Target], packing: Packing, fixed: dict, spp: int = 16, seed: int = 1, free=None
+    ):
+        self.renderer, self.targets, self.packing = renderer, list(targets), packing
+        self.fixed, self.spp, self.seed = fixed, spp, seed
+        self.free = [n for n in packing.names if free is None or n in free]
+        self.terms = [PhotoTerms(t) for t in self.targets]
+        self._last = None
+
+    # The Adam baseline reads these per photo.
+    @property
+    def masks(self):
+        return [p.mask for p in self.terms]
+
+    @property
+    def taus(self):
+        return [p.tau for p in self.terms]
+
+    @property
+    def scales(self):
+        return [p.scale for p in self.terms]
+
+    @property
+    def goals(self):
+        return [p.goal for p in self.terms]
+
+    def _gains(self, gain: float):
+        return [gain if t.fit_gain else 1.0 for t in self.targets]
+
+    def residual_parts(self, images, gain: float = 1.0) -> list[np.ndarray]:
+        return [p.residual_and_slope(img, g)[0].ravel() for p, img, g in zip(self.terms, images, self._gains(gain))]
+
+    def _set(self, theta) -> float:
+        values, gain = self.packing.unpack(theta)
+        self.renderer.set({**self.fixed, **values})
+        return gain
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        gain = self._set(theta)
+        return np.concatenate(self.residual_parts(self.renderer.render(spp=self.spp, seed=self.seed), gain))
+
+    def jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = np.asarray(theta).tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        gain = self._set(theta)
+        images, jacobians, _ = self.renderer.jacobian(self.free, spp=self.spp, seed=self.seed)
+        d = self.packing.derivative(theta)
+        columns = self.packing.columns(self.free)
+        rs, blocks = [], []
+        for p, img, jac, g in zip(self.terms, images, jacobians, self._gains(gain)):
+            r, slope = p.residual_and_slope(img, g)
+            rs.append(r.ravel())
+            block = np.zeros((r.size, sum(self.packing.sizes)))
+            block[:, columns] = (g * jac[p.mask] * slope[:, :, None]).reshape(-1, jac.shape[-1])
+            if self.packing.fit_gain:  # d(g x)/dg = x, for the photos that share the gain
+                column = (img[p.mask] * slope).ravel() if p.target.fit_gain else np.zeros(block.shape[0])
+                block = np.column_stack([block, column])
+            blocks.append(block * d)
+        self._last = (key, (np.concatenate(rs), np.concatenate(blocks)))
+        return self._last[1]
+
+    def loss_at(self, values: dict, gain: float = 1.0) -> float:
+        """The loss of ``values`` (parameters not given keep their last values)."""
+        self.renderer.set(values)
+        return loss_of(np.concatenate(self.residual_parts(self.renderer.render(spp=self.spp, seed=self.seed), gain)))

@@ -1,0 +1,126 @@
+"""The global search: a grid over the nonlinear parameters, with the base
+colour and the exposure gain solved in closed form at every grid point
+(variable projection).
+
+For fixed metallic, roughness, coat and sheen, every term of the glTF model is
+affine in the base colour, channel by channel (``render = A b + B``: the
+diffuse and the metal's F0 scale with it, the coat and sheen do not), and the
+exposure gain multiplies the whole render. Two renders (base 0 and base 1)
+give ``A`` and ``B``; the best base colour (and gain) is then a small weighted
+linear least-squares problem. Its weights linearise the objective's
+``log1p(x / tau)`` residual at the photo (``d/dx = 1 / (tau + x)``), and
+censored pixels (clipped, or black in an integer photo) are left out of it;
+the exact loss of the projected colour is then computed as the fit computes
+it. With deferred shading a grid point costs a few milliseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._objective import Objective, loss_of
+
+#: Metallic levels: the two pure materials and their mix.
+METALLIC_LEVELS = (0.0, 0.5, 1.0)
+#: Perceptual roughness levels, finer near 0, where a highlight's width
+#: (alpha = roughness^2) changes fastest.
+ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
+#: (clearcoat, clearcoat_roughness) levels tried on the best core points.
+COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.3), (0.3, 0.1))
+#: (sheen, sheen_roughness) levels, with a white sheen colour.
+SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5))
+#: Core points on which the optional lobes are tried.
+LOBE_TRIALS = 3
+#: Unknown gains are kept above this, so that a base colour can be divided out.
+MIN_GAIN = 1e-6
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One grid point with its projected base colour and gain."""
+
+    values: dict  # linear colours
+    gain: float
+    loss: float
+
+    @property
+    def is_metal(self) -> bool:
+        return self.values.get("metallic", 0.0) >= 0.5
+
+
+def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Candidate:
+    """The best base colour (and gain, when the photos ask for one) for the
+    other parameters in ``values``, and its loss."""
+    renderer = objective.renderer
+    renderer.set({**values, "base_color": (0.0, 0.0, 0.0)})
+    offset = renderer.render(spp=objective.spp, seed=objective.seed)
+    renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
+    slope = [one - zero for one, zero in zip(renderer.render(spp=objective.spp, seed=objective.seed), offset)]
+    fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
+    rows_a, rows_b, ys, ws = [], [], [], []
+    for terms, a, b in zip(objective.terms, slope, offset):
+        g = 1.0 if fit_gain or not terms.target.fit_gain else gain
+        y = terms.target.image[terms.mask]
+        w = terms.scale / (terms.tau + y)  # the log residual, linearised at the photo
+        w = np.where(terms.above | terms.below, 0.0, w)
+        rows_a.append(g * a[terms.mask])
+        rows_b.append(g * b[terms.mask])
+        ys.append(y)
+        ws.append(w)
+    A, B, Y, W = (np.concatenate(x) for x in (rows_a, rows_b, ys, ws))
+    if fit_gain:
+        base, gain = _solve_with_gain(A, B, Y, W)
+    else:
+        base = np.clip(np.sum(W**2 * A * (Y - B), axis=0) / np.maximum(np.sum(W**2 * A**2, axis=0), 1e-300), 0.0, 1.0)
+    images = [a * base + b for a, b in zip(slope, offset)]
+    loss = loss_of(np.concatenate(objective.residual_parts(images, gain)))
+    result = {**values, "base_color": tuple(float(c) for c in base)}
+    renderer.set(result)
+    return Candidate(result, float(gain), loss)
+
+
+def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:
+    """``Y ~ g (A b + B)`` per channel, in ``u = g b`` and ``g``: linear."""
+    n = A.shape[0]
+    M = np.zeros((3 * n, 4))
+    for c in range(3):
+        M[c * n : (c + 1) * n, c] = A[:, c] * W[:, c]
+        M[c * n : (c + 1) * n, 3] = B[:, c] * W[:, c]
+    y = (Y * W).T.ravel()
+    x, *_ = np.linalg.lstsq(M, y, rcond=None)
+    gain = max(float(x[3]), MIN_GAIN)
+    if x[3] <= MIN_GAIN:  # no specular term to fix the gain: take the brightest colour as 1
+        gain = max(float(np.max(x[:3])), MIN_GAIN)
+    return np.clip(x[:3] / gain, 0.0, 1.0), gain
+
+
+def grid_search(objective: Objective, start: dict, free: list[str], lobes: list[str], gain: float = 1.0) -> list[Candidate]:
+    """Every grid point's :class:`Candidate`, best first.
+
+    The core grid (metallic x roughness, where free) is searched with the
+    optional lobes off; each of ``lobes`` is then tried at its levels on the
+    best :data:`LOBE_TRIALS` core points.
+    """
+    off = {lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in start}
+    metallic = METALLIC_LEVELS if "metallic" in free else (start["metallic"],)
+    roughness = ROUGHNESS_LEVELS if "roughness" in free else (start["roughness"],)
+    project = "base_color" in free
+
+    def evaluate(values) -> Candidate:
+        if project:
+            return project_linear(objective, values, gain)
+        return Candidate(values, gain, objective.loss_at(values, gain))
+
+    core = [evaluate({**start, **off, "metallic": m, "roughness": r}) for m in metallic for r in roughness]
+    core.sort(key=lambda c: c.loss)
+    found = list(core)
+    for point in core[:LOBE_TRIALS]:
+        if "clearcoat" in lobes:
+            for weight, rough in COAT_LEVELS:
+                found.append(evaluate({**point.values, "clearcoat": weight, "clearcoat_roughness": rough}))
+        if "sheen" in lobes:
+            for weight, rough in SHEEN_LEVELS:
+                found.append(evaluate({**point.values, "sheen": weight, "sheen_roughness": rough, "sheen_color": (1.0, 1.0, 1.0)}))
+    return sorted(found, key=lambda c: c.loss)
