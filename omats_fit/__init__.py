@@ -3,7 +3,6 @@
 The public API is re-exported here; the modules behind it are private.
 """
 
-from ._capture import load_capture as load_capture
 from ._convert import omats1_from_omats2 as omats1_from_omats2
 from ._convert import omats2_from_omats1 as omats2_from_omats1
 from ._diagnostics import Diagnostic as Diagnostic
@@ -27,7 +26,7 @@ __version__ = "0.1.0"
 
 #: The fitting API, imported on first use: it loads JAX and Mitsuba, which
 #: the format-only uses (``check``, ``--help``) should not pay for.
-_LAZY = {"FitOptions": "._fit", "FitResult": "._fit", "fit_capture": "._fit", "fit_targets": "._fit"}
+_LAZY = {"load_capture": "._capture", "FitOptions": "._fit", "FitResult": "._fit", "fit_capture": "._fit", "fit_targets": "._fit"}
 
 
 def __getattr__(name: str):
