@@ -145,11 +145,14 @@ def residual_map(target: Target, render: np.ndarray) -> np.ndarray:
     """Each pixel's share of the loss (height, width), NaN outside the mask:
     the squared residual of the fit's objective averaged over the channels,
     so that its mean over the photo's pixels is the photo's loss."""
-    from ._fit import Objective, Packing
+    from . import _fit
 
     mask = target.weight > 0
-    residuals = Objective(None, [target], Packing([], False), {}, 0, 0).residual_parts([render], 1.0)[0]
-    per_pixel = np.square(residuals).reshape(-1, 3).sum(axis=1) * mask.sum()
+    residuals = _fit.Objective(None, [target], _fit.Packing([], False), {}, 0, 0).residual_parts([render], 1.0)[0]
+    squares = np.square(residuals)
+    # The fit's loss convention (0.5 * sum(r**2) for optimistix), per pixel.
+    loss = getattr(_fit, "loss_of", lambda r: float(r @ r))(residuals)
+    per_pixel = squares.reshape(-1, 3).sum(axis=1) * mask.sum() * (loss / max(float(squares.sum()), 1e-300))
     heat = np.full(mask.shape, np.nan)
     heat[mask] = per_pixel
     return heat
@@ -184,7 +187,7 @@ def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
                            vmax=max(top, 1e-12), interpolation="nearest")
     axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10)
     bar = fig.colorbar(shown, ax=axes[2], fraction=0.046, pad=0.03)
-    bar.set_label("squared log error per pixel (loss units); grey: not fitted", fontsize=8)
+    bar.set_label("loss per pixel (the loss's units); grey: not fitted", fontsize=8)
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])

@@ -305,6 +305,10 @@ def _number(value) -> str:
     return f"{round(float(value), 3):.12g}"
 
 
+def _count(n: int, thing: str) -> str:
+    return f"{n} {thing}{'' if n == 1 else 's'}"
+
+
 def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
     """A few short lines: the material, the verdict, the time and the files."""
     values = "; ".join(
@@ -316,8 +320,8 @@ def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
         rms = verdict.get("relative_rms")
         lines.append(f"verdict: {verdict.get('status')}" + (f" (relative RMS {rms:.3g})" if isinstance(rms, (int, float)) else ""))
         lines += [f"  {note}" for note in verdict.get("notes", [])]
-    wrote = str(written[0]) + (f", report {written[1]} (+ {len(written) - 2} images)" if len(written) > 1 else "")
-    lines.append(f"{len(targets)} photo{'s' if len(targets) != 1 else ''} in {result.time_s:.1f} s; wrote {wrote}")
+    wrote = str(written[0]) + (f", report {written[1]} (+ {_count(len(written) - 2, 'image')})" if len(written) > 1 else "")
+    lines.append(f"{_count(len(targets), 'photo')} in {result.time_s:.1f} s; wrote {wrote}")
     return lines
 
 
