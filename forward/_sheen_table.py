@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import functools
 
+from pathlib import Path
+
 import numpy as np
 
 #: Smallest Charlie roughness ``r``: ``r -> 0`` is singular (``sin^(1/r)``).
@@ -135,9 +137,21 @@ def directional_albedo(mu, sheen_roughness, n_u=128, n_phi=64):
     return np.sum(np.where(valid, f, 0.0) * weight, axis=(1, 2))
 
 
+#: :func:`compute_albedo_table`'s result, shipped: computing it costs about
+#: a second per process (tests/test_omats2_bsdf.py checks it is current).
+TABLE_FILE = Path(__file__).parent / "sheen_albedo.npy"
+
+
 @functools.cache
 def albedo_table() -> np.ndarray:
-    """The tabulated ``E``, computed on first use (well under a second).
+    """The tabulated ``E`` (see :func:`compute_albedo_table`), read once."""
+    table = np.load(TABLE_FILE) if TABLE_FILE.exists() else compute_albedo_table()
+    table.setflags(write=False)
+    return table
+
+
+def compute_albedo_table() -> np.ndarray:
+    """The tabulated ``E``, by quadrature.
 
     Returns
     -------
@@ -151,6 +165,4 @@ def albedo_table() -> np.ndarray:
     table = np.stack(
         [directional_albedo(mu, rho) for rho in np.linspace(0.0, 1.0, n_rho)], axis=1
     )
-    table = table.astype(np.float32)
-    table.setflags(write=False)
-    return table
+    return table.astype(np.float32)

@@ -86,6 +86,9 @@ class DeferredRenderer(ViewRenderer):
         Directions per hit for each area, constant or envmap light.
     seed : int
         Seed of those directions.
+    pixel_masks : sequence of bool arrays (height, width), optional
+        Per view, the pixels of its window to shade; the others show only the
+        background. A fit shades only the pixels it compares (a pixel budget).
     """
 
     def __init__(
@@ -97,11 +100,15 @@ class DeferredRenderer(ViewRenderer):
         subpixels: int = DEFAULT_SUBPIXELS,
         n_light_samples: int = DEFAULT_LIGHT_SAMPLES,
         seed: int = 0,
+        pixel_masks: Sequence[np.ndarray] | None = None,
     ):
         super().__init__(sample, views, bsdf, max_depth=2)
         self.subpixels = int(subpixels)
         self.n_light_samples = max(2, int(n_light_samples) // 2 * 2)
-        self.lanes = [self._prepare(scene, view, seed + 7919 * i) for i, (scene, view) in enumerate(zip(self.scenes, self.views))]
+        masks = [None] * len(self.views) if pixel_masks is None else list(pixel_masks)
+        self.lanes = [
+            self._prepare(scene, seed + 7919 * i, mask) for i, (scene, mask) in enumerate(zip(self.scenes, masks))
+        ]
 
     @property
     def n_hits(self) -> int:
@@ -130,13 +137,17 @@ class DeferredRenderer(ViewRenderer):
         )
         return ray, weight, pixel, (height, width)
 
-    def _prepare(self, scene: mi.Scene, view: View, seed: int) -> _Lanes:
+    def _prepare(self, scene: mi.Scene, seed: int, mask: np.ndarray | None) -> _Lanes:
         with dr.suspend_grad():
             ray, weight, pixel, shape = self._camera_rays(scene)
             n_pixels = shape[0] * shape[1]
             k2 = self.subpixels**2
             si = scene.ray_intersect(ray)
             on_sample = si.is_valid() & ~si.shape.is_emitter()
+            if mask is not None:
+                if np.shape(mask) != shape:
+                    raise ValueError(f"DeferredRenderer(): a pixel mask of shape {np.shape(mask)} for a {shape} window")
+                on_sample &= dr.gather(mi.Bool, mi.Bool(np.ravel(mask).astype(bool)), pixel)
             # Background: what a camera ray that misses the sample sees (a light
             # or the environment); constant for the fit.
             seen = dr.select(on_sample, 0.0, si.emitter(scene).eval(si, ~on_sample) * weight)

@@ -37,6 +37,7 @@ from forward.deferred import DeferredRenderer
 from forward.render import ViewRenderer, omats2_bsdf
 
 from ._adam import ADAM_STEPS, adam_solve
+from ._budget import SEARCH_PIXELS, SOLVE_PIXELS, subsample
 from ._color import linear_to_srgb
 from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
@@ -125,21 +126,40 @@ class Solution:
     reason: str = "not solved"
 
 
-class _Run:
-    """What every phase of one fit shares: the targets, the renderer, the
-    options, the clock and the trace. Phases return new values; this only
-    records."""
+@dataclass
+class _Log:
+    """The clock, the trace and the step count of one fit, shared by its stages."""
 
-    def __init__(self, renderer, targets: Sequence[Target], options: FitOptions, progress):
+    t0: float = field(default_factory=time.perf_counter)
+    trace: list[dict] = field(default_factory=list)
+    steps: int = 0
+
+
+class _Run:
+    """What the phases of one fit share: the targets and renderer of a stage
+    (all pixels, or a budget of them), the options and the log. Phases return
+    new values; this only records."""
+
+    def __init__(self, renderer, targets: Sequence[Target], options: FitOptions, progress, log: _Log | None = None):
         self.renderer, self.targets, self.options = renderer, list(targets), options
         self.progress = progress or (lambda phase, step, loss: None)
         self.fit_gain = any(t.fit_gain for t in targets)
-        self.t0 = time.perf_counter()
-        self.trace: list[dict] = []
-        self.steps = 0
+        self.log = log or _Log()
+
+    def stage(self, renderer, targets: Sequence[Target]) -> "_Run":
+        """The same fit on other pixels."""
+        return _Run(renderer, targets, self.options, self.progress, self.log)
+
+    @property
+    def trace(self) -> list[dict]:
+        return self.log.trace
+
+    @property
+    def steps(self) -> int:
+        return self.log.steps
 
     def elapsed(self) -> float:
-        return time.perf_counter() - self.t0
+        return time.perf_counter() - self.log.t0
 
     def remaining(self) -> float | None:
         if self.options.time_limit is None:
@@ -185,7 +205,7 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
     """The grid search. Returns the candidates (best first), the lobes that
     enter the solve, and why the others are left out."""
     objective = run.objective([], start)
-    candidates = grid_search(objective, start, free, lobes if run.options.fit is None else [])
+    candidates = grid_search(objective, start, free, lobes if run.options.fit is None else [], out_of_time=run.out_of_time)
     run.record("search", candidates[0].loss)
     entering, left_out = [], {}
     if run.options.fit is not None:
@@ -246,8 +266,9 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
         theta = result.theta
     for entry in result.trace:
         run.trace.append({"time_s": t_start + entry["time_s"], "step": run.steps + entry["step"], "loss": entry["loss"], "phase": phase})
-    run.steps += result.steps
+    run.log.steps += result.steps
     fitted, gain = objective.packing.unpack(theta)
+    fitted = {k: v for k, v in fitted.items() if k in free}  # the held ones keep their exact values
     return Solution({**values, **fitted}, gain, tuple(free), result.loss, result.steps, result.reason)
 
 
@@ -340,6 +361,7 @@ def finish(run: _Run, solution: Solution, left_out: dict, ambiguous_with: list[d
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, run.targets)]
     if solution.reason == "not solved":
         notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
+        solution = replace(solution, reason="time limit")
     result_verdict = verdict(objective.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes)
     return FitResult(
         material=material,
@@ -388,9 +410,11 @@ def choose_renderer(sample, options: FitOptions) -> tuple[str, str]:
 
 
 def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict):
+    """The renderer of the targets' views; deferred shading shades only the
+    pixels the targets weigh."""
     views = [t.view for t in targets]
     if kind == "deferred":
-        return DeferredRenderer(sample, views, omats2_bsdf(values))
+        return DeferredRenderer(sample, views, omats2_bsdf(values), pixel_masks=[t.weight > 0 for t in targets])
     return ViewRenderer(sample, views, omats2_bsdf(values))
 
 
@@ -398,13 +422,19 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     """Fit a Common OMATS2 material to ``targets``; see the module docstring."""
     free, lobes, start, left_out = plan(options)
     kind, why = choose_renderer(sample, options)
-    run = _Run(make_renderer(kind, sample, targets, start), targets, options, progress)
 
+    def stage(subset):
+        return make_renderer(kind, sample, subset, start), subset
+
+    run = _Run(*stage(subsample(targets, SEARCH_PIXELS)), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
+    solve_targets = subsample(targets, SOLVE_PIXELS)
+    run = run.stage(*stage(solve_targets))
+
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
     points = starts(candidates, entering, free)
-    solutions = [Solution(p.values, p.gain, tuple(free_all), p.loss) for p in points]
+    solutions = [Solution(p.values, p.gain, tuple(free_all), run.objective(free_all, p.values).loss_at(p.values, p.gain)) for p in points]
     if not run.out_of_time():
         phases = ["solve", "solve (other kind)"]
         solutions = [solve_from(run, phase, s.values, s.gain, s.free, options.max_steps) for phase, s in zip(phases, solutions)]
@@ -417,6 +447,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
             values = {**other.values, **{lobe: 0.0 for lobe in entering if not set(LOBES[lobe]) & set(best.free)}}
             other = solve_from(run, "solve (other kind)", values, other.gain, best.free, options.elimination_steps)
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other if other is not None and other.free == best.free else None)
+    if solve_targets is not targets and len(solve_targets) and solve_targets[0] is not targets[0]:
+        run = run.stage(*stage(list(targets)))  # every pixel, for the final loss and the report
     run.renderer.set(chosen.values)
     result = finish(run, chosen, left_out, ambiguous_with, notes)
     result.renderer, result.renderer_reason = kind, why

@@ -96,12 +96,15 @@ def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:
     return np.clip(x[:3] / gain, 0.0, 1.0), gain
 
 
-def grid_search(objective: Objective, start: dict, free: list[str], lobes: list[str], gain: float = 1.0) -> list[Candidate]:
+def grid_search(
+    objective: Objective, start: dict, free: list[str], lobes: list[str], gain: float = 1.0, out_of_time=lambda: False
+) -> list[Candidate]:
     """Every grid point's :class:`Candidate`, best first.
 
     The core grid (metallic x roughness, where free) is searched with the
     optional lobes off; each of ``lobes`` is then tried at its levels on the
-    best :data:`LOBE_TRIALS` core points.
+    best :data:`LOBE_TRIALS` core points. When ``out_of_time()`` turns true,
+    the points evaluated so far are returned (at least one).
     """
     off = {lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in start}
     metallic = METALLIC_LEVELS if "metallic" in free else (start["metallic"],)
@@ -113,14 +116,22 @@ def grid_search(objective: Objective, start: dict, free: list[str], lobes: list[
             return project_linear(objective, values, gain)
         return Candidate(values, gain, objective.loss_at(values, gain))
 
-    core = [evaluate({**start, **off, "metallic": m, "roughness": r}) for m in metallic for r in roughness]
+    core_points = [{**start, **off, "metallic": m, "roughness": r} for m in metallic for r in roughness]
+    core = []
+    for values in core_points:
+        if core and out_of_time():
+            break
+        core.append(evaluate(values))
     core.sort(key=lambda c: c.loss)
-    found = list(core)
+    trials = []
     for point in core[:LOBE_TRIALS]:
         if "clearcoat" in lobes:
-            for weight, rough in COAT_LEVELS:
-                found.append(evaluate({**point.values, "clearcoat": weight, "clearcoat_roughness": rough}))
+            trials += [{**point.values, "clearcoat": w, "clearcoat_roughness": r} for w, r in COAT_LEVELS]
         if "sheen" in lobes:
-            for weight, rough in SHEEN_LEVELS:
-                found.append(evaluate({**point.values, "sheen": weight, "sheen_roughness": rough, "sheen_color": (1.0, 1.0, 1.0)}))
+            trials += [{**point.values, "sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
+    found = list(core)
+    for values in trials:
+        if out_of_time():
+            break
+        found.append(evaluate(values))
     return sorted(found, key=lambda c: c.loss)

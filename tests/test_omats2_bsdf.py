@@ -689,3 +689,11 @@ def test_corners_are_finite_in_values_and_gradients(variant, integrator, image_a
         assert np.isfinite(image).all(), point
         assert np.isfinite(tangent).all(), point
         assert all(np.isfinite(g).all() for g in grads), point
+
+
+def test_shipped_sheen_albedo_table_is_current():
+    """forward/sheen_albedo.npy is compute_albedo_table()'s output: regenerate
+    it with np.save(TABLE_FILE, compute_albedo_table()) after changing the lobe."""
+    from forward import _sheen_table as st
+
+    np.testing.assert_allclose(np.load(st.TABLE_FILE), st.compute_albedo_table(), rtol=1e-6, atol=1e-7)

@@ -1,0 +1,42 @@
+"""The pixel budget: a deterministic, stratified subset of the photos' pixels
+for the phases that do not need them all.
+
+Large or many photos carry more pixels than a handful of parameters need.
+The search and the solver then use a subset of at most a budget of pixels,
+the same share of every photo, chosen evenly along each photo's brightness
+order, so highlights, body and grazing parts keep their share. The final
+loss, the verdict and the report use every pixel.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from ._targets import Target
+
+#: Pixels the grid search compares: enough to rank the basins.
+SEARCH_PIXELS = 6_000
+#: Pixels the local solve compares.
+SOLVE_PIXELS = 50_000
+
+
+def subsample(targets: Sequence[Target], budget: int) -> list[Target]:
+    """``targets`` with the weight of all but about ``budget`` pixels set to 0
+    (unchanged when they hold no more)."""
+    counts = [int(np.count_nonzero(t.weight)) for t in targets]
+    total = sum(counts)
+    if total <= budget:
+        return list(targets)
+    share = budget / total
+    out = []
+    for t, n in zip(targets, counts):
+        ys, xs = np.nonzero(t.weight)
+        order = np.argsort(t.image[ys, xs].mean(axis=1), kind="stable")
+        keep = order[np.unique(np.linspace(0, n - 1, max(int(round(n * share)), 1)).round().astype(int))]
+        weight = np.zeros_like(t.weight)
+        weight[ys[keep], xs[keep]] = t.weight[ys[keep], xs[keep]]
+        out.append(replace(t, weight=weight))
+    return out
