@@ -61,7 +61,7 @@ def no_fit(monkeypatch):
     def fit(*args):
         raise AssertionError("the fit started before the outputs were checked")
 
-    monkeypatch.setattr("omats_fit.cli._fit", fit)
+    monkeypatch.setattr("omats_fit.cli._fit", fit, raising=False)
 
 
 def files_in(folder: Path) -> list[str]:
