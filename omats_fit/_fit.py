@@ -85,6 +85,7 @@ class FitOptions:
     renderer: str = "auto"
     spp: int = 16
     check_spp: int = 256
+    subpixels: int = 2
     max_steps: int = 40
     elimination_steps: int = 15
     seed: int = 1
@@ -409,12 +410,13 @@ def choose_renderer(sample, options: FitOptions) -> tuple[str, str]:
     return "deferred", "the sample receives light from the rig only (no interreflection): shaded directly, deterministic"
 
 
-def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict):
+def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict, subpixels: int = 2):
     """The renderer of the targets' views; deferred shading shades only the
-    pixels the targets weigh."""
+    pixels the targets weigh, at ``subpixels`` x ``subpixels`` rays each."""
     views = [t.view for t in targets]
     if kind == "deferred":
-        return DeferredRenderer(sample, views, omats2_bsdf(values), pixel_masks=[t.weight > 0 for t in targets])
+        masks = [t.weight > 0 for t in targets]
+        return DeferredRenderer(sample, views, omats2_bsdf(values), pixel_masks=masks, subpixels=subpixels)
     return ViewRenderer(sample, views, omats2_bsdf(values))
 
 
@@ -423,10 +425,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     free, lobes, start, left_out = plan(options)
     kind, why = choose_renderer(sample, options)
 
-    def stage(subset):
-        return make_renderer(kind, sample, subset, start), subset
+    def stage(subset, subpixels=options.subpixels):
+        return make_renderer(kind, sample, subset, start, subpixels), subset
 
-    run = _Run(*stage(subsample(targets, SEARCH_PIXELS)), options, progress)
+    # One ray per pixel is enough to rank the basins.
+    run = _Run(*stage(subsample(targets, SEARCH_PIXELS), 1), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
     solve_targets = subsample(targets, SOLVE_PIXELS)

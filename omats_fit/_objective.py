@@ -31,7 +31,7 @@ MARGIN = 1e-4
 
 def loss_of(r: np.ndarray) -> float:
     """The loss convention of the whole fit (optimistix's): ``0.5 * sum(r**2)``."""
-    return 0.5 * float(np.dot(r, r))
+    return 0.5 * float(np.einsum("i,i", r, r))  # not BLAS: its threads fight on a busy machine
 
 
 class Packing:

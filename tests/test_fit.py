@@ -114,7 +114,7 @@ def test_written_mat_is_valid_with_derived_omats1_keys(lacquer):
     m = read_material(mat)
     assert m.material_type == "common"
     assert m.sheen is None and m.sheen_color is None  # left out: not written
-    assert m.clearcoat == pytest.approx(report["material"]["clearcoat"])
+    assert m.clearcoat == pytest.approx(report["material"]["clearcoat"], abs=1e-4)  # written to 4 decimals
     assert m.specular_color is not None and m.shininess is not None and m.specular_factor is not None
 
 
@@ -282,8 +282,18 @@ def test_a_thin_coat_is_kept(tmp_path, variant):
 def test_outputs_go_into_new_folders(lacquer, tmp_path):
     out = tmp_path / "new" / "deeper" / "x.mat"
     report = tmp_path / "reports" / "x.json"
-    assert main([str(lacquer[0]), "--out", str(out), "--report", str(report), "--quiet", "--time-limit", "0"]) == 0
+    assert main([str(lacquer[0]), "--out", str(out), "--report", str(report), "--quiet"]) == 0
     assert out.is_file() and report.is_file() and (report.parent / "x_loss.png").is_file()
+
+
+def test_a_time_limit_of_zero_says_the_result_is_unrefined(lacquer, tmp_path):
+    """No local solve: the grid search's point is written, the verdict says
+    so, and the command does not claim success."""
+    out, report = tmp_path / "x.mat", tmp_path / "x.json"
+    assert main([str(lacquer[0]), "--out", str(out), "--report", str(report), "--quiet", "--time-limit", "0"]) == 3
+    data = json.loads(report.read_text())
+    assert any("before the local solve" in note for note in data["verdict"]["notes"])
+    assert out.is_file()
 
 
 def test_black_sample_is_an_input_error(tmp_path, capsys, variant):
