@@ -301,13 +301,30 @@ def test_a_swallowed_interrupt_still_stops_the_fit(tmp_path, capsys, monkeypatch
     assert not (tmp_path / "o.mat").exists()
 
 
+def _wait_for_libraries(pid: int, names=("mitsuba", "drjit", "jaxlib"), timeout: float = 60.0) -> None:
+    """Wait until process ``pid`` has loaded one of the heavy libraries (Linux), or 3 s elsewhere."""
+    maps = Path(f"/proc/{pid}/maps")
+    if not maps.exists():
+        time.sleep(3)
+        return
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if any(n in maps.read_text() for n in names):
+                return
+        except OSError:
+            return
+        time.sleep(0.05)
+
+
 def test_ctrl_c_during_a_fit(tmp_path):
     capture = tmp_path / "cap"
     shutil.copytree(LACQUER, capture)
     out = tmp_path / "out"
     command = [sys.executable, "-m", "omats_fit", str(capture), "--out", str(out / "a.mat"), "--report", str(out / "a.json"), "--quiet"]
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-    time.sleep(3)
+    _wait_for_libraries(process.pid)  # the command has started: past Python's own start-up
+    time.sleep(1.0)
     process.send_signal(signal.SIGINT)
     err = process.communicate(timeout=120)[1]
     assert process.returncode == 130, err
