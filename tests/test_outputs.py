@@ -475,3 +475,13 @@ def test_convert_rig_is_package_data():
 
     assert files("omats_fit").joinpath("data/convert_rig.toml").is_file()
     assert CONVERT_RIG.is_file() and Path(omats_fit.__file__).parent in CONVERT_RIG.parents
+
+
+def test_every_data_file_is_shipped():
+    import fnmatch
+    import tomllib
+
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["omats_fit.data"]
+    for f in (ROOT / "omats_fit" / "data").iterdir():
+        if f.is_file() and f.suffix != ".py":
+            assert any(fnmatch.fnmatch(f.name, p) for p in patterns), f"{f.name} is not in pyproject's package-data"
