@@ -17,10 +17,10 @@ import numpy as np
 from ._objective import PhotoTerms
 
 #: A fit is poor when its relative RMS residual exceeds this many noise floors...
-POOR_FIT_NOISE_FACTOR = 3.0
-#: ... and this, whatever the noise: what the model itself leaves on renders of
-#: itself is about 1 % (deferred shading against the path tracer, 8-bit
-#: quantisation), and a wrong camera or light leaves tens of percent.
+POOR_FIT_NOISE_FACTOR = 2.0
+#: ... and this, whatever the noise. Measured on path-traced renders (256 spp,
+#: 96 px, EXR and 8-bit PNG) of twelve materials fitted right: 2.0 to 4.2 %;
+#: a camera moved by 8.5 degrees: 9.1 %; a light on the wrong side: 35 %.
 POOR_FIT_RMS = 0.06
 #: A fit needs this fraction of its pixels uncensored (not clipped, not black).
 MIN_INFORMATIVE = 0.2
