@@ -64,6 +64,11 @@ SCREEN_GAIN = 0.01
 LOBE_GAIN = 0.02
 #: Two explanations whose losses differ by less than this fraction fit alike.
 AMBIGUOUS_GAIN = 0.02
+#: The other kind (metal or dielectric) is solved too unless its best grid
+#: point is this many times worse than the best: then it cannot be an
+#: alternative. (Measured grid ratios: 1.0 to 2.7 where both kinds explain the
+#: photos, 8.7 to 370 where only one does.)
+OTHER_KIND_RATIO = 5.0
 #: Solver tolerances (optimistix's rtol, atol). Deferred shading is
 #: deterministic, so these can be tight.
 SOLVER_RTOL, SOLVER_ATOL = 1e-5, 1e-10
@@ -225,8 +230,9 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
 
 def starts(candidates: list[Candidate], lobes: list[str], free: list[str]) -> list[Candidate]:
     """The best candidate, and the best of the other kind (metal or
-    dielectric) when metallic is free; each with the entering lobes at their
-    best grid values."""
+    dielectric) when metallic is free and it is within
+    :data:`OTHER_KIND_RATIO`; each with the entering lobes at their best grid
+    values."""
     def with_lobes(c: Candidate) -> Candidate:
         values = dict(c.values)
         for lobe in lobes:
@@ -239,7 +245,7 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str]) -> li
     chosen = [with_lobes(first)]
     if "metallic" in free:
         other = next((c for c in candidates if c.is_metal != first.is_metal), None)
-        if other is not None:
+        if other is not None and other.loss <= OTHER_KIND_RATIO * first.loss:
             chosen.append(with_lobes(other))
     return chosen
 
@@ -262,7 +268,7 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
         result = solve(
             objective.residuals, objective.jacobian, theta0, solver=run.options.solver, rtol=SOLVER_RTOL,
             atol=SOLVER_ATOL, max_steps=max_steps, time_limit=run.remaining(), callback=callback, x_scale="jac",
-            stall=STALL,
+            stall=STALL, reduce=True,
         )
         theta = result.theta
     for entry in result.trace:

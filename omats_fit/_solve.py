@@ -346,6 +346,7 @@ def solve(
     callback: Callable[[int, float, np.ndarray], None] | None = None,
     stall: tuple[int, float] | None = None,
     x_scale: str | None = None,
+    reduce: bool = False,
 ) -> SolveResult:
     """Minimise ``0.5 * sum(residual_fn(theta)**2)`` with an optimistix solver.
 
@@ -395,6 +396,16 @@ def solve(
         ``"jac"`` solves in ``theta`` scaled by the column norms of the Jacobian
         at ``theta0`` (as scipy's ``least_squares(x_scale="jac")``); results are
         returned in ``theta``. (Default: None)
+    reduce : bool, optional
+        Hand the solver the QR-reduced problem: ``(Q^T r, |r - Q Q^T r|)`` and
+        ``(R; 0)`` for ``J = Q R``, ``P + 1`` residuals instead of ``M``. It has
+        the same loss, gradient ``J^T r`` and Gauss-Newton matrix ``J^T J`` at
+        every point, so Gauss-Newton and Levenberg-Marquardt take the same
+        steps, but the solver's own linear algebra no longer grows with the
+        number of pixels, and one compiled step serves every problem with
+        ``P`` parameters. Each evaluation then needs the Jacobian. The
+        returned ``residuals`` and ``jacobian`` are the reduced ones.
+        (Default: False)
 
     Returns
     -------
@@ -410,6 +421,9 @@ def solve(
         raise ValueError(f"solve(): max_steps must be at least 1, got {max_steps}")
 
     start = time.perf_counter()
+    if reduce:
+        jacobian_fn = _qr_reduced(jacobian_fn)
+        residual_fn = lambda theta: jacobian_fn(theta)[0]  # noqa: E731
     r0, jac0 = jacobian_fn(theta0)
     r0, jac0 = np.asarray(r0, dtype=np.float64), np.asarray(jac0, dtype=np.float64)
     if not np.all(np.isfinite(r0)):
@@ -478,6 +492,27 @@ def solve(
         residuals=best.residuals,
         jacobian=None if best.jacobian is None else best.jacobian * scale,
     )
+
+
+def _qr_reduced(jacobian_fn: JacobianFn) -> JacobianFn:
+    """``jacobian_fn`` reduced by the QR decomposition of its Jacobian (see
+    :func:`solve`'s ``reduce``); remembers its last evaluation."""
+    last: list = []
+
+    def reduced(theta):
+        theta = np.asarray(theta, dtype=np.float64)
+        if last and np.array_equal(last[0], theta):
+            return last[1]
+        r, jac = jacobian_fn(theta)
+        r, jac = np.asarray(r, dtype=np.float64), np.asarray(jac, dtype=np.float64)
+        q, upper = np.linalg.qr(jac)
+        along = q.T @ r
+        rest = float(np.linalg.norm(r - q @ along))  # direct, not by subtraction of squares
+        out = (np.append(along, rest), np.vstack([upper, np.zeros((1, jac.shape[1]))]))
+        last[:] = [theta.copy(), out]
+        return out
+
+    return reduced
 
 
 def _column_scale(jac: np.ndarray) -> np.ndarray:

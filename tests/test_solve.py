@@ -506,3 +506,18 @@ def test_jacobian_scaling_gives_the_same_answer():
     np.testing.assert_allclose(scaled.theta, plain.theta, rtol=1e-6)
     assert scaled.jacobian.shape == plain.jacobian.shape
     np.testing.assert_allclose(scaled.jacobian, box.jacobian(scaled.theta)[1], rtol=1e-6)
+
+
+@pytest.mark.parametrize("solver", ["lm", "gn"])
+def test_the_qr_reduced_problem_takes_the_same_steps(solver):
+    """Same loss, gradient and Gauss-Newton matrix at every point: the same
+    path to the same answer, with P + 1 residuals for the solver."""
+    box = exp_black_box()
+    full = _solve.solve(box.residual, box.jacobian, THETA0_EXP, solver=solver, rtol=1e-10, atol=1e-12)
+    reduced = _solve.solve(box.residual, box.jacobian, THETA0_EXP, solver=solver, rtol=1e-10, atol=1e-12, reduce=True)
+    np.testing.assert_allclose(reduced.theta, full.theta, rtol=1e-8)
+    assert reduced.loss == pytest.approx(full.loss, rel=1e-6, abs=1e-20)
+    assert reduced.residuals.shape == (THETA0_EXP.size + 1,)
+    full_losses = [e["loss"] for e in full.trace][:5]
+    reduced_losses = [e["loss"] for e in reduced.trace][:5]
+    np.testing.assert_allclose(reduced_losses, full_losses, rtol=1e-6)
