@@ -26,7 +26,9 @@ class Sample:
     about ``center``. ``cylinder``: ``radius`` and ``height`` along z about
     ``center``, with caps. ``plane``: a ``size`` x ``size`` square about
     ``center`` facing ``normal``. ``mesh``: an OBJ or PLY ``file``, moved by
-    ``center`` and scaled by ``scale``.
+    ``center`` and scaled by ``scale``. ``interreflection``: the sample
+    reflects light onto itself (a concave mesh), which only the path tracer
+    draws.
     """
 
     shape: str = "sphere"
@@ -37,6 +39,7 @@ class Sample:
     normal: Vec3 = (0.0, 0.0, 1.0)
     file: Path | None = None
     scale: float = 1.0
+    interreflection: bool = False
 
 
 @dataclass(frozen=True)

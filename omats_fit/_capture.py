@@ -53,7 +53,7 @@ _LIGHT_KEYS = {
     "envmap": {"file", "scale", "to_world"},
     "constant": {"radiance"},
 }
-_SAMPLE_KEYS = {"shape", "radius", "center", "file", "size", "height", "normal", "scale"}
+_SAMPLE_KEYS = {"shape", "radius", "center", "file", "size", "height", "normal", "scale", "interreflection"}
 _CAMERA_KEYS = {"type", "position", "target", "up", "fov", "fov_axis", "half_width", "width", "height"}
 _PHOTO_KEYS = {"file", "mask", "encoding", "exposure", "camera", "light"}
 
@@ -238,7 +238,15 @@ def _sample(c: _Checker, t: dict) -> Sample:
         normal=c.vector(t, "normal", where, list(d.normal), nonzero=True),
         file=c.file(t, "file", where, required=shape == "mesh"),
         scale=c.length(t, "scale", where, d.scale),
+        interreflection=_flag(c, t, "interreflection", where),
     )
+
+
+def _flag(c: _Checker, t: dict, key: str, where: str) -> bool:
+    value = t.get(key, False)
+    if not isinstance(value, bool):
+        c.fail(where, key, f"expected true or false, got {value!r}")
+    return value
 
 
 def _bounding_sphere(sample: Sample) -> tuple[np.ndarray, float] | None:

@@ -117,7 +117,6 @@ class FitResult:
     verdict: dict = field(default_factory=dict)
     renderer: str = "deferred"
     renderer_reason: str = ""
-    linear: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -236,8 +235,8 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str]) -> li
     def with_lobes(c: Candidate) -> Candidate:
         values = dict(c.values)
         for lobe in lobes:
-            if values.get(lobe, 0.0) <= 0.0:
-                best = next(b for b in candidates if b.values.get(lobe, 0.0) > 0.0)
+            best = next((b for b in candidates if b.values.get(lobe, 0.0) > 0.0), None)
+            if values.get(lobe, 0.0) <= 0.0 and best is not None:
                 values.update({n: best.values[n] for n in LOBES[lobe]})
         return replace(c, values=values)
 
@@ -353,7 +352,7 @@ def finish(run: _Run, solution: Solution, left_out: dict, ambiguous_with: list[d
         uncertainty["exposure_gain"] = float(sigma[-1])
 
     free = list(solution.free)
-    reported, linear = {}, {}
+    reported = {}
     for name in FIT_NAMES:
         lobe = next(k for k, names in LOBES.items() if name in names)
         lobe_fitted = lobe != "core" and bool(set(LOBES[lobe]) & set(free))
@@ -362,7 +361,6 @@ def finish(run: _Run, solution: Solution, left_out: dict, ambiguous_with: list[d
         # fitted); held core values the spec has no default for.
         if name in free or lobe_fitted or held_without_default:
             v = solution.values[name]
-            linear[name] = [float(c) for c in v] if name in COLOR_NAMES else float(v)
             reported[name] = _srgb(v) if name in COLOR_NAMES else float(v)
     material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, run.targets)]
@@ -386,7 +384,6 @@ def finish(run: _Run, solution: Solution, left_out: dict, ambiguous_with: list[d
         reason=solution.reason,
         renders=shown,
         verdict=result_verdict,
-        linear=linear,
     )
 
 
@@ -423,7 +420,8 @@ def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict, su
     if kind == "deferred":
         masks = [t.weight > 0 for t in targets]
         return DeferredRenderer(sample, views, omats2_bsdf(values), pixel_masks=masks, subpixels=subpixels)
-    return ViewRenderer(sample, views, omats2_bsdf(values))
+    # Light that bounced off the sample once more, where it reflects onto itself.
+    return ViewRenderer(sample, views, omats2_bsdf(values), max_depth=4 if sample.interreflection else 2)
 
 
 def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOptions(), progress: Callable | None = None) -> FitResult:

@@ -106,7 +106,7 @@ def grid_search(
     best :data:`LOBE_TRIALS` core points. When ``out_of_time()`` turns true,
     the points evaluated so far are returned (at least one).
     """
-    off = {lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in start}
+    off = {lobe: 0.0 for lobe in lobes if lobe in start}  # lobes not searched keep their values
     metallic = METALLIC_LEVELS if "metallic" in free else (start["metallic"],)
     roughness = ROUGHNESS_LEVELS if "roughness" in free else (start["roughness"],)
     project = "base_color" in free

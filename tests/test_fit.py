@@ -315,3 +315,22 @@ def test_black_dielectric_is_not_taken_for_a_dark_metal(tmp_path, variant):
     assert report["material"]["metallic"] < 0.05
     assert max(report["material"]["base_color"]) < 0.05
     assert report["material"]["roughness"] == pytest.approx(0.2, abs=0.02)
+
+
+def test_a_held_lobe_weight_is_written(tmp_path, variant):
+    """--fit clearcoat_roughness holds the coat's weight: the written file
+    carries it, so it renders as the fit did."""
+    capture = make_capture(tmp_path / "c", "dif 0.5 0.2 0.1\nmetallic 0\nroughness 0.4\nclearcoat 0.5\nclearcoat_roughness 0.2\n", size=32)
+    report, mat = fit(capture, tmp_path, "--fit", "base_color,metallic,roughness,clearcoat_roughness")
+    m = read_material(mat)
+    assert report["fitted"] == ["base_color", "metallic", "roughness", "clearcoat_roughness"]
+    assert m.clearcoat == pytest.approx(0.5) and m.clearcoat_roughness == pytest.approx(0.2, abs=0.03)
+
+
+def test_the_renderer_follows_the_sample(variant):
+    from forward.rig import Sample
+    from omats_fit._fit import FitOptions, choose_renderer
+
+    assert choose_renderer(Sample(), FitOptions())[0] == "deferred"
+    assert choose_renderer(Sample(shape="mesh", interreflection=True), FitOptions())[0] == "path"
+    assert choose_renderer(Sample(), FitOptions(renderer="path"))[0] == "path"

@@ -572,3 +572,15 @@ def test_targets_built_elsewhere_need_not_name_the_new_fields():
 
     target = Target("t", View(Camera(), (), (0, 0, 2, 2)), np.zeros((2, 2, 3), np.float32), np.ones((2, 2), np.float32))
     assert (target.clipped, target.floor, target.noise) == (None, 0.0, 0.0)
+
+
+def test_interreflection_is_a_boolean_of_the_sample(tmp_path):
+    from omats_fit._capture import load_capture
+    from omats_fit._diagnostics import InputError
+
+    rig = "[sample]\nshape = \"sphere\"\ninterreflection = {}\n[camera]\nposition = [0.0, -4.0, 0.0]\nwidth = 16\nheight = 16\n"
+    (tmp_path / "capture.toml").write_text(rig.format("true"))
+    assert load_capture(tmp_path, photos_must_exist=False).sample.interreflection is True
+    (tmp_path / "capture.toml").write_text(rig.format('"yes"'))
+    with pytest.raises(InputError, match="interreflection"):
+        load_capture(tmp_path, photos_must_exist=False)
