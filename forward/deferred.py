@@ -109,6 +109,11 @@ class DeferredRenderer(ViewRenderer):
         self.lanes = [
             self._prepare(scene, seed + 7919 * i, mask) for i, (scene, mask) in enumerate(zip(self.scenes, masks))
         ]
+        # All views are shaded together, in one kernel per pass, by the first
+        # scene's BSDF (the plugins read only the geometry of a hit, never its
+        # shape, so any view's hits will do).
+        self._all = _merge(self.lanes)
+        self._bsdf = next(s.bsdf() for s in self.scenes[0].shapes() if not s.is_emitter())
 
     @property
     def n_hits(self) -> int:
@@ -223,47 +228,96 @@ class DeferredRenderer(ViewRenderer):
 
     # ---- Evaluation ----
 
-    def _shade(self, lanes: _Lanes) -> mi.Color3f:
-        """Per lane, the BSDF value times its fixed factor."""
+    def _shade(self) -> mi.Color3f:
+        """Per lane of every view, the BSDF value times its fixed factor."""
+        lanes = self._all
         si = dr.gather(mi.SurfaceInteraction3f, lanes.si, lanes.hit)
-        return si.bsdf().eval(mi.BSDFContext(), si, lanes.wo) * lanes.factor
+        return self._bsdf.eval(mi.BSDFContext(), si, lanes.wo) * lanes.factor
 
-    def _image(self, lanes: _Lanes, per_lane: mi.Color3f) -> np.ndarray:
-        """Lanes summed into their pixels, (height, width, 3). In NumPy, in
-        lane order: Dr.Jit's parallel atomic sums would not be deterministic."""
-        return _pixel_sum(per_lane, lanes.pixel, lanes.n_pixels).reshape(*lanes.shape, 3)
+    def _images(self, per_lane: mi.Color3f, background: bool = True) -> list[np.ndarray]:
+        """Lanes summed into their pixels, one (height, width, 3) image per view.
+        In NumPy, in lane order: Dr.Jit's parallel atomic sums would not be
+        deterministic."""
+        sums = _pixel_sum(per_lane, self._all.pixel, self._all.n_pixels)
+        images, start = [], 0
+        for lanes in self.lanes:
+            image = sums[start : start + lanes.n_pixels].reshape(*lanes.shape, 3)
+            images.append(image + lanes.background if background else image)
+            start += lanes.n_pixels
+        return images
 
     def render(self, *, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
         """Every view's image: linear RGB arrays (height, width, 3)."""
         with dr.suspend_grad():
-            return [self._image(lanes, self._shade(lanes)) + lanes.background for lanes in self.lanes]
+            return self._images(self._shade())
 
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
         """Images and their derivatives with respect to each named parameter:
         ``(images, jacobians, columns)`` as :meth:`ViewRenderer.jacobian`."""
-        images, jacobians = [], []
-        for params, lanes in zip(self.params, self.lanes):
-            tangents = self._tangents(params, names)
-            with dr.suspend_grad():
-                images.append(self._image(lanes, self._shade(lanes)) + lanes.background)
-            grads = [self._tangent_image(params, lanes, key, t) for _, key, t in tangents]
-            jacobians.append(_stack_columns(tangents, grads))
+        params = self.params[0]  # the scene whose BSDF shades every view
+        tangents = self._tangents(params, names)
+        images = self.render()
+        grads = [self._tangent_images(params, key, t) for _, key, t in tangents]  # per tangent, per view
+        jacobians = [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
         return images, jacobians, _columns(names)
 
     jacobian_passes = jacobian
 
-    def _tangent_image(self, params, lanes: _Lanes, key: str, tangent) -> np.ndarray:
-        value = params[key]
-        dr.enable_grad(value)
+    def _tangent_images(self, params, key: str, tangent) -> list[np.ndarray]:
+        parameter = params[key]
+        dr.enable_grad(parameter)
         params.update()
         try:
-            dr.set_grad(value, type(value)(*tangent) if isinstance(tangent, tuple) else tangent)
-            value = self._shade(lanes)
+            dr.set_grad(parameter, type(parameter)(*tangent) if isinstance(tangent, tuple) else tangent)
+            value = self._shade()
             dr.forward_to(value)
-            return self._image(lanes, dr.grad(value))
+            return self._images(dr.grad(value), background=False)
         finally:
-            dr.disable_grad(value)
+            dr.disable_grad(parameter)
             params.update()
+
+
+@dataclass
+class _Merged:
+    """Every view's lanes as one set: hit and pixel indices offset per view."""
+
+    si: mi.SurfaceInteraction3f
+    hit: mi.UInt32
+    wo: mi.Vector3f
+    factor: mi.Color3f
+    pixel: mi.UInt32
+    n_pixels: int
+
+
+def _merge(views: list[_Lanes]) -> _Merged:
+    if len(views) == 1:
+        v = views[0]
+        return _Merged(v.si, v.hit, v.wo, v.factor, v.pixel, v.n_pixels)
+    hit_offset = np.cumsum([0] + [dr.width(v.si) for v in views])
+    pixel_offset = np.cumsum([0] + [v.n_pixels for v in views])
+    merged = _Merged(
+        si=_concat_struct([v.si for v in views], mi.SurfaceInteraction3f),
+        hit=_concat([v.hit + int(o) for v, o in zip(views, hit_offset)]),
+        wo=_concat([v.wo for v in views]),
+        factor=_concat([v.factor for v in views]),
+        pixel=_concat([v.pixel + int(o) for v, o in zip(views, pixel_offset)]),
+        n_pixels=int(pixel_offset[-1]),
+    )
+    dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)
+    return merged
+
+
+def _concat_struct(items: list, cls):
+    """Dr.Jit structs (``SurfaceInteraction3f``) joined along their lanes;
+    pointers (the hit's shape) and empty fields are left out."""
+    out = cls()
+    for name, field_type in cls.DRJIT_STRUCT.items():
+        values = [getattr(x, name) for x in items]
+        if hasattr(field_type, "DRJIT_STRUCT"):
+            setattr(out, name, _concat_struct(values, field_type))
+        elif field_type is not mi.ShapePtr and dr.size_v(field_type) != 0:
+            setattr(out, name, _concat(values))
+    return out
 
 
 def _is_delta(emitter: mi.Emitter) -> bool:
