@@ -51,13 +51,29 @@ _DELTA_LIGHTS = ("point", "spot", "directional")
 
 
 @dataclass
+class _GBuffer:
+    """One camera's rays through the subpixels of its window, and the hits on
+    the sample among them (``hits``, with their pixel and sensor weight)."""
+
+    ray: mi.Ray3f
+    weight: mi.Spectrum
+    pixel: mi.UInt32
+    si: mi.SurfaceInteraction3f
+    on_sample: mi.Bool
+    shape: tuple[int, int]
+    hits: mi.SurfaceInteraction3f
+    hit_pixel: mi.UInt32
+    hit_weight: mi.Spectrum
+
+
+@dataclass
 class _Lanes:
     """What one view's shading needs, fixed for the fit: per (hit, light
     direction) lane, the hit it belongs to, the direction in the hit's local
     frame, and the factor ``L visibility / q`` the BSDF value is multiplied
     by; per hit, the pixel it lands in."""
 
-    si: mi.SurfaceInteraction3f  # one per hit
+    si: mi.SurfaceInteraction3f  # one per hit; shared by views that see the sample alike
     hit: mi.UInt32  # per lane: index into ``si``
     wo: mi.Vector3f  # per lane, local frame
     factor: mi.Color3f  # per lane
@@ -106,9 +122,15 @@ class DeferredRenderer(ViewRenderer):
         self.subpixels = int(subpixels)
         self.n_light_samples = max(2, int(n_light_samples) // 2 * 2)
         masks = [None] * len(self.views) if pixel_masks is None else list(pixel_masks)
-        self.lanes = [
-            self._prepare(scene, seed + 7919 * i, mask) for i, (scene, mask) in enumerate(zip(self.scenes, masks))
-        ]
+        # Views with the same camera, window and mask (a light stage: one
+        # camera, a light per photo) share one G-buffer.
+        gbuffers: dict = {}
+        self.lanes = []
+        for i, (scene, view, mask) in enumerate(zip(self.scenes, self.views, masks)):
+            key = (view.camera, view.crop, None if mask is None else np.packbits(mask).tobytes())
+            if key not in gbuffers:
+                gbuffers[key] = self._gbuffer(scene, mask)
+            self.lanes.append(self._prepare(scene, gbuffers[key], seed + 7919 * i))
         # All views are shaded together, in one kernel per pass, by the first
         # scene's BSDF (the plugins read only the geometry of a hit, never its
         # shape, so any view's hits will do).
@@ -142,30 +164,35 @@ class DeferredRenderer(ViewRenderer):
         )
         return ray, weight, pixel, (height, width)
 
-    def _prepare(self, scene: mi.Scene, seed: int, mask: np.ndarray | None) -> _Lanes:
+    def _gbuffer(self, scene: mi.Scene, mask: np.ndarray | None) -> _GBuffer:
+        """Camera rays, where they hit the sample, and those hits."""
         with dr.suspend_grad():
             ray, weight, pixel, shape = self._camera_rays(scene)
-            n_pixels = shape[0] * shape[1]
-            k2 = self.subpixels**2
             si = scene.ray_intersect(ray)
             on_sample = si.is_valid() & ~si.shape.is_emitter()
             if mask is not None:
                 if np.shape(mask) != shape:
                     raise ValueError(f"DeferredRenderer(): a pixel mask of shape {np.shape(mask)} for a {shape} window")
                 on_sample &= dr.gather(mi.Bool, mi.Bool(np.ravel(mask).astype(bool)), pixel)
-            # Background: what a camera ray that misses the sample sees (a light
-            # or the environment); constant for the fit.
-            seen = dr.select(on_sample, 0.0, si.emitter(scene).eval(si, ~on_sample) * weight)
-            background = _pixel_sum(seen, pixel, n_pixels) / k2
-            covered = _pixel_sum(dr.select(on_sample, mi.Color3f(1.0), 0.0), pixel, n_pixels)[:, 0] / k2
-
             idx = dr.compress(on_sample)
             hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx))
             hit_pixel = dr.gather(mi.UInt32, pixel, idx)
             hit_weight = dr.gather(mi.Spectrum, weight, idx)
-            dr.eval(hits, hit_pixel, hit_weight)
+            dr.eval(si, on_sample, hits, hit_pixel, hit_weight)
+        return _GBuffer(ray, weight, pixel, si, on_sample, shape, hits, hit_pixel, hit_weight)
 
-            parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j) for j, emitter in enumerate(scene.emitters())]
+    def _prepare(self, scene: mi.Scene, g: _GBuffer, seed: int) -> _Lanes:
+        """One view's fixed light samples on its G-buffer."""
+        with dr.suspend_grad():
+            n_pixels = g.shape[0] * g.shape[1]
+            k2 = self.subpixels**2
+            # Background: what a camera ray that misses the sample sees (a light
+            # or the environment); constant for the fit.
+            seen = dr.select(g.on_sample, 0.0, g.si.emitter(scene).eval(g.si, ~g.on_sample) * g.weight)
+            background = _pixel_sum(seen, g.pixel, n_pixels) / k2
+            covered = _pixel_sum(dr.select(g.on_sample, mi.Color3f(1.0), 0.0), g.pixel, n_pixels)[:, 0] / k2
+
+            parts = [self._light_lanes(scene, g.hits, emitter, seed + 104729 * j) for j, emitter in enumerate(scene.emitters())]
             parts = [p for p in parts if p is not None]
             if parts:
                 hit = _concat([p[0] for p in parts])
@@ -173,12 +200,12 @@ class DeferredRenderer(ViewRenderer):
                 factor = _concat([p[2] for p in parts])
             else:
                 hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
-            factor = factor * dr.gather(mi.Spectrum, hit_weight, hit) / k2
-            lane_pixel = dr.gather(mi.UInt32, hit_pixel, hit)
+            factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
+            lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
             dr.eval(hit, wo, factor, lane_pixel)
         return _Lanes(
-            si=hits, hit=hit, wo=wo, factor=factor, pixel=lane_pixel, n_pixels=n_pixels, shape=shape,
-            background=background.reshape(*shape, 3), coverage=covered.reshape(shape),
+            si=g.hits, hit=hit, wo=wo, factor=factor, pixel=lane_pixel, n_pixels=n_pixels, shape=g.shape,
+            background=background.reshape(*g.shape, 3), coverage=covered.reshape(g.shape),
         )
 
     def _light_lanes(self, scene: mi.Scene, hits: mi.SurfaceInteraction3f, emitter: mi.Emitter, seed: int):
@@ -293,11 +320,16 @@ def _merge(views: list[_Lanes]) -> _Merged:
     if len(views) == 1:
         v = views[0]
         return _Merged(v.si, v.hit, v.wo, v.factor, v.pixel, v.n_pixels)
-    hit_offset = np.cumsum([0] + [dr.width(v.si) for v in views])
+    unique, offsets, start = [], {}, 0
+    for v in views:
+        if id(v.si) not in offsets:
+            offsets[id(v.si)] = start
+            unique.append(v.si)
+            start += dr.width(v.si)
     pixel_offset = np.cumsum([0] + [v.n_pixels for v in views])
     merged = _Merged(
-        si=_concat_struct([v.si for v in views], mi.SurfaceInteraction3f),
-        hit=_concat([v.hit + int(o) for v, o in zip(views, hit_offset)]),
+        si=unique[0] if len(unique) == 1 else _concat_struct(unique, mi.SurfaceInteraction3f),
+        hit=_concat([v.hit + offsets[id(v.si)] for v in views]),
         wo=_concat([v.wo for v in views]),
         factor=_concat([v.factor for v in views]),
         pixel=_concat([v.pixel + int(o) for v, o in zip(views, pixel_offset)]),
@@ -332,11 +364,11 @@ def _keep(hit, wo, factor):
 
 
 def _concat(arrays: list):
-    """Dr.Jit arrays joined along their lanes (``dr.concat`` of 1.5 refuses 3-vectors)."""
+    """Dr.Jit arrays joined along their lanes, through NumPy: ``dr.concat``
+    bakes each offset into a kernel of its own, and it refuses 3-vectors."""
     first = arrays[0]
-    if dr.depth_v(first) == 1:
-        return dr.concat(arrays)
-    return type(first)(*(dr.concat([a[c] for a in arrays]) for c in range(len(first))))
+    axis = 0 if dr.depth_v(first) == 1 else 1
+    return type(first)(np.concatenate([np.array(a) for a in arrays], axis=axis))
 
 
 def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:

@@ -319,22 +319,28 @@ def _srgb(color) -> list[float]:
     return [float(c) for c in linear_to_srgb(np.asarray(color, float))]
 
 
-def finish(run: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str]) -> FitResult:
-    """Uncertainties, the written values, the verdict."""
+def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str]) -> FitResult:
+    """Uncertainties (on the solve's pixels), the written values, the verdict
+    and the final loss (on every pixel)."""
     objective = run.objective(solution.free, solution.values)
     theta = objective.packing.pack(solution.values, solution.gain)
     r, J = objective.jacobian(theta)
     keep = np.concatenate([objective.packing.columns(objective.free), [J.shape[1] - 1] if run.fit_gain else []]).astype(int)
     J = J[:, keep]
-    images = run.renderer.render(spp=run.options.check_spp, seed=run.options.seed + 2)
-    final_loss = loss_of(np.concatenate(objective.residual_parts(images, solution.gain)))
+    final = every_pixel.objective(solution.free, solution.values)
+    every_pixel.renderer.set(solution.values)
+    images = every_pixel.renderer.render(spp=run.options.check_spp, seed=run.options.seed + 2)
+    final_loss = loss_of(np.concatenate(final.residual_parts(images, solution.gain)))
     run.record("final", final_loss)
+    # A stratified subset of n of N pixels: the variance of the estimate falls as 1/N.
+    subset = np.sqrt(sum(p.mask.sum() for p in objective.terms) / sum(p.mask.sum() for p in final.terms))
 
     # Gauss-Newton in the physical values themselves (in theta a value at its
     # bound has a vanishing column), with a residual variance no smaller than
     # the photos' noise allows.
     physical_J = J / objective.packing.derivative(theta)[keep]
     sigma = gauss_newton_uncertainty(physical_J, _noise_floor_residuals(objective, r)) if r.size > J.shape[1] else np.full(J.shape[1], np.inf)
+    sigma = sigma * subset
     uncertainty, i = {}, 0
     for name, size in zip(objective.packing.names, objective.packing.sizes):
         if name not in objective.free:
@@ -363,11 +369,11 @@ def finish(run: _Run, solution: Solution, left_out: dict, ambiguous_with: list[d
             v = solution.values[name]
             reported[name] = _srgb(v) if name in COLOR_NAMES else float(v)
     material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
-    shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, run.targets)]
+    shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
     if solution.reason == "not solved":
         notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
         solution = replace(solution, reason="time limit")
-    result_verdict = verdict(objective.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes)
+    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes)
     return FitResult(
         material=material,
         fitted=free,
@@ -454,10 +460,10 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
             values = {**other.values, **{lobe: 0.0 for lobe in entering if not set(LOBES[lobe]) & set(best.free)}}
             other = solve_from(run, "solve (other kind)", values, other.gain, best.free, options.elimination_steps)
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other if other is not None and other.free == best.free else None)
-    if solve_targets is not targets and len(solve_targets) and solve_targets[0] is not targets[0]:
-        run = run.stage(*stage(list(targets)))  # every pixel, for the final loss and the report
-    run.renderer.set(chosen.values)
-    result = finish(run, chosen, left_out, ambiguous_with, notes)
+    every_pixel = run
+    if any(a is not b for a, b in zip(solve_targets, targets)):
+        every_pixel = run.stage(*stage(list(targets)))  # for the final loss and the report
+    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes)
     result.renderer, result.renderer_reason = kind, why
     return result
 

@@ -212,3 +212,20 @@ def test_deterministic(renderer):
     j2 = renderer.jacobian(["roughness"])[1]
     for a, b in zip(j1, j2):
         np.testing.assert_array_equal(a, b)
+
+
+def test_views_of_one_camera_share_a_gbuffer_and_render_as_alone(variant):
+    """A light stage: one camera, a light per photo. Shaded together (one
+    G-buffer, one kernel), each view renders as it does on its own."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+
+    lights = [_lights("point")[:1], _lights("directional"), _lights("spot")]
+    views = [View(_camera(size=24), l) for l in lights]
+    together = DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES))
+    assert len({id(lanes.si) for lanes in together.lanes}) == 1
+    images, jacobians, _ = together.jacobian(["roughness"])
+    for view, image, jacobian in zip(views, images, jacobians):
+        alone = DeferredRenderer(_sample("sphere"), [view], omats2_bsdf(VALUES))
+        np.testing.assert_allclose(image, alone.render()[0], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(jacobian, alone.jacobian(["roughness"])[1][0], rtol=1e-5, atol=1e-6)
