@@ -122,15 +122,21 @@ class DeferredRenderer(ViewRenderer):
         self.subpixels = int(subpixels)
         self.n_light_samples = max(2, int(n_light_samples) // 2 * 2)
         masks = [None] * len(self.views) if pixel_masks is None else list(pixel_masks)
-        # Views with the same camera, window and mask (a light stage: one
-        # camera, a light per photo) share one G-buffer.
-        gbuffers: dict = {}
-        self.lanes = []
-        for i, (scene, view, mask) in enumerate(zip(self.scenes, self.views, masks)):
-            key = (view.camera, view.crop, None if mask is None else np.packbits(mask).tobytes())
-            if key not in gbuffers:
-                gbuffers[key] = self._gbuffer(scene, mask)
-            self.lanes.append(self._prepare(scene, gbuffers[key], seed + 7919 * i))
+        # Views with the same camera and window (a light stage: one camera, a
+        # light per photo) share one G-buffer, of the pixels any of them shades.
+        unions, scenes = {}, {}
+        for scene, view, mask in zip(self.scenes, self.views, masks):
+            key = (view.camera, view.crop)
+            scenes.setdefault(key, scene)
+            if mask is None or unions.get(key, 0) is None:
+                unions[key] = None
+            else:
+                unions[key] = np.asarray(mask, bool) | unions.get(key, False)
+        gbuffers = {key: self._gbuffer(scenes[key], union) for key, union in unions.items()}
+        self.lanes = [
+            self._prepare(scene, gbuffers[(view.camera, view.crop)], mask, seed + 7919 * i)
+            for i, (scene, view, mask) in enumerate(zip(self.scenes, self.views, masks))
+        ]
         # All views are shaded together, in one kernel per pass, by the first
         # scene's BSDF (the plugins read only the geometry of a hit, never its
         # shape, so any view's hits will do).
@@ -181,8 +187,9 @@ class DeferredRenderer(ViewRenderer):
             dr.eval(si, on_sample, hits, hit_pixel, hit_weight)
         return _GBuffer(ray, weight, pixel, si, on_sample, shape, hits, hit_pixel, hit_weight)
 
-    def _prepare(self, scene: mi.Scene, g: _GBuffer, seed: int) -> _Lanes:
-        """One view's fixed light samples on its G-buffer."""
+    def _prepare(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None, seed: int) -> _Lanes:
+        """One view's fixed light samples on the hits of its G-buffer that lie
+        in its ``mask``."""
         with dr.suspend_grad():
             n_pixels = g.shape[0] * g.shape[1]
             k2 = self.subpixels**2
@@ -202,6 +209,9 @@ class DeferredRenderer(ViewRenderer):
                 hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
             factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
             lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
+            if mask is not None:  # the G-buffer may hold other views' pixels too
+                hit, wo, factor = _keep(hit, wo, dr.select(dr.gather(mi.Bool, mi.Bool(np.ravel(mask)), lane_pixel), factor, 0.0))
+                lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
             dr.eval(hit, wo, factor, lane_pixel)
         return _Lanes(
             si=g.hits, hit=hit, wo=wo, factor=factor, pixel=lane_pixel, n_pixels=n_pixels, shape=g.shape,
