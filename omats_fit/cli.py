@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -78,7 +79,8 @@ def _seconds(text: str) -> float:
 
 
 def _fit_names(text: str) -> tuple[str, ...]:
-    from ._fit import FIT_NAMES
+    with _INTERRUPTS.held():
+        from ._fit import FIT_NAMES
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     unknown = [n for n in names if n not in FIT_NAMES]
@@ -113,6 +115,7 @@ class _Interrupts:
     def __init__(self):
         self.hit = False
         self.installed = False
+        self.holding = False
 
     def __enter__(self) -> _Interrupts:
         self.hit = False
@@ -132,7 +135,19 @@ class _Interrupts:
 
     def _handler(self, signum, frame):
         self.hit = True
-        raise KeyboardInterrupt
+        if not self.holding:
+            raise KeyboardInterrupt
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """Ctrl-C waits for the end of the block: a KeyboardInterrupt inside
+        the start-up of a C++ extension (JAX's, Dr.Jit's) aborts the process."""
+        self.holding = True
+        try:
+            yield
+        finally:
+            self.holding = False
+        self.check()
 
     def _unraisable(self, info) -> None:
         if not issubclass(info.exc_type, KeyboardInterrupt):
@@ -144,6 +159,18 @@ class _Interrupts:
 
 
 _INTERRUPTS = _Interrupts()
+
+
+def _load_engine(*, solver: bool) -> None:
+    """Import Mitsuba and Dr.Jit (and JAX with ``solver``) and pick the variant."""
+    with _INTERRUPTS.held():
+        import forward
+
+        from . import _photos  # noqa: F401  (OpenImageIO, scikit-image)
+
+        forward.use_variant()
+        if solver:
+            from . import _fit  # noqa: F401  (JAX, optimistix)
 
 
 def _last_line(exc: BaseException) -> str:
@@ -271,8 +298,10 @@ def _fit(args: argparse.Namespace, capture):
     from ._targets import photo_targets
 
     targets = photo_targets(capture, resolution=args.resolution)
+    _INTERRUPTS.check()
     options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp)
     kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
+    _INTERRUPTS.check()
     if kind == "illuminant":
         result = fit_illuminant(capture.sample, targets, options)
         return kind, result, targets, result.material
@@ -326,15 +355,14 @@ def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    import forward
-
     from ._capture import load_capture
 
     capture = load_capture(args.photos)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
-    forward.use_variant()
+    _load_engine(solver=True)
     with _stage("cannot build the scene"):
         _load_scenes(capture)
+    _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
     written = _write_fit(out, report, material, result, targets, capture=str(capture.path), material_type=kind)
@@ -457,8 +485,6 @@ def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
 def _cmd_render(args: argparse.Namespace) -> int:
     import dataclasses
 
-    import forward
-
     from ._capture import load_capture
     from ._matfile import read_material
 
@@ -467,10 +493,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
     shots = [(p.file.name, p.camera, p.lights, p) for p in capture.photos] or [("render", capture.camera, capture.lights, None)]
     outputs = _render_outputs(args, capture, material, shots)
     toml = _capture_file(args.capture)
+    _load_engine(solver=False)
     sizes = [_shot_size(photo, camera, toml) for _, camera, _, photo in shots]  # every photo read before any is replaced
-    forward.use_variant()
     with Staging() as staging:
         for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):
+            _INTERRUPTS.check()
             image = _render_shot(args, capture, material, dataclasses.replace(camera, width=w, height=h), lights)
             if photo is not None and photo.exposure != "fit":
                 image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
@@ -549,15 +576,13 @@ def _convert_one(m, args: argparse.Namespace) -> tuple[object, dict]:
 def _cmd_convert(args: argparse.Namespace) -> int:
     import json
 
-    import forward
-
     from ._io import atomic_write_text
     from ._matfile import read_material, write_material
 
     files = _mat_inputs(args.materials)
     materials = [read_material(f) for f in files]  # every input valid before anything is written
     out_dir, report = _convert_outputs(args, files)
-    forward.use_variant()
+    _load_engine(solver=True)
     entries = []
     for f, m in zip(files, materials):
         out = out_dir / f.name
@@ -690,10 +715,22 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: the program's arguments) and
+    return its exit code. Run as a program (``argv`` None), an interrupted run
+    ends at once with 130, skipping the interpreter's shut-down: a library
+    stopped half-way through a call (Dr.Jit, XLA) can crash it there."""
+    status = _main(sys.argv[1:] if argv is None else list(argv))
+    if status == EXIT_INTERRUPTED and argv is None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+def _main(argv: list[str]) -> int:
     try:
-        args = build_parser().parse_args(_with_command(list(sys.argv[1:] if argv is None else argv)))
         with _INTERRUPTS:
-            status = _run(args)
+            status = _run(build_parser().parse_args(_with_command(argv)))
             _INTERRUPTS.check()
         return status
     except Exception as exc:

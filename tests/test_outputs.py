@@ -332,6 +332,21 @@ def test_ctrl_c_during_a_fit(tmp_path):
     assert not out.exists()
 
 
+def test_ctrl_c_waits_for_the_libraries_start_up():
+    # A KeyboardInterrupt inside JAX's or Dr.Jit's import aborts the process
+    # (std::terminate in nanobind): held, it is raised once they are loaded.
+    from omats_fit.cli import _Interrupts
+
+    interrupts, reached = _Interrupts(), []
+    with interrupts:
+        if not interrupts.installed:
+            pytest.skip("SIGINT is not Python's default handler here")
+        with pytest.raises(KeyboardInterrupt), interrupts.held():
+            signal.raise_signal(signal.SIGINT)
+            reached.append(True)
+    assert reached == [True]
+
+
 def test_a_library_error_outside_the_scene_is_not_called_a_scene_error(tmp_path, capsys, monkeypatch, variant):
     capture = make_capture(tmp_path, "front.exr")
 
