@@ -107,10 +107,11 @@ def _mentions_interrupt(exc: BaseException | None) -> bool:
 
 
 class _Interrupts:
-    """Ctrl-C made reliable. SIGINT raises KeyboardInterrupt as usual and is
-    also remembered: one raised where Python can only print "Exception
-    ignored" (a gc callback, a ``__del__``) is dropped silently, and
-    :meth:`check` stops the run at the next step or before files are written."""
+    """Ctrl-C made reliable. SIGINT raises KeyboardInterrupt as usual, except
+    inside :meth:`held` blocks, and is also remembered: one raised where
+    Python can only print "Exception ignored" (a gc callback, a ``__del__``)
+    is dropped silently, and :meth:`check` stops the run at the next step or
+    before files are written."""
 
     def __init__(self):
         self.hit = False
