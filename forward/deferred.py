@@ -142,6 +142,9 @@ class DeferredRenderer(ViewRenderer):
         # shape, so any view's hits will do).
         self._all = _merge(self.lanes)
         self._bsdf = next(s.bsdf() for s in self.scenes[0].shapes() if not s.is_emitter())
+        #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
+        self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
+        self._compact = self._compact_index() if self.pixel_masks is not None else None
 
     @property
     def n_hits(self) -> int:
@@ -288,19 +291,60 @@ class DeferredRenderer(ViewRenderer):
         with dr.suspend_grad():
             return self._images(self._shade())
 
+    # Only the masked pixels: a fit compares nothing else, and whole images
+    # (and whole Jacobians, mostly zeros) of many large photos cost more than
+    # shading them.
+
+    def _compact_index(self) -> tuple[np.ndarray, list[int], list[np.ndarray]]:
+        """Per lane, the index of its pixel among all views' masked pixels;
+        per view, the number of those pixels and their backgrounds."""
+        compact = np.full(self._all.n_pixels, -1, np.int64)
+        counts, backgrounds, start = [], [], 0
+        for lanes, mask in zip(self.lanes, self.pixel_masks):
+            flat = np.flatnonzero(mask)
+            compact[start + flat] = np.arange(flat.size) + sum(counts)
+            counts.append(flat.size)
+            backgrounds.append(lanes.background.reshape(-1, 3)[flat])
+            start += lanes.n_pixels
+        lane_index = compact[np.asarray(self._all.pixel)]
+        return lane_index, counts, backgrounds
+
+    def _pixel_values(self, per_lane: mi.Color3f, background: bool = True) -> list[np.ndarray]:
+        lane_index, counts, backgrounds = self._compact
+        sums = _bincount(lane_index, _numpy(per_lane), sum(counts))
+        out = np.split(sums, np.cumsum(counts)[:-1])
+        return [v + b for v, b in zip(out, backgrounds)] if background else out
+
+    def render_pixels(self) -> list[np.ndarray]:
+        """Per view, the values of the pixels of its mask (row-major order),
+        (pixels, 3); needs ``pixel_masks``."""
+        with dr.suspend_grad():
+            return self._pixel_values(self._shade())
+
+    def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """:meth:`jacobian` of the masked pixels alone: per view, values
+        (pixels, 3) and derivatives (pixels, 3, columns)."""
+        params = self.params[0]
+        tangents = self._tangents(params, names)
+        values = self.render_pixels()
+        grads = [self._tangent_pass(params, key, t, self._pixel_values) for _, key, t in tangents]
+        return values, [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
+
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
         """Images and their derivatives with respect to each named parameter:
         ``(images, jacobians, columns)`` as :meth:`ViewRenderer.jacobian`."""
         params = self.params[0]  # the scene whose BSDF shades every view
         tangents = self._tangents(params, names)
         images = self.render()
-        grads = [self._tangent_images(params, key, t) for _, key, t in tangents]  # per tangent, per view
+        grads = [self._tangent_pass(params, key, t, self._images) for _, key, t in tangents]  # per tangent, per view
         jacobians = [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
         return images, jacobians, _columns(names)
 
     jacobian_passes = jacobian
 
-    def _tangent_images(self, params, key: str, tangent) -> list[np.ndarray]:
+    def _tangent_pass(self, params, key: str, tangent, gather) -> list[np.ndarray]:
+        """One forward-mode pass: ``gather`` (:meth:`_images` or
+        :meth:`_pixel_values`) of the derivative along ``tangent``."""
         parameter = params[key]
         dr.enable_grad(parameter)
         params.update()
@@ -308,7 +352,7 @@ class DeferredRenderer(ViewRenderer):
             dr.set_grad(parameter, type(parameter)(*tangent) if isinstance(tangent, tuple) else tangent)
             value = self._shade()
             dr.forward_to(value)
-            return self._images(dr.grad(value), background=False)
+            return gather(dr.grad(value), background=False)
         finally:
             dr.disable_grad(parameter)
             params.update()
@@ -383,8 +427,11 @@ def _concat(arrays: list):
 
 def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:
     """Per-lane colours summed per pixel, (n_pixels, 3), deterministically."""
-    index, value = np.asarray(pixel), _numpy(value)
-    return np.stack([np.bincount(index, value[:, c], minlength=n_pixels) for c in range(3)], axis=1)
+    return _bincount(np.asarray(pixel), _numpy(value), n_pixels)
+
+
+def _bincount(index: np.ndarray, value: np.ndarray, n: int) -> np.ndarray:
+    return np.stack([np.bincount(index, value[:, c], minlength=n) for c in range(3)], axis=1)
 
 
 def _numpy(color: mi.Color3f) -> np.ndarray:

@@ -98,7 +98,11 @@ class PhotoTerms:
 
     def residual_and_slope(self, image: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (pixels, 3) of ``gain * image`` and d(residual)/d(gain * image)."""
-        x = gain * image[self.mask]
+        return self.pixel_residual_and_slope(image[self.mask], gain)
+
+    def pixel_residual_and_slope(self, pixels: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`residual_and_slope` of the masked pixels alone, (pixels, 3)."""
+        x = gain * pixels
         z = np.log1p(np.maximum(x, 0.0) / self.tau)
         d = z - self.goal
         d = np.where(self.above & (d > 0), 0.0, d)  # brighter than the clip level: consistent
@@ -135,6 +139,9 @@ class Objective:
         self.free = [n for n in packing.names if free is None or n in free]
         self.terms = [PhotoTerms(t) for t in self.targets]
         self._last = None
+        # A renderer that shades exactly these pixels returns them alone.
+        masks = getattr(renderer, "pixel_masks", None)
+        self._compact = masks is not None and all(np.array_equal(m, p.mask) for m, p in zip(masks, self.terms))
 
     # The Adam baseline reads these per photo.
     @property
@@ -164,26 +171,44 @@ class Objective:
         self.renderer.set({**self.fixed, **values})
         return gain
 
+    def pixels(self) -> list[np.ndarray]:
+        """The render of every photo's masked pixels, (pixels, 3) each."""
+        if self._compact:
+            return self.renderer.render_pixels()
+        return [img[p.mask] for img, p in zip(self.renderer.render(spp=self.spp, seed=self.seed), self.terms)]
+
+    def _pixel_jacobian(self, names) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        if self._compact:
+            return self.renderer.jacobian_pixels(names)
+        images, jacobians, _ = self.renderer.jacobian(names, spp=self.spp, seed=self.seed)
+        return [img[p.mask] for img, p in zip(images, self.terms)], [j[p.mask] for j, p in zip(jacobians, self.terms)]
+
+    def pixel_residuals(self, pixels: Sequence[np.ndarray], gain: float = 1.0) -> np.ndarray:
+        """All residuals, from :meth:`pixels`."""
+        return np.concatenate(
+            [p.pixel_residual_and_slope(x, g)[0].ravel() for p, x, g in zip(self.terms, pixels, self._gains(gain))]
+        )
+
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         gain = self._set(theta)
-        return np.concatenate(self.residual_parts(self.renderer.render(spp=self.spp, seed=self.seed), gain))
+        return self.pixel_residuals(self.pixels(), gain)
 
     def jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = np.asarray(theta).tobytes()
         if self._last is not None and self._last[0] == key:
             return self._last[1]
         gain = self._set(theta)
-        images, jacobians, _ = self.renderer.jacobian(self.free, spp=self.spp, seed=self.seed)
+        pixels, jacobians = self._pixel_jacobian(self.free)
         d = self.packing.derivative(theta)
         columns = self.packing.columns(self.free)
         rs, blocks = [], []
-        for p, img, jac, g in zip(self.terms, images, jacobians, self._gains(gain)):
-            r, slope = p.residual_and_slope(img, g)
+        for p, x, jac, g in zip(self.terms, pixels, jacobians, self._gains(gain)):
+            r, slope = p.pixel_residual_and_slope(x, g)
             rs.append(r.ravel())
             block = np.zeros((r.size, sum(self.packing.sizes)))
-            block[:, columns] = (g * jac[p.mask] * slope[:, :, None]).reshape(-1, jac.shape[-1])
+            block[:, columns] = (g * jac * slope[:, :, None]).reshape(-1, jac.shape[-1])
             if self.packing.fit_gain:  # d(g x)/dg = x, for the photos that share the gain
-                column = (img[p.mask] * slope).ravel() if p.target.fit_gain else np.zeros(block.shape[0])
+                column = (x * slope).ravel() if p.target.fit_gain else np.zeros(block.shape[0])
                 block = np.column_stack([block, column])
             blocks.append(block * d)
         self._last = (key, (np.concatenate(rs), np.concatenate(blocks)))
@@ -192,4 +217,4 @@ class Objective:
     def loss_at(self, values: dict, gain: float = 1.0) -> float:
         """The loss of ``values`` (parameters not given keep their last values)."""
         self.renderer.set(values)
-        return loss_of(np.concatenate(self.residual_parts(self.renderer.render(spp=self.spp, seed=self.seed), gain)))
+        return loss_of(self.pixel_residuals(self.pixels(), gain))

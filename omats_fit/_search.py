@@ -55,9 +55,9 @@ def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Can
     other parameters in ``values``, and its loss."""
     renderer = objective.renderer
     renderer.set({**values, "base_color": (0.0, 0.0, 0.0)})
-    offset = renderer.render(spp=objective.spp, seed=objective.seed)
+    offset = objective.pixels()
     renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
-    slope = [one - zero for one, zero in zip(renderer.render(spp=objective.spp, seed=objective.seed), offset)]
+    slope = [one - zero for one, zero in zip(objective.pixels(), offset)]
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
     rows_a, rows_b, ys, ws = [], [], [], []
     for terms, a, b in zip(objective.terms, slope, offset):
@@ -65,8 +65,8 @@ def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Can
         y = terms.target.image[terms.mask]
         w = terms.scale / (terms.tau + y)  # the log residual, linearised at the photo
         w = np.where(terms.above | terms.below, 0.0, w)
-        rows_a.append(g * a[terms.mask])
-        rows_b.append(g * b[terms.mask])
+        rows_a.append(g * a)
+        rows_b.append(g * b)
         ys.append(y)
         ws.append(w)
     A, B, Y, W = (np.concatenate(x) for x in (rows_a, rows_b, ys, ws))
@@ -74,8 +74,7 @@ def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Can
         base, gain = _solve_with_gain(A, B, Y, W)
     else:
         base = np.clip(np.sum(W**2 * A * (Y - B), axis=0) / np.maximum(np.sum(W**2 * A**2, axis=0), 1e-300), 0.0, 1.0)
-    images = [a * base + b for a, b in zip(slope, offset)]
-    loss = loss_of(np.concatenate(objective.residual_parts(images, gain)))
+    loss = loss_of(objective.pixel_residuals([a * base + b for a, b in zip(slope, offset)], gain))
     result = {**values, "base_color": tuple(float(c) for c in base)}
     renderer.set(result)
     return Candidate(result, float(gain), loss)

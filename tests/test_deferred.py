@@ -229,3 +229,21 @@ def test_views_of_one_camera_share_a_gbuffer_and_render_as_alone(variant):
         alone = DeferredRenderer(_sample("sphere"), [view], omats2_bsdf(VALUES))
         np.testing.assert_allclose(image, alone.render()[0], rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(jacobian, alone.jacobian(["roughness"])[1][0], rtol=1e-5, atol=1e-6)
+
+
+def test_masked_pixels_alone_match_the_whole_images(variant):
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+
+    views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("directional"))]
+    rng = np.random.default_rng(3)
+    masks = [rng.random((24, 24)) < 0.3 for _ in views]
+    renderer = DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES), pixel_masks=masks)
+    images, jacobians, _ = renderer.jacobian(["base_color", "roughness"])
+    pixels, pixel_jacobians = renderer.jacobian_pixels(["base_color", "roughness"])
+    for mask, image, jacobian, p, pj in zip(masks, images, jacobians, pixels, pixel_jacobians):
+        np.testing.assert_array_equal(p, image[mask])
+        np.testing.assert_array_equal(pj, jacobian[mask])
+        assert np.abs(p).max() > 0
+    for mask, p in zip(masks, renderer.render_pixels()):
+        assert p.shape == (mask.sum(), 3)
