@@ -1,80 +1,626 @@
-"""OMATS1 -> OMATS2 by rendering and refitting (``omats-fit convert``).
+"""OMATS1 <-> OMATS2 by rendering and refitting (``omats-fit convert``).
 
 An OMATS1 material is rendered the way older real-time applications showed it
-(the ``omats1`` Phong plugin) in a standard rig (``configs/convert_rig.toml``);
-those renders are then the photos of an ordinary OMATS2 fit. The analytic
-derivation of ``_convert`` is the baseline: the report gives the loss of both
-against the OMATS1 renders, so the refit's gain over it is measured, not assumed.
+(the ``omats1`` Phong plugin) in the conversion rig (``data/convert_rig.toml``):
+highlights of three point lights in two views, and a view of the sphere in a
+studio environment, where OMATS1's mirror ``reflection`` shows. Those renders
+are the photos of an OMATS2 fit.
+
+Import (:func:`convert_material`)
+    1. The global search: :func:`omats_fit._fit.fit_targets` on the point-lit
+       views (exact deferred shading, every basin of metallic and roughness).
+    2. A local solve of every view, the environment included, from that answer
+       and from the analytic derivation (:func:`omats_fit._convert.omats2_from_omats1`).
+    3. The *image error* of each candidate, and of the analytic derivation:
+       the fit's loss (``0.5 * sum(r**2)``, :mod:`._objective`) against the
+       OMATS1 renders, every view and pixel. The refit is written only if its
+       image error is lower than the analytic one's; otherwise the analytic
+       answer is, and the report says so.
+
+Export (:func:`omats1_from_omats2_fitted`)
+    The OMATS1 keys written beside an OMATS2 material (``spe``, ``shi``,
+    ``reflection``; ``dif`` is the shared key) are fitted to the OMATS2 renders
+    in the same rig: a grid over ``shi`` and ``reflection``, with ``spe`` in
+    closed form (the Phong render is linear in it), against the analytic keys
+    of :func:`omats_fit._convert.omats1_from_omats2`; the analytic keys are
+    kept where their image error is as low.
+
+The environment and deferred shading
+    Deferred shading integrates an environment with a fixed quadrature whose
+    BSDF half is drawn at the values the renderer was built with. Far from
+    them (a mirror-like metal, when drawn at roughness 0.5) the quadrature
+    misses the narrow lobe: the image is wrong by far more than the
+    differences the fit must see. So the environment views are rendered by a
+    renderer *anchored* at the candidate: rebuilt at the start of each local
+    solve and again at its end (:class:`RigRenderer`), and the image error of
+    every candidate is measured by one anchored at that candidate with more
+    samples. The point-lit views are exact and need no anchor.
+
+OMATS1's mirror lobe is a delta: deferred shading (which evaluates BSDFs)
+cannot show it, so the reference adds it: what a perfect mirror shows in each
+environment view (path traced once per process, material-independent) times
+``spe * reflection * (1 - tra)``, exactly what the ``omats1`` plugin's mirror
+sample weighs.
+
+Transparency (``tra``, the same key and alpha-blending meaning in both models)
+and texture maps are carried over unchanged; the fit is of the opaque,
+untextured look.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from forward.deferred import DeferredRenderer
-from forward.render import View, omats1_bsdf
-
-from ._capture import load_capture
-from ._color import srgb_to_linear
-from ._convert import omats2_from_omats1
-from ._fit import FitOptions, FitResult, fit_targets, make_renderer
-from ._objective import Objective, Packing
-from ._material import Material
-from ._scene_material import LOBES, linear_values
-from ._targets import Target, crop_box, silhouette_weight
-
+from ._color import linear_to_srgb, srgb_to_linear
 from ._constants import CONVERT_RIG  # omats_fit/data/convert_rig.toml, package data
+from ._convert import DIELECTRIC_F0, omats1_from_omats2, omats2_from_omats1
+from ._material import Material
+
+#: Directions per hit in environment views: the OMATS1 reference, the image
+#: error's evaluation, and the local solve.
+REFERENCE_LIGHT_SAMPLES = 128
+EVAL_LIGHT_SAMPLES = 64
+SOLVE_LIGHT_SAMPLES = 24
+#: Samples per pixel of the (material-independent) mirror image.
+MIRROR_SPP = 256
+#: Roughness levels of the global search (the environment's quadrature is
+#: drawn anew at each: the fit's own 12 levels cost too much here).
+ROUGHNESS_LEVELS = (0.03, 0.08, 0.15, 0.25, 0.4, 0.6, 0.85)
+#: Metallic levels of the global search: the physically plausible materials.
+SEARCH_METALLIC = (0.0, 1.0)
+#: Base colour levels per channel of the search's projection, and golden
+#: section steps after it.
+BASE_LEVELS, GOLDEN_STEPS = 24, 12
+#: Solver steps per local solve.
+REFINE_STEPS = 12
+#: A dielectric cannot show a Phong highlight whose specular colour is
+#: stronger than this (linear; F0 0.04 and a coat's 0.04 besides).
+DIELECTRIC_SPECULAR_LIMIT = 0.15
+#: Shininess and reflection levels of the export fit.
+SHININESS_LEVELS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, 4096.0)
+REFLECTION_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: The analytic export is kept where its image error is within this fraction
+#: of the fitted one's ("as low").
+EXPORT_TIE = 0.02
 
 
-def omats1_values(m: Material) -> dict:
-    """The ``omats1`` plugin's parameters of ``m`` (spec defaults filled in)."""
+# ---- The rig ----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity: cached per process
+class Rig:
+    """The conversion rig, ready to render: the sample, one view per photo,
+    each view's silhouette weight (cropped to the view's window), and which
+    views have an environment (a light that is not a point, spot or
+    directional one)."""
+
+    path: Path
+    sample: object
+    views: tuple
+    names: tuple[str, ...]
+    weights: tuple[np.ndarray, ...]
+    environment: tuple[bool, ...]
+
+
+@functools.lru_cache(maxsize=4)
+def load_rig(path: Path = CONVERT_RIG) -> Rig:
+    """The rig of ``path`` (cached per process). Needs a Mitsuba variant."""
+    from forward.render import View
+
+    from ._capture import load_capture
+    from ._targets import crop_box, silhouette_weight
+
+    capture = load_capture(Path(path), photos_must_exist=False)
+    views, names, weights, environment = [], [], [], []
+    for photo in capture.photos:
+        weight = silhouette_weight(capture.sample, photo.camera)
+        crop = crop_box(weight)
+        x, y, w, h = crop
+        views.append(View(photo.camera, photo.lights, crop))
+        names.append(photo.file.stem)
+        weights.append(weight[y : y + h, x : x + w])
+        environment.append(any(light.type not in ("point", "spot", "directional") for light in photo.lights))
+    return Rig(Path(path), capture.sample, tuple(views), tuple(names), tuple(weights), tuple(environment))
+
+
+@functools.lru_cache(maxsize=4)
+def mirror_images(rig: Rig) -> tuple[np.ndarray, ...]:
+    """Per view, what a perfect mirror sphere adds to the image: the
+    environment seen in the mirror direction, times each pixel's coverage
+    (0 in views without an environment)."""
+    from forward.render import ViewRenderer
+
+    out = []
+    for view, env in zip(rig.views, rig.environment):
+        x, y, w, h = view.crop
+        if not env:
+            out.append(np.zeros((h, w, 3)))
+            continue
+        mirror = ViewRenderer(rig.sample, [view], {"type": "conductor", "material": "none"}).render(spp=MIRROR_SPP, seed=11)[0]
+        black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+        background = ViewRenderer(rig.sample, [view], black).render(spp=MIRROR_SPP, seed=11)[0]
+        out.append(np.maximum(mirror - background, 0.0))
+    return tuple(out)
+
+
+# ---- OMATS1 renders -----------------------------------------------------------
+
+
+def omats1_values(m: Material, *, opaque: bool = False) -> dict:
+    """The ``omats1`` plugin's parameters of ``m`` (spec defaults filled in,
+    colours linear); ``opaque``: with ``tra`` 0."""
     return {
         "dif": tuple(srgb_to_linear(np.array(m.value("base_color"))).tolist()),
         "spe": tuple(srgb_to_linear(np.array(m.value("specular_color"))).tolist()),
         "shi": float(m.value("shininess")),
         "reflection": float(m.value("specular_factor")),
-        "tra": float(m.value("transparency")),
+        "tra": 0.0 if opaque else float(m.value("transparency")),
     }
 
 
-def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list[Target]]:
-    """The rig's sample and, per view, the OMATS1 render of ``m`` as a target."""
-    capture = load_capture(rig, photos_must_exist=False)
-    views, weights = [], []
-    for photo in capture.photos:
-        weight = silhouette_weight(capture.sample, photo.camera)
-        views.append(View(photo.camera, photo.lights, crop_box(weight)))
-        weights.append(weight)
-    # Deferred shading: exact for the rig's point lights, and deterministic.
-    images = DeferredRenderer(capture.sample, views, omats1_bsdf(omats1_values(m))).render()
-    targets = []
-    for photo, view, weight, image in zip(capture.photos, views, weights, images):
-        x, y, w, h = view.crop
-        targets.append(Target(photo.file.stem, view, image, weight[y : y + h, x : x + w]))
-    return capture.sample, targets
+def omats1_renders(values: dict, rig: Rig, *, n_light_samples: int = REFERENCE_LIGHT_SAMPLES) -> list[np.ndarray]:
+    """Every view of the ``omats1`` plugin with ``values``: the BSDF's
+    diffuse and Phong lobes by deferred shading, plus its mirror lobe."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import omats1_bsdf
+
+    images = DeferredRenderer(
+        rig.sample, list(rig.views), omats1_bsdf(values), n_light_samples=n_light_samples,
+        pixel_masks=[w > 0 for w in rig.weights],
+    ).render()
+    weight = np.asarray(values["spe"], float) * values["reflection"] * (1.0 - values.get("tra", 0.0))
+    return [image + mirror * weight for image, mirror in zip(images, mirror_images(rig))]
+
+
+def targets_of(images: Sequence[np.ndarray], rig: Rig) -> list:
+    """The fit's targets: each view's image with its silhouette weight."""
+    from ._targets import Target
+
+    return [Target(name, view, np.asarray(image), weight) for name, view, image, weight in zip(rig.names, rig.views, images, rig.weights)]
+
+
+def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list]:
+    """The rig's sample and, per view, the (opaque) OMATS1 render of ``m`` as a target."""
+    r = load_rig(Path(rig))
+    return r.sample, targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
+
+
+# ---- Renders of the rig, anchored -----------------------------------------------
+
+
+class RigRenderer:
+    """A deferred renderer of every view of a rig with one material, with the
+    interface of :class:`forward.render.ViewRenderer` (``set``, ``render``,
+    ``jacobian``) and one more method, :meth:`anchor`.
+
+    Two deferred renderers: the point-lit views, exact for any values and
+    built once, and the environment views, whose quadrature is drawn at the
+    values of the last :meth:`anchor` call (see the module docstring) by
+    building them anew. A renderer lives for the process
+    (:func:`rig_renderer`). Every silhouette pixel is shaded, one ray each.
+    """
+
+    def __init__(self, rig: Rig, plugin: str, values: dict, *, n_light_samples: int, subpixels: int = 1):
+        self.rig, self.plugin = rig, plugin
+        self.n_light_samples, self.subpixels = n_light_samples, subpixels
+        self.values = dict(values)
+        self.groups = [[i for i, env in enumerate(rig.environment) if not env], [i for i, env in enumerate(rig.environment) if env]]
+        self.parts = [self._build(group) for group in self.groups]
+
+    def _build(self, group: list[int]):
+        from forward.deferred import DeferredRenderer
+        from forward.render import plugin_dict
+
+        if not group:
+            return None
+        return DeferredRenderer(
+            self.rig.sample, [self.rig.views[i] for i in group], plugin_dict(self.plugin, self.values),
+            n_light_samples=self.n_light_samples, subpixels=self.subpixels,
+            pixel_masks=[self.rig.weights[i] > 0 for i in group],
+        )
+
+    def anchor(self, values: dict) -> None:
+        """Set ``values`` and draw the environment views' quadrature at them."""
+        self.set(values)
+        self.parts[1] = self._build(self.groups[1])
+
+    def set(self, values: dict) -> None:
+        self.values.update(values)
+        for part in self.parts:
+            if part is not None:
+                part.set(values)
+
+    def _merge(self, per_part: list[list]) -> list:
+        out = [None] * len(self.rig.views)
+        for group, items in zip(self.groups, per_part):
+            for i, item in zip(group, items):
+                out[i] = item
+        return out
+
+    def render(self, *, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
+        return self._merge([part.render() if part is not None else [] for part in self.parts])
+
+    def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
+        images, jacobians, columns = [], [], None
+        for part in self.parts:
+            if part is None:
+                images.append([]), jacobians.append([])
+                continue
+            i, j, columns = part.jacobian(names)
+            images.append(i), jacobians.append(j)
+        return self._merge(images), self._merge(jacobians), columns
+
+
+_RENDERERS: dict = {}
+
+
+def rig_renderer(rig: Rig, plugin: str, values: dict, *, n_light_samples: int, subpixels: int = 1) -> RigRenderer:
+    """The process's renderer of ``rig`` for ``plugin`` (``omats1`` or
+    ``omats2``) with the parameters of ``values``, anchored at ``values``."""
+    key = (id(rig), plugin, frozenset(values), n_light_samples, subpixels)
+    renderer = _RENDERERS.get(key)
+    if renderer is None:
+        renderer = _RENDERERS[key] = RigRenderer(rig, plugin, values, n_light_samples=n_light_samples, subpixels=subpixels)
+    else:
+        renderer.anchor(values)
+    return renderer
+
+
+def omats1_renders(values: dict, rig: Rig, *, n_light_samples: int = REFERENCE_LIGHT_SAMPLES) -> list[np.ndarray]:
+    """Every view of the ``omats1`` plugin with ``values``: its diffuse and
+    Phong lobes by deferred shading (quadrature drawn at ``values``), plus its
+    mirror lobe (:func:`mirror_images`)."""
+    smooth = {**values, "reflection": 0.0}  # the mirror is added below; no quadrature sample is spent on it
+    images = rig_renderer(rig, "omats1", smooth, n_light_samples=n_light_samples).render()
+    weight = np.asarray(values["spe"], float) * values["reflection"] * (1.0 - values.get("tra", 0.0))
+    return [image + mirror * weight for image, mirror in zip(images, mirror_images(rig))]
+
+
+def targets_of(images: Sequence[np.ndarray], rig: Rig) -> list:
+    """The fit's targets: each view's image with its silhouette weight."""
+    from ._targets import Target
+
+    return [Target(name, view, np.asarray(image), weight) for name, view, image, weight in zip(rig.names, rig.views, images, rig.weights)]
+
+
+def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list]:
+    """The rig's sample and, per view, the (opaque) OMATS1 render of ``m`` as a target."""
+    r = load_rig(Path(rig))
+    return r.sample, targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
+
+
+def omats2_values(m: Material, names: Sequence[str] | None = None) -> dict:
+    """``m``'s OMATS2 Common values for the renderer (linear colours): the
+    core parameters and the lobes it uses."""
+    from ._scene_material import LOBES, linear_values, used_lobes
+
+    names = names or [n for lobe in used_lobes(m) for n in LOBES[lobe]]
+    return linear_values(m, names)
+
+
+def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
+    from ._fit import FIT_NAMES
+    from ._objective import Objective, Packing
+
+    names = [n for n in FIT_NAMES if n in values]
+    return Objective(renderer, targets, Packing(names, False), {k: v for k, v in values.items() if k not in names}, free=list(free) or None)
+
+
+def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
+    """The image error of OMATS2 ``values``: the fit's loss against
+    ``targets``, every view and pixel, the environment views anchored at
+    ``values`` with :data:`EVAL_LIGHT_SAMPLES` directions."""
+    renderer = rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES)
+    return _objective(renderer, targets, values).loss_at(values)
+
+
+def omats2_renders(rig: Rig, values: dict) -> list[np.ndarray]:
+    """Every view of OMATS2 ``values``, rendered as :func:`image_error` does."""
+    return rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES).render()
+
+
+def project_base(objective, values: dict):
+    """The base colour minimising the exact loss for the other parameters in
+    ``values``, and that loss, as an :class:`omats_fit._search.Candidate`.
+
+    The render is affine in the base colour, channel by channel (``A b + B``;
+    two renders give ``A`` and ``B``), so each channel's loss is a function
+    of one number, minimised here on a grid of :data:`BASE_LEVELS` levels and
+    refined by golden sections. (A least-squares projection linearised at the
+    photo, as the fit's search uses, is pulled to black where the model's
+    highlight peaks far above the photo's: OMATS1's Phong highlight is dimmer
+    at its peak than any GGX lobe of the same width.)
+    """
+    from ._objective import loss_of
+    from ._search import Candidate
+
+    renderer = objective.renderer
+    renderer.set({**values, "base_color": (0.0, 0.0, 0.0)})
+    offset = renderer.render()
+    renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
+    slope = [one - zero for one, zero in zip(renderer.render(), offset)]
+    A = [a[p.mask] for p, a in zip(objective.terms, slope)]
+    B = [b[p.mask] for p, b in zip(objective.terms, offset)]
+
+    def channel_loss(c: int, levels: np.ndarray) -> np.ndarray:
+        total = np.zeros(len(levels))
+        for p, a, b in zip(objective.terms, A, B):
+            x = np.maximum(a[:, c, None] * levels[None, :] + b[:, c, None], 0.0)
+            d = (np.log1p(x / p.tau[c]) - p.goal[:, c, None]) * p.scale[:, 0, None]
+            total += 0.5 * np.sum(d * d, axis=0)
+        return total
+
+    base = np.zeros(3)
+    grid = np.concatenate([[0.0], np.geomspace(1e-3, 1.0, BASE_LEVELS - 1)])
+    for c in range(3):
+        k = int(np.argmin(channel_loss(c, grid)))
+        lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+        for _ in range(GOLDEN_STEPS):
+            m1, m2 = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
+            f1, f2 = channel_loss(c, np.array([m1, m2]))
+            lo, hi = (lo, m2) if f1 <= f2 else (m1, hi)
+        base[c] = 0.5 * (lo + hi)
+    images = [a * base + b for a, b in zip(slope, offset)]
+    result = {**values, "base_color": tuple(float(v) for v in base)}
+    renderer.set(result)
+    return Candidate(result, 1.0, loss_of(np.concatenate(objective.residual_parts(images))))
+
+
+def search(rig: Rig, targets: Sequence, start: dict, metallic_levels: Sequence[float] = SEARCH_METALLIC) -> list:
+    """The global search: every level of :data:`ROUGHNESS_LEVELS` for a
+    dielectric (metallic 0) and a metal (metallic 1), the base colour solved
+    for (:func:`project_base`), the environment quadrature drawn at each
+    roughness. Candidates, best first."""
+    found = []
+    for roughness in ROUGHNESS_LEVELS:
+        values = {**start, "metallic": 1.0, "roughness": roughness}
+        renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
+        objective = _objective(renderer, targets, values)
+        for metallic in metallic_levels:
+            found.append(project_base(objective, {**values, "metallic": metallic}))
+    return sorted(found, key=lambda c: c.loss)
+
+
+def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, max_steps: int = REFINE_STEPS, time_limit: float | None = None, progress=None) -> tuple[dict, float, int]:
+    """A local solve (Levenberg-Marquardt) of ``free`` on every view from
+    ``values``, the environment quadrature drawn at ``values``. Returns
+    ``(values, loss, steps)``."""
+    from ._fit import SOLVER_ATOL, SOLVER_RTOL, STALL
+    from ._solve import solve
+
+    renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
+    objective = _objective(renderer, targets, values, free)
+    callback = None if progress is None else (lambda step, loss, theta: progress("refine", step, loss))
+    result = solve(
+        objective.residuals, objective.jacobian, objective.packing.pack(values), solver="lm", rtol=SOLVER_RTOL,
+        atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
+    )
+    fitted, _ = objective.packing.unpack(result.theta)
+    return {**values, **fitted}, result.loss, result.steps
+
+
+# ---- Import: OMATS1 -> OMATS2 ---------------------------------------------------
 
 
 @dataclasses.dataclass
 class Conversion:
-    """A converted material with the evidence for it."""
+    """A converted material with the evidence for it.
+
+    ``material`` is what is written: ``m`` with the OMATS2 values of the
+    ``method`` that won (``"refit"`` or ``"analytic"``). ``errors`` holds the
+    image error of every candidate measured: ``analytic``, and the local
+    solves from the global search's best dielectric and metal and from the
+    analytic answer (``refit from search dielectric``, ``refit from search
+    metal``, ``refit from analytic``).
+    """
 
     material: Material
-    fit: FitResult
+    method: str
+    refit_error: float
+    analytic_error: float
+    refit: dict  # the best refit's values, sRGB colours
     analytic: Material
-    analytic_loss: float
+    errors: dict
+    notes: list[str]
+    time_s: float
+    renders: dict = dataclasses.field(default_factory=dict, repr=False)  # name -> images, for the contact sheet
+
+    @property
+    def analytic_loss(self) -> float:  # the earlier name
+        return self.analytic_error
+
+    def evidence(self) -> dict:
+        """The report's entry: both errors, which was written, and why."""
+        fields = ("base_color", "metallic", "roughness")
+        analytic = {k: getattr(self.analytic, k) for k in fields}
+        return {
+            "method": self.method,
+            "written": dict(self.refit) if self.method == "refit" else analytic,
+            "image_error": {"refit": self.refit_error, "analytic": self.analytic_error,
+                            "written": self.refit_error if self.method == "refit" else self.analytic_error},
+            "refit": dict(self.refit),
+            "analytic": analytic,
+            "candidates": dict(self.errors),
+            "notes": list(self.notes),
+            "time_s": self.time_s,
+        }
 
 
-def convert_material(m: Material, options: FitOptions = FitOptions(), progress=None) -> Conversion:
-    """Refit ``m``'s OMATS1 look as OMATS2; keep every key it had, add the fitted ones."""
-    sample, targets = reference_targets(m)
-    result = fit_targets(sample, targets, options, progress)
+def _srgb_values(values: dict) -> dict:
+    from ._scene_material import COLOR_NAMES
+
+    return {k: (tuple(float(c) for c in linear_to_srgb(np.clip(np.asarray(v, float), 0.0, 1.0))) if k in COLOR_NAMES else float(v)) for k, v in values.items()}
+
+
+def _unmatched_notes(m: Material, written: dict) -> list[str]:
+    """What OMATS2 could not match: a strong specular colour on a dielectric."""
+    spe = srgb_to_linear(np.array(m.value("specular_color")))
+    if written.get("metallic", 0.0) >= 0.5 or float(spe.max()) <= DIELECTRIC_SPECULAR_LIMIT:
+        return []
+    return [
+        f"OMATS1's specular colour (up to {float(spe.max()):.2f} linear) is stronger than a dielectric reflects "
+        f"(F0 = {DIELECTRIC_F0}; OMATS2 has no specular level): its highlights and reflection are weaker in "
+        "OMATS2; the closest dielectric is written"
+    ]
+
+
+def convert_material(m: Material, options=None, progress: Callable | None = None, *, rig: Path = CONVERT_RIG, keep_renders: bool = False) -> Conversion:
+    """Refit ``m``'s OMATS1 look as OMATS2; keep every key it had, add the
+    OMATS2 ones of the better of refit and analytic derivation.
+
+    ``options``: a :class:`omats_fit._fit.FitOptions`; only its
+    ``time_limit`` (seconds for the local solves) is used.
+    """
+    from ._scene_material import LOBES
+
+    t0 = time.perf_counter()
+    time_limit = getattr(options, "time_limit", None)
+    r = load_rig(Path(rig))
+    targets = targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
+
     analytic = omats2_from_omats1(m)
-    # The analytic baseline's loss, on the same terms as the fit's final loss.
-    baseline = linear_values(analytic, LOBES["core"])
-    renderer = make_renderer(result.renderer, sample, targets, baseline)
-    analytic_loss = Objective(renderer, targets, Packing([], False), {}, options.check_spp, options.seed + 2).loss_at(baseline)
-    fitted = {k: (tuple(v) if isinstance(v, list) else v) for k, v in result.values.items()}
-    return Conversion(m.replace(**fitted), result, analytic, analytic_loss)
+    a_values = omats2_values(analytic.replace(clearcoat=None, sheen=None), LOBES["core"])
+    errors = {"analytic": image_error(r, targets, a_values)}
+
+    # 1. The global search, with a pure dielectric and, where OMATS1's
+    # specular colour is at least a dielectric's F0, a pure metal.
+    kinds = {"dielectric": 0.0}
+    if float(srgb_to_linear(np.array(m.value("specular_color"))).max()) >= DIELECTRIC_F0:
+        kinds["metal"] = 1.0
+    found = search(r, targets, a_values, tuple(kinds.values()))
+    starts = {"analytic": {**a_values, "metallic": float(round(a_values["metallic"]))}}
+    for kind, metallic in kinds.items():
+        starts[f"search {kind}"] = next(c for c in found if c.values["metallic"] == metallic).values
+
+    # 2. Local solves from the search's best dielectric and metal and from the
+    # analytic answer, metallic held at 0 or 1: physically plausible materials only.
+    candidates = {}
+    for name in [k for k in starts if k != "analytic"] + ["analytic"]:
+        remaining = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 0.0)
+        if remaining == 0.0:
+            break
+        values, _, _ = refine(r, targets, starts[name], ("base_color", "roughness"), time_limit=remaining, progress=progress)
+        candidates[f"refit from {name}"] = values
+        errors[f"refit from {name}"] = image_error(r, targets, values)
+
+    if not candidates:  # the time limit ended it before any local solve
+        candidates["search"] = found[0].values
+        errors["search"] = image_error(r, targets, found[0].values)
+
+    # 3. Keep the refit only where it beats the analytic derivation.
+    best = min(candidates, key=lambda k: errors[k])
+    refit = _srgb_values(candidates[best])
+    refit_error = errors[best]
+    if refit_error < errors["analytic"]:
+        method, written, chosen = "refit", m.replace(**refit), candidates[best]
+        notes = [f"refit ({best}) written: image error {refit_error:.4g} against the analytic derivation's {errors['analytic']:.4g}"]
+    else:
+        method, written, chosen = "analytic", analytic, a_values
+        notes = [f"analytic derivation written: its image error {errors['analytic']:.4g} is not beaten by the refit's {refit_error:.4g}"]
+    notes += _unmatched_notes(m, chosen)
+    if m.maps():
+        notes.append("texture maps are carried over unchanged; the fit used the material's plain colours")
+    if (m.transparency or 0.0) > 0.0:
+        notes.append("transparency is carried over unchanged (alpha blending in both models); the opaque look was fitted")
+    renders = {}
+    if keep_renders:
+        renders = {"omats1": [t.image for t in targets], "analytic": omats2_renders(r, a_values), "refit": omats2_renders(r, candidates[best])}
+    return Conversion(
+        material=written, method=method, refit_error=refit_error, analytic_error=errors["analytic"], refit=refit,
+        analytic=analytic, errors=errors, notes=notes, time_s=time.perf_counter() - t0, renders=renders,
+    )
+
+
+# ---- Export: OMATS2 -> OMATS1 keys -------------------------------------------------
+
+
+@dataclasses.dataclass
+class Export:
+    """OMATS1 keys for an OMATS2 material, with their evidence."""
+
+    material: Material  # the OMATS2 material with spe, shi, reflection filled in
+    method: str  # "fitted" or "analytic"
+    fitted_error: float
+    analytic_error: float
+    fitted: dict  # spe (sRGB), shi, reflection
+    analytic: dict
+
+
+def _phong_unit(rig: Rig, shininess: float) -> list:
+    """The omats1 render per unit of ``spe`` at ``shininess``, reflection 0
+    and ``dif`` 0: the Phong highlight under every light."""
+    values = {"dif": (0.0, 0.0, 0.0), "spe": (1.0, 1.0, 1.0), "shi": shininess, "reflection": 0.0, "tra": 0.0}
+    return omats1_renders(values, rig, n_light_samples=EVAL_LIGHT_SAMPLES)
+
+
+def _spe_closed_form(terms, base, slope) -> np.ndarray:
+    """The specular colour minimising the (linearised) loss for a render
+    ``base + spe * slope``, per channel, clipped to [0, 1]."""
+    num, den = np.zeros(3), np.zeros(3)
+    for p, b, s in zip(terms, base, slope):
+        y = p.target.image[p.mask]
+        w = (p.scale / (p.tau + y)) ** 2
+        a, c = s[p.mask], b[p.mask]
+        num += np.sum(w * a * (y - c), axis=0)
+        den += np.sum(w * a * a, axis=0)
+    return np.clip(num / np.maximum(den, 1e-300), 0.0, 1.0)
+
+
+def omats1_from_omats2_fitted(m: Material, *, rig: Path = CONVERT_RIG) -> Export:
+    """The OMATS1 keys (``spe``, ``shi``, ``reflection``) that make the
+    ``omats1`` plugin look most like ``m`` in the rig, or the analytic ones
+    (:func:`omats1_from_omats2`) where their image error is as low (within
+    :data:`EXPORT_TIE`). Keys ``m`` already has are kept."""
+    from ._objective import PhotoTerms, loss_of
+
+    r = load_rig(Path(rig))
+    values = omats2_values(m)
+    targets = targets_of(omats2_renders(r, values), r)
+    terms = [PhotoTerms(t) for t in targets]
+    dif = tuple(srgb_to_linear(np.array(m.value("base_color"))).tolist())
+    mirror = mirror_images(r)
+
+    def loss(images) -> float:
+        return loss_of(np.concatenate([p.residual_and_slope(img, 1.0)[0].ravel() for p, img in zip(terms, images)]))
+
+    analytic = omats1_from_omats2(m.replace(specular_color=None, shininess=None, specular_factor=None))
+    a = omats1_values(analytic, opaque=True)
+    analytic_error = loss(omats1_renders({**a, "dif": dif}, r, n_light_samples=EVAL_LIGHT_SAMPLES))
+
+    base = omats1_renders({"dif": dif, "spe": (0.0, 0.0, 0.0), "shi": 1.0, "reflection": 0.0, "tra": 0.0}, r, n_light_samples=EVAL_LIGHT_SAMPLES)
+    best = (np.inf, None)
+    for shi in SHININESS_LEVELS:
+        unit = _phong_unit(r, shi)
+        for refl in REFLECTION_LEVELS:
+            slope = [u + refl * mi for u, mi in zip(unit, mirror)]
+            spe = _spe_closed_form(terms, base, slope)
+            err = loss([b + spe * s for b, s in zip(base, slope)])
+            if err < best[0]:
+                best = (err, {"spe": spe, "shi": shi, "reflection": refl})
+    fitted_error, f = best
+    fitted = {
+        "specular_color": tuple(float(c) for c in linear_to_srgb(f["spe"])),
+        "shininess": float(f["shi"]),
+        "specular_factor": float(f["reflection"]),
+    }
+    analytic_keys = {k: getattr(analytic, k) for k in ("specular_color", "shininess", "specular_factor")}
+    use_analytic = analytic_error <= fitted_error * (1.0 + EXPORT_TIE)
+    keys = analytic_keys if use_analytic else fitted
+    keys = {k: v for k, v in keys.items() if getattr(m, k) is None}
+    return Export(
+        material=m.replace(**keys), method="analytic" if use_analytic else "fitted",
+        fitted_error=float(fitted_error), analytic_error=float(analytic_error), fitted=fitted, analytic=analytic_keys,
+    )
+
+
+__all__ = [
+    "Conversion", "Export", "Rig", "RigRenderer", "convert_material", "image_error", "load_rig", "mirror_images",
+    "omats1_from_omats2_fitted", "omats1_renders", "omats1_values", "omats2_renders", "reference_targets", "refine",
+    "rig_renderer", "search",
+]
