@@ -203,7 +203,8 @@ def _category(filename: str) -> str:
 
 def profile(capture_dir, resolution: int) -> dict:
     """Seconds of one default fit per category: each function's own time
-    (cProfile's tottime), a C function's charged to the file that called it."""
+    (cProfile's tottime); a C function's, NumPy's or the standard library's
+    charged to the category of the caller that spent most time in it."""
     import omats_fit
 
     capture = omats_fit.load_capture(capture_dir)
@@ -215,13 +216,25 @@ def profile(capture_dir, resolution: int) -> dict:
     prof.disable()
     total = time.perf_counter() - t0
     stats = pstats.Stats(prof).stats
+    memo: dict = {}
+
+    def resolve(func, depth=0) -> str:
+        """A function's category; for NumPy internals, the standard library
+        and C functions, that of the caller that spent most time in it."""
+        if func in memo:
+            return memo[func]
+        category = _category(func[0]) if func[0] != "~" else None
+        if (category is None or category.startswith("other")) and depth < 8:
+            callers = stats.get(func, (0, 0, 0, 0, {}))[4]
+            if callers:
+                caller = max(callers.items(), key=lambda kv: kv[1][3])[0]
+                category = resolve(caller, depth + 1)
+        memo[func] = category or _category("~")
+        return memo[func]
+
     out: dict[str, float] = {}
-    for (filename, _, _), (_, _, tt, _, callers) in stats.items():
-        if filename == "~" and callers:  # a builtin: charged to its callers
-            for (cf, _, _), (_, _, ctt, _) in callers.items():
-                out[_category(cf)] = out.get(_category(cf), 0.0) + ctt
-        else:
-            out[_category(filename)] = out.get(_category(filename), 0.0) + tt
+    for func, (_, _, tt, _, _) in stats.items():
+        out[resolve(func)] = out.get(resolve(func), 0.0) + tt
     return {"total_s": total, "categories": dict(sorted(out.items(), key=lambda kv: -kv[1]))}
 
 
@@ -248,6 +261,7 @@ def plot(data: dict, directory) -> list:
         ax.plot(xs, [_nan(v["time_s"]) for v in pts.values()], "^:", label="whole fit")
         ax.set(xscale="log", yscale="log", xlabel=label, ylabel="seconds")
         ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.legend(fontsize=7)
     ax = axes[3]
     for name, pts in (("resolution", data["resolution"]), ("photos", data["photos"])):
@@ -308,7 +322,8 @@ def markdown(data: dict, plots: list) -> str:
         f"photos ({_e(e['photos_step_top'])} between the two largest; whole fit {_e(e['photos_total'])}); free parameters: "
         f"{_e(e['parameters_step'])} against their count.",
         "",
-        "Where one fit's time goes (cProfile, own time per function, C functions charged to their caller's file; the profiler "
+        "Where one fit's time goes (cProfile, own time per function; C functions, NumPy and the standard library charged to "
+        "the category of their main caller; Dr.Jit kernels run when their results are read, inside the render and Jacobian; the profiler "
         "itself slows Python-heavy code, so shares matter more than totals):",
         "",
     ]

@@ -28,7 +28,7 @@ def settings(quick: bool) -> dict:
     if quick:
         return {"size": 64, "resolution": 64, "spp": 256, "repeats": 1, "adam_repeats": 1, "adam_limit": 30.0,
                 "captures": [c[0] for c in CAPTURES[:3]], "renderer_captures": ["lacquer"]}
-    return {"size": 128, "resolution": 128, "spp": 512, "repeats": 3, "adam_repeats": 1, "adam_limit": 150.0,
+    return {"size": 128, "resolution": 128, "spp": 512, "repeats": 3, "adam_repeats": 1, "adam_limit": 100.0,
             "captures": [c[0] for c in CAPTURES], "renderer_captures": list(RENDERER_CAPTURES)}
 
 
@@ -154,6 +154,7 @@ def plot(data: dict, directory) -> list:
         b.set(xscale="log", yscale="log", xlabel="wall time (s)", ylabel="image error sqrt(2 loss)", title=f"{name}: image (the estimate's loss)")
         for ax in (a, b):
             ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         a.legend(fontsize=7)
         b.legend(fontsize=7)
         fig.suptitle(f"{name} ({entry['rig']}): truth {_truth_text(entry['truth'])}", fontsize=8)
