@@ -150,10 +150,10 @@ def _convert(job: Job) -> tuple[dict, str, list[str]]:
     m = read_material(source)  # InputError (with line and column) for a bad file
     entry = {"file": job.source, "out": job.out, "status": "converted", "errors": []}
     if m.metallic is not None and m.roughness is not None:
-        entry.update(method="copied", notes=["already OMATS2 (metallic and roughness given): copied"])
+        entry.update(method="copied", written="copied", notes=["already OMATS2 (metallic and roughness given): copied"])
         converted = m
     elif material_type(m) != "common":
-        entry.update(method="analytic", notes=[f"a {material_type(m)} material: only Common materials are refitted"])
+        entry.update(method="analytic", written="analytic", notes=[f"a {material_type(m)} material: only Common materials are refitted"])
         converted = omats2_from_omats1(m)
     else:
         from ._fit import FitOptions
@@ -315,7 +315,8 @@ def _summary(result: BatchResult, n_jobs: int) -> dict:
     methods = {}
     for e in result.entries:
         if e["status"] == "converted":
-            methods[e.get("method", "?")] = methods.get(e.get("method", "?"), 0) + 1
+            kind = e.get("written", e.get("method", "?"))
+            methods[kind] = methods.get(kind, 0) + 1
     minutes = result.time_s / 60.0
     return {
         **counts, "methods": methods, "engine": result.engine, "workers": result.workers, "time_s": result.time_s,

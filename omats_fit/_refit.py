@@ -436,18 +436,22 @@ class Conversion:
         return self.analytic_error
 
     def evidence(self) -> dict:
-        """The report's entry: both errors, which was written, and why."""
+        """The report's entry: both image errors, which answer was written, and why."""
         fields = ("base_color", "metallic", "roughness")
         analytic = {k: getattr(self.analytic, k) for k in fields}
+        refit = self.method == "refit"
+        written_error = self.refit_error if refit else self.analytic_error
         return {
-            "method": self.method,
-            "written": dict(self.refit) if self.method == "refit" else analytic,
-            "image_error": {"refit": self.refit_error, "analytic": self.analytic_error,
-                            "written": self.refit_error if self.method == "refit" else self.analytic_error},
+            "method": "rendered as OMATS1 and refitted" if refit else "analytic derivation (the refit's image error is not lower)",
+            "written": self.method,
+            "image_error": {"refit": self.refit_error, "analytic": self.analytic_error, "written": written_error},
+            "material": dict(self.refit) if refit else analytic,
             "refit": dict(self.refit),
             "analytic": analytic,
             "candidates": dict(self.errors),
             "notes": list(self.notes),
+            "loss": written_error,  # the names of the earlier report
+            "analytic_loss": self.analytic_error,
             "time_s": self.time_s,
         }
 

@@ -515,19 +515,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _mat_inputs(paths: list[str]) -> list[Path]:
-    files = []
-    for name in paths:
-        path = Path(name)
-        if path.is_dir():
-            found = sorted(path.glob("*.mat"))
-            if not found:
-                raise InputError(Diagnostic("error", "no .mat files in this directory", str(path)))
-            files += found
-        elif path.is_file():
-            files.append(path)
-        else:
-            raise InputError(Diagnostic("error", "no such file or directory", str(path)))
-    return files
+    """The .mat files (suffix in any case) named or in the named folders; a
+    name that is neither is reported by the batch, which goes on."""
+    from ._batch import gather_inputs
+
+    return gather_inputs(paths)[0]
 
 
 def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path, Path | None]:
@@ -548,63 +540,37 @@ def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path,
     return out_dir, plan.file(args.report, "--report") if args.report else None
 
 
-def _convert_one(m, args: argparse.Namespace) -> tuple[object, dict]:
-    """The converted material and the report's evidence for it."""
-    from ._convert import omats2_from_omats1
-    from ._fit import FitOptions
-    from ._refit import convert_material
-    from ._scene_material import material_type
+def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None) -> int:
+    """Convert every input (omats_fit._batch); each bad file is one line on
+    stderr and the rest go on; 1 if any failed."""
+    from ._batch import convert_batch
 
-    if m.metallic is not None and m.roughness is not None:
-        return m, {"method": "already OMATS2: copied"}
-    if material_type(m) != "common":
-        return omats2_from_omats1(m), {"method": "analytic (only Common materials are refitted)"}
-    with _Progress(args.quiet) as progress:
-        conversion = convert_material(m, FitOptions(time_limit=args.time_limit), progress)
-    r = conversion.fit
-    return conversion.material, dict(
-        method="rendered as OMATS1 and refitted",
-        fitted=r.fitted,
-        left_out=r.left_out,
-        material=r.values,
-        loss=r.final_loss,
-        analytic={k: getattr(conversion.analytic, k) for k in ("base_color", "metallic", "roughness")},
-        analytic_loss=conversion.analytic_loss,
-        time_s=r.time_s,
+    def show(entry: dict) -> None:
+        if entry["status"] == "failed":
+            print(f"{entry['file']}: " + "; ".join(entry["errors"]), file=sys.stderr)
+        elif not args.quiet and entry["status"] == "converted":
+            errors = entry.get("image_error")
+            detail = f" (image error {errors['written']:.3g}, analytic {errors['analytic']:.3g})" if errors else ""
+            print(f"{entry['file']} -> {entry['out']}: {entry.get('written', entry['method'])}{detail}")
+
+    result = convert_batch(
+        args.materials, out_dir, workers=args.workers, cluster=args.cluster, report=report,
+        time_limit=args.time_limit, progress=not args.quiet, on_entry=show,
     )
+    if not args.quiet:
+        s = result.summary
+        print(f"{s['converted']} converted, {s['skipped']} skipped (already done), {s['failed']} failed; {result.engine}, {result.time_s:.0f} s", file=sys.stderr)
+    return 1 if result.failed else 0
+
+
+#: The name the tests patch to see that nothing converts before the outputs are checked.
+_convert_one = _convert_batch
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    import json
-
-    from ._io import atomic_write_text
-    from ._matfile import read_material, write_material
-
     files = _mat_inputs(args.materials)
-    materials = [read_material(f) for f in files]  # every input valid before anything is written
-    out_dir, report = _convert_outputs(args, files)
-    _load_engine(solver=True)
-    entries = []
-    for f, m in zip(files, materials):
-        out = out_dir / f.name
-        with _stage(f"converting {f} failed"):
-            converted, evidence = _convert_one(m, args)
-        _INTERRUPTS.check()
-        try:  # each file as it is done (atomically): a stopped run keeps the finished ones
-            out_dir.mkdir(parents=True, exist_ok=True)
-            write_material(out, converted)
-        except OSError as exc:
-            raise OutputError(out, f"cannot write: {exc.strerror or exc}") from None
-        entries.append({"file": str(f), "out": str(out), **evidence})
-        if not args.quiet:
-            gain = f", loss {evidence['loss']:.3g} vs analytic {evidence['analytic_loss']:.3g}" if "loss" in evidence else ""
-            print(f"{f} -> {out}: {evidence['method']}{gain}")
-    if report is not None:
-        with Staging() as staging:
-            staging.write(report, lambda path: atomic_write_text(path, json.dumps({"materials": entries}, indent=2) + "\n"))
-            _INTERRUPTS.check()
-            staging.commit()
-    return 0
+    out_dir, report = _convert_outputs(args, files)  # checked before anything converts
+    return _convert_one(args, out_dir, report)
 
 
 # ---------------------------------------------------------------- parser
@@ -660,6 +626,8 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--out-dir", required=True, metavar="NEW/", help="where the converted files go (same names)")
     convert.add_argument("--report", metavar="REPORT.json", help="also write a JSON report with the evidence")
     convert.add_argument("--time-limit", type=_seconds, metavar="S", help="seconds per material, keeping the best so far")
+    convert.add_argument("--workers", type=_positive_int, metavar="N", help="parallel worker processes (default: the number of cores)")
+    convert.add_argument("--cluster", metavar="ray://HOST:PORT", help="one Ray task per material on this cluster (default: $RAY_ADDRESS if set)")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
