@@ -45,7 +45,7 @@ from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
 from ._solve import gauss_newton_uncertainty, solve
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
-from ._verdict import verdict
+from ._verdict import traded_pairs, verdict
 
 #: Every parameter the Common fit can free, in packing order.
 FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]
@@ -356,6 +356,8 @@ def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, amb
         i += size
     if run.fit_gain:
         uncertainty["exposure_gain"] = float(sigma[-1])
+    # Not determined at all: null in the report (JSON has no infinity).
+    uncertainty = {k: _finite_or_none(v) for k, v in uncertainty.items()}
 
     free = list(solution.free)
     reported = {}
@@ -373,7 +375,9 @@ def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, amb
     if solution.reason == "not solved":
         notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
         solution = replace(solution, reason="time limit")
-    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes)
+    columns = [n for n, size in zip(objective.packing.names, objective.packing.sizes) if n in objective.free for _ in range(size)]
+    traded = traded_pairs(physical_J, columns + (["exposure_gain"] if run.fit_gain else []))
+    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded)
     return FitResult(
         material=material,
         fitted=free,
@@ -391,6 +395,12 @@ def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, amb
         renders=shown,
         verdict=result_verdict,
     )
+
+
+def _finite_or_none(v):
+    if isinstance(v, list):
+        return [_finite_or_none(c) for c in v]
+    return float(v) if np.isfinite(v) else None
 
 
 def _noise_floor_residuals(objective: Objective, r: np.ndarray) -> np.ndarray:

@@ -28,6 +28,28 @@ MIN_INFORMATIVE = 0.2
 AT_BOUND = 0.01
 #: A parameter whose standard error exceeds this is ``unconstrained``.
 UNCONSTRAINED_SIGMA = 0.1
+#: Two parameters whose estimates correlate this strongly trade against each
+#: other (an exposure gain and a metal's base colour; sheen and roughness):
+#: the photos fix a combination of them, not each one.
+CORRELATED = 0.98
+
+
+def traded_pairs(jacobian: np.ndarray, names: list[str]) -> list[tuple[str, str, float]]:
+    """Pairs of parameters whose Gauss-Newton estimates correlate beyond
+    :data:`CORRELATED`: ``(a, b, correlation)``. ``names`` gives each column's
+    parameter (a colour has three columns)."""
+    _, sv, vt = np.linalg.svd(jacobian, full_matrices=False)
+    kept = sv > max(jacobian.shape) * np.finfo(float).eps * max(sv[0], 1e-300)
+    cov = (vt[kept].T / sv[kept] ** 2) @ vt[kept]
+    sd = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(sd, sd)
+    pairs = {}
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if names[i] != names[j] and abs(corr[i, j]) > CORRELATED:
+                key = (names[i], names[j])
+                pairs[key] = max(pairs.get(key, 0.0), abs(float(corr[i, j])))
+    return [(a, b, c) for (a, b), c in pairs.items()]
 
 
 def noise_floor(terms: Sequence[PhotoTerms]) -> float:
@@ -73,7 +95,7 @@ def parameter_status(name: str, value, sigma, ambiguous: set[str]) -> str:
     """``ambiguous``, ``unconstrained``, ``at_bound`` or ``constrained``."""
     if name in ambiguous:
         return "ambiguous"
-    s = np.max(np.atleast_1d(sigma)) if sigma is not None else np.inf
+    s = np.max([np.inf if x is None else x for x in np.atleast_1d(np.asarray(sigma, dtype=object))]) if sigma is not None else np.inf
     if not np.isfinite(s) or s > UNCONSTRAINED_SIGMA:
         return "unconstrained"
     v = np.atleast_1d(value)
@@ -82,11 +104,16 @@ def parameter_status(name: str, value, sigma, ambiguous: set[str]) -> str:
     return "constrained"
 
 
-def verdict(terms, images, values: dict, uncertainty: dict, fitted: list[str], ambiguous_with: list[dict], notes: list[str]) -> dict:
+def verdict(
+    terms, images, values: dict, uncertainty: dict, fitted: list[str], ambiguous_with: list[dict], notes: list[str],
+    traded: list[tuple[str, str, float]] = (),
+) -> dict:
     """The report's ``verdict`` (contract in shared/DESIGN.md)."""
     summary = residual_summary(terms, images)
     floor = noise_floor(terms)
     notes = list(notes)
+    for a, b, c in traded:
+        notes.append(f"{a} and {b} trade against each other (correlation {c:.3f}): the photos fix a combination of them")
     poor = summary["relative_rms"] > max(POOR_FIT_NOISE_FACTOR * floor, POOR_FIT_RMS)
     if poor:
         worst = summary["worst"]
@@ -99,7 +126,7 @@ def verdict(terms, images, values: dict, uncertainty: dict, fitted: list[str], a
         notes.append(
             f"only {summary['informative']:.0%} of the pixels are neither clipped nor black: the photos cannot tell the material"
         )
-    ambiguous = {k for alt in ambiguous_with for k in alt}
+    ambiguous = {k for alt in ambiguous_with for k in alt} | {n for pair in traded for n in pair[:2]}
     parameters = {name: parameter_status(name, values.get(name), uncertainty.get(name), ambiguous) for name in fitted}
     if "exposure_gain" in uncertainty:
         parameters["exposure_gain"] = parameter_status("exposure_gain", None, uncertainty["exposure_gain"], ambiguous)

@@ -334,3 +334,15 @@ def test_the_renderer_follows_the_sample(variant):
     assert choose_renderer(Sample(), FitOptions())[0] == "deferred"
     assert choose_renderer(Sample(shape="mesh", interreflection=True), FitOptions())[0] == "path"
     assert choose_renderer(Sample(), FitOptions(renderer="path"))[0] == "path"
+
+
+def test_traded_parameters_are_found():
+    """Columns that are (nearly) proportional: the photos fix their combination."""
+    from omats_fit._verdict import traded_pairs
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=200), rng.normal(size=200)
+    J = np.column_stack([a, b, 2.0 * a + 1e-4 * rng.normal(size=200)])
+    pairs = traded_pairs(J, ["metallic", "roughness", "exposure_gain"])
+    assert [(x, y) for x, y, _ in pairs] == [("metallic", "exposure_gain")]
+    assert traded_pairs(np.column_stack([a, b]), ["metallic", "roughness"]) == []
