@@ -20,8 +20,9 @@ Import (:func:`convert_material`)
 Export (:func:`omats1_from_omats2_fitted`)
     The OMATS1 keys written beside an OMATS2 material (``spe``, ``shi``,
     ``reflection``; ``dif`` is the shared key) are fitted to the OMATS2 renders
-    in the same rig: a grid over ``shi`` and ``reflection``, with ``spe`` in
-    closed form (the Phong render is linear in it), against the analytic keys
+    in the same rig: a grid over ``shi`` and ``reflection``, with the level of
+    ``spe`` in closed form (the Phong render is linear in it; its colour is
+    grey for a dielectric, the base colour for a metal), against the analytic keys
     of :func:`omats_fit._convert.omats1_from_omats2`; the analytic keys are
     kept where their image error is as low.
 
@@ -83,7 +84,7 @@ REFINE_STEPS = 12
 #: stronger than this (linear; F0 0.04 and a coat's 0.04 besides).
 DIELECTRIC_SPECULAR_LIMIT = 0.15
 #: Shininess and reflection levels of the export fit.
-SHININESS_LEVELS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, 4096.0)
+SHININESS_LEVELS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 1024.0)
 REFLECTION_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
 #: The analytic export is kept where its image error is within this fraction
 #: of the fitted one's ("as low").
@@ -563,17 +564,18 @@ def _phong_unit(rig: Rig, shininess: float) -> list:
     return omats1_renders(values, rig, n_light_samples=EVAL_LIGHT_SAMPLES)
 
 
-def _spe_closed_form(terms, base, slope) -> np.ndarray:
-    """The specular colour minimising the (linearised) loss for a render
-    ``base + spe * slope``, per channel, clipped to [0, 1]."""
-    num, den = np.zeros(3), np.zeros(3)
+def _spe_level(terms, base, slope, tint: np.ndarray) -> float:
+    """The level ``k`` of ``spe = k * tint`` minimising the (linearised)
+    loss of the render ``base + spe * slope``, clipped so that ``spe`` stays
+    within [0, 1]."""
+    num = den = 0.0
     for p, b, s in zip(terms, base, slope):
         y = p.target.image[p.mask]
         w = (p.scale / (p.tau + y)) ** 2
-        a, c = s[p.mask], b[p.mask]
-        num += np.sum(w * a * (y - c), axis=0)
-        den += np.sum(w * a * a, axis=0)
-    return np.clip(num / np.maximum(den, 1e-300), 0.0, 1.0)
+        a = s[p.mask] * tint
+        num += float(np.sum(w * a * (y - b[p.mask])))
+        den += float(np.sum(w * a * a))
+    return float(np.clip(num / max(den, 1e-300), 0.0, 1.0 / max(float(tint.max()), 1e-12)))
 
 
 def omats1_from_omats2_fitted(m: Material, *, rig: Path = CONVERT_RIG) -> Export:
@@ -597,13 +599,18 @@ def omats1_from_omats2_fitted(m: Material, *, rig: Path = CONVERT_RIG) -> Export
     a = omats1_values(analytic, opaque=True)
     analytic_error = loss(omats1_renders({**a, "dif": dif}, r, n_light_samples=EVAL_LIGHT_SAMPLES))
 
+    # A dielectric's specular colour is grey (F0 is achromatic); a metal's is
+    # its base colour: one level to fit, in closed form.
+    metallic = float(values.get("metallic", 0.0))
+    tint = np.asarray(values["base_color"], float) if metallic >= 0.5 else np.ones(3)
+    tint = tint / max(float(tint.max()), 1e-6) if tint.max() > 0 else np.ones(3)
     base = omats1_renders({"dif": dif, "spe": (0.0, 0.0, 0.0), "shi": 1.0, "reflection": 0.0, "tra": 0.0}, r, n_light_samples=EVAL_LIGHT_SAMPLES)
     best = (np.inf, None)
     for shi in SHININESS_LEVELS:
         unit = _phong_unit(r, shi)
         for refl in REFLECTION_LEVELS:
             slope = [u + refl * mi for u, mi in zip(unit, mirror)]
-            spe = _spe_closed_form(terms, base, slope)
+            spe = _spe_level(terms, base, slope, tint) * tint
             err = loss([b + spe * s for b, s in zip(base, slope)])
             if err < best[0]:
                 best = (err, {"spe": spe, "shi": shi, "reflection": refl})

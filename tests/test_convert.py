@@ -74,3 +74,145 @@ def test_export_fills_only_missing_keys():
     assert m.shininess == 5.0
     assert m.specular_color == pytest.approx((1, 0.8, 0.3))
     assert m.specular_factor == pytest.approx(0.7)
+
+
+# ---- The conversion rig and the render-and-refit conversion (issue 10) ----
+
+
+def test_environment_map_is_reproducible_from_its_script():
+    import OpenImageIO as oiio
+
+    from omats_fit._constants import CONVERT_RIG
+    from omats_fit.data.make_envmap import envmap
+
+    committed = oiio.ImageBuf(str(CONVERT_RIG.parent / "studio_env.exr")).get_pixels(oiio.FLOAT)
+    np.testing.assert_allclose(committed, envmap(), rtol=1e-6)
+    # Soft boxes much brighter than the room: a mirror shows them.
+    assert committed.max() > 5 * np.median(committed)
+
+
+def test_rig_shows_environment_and_highlight_closeups(variant):
+    from omats_fit._refit import load_rig
+
+    rig = load_rig()
+    assert rig.names == ("front", "side", "key_closeup", "top_closeup")
+    assert rig.environment == (True, True, False, False)
+    for weight in rig.weights[2:]:  # a close-up sees only the sphere
+        assert weight.mean() > 0.85
+
+
+@pytest.fixture(scope="module")
+def rig(variant):
+    from omats_fit._refit import load_rig
+
+    return load_rig()
+
+
+def test_omats1_reference_matches_the_path_traced_plugin(rig):
+    # The reference adds OMATS1's mirror lobe (which deferred shading cannot
+    # show) by hand: it must agree with Mitsuba path tracing the omats1 plugin.
+    from forward.render import ViewRenderer, omats1_bsdf
+
+    from omats_fit._refit import omats1_renders
+
+    values = {"dif": (0.05, 0.1, 0.2), "spe": (0.6, 0.5, 0.3), "shi": 40.0, "reflection": 0.8, "tra": 0.0}
+    mine = omats1_renders(values, rig)
+    traced = ViewRenderer(rig.sample, list(rig.views), omats1_bsdf(values)).render(spp=256, seed=3)
+    for name, a, b, w in zip(rig.names, mine, traced, rig.weights):
+        inside = w > 0
+        np.testing.assert_allclose(a[inside].mean(axis=0), b[inside].mean(axis=0), rtol=0.03, err_msg=name)
+    # Without its mirror term the environment views would be far darker.
+    plain = omats1_renders({**values, "reflection": 0.0}, rig)
+    assert plain[0][rig.weights[0] > 0].mean() < 0.7 * mine[0][rig.weights[0] > 0].mean()
+
+
+def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
+    # A mirror-like metal, rendered by a renderer whose quadrature was drawn at
+    # roughness 0.5, is far from the truth; anchored at its own values it is not.
+    import dataclasses
+
+    from forward.render import ViewRenderer, omats2_bsdf
+
+    from omats_fit._refit import Rig, RigRenderer
+
+    view = rig.views[0]  # the front view under its environment alone
+    view = dataclasses.replace(view, lights=tuple(light for light in view.lights if light.type == "envmap"))
+    env_only = Rig(rig.path, rig.sample, (view,), ("front",), rig.weights[:1], (True,))
+    metal = {"base_color": (0.9, 0.9, 0.9), "metallic": 1.0, "roughness": 0.05}
+    truth = ViewRenderer(rig.sample, [view], omats2_bsdf(metal)).render(spp=512, seed=1)[0]
+    inside = rig.weights[0] > 0
+
+    def error(image):
+        return float(np.sqrt(np.mean((np.log1p(image[inside]) - np.log1p(truth[inside])) ** 2)))
+
+    renderer = RigRenderer(env_only, "omats2", {**metal, "roughness": 0.5}, n_light_samples=64)
+    renderer.set(metal)
+    stale = error(renderer.render()[0])
+    renderer.anchor(metal)
+    anchored = error(renderer.render()[0])
+    assert anchored < 0.03 and stale > 5 * anchored
+
+
+def _convert(text: str, **kw):
+    from omats_fit._refit import convert_material
+
+    from omats_fit import parse_material
+
+    return convert_material(parse_material(text).material, **kw)
+
+
+def test_chrome_converts_to_a_metal_better_than_the_formula(variant):
+    c = _convert("dif 0.1 0.1 0.1\nspe 0.95 0.95 0.95\nshi 128\nreflection 1\n")
+    assert c.method == "refit" and c.refit_error < c.analytic_error
+    assert c.material.metallic >= 0.9 and c.material.roughness < 0.3
+    assert c.material.base_color[0] > 0.7  # a bright mirror, not a dark dielectric
+    assert c.material.shininess == 128  # the OMATS1 keys stay for older applications
+    e = c.evidence()
+    assert e["written"] == "refit" and e["image_error"]["written"] == c.refit_error
+    assert set(e["candidates"]) >= {"analytic", "refit from analytic"}
+
+
+def test_the_analytic_answer_is_kept_when_the_refit_is_worse(variant, monkeypatch):
+    import omats_fit._refit as refit
+
+    # A refit that goes wrong (here: every local solve returns a black mirror).
+    def wrong(rig, targets, values, free, **kw):
+        return {**values, "base_color": (0.0, 0.0, 0.0), "roughness": 0.02}, 0.0, 0
+
+    monkeypatch.setattr(refit, "refine", wrong)
+    c = _convert("dif 0.6 0.5 0.4\nspe 0.3 0.3 0.3\nshi 20\nreflection 0\n")
+    assert c.method == "analytic" and c.refit_error >= c.analytic_error
+    assert (c.material.metallic, c.material.roughness) == (c.analytic.metallic, c.analytic.roughness)
+    assert "analytic derivation written" in c.notes[0]
+
+
+@pytest.mark.slow
+def test_strong_specular_on_a_dielectric_gets_the_closest_answer_and_a_note(variant):
+    c = _convert("dif 0.8 0.8 0.8\nspe 1 1 1\nshi 64\nreflection 0\n")
+    assert c.refit_error < c.analytic_error
+    assert c.material.metallic == 0.0
+    assert any("stronger than a dielectric reflects" in n for n in c.notes)
+
+
+def test_export_keys_are_fitted_to_the_omats2_renders(variant, monkeypatch):
+    import omats_fit._refit as refit
+
+    monkeypatch.setattr(refit, "SHININESS_LEVELS", (4.0, 32.0, 256.0))
+    monkeypatch.setattr(refit, "REFLECTION_LEVELS", (0.0, 0.5, 1.0))
+    # A glossy dark-blue dielectric: the analytic keys (spe = F0 = 0.04,
+    # a very high shi) give a faint, tiny Phong highlight; the fit finds the
+    # brighter, wider one of the OMATS2 renders.
+    m = Material(base_color=(0.1, 0.15, 0.4), metallic=0.0, roughness=0.2)
+    e = refit.omats1_from_omats2_fitted(m)
+    assert e.method == "fitted" and e.fitted_error < e.analytic_error
+    r, g, b = e.fitted["specular_color"]
+    assert r == g == b and r > 0.3  # a dielectric's specular colour is grey
+    assert e.material.specular_color == e.fitted["specular_color"] and e.material.base_color == m.base_color
+    # A metal's specular colour is its base colour's.
+    gold = refit.omats1_from_omats2_fitted(Material(base_color=(1.0, 0.8, 0.35), metallic=1.0, roughness=0.15))
+    spe = np.array(gold.fitted["specular_color"])
+    if spe.max() > 0:
+        np.testing.assert_allclose(srgb_to_linear(spe) / srgb_to_linear(spe).max(), srgb_to_linear(np.array([1.0, 0.8, 0.35])), atol=1e-6)
+    # Keys the material has are kept.
+    kept = refit.omats1_from_omats2_fitted(m.replace(shininess=7.0))
+    assert kept.material.shininess == 7.0
