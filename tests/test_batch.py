@@ -1,0 +1,168 @@
+"""Batch conversion (issue 10): parallel, resumable, one bad file does not
+stop the rest, a report of every material; processes and Ray."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from omats_fit import read_material
+from omats_fit._batch import EXIT_AFTER_ENV, complete_output, convert_batch, gather_inputs
+from omats_fit.cli import main
+
+#: Already OMATS2 (metallic and roughness given): the batch copies it, so the
+#: tests of the batch machinery need no fit.
+OMATS2 = "dif 0.5 0.4 0.3\nmetallic 0\nroughness 0.4\nspe 0.2 0.2 0.2\n"
+OMATS1 = "dif 0.6 0.3 0.2\nspe 0.5 0.5 0.5\nshi 24\nreflection 0.5\n"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _inputs(folder: Path, n: int, text: str = OMATS2) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range(n):
+        path = folder / f"m{i}.mat"
+        path.write_text(text)
+        paths.append(path)
+    return paths
+
+
+def test_inputs_are_mat_files_in_any_case(tmp_path):
+    (tmp_path / "a.mat").write_text(OMATS2)
+    (tmp_path / "B.MAT").write_text(OMATS2)
+    (tmp_path / "c.Mat").write_text(OMATS2)
+    (tmp_path / "notes.txt").write_text("x")
+    (tmp_path / "sub.mat").mkdir()
+    files, problems = gather_inputs([tmp_path, tmp_path / "missing.mat"])
+    assert [f.name for f in files] == ["B.MAT", "a.mat", "c.Mat"]
+    [problem] = problems
+    assert problem["status"] == "failed" and problem["errors"] == ["no such file or directory"]
+
+
+def test_only_a_complete_valid_output_counts_as_done(tmp_path):
+    out = tmp_path / "x.mat"
+    assert not complete_output(out)
+    out.write_text(OMATS2)
+    assert complete_output(out)
+    out.write_text(OMATS2[:20])  # cut off: no roughness
+    assert not complete_output(out)
+    out.write_text(OMATS1)  # not converted
+    assert not complete_output(out)
+    out.write_bytes(b"\x00\x01binary")
+    assert not complete_output(out)
+
+
+def test_bad_files_are_reported_one_line_each_and_the_rest_go_on(tmp_path, capsys):
+    src = tmp_path / "old"
+    _inputs(src, 3)
+    (src / "short.mat").write_text("dif 0.5 0.5\n")
+    (src / "textured.mat").write_text("dif 0.5 0.5 0.5\ntex image png nowhere\n")
+    report = tmp_path / "report.json"
+    code = main(["convert", str(src), "--out-dir", str(tmp_path / "new"), "--workers", "1", "--report", str(report), "--quiet"])
+    assert code == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 2
+    assert any("short.mat" in line and "'dif' expects 3 arguments" in line for line in err)
+    assert any("textured.mat" in line and "nowhere" in line for line in err)
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["m0.mat", "m1.mat", "m2.mat"]
+    data = json.loads(report.read_text())
+    by_name = {Path(e["file"]).name: e for e in data["materials"]}
+    assert set(by_name) == {"m0.mat", "m1.mat", "m2.mat", "short.mat", "textured.mat"}
+    assert {by_name[f"m{i}.mat"]["status"] for i in range(3)} == {"converted"}
+    assert by_name["short.mat"]["status"] == "failed" and by_name["short.mat"]["errors"]
+    assert all("time_s" in e and "errors" in e for e in data["materials"])
+    assert data["summary"]["converted"] == 3 and data["summary"]["failed"] == 2
+
+
+def _run_cli(args, env_extra=None):
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "omats_fit", "convert", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+
+
+def _check_resume(tmp_path, text, workers, kill_after):
+    src, out, report = tmp_path / "old", tmp_path / "new", tmp_path / "report.json"
+    inputs = _inputs(src, 6, text)
+    args = [str(src), "--out-dir", str(out), "--workers", str(workers), "--report", str(report), "--quiet"]
+    killed = _run_cli(args, {EXIT_AFTER_ENV: str(kill_after)})
+    assert killed.returncode == 137, killed.stderr
+    done = sorted(out.iterdir())
+    assert len(done) == kill_after and all(complete_output(p) for p in done)  # no half files, no temporaries
+    before = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in done}
+    # A half-written file (from a tool that does not write atomically) is not "done".
+    left = sorted(set(p.name for p in inputs) - set(before))
+    (out / left[0]).write_text(text[:10])
+
+    again = _run_cli(args)
+    assert again.returncode == 0, again.stderr
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in inputs)
+    for name, (mtime, content) in before.items():  # the finished ones were not redone
+        assert (out / name).stat().st_mtime_ns == mtime and (out / name).read_text() == content
+    statuses = {Path(e["file"]).name: e["status"] for e in json.loads(report.read_text())["materials"]}
+    assert sorted(n for n, s in statuses.items() if s == "skipped") == sorted(before)
+    assert sorted(n for n, s in statuses.items() if s == "converted") == left
+    assert all(read_material(out / n).roughness is not None for n in left)
+
+
+def test_a_killed_batch_resumes_without_redoing_finished_files(tmp_path):
+    _check_resume(tmp_path, OMATS2, workers=1, kill_after=2)
+
+
+@pytest.mark.slow
+def test_a_killed_batch_of_omats1_files_resumes_with_two_workers(tmp_path):
+    _check_resume(tmp_path, OMATS1, workers=2, kill_after=2)
+
+
+def test_worker_processes_convert_in_parallel(tmp_path):
+    _inputs(tmp_path / "old", 3)
+    (tmp_path / "old" / "bad.mat").write_text("dif 0.5 0.5\n")
+    result = convert_batch([tmp_path / "old"], tmp_path / "new", workers=2, progress=False)
+    assert result.engine == "2 processes"
+    assert [e["status"] for e in result.entries] == ["failed", "converted", "converted", "converted"]
+    assert len(result.failed) == 1 and result.summary["converted"] == 3
+
+
+def test_one_omats1_conversion_in_process_is_written_with_its_evidence(tmp_path, variant):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "lacquer.mat").write_text(OMATS1)
+    report = tmp_path / "r.json"
+    result = convert_batch([tmp_path / "old"], tmp_path / "new", workers=1, report=report, progress=False)
+    [entry] = result.entries
+    assert entry["status"] == "converted" and entry["written"] in ("refit", "analytic")
+    errors = entry["image_error"]
+    assert errors["written"] == min(errors["refit"], errors["analytic"]) or entry["written"] == "analytic"
+    m = read_material(tmp_path / "new" / "lacquer.mat")
+    assert m.metallic is not None and m.roughness is not None and m.shininess == 24.0
+    assert json.loads(report.read_text())["materials"][0]["image_error"] == errors
+
+
+def _ray():
+    return pytest.importorskip("ray", reason="Ray is not installed: pip install 'omats-fit[cluster]'")
+
+
+@pytest.fixture
+def local_ray():
+    ray = _ray()
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_converts_a_batch_one_task_per_material(tmp_path, local_ray):
+    _inputs(tmp_path / "old", 3)
+    (tmp_path / "old" / "bad.mat").write_text("dif 0.5 0.5\n")
+    result = convert_batch([tmp_path / "old"], tmp_path / "new", cluster="local", progress=False)
+    assert result.engine.startswith("ray")
+    assert [e["status"] for e in result.entries] == ["failed", "converted", "converted", "converted"]
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["m0.mat", "m1.mat", "m2.mat"]
+
+
+@pytest.mark.slow
+def test_ray_refits_an_omats1_material(tmp_path, local_ray):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "lacquer.mat").write_text(OMATS1)
+    result = convert_batch([tmp_path / "old"], tmp_path / "new", cluster="local", progress=False)
+    [entry] = result.entries
+    assert entry["status"] == "converted" and "image_error" in entry
