@@ -11,11 +11,12 @@ A fit is a short pipeline of named phases over explicit state:
    point (:mod:`._search`). A lobe enters the local solve only if some grid
    point with it beats the best without it by :data:`SCREEN_GAIN`.
 3. **solve**: an optimistix least-squares solve of every free parameter from
-   the best grid point, and another from the best point of the other kind
-   (metal or dielectric).
+   the best grid point.
 4. **select lobes**: backward elimination; without a lobe, and the rest
    refitted, the loss must be worse by :data:`LOBE_GAIN` for the lobe to stay.
-5. **ambiguities**: when the metal and the dielectric fit within
+5. **ambiguities**: the best explanation of the other kind (metal or
+   dielectric, metallic held at 1 or 0) is solved too, unless the search
+   rules it out (:data:`OTHER_KIND_RATIO`); when the two fit within
    :data:`AMBIGUOUS_GAIN` of each other, the dielectric is the answer (the
    commoner material, and the one old applications render right) and the
    metal is reported in ``ambiguous_with``.
@@ -210,10 +211,12 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
     """The grid search. Returns the candidates (best first), the lobes that
     enter the solve, and why the others are left out."""
     objective = run.objective([], start)
-    candidates = grid_search(objective, start, free, lobes if run.options.fit is None else [], out_of_time=run.out_of_time)
+    fit = run.options.fit
+    free_names = free if fit is None else list(fit)
+    candidates = grid_search(objective, start, free_names, lobes, out_of_time=run.out_of_time, screen=fit is None)
     run.record("search", candidates[0].loss)
     entering, left_out = [], {}
-    if run.options.fit is not None:
+    if fit is not None:
         return candidates, list(lobes), left_out
     plain = min(c.loss for c in candidates if not any(c.values.get(lobe, 0.0) > 0 for lobe in lobes))
     for lobe in lobes:
@@ -278,6 +281,18 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
     return Solution({**values, **fitted}, gain, tuple(free), result.loss, result.steps, result.reason)
 
 
+def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[str], max_steps: int) -> Solution:
+    """The best explanation of the other kind: from its best grid point, with
+    metallic held at that kind's pure value (left free, a solve from a
+    dielectric start may slide into the metal's basin, and the alternative
+    would go untested) and the lobes ``best`` kept."""
+    pure = 1.0 if point.is_metal else 0.0
+    dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
+    free = tuple(n for n in best.free if n != "metallic")
+    other = solve_from(run, "solve (other kind)", {**point.values, **dropped, "metallic": pure}, point.gain, free, max_steps)
+    return replace(other, free=best.free)
+
+
 def select_lobes(run: _Run, solution: Solution, lobes: list[str]) -> tuple[Solution, dict]:
     """Backward elimination: each lobe in turn is removed (weight 0) and the
     rest refitted; a lobe that does not pay by :data:`LOBE_GAIN` goes."""
@@ -303,8 +318,7 @@ def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tupl
         return best, [], []
     if other.loss < best.loss:
         best, other = other, best
-    same_kind = (best.values["metallic"] >= 0.5) == (other.values["metallic"] >= 0.5)
-    if same_kind or (other.loss - best.loss) > AMBIGUOUS_GAIN * max(best.loss, 1e-300):
+    if (other.loss - best.loss) > AMBIGUOUS_GAIN * max(best.loss, 1e-300):
         return best, [], []
     dielectric, metal = (best, other) if best.values["metallic"] < other.values["metallic"] else (other, best)
     alternative = {"metallic": metal.values["metallic"], "base_color": _srgb(metal.values["base_color"])}
@@ -457,19 +471,16 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
 
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
     points = starts(candidates, entering, free)
-    solutions = [Solution(p.values, p.gain, tuple(free_all), run.objective(free_all, p.values).loss_at(p.values, p.gain)) for p in points]
+    best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
     if not run.out_of_time():
-        phases = ["solve", "solve (other kind)"]
-        solutions = [solve_from(run, phase, s.values, s.gain, s.free, options.max_steps) for phase, s in zip(phases, solutions)]
-    best = min(solutions, key=lambda s: s.loss)
-    other = next((s for s in solutions if s is not best), None)
+        best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
         best, dropped = select_lobes(run, best, entering)
         left_out.update(dropped)
-        if other is not None and not run.out_of_time() and other.free != best.free:
-            values = {**other.values, **{lobe: 0.0 for lobe in entering if not set(LOBES[lobe]) & set(best.free)}}
-            other = solve_from(run, "solve (other kind)", values, other.gain, best.free, options.elimination_steps)
-    chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other if other is not None and other.free == best.free else None)
+    other = None
+    if len(points) > 1 and not run.out_of_time():
+        other = solve_other_kind(run, points[1], best, entering, options.max_steps)
+    chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
     every_pixel = run
     if any(a is not b for a, b in zip(solve_targets, targets)):
         every_pixel = run.stage(*stage(list(targets)))  # for the final loss and the report

@@ -31,8 +31,10 @@ ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1
 COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.3), (0.3, 0.1))
 #: (sheen, sheen_roughness) levels, with a white sheen colour.
 SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5))
-#: Core points on which the optional lobes are tried.
-LOBE_TRIALS = 3
+#: Core points of each kind (metal, dielectric) on which the optional lobes
+#: are tried: a lobe may make the other kind the better answer (sheen on a
+#: black dielectric against a rough grey metal).
+LOBE_TRIALS = 2
 #: Unknown gains are kept above this, so that a base colour can be divided out.
 MIN_GAIN = 1e-6
 
@@ -96,16 +98,20 @@ def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:
 
 
 def grid_search(
-    objective: Objective, start: dict, free: list[str], lobes: list[str], gain: float = 1.0, out_of_time=lambda: False
+    objective: Objective, start: dict, free: list[str], lobes: list[str], gain: float = 1.0, out_of_time=lambda: False,
+    screen: bool = True,
 ) -> list[Candidate]:
     """Every grid point's :class:`Candidate`, best first.
 
     The core grid (metallic x roughness, where free) is searched with the
     optional lobes off; each of ``lobes`` is then tried at its levels on the
-    best :data:`LOBE_TRIALS` core points. When ``out_of_time()`` turns true,
+    best :data:`LOBE_TRIALS` core points of each kind. ``screen``: the core
+    grid has the lobes off (to weigh each against none); otherwise (``--fit``)
+    they keep their values, and the trials change only the parameters in
+    ``free``. When ``out_of_time()`` turns true,
     the points evaluated so far are returned (at least one).
     """
-    off = {lobe: 0.0 for lobe in lobes if lobe in start}  # lobes not searched keep their values
+    off = {lobe: 0.0 for lobe in lobes if lobe in start} if screen else {}
     metallic = METALLIC_LEVELS if "metallic" in free else (start["metallic"],)
     roughness = ROUGHNESS_LEVELS if "roughness" in free else (start["roughness"],)
     project = "base_color" in free
@@ -123,11 +129,16 @@ def grid_search(
         core.append(evaluate(values))
     core.sort(key=lambda c: c.loss)
     trials = []
-    for point in core[:LOBE_TRIALS]:
-        if "clearcoat" in lobes:
-            trials += [{**point.values, "clearcoat": w, "clearcoat_roughness": r} for w, r in COAT_LEVELS]
-        if "sheen" in lobes:
-            trials += [{**point.values, "sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
+    metals, dielectrics = [c for c in core if c.is_metal], [c for c in core if not c.is_metal]
+    levels = []
+    if "clearcoat" in lobes:
+        levels += [{"clearcoat": w, "clearcoat_roughness": r} for w, r in COAT_LEVELS]
+    if "sheen" in lobes:
+        levels += [{"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
+    if not screen:  # held parameters keep their values
+        levels = [{k: v for k, v in level.items() if k in free} for level in levels]
+    for point in metals[:LOBE_TRIALS] + dielectrics[:LOBE_TRIALS]:
+        trials += [{**point.values, **level} for level in levels if level]
     found = list(core)
     for values in trials:
         if out_of_time():
