@@ -120,6 +120,20 @@ def init_worker() -> None:
         _READY = True
 
 
+def _init_pool_worker() -> None:
+    """A pool worker: end with its parent (a killed batch leaves no worker
+    converting on for nobody; Linux), and set the variant."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    init_worker()
+
+
 def convert_job(job: Job) -> dict:
     """Convert one material; never raises for a bad material.
 
@@ -179,7 +193,7 @@ def _in_process(jobs: Sequence[Job]):
 
 def _process_pool(jobs: Sequence[Job], workers: int):
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_pool_worker) as pool:
         pending = {pool.submit(convert_job, job): job for job in jobs}
         try:
             while pending:

@@ -2,20 +2,32 @@
 
 An OMATS1 material is rendered the way older real-time applications showed it
 (the ``omats1`` Phong plugin) in the conversion rig (``data/convert_rig.toml``):
-highlights of three point lights in two views, and a view of the sphere in a
-studio environment, where OMATS1's mirror ``reflection`` shows. Those renders
-are the photos of an OMATS2 fit.
+the whole sphere from two sides under three point lights and a studio
+environment (where OMATS1's mirror ``reflection`` shows), and two close-ups
+of single highlights (where the highlight's shape weighs as much as the rest
+of the sphere). Those renders are the photos of an OMATS2 fit.
 
 Import (:func:`convert_material`)
-    1. The global search: :func:`omats_fit._fit.fit_targets` on the point-lit
-       views (exact deferred shading, every basin of metallic and roughness).
-    2. A local solve of every view, the environment included, from that answer
-       and from the analytic derivation (:func:`omats_fit._convert.omats2_from_omats1`).
-    3. The *image error* of each candidate, and of the analytic derivation:
-       the fit's loss (``0.5 * sum(r**2)``, :mod:`._objective`) against the
-       OMATS1 renders, every view and pixel. The refit is written only if its
-       image error is lower than the analytic one's; otherwise the analytic
-       answer is, and the report says so.
+    1. A global search (:func:`search`): roughness levels for a pure
+       dielectric and, where OMATS1's specular colour is at least a
+       dielectric's F0, a pure metal; the base colour solved per channel on
+       the exact loss (:func:`project_base`).
+    2. Local solves (:func:`refine`, Levenberg-Marquardt as the fit's) of
+       base colour and roughness on every view from the search's best
+       dielectric, its best metal, and the analytic derivation
+       (:func:`omats_fit._convert.omats2_from_omats1`). Metallic stays 0 or
+       1: an intermediate value fits OMATS1's dark channels a little better
+       (OMATS2 has no specular level) but describes no real material.
+    3. The *image error* (:func:`image_error`) of each candidate and of the
+       analytic derivation: the fit's loss (``0.5 * sum(r**2)``,
+       :mod:`._objective`) against the OMATS1 renders, every view and pixel.
+       The refit is written only if its image error is lower than the
+       analytic one's; otherwise the analytic answer is, and the report says so.
+
+    The fit's own pipeline (:func:`omats_fit._fit.fit_targets`) is not used:
+    it draws an environment's quadrature once, at roughness 0.5, and a
+    mirror-like metal's environment view is then wrong by far more than the
+    differences between candidates (tests/test_convert.py measures it).
 
 Export (:func:`omats1_from_omats2_fitted`)
     The OMATS1 keys written beside an OMATS2 material (``spe``, ``shi``,
@@ -32,10 +44,11 @@ The environment and deferred shading
     them (a mirror-like metal, when drawn at roughness 0.5) the quadrature
     misses the narrow lobe: the image is wrong by far more than the
     differences the fit must see. So the environment views are rendered by a
-    renderer *anchored* at the candidate: rebuilt at the start of each local
-    solve and again at its end (:class:`RigRenderer`), and the image error of
-    every candidate is measured by one anchored at that candidate with more
-    samples. The point-lit views are exact and need no anchor.
+    renderer *anchored* at the candidate (:class:`RigRenderer`): drawn anew
+    at every roughness level of the search and at the start of each local
+    solve, and the image error of every candidate is measured by one
+    anchored at that candidate with more samples. The point-lit views are
+    exact and need no anchor.
 
 OMATS1's mirror lobe is a delta: deferred shading (which evaluates BSDFs)
 cannot show it, so the reference adds it: what a perfect mirror shows in each

@@ -79,7 +79,11 @@ def test_bad_files_are_reported_one_line_each_and_the_rest_go_on(tmp_path, capsy
 
 def _run_cli(args, env_extra=None):
     env = {**os.environ, **(env_extra or {})}
-    return subprocess.run([sys.executable, "-m", "omats_fit", "convert", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    # Its own session: the hook's kill reaches no process of the tests.
+    return subprocess.run(
+        [sys.executable, "-m", "omats_fit", "convert", *args], cwd=REPO, env=env, capture_output=True, text=True,
+        timeout=900, start_new_session=True,
+    )
 
 
 def _check_resume(tmp_path, text, workers, kill_after):

@@ -1,0 +1,306 @@
+"""OMATS1 -> OMATS2 on the corpus, both ways, and the batch's throughput.
+
+    python -m benchmarks.convert_corpus                 # corpus table + contact sheet
+    python -m benchmarks.convert_corpus --throughput 12 # materials/min: 1, 2 workers, local Ray
+    python -m benchmarks.convert_corpus --resume 100    # a batch killed half-way, restarted
+    python -m benchmarks.convert_corpus --report        # rewrite results_convert.md only
+
+Every section saves its raw numbers in ``benchmarks/results/convert_*.json``;
+``benchmarks/results_convert.md`` is written from all that exist, with the
+contact sheet ``benchmarks/convert_contact_sheet.png`` (per material: the
+OMATS1 render | the analytic derivation | the refit, each in the rig's four
+views). The image error is the fit's loss against the OMATS1 renders
+(:func:`omats_fit._refit.image_error`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+CORPUS = ROOT / "examples" / "omats1_corpus"
+RESULTS = ROOT / "benchmarks" / "results"
+MARKDOWN = ROOT / "benchmarks" / "results_convert.md"
+SHEET = ROOT / "benchmarks" / "convert_contact_sheet.png"
+#: Chrome-like corpus materials: they must come out metallic >= 0.9.
+CHROME_LIKE = ("chrome", "polished_chrome", "black_chrome")
+#: "Glossy stays glossy": where the analytic roughness is below this, the
+#: refit's must be within GLOSSY_TOLERANCE of it.
+GLOSSY_BELOW, GLOSSY_TOLERANCE = 0.4, 0.1
+
+
+def _corpus_module():
+    """``examples/omats1_corpus/make_corpus.py`` (not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_corpus", CORPUS / "make_corpus.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _machine() -> dict:
+    import platform
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    return {"cores": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2), "python": platform.python_version(), "commit": commit}
+
+
+def _save(name: str, data) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"convert_{name}.json").write_text(json.dumps(data, indent=1, default=_plain) + "\n")
+
+
+def _load(name: str):
+    path = RESULTS / f"convert_{name}.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _plain(value):
+    if isinstance(value, tuple):
+        return list(value)
+    if hasattr(value, "item"):
+        return value.item()
+    return str(value)
+
+
+# ---- The corpus ----------------------------------------------------------------
+
+
+def _display(image: np.ndarray, size: int = 48) -> np.ndarray:
+    """Linear RGB to 8-bit sRGB, padded to ``size`` x ``size``."""
+    from omats_fit._color import linear_to_srgb
+
+    out = np.zeros((size, size, 3))
+    h, w = min(image.shape[0], size), min(image.shape[1], size)
+    out[:h, :w] = linear_to_srgb(np.clip(image[:h, :w], 0.0, 1.0))
+    return np.round(out * 255).astype(np.uint8)
+
+
+def run_corpus(names: list[str] | None = None) -> None:
+    import forward
+
+    TABLE = _corpus_module().CORPUS
+    from omats_fit import read_material
+    from omats_fit._refit import convert_material, load_rig, omats1_from_omats2_fitted
+
+    forward.use_variant()
+    load_rig()
+    rows, sheet = [], []
+    files = sorted(CORPUS.glob("*.mat"))
+    if names:
+        files = [f for f in files if f.stem in names]
+    t_all = time.perf_counter()
+    for i, f in enumerate(files):
+        m = read_material(f)
+        t0 = time.perf_counter()
+        c = convert_material(m, keep_renders=True)
+        t_convert = time.perf_counter() - t0
+        # Export: the OMATS1 keys of the written OMATS2 material, fitted or analytic.
+        omats2 = c.material.replace(specular_color=None, shininess=None, specular_factor=None)
+        t0 = time.perf_counter()
+        export = omats1_from_omats2_fitted(omats2)
+        t_export = time.perf_counter() - t0
+        refit = c.refit
+        row = {
+            "name": f.stem, "group": TABLE[f.stem][-1],
+            "omats1": {"dif": m.value("base_color"), "spe": m.value("specular_color"), "shi": m.value("shininess"), "reflection": m.value("specular_factor"), "tra": m.value("transparency")},
+            "analytic": {"metallic": c.analytic.metallic, "roughness": c.analytic.roughness, "base_color": c.analytic.base_color},
+            "refit": refit, "analytic_error": c.analytic_error, "refit_error": c.refit_error, "written": c.method,
+            "candidates": c.errors, "notes": c.notes, "time_s": t_convert,
+            "export": {"method": export.method, "fitted_error": export.fitted_error, "analytic_error": export.analytic_error,
+                       "fitted": export.fitted, "analytic": export.analytic, "time_s": t_export},
+        }
+        rows.append(row)
+        sheet.append((f.stem, [np.concatenate([_display(img) for img in c.renders[k]], axis=1) for k in ("omats1", "analytic", "refit")]))
+        print(f"[{i + 1}/{len(files)}] {f.stem}: analytic {c.analytic_error:.4g}, refit {c.refit_error:.4g} -> {c.method} "
+              f"(m {refit['metallic']:.2f}, r {refit['roughness']:.3f}; analytic m {c.analytic.metallic:.2f}, r {c.analytic.roughness:.3f}); "
+              f"export {export.method} {export.fitted_error:.3g}/{export.analytic_error:.3g}; {t_convert:.1f}+{t_export:.1f} s", flush=True)
+    _save("corpus", {"machine": _machine(), "time_s": time.perf_counter() - t_all, "rows": rows})
+    _contact_sheet(sheet)
+
+
+def _contact_sheet(sheet) -> None:
+    from PIL import Image, ImageDraw
+
+    label_w, gap, head = 130, 6, 18
+    strip_w = sheet[0][1][0].shape[1]
+    h = sheet[0][1][0].shape[0]
+    width = label_w + 3 * strip_w + 2 * gap
+    canvas = Image.new("RGB", (width, head + len(sheet) * (h + 2)), (255, 255, 255))
+    draw = ImageDraw.Draw(canvas)
+    for k, title in enumerate(("OMATS1 (omats1 plugin)", "analytic derivation", "refit")):
+        draw.text((label_w + k * (strip_w + gap) + 4, 3), title, fill=(0, 0, 0))
+    for row, (name, strips) in enumerate(sheet):
+        y = head + row * (h + 2)
+        draw.text((4, y + h // 2 - 6), name, fill=(0, 0, 0))
+        for k, strip in enumerate(strips):
+            canvas.paste(Image.fromarray(strip), (label_w + k * (strip_w + gap), y))
+    canvas.save(SHEET)
+    print(f"wrote {SHEET}")
+
+
+# ---- Throughput and resumability -------------------------------------------------
+
+
+def _cli(args: list[str], **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "omats_fit", "convert", *args], cwd=ROOT, **kw)
+
+
+def run_throughput(n: int) -> None:
+    write_random = _corpus_module().write_random
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "in"
+        write_random(n, src, seed=1)
+        for label, extra in (("1 worker", ["--workers", "1"]), ("2 workers", ["--workers", "2"]), ("local Ray (2 CPUs)", ["--cluster", "local"])):
+            out, report = Path(tmp) / label.replace(" ", "_"), Path(tmp) / f"{label.replace(' ', '_')}.json"
+            t0 = time.perf_counter()
+            code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra]).wait()
+            wall = time.perf_counter() - t0
+            summary = json.loads(report.read_text())["summary"]
+            results.append({"engine": label, "materials": n, "exit": code, "wall_s": wall, "converted": summary["converted"],
+                            "failed": summary["failed"], "per_minute": summary["converted"] / wall * 60.0, "load_1min": round(os.getloadavg()[0], 2)})
+            print(results[-1], flush=True)
+    _save("throughput", {"machine": _machine(), "runs": results})
+
+
+def run_resume(n: int, workers: int = 2) -> None:
+    """Convert ``n`` random materials with ``workers``, kill the batch (SIGKILL
+    to its process group) once half are written, restart it, and check that
+    nothing finished was redone."""
+    write_random = _corpus_module().write_random
+    with tempfile.TemporaryDirectory() as tmp:
+        src, out, report = Path(tmp) / "in", Path(tmp) / "out", Path(tmp) / "report.json"
+        write_random(n, src, seed=2)
+        args = [str(src), "--out-dir", str(out), "--workers", str(workers), "--quiet", "--report", str(report)]
+        t0 = time.perf_counter()
+        first = _cli(args, start_new_session=True)
+        while first.poll() is None and len(list(out.glob("*.mat"))) < n // 2:
+            time.sleep(0.5)
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+        t_first = time.perf_counter() - t0
+        done = {p.name: p.stat().st_mtime_ns for p in out.glob("*.mat")}
+        stray = [p.name for p in out.iterdir() if p.name.startswith(".")]
+        t0 = time.perf_counter()
+        code = _cli(args).wait()
+        t_second = time.perf_counter() - t0
+        entries = json.loads(report.read_text())["materials"]
+        redone = [name for name, mtime in done.items() if (out / name).stat().st_mtime_ns != mtime]
+        result = {
+            "materials": n, "workers": workers, "killed_after_s": t_first, "written_before_kill": len(done),
+            "temporary_files_left": stray, "restart_s": t_second, "restart_exit": code,
+            "skipped": sum(e["status"] == "skipped" for e in entries), "converted": sum(e["status"] == "converted" for e in entries),
+            "failed": sum(e["status"] == "failed" for e in entries), "redone": redone,
+            "outputs": len(list(out.glob("*.mat"))), "load_1min": round(os.getloadavg()[0], 2),
+        }
+        print(result, flush=True)
+    _save(f"resume_{n}", {"machine": _machine(), **result})
+
+
+# ---- The results file ----------------------------------------------------------------
+
+
+def _fmt(x, digits=3) -> str:
+    return "—" if x is None else f"{x:.{digits}g}" if isinstance(x, float) else str(x)
+
+
+def write_markdown() -> None:
+    corpus, throughput = _load("corpus"), _load("throughput")
+    resumes = sorted(RESULTS.glob("convert_resume_*.json"))
+    lines = ["# OMATS1 → OMATS2 conversion: corpus, export, throughput", "",
+             "Written by `python -m benchmarks.convert_corpus` (see its docstring for the sections).", ""]
+    if corpus:
+        rows = corpus["rows"]
+        n = len(rows)
+        better = [r for r in rows if r["refit_error"] < r["analytic_error"]]
+        worse5 = [r for r in rows if min(r["refit_error"], r["analytic_error"]) > 1.05 * r["analytic_error"]]
+        glossy = [r for r in rows if r["analytic"]["roughness"] < GLOSSY_BELOW]
+        glossy_ok = [r for r in glossy if abs(r["refit"]["roughness"] - r["analytic"]["roughness"]) <= GLOSSY_TOLERANCE]
+        glossy_written_ok = [r for r in glossy if r["written"] == "refit" and r["refit"]["roughness"] < GLOSSY_BELOW + GLOSSY_TOLERANCE or r["written"] == "analytic"]
+        chrome = [r for r in rows if r["name"] in CHROME_LIKE]
+        chrome_ok = [r for r in chrome if (r["refit"]["metallic"] if r["written"] == "refit" else r["analytic"]["metallic"]) >= 0.9]
+        exports = [r["export"] for r in rows]
+        m = corpus["machine"]
+        lines += [
+            "## Corpus", "",
+            f"{n} OMATS1 materials (`examples/omats1_corpus/`), converted on {m['cores']} shared cores "
+            f"(1-min load {m['load_1min']}, commit {m['commit']}) in {corpus['time_s'] / 60:.1f} min; "
+            f"one conversion took {np.median([r['time_s'] for r in rows]):.1f} s (median, "
+            f"{min(r['time_s'] for r in rows):.1f}–{max(r['time_s'] for r in rows):.1f} s).", "",
+            "| target | result |", "|---|---|",
+            f"| refit's image error lower than the analytic one's on ≥ 90 % | **{len(better)}/{n} ({100 * len(better) / n:.0f} %)** |",
+            f"| written answer never worse than analytic by > 5 % | {n - len(worse5)}/{n} (the keep-the-better rule) |",
+            f"| glossy stays glossy: refit roughness within {GLOSSY_TOLERANCE} of analytic where analytic < {GLOSSY_BELOW} | {len(glossy_ok)}/{len(glossy)} |",
+            f"| … written answer still glossy (roughness < {GLOSSY_BELOW + GLOSSY_TOLERANCE}, or the analytic one) | {len(glossy_written_ok)}/{len(glossy)} |",
+            f"| chrome-like ({', '.join(CHROME_LIKE)}) written with metallic ≥ 0.9 | {len(chrome_ok)}/{len(chrome)} |",
+            f"| export: fitted OMATS1 keys written (vs analytic where as low) | fitted {sum(e['method'] == 'fitted' for e in exports)}, analytic {sum(e['method'] == 'analytic' for e in exports)} |",
+            "",
+            "Image error: the fit's loss (0.5 Σ r², log-compressed residuals per channel, every view "
+            "counting the same) of the OMATS2 renders against the OMATS1 renders in the conversion rig. "
+            "*Written*: the answer in the output file. Export: the OMATS1 keys fitted to the written OMATS2 "
+            "material's renders, against `omats1_from_omats2`.", "",
+            "| material | group | OMATS1 spe · shi · refl | analytic m / r | error | refit m / r | error | written | export fitted / analytic error |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            o, a, f, e = r["omats1"], r["analytic"], r["refit"], r["export"]
+            lines.append(
+                f"| {r['name']} | {r['group']} | {max(o['spe']):.2f} · {o['shi']:g} · {o['reflection']:g} | "
+                f"{a['metallic']:.2f} / {a['roughness']:.2f} | {r['analytic_error']:.3g} | {f['metallic']:.2f} / {f['roughness']:.2f} | "
+                f"{r['refit_error']:.3g} | {r['written']} | {e['fitted_error']:.3g} / {e['analytic_error']:.3g} ({e['method']}) |"
+            )
+        notes = sorted({n for r in rows for n in r["notes"] if "stronger than a dielectric" in n})
+        lines += ["", f"Materials with the note that OMATS2 cannot match their specular level: "
+                  f"{sum(any('stronger than a dielectric' in n for n in r['notes']) for r in rows)}.", "",
+                  f"![contact sheet]({SHEET.name})", ""]
+        _ = notes
+    if throughput:
+        m = throughput["machine"]
+        lines += ["## Throughput", "", f"Random OMATS1 materials (`make_corpus.write_random`), `omats-fit convert` end to end "
+                  f"(process start-up, Mitsuba JIT, every worker's first kernels included), {m['cores']} shared cores, commit {m['commit']}.", "",
+                  "| engine | materials | wall time | materials / minute | 1-min load after |", "|---|---|---|---|---|"]
+        for r in throughput["runs"]:
+            lines.append(f"| {r['engine']} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | **{r['per_minute']:.1f}** | {r['load_1min']} |")
+        lines.append("")
+    for path in resumes:
+        r = json.loads(path.read_text())
+        lines += [f"## A batch of {r['materials']} killed half-way and restarted", "",
+                  f"`--workers {r['workers']}`; SIGKILL to the batch's process group once {r['written_before_kill']} outputs "
+                  f"were written ({r['killed_after_s']:.0f} s); temporary files left: {len(r['temporary_files_left'])}. "
+                  f"The restart (exit {r['restart_exit']}, {r['restart_s']:.0f} s) skipped {r['skipped']}, converted {r['converted']}, "
+                  f"failed {r['failed']}; outputs {r['outputs']}/{r['materials']}; finished files redone: {len(r['redone'])}.", ""]
+    MARKDOWN.write_text("\n".join(lines) + "\n")
+    print(f"wrote {MARKDOWN}")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description="OMATS1 -> OMATS2 conversion benchmark")
+    parser.add_argument("--throughput", type=int, metavar="N", help="materials per engine for the throughput runs")
+    parser.add_argument("--resume", type=int, metavar="N", help="a batch of N killed half-way and restarted")
+    parser.add_argument("--report", action="store_true", help="only rewrite results_convert.md")
+    parser.add_argument("--only", nargs="*", metavar="NAME", help="corpus materials to run (default: all)")
+    args = parser.parse_args(argv)
+    if args.throughput:
+        run_throughput(args.throughput)
+    if args.resume:
+        run_resume(args.resume)
+    if not (args.throughput or args.resume or args.report):
+        run_corpus(args.only)
+    write_markdown()
+
+
+if __name__ == "__main__":
+    main()
