@@ -44,7 +44,7 @@ from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
 from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
-from ._solve import gauss_newton_uncertainty, solve
+from ._solve import gauss_newton_uncertainty, is_compiled, solve
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 from ._verdict import traded_pairs, verdict
 
@@ -73,6 +73,10 @@ OTHER_KIND_RATIO = 5.0
 #: Solver tolerances (optimistix's rtol, atol). Deferred shading is
 #: deterministic, so these can be tight.
 SOLVER_RTOL, SOLVER_ATOL = 1e-5, 1e-10
+#: Seconds the first solve of a process may spend compiling its step: with
+#: less time left, the fit keeps the search's answer (and says so) rather than
+#: overrun its time limit.
+COMPILE_S = 4.0
 #: Also stop when 3 steps together gained less than this fraction of the loss:
 #: Levenberg-Marquardt's own test can keep rejecting ever smaller steps.
 STALL = (3, 1e-6)
@@ -174,6 +178,14 @@ class _Run:
 
     def out_of_time(self) -> bool:
         return self.remaining() == 0.0
+
+    def can_solve(self, n_params: int) -> bool:
+        """Time for a solve: left at all, and for compiling if it must."""
+        left = self.remaining()
+        if left is None or self.options.solver == "adam":
+            return left != 0.0
+        compiled = is_compiled(self.options.solver, SOLVER_RTOL, SOLVER_ATOL, n_params, n_params + 1)
+        return left > (0.0 if compiled else COMPILE_S)
 
     def objective(self, free: Sequence[str], values: dict) -> Objective:
         """The objective over every parameter of the fit's BSDF, of which
@@ -472,7 +484,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
     points = starts(candidates, entering, free)
     best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
-    if not run.out_of_time():
+    n_params = sum(Packing([n for n in FIT_NAMES if n in start], run.fit_gain).sizes) + run.fit_gain
+    if run.can_solve(n_params):
         best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
         best, dropped = select_lobes(run, best, entering)

@@ -53,7 +53,7 @@ def linear_values(values: dict) -> dict:
 
 def report_dict(result: FitResult, **extra) -> dict:
     """The report's JSON object."""
-    optional = {name: getattr(result, name) for name in ("renderer", "verdict") if getattr(result, name, None) is not None}
+    optional = {name: getattr(result, name) for name in ("renderer", "renderer_reason", "verdict") if getattr(result, name, None) is not None}
     return {
         "material": result.values,
         "color_encoding": COLOR_ENCODING,

@@ -540,6 +540,13 @@ class _CompiledStep:
 _STEPS: dict[tuple, _CompiledStep] = {}
 
 
+def is_compiled(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> bool:
+    """Whether a solve of this shape finds its step compiled (no first-step
+    compilation, which costs seconds)."""
+    entry = _STEPS.get((solver, rtol, atol, n_params, n_residuals))
+    return entry is not None and entry.step is not None
+
+
 def _compiled_step(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> _CompiledStep:
     key = (solver, rtol, atol, n_params, n_residuals)
     if key in _STEPS:

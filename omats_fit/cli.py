@@ -478,9 +478,27 @@ def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
 
     with _stage("cannot build the scene"):
         shading = scene_material(material, resolve_image=image_resolver(Path(args.material)), center=capture.sample.center)
+        if args.renderer == "deferred":
+            return _render_deferred(args, capture, material, shading, camera, lights)
         scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp, max_depth=path_depth(material)))
     with _stage("rendering failed"):
         return np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
+
+
+def _render_deferred(args: argparse.Namespace, capture, material, shading, camera, lights):
+    """What the fit draws: deferred shading, sqrt(spp) x sqrt(spp) rays per pixel."""
+    import numpy as np
+
+    from forward.deferred import DeferredRenderer
+    from forward.render import View
+
+    from ._scene_material import material_type
+
+    if material_type(material) != "common" or "emitter" in shading:
+        raise UsageError(f"--renderer deferred draws Common materials only; {args.material} is {material_type(material)}: use --renderer path")
+    subpixels = max(1, round(args.spp**0.5))
+    renderer = DeferredRenderer(capture.sample, [View(camera, tuple(lights))], shading["bsdf"], subpixels=subpixels, seed=args.seed)
+    return renderer.render()[0].astype(np.float32)
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -600,6 +618,9 @@ def _add_render_arguments(render: argparse.ArgumentParser) -> None:
                              "named and typed like the photo's file, so DIR/ may be the capture itself")
     render.add_argument("--spp", type=_positive_int, default=64, metavar="N", help="samples per pixel (default: 64)")
     render.add_argument("--seed", type=_seed, default=0, metavar="N", help=f"sampler seed, 0 to {MAX_SEED} (default: 0)")
+    render.add_argument("--renderer", choices=("path", "deferred"), default="path",
+                        help="path: the path tracer (default); deferred: deferred shading, as the fit draws "
+                             "(Common materials; sqrt(spp) x sqrt(spp) rays per pixel)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -188,3 +188,17 @@ def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
     # Parsed as a fit: the error is the missing capture (1), not the command line (2).
     assert main(["--quiet", str(tmp_path), "--out", str(tmp_path / "x.mat")]) == 1
     assert "no capture.toml in this directory" in capsys.readouterr().err
+
+
+def test_render_with_deferred_shading_matches_the_path_tracer(tmp_path, variant):
+    from omats_fit._photos import read_photo
+
+    (tmp_path / "capture.toml").write_text((Path("examples/red_lacquer/capture.toml")).read_text())
+    truth = "examples/red_lacquer/truth.mat"
+    assert main(["render", truth, "--capture", str(tmp_path), "--out", str(tmp_path / "d.exr"), "--renderer", "deferred", "--spp", "16"]) == 0
+    assert main(["render", truth, "--capture", str(tmp_path), "--out", str(tmp_path / "p.exr"), "--spp", "512"]) == 0
+    deferred, path = read_photo(tmp_path / "d.exr").rgb, read_photo(tmp_path / "p.exr").rgb
+    from skimage.morphology import disk, erosion
+
+    lit = erosion(path.mean(axis=2) > 0.01, disk(1)).astype(bool)  # edge pixels alias differently
+    np.testing.assert_allclose(deferred[lit].sum(axis=0), path[lit].sum(axis=0), rtol=0.01)
