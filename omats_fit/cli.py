@@ -300,7 +300,7 @@ def _fit(args: argparse.Namespace, capture):
 
     targets = photo_targets(capture, resolution=args.resolution)
     _INTERRUPTS.check()
-    options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp)
+    options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
     kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
     _INTERRUPTS.check()
     if kind == "illuminant":
@@ -605,7 +605,9 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop after S seconds, keeping the best so far")
     fit.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, metavar="PX",
                      help=f"longest image side fitted, at most {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
-    fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="samples per pixel while fitting (default: 16)")
+    fit.add_argument("--renderer", choices=("auto", "deferred", "path"), default="auto",
+                     help="auto (default): deferred shading, or the path tracer where [sample] says interreflection = true")
+    fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
 
 

@@ -1,0 +1,155 @@
+"""Deferred shading against path tracing, and against the fit before deferred
+shading (issue 7's targets), measured side by side in one run.
+
+    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--repeats N]
+
+Two captures: the standard case (the bundled red lacquer: 128 x 128, three
+point lights, one photo, 5 free parameters) and a synthetic photometric-stereo
+set (48 linear 16-bit photos of 176 x 176, one directional light each, a
+sphere under an orthographic camera; 3 free parameters and a coat). Each is
+fitted by today's command with deferred shading (the default), by today's
+command with ``--renderer path``, and by
+the command as it was at ``--baseline`` (a git worktree, run with this venv),
+every run a fresh process. Reported: the fit's own time (the report's
+``time_s``), the whole command's wall time, and the largest parameter error
+against the truth (sRGB colours, as written). Results go to
+``benchmarks/results_deferred.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+PYTHON = sys.executable
+FIVE = "base_color,metallic,roughness,clearcoat,clearcoat_roughness"
+#: The photometric-stereo truth.
+PS_TRUTH = "type common\ndif 0.6 0.45 0.3\nmetallic 0\nroughness 0.35\nclearcoat 0.6\nclearcoat_roughness 0.1\n"
+#: Time limit for the baseline on the 48-photo set: it did not finish in 25 minutes.
+BASELINE_LIMIT = 180
+
+
+def photometric_stereo(directory: Path, n: int = 48) -> Path:
+    """A capture of ``n`` photos rendered by the path tracer (32 spp)."""
+    rng = np.random.default_rng(0)
+    lines = [
+        '[sample]\nshape = "sphere"\nradius = 1.0\n',
+        '[camera]\ntype = "orthographic"\nposition = [0.0, -5.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\n'
+        "up = [0.0, 0.0, 1.0]\nhalf_width = 1.1\nwidth = 176\nheight = 176\n",
+    ]
+    for i in range(n):
+        th, ph = np.arccos(rng.uniform(0.3, 1.0)), rng.uniform(0, 2 * np.pi)
+        v = np.array([np.sin(th) * np.cos(ph), -np.cos(th), np.sin(th) * np.sin(ph)])
+        lines.append(
+            f'[[photo]]\nfile = "p{i:02d}.png"\nencoding = "linear"\n[[photo.light]]\ntype = "directional"\n'
+            f"direction = [{-v[0]:.4f}, {-v[1]:.4f}, {-v[2]:.4f}]\nirradiance = [2.0, 2.0, 2.0]\n"
+        )
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "capture.toml").write_text("\n".join(lines))
+    (directory / "truth.mat").write_text(PS_TRUTH)
+    subprocess.run(
+        [PYTHON, "-m", "omats_fit.cli", "render", str(directory / "truth.mat"), "--capture", str(directory),
+         "--out", f"{directory}/", "--spp", "32"], check=True, cwd=ROOT, capture_output=True,
+    )
+    return directory
+
+
+def _truth(capture: Path) -> dict:
+    sys.path.insert(0, str(ROOT))
+    from omats_fit import read_material
+
+    m = read_material(capture / "truth.mat")
+    return {n: m.value(n) for n in ("base_color", "metallic", "roughness", "clearcoat", "clearcoat_roughness")}
+
+
+def _error(truth: dict, material: dict) -> float:
+    errors = [np.max(np.abs(np.subtract(material[k], v))) for k, v in truth.items() if k in material]
+    return float(max(errors)) if errors else float("nan")
+
+
+def run_fit(capture: Path, out: Path, *, source: Path, renderer: str | None, fit: str, limit: int | None) -> dict:
+    """One fit in a fresh process: the report, and the command's wall time."""
+    args = ["-c", "import sys; from omats_fit.cli import main; sys.exit(main(sys.argv[1:]))", str(capture), "--out", str(out / "fit.mat"), "--report", str(out / "fit.json"), "--quiet", "--fit", fit]
+    if limit is not None:
+        args += ["--time-limit", str(limit)]
+    if renderer is not None:
+        args += ["--renderer", renderer]
+    env = {**os.environ, "PYTHONPATH": str(source)}
+    t0 = time.perf_counter()
+    subprocess.run([PYTHON, *args], cwd=source, env=env, capture_output=True)
+    wall = time.perf_counter() - t0
+    report = json.loads((out / "fit.json").read_text())
+    return {"fit_s": report["time_s"], "wall_s": wall, "material": report["material"]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", default="be7d260", help="commit of the fit before deferred shading")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        old = tmp / "baseline"
+        subprocess.run(["git", "worktree", "add", "--detach", str(old), args.baseline], cwd=ROOT, check=True, capture_output=True)
+        try:
+            cases = [
+                ("standard (lacquer, 128 px, 3 point lights, 1 photo)", ROOT / "examples" / "red_lacquer", FIVE, args.repeats, None),
+                ("photometric stereo (48 photos, 176 px, 1 directional light each)", photometric_stereo(tmp / "ps"), FIVE, 1, BASELINE_LIMIT),
+            ]
+            rows = []
+            for name, capture, fit, repeats, limit in cases:
+                truth = _truth(capture)
+                for label, source, renderer, case_limit in (
+                    ("deferred (today)", ROOT, None, None),
+                    ("path tracer (today's fit)", ROOT, "path", limit),
+                    (f"before deferred shading ({args.baseline})", old, None, limit),
+                ):
+                    runs = []
+                    for k in range(repeats):
+                        out = tmp / f"out_{len(rows)}_{k}"
+                        out.mkdir()
+                        runs.append(run_fit(capture, out, source=source, renderer=renderer, fit=fit, limit=case_limit))
+                        print(name, label, runs[-1]["fit_s"], file=sys.stderr)
+                    rows.append({
+                        "case": name, "renderer": label + (f", --time-limit {case_limit}" if case_limit else ""),
+                        "fit_s": statistics.median(r["fit_s"] for r in runs),
+                        "wall_s": statistics.median(r["wall_s"] for r in runs),
+                        "error": max(_error(truth, r["material"]) for r in runs),
+                        "n": repeats,
+                    })
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, capture_output=True)
+    lines = [
+        "# Deferred shading against path tracing",
+        "",
+        "`.venv/bin/python -m benchmarks.deferred_vs_path` (this machine: 2 shared cores; medians of `n` fresh",
+        "processes, side by side in one run). `fit s`: the fit's own time (report `time_s`); `command s`: the",
+        "whole command, imports and report included; `error`: the largest parameter error against the truth",
+        "(sRGB colours as written).",
+        "",
+        "| case | fit | n | fit s | command s | error | fit time vs deferred |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        base = next(r for r in rows if r["case"] == row["case"])
+        lines.append(
+            f"| {row['case']} | {row['renderer']} | {row['n']} | {row['fit_s']:.2f} | {row['wall_s']:.1f} | "
+            f"{row['error']:.4f} | {row['fit_s'] / base['fit_s']:.1f}x |"
+        )
+    (ROOT / "benchmarks" / "results_deferred.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
