@@ -91,6 +91,9 @@ SEARCH_METALLIC = (0.0, 1.0)
 #: Base colour levels per channel of the search's projection, and golden
 #: section steps after it.
 BASE_LEVELS, GOLDEN_STEPS = 24, 12
+#: Auto-exposed views: their gain is searched within exp(+-GAIN_RANGE), and
+#: alternated with the base colour this many times in the search.
+GAIN_RANGE, GAIN_ROUNDS = 5.0, 3
 #: Solver steps per local solve.
 REFINE_STEPS = 12
 #: A dielectric cannot show a Phong highlight whose specular colour is
@@ -120,6 +123,9 @@ class Rig:
     names: tuple[str, ...]
     weights: tuple[np.ndarray, ...]
     environment: tuple[bool, ...]
+    #: Views exposed automatically (``exposure = "fit"``): one unknown gain
+    #: shared by them, solved for every candidate.
+    fit_gain: tuple[bool, ...] = ()
 
 
 @functools.lru_cache(maxsize=4)
@@ -131,7 +137,7 @@ def load_rig(path: Path = CONVERT_RIG) -> Rig:
     from ._targets import crop_box, silhouette_weight
 
     capture = load_capture(Path(path), photos_must_exist=False)
-    views, names, weights, environment = [], [], [], []
+    views, names, weights, environment, gains = [], [], [], [], []
     for photo in capture.photos:
         weight = silhouette_weight(capture.sample, photo.camera)
         crop = crop_box(weight)
@@ -140,7 +146,8 @@ def load_rig(path: Path = CONVERT_RIG) -> Rig:
         names.append(photo.file.stem)
         weights.append(weight[y : y + h, x : x + w])
         environment.append(any(light.type not in ("point", "spot", "directional") for light in photo.lights))
-    return Rig(Path(path), capture.sample, tuple(views), tuple(names), tuple(weights), tuple(environment))
+        gains.append(photo.exposure == "fit")
+    return Rig(Path(path), capture.sample, tuple(views), tuple(names), tuple(weights), tuple(environment), tuple(gains))
 
 
 @functools.lru_cache(maxsize=4)
@@ -196,7 +203,11 @@ def targets_of(images: Sequence[np.ndarray], rig: Rig) -> list:
     """The fit's targets: each view's image with its silhouette weight."""
     from ._targets import Target
 
-    return [Target(name, view, np.asarray(image), weight) for name, view, image, weight in zip(rig.names, rig.views, images, rig.weights)]
+    gains = rig.fit_gain or (False,) * len(rig.views)
+    return [
+        Target(name, view, np.asarray(image), weight, fit_gain=gain)
+        for name, view, image, weight, gain in zip(rig.names, rig.views, images, rig.weights, gains)
+    ]
 
 
 def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list]:
@@ -300,7 +311,11 @@ def targets_of(images: Sequence[np.ndarray], rig: Rig) -> list:
     """The fit's targets: each view's image with its silhouette weight."""
     from ._targets import Target
 
-    return [Target(name, view, np.asarray(image), weight) for name, view, image, weight in zip(rig.names, rig.views, images, rig.weights)]
+    gains = rig.fit_gain or (False,) * len(rig.views)
+    return [
+        Target(name, view, np.asarray(image), weight, fit_gain=gain)
+        for name, view, image, weight, gain in zip(rig.names, rig.views, images, rig.weights, gains)
+    ]
 
 
 def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list]:
@@ -323,7 +338,38 @@ def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
     from ._objective import Objective, Packing
 
     names = [n for n in FIT_NAMES if n in values]
-    return Objective(renderer, targets, Packing(names, False), {k: v for k, v in values.items() if k not in names}, free=list(free) or None)
+    packing = Packing(names, any(t.fit_gain for t in targets))
+    return Objective(renderer, targets, packing, {k: v for k, v in values.items() if k not in names}, free=list(free) or None)
+
+
+def _golden(f, lo: float, hi: float, steps: int = GOLDEN_STEPS) -> float:
+    """The minimiser of a unimodal ``f`` on ``[lo, hi]`` by golden sections."""
+    for _ in range(steps):
+        m1, m2 = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
+        lo, hi = (lo, m2) if f(m1) <= f(m2) else (m1, hi)
+    return 0.5 * (lo + hi)
+
+
+def best_gain(objective, images) -> tuple[float, float]:
+    """``(gain, loss)``: the exposure gain of the auto-exposed views that
+    minimises the loss of ``images``, and that loss (1 and the plain loss
+    when no view is auto-exposed)."""
+    from ._objective import loss_of
+
+    def loss(gain: float) -> float:
+        return loss_of(np.concatenate(objective.residual_parts(images, gain)))
+
+    if not any(t.fit_gain for t in objective.targets):
+        return 1.0, loss(1.0)
+    parts = [(p, img) for p, img in zip(objective.terms, images) if p.target.fit_gain]
+
+    def gained(log_gain: float) -> float:
+        return sum(0.5 * float(np.sum(p.residual_and_slope(img, np.exp(log_gain))[0] ** 2)) for p, img in parts)
+
+    grid = np.linspace(-GAIN_RANGE, GAIN_RANGE, 17)
+    k = int(np.argmin([gained(x) for x in grid]))
+    log_gain = _golden(gained, grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)], 2 * GOLDEN_STEPS)
+    return float(np.exp(log_gain)), loss(float(np.exp(log_gain)))
 
 
 def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
@@ -331,7 +377,8 @@ def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
     ``targets``, every view and pixel, the environment views anchored at
     ``values`` with :data:`EVAL_LIGHT_SAMPLES` directions."""
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES)
-    return _objective(renderer, targets, values).loss_at(values)
+    renderer.set(values)
+    return best_gain(_objective(renderer, targets, values), renderer.render())[1]
 
 
 def omats2_renders(rig: Rig, values: dict) -> list[np.ndarray]:
@@ -362,28 +409,29 @@ def project_base(objective, values: dict):
     A = [a[p.mask] for p, a in zip(objective.terms, slope)]
     B = [b[p.mask] for p, b in zip(objective.terms, offset)]
 
-    def channel_loss(c: int, levels: np.ndarray) -> np.ndarray:
+    gained = [p.target.fit_gain for p in objective.terms]
+
+    def channel_loss(c: int, levels: np.ndarray, gain: float) -> np.ndarray:
         total = np.zeros(len(levels))
-        for p, a, b in zip(objective.terms, A, B):
-            x = np.maximum(a[:, c, None] * levels[None, :] + b[:, c, None], 0.0)
+        for p, a, b, g in zip(objective.terms, A, B, gained):
+            x = np.maximum(a[:, c, None] * levels[None, :] + b[:, c, None], 0.0) * (gain if g else 1.0)
             d = (np.log1p(x / p.tau[c]) - p.goal[:, c, None]) * p.scale[:, 0, None]
             total += 0.5 * np.sum(d * d, axis=0)
         return total
 
-    base = np.zeros(3)
+    # Base colour per channel for the gain, then the gain for the base colour.
+    base, gain = np.zeros(3), 1.0
     grid = np.concatenate([[0.0], np.geomspace(1e-3, 1.0, BASE_LEVELS - 1)])
-    for c in range(3):
-        k = int(np.argmin(channel_loss(c, grid)))
-        lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-        for _ in range(GOLDEN_STEPS):
-            m1, m2 = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
-            f1, f2 = channel_loss(c, np.array([m1, m2]))
-            lo, hi = (lo, m2) if f1 <= f2 else (m1, hi)
-        base[c] = 0.5 * (lo + hi)
+    for _ in range(GAIN_ROUNDS if any(gained) else 1):
+        for c in range(3):
+            k = int(np.argmin(channel_loss(c, grid, gain)))
+            base[c] = _golden(lambda v: float(channel_loss(c, np.array([v]), gain)[0]), grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)])
+        if any(gained):
+            gain, _ = best_gain(objective, [a * base + b for a, b in zip(slope, offset)])
     images = [a * base + b for a, b in zip(slope, offset)]
     result = {**values, "base_color": tuple(float(v) for v in base)}
     renderer.set(result)
-    return Candidate(result, 1.0, loss_of(np.concatenate(objective.residual_parts(images))))
+    return Candidate(result, gain, loss_of(np.concatenate(objective.residual_parts(images, gain))))
 
 
 def search(rig: Rig, targets: Sequence, start: dict, metallic_levels: Sequence[float] = SEARCH_METALLIC) -> list:
@@ -402,17 +450,19 @@ def search(rig: Rig, targets: Sequence, start: dict, metallic_levels: Sequence[f
 
 
 def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, max_steps: int = REFINE_STEPS, time_limit: float | None = None, progress=None) -> tuple[dict, float, int]:
-    """A local solve (Levenberg-Marquardt) of ``free`` on every view from
-    ``values``, the environment quadrature drawn at ``values``. Returns
-    ``(values, loss, steps)``."""
+    """A local solve (Levenberg-Marquardt) of ``free`` (and the auto-exposed
+    views' gain) on every view from ``values``, the environment quadrature
+    drawn at ``values``. Returns ``(values, loss, steps)``."""
     from ._fit import SOLVER_ATOL, SOLVER_RTOL, STALL
     from ._solve import solve
 
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
     objective = _objective(renderer, targets, values, free)
+    renderer.set(values)
+    gain, _ = best_gain(objective, renderer.render())
     callback = None if progress is None else (lambda step, loss, theta: progress("refine", step, loss))
     result = solve(
-        objective.residuals, objective.jacobian, objective.packing.pack(values), solver="lm", rtol=SOLVER_RTOL,
+        objective.residuals, objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
         atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
     )
     fitted, _ = objective.packing.unpack(result.theta)
@@ -605,8 +655,10 @@ def omats1_from_omats2_fitted(m: Material, *, rig: Path = CONVERT_RIG) -> Export
     dif = tuple(srgb_to_linear(np.array(m.value("base_color"))).tolist())
     mirror = mirror_images(r)
 
-    def loss(images) -> float:
-        return loss_of(np.concatenate([p.residual_and_slope(img, 1.0)[0].ravel() for p, img in zip(terms, images)]))
+    scorer = _objective(None, targets, values)  # the residuals only, no renderer
+
+    def loss(images) -> float:  # with the auto-exposed views' best gain, as image_error
+        return best_gain(scorer, images)[1]
 
     analytic = omats1_from_omats2(m.replace(specular_color=None, shininess=None, specular_factor=None))
     a = omats1_values(analytic, opaque=True)

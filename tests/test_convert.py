@@ -97,6 +97,7 @@ def test_rig_shows_environment_and_highlight_closeups(variant):
     rig = load_rig()
     assert rig.names == ("front", "side", "key_closeup", "top_closeup")
     assert rig.environment == (True, True, False, False)
+    assert rig.fit_gain == (False, False, True, True)  # the close-ups are auto-exposed
     for weight in rig.weights[2:]:  # a close-up sees only the sphere
         assert weight.mean() > 0.85
 
