@@ -262,11 +262,17 @@ def write_markdown() -> None:
                 f"{a['metallic']:.2f} / {a['roughness']:.2f} | {r['analytic_error']:.3g} | {f['metallic']:.2f} / {f['roughness']:.2f} | "
                 f"{r['refit_error']:.3g} | {r['written']} | {e['fitted_error']:.3g} / {e['analytic_error']:.3g} ({e['method']}) |"
             )
-        notes = sorted({n for r in rows for n in r["notes"] if "stronger than a dielectric" in n})
+        missed = [r for r in glossy if r not in glossy_ok]
+        metals = [r for r in rows if r["group"] == "metal"]
         lines += ["", f"Materials with the note that OMATS2 cannot match their specular level: "
                   f"{sum(any('stronger than a dielectric' in n for n in r['notes']) for r in rows)}.", "",
+                  "Metals (group `metal`): " + ", ".join(
+                      f"{r['name']} m {r['refit']['metallic']:.0f} r {r['refit']['roughness']:.2f}" for r in metals) + ".", "",
+                  "Glossy materials whose refit roughness is more than "
+                  f"{GLOSSY_TOLERANCE} from the analytic one (analytic → refit, OMATS1 reflection): " + (", ".join(
+                      f"{r['name']} {r['analytic']['roughness']:.2f} → {r['refit']['roughness']:.2f} (refl {r['omats1']['reflection']:g})"
+                      for r in missed) or "none") + ".", "",
                   f"![contact sheet]({SHEET.name})", ""]
-        _ = notes
     if throughput:
         m = throughput["machine"]
         lines += ["## Throughput", "", f"Random OMATS1 materials (`make_corpus.write_random`), `omats-fit convert` end to end "

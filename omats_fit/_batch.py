@@ -101,6 +101,11 @@ def complete_output(path: Path) -> bool:
     return result.ok and result.material.metallic is not None and result.material.roughness is not None
 
 
+def _one_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
 def _failed(source: str, out: str | None, *errors: str) -> dict:
     return {"file": source, "out": out, "status": "failed", "errors": list(errors), "time_s": 0.0}
 
@@ -220,7 +225,11 @@ def _ray(jobs: Sequence[Job], address: str | None):
     except ImportError:
         raise RuntimeError("--cluster needs Ray: pip install 'omats-fit[cluster]'") from None
     if not ray.is_initialized():
-        ray.init(address=address, log_to_driver=False)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except Exception as exc:  # no cluster there, or no Ray Client (grpcio) for ray:// addresses
+            hint = " (ray:// addresses need Ray Client: pip install 'omats-fit[cluster]')" if "grpc" in str(exc).lower() else ""
+            raise RuntimeError(f"cannot reach the Ray cluster at {address}: {_one_line(exc)}{hint}") from None
     task = ray.remote(max_retries=RAY_RETRIES)(convert_job)
     pending = {task.remote(job): job for job in jobs}
     while pending:
