@@ -345,9 +345,13 @@ def _srgb(color) -> list[float]:
     return [float(c) for c in linear_to_srgb(np.asarray(color, float))]
 
 
-def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str]) -> FitResult:
+def finish(
+    run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str],
+    finer: _Run | None = None,
+) -> FitResult:
     """Uncertainties (on the solve's pixels), the written values, the verdict
-    and the final loss (on every pixel)."""
+    and the final loss (on every pixel). ``finer``: the solve's pixels shaded
+    at twice the subpixels, to estimate the model's own discretisation error."""
     objective = run.objective(solution.free, solution.values)
     theta = objective.packing.pack(solution.values, solution.gain)
     r, J = objective.jacobian(theta)
@@ -366,7 +370,17 @@ def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, amb
     # the photos' noise allows.
     physical_J = J / objective.packing.derivative(theta)[keep]
     sigma = gauss_newton_uncertainty(physical_J, _noise_floor_residuals(objective, r)) if r.size > J.shape[1] else np.full(J.shape[1], np.inf)
-    sigma = sigma * subset
+    sigma = sigma * subset * np.sqrt(correlation_inflation(final, images, solution.gain))
+    if finer is not None:
+        # Shading a pixel at k x k points errs about as 1/k (measured against
+        # the path tracer: 0.35 %, 0.17 %, 0.07 % at k = 2, 4, 8): twice the
+        # change from k to 2k is the error at k. The parameters it moves, by
+        # the Gauss-Newton step that absorbs it, add to the uncertainty.
+        fine = finer.objective(solution.free, solution.values)
+        finer.renderer.set(solution.values)
+        error = 2.0 * (fine.pixel_residuals(fine.pixels(), solution.gain) - r)
+        shift, *_ = np.linalg.lstsq(physical_J, error, rcond=None)
+        sigma = np.sqrt(sigma**2 + shift**2)
     uncertainty, i = {}, 0
     for name, size in zip(objective.packing.names, objective.packing.sizes):
         if name not in objective.free:
@@ -421,6 +435,34 @@ def finish(run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, amb
         renders=shown,
         verdict=result_verdict,
     )
+
+
+#: Side of the pixel blocks over which residual correlation is measured.
+CORRELATION_BLOCK = 4
+
+
+def correlation_inflation(objective: Objective, images, gain: float) -> float:
+    """How much more the residuals vary in blocks than independent pixels
+    would: ``var(block sums) / (b^2 var(pixels))`` for ``b x b`` blocks inside
+    the mask, at least 1. What is left after a fit is mostly not noise but
+    smooth model error (shading a pixel at k x k points, a camera a little
+    off), correlated over neighbouring pixels; Gauss-Newton's uncertainty
+    assumes independent residuals, and is too small by this factor's root."""
+    b = CORRELATION_BLOCK
+    ratios = []
+    for p, image, g in zip(objective.terms, images, [gain if t.fit_gain else 1.0 for t in objective.targets]):
+        d, _ = p.residual_and_slope(image, g)
+        field = np.zeros(p.mask.shape + (3,))
+        field[p.mask] = d / p.scale
+        h, w = (n // b * b for n in p.mask.shape)
+        blocks = field[:h, :w].reshape(h // b, b, w // b, b, 3)
+        whole = p.mask[:h, :w].reshape(h // b, b, w // b, b).all(axis=(1, 3))
+        if whole.sum() < 8:
+            continue
+        sums = blocks.sum(axis=(1, 3))[whole]
+        pixels = blocks.transpose(0, 2, 1, 3, 4)[whole].reshape(-1, 3)
+        ratios.append(np.mean(sums.var(axis=0)) / max(b * b * np.mean(pixels.var(axis=0)), 1e-300))
+    return float(max(np.median(ratios), 1.0)) if ratios else 1.0
 
 
 def _finite_or_none(v):
@@ -497,7 +539,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     every_pixel = run
     if any(a is not b for a, b in zip(solve_targets, targets)):
         every_pixel = run.stage(*stage(list(targets)))  # for the final loss and the report
-    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes)
+    finer = run.stage(*stage(solve_targets, 2 * options.subpixels)) if kind == "deferred" else None
+    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)
     result.renderer, result.renderer_reason = kind, why
     return result
 
