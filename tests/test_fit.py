@@ -236,7 +236,11 @@ def test_convert_refits_an_omats1_material(tmp_path, variant):
     # OMATS2 always reflects F0 = 0.04 where a Lambert surface reflects nothing
     # specular; the refit trades a little metal for it, and stays rough.
     assert m.metallic < 0.2 and m.roughness > 0.8
-    assert m.base_color == pytest.approx((0.6, 0.3, 0.2), abs=0.05)
+    # Compared linear: the F0 = 0.04 reflection takes a little from every
+    # channel's diffuse, which the sRGB curve magnifies in the dark blue.
+    from omats_fit._color import srgb_to_linear
+
+    assert srgb_to_linear(np.array(m.base_color)) == pytest.approx(srgb_to_linear(np.array([0.6, 0.3, 0.2])), abs=0.02)
     assert entry["loss"] <= entry["analytic_loss"] * 1.05  # at least as good as the analytic baseline
 
 
