@@ -9,7 +9,8 @@ Every section saves its raw numbers in ``benchmarks/results/convert_*.json``;
 ``benchmarks/results_convert.md`` is written from all that exist, with the
 contact sheet ``benchmarks/convert_contact_sheet.png`` (per material: the
 OMATS1 render | the analytic derivation | the refit, each in the rig's four
-views). The image error is the fit's loss against the OMATS1 renders
+views, the auto-exposed close-ups at the gain they are compared at;
+``--sheet`` redraws it from the saved results). The image error is the fit's loss against the OMATS1 renders
 (:func:`omats_fit._refit.image_error`).
 """
 
@@ -131,6 +132,28 @@ def run_corpus(names: list[str] | None = None) -> None:
     _contact_sheet(sheet)
 
 
+def redraw_sheet() -> None:
+    """The contact sheet again from ``convert_corpus.json`` (no fitting)."""
+    import forward
+
+    from omats_fit import Material, read_material
+    from omats_fit._convert import omats2_from_omats1
+    from omats_fit._refit import load_rig, omats1_renders, omats1_values, omats2_renders, omats2_values, targets_of
+
+    forward.use_variant()
+    rig = load_rig()
+    sheet = []
+    for row in _load("corpus")["rows"]:
+        m = read_material(CORPUS / f"{row['name']}.mat")
+        targets = targets_of(omats1_renders(omats1_values(m, opaque=True), rig), rig)
+        core = ("base_color", "metallic", "roughness")
+        analytic = omats2_values(omats2_from_omats1(m).replace(clearcoat=None, sheen=None), core)
+        refit = omats2_values(Material(**{k: tuple(v) if isinstance(v, list) else v for k, v in row["refit"].items()}), core)
+        strips = [[t.image for t in targets], omats2_renders(rig, analytic, targets), omats2_renders(rig, refit, targets)]
+        sheet.append((row["name"], [np.concatenate([_display(img) for img in images], axis=1) for images in strips]))
+    _contact_sheet(sheet)
+
+
 def _contact_sheet(sheet) -> None:
     from PIL import Image, ImageDraw
 
@@ -158,13 +181,21 @@ def _cli(args: list[str], **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "omats_fit", "convert", *args], cwd=ROOT, **kw)
 
 
-def run_throughput(n: int) -> None:
+ENGINES = {"1 worker": ["--workers", "1"], "2 workers": ["--workers", "2"], "local Ray (2 CPUs)": ["--cluster", "local"]}
+
+
+def run_throughput(n: int, engines: list[str] | None = None) -> None:
+    """``n`` random materials through each engine; each run's result is
+    merged into ``convert_throughput.json`` as it finishes."""
     write_random = _corpus_module().write_random
-    results = []
+    saved = _load("throughput") or {"runs": []}
+    results = [r for r in saved["runs"] if engines and r["engine"] not in engines]
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "in"
         write_random(n, src, seed=1)
-        for label, extra in (("1 worker", ["--workers", "1"]), ("2 workers", ["--workers", "2"]), ("local Ray (2 CPUs)", ["--cluster", "local"])):
+        for label, extra in ENGINES.items():
+            if engines and label not in engines:
+                continue
             out, report = Path(tmp) / label.replace(" ", "_"), Path(tmp) / f"{label.replace(' ', '_')}.json"
             t0 = time.perf_counter()
             code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra]).wait()
@@ -173,7 +204,7 @@ def run_throughput(n: int) -> None:
             results.append({"engine": label, "materials": n, "exit": code, "wall_s": wall, "converted": summary["converted"],
                             "failed": summary["failed"], "per_minute": summary["converted"] / wall * 60.0, "load_1min": round(os.getloadavg()[0], 2)})
             print(results[-1], flush=True)
-    _save("throughput", {"machine": _machine(), "runs": results})
+            _save("throughput", {"machine": _machine(), "runs": sorted(results, key=lambda r: list(ENGINES).index(r["engine"]))})
 
 
 def run_resume(n: int, workers: int = 2) -> None:
@@ -272,7 +303,29 @@ def write_markdown() -> None:
                   f"{GLOSSY_TOLERANCE} from the analytic one (analytic → refit, OMATS1 reflection): " + (", ".join(
                       f"{r['name']} {r['analytic']['roughness']:.2f} → {r['refit']['roughness']:.2f} (refl {r['omats1']['reflection']:g})"
                       for r in missed) or "none") + ".", "",
-                  f"![contact sheet]({SHEET.name})", ""]
+                  f"![contact sheet]({SHEET.name})", "",
+                  "### Reading the numbers", "",
+                  "* **Refit against formula.** The analytic derivation reads OMATS1's `spe` as F0 and `shi` as a lobe "
+                  "width; rendered, its highlights are far brighter than OMATS1's, whose Phong lobe is unnormalised "
+                  "(at shininess n it carries 2/(n+2) of the energy of a normalised lobe of the same width: appendix B's "
+                  "\"materials shine more intensely\"), and its intermediate metallic values (0.3–0.9 for most grey or "
+                  "coloured `spe`) tint the reflections. The refit is held to metallic 0 or 1; where the formula's "
+                  "half-metal fits better (grey_shi002) the formula is written.",
+                  "* **Glossy within 0.1.** Missed where the analytic roughness describes a highlight OMATS1 barely shows: "
+                  "weak `spe` (white_spe010/025, wood_veneer: below or near a dielectric's own 4 %), or a high `shi` whose "
+                  "unnormalised highlight is dimmer than any OMATS2 dielectric lobe of that width (grey_shi032…128). "
+                  "OMATS2 cannot make a lobe dimmer than F0 = 0.04 without spreading it, so the best image match is "
+                  "rougher (0.45–0.6) and nearly independent of `shi`. The roughest refits of 'glossy' materials (0.7–0.9: "
+                  "white_spe010, white_spe025, wood_veneer) are of materials whose OMATS1 highlight is fainter than "
+                  "any OMATS2 dielectric's; a strong glossy white (white_spe075/100, tight_highlight) stays glossy.",
+                  "* **Metals.** With the close-ups auto-exposed, chrome, polished chrome, gold, brass, copper, steel and "
+                  "aluminium refit as metals at the analytic roughness ± 0.1. black_chrome (`spe` 0.21 linear over a "
+                  "black diffuse) fits better as a black glossy dielectric (r 0.24): its 21 % mirror looks, in these "
+                  "views, like a dielectric's Fresnel reflection.",
+                  "* **Export.** For every written OMATS2 material the fitted OMATS1 keys render closer to it than "
+                  "`omats1_from_omats2`'s (spe = F0 is far too faint for a Phong highlight; reflection = 1 - roughness "
+                  "is too strong for rough ones), so the fitted keys are the ones a `convert`/`fit` report would name.",
+                  ""]
     if throughput:
         m = throughput["machine"]
         lines += ["## Throughput", "", f"Random OMATS1 materials (`make_corpus.write_random`), `omats-fit convert` end to end "
@@ -295,15 +348,19 @@ def write_markdown() -> None:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description="OMATS1 -> OMATS2 conversion benchmark")
     parser.add_argument("--throughput", type=int, metavar="N", help="materials per engine for the throughput runs")
+    parser.add_argument("--engines", nargs="*", choices=list(ENGINES), help="throughput: only these engines")
     parser.add_argument("--resume", type=int, metavar="N", help="a batch of N killed half-way and restarted")
     parser.add_argument("--report", action="store_true", help="only rewrite results_convert.md")
+    parser.add_argument("--sheet", action="store_true", help="redraw the contact sheet from the saved corpus results")
     parser.add_argument("--only", nargs="*", metavar="NAME", help="corpus materials to run (default: all)")
     args = parser.parse_args(argv)
     if args.throughput:
-        run_throughput(args.throughput)
+        run_throughput(args.throughput, args.engines)
     if args.resume:
         run_resume(args.resume)
-    if not (args.throughput or args.resume or args.report):
+    if args.sheet:
+        redraw_sheet()
+    if not (args.throughput or args.resume or args.report or args.sheet):
         run_corpus(args.only)
     write_markdown()
 

@@ -381,9 +381,16 @@ def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
     return best_gain(_objective(renderer, targets, values), renderer.render())[1]
 
 
-def omats2_renders(rig: Rig, values: dict) -> list[np.ndarray]:
-    """Every view of OMATS2 ``values``, rendered as :func:`image_error` does."""
-    return rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES).render()
+def omats2_renders(rig: Rig, values: dict, targets: Sequence | None = None) -> list[np.ndarray]:
+    """Every view of OMATS2 ``values``, rendered as :func:`image_error` does;
+    with ``targets``, the auto-exposed views at their best gain, as compared."""
+    renderer = rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES)
+    renderer.set(values)
+    images = renderer.render()
+    if targets is None:
+        return images
+    gain, _ = best_gain(_objective(renderer, targets, values), images)
+    return [img * gain if t.fit_gain else img for img, t in zip(images, targets)]
 
 
 def project_base(objective, values: dict):
@@ -598,7 +605,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
         notes.append("transparency is carried over unchanged (alpha blending in both models); the opaque look was fitted")
     renders = {}
     if keep_renders:
-        renders = {"omats1": [t.image for t in targets], "analytic": omats2_renders(r, a_values), "refit": omats2_renders(r, candidates[best])}
+        renders = {"omats1": [t.image for t in targets], "analytic": omats2_renders(r, a_values, targets), "refit": omats2_renders(r, candidates[best], targets)}
     return Conversion(
         material=written, method=method, refit_error=refit_error, analytic_error=errors["analytic"], refit=refit,
         analytic=analytic, errors=errors, notes=notes, time_s=time.perf_counter() - t0, renders=renders,
