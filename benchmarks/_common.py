@@ -54,15 +54,21 @@ def median(xs):
     return statistics.median(xs) if xs else None
 
 
+def _results_dir(section: str) -> Path:
+    """Quick runs' results stay out of the repository (``out/``)."""
+    return WORK / "results" if section.endswith("_quick") else RESULTS
+
+
 def save(section: str, data: dict) -> Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{section}.json"
+    directory = _results_dir(section)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{section}.json"
     path.write_text(json.dumps(data, indent=1, default=_jsonable) + "\n")
     return path
 
 
 def load(section: str) -> dict | None:
-    path = RESULTS / f"{section}.json"
+    path = _results_dir(section) / f"{section}.json"
     return json.loads(path.read_text()) if path.is_file() else None
 
 

@@ -71,6 +71,9 @@ def document(sections: dict, plots_dir, quick: bool = False) -> str:
     head = headline(sections)
     if head:
         lines += ["## Headline", ""] + [f"* {h}" for h in head] + [""]
+    notes = C.ROOT / "benchmarks" / "notes.md"
+    if notes.is_file() and not quick:  # findings written by hand after a full run
+        lines += [notes.read_text().rstrip(), ""]
     for name, module in MODULES.items():
         data = sections.get(name)
         if not data:

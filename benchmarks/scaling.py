@@ -314,7 +314,14 @@ def markdown(data: dict, plots: list) -> str:
             lines.append(row(label, k, v))
     for k, v in data["parameters"].items():
         lines.append(row("free parameters", f"{v['count']} ({', '.join(v['names'])})", v))
+    def top_total(pts):
+        vals = [v for v in pts.values() if v["pixels"] and v["time_s"]]
+        return exponent([v["pixels"] for v in vals[-2:]], [v["time_s"] for v in vals[-2:]])
+
     lines += [
+        "",
+        f"Whole fit between the two largest sizes: {_e(top_total(data['resolution']))} (resolution), "
+        f"{_e(top_total(data['photos']))} (photos).",
         "",
         f"Fitted exponents (log-log slope of seconds per step against pixels): resolution series {_e(e['resolution_step'])} "
         f"over {min(s['resolutions'])}-{max(s['resolutions'])} px ({_e(e['resolution_step_top'])} between the two largest; the "
@@ -331,5 +338,14 @@ def markdown(data: dict, plots: list) -> str:
         total = p["total_s"]
         top = "; ".join(f"{k} {v:.1f} s ({100 * v / total:.0f} %)" for k, v in list(p["categories"].items())[:4])
         lines.append(f"* {name}, {total:.1f} s: {top}.")
+    tops = {}
+    for name, p in data["profiles"].items():
+        k, v = next(iter(p["categories"].items()))
+        tops[name] = (k, 100 * v / p["total_s"])
+    if tops:
+        lines += ["", "**What dominates:** " + "; ".join(f"{name}: {k.split(' (')[0]} ({share:.0f} %)" for name, (k, share) in tops.items())
+                  + ". The time per step grows more slowly than the pixels where fixed per-call costs (kernel launches, "
+                  "Python per view and per parameter, the JAX step) are a large part of a step; the exponent between the two "
+                  "largest sizes shows the trend once the pixels dominate."]
     lines += ["", f"Plot: `{plots[0].relative_to(C.ROOT)}`." if plots else ""]
     return "\n".join(lines) + "\n"

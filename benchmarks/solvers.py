@@ -50,7 +50,6 @@ def one_fit(capture, truth: dict, solver: str, resolution: int, *, renderer: str
         "renderer": result.renderer,
         "time_s": total,
         "curve": curve,
-        "trace": [(e["time_s"], e["loss"], e.get("phase", "")) for e in trace],
         "reach": {str(t): C.time_to(curve, t) for t in THRESHOLDS},
         "final_error": curve[-1][1],
         "best_error": min(e for _, e, _ in curve),
