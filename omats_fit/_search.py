@@ -28,7 +28,7 @@ METALLIC_LEVELS = (0.0, 0.5, 1.0)
 #: (alpha = roughness^2) changes fastest.
 ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
 #: (clearcoat, clearcoat_roughness) levels tried on the best core points.
-COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.3), (0.3, 0.1))
+COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1))
 #: (sheen, sheen_roughness) levels, with a white sheen colour.
 SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5))
 #: Core points of each kind (metal, dielectric) on which the optional lobes
