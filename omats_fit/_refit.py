@@ -473,6 +473,7 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
         atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
     )
     fitted, _ = objective.packing.unpack(result.theta)
+    fitted = {k: v for k, v in fitted.items() if k in objective.free}  # held ones keep their exact values
     return {**values, **fitted}, result.loss, result.steps
 
 
