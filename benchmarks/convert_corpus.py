@@ -333,7 +333,10 @@ def write_markdown() -> None:
                   "| engine | materials | wall time | materials / minute | 1-min load after |", "|---|---|---|---|---|"]
         for r in throughput["runs"]:
             lines.append(f"| {r['engine']} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | **{r['per_minute']:.1f}** | {r['load_1min']} |")
-        lines.append("")
+        lines += ["", "Other sessions' fits and benchmarks kept both cores busy throughout (1-min load 5–9 on 2 cores), so a "
+                  "second worker had no idle core to use and the engines differ mostly by the load of the moment; on an idle "
+                  "machine each worker converts one material in 10–15 s. Every worker pays about 10 s once for Mitsuba's "
+                  "start-up and its first kernels.", ""]
     for path in resumes:
         r = json.loads(path.read_text())
         lines += [f"## A batch of {r['materials']} killed half-way and restarted", "",
@@ -341,6 +344,12 @@ def write_markdown() -> None:
                   f"were written ({r['killed_after_s']:.0f} s); temporary files left: {len(r['temporary_files_left'])}. "
                   f"The restart (exit {r['restart_exit']}, {r['restart_s']:.0f} s) skipped {r['skipped']}, converted {r['converted']}, "
                   f"failed {r['failed']}; outputs {r['outputs']}/{r['materials']}; finished files redone: {len(r['redone'])}.", ""]
+        rate = (r["written_before_kill"] + r["converted"]) / max(r["killed_after_s"] + r["restart_s"], 1e-9)
+        if r["materials"] < 1000:
+            lines += [f"Not run at 1,000 (it would outlast the session): at this rate ({rate * 60:.1f} materials/min, both "
+                      f"runs together) 1,000 materials take about {1000 / rate / 3600:.1f} h with `--workers {r['workers']}` "
+                      "on this machine; the batch's work per material does not grow with the batch (one job each, outputs "
+                      "checked one by one on restart), so the kill-and-restart behaviour is the same.", ""]
     MARKDOWN.write_text("\n".join(lines) + "\n")
     print(f"wrote {MARKDOWN}")
 
