@@ -130,8 +130,9 @@ def test_seeded_round_trip_is_within_tolerance_or_says_why(seed, photo, tmp_path
 
 # ---- Stiff and extreme cases (issue 11) ------------------------------------------------
 
-#: Cases that fail today, with what goes wrong (BENCHMARKS.md section 3): the
-#: test documents the bug and passes once it is fixed.
+#: Cases that fail today, with what goes wrong (BENCHMARKS.md section 3, at
+#: 96 px and 512 spp; at this test's 48 px some pass): the test documents the
+#: bug and passes once it is fixed.
 KNOWN = {
     "sheen 1 on black": "a grey metal of roughness 1 under sheen fits as well as sheen on black, reported as ok "
                         "with base_color constrained (an ambiguity the verdict does not state)",
