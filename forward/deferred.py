@@ -203,14 +203,15 @@ class DeferredRenderer(ViewRenderer):
             covered = _pixel_sum(dr.select(g.on_sample, mi.Color3f(1.0), 0.0), g.pixel, n_pixels)[:, 0] / k2
 
             parts = [self._light_lanes(scene, g.hits, emitter, seed + 104729 * j) for j, emitter in enumerate(scene.emitters())]
-            parts = [p for p in parts if p is not None]
+            parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
             if parts:
                 hit = _concat([p[0] for p in parts])
                 wo = _concat([p[1] for p in parts])
                 factor = _concat([p[2] for p in parts])
             else:
                 hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
-            factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
+            if dr.width(hit) > 0:
+                factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
             lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
             if mask is not None:  # the G-buffer may hold other views' pixels too
                 hit, wo, factor = _keep(hit, wo, dr.select(dr.gather(mi.Bool, mi.Bool(np.ravel(mask)), lane_pixel), factor, 0.0))
@@ -383,10 +384,10 @@ def _merge(views: list[_Lanes]) -> _Merged:
     pixel_offset = np.cumsum([0] + [v.n_pixels for v in views])
     merged = _Merged(
         si=unique[0] if len(unique) == 1 else _concat_struct(unique, mi.SurfaceInteraction3f),
-        hit=_concat([v.hit + offsets[id(v.si)] for v in views]),
+        hit=mi.UInt32(np.concatenate([np.array(v.hit, np.uint32) + offsets[id(v.si)] for v in views]).astype(np.uint32)),
         wo=_concat([v.wo for v in views]),
         factor=_concat([v.factor for v in views]),
-        pixel=_concat([v.pixel + int(o) for v, o in zip(views, pixel_offset)]),
+        pixel=mi.UInt32(np.concatenate([np.array(v.pixel, np.uint32) + int(o) for v, o in zip(views, pixel_offset)]).astype(np.uint32)),
         n_pixels=int(pixel_offset[-1]),
     )
     dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)

@@ -247,3 +247,17 @@ def test_masked_pixels_alone_match_the_whole_images(variant):
         assert np.abs(p).max() > 0
     for mask, p in zip(masks, renderer.render_pixels()):
         assert p.shape == (mask.sum(), 3)
+
+
+def test_a_light_that_reaches_no_visible_hit_renders_black(variant):
+    """A light behind the sample, in a view of its own: no lanes, no crash."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+    from forward.rig import Light
+
+    behind = (Light("point", position=(0.0, 5.0, 0.0), intensity=(5.0,) * 3),)
+    views = [View(_camera(size=16), behind), View(_camera(size=16), _lights("point"))]
+    renderer = DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES))
+    dark, lit = renderer.render()
+    assert dark.sum() == 0.0 and lit.sum() > 0.0
+    assert all(np.all(np.isfinite(j)) for j in renderer.jacobian(["roughness"])[1])
