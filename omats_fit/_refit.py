@@ -185,37 +185,6 @@ def omats1_values(m: Material, *, opaque: bool = False) -> dict:
     }
 
 
-def omats1_renders(values: dict, rig: Rig, *, n_light_samples: int = REFERENCE_LIGHT_SAMPLES) -> list[np.ndarray]:
-    """Every view of the ``omats1`` plugin with ``values``: the BSDF's
-    diffuse and Phong lobes by deferred shading, plus its mirror lobe."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import omats1_bsdf
-
-    images = DeferredRenderer(
-        rig.sample, list(rig.views), omats1_bsdf(values), n_light_samples=n_light_samples,
-        pixel_masks=[w > 0 for w in rig.weights],
-    ).render()
-    weight = np.asarray(values["spe"], float) * values["reflection"] * (1.0 - values.get("tra", 0.0))
-    return [image + mirror * weight for image, mirror in zip(images, mirror_images(rig))]
-
-
-def targets_of(images: Sequence[np.ndarray], rig: Rig) -> list:
-    """The fit's targets: each view's image with its silhouette weight."""
-    from ._targets import Target
-
-    gains = rig.fit_gain or (False,) * len(rig.views)
-    return [
-        Target(name, view, np.asarray(image), weight, fit_gain=gain)
-        for name, view, image, weight, gain in zip(rig.names, rig.views, images, rig.weights, gains)
-    ]
-
-
-def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list]:
-    """The rig's sample and, per view, the (opaque) OMATS1 render of ``m`` as a target."""
-    r = load_rig(Path(rig))
-    return r.sample, targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
-
-
 # ---- Renders of the rig, anchored -----------------------------------------------
 
 
