@@ -9,10 +9,13 @@ bounced once: every pixel is the mean over its subpixels of
    of every pixel (the film's box filter), intersected with the scene; the
    hits on the sample keep their ``SurfaceInteraction`` (position, shading
    frame, uv for texture maps). Rays that miss or hit a light keep the
-   radiance they see, which is constant: the *background*.
+   radiance they see, which is constant: the *background*. Pixels where a
+   light's mirror reflection falls (*highlight pixels*) are shaded at
+   ``HIGHLIGHT_FACTOR`` times as many positions per side instead: a lobe
+   narrower than a pixel would alias at k x k fixed positions.
 2. **Per light, once**: point, spot and directional lights are exact (one
    sample). Area, constant and envmap lights get ``n_light_samples`` fixed
-   directions per hit, half from the emitter's ``sample_direction`` and half
+   directions per pixel, shared among its subpixels' hits, half from the emitter's ``sample_direction`` and half
    from the BSDF's ``sample`` at the starting values, weighted by the
    balance heuristic (``1 / (N_e p_e + N_b p_b)``, both densities frozen at
    that time): a quadrature that stays unbiased for any material values and
@@ -36,6 +39,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+from skimage.morphology import dilation, footprint_rectangle
 
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
@@ -43,11 +47,18 @@ from .rig import Sample
 #: Subpixels per pixel side: 2 x 2 positions per pixel resolve silhouettes and
 #: the box filter as well as the fit needs (edge pixels carry no weight).
 DEFAULT_SUBPIXELS = 2
-#: Directions per hit for each area, constant or envmap light (half from the
-#: emitter, half from the BSDF).
+#: Directions per pixel for each area, constant or envmap light (half from
+#: the emitter, half from the BSDF), shared among its subpixels' hits: the
+#: subpixels resolve the box filter, and the quadrature's error depends on the
+#: directions per pixel, so more subpixels need not cost more lanes.
 DEFAULT_LIGHT_SAMPLES = 128
 #: Lights that need no quadrature: one sample gives their exact contribution.
 _DELTA_LIGHTS = ("point", "spot", "directional")
+#: Highlight pixels get this many times the subpixels per side. A clear coat
+#: or a polished metal has a highlight smaller than a pixel, and k x k fixed
+#: positions either miss it or hit its peak: on a coat of roughness 0.054 at
+#: 128 px the fit returned clearcoat 0.71 for 0.92 at k = 2 (0.92 at k = 8).
+HIGHLIGHT_FACTOR = 8
 
 
 @dataclass
@@ -67,21 +78,36 @@ class _GBuffer:
 
 
 @dataclass
-class _Lanes:
-    """What one view's shading needs, fixed for the fit: per (hit, light
-    direction) lane, the hit it belongs to, the direction in the hit's local
-    frame, and the factor ``L visibility / q`` the BSDF value is multiplied
-    by; per hit, the pixel it lands in."""
+class _Part:
+    """Fixed light samples on one set of hits: per (hit, light direction)
+    lane, the hit it belongs to, the direction in the hit's local frame, the
+    factor ``L visibility / q`` the BSDF value is multiplied by (the
+    subpixel's share of its pixel included), and the pixel it lands in."""
 
-    si: mi.SurfaceInteraction3f  # one per hit; shared by views that see the sample alike
+    si: mi.SurfaceInteraction3f  # one per hit
     hit: mi.UInt32  # per lane: index into ``si``
     wo: mi.Vector3f  # per lane, local frame
     factor: mi.Color3f  # per lane
     pixel: mi.UInt32  # per lane: index of the pixel
+
+
+@dataclass
+class _Lanes:
+    """What one view's shading needs, fixed for the fit: its lanes on the
+    G-buffer (shared by views that see the sample alike) and on its own
+    highlight pixels' hits."""
+
+    parts: list[_Part]
     n_pixels: int
     shape: tuple[int, int]  # (height, width) of the rendered window
     background: np.ndarray  # (height, width, 3): what misses and lights add
     coverage: np.ndarray  # (height, width): fraction of subpixels on the sample
+    highlights: np.ndarray  # (height, width) bool: shaded at more subpixels
+
+    @property
+    def si(self) -> mi.SurfaceInteraction3f:
+        """The G-buffer's hits."""
+        return self.parts[0].si
 
 
 class DeferredRenderer(ViewRenderer):
@@ -98,8 +124,12 @@ class DeferredRenderer(ViewRenderer):
         the BSDF half of each area or environment light's samples is drawn.
     subpixels : int
         k: k x k fixed, stratified ray positions per pixel.
+    highlight_factor : int
+        Highlight pixels get ``highlight_factor * k`` positions per side
+        (1: none are treated apart).
     n_light_samples : int
-        Directions per hit for each area, constant or envmap light.
+        Directions per pixel for each area, constant or envmap light (at
+        least 2 per hit).
     seed : int
         Seed of those directions.
     pixel_masks : sequence of bool arrays (height, width), optional
@@ -114,12 +144,14 @@ class DeferredRenderer(ViewRenderer):
         bsdf: dict,
         *,
         subpixels: int = DEFAULT_SUBPIXELS,
+        highlight_factor: int = HIGHLIGHT_FACTOR,
         n_light_samples: int = DEFAULT_LIGHT_SAMPLES,
         seed: int = 0,
         pixel_masks: Sequence[np.ndarray] | None = None,
     ):
         super().__init__(sample, views, bsdf, max_depth=2)
         self.subpixels = int(subpixels)
+        self.highlight_subpixels = max(1, int(highlight_factor)) * self.subpixels
         self.n_light_samples = max(2, int(n_light_samples) // 2 * 2)
         masks = [None] * len(self.views) if pixel_masks is None else list(pixel_masks)
         # Views with the same camera and window (a light stage: one camera, a
@@ -132,7 +164,7 @@ class DeferredRenderer(ViewRenderer):
                 unions[key] = None
             else:
                 unions[key] = np.asarray(mask, bool) | unions.get(key, False)
-        gbuffers = {key: self._gbuffer(scenes[key], union) for key, union in unions.items()}
+        gbuffers = {key: self._gbuffer(scenes[key], self.subpixels, mask=union) for key, union in unions.items()}
         self.lanes = [
             self._prepare(scene, gbuffers[(view.camera, view.crop)], mask, seed + 7919 * i)
             for i, (scene, view, mask) in enumerate(zip(self.scenes, self.views, masks))
@@ -148,22 +180,24 @@ class DeferredRenderer(ViewRenderer):
 
     @property
     def n_hits(self) -> int:
-        """Sample hits over all views (the size of the G-buffer)."""
-        return sum(dr.width(lanes.si) for lanes in self.lanes)
+        """Sample hits over all views (the G-buffers and the highlight pixels)."""
+        unique = {id(part.si): part.si for lanes in self.lanes for part in lanes.parts}
+        return sum(dr.width(si) for si in unique.values())
 
     # ---- Construction: the G-buffer and the fixed light samples ----
 
-    def _camera_rays(self, scene: mi.Scene):
+    def _camera_rays(self, scene: mi.Scene, k: int, pixels: np.ndarray | None = None):
         """Rays through k x k stratified positions of every pixel of the film's
-        window, ordered pixel-major, as ``ADIntegrator.sample_rays`` maps them."""
+        window (or of the flat indices ``pixels``), ordered pixel-major, as
+        ``ADIntegrator.sample_rays`` maps them."""
         sensor = scene.sensors()[0]
         film = sensor.film()
         width, height = (int(v) for v in film.crop_size())
-        k = self.subpixels
-        n = width * height * k * k
+        n = (width * height if pixels is None else len(pixels)) * k * k
         idx = dr.arange(mi.UInt32, n)
-        pixel = idx // (k * k)
-        sub = idx - pixel * (k * k)
+        slot = idx // (k * k)
+        pixel = slot if pixels is None else dr.gather(mi.UInt32, mi.UInt32(np.asarray(pixels, np.uint32)), slot)
+        sub = idx - slot * (k * k)
         pos = mi.Vector2f(mi.Float(pixel % width), mi.Float(pixel // width))
         offset = (mi.Vector2f(mi.Float(sub % k), mi.Float(sub // k)) + 0.5) / k
         # Film coordinates relative to the window, as the sensor expects them.
@@ -173,10 +207,11 @@ class DeferredRenderer(ViewRenderer):
         )
         return ray, weight, pixel, (height, width)
 
-    def _gbuffer(self, scene: mi.Scene, mask: np.ndarray | None) -> _GBuffer:
-        """Camera rays, where they hit the sample, and those hits."""
+    def _gbuffer(self, scene: mi.Scene, k: int, *, mask: np.ndarray | None = None, pixels: np.ndarray | None = None) -> _GBuffer:
+        """Camera rays at k x k positions per pixel (of the window, or of the
+        flat indices ``pixels``), where they hit the sample, and those hits."""
         with dr.suspend_grad():
-            ray, weight, pixel, shape = self._camera_rays(scene)
+            ray, weight, pixel, shape = self._camera_rays(scene, k, pixels)
             si = scene.ray_intersect(ray)
             on_sample = si.is_valid() & ~si.shape.is_emitter()
             if mask is not None:
@@ -192,7 +227,7 @@ class DeferredRenderer(ViewRenderer):
 
     def _prepare(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None, seed: int) -> _Lanes:
         """One view's fixed light samples on the hits of its G-buffer that lie
-        in its ``mask``."""
+        in its ``mask``, and on its highlight pixels' own hits."""
         with dr.suspend_grad():
             n_pixels = g.shape[0] * g.shape[1]
             k2 = self.subpixels**2
@@ -201,42 +236,57 @@ class DeferredRenderer(ViewRenderer):
             seen = dr.select(g.on_sample, 0.0, g.si.emitter(scene).eval(g.si, ~g.on_sample) * g.weight)
             background = _pixel_sum(seen, g.pixel, n_pixels) / k2
             covered = _pixel_sum(dr.select(g.on_sample, mi.Color3f(1.0), 0.0), g.pixel, n_pixels)[:, 0] / k2
-
-            parts = [self._light_lanes(scene, g.hits, emitter, seed + 104729 * j) for j, emitter in enumerate(scene.emitters())]
-            parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
-            if parts:
-                hit = _concat([p[0] for p in parts])
-                wo = _concat([p[1] for p in parts])
-                factor = _concat([p[2] for p in parts])
-            else:
-                hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
-            if dr.width(hit) > 0:
-                factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
-            lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
-            if mask is not None:  # the G-buffer may hold other views' pixels too
-                hit, wo, factor = _keep(hit, wo, dr.select(dr.gather(mi.Bool, mi.Bool(np.ravel(mask)), lane_pixel), factor, 0.0))
-                lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
-            dr.eval(hit, wo, factor, lane_pixel)
+            shaded = np.ones(n_pixels, bool) if mask is None else np.ravel(mask).astype(bool)
+            highlights = np.zeros(n_pixels, bool)
+            if self.highlight_subpixels > self.subpixels:
+                highlights = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6))
+            parts = [self._light_samples(scene, g, shaded & ~highlights, seed, k2)]
+            if highlights.any():
+                k = self.highlight_subpixels
+                fine = self._gbuffer(scene, k, pixels=np.flatnonzero(highlights))
+                parts.append(self._light_samples(scene, fine, None, seed + 1, k * k))
         return _Lanes(
-            si=g.hits, hit=hit, wo=wo, factor=factor, pixel=lane_pixel, n_pixels=n_pixels, shape=g.shape,
-            background=background.reshape(*g.shape, 3), coverage=covered.reshape(g.shape),
+            parts=parts, n_pixels=n_pixels, shape=g.shape, background=background.reshape(*g.shape, 3),
+            coverage=covered.reshape(g.shape), highlights=highlights.reshape(g.shape),
         )
 
-    def _light_lanes(self, scene: mi.Scene, hits: mi.SurfaceInteraction3f, emitter: mi.Emitter, seed: int):
-        """``(hit, wo_local, factor)`` of one light's fixed samples for every hit."""
+    def _light_samples(self, scene: mi.Scene, g: _GBuffer, keep: np.ndarray | None, seed: int, k2: int) -> _Part:
+        """Every light's fixed samples on the hits of ``g`` whose pixel is in
+        ``keep`` (flat bool; None: all), each subpixel ``1 / k2`` of its pixel."""
+        per_hit = max(2, round(self.n_light_samples / k2 / 2) * 2)
+        parts = [self._light_lanes(scene, g.hits, emitter, seed + 104729 * j, per_hit) for j, emitter in enumerate(scene.emitters())]
+        parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
+        if parts:
+            hit = _concat([p[0] for p in parts])
+            wo = _concat([p[1] for p in parts])
+            factor = _concat([p[2] for p in parts])
+        else:
+            hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
+        if dr.width(hit) > 0:
+            factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
+        lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
+        if keep is not None and not keep.all() and dr.width(hit) > 0:  # other views' pixels, highlight pixels
+            hit, wo, factor = _keep(hit, wo, dr.select(dr.gather(mi.Bool, mi.Bool(keep), lane_pixel), factor, 0.0))
+            lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
+        dr.eval(hit, wo, factor, lane_pixel)
+        return _Part(g.hits, hit, wo, factor, lane_pixel)
+
+    def _light_lanes(self, scene: mi.Scene, hits: mi.SurfaceInteraction3f, emitter: mi.Emitter, seed: int, per_hit: int):
+        """``(hit, wo_local, factor)`` of one light's fixed samples for every
+        hit (``per_hit`` of them where the light needs a quadrature)."""
         n_hits = dr.width(hits)
         if n_hits == 0:
             return None
         if emitter.is_environment() or not _is_delta(emitter):
-            return self._quadrature_lanes(scene, hits, emitter, seed)
+            return self._quadrature_lanes(scene, hits, emitter, seed, per_hit)
         hit = dr.arange(mi.UInt32, n_hits)
         ds, radiance = emitter.sample_direction(hits, mi.Point2f(0.5), True)  # L / pdf, exact for delta lights
         visible = ~scene.ray_test(hits.spawn_ray_to(ds.p))
         factor = dr.select(visible & (ds.pdf > 0), radiance, 0.0)
         return _keep(hit, hits.to_local(ds.d), factor)
 
-    def _quadrature_lanes(self, scene, hits, emitter, seed: int):
-        n_hits, half = dr.width(hits), self.n_light_samples // 2
+    def _quadrature_lanes(self, scene, hits, emitter, seed: int, per_hit: int):
+        n_hits, half = dr.width(hits), per_hit // 2
         hit = dr.arange(mi.UInt32, n_hits * half) // half
         si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
         sampler = mi.load_dict({"type": "independent"})
@@ -372,23 +422,23 @@ class _Merged:
 
 
 def _merge(views: list[_Lanes]) -> _Merged:
-    if len(views) == 1:
-        v = views[0]
-        return _Merged(v.si, v.hit, v.wo, v.factor, v.pixel, v.n_pixels)
+    parts = [(part, offset) for v, offset in zip(views, np.cumsum([0] + [v.n_pixels for v in views])) for part in v.parts]
+    if len(parts) == 1:
+        p = parts[0][0]
+        return _Merged(p.si, p.hit, p.wo, p.factor, p.pixel, views[0].n_pixels)
     unique, offsets, start = [], {}, 0
-    for v in views:
-        if id(v.si) not in offsets:
-            offsets[id(v.si)] = start
-            unique.append(v.si)
-            start += dr.width(v.si)
-    pixel_offset = np.cumsum([0] + [v.n_pixels for v in views])
+    for part, _ in parts:
+        if id(part.si) not in offsets:
+            offsets[id(part.si)] = start
+            unique.append(part.si)
+            start += dr.width(part.si)
     merged = _Merged(
         si=unique[0] if len(unique) == 1 else _concat_struct(unique, mi.SurfaceInteraction3f),
-        hit=mi.UInt32(np.concatenate([np.array(v.hit, np.uint32) + offsets[id(v.si)] for v in views]).astype(np.uint32)),
-        wo=_concat([v.wo for v in views]),
-        factor=_concat([v.factor for v in views]),
-        pixel=mi.UInt32(np.concatenate([np.array(v.pixel, np.uint32) + int(o) for v, o in zip(views, pixel_offset)]).astype(np.uint32)),
-        n_pixels=int(pixel_offset[-1]),
+        hit=mi.UInt32(np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts]).astype(np.uint32)),
+        wo=_concat([p.wo for p, _ in parts]),
+        factor=_concat([p.factor for p, _ in parts]),
+        pixel=mi.UInt32(np.concatenate([np.array(p.pixel, np.uint32) + int(o) for p, o in parts]).astype(np.uint32)),
+        n_pixels=int(sum(v.n_pixels for v in views)),
     )
     dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)
     return merged
@@ -405,6 +455,43 @@ def _concat_struct(items: list, cls):
         elif field_type is not mi.ShapePtr and dr.size_v(field_type) != 0:
             setattr(out, name, _concat(values))
     return out
+
+
+def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> np.ndarray:
+    """Flat bool: the ``candidates`` pixels in or next to one where a light's
+    mirror reflection falls, i.e. where the angle between the shading normal
+    and the half vector (towards the light's centre) comes within one pixel's
+    change of it of 0. Environment lights have no such spot and are left out."""
+    height, width = g.shape
+    n_pixels = height * width
+    flagged = np.zeros(n_pixels, bool)
+    if dr.width(g.hits) == 0:
+        return flagged
+    pixel = np.asarray(g.hit_pixel)
+    count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
+    for emitter in scene.emitters():
+        if emitter.is_environment():
+            continue
+        ds, _ = emitter.sample_direction(g.hits, mi.Point2f(0.5), True)
+        half = dr.normalize(g.hits.to_local(ds.d) + g.hits.wi)
+        angle = np.arccos(np.clip(np.array(half.z, np.float64), -1.0, 1.0))
+        mean = np.where(candidates, np.bincount(pixel, angle, n_pixels) / count, np.nan).reshape(height, width)
+        with np.errstate(invalid="ignore"):
+            flagged |= (mean <= _steepest_step(mean)).ravel()
+    return dilation(flagged.reshape(height, width), footprint_rectangle((3, 3))).ravel() & candidates
+
+
+def _steepest_step(image: np.ndarray) -> np.ndarray:
+    """Per pixel, the largest change to a neighbour (NaN neighbours ignored)."""
+    step = np.zeros_like(image)
+    for axis in (0, 1):
+        d = np.abs(np.diff(image, axis=axis))
+        pad = [(0, 0), (0, 0)]
+        before, after = list(pad), list(pad)
+        before[axis], after[axis] = (1, 0), (0, 1)
+        larger = np.fmax(np.pad(d, before, constant_values=np.nan), np.pad(d, after, constant_values=np.nan))
+        step = np.hypot(step, np.nan_to_num(larger))
+    return step
 
 
 def _is_delta(emitter: mi.Emitter) -> bool:

@@ -21,6 +21,11 @@ from ._targets import Target
 SEARCH_PIXELS = 6_000
 #: Pixels the local solve compares.
 SOLVE_PIXELS = 50_000
+#: Directions per pixel of area and environment lights in the search (the
+#: solve and the report use the renderer's default): the search ranks about
+#: 360 points, each shaded twice, and under an environment a pixel is as many
+#: lanes as it has directions.
+SEARCH_LIGHT_SAMPLES = 32
 
 
 def subsample(targets: Sequence[Target], budget: int) -> list[Target]:

@@ -34,11 +34,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from forward.deferred import DeferredRenderer
+from forward.deferred import DEFAULT_LIGHT_SAMPLES, DeferredRenderer
 from forward.render import ViewRenderer, omats2_bsdf
 
 from ._adam import ADAM_STEPS, adam_solve
-from ._budget import SEARCH_PIXELS, SOLVE_PIXELS, subsample
+from ._budget import SEARCH_LIGHT_SAMPLES, SEARCH_PIXELS, SOLVE_PIXELS, subsample
 from ._color import linear_to_srgb
 from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
@@ -77,6 +77,11 @@ SOLVER_RTOL, SOLVER_ATOL = 1e-5, 1e-10
 #: less time left, the fit keeps the search's answer (and says so) rather than
 #: overrun its time limit.
 COMPILE_S = 4.0
+#: Grid values of roughness and of the lobes' parameters are moved this far
+#: inside [0, 1] before the local solve: at a bound the interval transform is
+#: flat, and a solve started there stays (a coat of 0.92 started at the grid's
+#: 1.0 ended at 1.0, though 0.92 fit better).
+START_MARGIN = 0.02
 #: Also stop when 3 steps together gained less than this fraction of the loss:
 #: Levenberg-Marquardt's own test can keep rejecting ever smaller steps.
 STALL = (3, 1e-6)
@@ -246,13 +251,16 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str]) -> li
     """The best candidate, and the best of the other kind (metal or
     dielectric) when metallic is free and it is within
     :data:`OTHER_KIND_RATIO`; each with the entering lobes at their best grid
-    values."""
+    values, and :data:`START_MARGIN` inside the bounds."""
     def with_lobes(c: Candidate) -> Candidate:
         values = dict(c.values)
         for lobe in lobes:
             best = next((b for b in candidates if b.values.get(lobe, 0.0) > 0.0), None)
             if values.get(lobe, 0.0) <= 0.0 and best is not None:
                 values.update({n: best.values[n] for n in LOBES[lobe]})
+        for name in ["roughness"] + [n for lobe in lobes for n in LOBES[lobe]]:
+            inside = np.clip(values[name], START_MARGIN, 1.0 - START_MARGIN)
+            values[name] = tuple(float(v) for v in inside) if np.ndim(inside) else float(inside)
         return replace(c, values=values)
 
     first = candidates[0]
@@ -497,13 +505,15 @@ def choose_renderer(sample, options: FitOptions) -> tuple[str, str]:
     return "deferred", "the sample receives light from the rig only (no interreflection): shaded directly, deterministic"
 
 
-def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict, subpixels: int = 2):
+def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict, subpixels: int = 2,
+                  light_samples: int = DEFAULT_LIGHT_SAMPLES):
     """The renderer of the targets' views; deferred shading shades only the
-    pixels the targets weigh, at ``subpixels`` x ``subpixels`` rays each."""
+    pixels the targets weigh, at ``subpixels`` x ``subpixels`` rays each, with
+    ``light_samples`` directions per pixel for area and environment lights."""
     views = [t.view for t in targets]
     if kind == "deferred":
         masks = [t.weight > 0 for t in targets]
-        return DeferredRenderer(sample, views, omats2_bsdf(values), pixel_masks=masks, subpixels=subpixels)
+        return DeferredRenderer(sample, views, omats2_bsdf(values), pixel_masks=masks, subpixels=subpixels, n_light_samples=light_samples)
     # Light that bounced off the sample once more, where it reflects onto itself.
     return ViewRenderer(sample, views, omats2_bsdf(values), max_depth=4 if sample.interreflection else 2)
 
@@ -513,11 +523,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     free, lobes, start, left_out = plan(options)
     kind, why = choose_renderer(sample, options)
 
-    def stage(subset, subpixels=options.subpixels):
-        return make_renderer(kind, sample, subset, start, subpixels), subset
+    def stage(subset, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
+        return make_renderer(kind, sample, subset, start, subpixels, light_samples), subset
 
-    # One ray per pixel is enough to rank the basins.
-    run = _Run(*stage(subsample(targets, SEARCH_PIXELS), 1), options, progress)
+    # One ray per pixel, and a coarser quadrature, are enough to rank the basins.
+    run = _Run(*stage(subsample(targets, SEARCH_PIXELS), 1, SEARCH_LIGHT_SAMPLES), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
     solve_targets = subsample(targets, SOLVE_PIXELS)

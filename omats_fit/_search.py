@@ -27,14 +27,10 @@ METALLIC_LEVELS = (0.0, 0.5, 1.0)
 #: Perceptual roughness levels, finer near 0, where a highlight's width
 #: (alpha = roughness^2) changes fastest.
 ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
-#: (clearcoat, clearcoat_roughness) levels tried on the best core points.
-COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1))
+#: (clearcoat, clearcoat_roughness) levels of the lobe grid.
+COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1))
 #: (sheen, sheen_roughness) levels, with a white sheen colour.
 SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5))
-#: Core points of each kind (metal, dielectric) on which the optional lobes
-#: are tried: a lobe may make the other kind the better answer (sheen on a
-#: black dielectric against a rough grey metal).
-LOBE_TRIALS = 2
 #: Unknown gains are kept above this, so that a base colour can be divided out.
 MIN_GAIN = 1e-6
 
@@ -103,33 +99,21 @@ def grid_search(
 ) -> list[Candidate]:
     """Every grid point's :class:`Candidate`, best first.
 
-    The core grid (metallic x roughness, where free) is searched with the
-    optional lobes off; each of ``lobes`` is then tried at its levels on the
-    best :data:`LOBE_TRIALS` core points of each kind. ``screen``: the core
-    grid has the lobes off (to weigh each against none); otherwise (``--fit``)
-    they keep their values, and the trials change only the parameters in
-    ``free``. When ``out_of_time()`` turns true,
-    the points evaluated so far are returned (at least one).
+    The grid is metallic x roughness (where free) x the optional lobes: off,
+    and each of ``lobes`` at each of its levels. Lobe and base are searched
+    together because a lobe changes which base fits best: a coat takes over
+    the sharp part of a highlight, and the base is then its rough part (or
+    the other way round); a coat can make a half metal beat a plain
+    dielectric, and sheen a black dielectric beat a rough grey metal.
+    ``screen``: "off" means the lobes' weights at 0 (to weigh each lobe
+    against none); otherwise (``--fit``) they keep their values in ``start``
+    and the levels change only the parameters in ``free``. When
+    ``out_of_time()`` turns true, the points evaluated so far are returned
+    (at least one).
     """
     off = {lobe: 0.0 for lobe in lobes if lobe in start} if screen else {}
     metallic = METALLIC_LEVELS if "metallic" in free else (start["metallic"],)
     roughness = ROUGHNESS_LEVELS if "roughness" in free else (start["roughness"],)
-    project = "base_color" in free
-
-    def evaluate(values) -> Candidate:
-        if project:
-            return project_linear(objective, values, gain)
-        return Candidate(values, gain, objective.loss_at(values, gain))
-
-    core_points = [{**start, **off, "metallic": m, "roughness": r} for m in metallic for r in roughness]
-    core = []
-    for values in core_points:
-        if core and out_of_time():
-            break
-        core.append(evaluate(values))
-    core.sort(key=lambda c: c.loss)
-    trials = []
-    metals, dielectrics = [c for c in core if c.is_metal], [c for c in core if not c.is_metal]
     levels = []
     if "clearcoat" in lobes:
         levels += [{"clearcoat": w, "clearcoat_roughness": r} for w, r in COAT_LEVELS]
@@ -137,11 +121,18 @@ def grid_search(
         levels += [{"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
     if not screen:  # held parameters keep their values
         levels = [{k: v for k, v in level.items() if k in free} for level in levels]
-    for point in metals[:LOBE_TRIALS] + dielectrics[:LOBE_TRIALS]:
-        trials += [{**point.values, **level} for level in levels if level]
-    found = list(core)
-    for values in trials:
-        if out_of_time():
-            break
-        found.append(evaluate(values))
+        levels = [dict(t) for t in dict.fromkeys(tuple(level.items()) for level in levels if level)]
+
+    def evaluate(values) -> Candidate:
+        if "base_color" in free:
+            return project_linear(objective, values, gain)
+        return Candidate(values, gain, objective.loss_at(values, gain))
+
+    found = []
+    for level in [{}, *levels]:
+        for m in metallic:
+            for r in roughness:
+                if found and out_of_time():
+                    return sorted(found, key=lambda c: c.loss)
+                found.append(evaluate({**start, **off, "metallic": m, "roughness": r, **level}))
     return sorted(found, key=lambda c: c.loss)

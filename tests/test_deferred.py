@@ -24,7 +24,7 @@ LIGHTS = {
 }
 #: Area and environment lights are a fixed quadrature: per-hit noise that
 #: averages out in sums, less so in small blocks (measured p50 0.3 %, p99 2 %
-#: per 4 x 4 block at 128 samples).
+#: per 4 x 4 block at 128 samples per hit).
 EXACT = ("point", "spot", "directional")
 
 
@@ -91,7 +91,7 @@ def test_matches_path_tracer_under_each_light(variant, lights):
     from forward.render import View, omats2_bsdf
 
     view = View(_camera(), _lights(lights))
-    deferred, image, reference = _pair(_sample("sphere"), view, omats2_bsdf(VALUES), n_light_samples=256)
+    deferred, image, reference = _pair(_sample("sphere"), view, omats2_bsdf(VALUES), n_light_samples=16 * 256)
     _compare(deferred, image, reference, block_tol=1e-2 if lights in EXACT else 3e-2)
 
 
@@ -117,6 +117,29 @@ def test_matches_path_tracer_on_a_mesh_with_shadows(variant, tmp_path):
     obj.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) + "".join(f"f {a} {b} {c}\nf {a} {c} {d}\n" for a, b, c, d in faces))
     view = View(_camera(), _lights("point"))
     _compare(*_pair(Sample("mesh", file=obj), view, omats2_bsdf(VALUES)), block_tol=1e-2)
+
+
+def test_highlights_smaller_than_a_pixel_are_supersampled(variant):
+    """A coat of roughness 0.1 at 32 px: its highlights are a fraction of a
+    pixel. Shaded at 2 x 2 positions they alias (measured 3 % to 5 % off in
+    the highlight pixels' sums); the highlight pixels' 16 x 16 positions
+    bring them within the reference's noise."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, ViewRenderer, omats2_bsdf
+
+    values = {**VALUES, "metallic": 0.0, "roughness": 0.6, "clearcoat": 1.0, "clearcoat_roughness": 0.1, "sheen": 0.0}
+    view, bsdf = View(_camera(size=32), _lights("point")), omats2_bsdf(values)
+    sharp = DeferredRenderer(_sample("sphere"), [view], bsdf, subpixels=2)
+    plain = DeferredRenderer(_sample("sphere"), [view], bsdf, subpixels=2, highlight_factor=1)
+    path = ViewRenderer(_sample("sphere"), [view], bsdf)
+    reference = np.mean([path.render(spp=1024, seed=s)[0] for s in range(8)], axis=0)
+    highlights = sharp.lanes[0].highlights
+    assert 2 * len(LIGHTS["point"]) <= highlights.sum() <= 0.1 * (sharp.lanes[0].coverage > 0.999).sum()
+    error = {
+        name: np.abs(r.render()[0][highlights].sum(axis=0) / reference[highlights].sum(axis=0) - 1).max()
+        for name, r in (("sharp", sharp), ("plain", plain))
+    }
+    assert error["sharp"] < 0.012 and error["plain"] > 0.02, error
 
 
 def test_omats1_matches_path_tracer(variant):

@@ -1,0 +1,64 @@
+"""The grid search (omats_fit/_search.py) on photos shaded by the fit's own
+model: a material on the grid must come back as the best point, exactly."""
+
+import numpy as np
+import pytest
+
+
+def _objective(truth: dict, size: int = 32):
+    """An objective whose one photo is the deferred render of ``truth``, under
+    three point lights (the fit's start values for everything else)."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+    from forward.rig import Camera, Light, Sample
+    from omats_fit._fit import FitOptions, _Run, plan
+    from omats_fit._targets import Target, silhouette_weight
+
+    sample = Sample("sphere", radius=1.0)
+    camera = Camera(type="perspective", position=(0.0, -4.0, 0.6), fov=34.0, width=size, height=size)
+    lights = (
+        Light(type="point", position=(3.0, -3.0, 3.0), intensity=(20.0,) * 3),
+        Light(type="point", position=(-3.0, -2.5, 1.0), intensity=(8.0,) * 3),
+        Light(type="point", position=(0.5, -1.5, -3.5), intensity=(6.0,) * 3),
+    )
+    view = View(camera, lights)
+    _, _, start, _ = plan(FitOptions())
+    truth = {**start, **truth}
+    photo = DeferredRenderer(sample, [view], omats2_bsdf(truth), subpixels=1).render()[0]
+    target = Target("photo", view, photo, silhouette_weight(sample, camera))
+    renderer = DeferredRenderer(sample, [view], omats2_bsdf(start), subpixels=1, pixel_masks=[target.weight > 0])
+    return _Run(renderer, [target], FitOptions(), None).objective([], start), start
+
+
+@pytest.mark.parametrize("truth", [
+    # A half metal, rough, under a coat: the best plain point is a smooth
+    # dielectric; searched apart from the base, the coat never won.
+    {"base_color": (0.8, 0.4, 0.2), "metallic": 0.5, "roughness": 0.85, "clearcoat": 1.0, "clearcoat_roughness": 0.3, "sheen": 0.0},
+    # Coat and base of similar roughness: the coat takes the sharp part, or the base does.
+    {"base_color": (0.2, 0.05, 0.02), "metallic": 0.0, "roughness": 0.4, "clearcoat": 1.0, "clearcoat_roughness": 0.2, "sheen": 0.0},
+    # Sheen on a dark dielectric.
+    {"base_color": (0.05, 0.02, 0.02), "metallic": 0.0, "roughness": 0.7, "clearcoat": 0.0, "sheen": 1.0, "sheen_roughness": 0.3},
+])
+def test_a_material_on_the_grid_is_the_best_point(variant, truth):
+    from omats_fit._fit import FIT_NAMES
+    from omats_fit._search import grid_search
+
+    objective, start = _objective(truth)
+    best = grid_search(objective, start, list(FIT_NAMES), ["clearcoat", "sheen"])[0]
+    for name in ("metallic", "roughness", "clearcoat", "sheen"):
+        assert best.values[name] == pytest.approx(truth[name]), (name, best.values)
+    np.testing.assert_allclose(best.values["base_color"], truth["base_color"], atol=2e-3)
+    assert best.loss < 1e-8
+
+
+def test_held_parameters_keep_their_values(variant):
+    """``--fit`` without the coat weight: the grid varies the coat's roughness only."""
+    from omats_fit._search import grid_search
+
+    truth = {"base_color": (0.2, 0.05, 0.02), "metallic": 0.0, "roughness": 0.4, "clearcoat": 0.5, "clearcoat_roughness": 0.2, "sheen": 0.0}
+    objective, start = _objective(truth)
+    free = ["base_color", "metallic", "roughness", "clearcoat_roughness"]
+    candidates = grid_search(objective, {**start, "sheen": 0.0}, free, ["clearcoat"], screen=False)
+    assert {c.values["clearcoat"] for c in candidates} == {start["clearcoat"]}
+    assert candidates[0].values["clearcoat_roughness"] == pytest.approx(0.2)
+    assert candidates[0].values["roughness"] == pytest.approx(0.4)
