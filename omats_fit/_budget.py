@@ -17,8 +17,12 @@ import numpy as np
 
 from ._targets import Target
 
-#: Pixels the grid search compares: enough to rank the basins.
+#: Pixels the grid search compares: enough to rank the basins ...
 SEARCH_PIXELS = 6_000
+#: ... unless they would make more lanes (pixel x light direction) than this:
+#: a pixel under an environment is SEARCH_LIGHT_SAMPLES lanes, one under a
+#: point light one; but never fewer than MIN_SEARCH_PIXELS pixels.
+SEARCH_LANES, MIN_SEARCH_PIXELS = 18_000, 1_000
 #: Pixels the local solve compares.
 SOLVE_PIXELS = 50_000
 #: Directions per pixel of area and environment lights in the search (the
@@ -26,6 +30,13 @@ SOLVE_PIXELS = 50_000
 #: 360 points, each shaded twice, and under an environment a pixel is as many
 #: lanes as it has directions.
 SEARCH_LIGHT_SAMPLES = 32
+
+
+def search_pixels(targets: Sequence[Target]) -> int:
+    """The search's pixel budget for these photos' lights."""
+    delta = ("point", "spot", "directional")
+    per_pixel = np.mean([sum(1 if light.type in delta else SEARCH_LIGHT_SAMPLES for light in t.view.lights) for t in targets])
+    return int(np.clip(SEARCH_LANES / max(per_pixel, 1.0), MIN_SEARCH_PIXELS, SEARCH_PIXELS))
 
 
 def subsample(targets: Sequence[Target], budget: int) -> list[Target]:

@@ -38,7 +38,7 @@ from forward.deferred import DEFAULT_LIGHT_SAMPLES, DeferredRenderer
 from forward.render import ViewRenderer, omats2_bsdf
 
 from ._adam import ADAM_STEPS, adam_solve
-from ._budget import SEARCH_LIGHT_SAMPLES, SEARCH_PIXELS, SOLVE_PIXELS, subsample
+from ._budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, search_pixels, subsample
 from ._color import linear_to_srgb
 from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
@@ -527,7 +527,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         return make_renderer(kind, sample, subset, start, subpixels, light_samples), subset
 
     # One ray per pixel, and a coarser quadrature, are enough to rank the basins.
-    run = _Run(*stage(subsample(targets, SEARCH_PIXELS), 1, SEARCH_LIGHT_SAMPLES), options, progress)
+    run = _Run(*stage(subsample(targets, search_pixels(targets)), 1, SEARCH_LIGHT_SAMPLES), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
     solve_targets = subsample(targets, SOLVE_PIXELS)

@@ -31,6 +31,10 @@ ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1
 COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1))
 #: (sheen, sheen_roughness) levels, with a white sheen colour.
 SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5))
+#: The lobe layers of the grid take every other roughness level; the best
+#: REFINE points are then tried at the levels next to theirs.
+LOBE_ROUGHNESS_LEVELS = ROUGHNESS_LEVELS[::2]
+REFINE = 3
 #: Unknown gains are kept above this, so that a base colour can be divided out.
 MIN_GAIN = 1e-6
 
@@ -100,7 +104,8 @@ def grid_search(
     """Every grid point's :class:`Candidate`, best first.
 
     The grid is metallic x roughness (where free) x the optional lobes: off,
-    and each of ``lobes`` at each of its levels. Lobe and base are searched
+    and each of ``lobes`` at each of its levels (at every other roughness
+    level, refined next to the best :data:`REFINE` points). Lobe and base are searched
     together because a lobe changes which base fits best: a coat takes over
     the sharp part of a highlight, and the base is then its rough part (or
     the other way round); a coat can make a half metal beat a plain
@@ -128,11 +133,29 @@ def grid_search(
             return project_linear(objective, values, gain)
         return Candidate(values, gain, objective.loss_at(values, gain))
 
-    found = []
-    for level in [{}, *levels]:
-        for m in metallic:
-            for r in roughness:
-                if found and out_of_time():
-                    return sorted(found, key=lambda c: c.loss)
-                found.append(evaluate({**start, **off, "metallic": m, "roughness": r, **level}))
-    return sorted(found, key=lambda c: c.loss)
+    found, seen = [], set()
+
+    def add(level_index: int, m: float, r: float) -> bool:
+        """Evaluate one point (once); False when out of time."""
+        if (level_index, m, r) in seen:
+            return True
+        if found and out_of_time():
+            return False
+        seen.add((level_index, m, r))
+        level = levels[level_index - 1] if level_index else {}
+        found.append((level_index, evaluate({**start, **off, "metallic": m, "roughness": r, **level})))
+        return True
+
+    layers = [(0, roughness)] + [(i, _coarse(roughness)) for i in range(1, len(levels) + 1)]
+    if not all(add(i, m, r) for i, rs in layers for m in metallic for r in rs):
+        return sorted((c for _, c in found), key=lambda c: c.loss)
+    for i, c in sorted(found, key=lambda f: f[1].loss)[:REFINE]:
+        j = roughness.index(c.values["roughness"])
+        for r in roughness[max(j - 1, 0) : j + 2]:
+            add(i, c.values["metallic"], r)
+    return sorted((c for _, c in found), key=lambda c: c.loss)
+
+
+def _coarse(roughness: tuple) -> tuple:
+    """Every other of the roughness levels (all of a single held one)."""
+    return roughness if roughness != ROUGHNESS_LEVELS else LOBE_ROUGHNESS_LEVELS
