@@ -1,7 +1,7 @@
 """Deferred shading against path tracing, and against the fit before deferred
 shading (issue 7's targets), measured side by side in one run.
 
-    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--repeats N]
+    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--repeats N] [--fits deferred,path,baseline]
 
 Two captures: the standard case (the bundled red lacquer: 128 x 128, three
 point lights, one photo, 5 free parameters) and a synthetic photometric-stereo
@@ -96,7 +96,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default="be7d260", help="commit of the fit before deferred shading")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--fits", default="deferred,path,baseline", help="which fits to run (the path tracer's take tens of minutes)")
     args = parser.parse_args(argv)
+    chosen = set(args.fits.split(","))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         old = tmp / "baseline"
@@ -109,11 +111,13 @@ def main(argv=None) -> int:
             rows = []
             for name, capture, fit, repeats, limit in cases:
                 truth = _truth(capture)
-                for label, source, renderer, case_limit in (
-                    ("deferred (today)", ROOT, None, None),
-                    ("path tracer (today's fit)", ROOT, "path", limit),
-                    (f"before deferred shading ({args.baseline})", old, None, limit),
+                for key, label, source, renderer, case_limit in (
+                    ("deferred", "deferred (today)", ROOT, None, None),
+                    ("path", "path tracer (today's fit)", ROOT, "path", limit),
+                    ("baseline", f"at {args.baseline}", old, None, limit),
                 ):
+                    if key not in chosen:
+                        continue
                     runs = []
                     for k in range(repeats):
                         out = tmp / f"out_{len(rows)}_{k}"

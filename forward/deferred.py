@@ -12,7 +12,10 @@ bounced once: every pixel is the mean over its subpixels of
    radiance they see, which is constant: the *background*. Pixels where a
    light's mirror reflection falls (*highlight pixels*) are shaded at
    ``HIGHLIGHT_FACTOR`` times as many positions per side instead: a lobe
-   narrower than a pixel would alias at k x k fixed positions.
+   narrower than a pixel would alias at k x k fixed positions. A lobe
+   narrower than even their spacing still would, so GGX alpha is floored at
+   that spacing (``alpha_floor``): such lobes all look alike, as they do in
+   a photo of pixels that size.
 2. **Per light, once**: point, spot and directional lights are exact (one
    sample). Area, constant and envmap lights get ``n_light_samples`` fixed
    directions per pixel, shared among its subpixels' hits, half from the emitter's ``sample_direction`` and half
@@ -53,7 +56,7 @@ DEFAULT_SUBPIXELS = 2
 #: directions per pixel, so more subpixels need not cost more lanes.
 DEFAULT_LIGHT_SAMPLES = 128
 #: Lights that need no quadrature: one sample gives their exact contribution.
-_DELTA_LIGHTS = ("point", "spot", "directional")
+DELTA_LIGHTS = ("point", "spot", "directional")
 #: Highlight pixels get this many times the subpixels per side. A clear coat
 #: or a polished metal has a highlight smaller than a pixel, and k x k fixed
 #: positions either miss it or hit its peak: on a coat of roughness 0.054 at
@@ -103,6 +106,7 @@ class _Lanes:
     background: np.ndarray  # (height, width, 3): what misses and lights add
     coverage: np.ndarray  # (height, width): fraction of subpixels on the sample
     highlights: np.ndarray  # (height, width) bool: shaded at more subpixels
+    spacing: float  # typical angle between the half vectors of neighbouring highlight positions (0: none)
 
     @property
     def si(self) -> mi.SurfaceInteraction3f:
@@ -174,6 +178,11 @@ class DeferredRenderer(ViewRenderer):
         # shape, so any view's hits will do).
         self._all = _merge(self.lanes)
         self._bsdf = next(s.bsdf() for s in self.scenes[0].shapes() if not s.is_emitter())
+        #: GGX alpha's floor: the spacing of the highlight positions, in
+        #: radians of half vector (the widest of the views), where the BSDF has one.
+        self.alpha_floor = max([lanes.spacing for lanes in self.lanes] + [getattr(self._bsdf, "alpha_min", 0.0)])
+        if hasattr(self._bsdf, "alpha_min"):
+            self._bsdf.alpha_min = self.alpha_floor
         #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
         self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
         self._compact = self._compact_index() if self.pixel_masks is not None else None
@@ -237,9 +246,10 @@ class DeferredRenderer(ViewRenderer):
             background = _pixel_sum(seen, g.pixel, n_pixels) / k2
             covered = _pixel_sum(dr.select(g.on_sample, mi.Color3f(1.0), 0.0), g.pixel, n_pixels)[:, 0] / k2
             shaded = np.ones(n_pixels, bool) if mask is None else np.ravel(mask).astype(bool)
-            highlights = np.zeros(n_pixels, bool)
-            if self.highlight_subpixels > self.subpixels:
-                highlights = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6))
+            highlights, steps = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6))
+            if self.highlight_subpixels == self.subpixels:
+                highlights = np.zeros(n_pixels, bool)
+            spacing = float(np.median(steps)) / self.highlight_subpixels if steps.size else 0.0
             parts = [self._light_samples(scene, g, shaded & ~highlights, seed, k2)]
             if highlights.any():
                 k = self.highlight_subpixels
@@ -247,7 +257,7 @@ class DeferredRenderer(ViewRenderer):
                 parts.append(self._light_samples(scene, fine, None, seed + 1, k * k))
         return _Lanes(
             parts=parts, n_pixels=n_pixels, shape=g.shape, background=background.reshape(*g.shape, 3),
-            coverage=covered.reshape(g.shape), highlights=highlights.reshape(g.shape),
+            coverage=covered.reshape(g.shape), highlights=highlights.reshape(g.shape), spacing=spacing,
         )
 
     def _light_samples(self, scene: mi.Scene, g: _GBuffer, keep: np.ndarray | None, seed: int, k2: int) -> _Part:
@@ -457,16 +467,17 @@ def _concat_struct(items: list, cls):
     return out
 
 
-def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> np.ndarray:
+def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flat bool: the ``candidates`` pixels in or next to one where a light's
     mirror reflection falls, i.e. where the angle between the shading normal
     and the half vector (towards the light's centre) comes within one pixel's
-    change of it of 0. Environment lights have no such spot and are left out."""
+    change of it of 0; and that change (radians) in each such pixel.
+    Environment lights have no such spot and are left out."""
     height, width = g.shape
     n_pixels = height * width
-    flagged = np.zeros(n_pixels, bool)
+    flagged, steps = np.zeros(n_pixels, bool), []
     if dr.width(g.hits) == 0:
-        return flagged
+        return flagged, np.zeros(0)
     pixel = np.asarray(g.hit_pixel)
     count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
     for emitter in scene.emitters():
@@ -476,9 +487,13 @@ def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> n
         half = dr.normalize(g.hits.to_local(ds.d) + g.hits.wi)
         angle = np.arccos(np.clip(np.array(half.z, np.float64), -1.0, 1.0))
         mean = np.where(candidates, np.bincount(pixel, angle, n_pixels) / count, np.nan).reshape(height, width)
+        step = _steepest_step(mean)
         with np.errstate(invalid="ignore"):
-            flagged |= (mean <= _steepest_step(mean)).ravel()
-    return dilation(flagged.reshape(height, width), footprint_rectangle((3, 3))).ravel() & candidates
+            near = mean <= step
+        flagged |= near.ravel()
+        steps.append(step[near])
+    flagged = dilation(flagged.reshape(height, width), footprint_rectangle((3, 3))).ravel() & candidates
+    return flagged, np.concatenate(steps) if steps else np.zeros(0)
 
 
 def _steepest_step(image: np.ndarray) -> np.ndarray:

@@ -41,8 +41,8 @@ def _schlick_dielectric(cos_theta):
     return F0_DIELECTRIC + (1.0 - F0_DIELECTRIC) * _schlick_weight(cos_theta)
 
 
-def _ggx_alpha(roughness):
-    return dr.maximum(dr.square(roughness), ALPHA_MIN)
+def _ggx_alpha(roughness, alpha_min=ALPHA_MIN):
+    return dr.maximum(dr.square(roughness), alpha_min)
 
 
 def _ggx_d(cos2_h, sin2_h, alpha2):
@@ -260,6 +260,10 @@ class Omats2BSDF(mi.BSDF):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
+        #: GGX alpha's floor. A renderer that shades a pixel at a few fixed
+        #: points raises it to their spacing (``forward.deferred``): a lobe
+        #: narrower than that would alias, and any narrower lobe looks alike.
+        self.alpha_min = ALPHA_MIN
         self.base_color = _plain_or_texture(props, "base_color", mi.Color3f, 1.0)
         self.metallic = _plain_or_texture(props, "metallic", mi.Float, 0.0)
         self.roughness = _plain_or_texture(props, "roughness", mi.Float, 0.5)
@@ -437,7 +441,7 @@ class Omats2BSDF(mi.BSDF):
         base_color, metallic, roughness = self._textured(si, active)
 
         # Base: glTF appendix B.
-        alpha = _ggx_alpha(roughness)
+        alpha = _ggx_alpha(roughness, self.alpha_min)
         alpha2 = dr.square(alpha)
         spec = _ggx_d(b.cos2_h, b.sin2_h, alpha2) * _ggx_vis(b.cos_i, b.cos_o, alpha2)
         fresnel = F0_DIELECTRIC + (1.0 - F0_DIELECTRIC) * fresnel_w
@@ -471,7 +475,7 @@ class Omats2BSDF(mi.BSDF):
             coat_weight = self.clearcoat * _schlick_dielectric(cos_v)
             value *= 1.0 - coat_weight
             if glossy:
-                alpha_c2 = dr.square(_ggx_alpha(self.clearcoat_roughness))
+                alpha_c2 = dr.square(_ggx_alpha(self.clearcoat_roughness, self.alpha_min))
                 coat = _ggx_d(c.cos2_h, c.sin2_h, alpha_c2) * _ggx_vis(c.cos_i, c.cos_o, alpha_c2)
                 coat = coat_weight * coat * c.cos_o
                 value += coat if coat_frame is None else dr.select(active_c, coat, 0.0)
@@ -493,7 +497,7 @@ class Omats2BSDF(mi.BSDF):
             if base_frame is not None:
                 pdf = dr.select(active_b, pdf, 0.0)
             if self.has_clearcoat:
-                pdf_c = p_coat * _vndf_pdf(_ggx_alpha(self.clearcoat_roughness), c.wi, c.wo, c.h)
+                pdf_c = p_coat * _vndf_pdf(_ggx_alpha(self.clearcoat_roughness, self.alpha_min), c.wi, c.wo, c.h)
                 pdf += pdf_c if coat_frame is None else dr.select(active_c, pdf_c, 0.0)
             if self.has_opacity and ctx.is_enabled(mi.BSDFFlags.Null, 2):
                 pdf *= dr.detach(opacity)
@@ -521,9 +525,9 @@ class Omats2BSDF(mi.BSDF):
             pick_cos = sample1 >= p_spec + p_coat
             pick_coat = ~pick_spec & ~pick_cos
 
-            alpha, wi = _ggx_alpha(roughness), wi_b
+            alpha, wi = _ggx_alpha(roughness, self.alpha_min), wi_b
             if self.has_clearcoat:
-                alpha = dr.select(pick_spec, alpha, _ggx_alpha(self.clearcoat_roughness))
+                alpha = dr.select(pick_spec, alpha, _ggx_alpha(self.clearcoat_roughness, self.alpha_min))
                 if base_frame is not None or coat_frame is not None:
                     wi = dr.select(pick_coat, wi_c, wi_b)
             distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True)

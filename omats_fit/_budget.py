@@ -15,6 +15,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from forward.deferred import DELTA_LIGHTS
+
 from ._targets import Target
 
 #: Pixels the grid search compares: enough to rank the basins ...
@@ -34,8 +36,7 @@ SEARCH_LIGHT_SAMPLES = 32
 
 def search_pixels(targets: Sequence[Target]) -> int:
     """The search's pixel budget for these photos' lights."""
-    delta = ("point", "spot", "directional")
-    per_pixel = np.mean([sum(1 if light.type in delta else SEARCH_LIGHT_SAMPLES for light in t.view.lights) for t in targets])
+    per_pixel = np.mean([sum(1 if light.type in DELTA_LIGHTS else SEARCH_LIGHT_SAMPLES for light in t.view.lights) for t in targets])
     return int(np.clip(SEARCH_LANES / max(per_pixel, 1.0), MIN_SEARCH_PIXELS, SEARCH_PIXELS))
 
 

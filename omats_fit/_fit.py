@@ -28,13 +28,14 @@ Losses are ``0.5 * sum(r**2)`` throughout (:mod:`._objective`).
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from forward.deferred import DEFAULT_LIGHT_SAMPLES, DeferredRenderer
+from forward.deferred import DEFAULT_LIGHT_SAMPLES, DELTA_LIGHTS, DeferredRenderer
 from forward.render import ViewRenderer, omats2_bsdf
 
 from ._adam import ADAM_STEPS, adam_solve
@@ -44,7 +45,7 @@ from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
 from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
-from ._solve import gauss_newton_uncertainty, is_compiled, solve
+from ._solve import is_compiled, sandwich_uncertainty, solve, warm_up
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 from ._verdict import traded_pairs, verdict
 
@@ -82,6 +83,8 @@ COMPILE_S = 4.0
 #: flat, and a solve started there stays (a coat of 0.92 started at the grid's
 #: 1.0 ended at 1.0, though 0.92 fit better).
 START_MARGIN = 0.02
+#: Directions per pixel of area and environment lights in the final check.
+CHECK_LIGHT_SAMPLES = 512
 #: Also stop when 3 steps together gained less than this fraction of the loss:
 #: Levenberg-Marquardt's own test can keep rejecting ever smaller steps.
 STALL = (3, 1e-6)
@@ -303,13 +306,12 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
 
 def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[str], max_steps: int) -> Solution:
     """The best explanation of the other kind: from its best grid point, with
-    metallic held at that kind's pure value (left free, a solve from a
-    dielectric start may slide into the metal's basin, and the alternative
-    would go untested) and the lobes ``best`` kept."""
-    pure = 1.0 if point.is_metal else 0.0
+    metallic held at that point's level (left free, a solve from a dielectric
+    start may slide into the metal's basin, and the alternative would go
+    untested) and the lobes ``best`` kept."""
     dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
     free = tuple(n for n in best.free if n != "metallic")
-    other = solve_from(run, "solve (other kind)", {**point.values, **dropped, "metallic": pure}, point.gain, free, max_steps)
+    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps)
     return replace(other, free=best.free)
 
 
@@ -373,12 +375,10 @@ def finish(
     # A stratified subset of n of N pixels: the variance of the estimate falls as 1/N.
     subset = np.sqrt(sum(p.mask.sum() for p in objective.terms) / sum(p.mask.sum() for p in final.terms))
 
-    # Gauss-Newton in the physical values themselves (in theta a value at its
-    # bound has a vanishing column), with a residual variance no smaller than
-    # the photos' noise allows.
+    # In the physical values themselves: in theta a value at its bound has a
+    # vanishing column.
     physical_J = J / objective.packing.derivative(theta)[keep]
-    sigma = gauss_newton_uncertainty(physical_J, _noise_floor_residuals(objective, r)) if r.size > J.shape[1] else np.full(J.shape[1], np.inf)
-    sigma = sigma * subset * np.sqrt(correlation_inflation(final, images, solution.gain))
+    sigma = _uncertainty(objective, physical_J, r) * subset
     if finer is not None:
         # Shading a pixel at k x k points errs about as 1/k (measured against
         # the path tracer: 0.35 %, 0.17 %, 0.07 % at k = 2, 4, 8): twice the
@@ -423,6 +423,7 @@ def finish(
     if solution.reason == "not solved":
         notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
         solution = replace(solution, reason="time limit")
+    notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
     columns = [n for n, size in zip(objective.packing.names, objective.packing.sizes) if n in objective.free for _ in range(size)]
     traded = traded_pairs(physical_J, columns + (["exposure_gain"] if run.fit_gain else []))
     result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded)
@@ -445,32 +446,51 @@ def finish(
     )
 
 
-#: Side of the pixel blocks over which residual correlation is measured.
-CORRELATION_BLOCK = 4
+def _below_resolution(solution: Solution, alpha_floor: float) -> list[str]:
+    """Notes on fitted roughnesses whose lobe is narrower than the photos
+    resolve: deferred shading floors GGX alpha there, and any smaller value
+    looks the same (their uncertainty is then unbounded)."""
+    floor = float(np.sqrt(alpha_floor))
+    return [
+        f"{name} {solution.values[name]:.3f} is below what these photos resolve ({floor:.3f}: a highlight narrower "
+        "than the pixels' spacing looks the same at any smaller roughness)"
+        for name in ("roughness", "clearcoat_roughness")
+        if name in solution.free and solution.values[name] < floor and (name == "roughness" or solution.values.get("clearcoat", 0.0) > 0.0)
+    ]
 
 
-def correlation_inflation(objective: Objective, images, gain: float) -> float:
-    """How much more the residuals vary in blocks than independent pixels
-    would: ``var(block sums) / (b^2 var(pixels))`` for ``b x b`` blocks inside
-    the mask, at least 1. What is left after a fit is mostly not noise but
-    smooth model error (shading a pixel at k x k points, a camera a little
-    off), correlated over neighbouring pixels; Gauss-Newton's uncertainty
-    assumes independent residuals, and is too small by this factor's root."""
-    b = CORRELATION_BLOCK
-    ratios = []
-    for p, image, g in zip(objective.terms, images, [gain if t.fit_gain else 1.0 for t in objective.targets]):
-        d, _ = p.residual_and_slope(image, g)
-        field = np.zeros(p.mask.shape + (3,))
-        field[p.mask] = d / p.scale
-        h, w = (n // b * b for n in p.mask.shape)
-        blocks = field[:h, :w].reshape(h // b, b, w // b, b, 3)
-        whole = p.mask[:h, :w].reshape(h // b, b, w // b, b).all(axis=(1, 3))
-        if whole.sum() < 8:
-            continue
-        sums = blocks.sum(axis=(1, 3))[whole]
-        pixels = blocks.transpose(0, 2, 1, 3, 4)[whole].reshape(-1, 3)
-        ratios.append(np.mean(sums.var(axis=0)) / max(b * b * np.mean(pixels.var(axis=0)), 1e-300))
-    return float(max(np.median(ratios), 1.0)) if ratios else 1.0
+#: Side of the pixel blocks whose residuals are taken as correlated.
+CLUSTER_BLOCK = 8
+
+
+def _uncertainty(objective: Objective, jacobian: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Standard errors of the parameters (``jacobian``'s columns).
+
+    What is left after a fit is mostly not noise but smooth model error
+    (shading a pixel at a few points, a camera a little off): larger in the
+    highlights than in the body, and alike over neighbouring pixels. So the
+    covariance is the cluster-robust sandwich over blocks of
+    :data:`CLUSTER_BLOCK` pixels (``_solve.sandwich_uncertainty``), not
+    Gauss-Newton's, which assumes independent residuals of one size. Where the
+    photos are noisier than the fit is close, the noise they imply is used
+    instead, pixel by pixel."""
+    if r.size <= jacobian.shape[1]:
+        return np.full(jacobian.shape[1], np.inf)
+    expected = _noise_floor_residuals(objective, r)
+    if expected is not r:
+        return sandwich_uncertainty(jacobian, expected, np.arange(r.size))
+    return sandwich_uncertainty(jacobian, r, _pixel_blocks(objective))
+
+
+def _pixel_blocks(objective: Objective) -> np.ndarray:
+    """Per residual, the index of its pixel's block (each photo's own)."""
+    b, out, offset = CLUSTER_BLOCK, [], 0
+    for p in objective.terms:
+        height, width = (n // b + 1 for n in p.mask.shape)
+        ys, xs = np.nonzero(p.mask)  # the residuals' pixel order
+        out.append(np.repeat(offset + (ys // b) * width + xs // b, 3))
+        offset += height * width
+    return np.concatenate(out)
 
 
 def _finite_or_none(v):
@@ -526,6 +546,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     def stage(subset, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
         return make_renderer(kind, sample, subset, start, subpixels, light_samples), subset
 
+    # The solve's step depends only on the parameter count, known already:
+    # compiled while the search renders, it is ready when the search ends.
+    fit_gain = any(t.fit_gain for t in targets)
+    n_params = sum(Packing([n for n in FIT_NAMES if n in start], fit_gain).sizes) + fit_gain
+    compiling = _compile_in_background(options.solver, n_params)
     # One ray per pixel, and a coarser quadrature, are enough to rank the basins.
     run = _Run(*stage(subsample(targets, search_pixels(targets)), 1, SEARCH_LIGHT_SAMPLES), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
@@ -536,7 +561,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
     points = starts(candidates, entering, free)
     best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
-    n_params = sum(Packing([n for n in FIT_NAMES if n in start], run.fit_gain).sizes) + run.fit_gain
+    compiling.join(timeout=run.remaining())
     if run.can_solve(n_params):
         best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
@@ -546,13 +571,27 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if len(points) > 1 and not run.out_of_time():
         other = solve_other_kind(run, points[1], best, entering, options.max_steps)
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
+    if chosen is other and not run.out_of_time():  # it won with metallic held: free it too
+        chosen = solve_from(run, "solve (other kind, metallic free)", chosen.values, chosen.gain, chosen.free, options.max_steps)
+    # The final loss, the verdict and the report: every pixel, and under area
+    # or environment lights a finer quadrature, whose own error (about 5 %
+    # RMS per pixel at the solve's 128 directions) would pass for misfit.
     every_pixel = run
-    if any(a is not b for a, b in zip(solve_targets, targets)):
-        every_pixel = run.stage(*stage(list(targets)))  # for the final loss and the report
+    quadrature = any(light.type not in DELTA_LIGHTS for t in targets for light in t.view.lights)
+    if quadrature or any(a is not b for a, b in zip(solve_targets, targets)):
+        every_pixel = run.stage(*stage(list(targets), light_samples=CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES))
     finer = run.stage(*stage(solve_targets, 2 * options.subpixels)) if kind == "deferred" else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)
     result.renderer, result.renderer_reason = kind, why
     return result
+
+
+def _compile_in_background(solver: str, n_params: int) -> threading.Thread:
+    """A started thread compiling the solver's step (see ``_solve.warm_up``)."""
+    target = (lambda: None) if solver == "adam" else (lambda: warm_up(solver, SOLVER_RTOL, SOLVER_ATOL, n_params))
+    thread = threading.Thread(target=target, name="omats-fit compile", daemon=True)
+    thread.start()
+    return thread
 
 
 def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int = DEFAULT_RESOLUTION, progress=None):

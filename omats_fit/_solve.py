@@ -318,7 +318,7 @@ class SolveResult:
     jacobian : ndarray of shape (M, P) or None
         The Jacobian at ``theta``, when ``theta`` was evaluated by
         ``jacobian_fn`` (always, for the solvers here); ready for
-        :func:`gauss_newton_uncertainty`.
+        :func:`sandwich_uncertainty`.
     """
 
     theta: np.ndarray
@@ -570,6 +570,20 @@ def _compiled_step(solver: str, rtol: float, atol: float, n_params: int, n_resid
     return _STEPS[key]
 
 
+def warm_up(solver: str, rtol: float, atol: float, n_params: int) -> None:
+    """Compile the step of a QR-reduced solve (``reduce=True``) with
+    ``n_params`` parameters, on a small linear problem: a fit knows its
+    parameter count before its search, and can compile (seconds of tracing and
+    XLA) while the search renders. Not thread-safe with a solve of the same
+    shape: wait for it before solving."""
+    if is_compiled(solver, rtol, atol, n_params, n_params + 1):
+        return
+    rows = np.vstack([np.eye(n_params), np.ones((1, n_params))])
+    target = np.arange(n_params + 1, dtype=np.float64)
+    solve(lambda t: rows @ t - target, lambda t: (rows @ t - target, rows), np.zeros(n_params),
+          solver=solver, rtol=rtol, atol=atol, max_steps=1, reduce=True)
+
+
 def _make_step(optimiser, fn, static) -> Callable:
     """One solver step, jitted. As optimistix's own loop does, only the array
     part of the state is an argument; the static part (functions, shapes) is
@@ -590,60 +604,48 @@ def _make_step(optimiser, fn, static) -> Callable:
 # ---- Uncertainty ----
 
 
-def gauss_newton_uncertainty(
-    jacobian: np.ndarray, residuals: np.ndarray, n_dof: int | None = None
-) -> np.ndarray:
-    """Standard errors of least-squares parameters from the Gauss-Newton Hessian.
+def sandwich_uncertainty(jacobian: np.ndarray, residuals: np.ndarray, clusters: np.ndarray) -> np.ndarray:
+    """Standard errors from the cluster-robust ("sandwich") covariance.
 
-    The covariance is ``s**2 * pinv(J.T @ J)`` with ``s**2 = sum(r**2) / n_dof``,
-    computed from the SVD of ``J`` (never forming ``J.T @ J``). A parameter
-    with a component along a direction of zero singular value (relative to the
-    largest, at ``max(M, P) * eps``) is not determined by the data and gets
-    ``inf``.
+    ``H^+ B H^+`` with ``H = J.T @ J`` and ``B = sum_c g_c g_c^T``, where
+    ``g_c = J_c.T @ r_c`` sums over the residuals of cluster ``c`` (Liang and
+    Zeger 1986), times ``C / (C - 1)`` for ``C`` clusters. Unlike
+    Gauss-Newton's ``s**2 pinv(J.T @ J)`` it does not assume that every residual
+    has the same variance, nor that residuals are independent: only that
+    clusters are. A fit's residuals are mostly smooth model error, larger in
+    highlights than in the body and alike over neighbouring pixels, so a
+    cluster is a block of pixels. A parameter along a direction of zero
+    singular value gets ``inf``.
 
     Parameters
     ----------
     jacobian : ndarray of shape (M, P)
-        The Jacobian of the residuals at the solution, in the parameters whose
-        errors are wanted (usually the unconstrained ``theta``).
     residuals : ndarray of shape (M,)
-        The residuals at the solution.
-    n_dof : int or None, optional
-        Degrees of freedom for the residual variance; ``None`` means ``M - P``.
-
-    Returns
-    -------
-    ndarray of shape (P,)
-        One standard error per parameter (``inf`` where unconstrained).
+    clusters : int ndarray of shape (M,)
+        Each residual's cluster; ``np.arange(M)`` gives the
+        heteroscedasticity-consistent estimate (HC0).
     """
     jacobian = np.asarray(jacobian, dtype=np.float64)
     residuals = np.asarray(residuals, dtype=np.float64)
     m, p = jacobian.shape
-    if residuals.shape != (m,):
+    if residuals.shape != (m,) or np.shape(clusters) != (m,):
         raise ValueError(
-            f"gauss_newton_uncertainty(): residuals of shape {residuals.shape} do "
-            f"not match a Jacobian of shape {jacobian.shape}"
+            f"sandwich_uncertainty(): residuals {residuals.shape} and clusters {np.shape(clusters)} "
+            f"must match a Jacobian of shape {jacobian.shape}"
         )
-    if n_dof is None:
-        n_dof = m - p
-    if n_dof <= 0:
-        raise ValueError(
-            f"gauss_newton_uncertainty(): n_dof must be positive, got {n_dof} "
-            f"({m} residuals, {p} parameters)"
-        )
-    s2 = float(np.dot(residuals, residuals)) / n_dof
-    # With fewer residuals than parameters, the full V holds the null directions.
+    _, index = np.unique(clusters, return_inverse=True)
+    n_clusters = int(index.max()) + 1 if m else 0
+    if n_clusters < 2:
+        raise ValueError("sandwich_uncertainty(): needs at least two clusters")
+    scores = np.stack([np.bincount(index, jacobian[:, j] * residuals, n_clusters) for j in range(p)], axis=1)
     _, sv, vt = np.linalg.svd(jacobian, full_matrices=m < p)
-    sv = np.concatenate([sv, np.zeros(p - sv.size)])
-    rank_tol = max(m, p) * np.finfo(np.float64).eps * sv[0]
-    kept = sv > rank_tol
-    variance = s2 * np.sum((vt[kept] / sv[kept, None]) ** 2, axis=0)
-    # Components below ~1e-8 in a null direction are rounding, not freedom.
-    free = np.any(np.abs(vt[~kept]) > np.sqrt(np.finfo(np.float64).eps), axis=0)
-    return np.where(free, np.inf, np.sqrt(variance))
-
-
-# ---- Parameter transforms ----
+    sv = np.concatenate([sv, np.zeros(vt.shape[0] - sv.size)])
+    kept = sv > max(m, p) * np.finfo(np.float64).eps * max(float(sv[0]) if sv.size else 0.0, 1e-300)
+    bread = (vt[kept].T / sv[kept] ** 2) @ vt[kept]
+    cov = bread @ (scores.T @ scores) @ bread * (n_clusters / (n_clusters - 1))
+    sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    null = np.sum(vt[~kept] ** 2, axis=0) > 1e-12
+    return np.where(null, np.inf, sigma)
 
 
 def _xp(*arrays):

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Idempotent set-up: the system library Dr.Jit's LLVM backend needs, a virtual
-# environment in .venv, and the package (with test extras) installed into it.
+# environment in .venv, and the package (with the test and cluster extras) installed into it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,4 +22,4 @@ if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[test]'
+.venv/bin/python -m pip install -q -e '.[test,cluster]'  # cluster: Ray, so its tests run too

@@ -142,6 +142,30 @@ def test_highlights_smaller_than_a_pixel_are_supersampled(variant):
     assert error["sharp"] < 0.012 and error["plain"] > 0.02, error
 
 
+def test_lobes_narrower_than_the_highlight_positions_look_alike(variant):
+    """GGX alpha is floored at the spacing of the highlight positions: below
+    it every roughness renders alike (no aliasing, and a zero derivative the
+    fit reads as 'unconstrained'); above it roughness still matters."""
+    from forward.deferred import DeferredRenderer
+    from forward.omats2_bsdf import ALPHA_MIN
+    from forward.render import View, omats2_bsdf
+
+    metal = {"base_color": (0.9, 0.8, 0.6), "metallic": 1.0, "roughness": 0.3}
+    renderer = DeferredRenderer(_sample("sphere"), [View(_camera(size=32), _lights("point"))], omats2_bsdf(metal))
+    floor = np.sqrt(renderer.alpha_floor)
+    assert 10 * np.sqrt(ALPHA_MIN) > floor > np.sqrt(ALPHA_MIN)
+
+    def at(roughness):
+        renderer.set({**metal, "roughness": roughness})
+        images, jacobians, _ = renderer.jacobian(["roughness"])
+        return images[0], jacobians[0]
+
+    (below, d_below), (further, _), (above, d_above) = at(0.8 * floor), at(0.4 * floor), at(1.5 * floor)
+    np.testing.assert_array_equal(below, further)
+    assert not np.any(d_below) and np.any(d_above)
+    assert np.abs(above - below).max() > 0.01 * below.max()
+
+
 def test_omats1_matches_path_tracer(variant):
     from forward.render import View, omats1_bsdf
 

@@ -350,3 +350,13 @@ def test_traded_parameters_are_found():
     pairs = traded_pairs(J, ["metallic", "roughness", "exposure_gain"])
     assert [(x, y) for x, y, _ in pairs] == [("metallic", "exposure_gain")]
     assert traded_pairs(np.column_stack([a, b]), ["metallic", "roughness"]) == []
+
+
+def test_the_public_api_imports_before_a_variant_is_set():
+    """Importing the fit must not touch Mitsuba's variant-dependent classes
+    (``mi.BSDF``): a library user sets the variant later, or never."""
+    import subprocess
+    import sys
+
+    code = "import omats_fit, forward.deferred; omats_fit.fit_capture; omats_fit.FitOptions()"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

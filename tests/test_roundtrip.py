@@ -137,9 +137,10 @@ KNOWN = {
     "sheen 1 on black": "a grey metal of roughness 1 under sheen fits as well as sheen on black, reported as ok "
                         "with base_color constrained (an ambiguity the verdict does not state)",
     "sheen roughness 1": "metallic and base colour traded against a full-roughness sheen, base_color reported constrained",
-    "roughness 0": "a highlight of alpha 1e-4 is a spot far smaller than a 48 px pixel: the photo (path-traced, "
-                   "256 spp) and the model (16 x 16 positions) catch different parts of it, and the fit takes "
-                   "roughness 0.91 under a plain ok",
+    "roughness 0": "the photo cannot show the highlight: a point light's mirror image on alpha 1e-4 is a spot "
+                   "1e-6 of a 48 px pixel, which 256 path-traced samples per pixel almost surely all miss (no "
+                   "BSDF sample can hit a point light); the model, which shows its expected energy, then "
+                   "explains the photo best with roughness 0.91, under a plain ok",
     "roughness 0.01": "as roughness 0 (both are alpha 1e-4, the model's floor)",
     "99 % saturated photo": "poor_fit as it should, but the report's uncertainties are Infinity (not JSON)",
     "exposure gain, free metallic": "gain x metal base colour is an exact degeneracy; whether base_color is called "

@@ -368,16 +368,39 @@ def linear_regression(rng, m=50, p=3):
     return design, y, beta
 
 
-def test_uncertainty_matches_linear_regression_covariance():
+def test_uncertainty_of_independent_residuals_is_white_s_estimator():
+    """One residual per cluster: the heteroscedasticity-consistent (HC0)
+    covariance (X^T X)^-1 X^T diag(r^2) X (X^T X)^-1, times m / (m - 1)."""
     rng = np.random.RandomState(0)
     design, y, beta = linear_regression(rng)
     residuals = design @ beta - y
-    m, p = design.shape
-    # The textbook OLS standard errors: s^2 (X^T X)^-1, s^2 = RSS / (m - p).
-    s2 = residuals @ residuals / (m - p)
-    expected = np.sqrt(np.diag(s2 * np.linalg.inv(design.T @ design)))
-    sigma = _solve.gauss_newton_uncertainty(design, residuals)
+    m = len(y)
+    bread = np.linalg.inv(design.T @ design)
+    expected = np.sqrt(np.diag(bread @ (design.T * residuals**2) @ design @ bread) * m / (m - 1))
+    sigma = _solve.sandwich_uncertainty(design, residuals, np.arange(m))
     np.testing.assert_allclose(sigma, expected, rtol=1e-8)
+
+
+def test_uncertainty_follows_correlated_residuals():
+    """Residuals that share an offset within blocks of 25 (smooth model error)
+    spread the estimates several times more than independent ones would: the
+    clustered sandwich matches that spread (within 20 %), while treating every
+    residual as independent falls short by half or more."""
+    rng = np.random.RandomState(2)
+    m, block = 2000, 25
+    clusters = np.arange(m) // block
+    x = np.column_stack([np.ones(m), np.linspace(-1, 1, m)])
+    estimates, clustered, independent = [], [], []
+    for _ in range(300):
+        noise = 0.1 * rng.randn(m) + 0.3 * rng.randn(m // block)[clusters]
+        beta, *_ = np.linalg.lstsq(x, noise, rcond=None)
+        r = x @ beta - noise
+        estimates.append(beta)
+        clustered.append(_solve.sandwich_uncertainty(x, r, clusters))
+        independent.append(_solve.sandwich_uncertainty(x, r, np.arange(m)))
+    spread = np.std(estimates, axis=0)
+    np.testing.assert_allclose(np.median(clustered, axis=0), spread, rtol=0.2)
+    assert np.all(np.median(independent, axis=0) < 0.5 * spread)
 
 
 def test_uncertainty_is_infinite_for_a_parameter_without_effect():
@@ -385,19 +408,15 @@ def test_uncertainty_is_infinite_for_a_parameter_without_effect():
     design, y, beta = linear_regression(rng)
     residuals = design @ beta - y
     with_dead = np.column_stack([design[:, :1], np.zeros(len(y)), design[:, 1:]])
-    n_dof = len(y) - design.shape[1]
-    sigma = _solve.gauss_newton_uncertainty(with_dead, residuals, n_dof=n_dof)
+    clusters = np.arange(len(y)) // 4
+    sigma = _solve.sandwich_uncertainty(with_dead, residuals, clusters)
     assert np.isinf(sigma[1])
-    np.testing.assert_allclose(
-        np.delete(sigma, 1),
-        _solve.gauss_newton_uncertainty(design, residuals),
-        rtol=1e-8,
-    )
+    np.testing.assert_allclose(np.delete(sigma, 1), _solve.sandwich_uncertainty(design, residuals, clusters), rtol=1e-8)
 
 
-def test_uncertainty_needs_degrees_of_freedom():
-    with pytest.raises(ValueError, match="n_dof must be positive"):
-        _solve.gauss_newton_uncertainty(np.eye(3), np.zeros(3))
+def test_uncertainty_needs_two_clusters():
+    with pytest.raises(ValueError, match="two clusters"):
+        _solve.sandwich_uncertainty(np.eye(3), np.ones(3), np.zeros(3, int))
 
 
 # ---- Transforms ----
