@@ -42,7 +42,6 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-from skimage.morphology import dilation, footprint_rectangle
 
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
@@ -78,6 +77,19 @@ class _GBuffer:
     hits: mi.SurfaceInteraction3f
     hit_pixel: mi.UInt32
     hit_weight: mi.Spectrum
+    hit_pixel_np: np.ndarray  # hit_pixel in NumPy
+    coverage: np.ndarray  # per pixel of the window: the fraction of its subpixels on the sample
+
+
+@dataclass
+class _Look:
+    """What one view sees of its G-buffer (flat, per pixel of the window)."""
+
+    background: np.ndarray  # (pixels, 3)
+    covered: np.ndarray
+    shaded: np.ndarray  # bool: the pixels the view shades
+    highlights: np.ndarray  # bool: those shaded at the finer positions
+    spacing: float
 
 
 @dataclass
@@ -169,9 +181,17 @@ class DeferredRenderer(ViewRenderer):
             else:
                 unions[key] = np.asarray(mask, bool) | unions.get(key, False)
         gbuffers = {key: self._gbuffer(scenes[key], self.subpixels, mask=union) for key, union in unions.items()}
+        keys = [(view.camera, view.crop) for view in self.views]
+        looks = [self._look(scene, gbuffers[key], mask) for scene, key, mask in zip(self.scenes, keys, masks)]
+        # Their highlight pixels too share one G-buffer, at the finer positions.
+        fine = {}
+        for key, look in zip(keys, looks):
+            fine[key] = fine.get(key, False) | look.highlights
+        fine = {key: self._gbuffer(scenes[key], self.highlight_subpixels, pixels=np.flatnonzero(union)) if union.any() else None
+                for key, union in fine.items()}
         self.lanes = [
-            self._prepare(scene, gbuffers[(view.camera, view.crop)], mask, seed + 7919 * i)
-            for i, (scene, view, mask) in enumerate(zip(self.scenes, self.views, masks))
+            self._prepare(scene, gbuffers[key], fine[key], look, seed + 7919 * i)
+            for i, (scene, key, look) in enumerate(zip(self.scenes, keys, looks))
         ]
         # All views are shaded together, in one kernel per pass, by the first
         # scene's BSDF (the plugins read only the geometry of a hit, never its
@@ -186,6 +206,11 @@ class DeferredRenderer(ViewRenderer):
         #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
         self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
         self._compact = self._compact_index() if self.pixel_masks is not None else None
+
+    def set(self, values: dict) -> None:
+        """Set material parameters (linear colours) in the scene whose BSDF
+        shades every view (the others' are read only at construction)."""
+        self._set_in(self.params[0], values)
 
     @property
     def n_hits(self) -> int:
@@ -232,52 +257,58 @@ class DeferredRenderer(ViewRenderer):
             hit_pixel = dr.gather(mi.UInt32, pixel, idx)
             hit_weight = dr.gather(mi.Spectrum, weight, idx)
             dr.eval(si, on_sample, hits, hit_pixel, hit_weight)
-        return _GBuffer(ray, weight, pixel, si, on_sample, shape, hits, hit_pixel, hit_weight)
+            n_pixels = shape[0] * shape[1]
+            hit_pixel_np = np.array(hit_pixel, np.int64)
+            coverage = np.bincount(hit_pixel_np, minlength=n_pixels)[:n_pixels] / k**2
+        return _GBuffer(ray, weight, pixel, si, on_sample, shape, hits, hit_pixel, hit_weight, hit_pixel_np, coverage)
 
-    def _prepare(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None, seed: int) -> _Lanes:
-        """One view's fixed light samples on the hits of its G-buffer that lie
-        in its ``mask``, and on its highlight pixels' own hits."""
+    def _look(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None) -> "_Look":
+        """What one view sees of its G-buffer: the background, the coverage,
+        the pixels it shades, and which of them are highlight pixels."""
         with dr.suspend_grad():
             n_pixels = g.shape[0] * g.shape[1]
             k2 = self.subpixels**2
-            # Background: what a camera ray that misses the sample sees (a light
-            # or the environment); constant for the fit.
-            seen = dr.select(g.on_sample, 0.0, g.si.emitter(scene).eval(g.si, ~g.on_sample) * g.weight)
-            background = _pixel_sum(seen, g.pixel, n_pixels) / k2
-            covered = _pixel_sum(dr.select(g.on_sample, mi.Color3f(1.0), 0.0), g.pixel, n_pixels)[:, 0] / k2
+            # Background: what a camera ray that misses the sample sees (an
+            # area light or the environment; point-like lights cannot be seen).
+            background = np.zeros((n_pixels, 3))
+            if any(not _is_delta(e) for e in scene.emitters()):
+                seen = dr.select(g.on_sample, 0.0, g.si.emitter(scene).eval(g.si, ~g.on_sample) * g.weight)
+                background = _pixel_sum(seen, g.pixel, n_pixels) / k2
+            covered = g.coverage
             shaded = np.ones(n_pixels, bool) if mask is None else np.ravel(mask).astype(bool)
-            highlights, steps = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6))
-            if self.highlight_subpixels == self.subpixels:
-                highlights = np.zeros(n_pixels, bool)
+            highlights, steps = np.zeros(n_pixels, bool), np.zeros(0)
+            if self.highlight_subpixels > self.subpixels:
+                highlights, steps = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6))
             spacing = float(np.median(steps)) / self.highlight_subpixels if steps.size else 0.0
-            parts = [self._light_samples(scene, g, shaded & ~highlights, seed, k2)]
-            if highlights.any():
-                k = self.highlight_subpixels
-                fine = self._gbuffer(scene, k, pixels=np.flatnonzero(highlights))
-                parts.append(self._light_samples(scene, fine, None, seed + 1, k * k))
+        return _Look(background, covered, shaded, highlights, spacing)
+
+    def _prepare(self, scene: mi.Scene, g: _GBuffer, fine: _GBuffer | None, look: "_Look", seed: int) -> _Lanes:
+        """One view's fixed light samples on the hits of its G-buffer in the
+        pixels it shades, and on the finer hits of its highlight pixels."""
+        with dr.suspend_grad():
+            parts = [self._light_samples(scene, g, look.shaded & ~look.highlights, seed, self.subpixels**2)]
+            if look.highlights.any():
+                parts.append(self._light_samples(scene, fine, look.highlights, seed + 1, self.highlight_subpixels**2))
         return _Lanes(
-            parts=parts, n_pixels=n_pixels, shape=g.shape, background=background.reshape(*g.shape, 3),
-            coverage=covered.reshape(g.shape), highlights=highlights.reshape(g.shape), spacing=spacing,
+            parts=parts, n_pixels=look.shaded.size, shape=g.shape, background=look.background.reshape(*g.shape, 3),
+            coverage=look.covered.reshape(g.shape), highlights=look.highlights.reshape(g.shape), spacing=look.spacing,
         )
 
-    def _light_samples(self, scene: mi.Scene, g: _GBuffer, keep: np.ndarray | None, seed: int, k2: int) -> _Part:
+    def _light_samples(self, scene: mi.Scene, g: _GBuffer, keep: np.ndarray, seed: int, k2: int) -> _Part:
         """Every light's fixed samples on the hits of ``g`` whose pixel is in
-        ``keep`` (flat bool; None: all), each subpixel ``1 / k2`` of its pixel."""
+        ``keep`` (flat bool), each subpixel ``1 / k2`` of its pixel."""
         per_hit = max(2, round(self.n_light_samples / k2 / 2) * 2)
-        parts = [self._light_lanes(scene, g.hits, emitter, seed + 104729 * j, per_hit) for j, emitter in enumerate(scene.emitters())]
+        chosen = np.flatnonzero(keep[g.hit_pixel_np]).astype(np.uint32)
+        hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen)) if chosen.size < g.hit_pixel_np.size else g.hits
+        parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j, per_hit) for j, emitter in enumerate(scene.emitters())]
         parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
         if parts:
-            hit = _concat([p[0] for p in parts])
+            hit = mi.UInt32(chosen[np.concatenate([np.array(p[0], np.uint32) for p in parts])])  # into g.hits
             wo = _concat([p[1] for p in parts])
-            factor = _concat([p[2] for p in parts])
+            factor = _concat([p[2] for p in parts]) * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
         else:
             hit, wo, factor = mi.UInt32(), mi.Vector3f(), mi.Color3f()
-        if dr.width(hit) > 0:
-            factor = factor * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
         lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
-        if keep is not None and not keep.all() and dr.width(hit) > 0:  # other views' pixels, highlight pixels
-            hit, wo, factor = _keep(hit, wo, dr.select(dr.gather(mi.Bool, mi.Bool(keep), lane_pixel), factor, 0.0))
-            lane_pixel = dr.gather(mi.UInt32, g.hit_pixel, hit)
         dr.eval(hit, wo, factor, lane_pixel)
         return _Part(g.hits, hit, wo, factor, lane_pixel)
 
@@ -470,30 +501,31 @@ def _concat_struct(items: list, cls):
 def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flat bool: the ``candidates`` pixels in or next to one where a light's
     mirror reflection falls, i.e. where the angle between the shading normal
-    and the half vector (towards the light's centre) comes within one pixel's
-    change of it of 0; and that change (radians) in each such pixel.
+    and the half vector (towards the light's centre) comes within 1.5 times
+    its change to a neighbour of 0; and that change (radians) in each such pixel.
     Environment lights have no such spot and are left out."""
     height, width = g.shape
     n_pixels = height * width
     flagged, steps = np.zeros(n_pixels, bool), []
-    if dr.width(g.hits) == 0:
+    chosen = np.flatnonzero(candidates[g.hit_pixel_np])
+    if chosen.size == 0:
         return flagged, np.zeros(0)
-    pixel = np.asarray(g.hit_pixel)
+    hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen.astype(np.uint32)))
+    pixel = g.hit_pixel_np[chosen]
     count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
     for emitter in scene.emitters():
         if emitter.is_environment():
             continue
-        ds, _ = emitter.sample_direction(g.hits, mi.Point2f(0.5), True)
-        half = dr.normalize(g.hits.to_local(ds.d) + g.hits.wi)
+        ds, _ = emitter.sample_direction(hits, mi.Point2f(0.5), True)
+        half = dr.normalize(hits.to_local(ds.d) + hits.wi)
         angle = np.arccos(np.clip(np.array(half.z, np.float64), -1.0, 1.0))
         mean = np.where(candidates, np.bincount(pixel, angle, n_pixels) / count, np.nan).reshape(height, width)
         step = _steepest_step(mean)
         with np.errstate(invalid="ignore"):
-            near = mean <= step
+            near = mean <= 1.5 * step
         flagged |= near.ravel()
         steps.append(step[near])
-    flagged = dilation(flagged.reshape(height, width), footprint_rectangle((3, 3))).ravel() & candidates
-    return flagged, np.concatenate(steps) if steps else np.zeros(0)
+    return flagged & candidates, np.concatenate(steps) if steps else np.zeros(0)
 
 
 def _steepest_step(image: np.ndarray) -> np.ndarray:

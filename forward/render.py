@@ -110,10 +110,13 @@ class ViewRenderer:
     def set(self, values: dict) -> None:
         """Set material parameters (linear colours) in every scene."""
         for params in self.params:
-            for name, value in values.items():
-                key = self.key(params, name)
-                params[key] = type(params[key])(*(float(v) for v in value)) if name in COLOR_PARAMETERS else float(value)
-            params.update()
+            self._set_in(params, values)
+
+    def _set_in(self, params: mi.SceneParameters, values: dict) -> None:
+        for name, value in values.items():
+            key = self.key(params, name)
+            params[key] = type(params[key])(*(float(v) for v in value)) if name in COLOR_PARAMETERS else float(value)
+        params.update()
 
     def render(self, *, spp: int, seed: int) -> list[np.ndarray]:
         """Render every view: linear RGB arrays (height, width, 3)."""

@@ -388,7 +388,14 @@ def finish(
         finer.renderer.set(solution.values)
         error = 2.0 * (fine.pixel_residuals(fine.pixels(), solution.gain) - r)
         shift, *_ = np.linalg.lstsq(physical_J, error, rcond=None)
-        sigma = np.sqrt(sigma**2 + shift**2)
+        # And the model's accuracy against the path tracer that the photos
+        # are compared with in our round trips (tests/test_deferred.py holds
+        # channel sums to MODEL_ACCURACY): a render brighter by that much
+        # moves, above all, the base colour.
+        objective.renderer.set(solution.values)
+        brighter = objective.pixel_residuals([x * (1.0 + MODEL_ACCURACY) for x in objective.pixels()], solution.gain) - r
+        bias, *_ = np.linalg.lstsq(physical_J, brighter, rcond=None)
+        sigma = np.sqrt(sigma**2 + shift**2 + bias**2)
     uncertainty, i = {}, 0
     for name, size in zip(objective.packing.names, objective.packing.sizes):
         if name not in objective.free:
@@ -459,6 +466,9 @@ def _below_resolution(solution: Solution, alpha_floor: float) -> list[str]:
     ]
 
 
+#: Relative accuracy of deferred shading's renders (channel sums against the
+#: path tracer, tests/test_deferred.py).
+MODEL_ACCURACY = 3e-3
 #: Side of the pixel blocks whose residuals are taken as correlated.
 CLUSTER_BLOCK = 8
 

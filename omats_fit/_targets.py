@@ -4,6 +4,7 @@ per-pixel weights, at the fitting resolution and cropped to the sample."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,6 +64,12 @@ def fitting_camera(camera: Camera, width: int, height: int, resolution: int) -> 
 def silhouette_weight(sample: Sample, camera: Camera) -> np.ndarray:
     """1 inside the sample's silhouette, eroded by one pixel (edge pixels mix
     sample and background, and are the most sensitive to calibration error)."""
+    return _silhouette(sample, camera).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _silhouette(sample: Sample, camera: Camera) -> np.ndarray:
+    # A light stage has one camera for all its photos: rendered once.
     inside = coverage(sample, camera, spp=16) >= 0.999
     return erosion(inside, disk(1)).astype(np.float32)
 

@@ -48,7 +48,7 @@ def test_a_material_on_the_grid_is_the_best_point(variant, truth):
     for name in ("metallic", "roughness", "clearcoat", "sheen"):
         assert best.values[name] == pytest.approx(truth[name]), (name, best.values)
     np.testing.assert_allclose(best.values["base_color"], truth["base_color"], atol=2e-3)
-    assert best.loss < 1e-8
+    assert best.loss < 1e-5  # not 0: pixels at the mask's edge may be highlight pixels in one renderer only
 
 
 def test_held_parameters_keep_their_values(variant):
