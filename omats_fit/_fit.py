@@ -250,11 +250,15 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
     return candidates, entering, left_out
 
 
-def starts(candidates: list[Candidate], lobes: list[str], free: list[str]) -> list[Candidate]:
+def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha_floor: float = 0.0) -> list[Candidate]:
     """The best candidate, and the best of the other kind (metal or
     dielectric) when metallic is free and it is within
     :data:`OTHER_KIND_RATIO`; each with the entering lobes at their best grid
-    values, and :data:`START_MARGIN` inside the bounds."""
+    values, :data:`START_MARGIN` inside the bounds, and roughnesses above
+    the renderer's GGX alpha floor (below it they have no derivative, and a
+    solve started there stays: a coat of roughness 0.054 stayed at the grid's
+    0.03)."""
+    lowest = 1.05 * float(np.sqrt(alpha_floor))
     def with_lobes(c: Candidate) -> Candidate:
         values = dict(c.values)
         for lobe in lobes:
@@ -263,6 +267,8 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str]) -> li
                 values.update({n: best.values[n] for n in LOBES[lobe]})
         for name in ["roughness"] + [n for lobe in lobes for n in LOBES[lobe]]:
             inside = np.clip(values[name], START_MARGIN, 1.0 - START_MARGIN)
+            if name in ("roughness", "clearcoat_roughness"):
+                inside = np.maximum(inside, lowest)
             values[name] = tuple(float(v) for v in inside) if np.ndim(inside) else float(inside)
         return replace(c, values=values)
 
@@ -569,7 +575,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     run = run.stage(*stage(solve_targets))
 
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
-    points = starts(candidates, entering, free)
+    points = starts(candidates, entering, free, getattr(run.renderer, "alpha_floor", 0.0))
     best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
     compiling.join(timeout=run.remaining())
     if run.can_solve(n_params):
