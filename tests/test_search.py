@@ -62,3 +62,16 @@ def test_held_parameters_keep_their_values(variant):
     assert {c.values["clearcoat"] for c in candidates} == {start["clearcoat"]}
     assert candidates[0].values["clearcoat_roughness"] == pytest.approx(0.2)
     assert candidates[0].values["roughness"] == pytest.approx(0.4)
+
+
+def test_solves_start_above_the_alpha_floor_and_inside_the_bounds():
+    """Below the renderer's GGX alpha floor a roughness has no derivative, and
+    on a bound the interval transform is flat: a solve started there stays."""
+    from omats_fit._fit import START_MARGIN, starts
+    from omats_fit._search import Candidate
+
+    grid_point = Candidate({"base_color": (0.2, 0.1, 0.1), "metallic": 0.0, "roughness": 1.0,
+                            "clearcoat": 1.0, "clearcoat_roughness": 0.03}, 1.0, 1e-3)
+    [start] = starts([grid_point], ["clearcoat"], ["base_color", "roughness"], alpha_floor=0.04**2)
+    assert start.values["clearcoat_roughness"] >= 0.04
+    assert start.values["clearcoat"] == start.values["roughness"] == 1.0 - START_MARGIN
