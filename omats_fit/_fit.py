@@ -6,10 +6,11 @@ A fit is a short pipeline of named phases over explicit state:
 1. **plan**: which parameters are free and which optional lobes (clearcoat,
    sheen) may be fitted; the renderer (deferred shading unless the sample
    needs interreflection).
-2. **search**: a grid over metallic and roughness, then the optional lobes,
+2. **search**: one grid over metallic, roughness and the optional lobes,
    with the base colour and exposure gain solved in closed form at every
    point (:mod:`._search`). A lobe enters the local solve only if some grid
-   point with it beats the best without it by :data:`SCREEN_GAIN`.
+   point with it beats the best without it by :data:`SCREEN_GAIN`. The
+   solver's step compiles in a thread meanwhile.
 3. **solve**: an optimistix least-squares solve of every free parameter from
    the best grid point.
 4. **select lobes**: backward elimination; without a lobe, and the rest
@@ -21,7 +22,8 @@ A fit is a short pipeline of named phases over explicit state:
    commoner material, and the one old applications render right) and the
    metal is reported in ``ambiguous_with``.
 6. **verdict** (:mod:`._verdict`): the residual against the photos' noise
-   floor, and what each parameter's uncertainty says.
+   floor, and what each parameter's uncertainty (a cluster-robust sandwich,
+   see :func:`_uncertainty`) says.
 
 Losses are ``0.5 * sum(r**2)`` throughout (:mod:`._objective`).
 """
