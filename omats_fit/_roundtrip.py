@@ -336,8 +336,10 @@ def score(truth: dict, result) -> list[Score]:
             kind = "within"
         else:
             kind = "flagged" if not ok else "silent"
-        sigma = result.uncertainty.get(name)
-        sigma = None if sigma is None else float(np.max(np.atleast_1d(sigma)))
+        sigma = None  # none given
+        if name in result.uncertainty:  # null there: not determined at all
+            given = np.atleast_1d(np.asarray(result.uncertainty[name], dtype=object))
+            sigma = float(np.max([np.inf if v is None else v for v in given]))
         out.append(Score(name, true, got, error, tolerance, status, counted, kind, sigma))
     return out
 

@@ -78,6 +78,17 @@ def test_score_sorts_misses_into_within_flagged_silent_and_not_counted():
     assert rt.parameter_error(truth, values) == pytest.approx(0.5)  # the coat left out
 
 
+def test_score_reads_a_null_uncertainty_as_infinite():
+    """A report writes null where a parameter is not determined at all."""
+    truth = {"base_color": (0.5, 0.5, 0.5), "metallic": 0.0, "roughness": 0.3}
+    values = {"base_color": [0.5, 0.5, 0.5], "metallic": 0.0, "roughness": 0.3}
+    uncertainty = {"base_color": [None, 0.01, None], "metallic": None, "roughness": 0.02}
+    result = _Result(values, list(values), {n: "unconstrained" for n in values}, uncertainty=uncertainty)
+    sigma = {s.name: s.sigma for s in rt.score(truth, result)}
+    assert (sigma["base_color"], sigma["metallic"], sigma["roughness"]) == (np.inf, np.inf, 0.02)
+    assert sigma["clearcoat"] is None  # not fitted: no uncertainty given
+
+
 # ---- Captures ---------------------------------------------------------------------
 
 
