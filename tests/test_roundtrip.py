@@ -121,9 +121,7 @@ def test_envmap_rig_carries_its_environment(tmp_path, variant):
 @pytest.mark.parametrize("seed,photo", [
     (0, "exr"),
     (1, "exr"),
-    pytest.param(2, "exr", marks=pytest.mark.xfail(strict=False, reason=(
-        "a dark dielectric of roughness 0.73 under a thin coat (0.24/0.15) comes back with roughness 0.03, "
-        "'constrained', verdict ok (at 48 px, 128 spp; poor_fit at 256 spp: it depends on the photo's noise)"))),
+    (2, "exr"),  # a rough dielectric under a thin coat: came back smooth under a full coat before the joint search
     (0, "png"),
 ])
 def test_seeded_round_trip_is_within_tolerance_or_says_why(seed, photo, tmp_path, variant):
@@ -145,17 +143,13 @@ def test_seeded_round_trip_is_within_tolerance_or_says_why(seed, photo, tmp_path
 #: 96 px and 512 spp; at this test's 48 px some pass): the test documents the
 #: bug and passes once it is fixed.
 KNOWN = {
-    "sheen 1 on black": "a grey metal of roughness 1 under sheen fits as well as sheen on black, reported as ok "
-                        "with base_color constrained (an ambiguity the verdict does not state)",
-    "sheen roughness 1": "metallic and base colour traded against a full-roughness sheen, base_color reported constrained",
+    "sheen 1 on black": "at 48 px a grey metal of roughness 1 under sheen fits as well as sheen on black, with "
+                        "base_color constrained (at 96 px the verdict calls base colour, metallic and sheen ambiguous)",
     "roughness 0": "the photo cannot show the highlight: a point light's mirror image on alpha 1e-4 is a spot "
                    "1e-6 of a 48 px pixel, which 256 path-traced samples per pixel almost surely all miss (no "
                    "BSDF sample can hit a point light); the model, which shows its expected energy, then "
                    "explains the photo best with roughness 0.91, under a plain ok",
     "roughness 0.01": "as roughness 0 (both are alpha 1e-4, the model's floor)",
-    "99 % saturated photo": "poor_fit as it should, but the report's uncertainties are Infinity (not JSON)",
-    "exposure gain, free metallic": "gain x metal base colour is an exact degeneracy; whether base_color is called "
-                                    "unconstrained depends on the photo's noise (at 128 spp: 'constrained', 0.23 off, ok)",
 }
 #: Cases slower than about 20 s on the shared 2-core machine.
 SLOW = {"sheen 1 on black", "sheen roughness 1", "sheen roughness 0"}
