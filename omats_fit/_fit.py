@@ -561,8 +561,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     free, lobes, start, left_out = plan(options)
     kind, why = choose_renderer(sample, options)
 
-    def stage(subset, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
-        return make_renderer(kind, sample, subset, start, subpixels, light_samples), subset
+    def stage(subset, values, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
+        # ``values``: where an area or environment light's BSDF samples are
+        # drawn, so as near the answer as is known (drawn at the start values,
+        # a rough dielectric's, they missed a polished metal's lobe).
+        return make_renderer(kind, sample, subset, values, subpixels, light_samples), subset
 
     # The solve's step depends only on the parameter count, known already:
     # compiled while the search renders, it is ready when the search ends.
@@ -570,11 +573,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     n_params = sum(Packing([n for n in FIT_NAMES if n in start], fit_gain).sizes) + fit_gain
     compiling = _compile_in_background(options.solver, n_params)
     # One ray per pixel, and a coarser quadrature, are enough to rank the basins.
-    run = _Run(*stage(subsample(targets, search_pixels(targets)), 1, SEARCH_LIGHT_SAMPLES), options, progress)
+    run = _Run(*stage(subsample(targets, search_pixels(targets)), start, 1, SEARCH_LIGHT_SAMPLES), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
     solve_targets = subsample(targets, SOLVE_PIXELS)
-    run = run.stage(*stage(solve_targets))
+    run = run.stage(*stage(solve_targets, candidates[0].values))
 
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
     points = starts(candidates, entering, free, getattr(run.renderer, "alpha_floor", 0.0))
@@ -597,8 +600,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     every_pixel = run
     quadrature = any(light.type not in DELTA_LIGHTS for t in targets for light in t.view.lights)
     if quadrature or any(a is not b for a, b in zip(solve_targets, targets)):
-        every_pixel = run.stage(*stage(list(targets), light_samples=CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES))
-    finer = run.stage(*stage(solve_targets, 2 * options.subpixels)) if kind == "deferred" else None
+        every_pixel = run.stage(*stage(list(targets), chosen.values, light_samples=CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES))
+    finer = run.stage(*stage(solve_targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)
     result.renderer, result.renderer_reason = kind, why
     return result
