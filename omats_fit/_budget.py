@@ -29,14 +29,20 @@ SEARCH_LANES, MIN_SEARCH_PIXELS = 18_000, 1_000
 SOLVE_PIXELS = 50_000
 #: Directions per pixel of area and environment lights in the search (the
 #: solve and the report use the renderer's default): the search ranks about
-#: 360 points, each shaded twice, and under an environment a pixel is as many
+#: 200 points, each shaded twice, and under an environment a pixel is as many
 #: lanes as it has directions.
 SEARCH_LIGHT_SAMPLES = 32
 
 
+def quadrature_lights(target: Target) -> int:
+    """How many of the photo's lights need a quadrature (area, constant and
+    environment lights; point-like ones are exact with one sample)."""
+    return sum(light.type not in DELTA_LIGHTS for light in target.view.lights)
+
+
 def search_pixels(targets: Sequence[Target]) -> int:
     """The search's pixel budget for these photos' lights."""
-    per_pixel = np.mean([sum(1 if light.type in DELTA_LIGHTS else SEARCH_LIGHT_SAMPLES for light in t.view.lights) for t in targets])
+    per_pixel = np.mean([len(t.view.lights) + (SEARCH_LIGHT_SAMPLES - 1) * quadrature_lights(t) for t in targets])
     return int(np.clip(SEARCH_LANES / max(per_pixel, 1.0), MIN_SEARCH_PIXELS, SEARCH_PIXELS))
 
 

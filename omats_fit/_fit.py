@@ -37,11 +37,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from forward.deferred import DEFAULT_LIGHT_SAMPLES, DELTA_LIGHTS, DeferredRenderer
+from forward.deferred import DEFAULT_LIGHT_SAMPLES, DeferredRenderer
 from forward.render import ViewRenderer, omats2_bsdf
 
 from ._adam import ADAM_STEPS, adam_solve
-from ._budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, search_pixels, subsample
+from ._budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, quadrature_lights, search_pixels, subsample
 from ._color import linear_to_srgb
 from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
@@ -598,7 +598,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     # or environment lights a finer quadrature, whose own error (about 5 %
     # RMS per pixel at the solve's 128 directions) would pass for misfit.
     every_pixel = run
-    quadrature = any(light.type not in DELTA_LIGHTS for t in targets for light in t.view.lights)
+    quadrature = any(quadrature_lights(t) for t in targets)
     if quadrature or any(a is not b for a, b in zip(solve_targets, targets)):
         every_pixel = run.stage(*stage(list(targets), chosen.values, light_samples=CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES))
     finer = run.stage(*stage(solve_targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" else None
