@@ -54,6 +54,9 @@ DEFAULT_SUBPIXELS = 2
 #: subpixels resolve the box filter, and the quadrature's error depends on the
 #: directions per pixel, so more subpixels need not cost more lanes.
 DEFAULT_LIGHT_SAMPLES = 128
+#: Lanes shaded in one kernel when many points are shaded at once
+#: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
+BATCH_LANES = 2_000_000
 #: Lights that need no quadrature: one sample gives their exact contribution.
 DELTA_LIGHTS = ("point", "spot", "directional")
 #: Highlight pixels get this many times the subpixels per side. A clear coat
@@ -413,6 +416,55 @@ class DeferredRenderer(ViewRenderer):
         with dr.suspend_grad():
             return self._pixel_values(self._shade())
 
+    def render_pixels_at(self, points: Sequence[dict]) -> list[list[np.ndarray]]:
+        """:meth:`render_pixels` at each of ``points`` (values as :meth:`set`
+        takes them), shaded together: the lanes are repeated once per point,
+        and each copy reads its point's values, in one kernel per
+        :data:`BATCH_LANES` lanes. A grid search's points then cost one
+        kernel launch and one transfer between them, not one each. The
+        renderer's own values are left as they were; parameters a point does
+        not name take them."""
+        per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
+        out = []
+        for start in range(0, len(points), per_chunk):
+            out += self._shade_points(list(points[start : start + per_chunk]))
+        return out
+
+    def _shade_points(self, points: list[dict]) -> list[list[np.ndarray]]:
+        bsdf, lanes = self._bsdf, self._all
+        names = sorted({name for p in points for name in p})
+        saved = {name: getattr(bsdf, name) for name in names}
+        if any(isinstance(v, mi.Texture) for v in saved.values()):  # a texture has no per-lane value to swap
+            out = []
+            for p in points:
+                self.set(p)
+                out.append(self.render_pixels())
+            self.set({name: _scalar(v) for name, v in saved.items() if not isinstance(v, mi.Texture)})
+            return out
+        n_lanes, n_points = dr.width(lanes.hit), len(points)
+        index = dr.arange(mi.UInt32, n_points * n_lanes)
+        point = index // n_lanes
+        lane = index - point * n_lanes
+        try:
+            for name, current in saved.items():
+                value = _scalar(current)
+                table = np.array([p.get(name, value) for p in points], np.float32)
+                cls = type(current)
+                setattr(bsdf, name, dr.gather(cls, cls(table.T) if table.ndim == 2 else cls(table), point))
+            with dr.suspend_grad():
+                si = dr.gather(mi.SurfaceInteraction3f, lanes.si, dr.gather(mi.UInt32, lanes.hit, lane))
+                wo = dr.gather(mi.Vector3f, lanes.wo, lane)
+                per_lane = _numpy(bsdf.eval(mi.BSDFContext(), si, wo) * dr.gather(mi.Color3f, lanes.factor, lane))
+        finally:
+            for name, value in saved.items():
+                setattr(bsdf, name, value)
+        lane_index, counts, backgrounds = self._compact
+        n = sum(counts)
+        flat = (np.arange(n_points)[:, None] * n + lane_index[None, :]).ravel()
+        sums = _bincount(flat, per_lane, n_points * n).reshape(n_points, n, 3)
+        cuts = np.cumsum(counts)[:-1]
+        return [[v + b for v, b in zip(np.split(s, cuts), backgrounds)] for s in sums]
+
     def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """:meth:`jacobian` of the masked pixels alone: per view, values
         (pixels, 3) and derivatives (pixels, 3, columns)."""
@@ -567,6 +619,12 @@ def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray
 
 def _bincount(index: np.ndarray, value: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.bincount(index, value[:, c], minlength=n) for c in range(3)], axis=1)
+
+
+def _scalar(value) -> float | tuple:
+    """A width-1 BSDF parameter (``mi.Float`` or ``mi.Color3f``) in Python."""
+    array = np.array(value, np.float64).ravel()
+    return float(array[0]) if array.size == 1 else tuple(float(v) for v in array)
 
 
 def _numpy(color: mi.Color3f) -> np.ndarray:

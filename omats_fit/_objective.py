@@ -177,6 +177,18 @@ class Objective:
             return self.renderer.render_pixels()
         return [img[p.mask] for img, p in zip(self.renderer.render(spp=self.spp, seed=self.seed), self.terms)]
 
+    def pixels_at(self, points: Sequence[dict]) -> list[list[np.ndarray]]:
+        """:meth:`pixels` at each of ``points`` (values dicts): shaded together
+        where the renderer can (deferred shading; its values are then left as
+        they were), else one after another (it then holds the last point's)."""
+        if self._compact and hasattr(self.renderer, "render_pixels_at"):
+            return self.renderer.render_pixels_at(points)
+        out = []
+        for p in points:
+            self.renderer.set(p)
+            out.append(self.pixels())
+        return out
+
     def _pixel_jacobian(self, names) -> tuple[list[np.ndarray], list[np.ndarray]]:
         if self._compact:
             return self.renderer.jacobian_pixels(names)

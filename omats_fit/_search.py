@@ -11,7 +11,8 @@ linear least-squares problem. Its weights linearise the objective's
 ``log1p(x / tau)`` residual at the photo (``d/dx = 1 / (tau + x)``), and
 censored pixels (clipped, or black in an integer photo) are left out of it;
 the exact loss of the projected colour is then computed as the fit computes
-it. With deferred shading a grid point costs a few milliseconds.
+it. With deferred shading the grid's points are shaded together, in a few
+kernels: a point costs about a millisecond.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5))
 #: REFINE points are then tried at the levels next to theirs.
 LOBE_ROUGHNESS_LEVELS = ROUGHNESS_LEVELS[::2]
 REFINE = 3
+#: Points shaded together between two checks of the time limit (deferred
+#: shading shades a batch in one kernel).
+BATCH = 32
 #: Unknown gains are kept above this, so that a base colour can be divided out.
 MIN_GAIN = 1e-6
 
@@ -55,14 +59,24 @@ class Candidate:
 def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Candidate:
     """The best base colour (and gain, when the photos ask for one) for the
     other parameters in ``values``, and its loss."""
-    renderer = objective.renderer
-    renderer.set({**values, "base_color": (0.0, 0.0, 0.0)})
-    offset = objective.pixels()
-    renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
-    slope = [one - zero for one, zero in zip(objective.pixels(), offset)]
+    return project_points(objective, [values], gain)[0]
+
+
+def project_points(objective: Objective, points: list[dict], gain: float = 1.0) -> list[Candidate]:
+    """:func:`project_linear` at each of ``points``, shaded together."""
+    black = [{**p, "base_color": (0.0, 0.0, 0.0)} for p in points]
+    white = [{**p, "base_color": (1.0, 1.0, 1.0)} for p in points]
+    pixels = objective.pixels_at(black + white)
+    return [_project(objective, p, zero, one, gain) for p, zero, one in zip(points, pixels, pixels[len(points) :])]
+
+
+def _project(objective: Objective, values: dict, zero: list, one: list, gain: float) -> Candidate:
+    """The best base colour for ``values`` from its renders with base colour
+    black (``zero``) and white (``one``), per photo."""
+    slope = [a - b for a, b in zip(one, zero)]
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
     rows_a, rows_b, ys, ws = [], [], [], []
-    for terms, a, b in zip(objective.terms, slope, offset):
+    for terms, a, b in zip(objective.terms, slope, zero):
         g = 1.0 if fit_gain or not terms.target.fit_gain else gain
         y = terms.target.image[terms.mask]
         w = terms.scale / (terms.tau + y)  # the log residual, linearised at the photo
@@ -76,10 +90,8 @@ def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Can
         base, gain = _solve_with_gain(A, B, Y, W)
     else:
         base = np.clip(np.sum(W**2 * A * (Y - B), axis=0) / np.maximum(np.sum(W**2 * A**2, axis=0), 1e-300), 0.0, 1.0)
-    loss = loss_of(objective.pixel_residuals([a * base + b for a, b in zip(slope, offset)], gain))
-    result = {**values, "base_color": tuple(float(c) for c in base)}
-    renderer.set(result)
-    return Candidate(result, float(gain), loss)
+    loss = loss_of(objective.pixel_residuals([a * base + b for a, b in zip(slope, zero)], gain))
+    return Candidate({**values, "base_color": tuple(float(c) for c in base)}, float(gain), loss)
 
 
 def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:
@@ -128,31 +140,33 @@ def grid_search(
         levels = [{k: v for k, v in level.items() if k in free} for level in levels]
         levels = [dict(t) for t in dict.fromkeys(tuple(level.items()) for level in levels if level)]
 
-    def evaluate(values) -> Candidate:
+    def evaluate(points: list[dict]) -> list[Candidate]:
         if "base_color" in free:
-            return project_linear(objective, values, gain)
-        return Candidate(values, gain, objective.loss_at(values, gain))
+            return project_points(objective, points, gain)
+        return [Candidate(p, gain, loss_of(objective.pixel_residuals(x, gain))) for p, x in zip(points, objective.pixels_at(points))]
 
     found, seen = [], set()
 
-    def add(level_index: int, m: float, r: float) -> bool:
-        """Evaluate one point (once); False when out of time."""
-        if (level_index, m, r) in seen:
-            return True
-        if found and out_of_time():
-            return False
-        seen.add((level_index, m, r))
-        level = levels[level_index - 1] if level_index else {}
-        found.append((level_index, evaluate({**start, **off, "metallic": m, "roughness": r, **level})))
+    def add(keys: list[tuple[int, float, float]]) -> bool:
+        """Evaluate the points ``(level index, metallic, roughness)`` not seen
+        yet, in batches; False when time ran out before all were."""
+        keys = [key for key in dict.fromkeys(keys) if key not in seen]
+        for first in range(0, len(keys), BATCH):
+            if found and out_of_time():
+                return False
+            batch = keys[first : first + BATCH]
+            seen.update(batch)
+            points = [{**start, **off, "metallic": m, "roughness": r, **(levels[i - 1] if i else {})} for i, m, r in batch]
+            found.extend(zip([i for i, _, _ in batch], evaluate(points)))
         return True
 
     layers = [(0, roughness)] + [(i, _coarse(roughness)) for i in range(1, len(levels) + 1)]
-    if not all(add(i, m, r) for i, rs in layers for m in metallic for r in rs):
-        return sorted((c for _, c in found), key=lambda c: c.loss)
-    for i, c in sorted(found, key=lambda f: f[1].loss)[:REFINE]:
-        j = roughness.index(c.values["roughness"])
-        for r in roughness[max(j - 1, 0) : j + 2]:
-            add(i, c.values["metallic"], r)
+    if add([(i, m, r) for i, rs in layers for m in metallic for r in rs]):
+        refine = []
+        for i, c in sorted(found, key=lambda f: f[1].loss)[:REFINE]:
+            j = roughness.index(c.values["roughness"])
+            refine += [(i, c.values["metallic"], r) for r in roughness[max(j - 1, 0) : j + 2]]
+        add(refine)
     return sorted((c for _, c in found), key=lambda c: c.loss)
 
 

@@ -296,6 +296,35 @@ def test_masked_pixels_alone_match_the_whole_images(variant):
         assert p.shape == (mask.sum(), 3)
 
 
+def test_points_shaded_together_render_as_one_at_a_time(variant, monkeypatch):
+    """The grid search's batches (render_pixels_at): each point as set() and
+    render_pixels() give it, across a chunk boundary, with every lobe's
+    parameters and the renderer's own values untouched."""
+    import drjit as dr
+
+    import forward.deferred as deferred
+    from forward.render import View, omats2_bsdf
+
+    views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"))]
+    masks = [np.random.default_rng(5).random((24, 24)) < 0.5 for _ in views]
+    renderer = deferred.DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES), pixel_masks=masks)
+    before = renderer.render_pixels()
+    points = [
+        {"roughness": 0.1, "metallic": 1.0, "base_color": (0.9, 0.6, 0.2)},
+        {"clearcoat": 1.0, "clearcoat_roughness": 0.05, "sheen": 0.0},
+        {"sheen": 1.0, "sheen_roughness": 0.9, "sheen_color": (0.2, 0.5, 1.0), "roughness": 1.0},
+    ]
+    monkeypatch.setattr(deferred, "BATCH_LANES", dr.width(renderer._all.hit) * 2)  # two points per kernel
+    together = renderer.render_pixels_at(points)
+    for a, b in zip(renderer.render_pixels(), before):
+        np.testing.assert_array_equal(a, b)
+    for point, shaded in zip(points, together):
+        renderer.set({**VALUES, **point})
+        for a, b in zip(shaded, renderer.render_pixels()):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+        assert not np.allclose(shaded[0], before[0], rtol=1e-2)
+
+
 def test_a_light_that_reaches_no_visible_hit_renders_black(variant):
     """A light behind the sample, in a view of its own: no lanes, no crash."""
     from forward.deferred import DeferredRenderer
