@@ -18,11 +18,13 @@ bounced once: every pixel is the mean over its subpixels of
    a photo of pixels that size.
 2. **Per light, once**: point, spot and directional lights are exact (one
    sample). Area, constant and envmap lights get ``n_light_samples`` fixed
-   directions per pixel, shared among its subpixels' hits, half from the emitter's ``sample_direction`` and half
-   from the BSDF's ``sample`` at the starting values, weighted by the
-   balance heuristic (``1 / (N_e p_e + N_b p_b)``, both densities frozen at
-   that time): a quadrature that stays unbiased for any material values and
-   uses the same directions at every solver step (common random numbers).
+   directions per pixel, shared among its subpixels' hits, half from the
+   emitter's ``sample_direction`` and half from a fixed mixture of
+   cosine-weighted and GGX directions (:data:`MIXTURE_ROUGHNESS`), weighted
+   by the balance heuristic (``1 / (N_e p_e + N_b p_b)``): a quadrature that
+   stays unbiased for any material values, samples any roughness's lobe
+   well, and uses the same directions at every solver step (common random
+   numbers).
    Visibility comes from one ``ray_test`` (or ray cast, for BSDF directions)
    per sample.
 3. **Per evaluation**: the BSDF plugin's own ``eval`` (``omats2``, ``omats1``,
@@ -50,10 +52,18 @@ from .rig import Sample
 #: the box filter as well as the fit needs (edge pixels carry no weight).
 DEFAULT_SUBPIXELS = 2
 #: Directions per pixel for each area, constant or envmap light (half from
-#: the emitter, half from the BSDF), shared among its subpixels' hits: the
+#: the emitter, half from the mixture below), shared among its subpixels' hits: the
 #: subpixels resolve the box filter, and the quadrature's error depends on the
 #: directions per pixel, so more subpixels need not cost more lanes.
 DEFAULT_LIGHT_SAMPLES = 128
+#: The BSDF half of an area or environment light's directions comes from a
+#: fixed mixture, the same for any material: cosine-weighted directions and
+#: GGX reflections at these perceptual roughnesses, picked alike. So one
+#: quadrature serves every value a fit tries, from a mirror to a matte
+#: surface. (Drawn from the BSDF at its starting values instead, the
+#: directions missed a mirror's reflection of the environment: roughness 0
+#: came back 0.13, and the truth's loss was 7.5x the answer's.)
+MIXTURE_ROUGHNESS = (0.0, 0.1, 0.25, 0.5)
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
@@ -139,8 +149,7 @@ class DeferredRenderer(ViewRenderer):
     Parameters
     ----------
     sample, views, bsdf
-        As for :class:`ViewRenderer`. ``bsdf`` also gives the values at which
-        the BSDF half of each area or environment light's samples is drawn.
+        As for :class:`ViewRenderer`.
     subpixels : int
         k: k x k fixed, stratified ray positions per pixel.
     highlight_factor : int
@@ -335,26 +344,24 @@ class DeferredRenderer(ViewRenderer):
         si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(seed, dr.width(hit))
-        bsdf, ctx = si.bsdf(), mi.BSDFContext()
 
-        # Emitter samples, and the BSDF's density for them.
+        # Emitter samples, and the mixture's density for them.
         ds, radiance = emitter.sample_direction(si, sampler.next_2d(), True)
         wo_e = si.to_local(ds.d)
         L_e = radiance * ds.pdf
         visible = ~scene.ray_test(si.spawn_ray_to(ds.p))
-        q_e = half * ds.pdf + half * bsdf.pdf(ctx, si, wo_e)
+        q_e = half * ds.pdf + half * _mixture_pdf(si.wi, wo_e)
         f_e = dr.select(visible & (ds.pdf > 0) & (q_e > 0), L_e / q_e, 0.0)
 
-        # BSDF samples, and the emitter's density for them.
-        bs, _ = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(), True)
-        wo_b = bs.wo
+        # Mixture samples, and the emitter's density for them.
+        wo_b, pdf_b = _mixture_sample(si.wi, sampler.next_1d(), sampler.next_2d())
         ray = si.spawn_ray(si.to_world(wo_b))
         seen = scene.ray_intersect(ray)
         sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
         L_b = dr.select(sees_light, emitter.eval(seen, sees_light), 0.0)
         ds_b = mi.DirectionSample3f(scene, si=seen, ref=si)
-        q_b = half * emitter.pdf_direction(si, ds_b, sees_light) + half * bs.pdf
-        f_b = dr.select(sees_light & (bs.pdf > 0) & (q_b > 0), L_b / q_b, 0.0)
+        q_b = half * emitter.pdf_direction(si, ds_b, sees_light) + half * pdf_b
+        f_b = dr.select(sees_light & (pdf_b > 0) & (q_b > 0), L_b / q_b, 0.0)
 
         hit = _concat([hit, hit])
         wo = _concat([wo_e, wo_b])
@@ -596,6 +603,32 @@ def _steepest_step(image: np.ndarray) -> np.ndarray:
 def _is_delta(emitter: mi.Emitter) -> bool:
     flags = emitter.flags()
     return bool(flags & (mi.EmitterFlags.DeltaPosition | mi.EmitterFlags.DeltaDirection))
+
+
+def _ggx(roughness: float) -> mi.MicrofacetDistribution:
+    return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, 1e-4), True)
+
+
+def _mixture_sample(wi: mi.Vector3f, u1: mi.Float, u2: mi.Point2f) -> tuple[mi.Vector3f, mi.Float]:
+    """A direction (local frame) from the mixture of :data:`MIXTURE_ROUGHNESS`
+    (one technique picked by ``u1``), and the mixture's density there."""
+    n = len(MIXTURE_ROUGHNESS) + 1
+    pick = mi.UInt32(dr.minimum(u1 * n, n - 1))
+    wo = mi.warp.square_to_cosine_hemisphere(u2)
+    for i, roughness in enumerate(MIXTURE_ROUGHNESS):
+        m, _ = _ggx(roughness).sample(wi, u2)
+        wo = dr.select(pick == i + 1, mi.reflect(wi, m), wo)
+    return wo, _mixture_pdf(wi, wo)
+
+
+def _mixture_pdf(wi: mi.Vector3f, wo: mi.Vector3f) -> mi.Float:
+    """The density of :func:`_mixture_sample` at ``wo`` (solid angle, local frame)."""
+    upper = (wi.z > 0) & (wo.z > 0)
+    h = dr.normalize(wi + wo)
+    pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
+    for roughness in MIXTURE_ROUGHNESS:
+        pdf += _ggx(roughness).pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-12))
+    return dr.select(upper, pdf / (len(MIXTURE_ROUGHNESS) + 1), 0.0)
 
 
 def _keep(hit, wo, factor):

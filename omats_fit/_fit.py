@@ -249,7 +249,11 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
         else:
             why = f"no effect on these photos (at most {max(gain, 0.0):.1%} of the loss)"
             left_out.update({n: why for n in LOBES[lobe]})
-    return candidates, entering, left_out
+    # The solves start from points without the lobes left out: the written
+    # material has none of them (a best point under a coat that gains 0.9 %
+    # once started a solve that kept the coat, unwritten).
+    kept = [c for c in candidates if all(c.values.get(lobe, 0.0) == 0.0 for lobe in lobes if lobe not in entering)]
+    return kept, entering, left_out
 
 
 def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha_floor: float = 0.0) -> list[Candidate]:
@@ -404,6 +408,14 @@ def finish(
         brighter = objective.pixel_residuals([x * (1.0 + MODEL_ACCURACY) for x in objective.pixels()], solution.gain) - r
         bias, *_ = np.linalg.lstsq(physical_J, brighter, rcond=None)
         sigma = np.sqrt(sigma**2 + shift**2 + bias**2)
+    if every_pixel is not run and any(quadrature_lights(t) for t in objective.targets):
+        # Likewise the quadrature of area and environment lights: the check's
+        # renders use four times the directions (half the error), so their
+        # change from the solve's is about the solve's own error, and the
+        # step that absorbs it moves the parameters as that error does.
+        error = objective.pixel_residuals([img[p.mask] for img, p in zip(images, objective.terms)], solution.gain) - r
+        shift, *_ = np.linalg.lstsq(physical_J, error, rcond=None)
+        sigma = np.sqrt(sigma**2 + shift**2)
     uncertainty, i = {}, 0
     for name, size in zip(objective.packing.names, objective.packing.sizes):
         if name not in objective.free:
@@ -435,13 +447,14 @@ def finish(
             reported[name] = _srgb(v) if name in COLOR_NAMES else float(v)
     material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
-    if solution.reason == "not solved":
+    unrefined = solution.reason == "not solved"
+    if unrefined:
         notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
         solution = replace(solution, reason="time limit")
     notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
     columns = [n for n, size in zip(objective.packing.names, objective.packing.sizes) if n in objective.free for _ in range(size)]
     traded = traded_pairs(physical_J, columns + (["exposure_gain"] if run.fit_gain else []))
-    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded)
+    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined)
     return FitResult(
         material=material,
         fitted=free,

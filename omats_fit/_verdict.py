@@ -106,16 +106,18 @@ def parameter_status(name: str, value, sigma, ambiguous: set[str]) -> str:
 
 def verdict(
     terms, images, values: dict, uncertainty: dict, fitted: list[str], ambiguous_with: list[dict], notes: list[str],
-    traded: list[tuple[str, str, float]] = (),
+    traded: list[tuple[str, str, float]] = (), unrefined: bool = False,
 ) -> dict:
-    """The report's ``verdict`` (contract in shared/DESIGN.md)."""
+    """The report's ``verdict`` (contract in shared/DESIGN.md). ``unrefined``:
+    no local solve ran (the time limit), so nothing says the values are the
+    best the photos allow: a ``poor_fit`` whatever the residual."""
     summary = residual_summary(terms, images)
     floor = noise_floor(terms)
     notes = list(notes)
     for a, b, c in traded:
         notes.append(f"{a} and {b} trade against each other (correlation {c:.3f}): the photos fix a combination of them")
     poor = summary["relative_rms"] > max(POOR_FIT_NOISE_FACTOR * floor, POOR_FIT_RMS)
-    if poor:
+    if poor and not unrefined:
         worst = summary["worst"]
         notes.append(
             f"the render misses the photos by {summary['relative_rms']:.1%} RMS (noise floor {floor:.1%}); "
@@ -126,6 +128,7 @@ def verdict(
         notes.append(
             f"only {summary['informative']:.0%} of the pixels are neither clipped nor black: the photos cannot tell the material"
         )
+    poor = poor or unrefined
     ambiguous = {k for alt in ambiguous_with for k in alt} | {n for pair in traded for n in pair[:2]}
     parameters = {name: parameter_status(name, values.get(name), uncertainty.get(name), ambiguous) for name in fitted}
     if "exposure_gain" in uncertainty:

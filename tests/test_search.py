@@ -75,3 +75,29 @@ def test_solves_start_above_the_alpha_floor_and_inside_the_bounds():
     [start] = starts([grid_point], ["clearcoat"], ["base_color", "roughness"], alpha_floor=0.04**2)
     assert start.values["clearcoat_roughness"] >= 0.04
     assert start.values["clearcoat"] == start.values["roughness"] == 1.0 - START_MARGIN
+
+
+def test_the_solve_starts_without_a_lobe_the_search_leaves_out(monkeypatch):
+    """The best grid point has a coat that gains less than SCREEN_GAIN: the
+    coat is left out, so the solve must start from the best point without it
+    (it once started from the coated one and kept the coat, unwritten: the
+    report's material then rendered 30 % darker than the fit's renders)."""
+    from types import SimpleNamespace
+
+    from omats_fit import _fit
+    from omats_fit._search import Candidate
+
+    base = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.1, "clearcoat": 0.0, "clearcoat_roughness": 0.0,
+            "sheen": 0.0, "sheen_color": (1.0, 1.0, 1.0), "sheen_roughness": 0.5}
+    coated = Candidate({**base, "roughness": 0.9, "clearcoat": 1.0, "clearcoat_roughness": 0.1}, 1.0, 0.995 * 2e-3)
+    sheened = Candidate({**base, "sheen": 1.0, "sheen_roughness": 0.3}, 1.0, 0.999 * 2e-3)
+    plain = Candidate(base, 1.0, 2e-3)
+    monkeypatch.setattr(_fit, "grid_search", lambda *args, **kwargs: [coated, sheened, plain])
+    run = SimpleNamespace(objective=lambda free, values: None, options=_fit.FitOptions(), out_of_time=lambda: False,
+                          record=lambda *args: None)
+    free, lobes, start, _ = _fit.plan(_fit.FitOptions())
+    candidates, entering, left_out = _fit.search(run, start, free, lobes)
+    assert entering == []
+    assert {"clearcoat", "sheen"} <= set(left_out)
+    assert candidates == [plain]
+    assert _fit.starts(candidates, entering, free)[0].values["clearcoat"] == 0.0
