@@ -575,9 +575,6 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     kind, why = choose_renderer(sample, options)
 
     def stage(subset, values, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
-        # ``values``: where an area or environment light's BSDF samples are
-        # drawn, so as near the answer as is known (drawn at the start values,
-        # a rough dielectric's, they missed a polished metal's lobe).
         return make_renderer(kind, sample, subset, values, subpixels, light_samples), subset
 
     # The solve's step depends only on the parameter count, known already:
