@@ -85,8 +85,7 @@ def write_report(path: Path, result: FitResult, targets: list[Target], *, staged
     loss_plot, comparisons = report_paths(path, [t.name for t in targets])
     atomic_write_text(staged(path), json.dumps(report_dict(result, **extra), indent=2) + "\n")
     plot_trace(staged(loss_plot), result.trace)
-    for target, render, out in zip(targets, result.renders, comparisons):
-        plot_comparison(staged(out), target, render)
+    plot_comparisons([staged(out) for out in comparisons], targets, result.renders)
     return [path, loss_plot, *comparisons[: len(result.renders)]]
 
 
@@ -167,31 +166,73 @@ def _display(image: np.ndarray, scale: float, k: int) -> np.ndarray:
 def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
     """Photo | fitted render | residual heat map with its colour bar, each
     panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling)."""
-    plt = _pyplot()
-    photo, render = target.image, np.asarray(render)
-    h, w = photo.shape[:2]
-    k = max(1, -(-PANEL_PX // max(h, w)))
-    mask = target.weight > 0
-    bright = float(np.percentile(photo[mask], 99)) if mask.any() else 1.0
-    scale = 1.0 / bright if bright > 1.0 else 1.0  # HDR photos: their 99th percentile shown white
-    heat = residual_map(target, render)
-    panel = 3.2 * max(1.0, max(h, w) * k / (100 * 3.2))
-    fig, axes = plt.subplots(1, 3, figsize=(3 * panel + 1.2, panel * h / w + 0.8), dpi=100, layout="constrained")
-    note = f" (x{scale:.3g} for display)" if scale != 1.0 else ""
-    for ax, image, title in ((axes[0], photo, "photo" + note), (axes[1], render, "fit" + note)):
-        ax.imshow(_display(image, scale, k), interpolation="nearest")
-        ax.set_title(title, fontsize=10)
-    cmap = plt.get_cmap("inferno").with_extremes(bad=(0.5, 0.5, 0.5))
-    top = float(np.nanpercentile(heat, 99.5)) if mask.any() else 1.0
-    shown = axes[2].imshow(np.repeat(np.repeat(heat, k, axis=0), k, axis=1), cmap=cmap, vmin=0.0,
-                           vmax=max(top, 1e-12), interpolation="nearest")
-    axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10)
-    bar = fig.colorbar(shown, ax=axes[2], fraction=0.046, pad=0.03)
-    bar.set_label("loss per pixel (the loss's units); grey: not fitted", fontsize=8)
-    for ax in axes:
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.suptitle(target.name, fontsize=10)
-    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    plt.close(fig)
-    return path
+    figure = _Comparison(_pyplot(), target.image.shape[:2])
+    try:
+        return figure.draw(path, target, render)
+    finally:
+        figure.close()
+
+
+def plot_comparisons(paths: list[Path], targets: list[Target], renders: list[np.ndarray]) -> list[Path]:
+    """:func:`plot_comparison` for each photo, drawing one figure again for
+    every photo of one size (building a figure costs more than drawing it:
+    48 photos took 29 s, one figure each)."""
+    plt, figures = _pyplot(), {}
+    try:
+        for path, target, render in zip(paths, targets, renders):
+            shape = target.image.shape[:2]
+            figure = figures.get(shape) or figures.setdefault(shape, _Comparison(plt, shape))
+            figure.draw(path, target, render)
+    finally:
+        for figure in figures.values():
+            figure.close()
+    return list(paths[: len(renders)])
+
+
+class _Comparison:
+    """The figure of :func:`plot_comparison` for photos of one size, laid out
+    once (a fixed layout: matplotlib's constrained layout took most of the
+    time of each picture)."""
+
+    def __init__(self, plt, shape: tuple[int, int]):
+        h, w = shape
+        self.plt, self.k = plt, max(1, -(-PANEL_PX // max(h, w)))
+        panel = 3.2 * max(1.0, max(h, w) * self.k / (100 * 3.2))  # inches
+        width, height = 3 * panel + 1.6, panel * h / w + 0.7
+        self.fig = plt.figure(figsize=(width, height), dpi=100)
+        gap, bar = 0.1 / width, 0.15 / width
+        left = [gap + i * (panel + 0.1) / width for i in range(3)]
+        bottom, top = 0.1 / height, (panel * h / w + 0.1) / height
+        self.axes = [self.fig.add_axes((x, bottom, panel / width, top - bottom)) for x in left]
+        blank = np.zeros((h * self.k, w * self.k))
+        self.images = [ax.imshow(np.zeros((*blank.shape, 3)), interpolation="nearest") for ax in self.axes[:2]]
+        cmap = plt.get_cmap("inferno").with_extremes(bad=(0.5, 0.5, 0.5))
+        self.images.append(self.axes[2].imshow(blank, cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest"))
+        colorbar_axes = self.fig.add_axes((left[2] + panel / width + gap / 2, bottom, bar, top - bottom))
+        self.bar = self.fig.colorbar(self.images[2], cax=colorbar_axes)
+        self.bar.set_label("loss per pixel (the loss's units); grey: not fitted", fontsize=8)
+        for ax in self.axes:
+            ax.set_xticks([])
+            ax.set_yticks([])
+        self.suptitle = self.fig.suptitle("", fontsize=10, y=1.0 - 0.05 / height, va="top")
+
+    def draw(self, path: Path, target: Target, render: np.ndarray) -> Path:
+        photo, render = target.image, np.asarray(render)
+        mask = target.weight > 0
+        bright = float(np.percentile(photo[mask], 99)) if mask.any() else 1.0
+        scale = 1.0 / bright if bright > 1.0 else 1.0  # HDR photos: their 99th percentile shown white
+        heat = residual_map(target, render)
+        note = f" (x{scale:.3g} for display)" if scale != 1.0 else ""
+        for ax, shown, image, title in zip(self.axes, self.images, (photo, render), ("photo" + note, "fit" + note)):
+            shown.set_data(_display(image, scale, self.k))
+            ax.set_title(title, fontsize=10)
+        top = float(np.nanpercentile(heat, 99.5)) if mask.any() else 1.0
+        self.images[2].set_data(np.repeat(np.repeat(heat, self.k, axis=0), self.k, axis=1))
+        self.images[2].set_clim(0.0, max(top, 1e-12))
+        self.axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10)
+        self.suptitle.set_text(target.name)
+        atomic_write(path, lambda tmp: self.fig.savefig(tmp, format="png"))
+        return path
+
+    def close(self) -> None:
+        self.plt.close(self.fig)

@@ -459,6 +459,24 @@ def test_comparison_is_large_enough_to_read(tmp_path):
     assert width >= 3 * 256 and height >= 256
 
 
+def test_comparisons_of_many_photos_each_show_their_own(tmp_path):
+    """One figure is drawn again per photo of a size: each picture must still
+    show its own photo (and photos of another size get their own figure)."""
+    from PIL import Image
+
+    from omats_fit._report import plot_comparisons
+
+    rng = np.random.default_rng(2)
+    targets = [SimpleNamespace(name=f"p{i}", view=None, image=rng.uniform(0.1, 0.6, shape).astype(np.float32),
+                               weight=np.ones(shape[:2], np.float32), fit_gain=False)
+               for i, shape in enumerate([(40, 48, 3), (40, 48, 3), (30, 30, 3)])]
+    paths = [tmp_path / f"{t.name}.png" for t in targets]
+    plot_comparisons(paths, targets, [t.image * 1.1 for t in targets])
+    pictures = [np.asarray(Image.open(p).convert("RGB"), float) for p in paths]
+    assert pictures[0].shape == pictures[1].shape != pictures[2].shape
+    assert np.abs(pictures[0] - pictures[1]).mean() > 1.0  # not the first photo drawn twice
+
+
 def test_loss_plot_marks_each_phase(tmp_path):
     from omats_fit._report import _phase_runs, plot_trace
 
