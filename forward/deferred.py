@@ -19,8 +19,8 @@ bounced once: every pixel is the mean over its subpixels of
 2. **Per light, once**: point, spot and directional lights are exact (one
    sample). Area, constant and envmap lights get ``n_light_samples`` fixed
    directions per pixel, shared among its subpixels' hits, half from the
-   emitter's ``sample_direction`` and half from a fixed mixture of
-   cosine-weighted and GGX directions (:data:`MIXTURE_ROUGHNESS`), weighted
+   emitter's ``sample_direction`` and half from a mixture of the BSDF at
+   its values then and GGX directions (:data:`MIXTURE_ROUGHNESS`), weighted
    by the balance heuristic (``1 / (N_e p_e + N_b p_b)``): a quadrature that
    stays unbiased for any material values, samples any roughness's lobe
    well, and uses the same directions at every solver step (common random
@@ -56,14 +56,15 @@ DEFAULT_SUBPIXELS = 2
 #: subpixels resolve the box filter, and the quadrature's error depends on the
 #: directions per pixel, so more subpixels need not cost more lanes.
 DEFAULT_LIGHT_SAMPLES = 128
-#: The BSDF half of an area or environment light's directions comes from a
-#: fixed mixture, the same for any material: cosine-weighted directions and
-#: GGX reflections at these perceptual roughnesses, picked alike. So one
-#: quadrature serves every value a fit tries, from a mirror to a matte
-#: surface. (Drawn from the BSDF at its starting values instead, the
-#: directions missed a mirror's reflection of the environment: roughness 0
-#: came back 0.13, and the truth's loss was 7.5x the answer's.)
-MIXTURE_ROUGHNESS = (0.0, 0.1, 0.25, 0.5)
+#: The BSDF half of an area or environment light's directions is half from
+#: the BSDF at its values when the renderer is built and half from GGX
+#: reflections at these perceptual roughnesses, picked alike: the first
+#: serves materials near those values, the others any smooth one. (From the
+#: BSDF alone, drawn at a rough dielectric's values, the directions missed a
+#: mirror's reflection of the environment: roughness 0 came back 0.13, with
+#: the truth's loss 7.5x lower. From a fixed mixture alone, a coated rough
+#: metal's search, at 32 directions per pixel, fell into a dielectric.)
+MIXTURE_ROUGHNESS = (0.0, 0.1, 0.25)
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
@@ -350,11 +351,12 @@ class DeferredRenderer(ViewRenderer):
         wo_e = si.to_local(ds.d)
         L_e = radiance * ds.pdf
         visible = ~scene.ray_test(si.spawn_ray_to(ds.p))
-        q_e = half * ds.pdf + half * _mixture_pdf(si.wi, wo_e)
+        bsdf, ctx = si.bsdf(), mi.BSDFContext()
+        q_e = half * ds.pdf + half * _mixture_pdf(bsdf, ctx, si, wo_e)
         f_e = dr.select(visible & (ds.pdf > 0) & (q_e > 0), L_e / q_e, 0.0)
 
         # Mixture samples, and the emitter's density for them.
-        wo_b, pdf_b = _mixture_sample(si.wi, sampler.next_1d(), sampler.next_2d())
+        wo_b, pdf_b = _mixture_sample(bsdf, ctx, si, sampler)
         ray = si.spawn_ray(si.to_world(wo_b))
         seen = scene.ray_intersect(ray)
         sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
@@ -609,26 +611,31 @@ def _ggx(roughness: float) -> mi.MicrofacetDistribution:
     return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, 1e-4), True)
 
 
-def _mixture_sample(wi: mi.Vector3f, u1: mi.Float, u2: mi.Point2f) -> tuple[mi.Vector3f, mi.Float]:
-    """A direction (local frame) from the mixture of :data:`MIXTURE_ROUGHNESS`
-    (one technique picked by ``u1``), and the mixture's density there."""
-    n = len(MIXTURE_ROUGHNESS) + 1
-    pick = mi.UInt32(dr.minimum(u1 * n, n - 1))
-    wo = mi.warp.square_to_cosine_hemisphere(u2)
+def _mixture_sample(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, sampler) -> tuple[mi.Vector3f, mi.Float]:
+    """A direction (local frame) from the mixture of the BSDF at its values
+    now (half) and GGX reflections at :data:`MIXTURE_ROUGHNESS` (a half
+    shared alike), and the mixture's density there."""
+    use_bsdf = sampler.next_1d() < 0.5
+    bs, _ = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(), True)
+    u, n = sampler.next_2d(), len(MIXTURE_ROUGHNESS)
+    pick = mi.UInt32(dr.minimum(sampler.next_1d() * n, n - 1))
+    wo = mi.Vector3f(0.0, 0.0, 1.0)
     for i, roughness in enumerate(MIXTURE_ROUGHNESS):
-        m, _ = _ggx(roughness).sample(wi, u2)
-        wo = dr.select(pick == i + 1, mi.reflect(wi, m), wo)
-    return wo, _mixture_pdf(wi, wo)
+        m, _ = _ggx(roughness).sample(si.wi, u)
+        wo = dr.select(pick == i, mi.reflect(si.wi, m), wo)
+    wo = dr.select(use_bsdf, bs.wo, wo)
+    return wo, _mixture_pdf(bsdf, ctx, si, wo)
 
 
-def _mixture_pdf(wi: mi.Vector3f, wo: mi.Vector3f) -> mi.Float:
+def _mixture_pdf(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, wo: mi.Vector3f) -> mi.Float:
     """The density of :func:`_mixture_sample` at ``wo`` (solid angle, local frame)."""
-    upper = (wi.z > 0) & (wo.z > 0)
+    wi = si.wi
     h = dr.normalize(wi + wo)
-    pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
+    ggx = mi.Float(0.0)
     for roughness in MIXTURE_ROUGHNESS:
-        pdf += _ggx(roughness).pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-12))
-    return dr.select(upper, pdf / (len(MIXTURE_ROUGHNESS) + 1), 0.0)
+        ggx += _ggx(roughness).pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-12))
+    ggx = dr.select((wi.z > 0) & (wo.z > 0), ggx / len(MIXTURE_ROUGHNESS), 0.0)
+    return 0.5 * bsdf.pdf(ctx, si, wo) + 0.5 * ggx
 
 
 def _keep(hit, wo, factor):

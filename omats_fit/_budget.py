@@ -30,8 +30,10 @@ SOLVE_PIXELS = 50_000
 #: Directions per pixel of area and environment lights in the search (the
 #: solve and the report use the renderer's default): the search ranks about
 #: 200 points, each shaded twice, and under an environment a pixel is as many
-#: lanes as it has directions.
-SEARCH_LIGHT_SAMPLES = 32
+#: lanes as it has directions. At 32 a coated rough metal under the
+#: environment (round-trip seed 7) ranked a plain dielectric first, and its
+#: coat gained under 1 %: it was left out.
+SEARCH_LIGHT_SAMPLES = 64
 
 
 def quadrature_lights(target: Target) -> int:
