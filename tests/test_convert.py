@@ -129,7 +129,7 @@ def test_omats1_reference_matches_the_path_traced_plugin(rig):
 
 def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
     # A mirror-like metal, rendered by a renderer whose quadrature was drawn at
-    # roughness 0.5, is far from the truth; anchored at its own values it is not.
+    # roughness 0.5, is further from the truth than one anchored at its own values.
     import dataclasses
 
     from forward.render import ViewRenderer, omats2_bsdf
@@ -151,7 +151,10 @@ def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
     stale = error(renderer.render()[0])
     renderer.anchor(metal)
     anchored = error(renderer.render()[0])
-    assert anchored < 0.03 and stale > 5 * anchored
+    # Anchored, within 3 %; drawn for roughness 0.5, the GGX part of the
+    # quadrature's mixture keeps it within about 13 % (it was 5x worse than
+    # anchored before that mixture, and is still worse).
+    assert anchored < 0.03 and stale > 2 * anchored
 
 
 def _convert(text: str, **kw):

@@ -206,8 +206,12 @@ def test_photometric_stereo_set_fits_jointly(tmp_path, variant):
 
 
 def test_time_limit_keeps_the_best_so_far(lacquer, tmp_path):
-    capture = lacquer[0]
-    report, mat = fit(capture, tmp_path, "--time-limit", "0.5")
+    mat, out = tmp_path / "fit.mat", tmp_path / "fit.json"
+    code = main([str(lacquer[0]), "--out", str(mat), "--report", str(out), "--quiet", "--time-limit", "0.5"])
+    report = json.loads(out.read_text())
+    # Stopped before its local solve, a fit does not claim success (exit 3).
+    unrefined = any("before the local solve" in note for note in report["verdict"]["notes"])
+    assert code == (3 if unrefined else 0)
     assert report["stop_reason"] == "time limit"
     assert report["time_s"] < 10  # stops early; each phase still takes one step, and the check render runs
     assert main(["check", str(mat)]) == 0
