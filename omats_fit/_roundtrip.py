@@ -167,10 +167,11 @@ def _aux_files(rig: str | Path) -> list[Path]:
 
 
 def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 512, size: int | None = None, seed: int = 0,
-                 photo_extra: str = "", material_type: str = "common", scale: float = 1.0) -> Path:
-    """A capture directory whose EXR photos are path-traced renders of
-    ``values`` (``omats-fit render`` at ``spp``). ``scale`` multiplies the
-    photos (an exposure the capture does not know, with ``exposure = "fit"``)."""
+                 photo_extra: str = "", material_type: str = "common", scale: float = 1.0, renderer: str = "path") -> Path:
+    """A capture directory whose EXR photos are renders of ``values``
+    (``omats-fit render`` at ``spp``, path-traced unless ``renderer`` says
+    ``deferred``). ``scale`` multiplies the photos (an exposure the capture
+    does not know, with ``exposure = "fit"``)."""
     from ._photos import read_photo, write_image
     from .cli import main
 
@@ -180,7 +181,8 @@ def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 5
     for aux in _aux_files(rig):
         shutil.copyfile(aux, directory / aux.name)
     write_truth(directory / "truth.mat", values, material_type)
-    args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", f"{directory}/", "--spp", str(spp), "--seed", str(seed)]
+    args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", f"{directory}/", "--spp", str(spp), "--seed", str(seed),
+            "--renderer", renderer]
     if main(args) != 0:
         raise RuntimeError(f"render_truth(): omats-fit render failed for {directory}")
     if scale != 1.0:
@@ -237,12 +239,12 @@ def derive_variant(exr_capture: Path, directory: Path, variant: str, *, seed: in
 
 def write_captures(directory: Path, values: dict, rig: str | Path, variants=("exr", "png"), *, spp: int = 512,
                    size: int | None = None, seed: int = 0, photo_extra: str = "", scale: float = 1.0,
-                   material_type: str = "common") -> dict[str, Path]:
+                   material_type: str = "common", renderer: str = "path") -> dict[str, Path]:
     """``{variant: capture directory}`` for ``values`` photographed in ``rig``:
     ``directory/exr`` rendered, the others derived from it."""
     directory = Path(directory)
     exr = render_truth(directory / "exr", values, rig, spp=spp, size=size, seed=seed, photo_extra=photo_extra, scale=scale,
-                       material_type=material_type)
+                       material_type=material_type, renderer=renderer)
     return {v: derive_variant(exr, directory / v, v, seed=seed) for v in variants}
 
 
@@ -372,6 +374,7 @@ def srgb_values(linear: dict) -> dict:
 class Case:
     """One stiff or extreme case: a truth in a rig, with the photo variant and
     what the capture adds. ``fit`` narrows the free parameters (None: decide);
+    ``renderer`` photographs it (``omats-fit render --renderer``);
     ``scale`` multiplies the photos; ``photo_extra`` is added to each
     ``[[photo]]``; ``material_type`` is ``common`` or ``illuminant``."""
 
@@ -384,11 +387,20 @@ class Case:
     photo_extra: str = ""
     material_type: str = "common"
     note: str = ""
+    renderer: str = "path"
 
 
 STIFF_CASES: tuple[Case, ...] = (
-    Case("roughness 0", {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}),
-    Case("roughness 0.01", {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.01}),
+    # A path tracer cannot photograph these: a point light's mirror image on
+    # GGX alpha 1e-4 is a spot about 1e-6 of a pixel, which every one of its
+    # samples misses (no BSDF sample can hit a point light), so its photo
+    # shows no highlight at all and a rough dielectric explains it best.
+    # Deferred shading draws that spot with its expected energy, in its pixel,
+    # as a camera would.
+    Case("roughness 0", {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}, renderer="deferred",
+         note="photographed by deferred shading (a path tracer's samples miss the point lights' mirror images)"),
+    Case("roughness 0.01", {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.01}, renderer="deferred",
+         note="photographed by deferred shading, as roughness 0"),
     Case("roughness 1", {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 1.0}),
     Case("dielectric, black base", {"base_color": (0.0, 0.0, 0.0), "metallic": 0.0, "roughness": 0.3}),
     Case("dielectric, white base", {"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 0.3}),
@@ -487,6 +499,10 @@ def losses(capture_dir: Path, values: list[dict], resolution: int, gains=None) -
 #: The truth is a clearly better explanation than the fit's answer when its
 #: loss is below this fraction of the answer's: the search missed it.
 BETTER = 0.8
+#: An answer whose loss is below this matches the photos to a relative RMS
+#: of about 4e-4 (an 8-bit step at mid grey is about 2 %): no photo tells it
+#: from the truth, whatever the ratio of two such losses.
+NEGLIGIBLE_LOSS = 1e-7
 
 
 @dataclasses.dataclass
@@ -551,8 +567,11 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
 
     directory = Path(directory)
     with contextlib.redirect_stderr(io.StringIO()):
-        caps = write_captures(directory / "capture", case.truth, case.rig, (case.variant,), spp=spp, size=size,
-                              photo_extra=case.photo_extra, scale=case.scale, material_type=case.material_type)
+        # Deferred photos are shaded as the fit shades (2 x 2 subpixels): the
+        # photo is then the model itself at the truth.
+        caps = write_captures(directory / "capture", case.truth, case.rig, (case.variant,), spp=4 if case.renderer == "deferred" else spp, size=size,
+                              photo_extra=case.photo_extra, scale=case.scale, material_type=case.material_type,
+                              renderer=case.renderer)
     capture = caps[case.variant]
     out, report_path = directory / "fit.mat", directory / "fit.json"
     resolution = resolution or size
@@ -588,7 +607,7 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
     gain = report.get("exposure_gain")
     truth_loss, fit_loss = losses(capture, [case.truth, report.get("material", {})], resolution,
                                   None if gain is None else [case.scale, gain])
-    hidden = not truth_loss < BETTER * fit_loss
+    hidden = not truth_loss < BETTER * fit_loss or fit_loss < NEGLIGIBLE_LOSS
     if not misses:
         outcome = "within"
     elif code == 3 or verdict.get("status") == "poor_fit":

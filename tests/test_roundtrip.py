@@ -145,11 +145,6 @@ def test_seeded_round_trip_is_within_tolerance_or_says_why(seed, photo, tmp_path
 KNOWN = {
     "sheen 1 on black": "at 48 px a grey metal of roughness 1 under sheen fits as well as sheen on black, with "
                         "base_color constrained (at 96 px the verdict calls base colour, metallic and sheen ambiguous)",
-    "roughness 0": "the photo cannot show the highlight: a point light's mirror image on alpha 1e-4 is a spot "
-                   "1e-6 of a 48 px pixel, which 256 path-traced samples per pixel almost surely all miss (no "
-                   "BSDF sample can hit a point light); the model, which shows its expected energy, then "
-                   "explains the photo best with roughness 0.91, under a plain ok",
-    "roughness 0.01": "as roughness 0 (both are alpha 1e-4, the model's floor)",
 }
 #: Cases slower than about 20 s on the shared 2-core machine.
 SLOW = {"sheen 1 on black", "sheen roughness 1", "sheen roughness 0"}
