@@ -30,7 +30,7 @@ def run(quick: bool = False, log=print) -> dict:
         v = r.report.get("verdict", {})
         entry = {
             "name": case.name, "truth": case.truth, "rig": case.rig, "variant": case.variant, "fit": case.fit,
-            "photo_extra": case.photo_extra, "note": case.note, "exit_code": r.exit_code, "outcome": r.outcome,
+            "photo_extra": case.photo_extra, "note": case.note, "renderer": case.renderer, "exit_code": r.exit_code, "outcome": r.outcome,
             "error": r.error, "material": r.report.get("material", {}), "status": v.get("status"),
             "parameters": v.get("parameters", {}), "notes": v.get("notes", []), "ambiguous_with": v.get("ambiguous_with", []),
             "left_out": r.report.get("left_out", {}), "exposure_gain": r.report.get("exposure_gain"),
@@ -81,7 +81,7 @@ def markdown(data: dict, plots: list) -> str:
         result = _short(c["material"]) + (f"; gain {c['exposure_gain']:.3g}" if c.get("exposure_gain") else "")
         finite = "yes" if c["finite"] else f"**no** ({', '.join(c['non_finite'][:3])}{'' if c['jacobian_finite'] else ', Jacobian'})"
         outcome = f"**{c['outcome']}**" if c["outcome"] in ("silent", "crash") else c["outcome"]
-        extra = f" {c['photo_extra']}" if c["photo_extra"] else ""
+        extra = (f" {c['photo_extra']}" if c["photo_extra"] else "") + (f", {c['renderer']} photo" if c.get("renderer", "path") != "path" else "")
         lines.append(
             f"| {c['name']} ({c['rig']}, {c['variant']}{extra}{', fit ' + ','.join(c['fit']) if c['fit'] else ''}) | "
             f"{_short(c['truth'])} | {result or c['error']} | {c['status']} ({c['exit_code']}) | {params} | {misses} | {ratio} | "
