@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -34,6 +36,25 @@ import numpy as np
 import optimistix as optx
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _use_compilation_cache() -> None:
+    """Keep XLA's compiled solver steps on disk between runs (about a third of
+    a step's 1.5 s compile; a catalogue's worker processes each compile
+    anew): in ``$JAX_COMPILATION_CACHE_DIR`` if set, else the user's cache
+    folder; nothing if that cannot be made."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return  # JAX reads it itself
+    folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "omats-fit" / "jax"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+_use_compilation_cache()
 
 ResidualFn = Callable[[np.ndarray], np.ndarray]
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
