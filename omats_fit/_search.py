@@ -30,8 +30,13 @@ METALLIC_LEVELS = (0.0, 0.5, 1.0)
 ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
 #: (clearcoat, clearcoat_roughness) levels of the lobe grid.
 COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1))
-#: (sheen, sheen_roughness) levels; the sheen colour is solved with the base
-#: colour at each (:func:`_base_and_sheen`).
+#: (sheen, sheen_roughness) levels, with a white sheen colour. The weakest
+#: stands for faint sheens of any colour: without it a faint red sheen on a
+#: cyan metal (round-trip seed 5, environment, PNG) gained nothing at any
+#: level, was left out, and a rough coat was invented in its place. (Solving
+#: the sheen colour with the base colour at every sheen point found that
+#: sheen too, but also fitted a bluish sheen to the quantisation of a very
+#: dark 8-bit photo of a plain dielectric: it is not done.)
 SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5), (0.15, 0.5))
 #: The lobe layers of the grid take every other roughness level; the best
 #: REFINE points are then tried at the levels next to theirs.
@@ -40,7 +45,6 @@ REFINE = 3
 #: Points shaded together between two checks of the time limit (deferred
 #: shading shades a batch in one kernel).
 BATCH = 32
-BLACK, WHITE = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
 #: Unknown gains are kept above this, so that a base colour can be divided out.
 MIN_GAIN = 1e-6
 
@@ -65,33 +69,16 @@ def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Can
 
 
 def project_points(objective: Objective, points: list[dict], gain: float = 1.0) -> list[Candidate]:
-    """:func:`project_linear` at each of ``points``, shaded together. Where a
-    point has sheen and names its colour, the sheen colour is solved with the
-    base colour (see :func:`_base_and_sheen`), except with an unknown gain."""
-    fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
-    colored = [not fit_gain and p.get("sheen", 0.0) > 0.0 and "sheen_color" in p for p in points]
-    renders = []
-    for p, c in zip(points, colored):
-        sheen = {"sheen_color": WHITE} if c else {}
-        renders += [{**p, **sheen, "base_color": BLACK}, {**p, **sheen, "base_color": WHITE}]
-        if c:  # the sheen lobe's light per channel: colours whose largest channel stays 1 keep the albedo scaling
-            renders += [{**p, "base_color": BLACK, "sheen_color": (0.0, 0.0, 1.0)}, {**p, "base_color": BLACK, "sheen_color": (1.0, 0.0, 0.0)}]
-    pixels = iter(objective.pixels_at(renders))
-    out = []
-    for p, c in zip(points, colored):
-        zero, one = next(pixels), next(pixels)
-        lobe = None
-        if c:
-            blue, red = next(pixels), next(pixels)
-            lobe = [np.column_stack([z[:, 0] - b[:, 0], z[:, 1] - b[:, 1], z[:, 2] - r[:, 2]]) for z, b, r in zip(zero, blue, red)]
-        out.append(_project(objective, p, zero, one, gain, lobe))
-    return out
+    """:func:`project_linear` at each of ``points``, shaded together."""
+    black = [{**p, "base_color": (0.0, 0.0, 0.0)} for p in points]
+    white = [{**p, "base_color": (1.0, 1.0, 1.0)} for p in points]
+    pixels = objective.pixels_at(black + white)
+    return [_project(objective, p, zero, one, gain) for p, zero, one in zip(points, pixels, pixels[len(points) :])]
 
 
-def _project(objective: Objective, values: dict, zero: list, one: list, gain: float, lobe: list | None = None) -> Candidate:
+def _project(objective: Objective, values: dict, zero: list, one: list, gain: float) -> Candidate:
     """The best base colour for ``values`` from its renders with base colour
-    black (``zero``) and white (``one``), per photo; with ``lobe`` (the white
-    sheen lobe's light, per photo), the sheen colour too."""
+    black (``zero``) and white (``one``), per photo."""
     slope = [a - b for a, b in zip(one, zero)]
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
     rows_a, rows_b, ys, ws = [], [], [], []
@@ -105,53 +92,12 @@ def _project(objective: Objective, values: dict, zero: list, one: list, gain: fl
         ys.append(y)
         ws.append(w)
     A, B, Y, W = (np.concatenate(x) for x in (rows_a, rows_b, ys, ws))
-    found = {}
-    if lobe is not None:
-        base, color = _base_and_sheen(A, B, np.concatenate(lobe), Y, W)
-        offset = [b - l + l * color for b, l in zip(zero, lobe)]
-        found["sheen_color"] = tuple(float(c) for c in color)
-    elif fit_gain:
+    if fit_gain:
         base, gain = _solve_with_gain(A, B, Y, W)
-        offset = zero
     else:
         base = np.clip(np.sum(W**2 * A * (Y - B), axis=0) / np.maximum(np.sum(W**2 * A**2, axis=0), 1e-300), 0.0, 1.0)
-        offset = zero
-    loss = loss_of(objective.pixel_residuals([a * base + b for a, b in zip(slope, offset)], gain))
-    return Candidate({**values, **found, "base_color": tuple(float(c) for c in base)}, float(gain), loss)
-
-
-def _base_and_sheen(A, B, L, Y, W) -> tuple[np.ndarray, np.ndarray]:
-    """Per channel, the base colour b and sheen colour c in [0, 1] of
-    ``Y ~ A b + (B - L) + L c`` (``B`` shaded with a white sheen, ``L`` that
-    sheen's own light), weighted by ``W``. The sheen's albedo scaling was
-    shaded with ``max3(sheen_color) = 1``, so the brightest channel of c is
-    then set to 1 and its base refitted: the renders stay exact."""
-    base, color = np.zeros(3), np.zeros(3)
-    R = Y - (B - L)
-    for ch in range(3):
-        base[ch], color[ch] = _bounded_pair(A[:, ch] * W[:, ch], L[:, ch] * W[:, ch], R[:, ch] * W[:, ch])
-    m = int(np.argmax(color))
-    color[m] = 1.0
-    a, r = A[:, m] * W[:, m], (R[:, m] - L[:, m]) * W[:, m]
-    base[m] = np.clip(a @ r / max(a @ a, 1e-300), 0.0, 1.0)
-    return base, color
-
-
-def _bounded_pair(a: np.ndarray, l: np.ndarray, r: np.ndarray) -> tuple[float, float]:
-    """``(x, y)`` in [0, 1]^2 minimising ``|a x + l y - r|``: the free
-    solution if inside, else the best on the box's edges."""
-    M = np.column_stack([a, l])
-    free, *_ = np.linalg.lstsq(M, r, rcond=None)
-    candidates = [np.clip(free, 0.0, 1.0)]
-    for i in (0, 1):
-        col = M[:, 1 - i]
-        for v in (0.0, 1.0):
-            x = np.zeros(2)
-            x[i] = v
-            x[1 - i] = np.clip(col @ (r - M[:, i] * v) / max(col @ col, 1e-300), 0.0, 1.0)
-            candidates.append(x)
-    best = min(candidates, key=lambda x: float(np.sum((M @ x - r) ** 2)))
-    return float(best[0]), float(best[1])
+    loss = loss_of(objective.pixel_residuals([a * base + b for a, b in zip(slope, zero)], gain))
+    return Candidate({**values, "base_color": tuple(float(c) for c in base)}, float(gain), loss)
 
 
 def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:
