@@ -214,8 +214,8 @@ class DeferredRenderer(ViewRenderer):
         #: GGX alpha's floor: the spacing of the highlight positions, in
         #: radians of half vector (the widest of the views), where the BSDF has one.
         self.alpha_floor = max([lanes.spacing for lanes in self.lanes] + [getattr(self._bsdf, "alpha_min", 0.0)])
-        if hasattr(self._bsdf, "alpha_min"):
-            self._bsdf.alpha_min = self.alpha_floor
+        if hasattr(self._bsdf, "alpha_min"):  # opaque: a literal would compile new kernels for each floor
+            self._bsdf.alpha_min = dr.opaque(mi.Float, self.alpha_floor)
         #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
         self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
         self._compact = self._compact_index() if self.pixel_masks is not None else None
@@ -452,8 +452,9 @@ class DeferredRenderer(ViewRenderer):
             return out
         n_lanes, n_points = dr.width(lanes.hit), len(points)
         index = dr.arange(mi.UInt32, n_points * n_lanes)
-        point = index // n_lanes
-        lane = index - point * n_lanes
+        per_point = dr.opaque(mi.UInt32, n_lanes)  # not a literal: one kernel for any number of lanes
+        point = index // per_point
+        lane = index - point * per_point
         try:
             for name, current in saved.items():
                 value = _scalar(current)
