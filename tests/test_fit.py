@@ -364,3 +364,30 @@ def test_the_public_api_imports_before_a_variant_is_set():
 
     code = "import omats_fit, forward.deferred; omats_fit.fit_capture; omats_fit.FitOptions()"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_the_written_material_renders_as_the_fit_did(tmp_path, variant):
+    """The report's render of the fit is the written .mat's: nothing the fit
+    solved with is missing from the file, from the search to the sRGB
+    colours. (A coat the search left out once stayed in the solve, unwritten:
+    test_search.py holds that case; this one checks the whole path.)"""
+    from omats_fit._capture import load_capture
+    from omats_fit._fit import fit_capture
+    from omats_fit._matfile import write_material
+    from omats_fit._photos import read_photo
+    from omats_fit._roundtrip import write_captures
+
+    truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}
+    capture = write_captures(tmp_path / "c", truth, "envmap", ("exr",), spp=64, size=48)["exr"]
+    result, targets = fit_capture(load_capture(capture), resolution=48)
+    write_material(tmp_path / "fit.mat", result.material)
+    args = ["render", str(tmp_path / "fit.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.exr"),
+            "--renderer", "deferred", "--spp", "4"]
+    assert main(args) == 0
+    written = read_photo(tmp_path / "r.exr").rgb
+    if targets[0].view.crop is not None:  # the fit renders the photo's window around the sample
+        x, y, w, h = targets[0].view.crop
+        written = written[y : y + h, x : x + w]
+    inside = targets[0].weight > 0
+    ratio = written[inside].sum(axis=0) / result.renders[0][inside].sum(axis=0)
+    np.testing.assert_allclose(ratio, 1.0, atol=0.02)  # the two quadratures' directions differ, not the material
