@@ -250,8 +250,8 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
             why = f"no effect on these photos (at most {max(gain, 0.0):.1%} of the loss)"
             left_out.update({n: why for n in LOBES[lobe]})
     # The solves start from points without the lobes left out: the written
-    # material has none of them (a best point under a coat that gains 0.9 %
-    # once started a solve that kept the coat, unwritten).
+    # material has none of them (a best point under a coat that gained under
+    # 1 % once started a solve that kept the coat, unwritten).
     kept = [c for c in candidates if all(c.values.get(lobe, 0.0) == 0.0 for lobe in lobes if lobe not in entering)]
     return kept, entering, left_out
 
@@ -575,6 +575,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     kind, why = choose_renderer(sample, options)
 
     def stage(subset, values, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
+        # ``values``: half the BSDF part of an area or environment light's
+        # directions is drawn for them, so they are as near the answer as is known.
         return make_renderer(kind, sample, subset, values, subpixels, light_samples), subset
 
     # The solve's step depends only on the parameter count, known already:
