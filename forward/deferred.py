@@ -65,6 +65,8 @@ DEFAULT_LIGHT_SAMPLES = 128
 #: the truth's loss 7.5x lower. From a fixed mixture alone, a coated rough
 #: metal's search, at 32 directions per pixel, fell into a dielectric.)
 MIXTURE_ROUGHNESS = (0.0, 0.1, 0.25)
+#: GGX alpha's floor in ``omats2`` (``forward.omats2_bsdf.ALPHA_MIN``).
+ALPHA_MIN = 1e-4
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
@@ -609,7 +611,9 @@ def _is_delta(emitter: mi.Emitter) -> bool:
 
 
 def _ggx(roughness: float) -> mi.MicrofacetDistribution:
-    return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, 1e-4), True)
+    """GGX at a perceptual roughness, alpha floored as ``omats2`` floors it
+    (``omats2_bsdf.ALPHA_MIN``; that module needs a variant to import)."""
+    return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, ALPHA_MIN), True)
 
 
 def _mixture_sample(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, sampler) -> tuple[mi.Vector3f, mi.Float]:

@@ -225,8 +225,3 @@ class Objective:
             blocks.append(block * d)
         self._last = (key, (np.concatenate(rs), np.concatenate(blocks)))
         return self._last[1]
-
-    def loss_at(self, values: dict, gain: float = 1.0) -> float:
-        """The loss of ``values`` (parameters not given keep their last values)."""
-        self.renderer.set(values)
-        return loss_of(self.pixel_residuals(self.pixels(), gain))

@@ -563,13 +563,17 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
     import io
     import json
 
+    from forward.deferred import DEFAULT_SUBPIXELS
+
     from .cli import main
 
     directory = Path(directory)
     with contextlib.redirect_stderr(io.StringIO()):
-        # Deferred photos are shaded as the fit shades (2 x 2 subpixels): the
-        # photo is then the model itself at the truth.
-        caps = write_captures(directory / "capture", case.truth, case.rig, (case.variant,), spp=4 if case.renderer == "deferred" else spp, size=size,
+        # Deferred photos are shaded as the fit shades (k x k subpixels, which
+        # `render --renderer deferred` takes as k^2 spp): the photo is then
+        # the model itself at the truth.
+        spp = DEFAULT_SUBPIXELS**2 if case.renderer == "deferred" else spp
+        caps = write_captures(directory / "capture", case.truth, case.rig, (case.variant,), spp=spp, size=size,
                               photo_extra=case.photo_extra, scale=case.scale, material_type=case.material_type,
                               renderer=case.renderer)
     capture = caps[case.variant]

@@ -62,14 +62,10 @@ class Candidate:
         return self.values.get("metallic", 0.0) >= 0.5
 
 
-def project_linear(objective: Objective, values: dict, gain: float = 1.0) -> Candidate:
-    """The best base colour (and gain, when the photos ask for one) for the
-    other parameters in ``values``, and its loss."""
-    return project_points(objective, [values], gain)[0]
-
-
 def project_points(objective: Objective, points: list[dict], gain: float = 1.0) -> list[Candidate]:
-    """:func:`project_linear` at each of ``points``, shaded together."""
+    """At each of ``points``, the best base colour (and gain, when the photos
+    ask for one) for its other parameters, and its loss; the points are
+    shaded together."""
     black = [{**p, "base_color": (0.0, 0.0, 0.0)} for p in points]
     white = [{**p, "base_color": (1.0, 1.0, 1.0)} for p in points]
     pixels = objective.pixels_at(black + white)

@@ -296,6 +296,13 @@ def test_masked_pixels_alone_match_the_whole_images(variant):
         assert p.shape == (mask.sum(), 3)
 
 
+def test_the_mixture_floors_alpha_as_the_plugin_does(variant):
+    import forward.deferred as deferred
+    from forward import omats2_bsdf
+
+    assert deferred.ALPHA_MIN == omats2_bsdf.ALPHA_MIN
+
+
 def test_points_shaded_together_render_as_one_at_a_time(variant, monkeypatch):
     """The grid search's batches (render_pixels_at): each point as set() and
     render_pixels() give it, across a chunk boundary, with every lobe's
