@@ -36,21 +36,16 @@ import numpy as np
 from ._color import linear_to_srgb
 from ._material import Material
 from ._matfile import write_material
+from ._verdict import PRECISION
 
 #: The standard rigs (``configs/rigs``), by name.
 RIGS_DIR = Path(__file__).resolve().parent.parent / "configs" / "rigs"
 RIGS = ("three_points", "envmap", "multiview", "photometric_stereo")
 
 #: Issue 8's tolerances, in the units a .mat file writes (sRGB-encoded base
-#: colour, the largest channel error; perceptual roughness).
-TOLERANCES = {
-    "base_color": 0.02,
-    "roughness": 0.03,
-    "metallic": 0.05,
-    "clearcoat": 0.05,
-    "clearcoat_roughness": 0.05,
-    "sheen": 0.05,
-}
+#: colour, the largest channel error; perceptual roughness): the accuracy the
+#: verdict states (a parameter known less well is ``unconstrained``).
+TOLERANCES = PRECISION
 #: Also reported, with no tolerance in issue 8 (not counted in the fractions).
 REPORTED = ("sheen_color", "sheen_roughness")
 #: Statuses under which a parameter is not counted: the fit says the photos

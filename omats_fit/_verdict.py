@@ -3,8 +3,8 @@
 The final residual is compared with what the photos themselves allow (their
 noise floor: quantisation and sensor noise, estimated from the photos), and
 each fitted parameter is classed as ``constrained``, ``at_bound``,
-``ambiguous`` (another explanation fits as well) or ``unconstrained`` (its
-uncertainty spans much of its range). A fit whose residual is far above the
+``ambiguous`` (another explanation fits as well) or ``unconstrained`` (the
+photos fix it less well than omats-fit's stated accuracy, :data:`PRECISION`). A fit whose residual is far above the
 noise floor is a ``poor_fit``: the files are written, and the command exits 3.
 """
 
@@ -26,7 +26,21 @@ POOR_FIT_RMS = 0.06
 MIN_INFORMATIVE = 0.2
 #: A parameter in [0, 1] this close to a bound is reported ``at_bound``.
 AT_BOUND = 0.01
-#: A parameter whose standard error exceeds this is ``unconstrained``.
+#: The accuracy omats-fit states for each parameter, in the units a .mat file
+#: writes (sRGB-encoded colours, the largest channel; perceptual roughness):
+#: issue 8's tolerances, which the round-trip benchmark checks. A parameter
+#: whose 95 % interval (2 sigma) is wider than this is ``unconstrained``: the
+#: photos do not pin it down that well, even where the value is likely close.
+PRECISION = {
+    "base_color": 0.02,
+    "roughness": 0.03,
+    "metallic": 0.05,
+    "clearcoat": 0.05,
+    "clearcoat_roughness": 0.05,
+    "sheen": 0.05,
+}
+#: Parameters without a stated accuracy (sheen colour and roughness, the
+#: exposure gain, emission) are ``unconstrained`` above this standard error.
 UNCONSTRAINED_SIGMA = 0.1
 #: Two parameters whose estimates correlate this strongly trade against each
 #: other (an exposure gain and a metal's base colour; sheen and roughness):
@@ -96,7 +110,8 @@ def parameter_status(name: str, value, sigma, ambiguous: set[str]) -> str:
     if name in ambiguous:
         return "ambiguous"
     s = np.max([np.inf if x is None else x for x in np.atleast_1d(np.asarray(sigma, dtype=object))]) if sigma is not None else np.inf
-    if not np.isfinite(s) or s > UNCONSTRAINED_SIGMA:
+    limit = PRECISION[name] / 2 if name in PRECISION else UNCONSTRAINED_SIGMA
+    if not np.isfinite(s) or s > limit:
         return "unconstrained"
     v = np.atleast_1d(value)
     if name != "exposure_gain" and np.any((v < AT_BOUND) | (v > 1 - AT_BOUND)):

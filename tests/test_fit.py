@@ -356,6 +356,23 @@ def test_traded_parameters_are_found():
     assert traded_pairs(np.column_stack([a, b]), ["metallic", "roughness"]) == []
 
 
+def test_a_parameter_known_less_well_than_stated_is_unconstrained():
+    """``constrained`` promises the stated accuracy: a clearcoat of sigma 0.045
+    (95 % interval +-0.09, the round trips' one silent miss) is not that,
+    though a standard error under 0.1 once passed; a colour's worst channel decides."""
+    from omats_fit._verdict import PRECISION, parameter_status
+
+    assert PRECISION["clearcoat"] == 0.05
+    assert parameter_status("clearcoat", 0.79, 0.045, set()) == "unconstrained"
+    assert parameter_status("clearcoat", 0.79, 0.02, set()) == "constrained"
+    assert parameter_status("roughness", 0.5, 0.016, set()) == "unconstrained"
+    assert parameter_status("base_color", [0.5, 0.5, 0.5], [0.001, 0.011, 0.001], set()) == "unconstrained"
+    assert parameter_status("base_color", [0.5, 0.5, 0.005], [0.001, 0.002, 0.001], set()) == "at_bound"
+    assert parameter_status("sheen_roughness", 0.5, 0.09, set()) == "constrained"  # no stated accuracy: sigma 0.1
+    assert parameter_status("sheen_roughness", 0.5, None, set()) == "unconstrained"
+    assert parameter_status("roughness", 0.5, 0.001, {"roughness"}) == "ambiguous"
+
+
 def test_the_public_api_imports_before_a_variant_is_set():
     """Importing the fit must not touch Mitsuba's variant-dependent classes
     (``mi.BSDF``): a library user sets the variant later, or never."""
