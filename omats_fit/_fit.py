@@ -620,9 +620,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
 
 
 def _compile_in_background(solver: str, n_params: int) -> threading.Thread:
-    """A started thread compiling the solver's step (see ``_solve.warm_up``)."""
+    """A started thread compiling the solver's step (see ``_solve.warm_up``).
+    Not a daemon: a fit the time limit ends before the compile does must not
+    let the interpreter shut down under XLA's compiler (an abort, exit 134)."""
     target = (lambda: None) if solver == "adam" else (lambda: warm_up(solver, SOLVER_RTOL, SOLVER_ATOL, n_params))
-    thread = threading.Thread(target=target, name="omats-fit compile", daemon=True)
+    thread = threading.Thread(target=target, name="omats-fit compile", daemon=False)
     thread.start()
     return thread
 

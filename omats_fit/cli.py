@@ -180,15 +180,33 @@ def _last_line(exc: BaseException) -> str:
 
 
 @contextmanager
-def _stage(what: str) -> Iterator[None]:
+def _stage(what: str, sample=None, lights=()) -> Iterator[None]:
     """Turn a RuntimeError from the libraries into a :class:`StageError`
-    that starts with ``what`` (or into the KeyboardInterrupt it carries)."""
+    that starts with ``what`` (or into the KeyboardInterrupt it carries).
+    Given the scene's ``sample`` and ``lights``, the message names the file
+    (mesh, environment map) behind the part of the scene that failed; a
+    binary mesh that Mitsuba reads as text fails with a UnicodeDecodeError."""
     try:
         yield
-    except RuntimeError as exc:
+    except (RuntimeError, UnicodeDecodeError) as exc:
         if _mentions_interrupt(exc):
             raise KeyboardInterrupt from exc
-        raise StageError(f"{what}: {_last_line(exc)}") from exc
+        file = _scene_file(exc, sample, lights)
+        why = f"not a file Mitsuba can read ({exc})" if isinstance(exc, UnicodeDecodeError) else _last_line(exc)
+        raise StageError(f"{what}: {f'{file}: ' if file else ''}{why}") from exc
+
+
+def _scene_file(exc: BaseException, sample, lights) -> Path | None:
+    """The file of the scene node a Mitsuba error names (``forward.scene``'s
+    ``sample`` and ``light_<i>``), if that node reads one."""
+    import re
+
+    if isinstance(exc, UnicodeDecodeError) or re.search(r'node "sample"', str(exc)):
+        return getattr(sample, "file", None)
+    match = re.search(r'node "light_(\d+)"', str(exc))
+    if match and int(match.group(1)) < len(lights):
+        return getattr(lights[int(match.group(1))], "file", None)
+    return None
 
 
 # ---------------------------------------------------------------- inputs and outputs
@@ -288,7 +306,8 @@ def _load_scenes(capture) -> None:
 
     camera = dataclasses.replace(capture.camera, width=4, height=4)
     for lights in dict.fromkeys(p.lights for p in capture.photos) or [capture.lights]:
-        mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+        with _stage("cannot build the scene", capture.sample, lights):
+            mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
 
 
 def _fit(args: argparse.Namespace, capture):
@@ -361,8 +380,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     capture = load_capture(args.photos)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
-    with _stage("cannot build the scene"):
-        _load_scenes(capture)
+    _load_scenes(capture)
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
@@ -476,7 +494,7 @@ def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
 
     from ._scene_material import image_resolver, path_depth, scene_material
 
-    with _stage("cannot build the scene"):
+    with _stage("cannot build the scene", capture.sample, lights):
         shading = scene_material(material, resolve_image=image_resolver(Path(args.material)), center=capture.sample.center)
         if args.renderer == "deferred":
             return _render_deferred(args, capture, material, shading, camera, lights)

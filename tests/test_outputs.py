@@ -5,6 +5,7 @@ interrupted run leaves nothing behind, and the results are short and readable.""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -366,6 +367,47 @@ def test_a_broken_mesh_is_a_scene_error(tmp_path, capsys, variant):
     (capture / "sample.ply").write_text("ply\nthis is not a mesh\n")
     assert main([str(capture), "--out", str(tmp_path / "o.mat")]) == 1
     assert "omats-fit: error: cannot build the scene:" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["fit", "render"])
+def test_binary_garbage_as_a_mesh_names_the_mesh(tmp_path, capsys, variant, command):
+    """Random bytes as a .ply once ended in a UnicodeDecodeError traceback."""
+    capture = make_capture(tmp_path, "front.exr")
+    text = (capture / "capture.toml").read_text().replace('shape = "sphere"', 'shape = "mesh"\nfile = "sample.ply"')
+    (capture / "capture.toml").write_text(text)
+    (capture / "sample.ply").write_bytes(np.random.default_rng(0).integers(0, 256, 3000, dtype=np.uint8).tobytes())
+    material = tmp_path / "m.mat"
+    material.write_text(TRUTH)
+    if command == "fit":
+        argv = [str(capture), "--out", str(tmp_path / "o.mat")]
+    else:
+        argv = ["render", str(material), "--capture", str(capture), "--out", str(tmp_path / "r.exr")]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"omats-fit: error: cannot build the scene: {capture / 'sample.ply'}: "), err
+    assert "\n" not in err and not list(tmp_path.glob("[or].*"))
+
+
+def test_a_corrupt_environment_map_is_named(tmp_path, capsys, variant):
+    capture = make_capture(tmp_path, "front.exr", extra='[[light]]\ntype = "envmap"\nfile = "studio.exr"\n')
+    (capture / "studio.exr").write_bytes(b"\x76\x2f\x31\x01" + bytes(200))  # an EXR's magic number, then nothing
+    assert main([str(capture), "--out", str(tmp_path / "o.mat")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"omats-fit: error: cannot build the scene: {capture / 'studio.exr'}: "), err
+
+
+def test_a_fit_the_time_limit_ends_during_the_compile_exits_cleanly(tmp_path):
+    """The solver's step compiles in a thread; a fit that ends before it
+    (``--time-limit 0``) once let Python shut down under XLA's compiler:
+    "terminate called ...", exit 134, in 7 of 10 runs. A fresh compilation
+    cache makes sure the compile is still running."""
+    capture = tmp_path / "cap"
+    shutil.copytree(LACQUER, capture)
+    command = [sys.executable, "-m", "omats_fit", str(capture), "--out", str(tmp_path / "a.mat"), "--time-limit", "0", "--resolution", "16", "--quiet"]
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache")}
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 3, done.stderr  # written, and said to be the search's values
+    assert "terminate called" not in done.stderr and (tmp_path / "a.mat").exists()
 
 
 # ---------------------------------------------------------------- 6. summary, verdict, report
