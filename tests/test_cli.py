@@ -173,6 +173,27 @@ def test_light_commands_import_no_heavy_library(args):
     assert "HEAVY []" in result.stderr, result.stderr
 
 
+def test_the_command_line_loads_without_numpy():
+    """Ctrl-C is handled once ``main`` runs; before that only Python's own
+    start-up and these light imports (not NumPy's 0.1-0.2 s) can be hit."""
+    code = "import sys, omats_fit.cli\nprint(sorted(m for m in ('numpy', 'tomllib', 'jax', 'mitsuba') if m in sys.modules))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.stdout.strip() == "[]", result.stderr
+
+
+def test_ctrl_c_while_the_command_line_loads_says_interrupted():
+    # The console script's own import of the command line, interrupted.
+    code = (
+        "import builtins, sys\nreal = builtins.__import__\n"
+        "def interrupted(name, *args, **kwargs):\n"
+        "    if name == 'cli':\n        raise KeyboardInterrupt\n"
+        "    return real(name, *args, **kwargs)\n"
+        "builtins.__import__ = interrupted\nimport omats_fit\nsys.exit(omats_fit.main())\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code, "--version"], capture_output=True, text=True)
+    assert (result.returncode, result.stderr.strip()) == (130, "omats-fit: interrupted")
+
+
 def test_module_runs_as_a_script():
     result = subprocess.run([sys.executable, "-m", "omats_fit.cli", "--version"], capture_output=True, text=True)
     assert result.returncode == 0 and result.stdout.startswith("omats-fit ")
