@@ -39,7 +39,9 @@ def names_a_folder(text: str) -> bool:
 
 def writable_folder(folder: Path, shown: Path | str) -> None:
     """Refuse unless ``folder`` is a writable folder, or can be created in one.
-    Nothing is created; ``shown`` is the output named in the message."""
+    A file is created in the nearest existing folder and removed again (asking
+    ``os.access`` misses read-only file systems, and root passes it anywhere);
+    ``shown`` is the output named in the message."""
     existing = Path(folder)
     while not existing.exists() and existing != existing.parent:
         if existing.is_symlink():  # a dangling link
@@ -47,8 +49,12 @@ def writable_folder(folder: Path, shown: Path | str) -> None:
         existing = existing.parent
     if not existing.is_dir():
         raise OutputError(shown, f"cannot create a folder there: {existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise OutputError(shown, f"cannot write to the folder {existing}: permission denied")
+    try:
+        handle, probe = tempfile.mkstemp(prefix=".omats-fit-probe.", dir=existing)
+        os.close(handle)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(shown, f"cannot write to the folder {existing}: {exc.strerror or exc}") from None
 
 
 class OutputPlan:

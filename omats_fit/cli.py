@@ -564,14 +564,9 @@ def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path,
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(args.out_dir, "is a file, not a folder")
     writable_folder(out_dir, args.out_dir)
-    plan = OutputPlan((f, f"the input {f.name}") for f in files)
-    seen = {}
+    # An output that is an input, or two inputs of one name: usage errors (2), as for fit and render.
+    plan = OutputPlan((f, f"the input {f}") for f in files)
     for f in files:
-        if (out_dir / f.name).resolve() == f.resolve():
-            raise InputError(Diagnostic("error", "--out-dir would overwrite this input; choose another directory", str(f)))
-        if f.name in seen:
-            raise InputError(Diagnostic("error", f"another input ({seen[f.name]}) has the same name: one would overwrite the other in --out-dir", str(f)))
-        seen[f.name] = f
         plan.output(out_dir / f.name, f"the conversion of {f}")
     return out_dir, plan.file(args.report, "--report") if args.report else None
 

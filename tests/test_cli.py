@@ -124,8 +124,9 @@ def test_convert_refuses_two_inputs_of_one_name(tmp_path, capsys):
     for d in ("a", "b"):
         (tmp_path / d).mkdir()
         (tmp_path / d / "x.mat").write_text("dif 1 1 1\n")
-    assert main(["convert", str(tmp_path / "a" / "x.mat"), str(tmp_path / "b" / "x.mat"), "--out-dir", str(tmp_path / "n")]) == 1
-    assert "has the same name" in capsys.readouterr().err
+    assert main(["convert", str(tmp_path / "a" / "x.mat"), str(tmp_path / "b" / "x.mat"), "--out-dir", str(tmp_path / "n")]) == 2
+    err = capsys.readouterr().err
+    assert f"the conversion of {tmp_path / 'b' / 'x.mat'} and the conversion of {tmp_path / 'a' / 'x.mat'} are the same file" in err
 
 
 def test_bad_numbers_are_reported_without_a_traceback(capsys):

@@ -250,8 +250,8 @@ def test_convert_refits_an_omats1_material(tmp_path, variant):
 
 def test_convert_refuses_to_overwrite_its_input(tmp_path, capsys):
     (tmp_path / "a.mat").write_text("dif 1 1 1\n")
-    assert main(["convert", str(tmp_path / "a.mat"), "--out-dir", str(tmp_path), "--quiet"]) == 1
-    assert "would overwrite this input" in capsys.readouterr().err
+    assert main(["convert", str(tmp_path / "a.mat"), "--out-dir", str(tmp_path), "--quiet"]) == 2
+    assert f"the conversion of {tmp_path / 'a.mat'} would overwrite the input" in capsys.readouterr().err
     assert (tmp_path / "a.mat").read_text() == "dif 1 1 1\n"
 
 

@@ -158,13 +158,28 @@ def test_an_unwritable_report_is_found_before_the_fit(tmp_path, capsys, monkeypa
     (tmp_path / "locked").mkdir()
     out = tmp_path / "chair.mat"
     out.write_text("dif 1 0 0\n")
-    real = outputs.os.access
-    monkeypatch.setattr(outputs.os, "access", lambda p, mode: Path(p).name != "locked" and real(p, mode))
+    real = outputs.tempfile.mkstemp
+
+    def mkstemp(*args, dir, **kwargs):  # a folder the user may not write to (root may write anywhere)
+        if Path(dir).name == "locked":
+            raise PermissionError(13, "Permission denied")
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(outputs.tempfile, "mkstemp", mkstemp)
     report = tmp_path / "locked" / "r.json"
     assert main([str(capture), "--out", str(out), "--report", str(report)]) == 1
     err = capsys.readouterr().err
-    assert f"{report}: error: cannot write to the folder {tmp_path / 'locked'}: permission denied" in err
+    assert f"{report}: error: cannot write to the folder {tmp_path / 'locked'}: Permission denied" in err
     assert ".partial" not in err and out.read_text() == "dif 1 0 0\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cap", "chair.mat", "locked"]  # no probe left
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, where no file can be created")
+def test_a_folder_that_takes_no_files_is_found_before_the_fit(tmp_path, capsys, no_fit):
+    """``os.access`` says yes to root for /proc; only trying to write tells."""
+    capture = make_capture(tmp_path, "front.exr")
+    assert main([str(capture), "--out", "/proc/chair.mat"]) == 1
+    assert capsys.readouterr().err.startswith("/proc/chair.mat: error: cannot write to the folder /proc: ")
 
 
 def test_a_failed_write_names_the_users_path_and_leaves_nothing(tmp_path):
