@@ -454,7 +454,8 @@ class Conversion:
     """A converted material with the evidence for it.
 
     ``material`` is what is written: ``m`` with the OMATS2 values of the
-    ``method`` that won (``"refit"`` or ``"analytic"``). ``errors`` holds the
+    ``method`` that won (``"refit"``, ``"analytic"``, or ``"search"`` when the
+    time limit left no time for a local solve). ``errors`` holds the
     image error of every candidate measured: ``analytic``, and the local
     solves from the global search's best dielectric and metal and from the
     analytic answer (``refit from search dielectric``, ``refit from search
@@ -480,10 +481,10 @@ class Conversion:
         """The report's entry: both image errors, which answer was written, and why."""
         fields = ("base_color", "metallic", "roughness")
         analytic = {k: getattr(self.analytic, k) for k in fields}
-        refit = self.method == "refit"
+        refit = self.method in ("refit", "search")
         written_error = self.refit_error if refit else self.analytic_error
         return {
-            "method": "rendered as OMATS1 and refitted" if refit else "analytic derivation (the refit's image error is not lower)",
+            "method": _METHODS[self.method],
             "written": self.method,
             "image_error": {"refit": self.refit_error, "analytic": self.analytic_error, "written": written_error},
             "material": dict(self.refit) if refit else analytic,
@@ -495,6 +496,14 @@ class Conversion:
             "analytic_loss": self.analytic_error,
             "time_s": self.time_s,
         }
+
+
+#: The report's words for what was written (``Conversion.method``).
+_METHODS = {
+    "refit": "rendered as OMATS1 and refitted",
+    "search": "rendered as OMATS1 and matched by the grid search only: the time limit ended it before any local solve",
+    "analytic": "analytic derivation (the refit's image error is not lower)",
+}
 
 
 def _srgb_values(values: dict) -> dict:
@@ -563,7 +572,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     refit = _srgb_values(candidates[best])
     refit_error = errors[best]
     if refit_error < errors["analytic"]:
-        method, written, chosen = "refit", m.replace(**refit), candidates[best]
+        method, written, chosen = ("search" if best == "search" else "refit"), m.replace(**refit), candidates[best]
         notes = [f"refit ({best}) written: image error {refit_error:.4g} against the analytic derivation's {errors['analytic']:.4g}"]
     else:
         method, written, chosen = "analytic", analytic, a_values

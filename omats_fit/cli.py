@@ -661,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("materials", nargs="+", metavar="OLD.mat|DIR", help=".mat files, or directories of them")
     convert.add_argument("--out-dir", required=True, metavar="NEW/", help="where the converted files go (same names)")
     convert.add_argument("--report", metavar="REPORT.json", help="also write a JSON report with the evidence")
-    convert.add_argument("--time-limit", type=_seconds, metavar="S", help="seconds per material, keeping the best so far")
+    convert.add_argument("--time-limit", type=_seconds, metavar="S", help="seconds of local solving per material (after its renders and grid search), keeping the best so far")
     convert.add_argument("--workers", type=_positive_int, metavar="N", help="parallel worker processes (default: the number of cores)")
     convert.add_argument("--cluster", metavar="ray://HOST:PORT", help="one Ray task per material on this cluster (default: $RAY_ADDRESS if set)")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")

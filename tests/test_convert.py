@@ -190,6 +190,18 @@ def test_the_analytic_answer_is_kept_when_the_refit_is_worse(variant, monkeypatc
     assert "analytic derivation written" in c.notes[0]
 
 
+def test_a_time_limit_that_leaves_no_local_solve_says_so(variant):
+    """``--time-limit 0`` once wrote the grid search's point as "rendered as
+    OMATS1 and refitted"."""
+    from omats_fit._fit import FitOptions
+
+    c = _convert("dif 0.5 0.5 0.5\nspe 0.5 0.5 0.5\nshi 64\nreflection 0\n", options=FitOptions(time_limit=0.0))
+    assert set(c.errors) == {"analytic", "search"}  # no local solve ran
+    assert c.method == "search" and c.errors["search"] < c.errors["analytic"]  # the formula's highlight is far too bright
+    e = c.evidence()
+    assert e["written"] == "search" and "grid search only" in e["method"] and e["material"] == c.refit
+
+
 @pytest.mark.slow
 def test_strong_specular_on_a_dielectric_gets_the_closest_answer_and_a_note(variant):
     c = _convert("dif 0.8 0.8 0.8\nspe 1 1 1\nshi 64\nreflection 0\n")
