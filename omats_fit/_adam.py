@@ -15,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ._solve import SolveResult
+from ._solve import SolveResult, step_cap
 
 #: Learning rate on values in [0, 1] (and on the log of the exposure gain).
 ADAM_LR = 0.02
@@ -76,7 +76,7 @@ def adam_solve(objective, values: dict, gain: float, *, max_steps=ADAM_STEPS, ti
             reason = "time limit"
             break
     else:
-        reason = "max_steps"
+        reason = step_cap(max_steps)
     loss, fitted, gain = best
     result = SolveResult(
         theta=np.zeros(0), loss=loss, steps=step, converged=False, reason=reason, trace=trace,

@@ -324,8 +324,8 @@ class SolveResult:
     converged : bool
         Whether the solver's own termination test passed.
     reason : str
-        ``"converged"``, ``"time limit"``, ``"max_steps"``, or optimistix's message
-        for a failed solve.
+        ``"converged"``, ``"time limit"``, :func:`step_cap` (the phase's step
+        cap was reached first), or optimistix's message for a failed solve.
     trace : list of dict
         One ``{"time_s", "step", "loss"}`` per step: seconds since :func:`solve`
         started (the first step includes JIT compilation), the step number from 1,
@@ -352,6 +352,12 @@ class SolveResult:
     n_jacobians: int
     residuals: np.ndarray
     jacobian: np.ndarray | None
+
+
+def step_cap(max_steps: int) -> str:
+    """The stop reason of a solve that used all its steps: the phase's cap, not
+    a failure (the fit keeps the lowest loss it reached)."""
+    return f"step cap reached ({max_steps} steps)"
 
 
 def solve(
@@ -475,7 +481,7 @@ def solve(
 
     trace = []
     converged = False
-    reason = "max_steps"
+    reason = step_cap(max_steps)
     for n in range(1, max_steps + 1):
         y, dynamic, terminate, result = step(y, dynamic)
         best = residual.best

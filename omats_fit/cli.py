@@ -578,7 +578,11 @@ def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None)
 
     def show(entry: dict) -> None:
         if entry["status"] == "failed":
-            print(f"{entry['file']}: " + "; ".join(entry["errors"]), file=sys.stderr)
+            # One line per bad file: its first problem (a diagnostic already
+            # starts FILE:LINE:COL), and how many more the batch report lists.
+            first, more = entry["errors"][0], len(entry["errors"]) - 1
+            line = first if first.startswith(entry["file"]) else f"{entry['file']}: {first}"
+            print(line + (f" (and {more} more)" if more else ""), file=sys.stderr)
         elif not args.quiet and entry["status"] == "converted":
             errors = entry.get("image_error")
             detail = f" (image error {errors['written']:.3g}, analytic {errors['analytic']:.3g})" if errors else ""

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from omats_fit import read_material
@@ -60,21 +61,27 @@ def test_bad_files_are_reported_one_line_each_and_the_rest_go_on(tmp_path, capsy
     _inputs(src, 3)
     (src / "short.mat").write_text("dif 0.5 0.5\n")
     (src / "textured.mat").write_text("dif 0.5 0.5 0.5\ntex image png nowhere\n")
+    # Not text at all: once "converted" by copying the bytes into the output.
+    (src / "noise.mat").write_bytes(np.random.default_rng(1).integers(0, 256, 400, dtype=np.uint8).tobytes())
+    (src / "image.mat").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
+    (src / "wide.mat").write_text("dif 0.5 0.5 0.5\n", encoding="utf-16")
+    bad = {"short.mat": "'dif' expects 3 arguments", "textured.mat": "nowhere", "noise.mat": "error", "image.mat": "error", "wide.mat": "UTF-16"}
     report = tmp_path / "report.json"
     code = main(["convert", str(src), "--out-dir", str(tmp_path / "new"), "--workers", "1", "--report", str(report), "--quiet"])
     assert code == 1
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(err) == 2
-    assert any("short.mat" in line and "'dif' expects 3 arguments" in line for line in err)
-    assert any("textured.mat" in line and "nowhere" in line for line in err)
+    assert len(err) == len(bad)
+    for name, words in bad.items():
+        line = next(line for line in err if name in line)
+        assert words in line and line.startswith(f"{src / name}:") and line.count(name) == 1, line
     assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["m0.mat", "m1.mat", "m2.mat"]
     data = json.loads(report.read_text())
     by_name = {Path(e["file"]).name: e for e in data["materials"]}
-    assert set(by_name) == {"m0.mat", "m1.mat", "m2.mat", "short.mat", "textured.mat"}
+    assert set(by_name) == {"m0.mat", "m1.mat", "m2.mat", *bad}
     assert {by_name[f"m{i}.mat"]["status"] for i in range(3)} == {"converted"}
-    assert by_name["short.mat"]["status"] == "failed" and by_name["short.mat"]["errors"]
+    assert all(by_name[name]["status"] == "failed" and by_name[name]["errors"] for name in bad)
     assert all("time_s" in e and "errors" in e for e in data["materials"])
-    assert data["summary"]["converted"] == 3 and data["summary"]["failed"] == 2
+    assert data["summary"]["converted"] == 3 and data["summary"]["failed"] == len(bad)
 
 
 def _run_cli(args, env_extra=None):

@@ -335,6 +335,20 @@ def test_a_held_lobe_weight_is_written(tmp_path, variant):
     assert m.clearcoat == pytest.approx(0.5) and m.clearcoat_roughness == pytest.approx(0.2, abs=0.03)
 
 
+def test_a_held_sheen_is_written(tmp_path, variant):
+    """--fit base_color,sheen_roughness holds the sheen's weight and colour:
+    both are written (they once were not), at the values the fit rendered."""
+    from omats_fit._fit import LOBE_START
+
+    capture = make_capture(tmp_path / "c", "dif 0.3 0.1 0.4\nmetallic 0\nroughness 0.5\nsheen 0.5\nsheen_color 1 1 1\nsheen_roughness 0.3\n", size=32)
+    report, mat = fit(capture, tmp_path, "--fit", "base_color,sheen_roughness")
+    m = read_material(mat)
+    assert report["fitted"] == ["base_color", "sheen_roughness"]
+    assert m.sheen == pytest.approx(LOBE_START["sheen"]["sheen"]) and m.sheen_color is not None
+    assert list(m.sheen_color) == pytest.approx(report["material"]["sheen_color"], abs=1e-4)
+    assert (m.metallic, m.roughness) == (0.0, 0.5)  # held, and written: the spec has no default for them
+
+
 def test_the_renderer_follows_the_sample(variant):
     from forward.rig import Sample
     from omats_fit._fit import FitOptions, choose_renderer

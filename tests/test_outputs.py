@@ -435,7 +435,7 @@ def _fake_fit(verdict=None):
         values={"base_color": [0.71822, 0.0629, 0.05345], "metallic": 0.0, "roughness": 0.44266},
         fitted=["base_color", "metallic", "roughness"], left_out={"sheen": "no effect on these photos"},
         uncertainty={"roughness": 0.001}, trace=[{"time_s": 0.5, "step": 1, "loss": 0.01, "phase": "joint"}],
-        fit_loss=0.01, final_loss=0.012, time_s=7.94, solver="lm", steps=23, reason="max_steps", gain=None,
+        fit_loss=0.01, final_loss=0.012, time_s=7.94, solver="lm", steps=23, reason="step cap reached (23 steps)", gain=None,
         renders=[], renderer="deferred", verdict=verdict,
     )
     material = Material(material_type="common", base_color=tuple(result.values["base_color"]), metallic=0.0, roughness=0.44266)

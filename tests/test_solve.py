@@ -343,7 +343,7 @@ def test_stopping_early_returns_the_lowest_loss_evaluated():
     result = _solve.solve(
         box.residual, box.jacobian, to_theta(START_FIVE), solver="gn", max_steps=3
     )
-    assert (result.steps, result.reason) == (3, "max_steps")
+    assert (result.steps, result.reason) == (3, "step cap reached (3 steps)")
     thetas, losses = zip(*box.evaluated)
     best = int(np.argmin(losses))
     assert result.loss == losses[best]
