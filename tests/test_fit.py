@@ -213,7 +213,9 @@ def test_time_limit_keeps_the_best_so_far(lacquer, tmp_path):
     unrefined = any("before the local solve" in note for note in report["verdict"]["notes"])
     assert code == (3 if unrefined else 0)
     assert report["stop_reason"] == "time limit"
-    assert report["time_s"] < 10  # stops early; each phase still takes one step, and the check render runs
+    # Issue 7 allows 1 s over (the final every-pixel check runs after the
+    # limit): 0.6-0.7 s here on 2 idle cores; 1.5 s leaves room for a busy CI.
+    assert report["time_s"] < 0.5 + 1.5
     assert main(["check", str(mat)]) == 0
 
 
