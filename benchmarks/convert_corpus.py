@@ -3,6 +3,7 @@
     python -m benchmarks.convert_corpus                 # corpus table + contact sheet
     python -m benchmarks.convert_corpus --throughput 12 # materials/min: 1, 2 workers, local Ray
     python -m benchmarks.convert_corpus --resume 100    # a batch killed half-way, restarted
+    python -m benchmarks.convert_corpus --resume 1000 --resume-dir out/resume_1000   # repeatable: goes on where it was
     python -m benchmarks.convert_corpus --report        # rewrite results_convert.md only
 
 Every section saves its raw numbers in ``benchmarks/results/convert_*.json``;
@@ -207,32 +208,47 @@ def run_throughput(n: int, engines: list[str] | None = None) -> None:
             _save("throughput", {"machine": _machine(), "runs": sorted(results, key=lambda r: list(ENGINES).index(r["engine"]))})
 
 
-def run_resume(n: int, workers: int = 2) -> None:
+def run_resume(n: int, workers: int = 2, directory: Path | None = None) -> None:
     """Convert ``n`` random materials with ``workers``, kill the batch (SIGKILL
     to its process group) once half are written, restart it, and check that
-    nothing finished was redone."""
+    nothing finished was redone.
+
+    ``directory`` (default: a temporary one) keeps the inputs, the outputs and
+    ``state.json``, so that a long batch (1,000 materials take hours on 2
+    cores) can itself be stopped and this call repeated: it goes on where the
+    batch was, kills it at half-way if that has not happened yet, and
+    finishes the restart. Wall times then count only the runs made by the
+    call that finished each phase."""
     write_random = _corpus_module().write_random
     with tempfile.TemporaryDirectory() as tmp:
-        src, out, report = Path(tmp) / "in", Path(tmp) / "out", Path(tmp) / "report.json"
-        write_random(n, src, seed=2)
+        base = Path(directory) if directory else Path(tmp)
+        src, out, report, state_file = base / "in", base / "out", base / "report.json", base / "state.json"
+        if len(list(src.glob("*.mat"))) != n:
+            write_random(n, src, seed=2)
+        state = json.loads(state_file.read_text()) if state_file.exists() else {}
         args = [str(src), "--out-dir", str(out), "--workers", str(workers), "--quiet", "--report", str(report)]
-        t0 = time.perf_counter()
-        first = _cli(args, start_new_session=True)
-        while first.poll() is None and len(list(out.glob("*.mat"))) < n // 2:
-            time.sleep(0.5)
-        os.killpg(first.pid, signal.SIGKILL)
-        first.wait()
-        t_first = time.perf_counter() - t0
-        done = {p.name: p.stat().st_mtime_ns for p in out.glob("*.mat")}
-        stray = [p.name for p in out.iterdir() if p.name.startswith(".")]
+        if "killed" not in state:  # the first run, up to half-way
+            t0 = time.perf_counter()
+            first = _cli(args, start_new_session=True)
+            while first.poll() is None and len(list(out.glob("*.mat"))) < n // 2:
+                time.sleep(0.5)
+            os.killpg(first.pid, signal.SIGKILL)
+            first.wait()
+            state = {
+                "killed": True, "killed_after_s": time.perf_counter() - t0,
+                "done": {p.name: p.stat().st_mtime_ns for p in out.glob("*.mat")},
+                "temporary_files_left": [p.name for p in out.iterdir() if p.name.startswith(".")],
+            }
+            state_file.write_text(json.dumps(state))
         t0 = time.perf_counter()
         code = _cli(args).wait()
         t_second = time.perf_counter() - t0
         entries = json.loads(report.read_text())["materials"]
+        done = state["done"]
         redone = [name for name, mtime in done.items() if (out / name).stat().st_mtime_ns != mtime]
         result = {
-            "materials": n, "workers": workers, "killed_after_s": t_first, "written_before_kill": len(done),
-            "temporary_files_left": stray, "restart_s": t_second, "restart_exit": code,
+            "materials": n, "workers": workers, "killed_after_s": state["killed_after_s"], "written_before_kill": len(done),
+            "temporary_files_left": state["temporary_files_left"], "restart_s": t_second, "restart_exit": code,
             "skipped": sum(e["status"] == "skipped" for e in entries), "converted": sum(e["status"] == "converted" for e in entries),
             "failed": sum(e["status"] == "failed" for e in entries), "redone": redone,
             "outputs": len(list(out.glob("*.mat"))), "load_1min": round(os.getloadavg()[0], 2),
@@ -359,6 +375,7 @@ def main(argv=None) -> None:
     parser.add_argument("--throughput", type=int, metavar="N", help="materials per engine for the throughput runs")
     parser.add_argument("--engines", nargs="*", choices=list(ENGINES), help="throughput: only these engines")
     parser.add_argument("--resume", type=int, metavar="N", help="a batch of N killed half-way and restarted")
+    parser.add_argument("--resume-dir", type=Path, metavar="DIR", help="--resume: keep the batch here, and go on with it if it is there")
     parser.add_argument("--report", action="store_true", help="only rewrite results_convert.md")
     parser.add_argument("--sheet", action="store_true", help="redraw the contact sheet from the saved corpus results")
     parser.add_argument("--only", nargs="*", metavar="NAME", help="corpus materials to run (default: all)")
@@ -366,7 +383,7 @@ def main(argv=None) -> None:
     if args.throughput:
         run_throughput(args.throughput, args.engines)
     if args.resume:
-        run_resume(args.resume)
+        run_resume(args.resume, directory=args.resume_dir)
     if args.sheet:
         redraw_sheet()
     if not (args.throughput or args.resume or args.report or args.sheet):

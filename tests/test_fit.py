@@ -135,6 +135,31 @@ def test_rough_metal_is_not_mistaken_for_a_dielectric(tmp_path, variant):
     assert report["material"]["base_color"] == pytest.approx([0.95, 0.7, 0.35], abs=0.03)
 
 
+def test_a_bright_smooth_metal_stays_a_metal(tmp_path, variant):
+    """Issue 8's first case, with nothing held: a bright, fairly smooth metal
+    once came back as a near-black dielectric under a full coat."""
+    capture = make_capture(tmp_path / "c", "dif 0.9 0.85 0.75\nmetallic 1\nroughness 0.2\n")
+    report, mat = fit(capture, tmp_path)
+    assert report["material"]["metallic"] > 0.95 and "clearcoat" in report["left_out"]
+    assert report["material"]["roughness"] == pytest.approx(0.2, abs=0.03)
+    assert report["material"]["base_color"] == pytest.approx([0.9, 0.85, 0.75], abs=0.03)
+    assert report["verdict"]["status"] == "ok"
+
+
+def test_a_capture_that_does_not_match_its_photo_is_a_poor_fit(tmp_path, variant):
+    """The key light moved to the other side after the photo was taken: no
+    material explains the photo, and the fit must say so (exit 3), not
+    invent a lobe under an ordinary summary."""
+    capture = make_capture(tmp_path / "c", "dif 0.6 0.3 0.2\nmetallic 0\nroughness 0.4\n")
+    toml = capture / "capture.toml"
+    toml.write_text(toml.read_text().replace("position = [3.0, -3.0, 3.0]", "position = [-3.0, -3.0, -3.0]"))
+    out, report = tmp_path / "fit.mat", tmp_path / "fit.json"
+    assert main([str(capture), "--out", str(out), "--report", str(report), "--quiet"]) == 3
+    verdict = json.loads(report.read_text())["verdict"]
+    assert verdict["status"] == "poor_fit" and verdict["relative_rms"] > 0.06
+    assert out.exists()  # written all the same
+
+
 def test_unknown_exposure_is_fitted_as_one_gain(tmp_path, variant):
     capture = make_capture(
         tmp_path / "c", "dif 0.5 0.5 0.5\nmetallic 0\nroughness 0.25\n", photo_extra='exposure = "fit"', scale=3.0
