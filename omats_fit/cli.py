@@ -565,7 +565,7 @@ def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path,
         raise OutputError(args.out_dir, "is a file, not a folder")
     writable_folder(out_dir, args.out_dir)
     # An output that is an input, or two inputs of one name: usage errors (2), as for fit and render.
-    plan = OutputPlan((f, f"the input {f}") for f in files)
+    plan = OutputPlan((f, f"the input {f.name}") for f in files)
     for f in files:
         plan.output(out_dir / f.name, f"the conversion of {f}")
     return out_dir, plan.file(args.report, "--report") if args.report else None
