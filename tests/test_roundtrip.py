@@ -142,10 +142,7 @@ def test_seeded_round_trip_is_within_tolerance_or_says_why(seed, photo, tmp_path
 #: Cases that fail today, with what goes wrong (BENCHMARKS.md section 3, at
 #: 96 px and 512 spp; at this test's 48 px some pass): the test documents the
 #: bug and passes once it is fixed.
-KNOWN = {
-    "sheen 1 on black": "at 48 px a grey metal of roughness 1 under sheen fits as well as sheen on black, with "
-                        "base_color constrained (at 96 px the verdict calls base colour, metallic and sheen ambiguous)",
-}
+KNOWN: dict[str, str] = {}  # none: "sheen 1 on black" at 48 px passes since the verdict's stated accuracies (848cd7a)
 #: Cases slower than about 20 s on the shared 2-core machine.
 SLOW = {"sheen 1 on black", "sheen roughness 1", "sheen roughness 0"}
 
