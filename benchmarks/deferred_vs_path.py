@@ -1,7 +1,7 @@
 """Deferred shading against path tracing, and against the fit before deferred
 shading (issue 7's targets), measured side by side in one run.
 
-    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--repeats N] [--fits deferred,path,baseline]
+    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--baseline-python PATH] [--repeats N] [--fits deferred,path,baseline]
 
 Two captures: the standard case (the bundled red lacquer: 128 x 128, three
 point lights, one photo, 5 free parameters) and a synthetic photometric-stereo
@@ -9,8 +9,9 @@ set (48 linear 16-bit photos of 176 x 176, one directional light each, a
 sphere under an orthographic camera; 3 free parameters and a coat). Each is
 fitted by today's command with deferred shading (the default), by today's
 command with ``--renderer path``, and by
-the command as it was at ``--baseline`` (a git worktree, run with this venv),
-every run a fresh process. Reported: the fit's own time (the report's
+the command as it was at ``--baseline`` (a git worktree, run with this venv,
+or with ``--baseline-python``: an interpreter whose libraries were those of
+that day), every run a fresh process. Reported: the fit's own time (the report's
 ``time_s``), the whole command's wall time, and the largest parameter error
 against the truth (sRGB colours, as written). Results go to
 ``benchmarks/results_deferred.md``.
@@ -77,7 +78,7 @@ def _error(truth: dict, material: dict) -> float:
     return float(max(errors)) if errors else float("nan")
 
 
-def run_fit(capture: Path, out: Path, *, source: Path, renderer: str | None, fit: str, limit: int | None) -> dict:
+def run_fit(capture: Path, out: Path, *, source: Path, renderer: str | None, fit: str, limit: int | None, python: str = PYTHON) -> dict:
     """One fit in a fresh process: the report, and the command's wall time."""
     args = ["-c", "import sys; from omats_fit.cli import main; sys.exit(main(sys.argv[1:]))", str(capture), "--out", str(out / "fit.mat"), "--report", str(out / "fit.json"), "--quiet", "--fit", fit]
     if limit is not None:
@@ -86,7 +87,7 @@ def run_fit(capture: Path, out: Path, *, source: Path, renderer: str | None, fit
         args += ["--renderer", renderer]
     env = {**os.environ, "PYTHONPATH": str(source)}
     t0 = time.perf_counter()
-    subprocess.run([PYTHON, *args], cwd=source, env=env, capture_output=True)
+    subprocess.run([python, *args], cwd=source, env=env, capture_output=True)
     wall = time.perf_counter() - t0
     report = json.loads((out / "fit.json").read_text())
     return {"fit_s": report["time_s"], "wall_s": wall, "material": report["material"]}
@@ -95,6 +96,7 @@ def run_fit(capture: Path, out: Path, *, source: Path, renderer: str | None, fit
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default="be7d260", help="commit of the fit before deferred shading")
+    parser.add_argument("--baseline-python", default=PYTHON, help="the interpreter for the baseline's fits (default: this venv's)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--fits", default="deferred,path,baseline", help="which fits to run (the path tracer's take tens of minutes)")
     args = parser.parse_args(argv)
@@ -111,10 +113,11 @@ def main(argv=None) -> int:
             rows = []
             for name, capture, fit, repeats, limit in cases:
                 truth = _truth(capture)
-                for key, label, source, renderer, case_limit in (
-                    ("deferred", "deferred (today)", ROOT, None, None),
-                    ("path", "path tracer (today's fit)", ROOT, "path", limit),
-                    ("baseline", f"at {args.baseline}", old, None, limit),
+                baseline = f"at {args.baseline}" + (f" ({args.baseline_python})" if args.baseline_python != PYTHON else "")
+                for key, label, source, renderer, case_limit, python in (
+                    ("deferred", "deferred (today)", ROOT, None, None, PYTHON),
+                    ("path", "path tracer (today's fit)", ROOT, "path", limit, PYTHON),
+                    ("baseline", baseline, old, None, limit, args.baseline_python),
                 ):
                     if key not in chosen:
                         continue
@@ -122,7 +125,7 @@ def main(argv=None) -> int:
                     for k in range(repeats):
                         out = tmp / f"out_{len(rows)}_{k}"
                         out.mkdir()
-                        runs.append(run_fit(capture, out, source=source, renderer=renderer, fit=fit, limit=case_limit))
+                        runs.append(run_fit(capture, out, source=source, renderer=renderer, fit=fit, limit=case_limit, python=python))
                         print(name, label, runs[-1]["fit_s"], file=sys.stderr)
                     rows.append({
                         "case": name, "renderer": label + (f", --time-limit {case_limit}" if case_limit else ""),

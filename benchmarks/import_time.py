@@ -1,0 +1,83 @@
+"""Start-up: how long a fresh process takes to import what a fit needs.
+
+    .venv/bin/python -m benchmarks.import_time [--repeats N] [--python LABEL=PATH ...]
+
+Each module is imported in ``N`` fresh processes (NumPy already imported for
+the others, so each row is that module's own cost), timed inside the process
+with ``time.perf_counter``; medians are reported. ``--python`` adds
+interpreters to compare side by side, e.g. a scratch venv with another
+version of one library; a module it lacks is shown as "-". Results go to
+``benchmarks/results_import.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+#: (label, code run before the timer, code timed).
+MODULES = [
+    ("numpy", "", "import numpy"),
+    ("ml_dtypes", "import numpy", "import ml_dtypes"),
+    ("jax", "import numpy", "import jax"),
+    ("drjit + mitsuba (variant set)", "import numpy", "import mitsuba as mi; mi.set_variant('llvm_ad_rgb')"),
+    ("skimage (transform, morphology)", "import numpy", "import skimage.transform, skimage.morphology"),
+    ("matplotlib (Agg)", "import numpy", "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"),
+    ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report"),
+    ("the command line alone (--help, check)", "", "import omats_fit.cli"),
+]
+
+
+def time_import(python: str, before: str, code: str) -> float | None:
+    """Seconds ``code`` takes in a fresh ``python`` after ``before``; None if it fails."""
+    script = f"{before}\nimport time\nt = time.perf_counter()\n{code}\nprint('SECONDS', time.perf_counter() - t)"
+    done = subprocess.run([python, "-c", script], capture_output=True, text=True, cwd=ROOT)
+    lines = [line for line in done.stdout.splitlines() if line.startswith("SECONDS ")]
+    return float(lines[-1].split()[1]) if done.returncode == 0 and lines else None
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--python", action="append", default=[], metavar="LABEL=PATH", help="another interpreter to compare")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_import.md")
+    args = parser.parse_args(argv)
+    pythons = [("this venv", sys.executable)] + [tuple(p.split("=", 1)) for p in args.python]
+    versions = {}
+    for label, python in pythons:
+        probe = "import numpy; print(numpy.__version__)\ntry:\n import ml_dtypes; print(ml_dtypes.__version__)\nexcept ImportError: print('-')"
+        versions[label] = subprocess.run([python, "-c", probe], capture_output=True, text=True).stdout.split()
+    rows = []
+    for name, before, code in MODULES:
+        cells = []
+        for label, python in pythons:
+            times = [time_import(python, before, code) for _ in range(args.repeats)]
+            ok = [t for t in times if t is not None]
+            cells.append(f"{statistics.median(ok):.3f}" if len(ok) == len(times) else "-")
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        print(rows[-1], flush=True)
+    head = " | ".join(f"{label} (NumPy {v[0]}, ml_dtypes {v[1]})" if len(v) == 2 else label for (label, _), v in zip(pythons, versions.values()))
+    text = "\n".join([
+        "# Start-up: import times",
+        "",
+        f"`.venv/bin/python -m benchmarks.import_time --repeats {args.repeats}"
+        + "".join(f' --python "{label}={python}"' for label, python in pythons[1:]) + "` (seconds, medians of fresh processes; "
+        f"2 shared cores, 1-min load {os.getloadavg()[0]:.2f}, {time.strftime('%Y-%m-%d %H:%M')}).",
+        "",
+        f"| import | {head} |",
+        "|---|" + "---:|" * len(pythons),
+        *rows,
+        "",
+    ])
+    args.out.write_text(text)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
