@@ -4,8 +4,9 @@ The final residual is compared with what the photos themselves allow (their
 noise floor: quantisation and sensor noise, estimated from the photos), and
 each fitted parameter is classed as ``constrained``, ``at_bound``,
 ``ambiguous`` (another explanation fits as well) or ``unconstrained`` (the
-photos fix it less well than omats-fit's stated accuracy, :data:`PRECISION`). A fit whose residual is far above the
-noise floor is a ``poor_fit``: the files are written, and the command exits 3.
+photos fix it less well than omats-fit's stated accuracy, :data:`PRECISION`).
+A fit whose residual is far above the noise floor is a ``poor_fit``: the
+files are written, and the command exits 3.
 """
 
 from __future__ import annotations

@@ -192,7 +192,8 @@ def _stage(what: str, sample=None, lights=()) -> Iterator[None]:
         if _mentions_interrupt(exc):
             raise KeyboardInterrupt from exc
         file = _scene_file(exc, sample, lights)
-        why = f"not a file Mitsuba can read ({exc})" if isinstance(exc, UnicodeDecodeError) else _last_line(exc)
+        binary = file is not None and isinstance(exc, UnicodeDecodeError)
+        why = f"not a file Mitsuba can read ({exc})" if binary else _last_line(exc)
         raise StageError(f"{what}: {f'{file}: ' if file else ''}{why}") from exc
 
 
