@@ -588,8 +588,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     run = _Run(*stage(subsample(targets, search_pixels(targets)), start, 1, SEARCH_LIGHT_SAMPLES), options, progress)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
-    solve_targets = subsample(targets, SOLVE_PIXELS)
-    run = run.stage(*stage(solve_targets, candidates[0].values))
+    if not run.out_of_time():  # else no solve follows: the search's pixels serve the rest
+        run = run.stage(*stage(subsample(targets, SOLVE_PIXELS), candidates[0].values))
 
     free_all = free + [n for lobe in entering for n in LOBES[lobe] if options.fit is None or n in options.fit]
     points = starts(candidates, entering, free, getattr(run.renderer, "alpha_floor", 0.0))
@@ -611,9 +611,14 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     # RMS per pixel at the solve's 128 directions) would pass for misfit.
     every_pixel = run
     quadrature = any(quadrature_lights(t) for t in targets)
-    if quadrature or any(a is not b for a, b in zip(solve_targets, targets)):
+    if quadrature or any(a is not b for a, b in zip(run.targets, targets)):
         every_pixel = run.stage(*stage(list(targets), chosen.values, light_samples=CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES))
-    finer = run.stage(*stage(solve_targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" else None
+    # Past the time limit the uncertainties leave out the shading's own error
+    # (its finer renderer took 2 s of 48 photos of 176 px).
+    late = run.out_of_time()
+    if late:
+        notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
+    finer = run.stage(*stage(run.targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)
     result.renderer, result.renderer_reason = kind, why
     return result
