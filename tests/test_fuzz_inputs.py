@@ -202,3 +202,48 @@ def test_photo_bytes_are_accepted_or_refused_cleanly(variant, photo, mask, expos
             entry["mask"] = f"mask{mask[0]}"
         (directory / "capture.toml").write_text("\n".join(_toml({**BASE, "photo": [entry]})) + "\n")
         _check(directory)
+
+
+_MESH_HEADS = [
+    b"",
+    b"ply\nformat ascii 1.0\n",
+    b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+    b"element face 1\nproperty list uchar int vertex_indices\nend_header\n",
+    b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+]
+
+
+class _Fitted(Exception):
+    """The scene was built and the fit was about to start: the mesh was accepted."""
+
+
+@FUZZ
+@given(suffix=st.sampled_from([".ply", ".obj"]), head=st.sampled_from(_MESH_HEADS), body=st.binary(max_size=400))
+def test_mesh_bytes_are_accepted_or_refused_cleanly(variant, suffix, head, body):
+    """Whatever bytes the mesh holds, the command line builds the scene or
+    names the file in one line (exit 1); a binary mesh once ended in a
+    UnicodeDecodeError traceback."""
+    import contextlib
+
+    import pytest
+
+    from omats_fit.cli import main
+
+    def fit(*args):
+        raise _Fitted
+
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as patch:
+        directory = Path(tmp)
+        patch.setattr("omats_fit.cli._fit", fit)
+        (directory / "p.png").write_bytes(_png(np.full((16, 16, 3), 128, np.uint8)))
+        (directory / f"m{suffix}").write_bytes(head + body)
+        rig = {**BASE, "sample": {"shape": "mesh", "file": f"m{suffix}"}, "camera": {**BASE["camera"], "width": 16, "height": 16}}
+        (directory / "capture.toml").write_text("\n".join(_toml(rig)) + "\n")
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            try:
+                code = main([str(directory), "--out", str(directory / "o.mat"), "--quiet"])
+            except _Fitted:
+                return
+        assert code == 1, err.getvalue()
+        assert f"m{suffix}" in err.getvalue() and "Traceback" not in err.getvalue(), err.getvalue()
