@@ -373,17 +373,67 @@ def finish(
 ) -> FitResult:
     """Uncertainties (on the solve's pixels), the written values, the verdict
     and the final loss (on every pixel). ``finer``: the solve's pixels shaded
-    at twice the subpixels, to estimate the model's own discretisation error."""
+    at twice the subpixels, to estimate the model's own discretisation error.
+    A fit the time limit stopped before its local solve gets no uncertainties:
+    its values are a grid point, where Gauss-Newton's say nothing."""
     objective = run.objective(solution.free, solution.values)
-    theta = objective.packing.pack(solution.values, solution.gain)
-    r, J = objective.jacobian(theta)
-    keep = np.concatenate([objective.packing.columns(objective.free), [J.shape[1] - 1] if run.fit_gain else []]).astype(int)
-    J = J[:, keep]
     final = every_pixel.objective(solution.free, solution.values)
     every_pixel.renderer.set(solution.values)
     images = every_pixel.renderer.render(spp=run.options.check_spp, seed=run.options.seed + 2)
     final_loss = loss_of(np.concatenate(final.residual_parts(images, solution.gain)))
     run.record("final", final_loss)
+    unrefined = solution.reason == "not solved"
+    if unrefined:
+        names = [n for n in objective.packing.names if n in objective.free] + (["exposure_gain"] if run.fit_gain else [])
+        uncertainty, traded = dict.fromkeys(names), []
+        notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
+        solution = replace(solution, reason="time limit")
+    else:
+        uncertainty, traded = _uncertainties(run, every_pixel, objective, final, solution, images, finer)
+
+    free = list(solution.free)
+    reported = {}
+    for name in FIT_NAMES:
+        lobe = next(k for k, names in LOBES.items() if name in names)
+        lobe_fitted = lobe != "core" and bool(set(LOBES[lobe]) & set(free))
+        held_without_default = name in HELD and name not in free and PARAMETERS_BY_NAME[name].default is None
+        # Fitted values; the rest of a fitted lobe (so the .mat renders as
+        # fitted); held core values the spec has no default for.
+        if name in free or lobe_fitted or held_without_default:
+            v = solution.values[name]
+            reported[name] = _srgb(v) if name in COLOR_NAMES else float(v)
+    material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
+    shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
+    notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
+    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined)
+    return FitResult(
+        material=material,
+        fitted=free,
+        left_out=left_out,
+        values=reported,
+        uncertainty=uncertainty,
+        trace=run.trace,
+        fit_loss=solution.loss,
+        final_loss=final_loss,
+        time_s=run.elapsed(),
+        gain=solution.gain if run.fit_gain else None,
+        solver=run.options.solver,
+        steps=run.steps,
+        reason=solution.reason,
+        renders=shown,
+        verdict=result_verdict,
+    )
+
+
+def _uncertainties(
+    run: _Run, every_pixel: _Run, objective: Objective, final: Objective, solution: Solution, images: list, finer: _Run | None,
+) -> tuple[dict, list]:
+    """Each free parameter's standard error, as written (sRGB for colours;
+    None where not determined), and the pairs that trade against each other."""
+    theta = objective.packing.pack(solution.values, solution.gain)
+    r, J = objective.jacobian(theta)
+    keep = np.concatenate([objective.packing.columns(objective.free), [J.shape[1] - 1] if run.fit_gain else []]).astype(int)
+    J = J[:, keep]
     # A stratified subset of n of N pixels: the variance of the estimate falls as 1/N.
     subset = np.sqrt(sum(p.mask.sum() for p in objective.terms) / sum(p.mask.sum() for p in final.terms))
 
@@ -433,45 +483,8 @@ def finish(
         uncertainty["exposure_gain"] = float(sigma[-1])
     # Not determined at all: null in the report (JSON has no infinity).
     uncertainty = {k: _finite_or_none(v) for k, v in uncertainty.items()}
-
-    free = list(solution.free)
-    reported = {}
-    for name in FIT_NAMES:
-        lobe = next(k for k, names in LOBES.items() if name in names)
-        lobe_fitted = lobe != "core" and bool(set(LOBES[lobe]) & set(free))
-        held_without_default = name in HELD and name not in free and PARAMETERS_BY_NAME[name].default is None
-        # Fitted values; the rest of a fitted lobe (so the .mat renders as
-        # fitted); held core values the spec has no default for.
-        if name in free or lobe_fitted or held_without_default:
-            v = solution.values[name]
-            reported[name] = _srgb(v) if name in COLOR_NAMES else float(v)
-    material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
-    shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
-    unrefined = solution.reason == "not solved"
-    if unrefined:
-        notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
-        solution = replace(solution, reason="time limit")
-    notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
     columns = [n for n, size in zip(objective.packing.names, objective.packing.sizes) if n in objective.free for _ in range(size)]
-    traded = traded_pairs(physical_J, columns + (["exposure_gain"] if run.fit_gain else []))
-    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined)
-    return FitResult(
-        material=material,
-        fitted=free,
-        left_out=left_out,
-        values=reported,
-        uncertainty=uncertainty,
-        trace=run.trace,
-        fit_loss=solution.loss,
-        final_loss=final_loss,
-        time_s=run.elapsed(),
-        gain=solution.gain if run.fit_gain else None,
-        solver=run.options.solver,
-        steps=run.steps,
-        reason=solution.reason,
-        renders=shown,
-        verdict=result_verdict,
-    )
+    return uncertainty, traded_pairs(physical_J, columns + (["exposure_gain"] if run.fit_gain else []))
 
 
 def _below_resolution(solution: Solution, alpha_floor: float) -> list[str]:
@@ -616,7 +629,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     # Past the time limit the uncertainties leave out the shading's own error
     # (its finer renderer took 2 s of 48 photos of 176 px).
     late = run.out_of_time()
-    if late:
+    if late and chosen.reason != "not solved":  # unsolved, it has no uncertainties at all
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     finer = run.stage(*stage(run.targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)

@@ -331,6 +331,9 @@ def test_a_time_limit_of_zero_says_the_result_is_unrefined(lacquer, tmp_path):
     data = json.loads(report.read_text())
     assert any("before the local solve" in note for note in data["verdict"]["notes"])
     assert out.is_file()
+    # A grid point is no least-squares optimum: no Gauss-Newton uncertainty is claimed for it.
+    assert data["fitted"] and all(data["uncertainty"][name] is None for name in data["fitted"])
+    assert set(data["verdict"]["parameters"].values()) <= {"unconstrained", "ambiguous"}
 
 
 def test_black_sample_is_an_input_error(tmp_path, capsys, variant):
