@@ -237,11 +237,17 @@ def test_time_limit_keeps_the_best_so_far(lacquer, tmp_path):
     # Stopped before its local solve, a fit does not claim success (exit 3).
     unrefined = any("before the local solve" in note for note in report["verdict"]["notes"])
     assert code == (3 if unrefined else 0)
-    assert report["stop_reason"] == "time limit"
+    if report["stop_reason"] != "time limit":
+        # A fast machine (CI's) can finish the whole fit inside the limit;
+        # then it must have converged, and before the limit (plus one step:
+        # the stall test runs before the clock test).
+        solve_end = max(e["time_s"] for e in report["trace"] if e["phase"] != "final")
+        assert report["stop_reason"].startswith("converged")
+        assert solve_end < 0.5 + 0.1
     # Issue 7 allows 1 s over (the final every-pixel check runs after the
     # limit): 0.6-0.7 s here on 2 idle cores, 2.5 s with two other fits
     # running; 3 s leaves room for a busy machine (a limit ignored fails the
-    # stop reason above).
+    # stop reason or the solve's end above).
     assert report["time_s"] < 0.5 + 3.0
     assert main(["check", str(mat)]) == 0
 
