@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+import scipy.sparse
 
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
@@ -401,9 +402,10 @@ class DeferredRenderer(ViewRenderer):
     # (and whole Jacobians, mostly zeros) of many large photos cost more than
     # shading them.
 
-    def _compact_index(self) -> tuple[np.ndarray, list[int], list[np.ndarray]]:
-        """Per lane, the index of its pixel among all views' masked pixels;
-        per view, the number of those pixels and their backgrounds."""
+    def _compact_index(self) -> tuple[scipy.sparse.csr_array, list[int], list[np.ndarray]]:
+        """The matrix that sums lanes into all views' masked pixels (a row
+        per pixel, a column per lane); per view, the number of those pixels
+        and their backgrounds."""
         compact = np.full(self._all.n_pixels, -1, np.int64)
         counts, backgrounds, start = [], [], 0
         for lanes, mask in zip(self.lanes, self.pixel_masks):
@@ -413,11 +415,11 @@ class DeferredRenderer(ViewRenderer):
             backgrounds.append(lanes.background.reshape(-1, 3)[flat])
             start += lanes.n_pixels
         lane_index = compact[np.asarray(self._all.pixel)]
-        return lane_index, counts, backgrounds
+        return _summing_matrix(lane_index, sum(counts)), counts, backgrounds
 
     def _pixel_values(self, per_lane: mi.Color3f, background: bool = True) -> list[np.ndarray]:
-        lane_index, counts, backgrounds = self._compact
-        sums = _bincount(lane_index, _numpy(per_lane), sum(counts))
+        summing, counts, backgrounds = self._compact
+        sums = _sum_lanes(summing, np.array(per_lane, dtype=np.float64))
         out = np.split(sums, np.cumsum(counts)[:-1])
         return [v + b for v, b in zip(out, backgrounds)] if background else out
 
@@ -466,14 +468,14 @@ class DeferredRenderer(ViewRenderer):
             with dr.suspend_grad():
                 si = dr.gather(mi.SurfaceInteraction3f, lanes.si, dr.gather(mi.UInt32, lanes.hit, lane))
                 wo = dr.gather(mi.Vector3f, lanes.wo, lane)
-                per_lane = _numpy(bsdf.eval(mi.BSDFContext(), si, wo) * dr.gather(mi.Color3f, lanes.factor, lane))
+                per_lane = np.array(bsdf.eval(mi.BSDFContext(), si, wo) * dr.gather(mi.Color3f, lanes.factor, lane), dtype=np.float64)
         finally:
             for name, value in saved.items():
                 setattr(bsdf, name, value)
-        lane_index, counts, backgrounds = self._compact
+        summing, counts, backgrounds = self._compact
         n = sum(counts)
-        flat = (np.arange(n_points)[:, None] * n + lane_index[None, :]).ravel()
-        sums = _bincount(flat, per_lane, n_points * n).reshape(n_points, n, 3)
+        # (channel, point, lane) in Dr.Jit's layout: each point's lanes are contiguous.
+        sums = _sum_lanes(summing, per_lane.reshape(3 * n_points, n_lanes)).reshape(n, 3, n_points).transpose(2, 0, 1)
         cuts = np.cumsum(counts)[:-1]
         return [[v + b for v, b in zip(np.split(s, cuts), backgrounds)] for s in sums]
 
@@ -660,6 +662,21 @@ def _concat(arrays: list):
 def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:
     """Per-lane colours summed per pixel, (n_pixels, 3), deterministically."""
     return _bincount(np.asarray(pixel), _numpy(value), n_pixels)
+
+
+def _summing_matrix(index: np.ndarray, n: int) -> scipy.sparse.csr_array:
+    """The (n, lanes) matrix of ones that sums each lane into pixel
+    ``index[lane]`` (lanes with index -1 into none). A CSR product adds each
+    row's lanes in lane order: deterministic, as Dr.Jit's atomic sums are not."""
+    lanes = np.flatnonzero(index >= 0)
+    return scipy.sparse.csr_array((np.ones(lanes.size), (index[lanes], lanes)), shape=(n, index.size))
+
+
+def _sum_lanes(summing: scipy.sparse.csr_array, rows: np.ndarray) -> np.ndarray:
+    """``summing`` applied to each row of ``rows`` (k, lanes), as columns
+    (pixels, k). Row by row: the rows are contiguous, and a product with
+    their transpose would copy them first (scipy wants C order)."""
+    return np.stack([summing @ row for row in rows], axis=1)
 
 
 def _bincount(index: np.ndarray, value: np.ndarray, n: int) -> np.ndarray:

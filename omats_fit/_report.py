@@ -89,7 +89,7 @@ def write_report(path: Path, result: FitResult, targets: list[Target], *, staged
     return [path, loss_plot, *comparisons[: len(result.renders)]]
 
 
-def _pyplot():
+def load_pyplot():
     import matplotlib
 
     matplotlib.use("Agg")  # files only, no display
@@ -113,7 +113,7 @@ def plot_trace(path: Path, trace: list[dict]) -> Path:
     """Loss against wall time on a log scale, one colour per phase, each
     phase's start marked and named (phases differ in resolution and samples
     per pixel, so the loss may jump between them)."""
-    plt = _pyplot()
+    plt = load_pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     colors: dict[str, str] = {}
     for phase, entries in _phase_runs(trace):
@@ -134,7 +134,8 @@ def plot_trace(path: Path, trace: list[dict]) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     if colors:
         ax.legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
+    # Fixed margins: tight_layout measured every tick label, 0.2 s of 0.5.
+    fig.subplots_adjust(left=0.11, right=0.98, bottom=0.12, top=0.93)
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     plt.close(fig)
     return path
@@ -166,7 +167,7 @@ def _display(image: np.ndarray, scale: float, k: int) -> np.ndarray:
 def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
     """Photo | fitted render | residual heat map with its colour bar, each
     panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling)."""
-    figure = _Comparison(_pyplot(), target.image.shape[:2])
+    figure = _Comparison(load_pyplot(), target.image.shape[:2])
     try:
         return figure.draw(path, target, render)
     finally:
@@ -177,7 +178,7 @@ def plot_comparisons(paths: list[Path], targets: list[Target], renders: list[np.
     """:func:`plot_comparison` for each photo, drawing one figure again for
     every photo of one size (building a figure costs more than drawing it:
     48 photos took 29 s, one figure each)."""
-    plt, figures = _pyplot(), {}
+    plt, figures = load_pyplot(), {}
     try:
         for path, target, render in zip(paths, targets, renders):
             shape = target.image.shape[:2]

@@ -65,35 +65,46 @@ class Candidate:
 def project_points(objective: Objective, points: list[dict], gain: float = 1.0) -> list[Candidate]:
     """At each of ``points``, the best base colour (and gain, when the photos
     ask for one) for its other parameters, and its loss; the points are
-    shaded together."""
+    shaded together, and projected together (arrays with a leading point axis)."""
     black = [{**p, "base_color": (0.0, 0.0, 0.0)} for p in points]
     white = [{**p, "base_color": (1.0, 1.0, 1.0)} for p in points]
     pixels = objective.pixels_at(black + white)
-    return [_project(objective, p, zero, one, gain) for p, zero, one in zip(points, pixels, pixels[len(points) :])]
-
-
-def _project(objective: Objective, values: dict, zero: list, one: list, gain: float) -> Candidate:
-    """The best base colour for ``values`` from its renders with base colour
-    black (``zero``) and white (``one``), per photo."""
-    slope = [a - b for a, b in zip(one, zero)]
+    n, photos = len(points), range(len(objective.terms))
+    zero = [np.stack([pixels[k][i] for k in range(n)]) for i in photos]  # per photo (points, pixels, 3)
+    slope = [np.stack([pixels[n + k][i] for k in range(n)]) - z for i, z in zip(photos, zero)]
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
-    rows_a, rows_b, ys, ws = [], [], [], []
-    for terms, a, b in zip(objective.terms, slope, zero):
-        g = 1.0 if fit_gain or not terms.target.fit_gain else gain
-        y = terms.target.image[terms.mask]
-        w = terms.scale / (terms.tau + y)  # the log residual, linearised at the photo
-        w = np.where(terms.above | terms.below, 0.0, w)
-        rows_a.append(g * a)
-        rows_b.append(g * b)
-        ys.append(y)
-        ws.append(w)
-    A, B, Y, W = (np.concatenate(x) for x in (rows_a, rows_b, ys, ws))
+    rows = [1.0 if fit_gain or not terms.target.fit_gain else gain for terms in objective.terms]
+    A = np.concatenate([g * a for g, a in zip(rows, slope)], axis=1)
+    B = np.concatenate([g * b for g, b in zip(rows, zero)], axis=1)
+    Y, W = _projection_weights(objective)
     if fit_gain:
-        base, gain = _solve_with_gain(A, B, Y, W)
+        solved = [_solve_with_gain(a, b, Y, W) for a, b in zip(A, B)]
+        base, gains = np.array([b for b, _ in solved]), np.array([g for _, g in solved])
     else:
-        base = np.clip(np.sum(W**2 * A * (Y - B), axis=0) / np.maximum(np.sum(W**2 * A**2, axis=0), 1e-300), 0.0, 1.0)
-    loss = loss_of(objective.pixel_residuals([a * base + b for a, b in zip(slope, zero)], gain))
-    return Candidate({**values, "base_color": tuple(float(c) for c in base)}, float(gain), loss)
+        base = np.clip(np.sum(W**2 * A * (Y - B), axis=1) / np.maximum(np.sum(W**2 * A**2, axis=1), 1e-300), 0.0, 1.0)
+        gains = np.full(n, float(gain))
+    # The exact loss of each projected colour, as Objective.pixel_residuals
+    # computes it, for all points at once.
+    losses = np.zeros(n)
+    for terms, a, b in zip(objective.terms, slope, zero):
+        g = gains[:, None, None] if terms.target.fit_gain else 1.0
+        r = terms.pixel_residual_and_slope(a * base[:, None, :] + b, g)[0]
+        losses += 0.5 * np.einsum("pij,pij->p", r, r)
+    return [
+        Candidate({**p, "base_color": tuple(float(c) for c in colour)}, float(g), float(loss))
+        for p, colour, g, loss in zip(points, base, gains, losses)
+    ]
+
+
+def _projection_weights(objective: Objective) -> tuple[np.ndarray, np.ndarray]:
+    """The photos' masked pixels ``Y`` and the weights ``W`` of the linearised
+    log residual at them (``scale / (tau + y)``; 0 where censored), (pixels, 3)."""
+    ys, ws = [], []
+    for terms in objective.terms:
+        y = terms.target.image[terms.mask]
+        ys.append(y)
+        ws.append(np.where(terms.above | terms.below, 0.0, terms.scale / (terms.tau + y)))
+    return np.concatenate(ys), np.concatenate(ws)
 
 
 def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:

@@ -532,10 +532,18 @@ def _qr_reduced(jacobian_fn: JacobianFn) -> JacobianFn:
             return last[1]
         r, jac = jacobian_fn(theta)
         r, jac = np.asarray(r, dtype=np.float64), np.asarray(jac, dtype=np.float64)
-        q, upper = np.linalg.qr(jac)
-        along = q.T @ r
-        rest = float(np.linalg.norm(r - q @ along))  # direct, not by subtraction of squares
-        out = (np.append(along, rest), np.vstack([upper, np.zeros((1, jac.shape[1]))]))
+        n = jac.shape[1]
+        if r.size > n:
+            # R of [J | r] is [[R, Q^T r], [0, +-|r - Q Q^T r|]]: Q is never
+            # formed (a third of the time of np.linalg.qr's reduced mode), and
+            # the rest comes directly, not by a subtraction of squares.
+            augmented = np.linalg.qr(np.column_stack([jac, r]), mode="r")
+            upper, along, rest = augmented[:n, :n], augmented[:n, n], abs(float(augmented[n, n]))
+        else:
+            q, upper = np.linalg.qr(jac)
+            along = q.T @ r
+            rest = float(np.linalg.norm(r - q @ along))
+        out = (np.append(along, rest), np.vstack([upper, np.zeros((1, n))]))
         last[:] = [theta.copy(), out]
         return out
 

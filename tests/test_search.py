@@ -103,3 +103,23 @@ def test_the_solve_starts_without_a_lobe_the_search_leaves_out(monkeypatch):
     assert {"clearcoat", "sheen"} <= set(left_out)
     assert candidates == [plain]
     assert _fit.starts(candidates, entering, free)[0].values["clearcoat"] == 0.0
+
+
+def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant):
+    """project_points solves every point's base colour at once: each must be
+    the weighted least-squares colour of that point alone (clipped to [0, 1]),
+    and its loss the objective's own loss of the render at that colour."""
+    from omats_fit._objective import loss_of
+    from omats_fit._search import _projection_weights, project_points
+
+    objective, start = _objective({"base_color": (0.6, 0.3, 0.1), "metallic": 0.0, "roughness": 0.3, "clearcoat": 0.0, "sheen": 0.0})
+    points = [{**start, "clearcoat": 0.0, "sheen": 0.0, "metallic": m, "roughness": r} for m, r in ((0.0, 0.3), (1.0, 0.5), (0.5, 0.85), (0.0, 0.02))]
+    y, w = _projection_weights(objective)
+    for point, found in zip(points, project_points(objective, points)):
+        [zero], [one] = objective.pixels_at([{**point, "base_color": (0.0,) * 3}, {**point, "base_color": (1.0,) * 3}])
+        a = one - zero
+        expected = [np.clip(np.linalg.lstsq((w * a)[:, [c]], (w * (y - zero))[:, c], rcond=None)[0][0], 0, 1) for c in range(3)]
+        np.testing.assert_allclose(found.values["base_color"], expected, rtol=1e-9, atol=1e-12)
+        [shaded] = objective.pixels_at([found.values])
+        assert found.loss == pytest.approx(loss_of(objective.pixel_residuals(shaded, found.gain)), rel=1e-5)
+    assert project_points(objective, points)[0].loss < 1e-5  # the truth's point
