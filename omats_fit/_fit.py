@@ -160,15 +160,34 @@ class _Run:
     (all pixels, or a budget of them), the options and the log. Phases return
     new values; this only records."""
 
-    def __init__(self, renderer, targets: Sequence[Target], options: FitOptions, progress, log: _Log | None = None):
+    def __init__(self, renderer, targets: Sequence[Target], options: FitOptions, progress, log: _Log | None = None,
+                 build_s: float = 0.0):
         self.renderer, self.targets, self.options = renderer, list(targets), options
         self.progress = progress or (lambda phase, step, loss: None)
         self.fit_gain = any(t.fit_gain for t in targets)
         self.log = log or _Log()
+        #: Seconds its renderer took to build, to foresee what another costs.
+        self.build_s = build_s
 
-    def stage(self, renderer, targets: Sequence[Target]) -> "_Run":
+    def stage(self, renderer, targets: Sequence[Target], build_s: float = 0.0) -> "_Run":
         """The same fit on other pixels."""
-        return _Run(renderer, targets, self.options, self.progress, self.log)
+        return _Run(renderer, targets, self.options, self.progress, self.log, build_s)
+
+    def build_estimate(self, targets: Sequence[Target], subpixels: int, light_samples: int) -> float:
+        """Seconds to build a renderer of ``targets`` at these settings: this
+        one's build time scaled by the lanes (pixels, times the subpixels of
+        point-like lights and the directions of area and environment lights,
+        which its subpixels share); an upper bound where a build has a fixed part."""
+        ratio = _pixels(targets) / max(_pixels(self.targets), 1)
+        r = self.renderer
+        if isinstance(r, DeferredRenderer):
+            quadrature = any(quadrature_lights(t) for t in targets)
+            ratio *= max((subpixels / r.subpixels) ** 2, light_samples / r.n_light_samples if quadrature else 0.0)
+        return self.build_s * ratio
+
+    def has_time_for(self, seconds: float) -> bool:
+        left = self.remaining()
+        return left is None or left >= seconds
 
     @property
     def trace(self) -> list[dict]:
@@ -587,10 +606,14 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     free, lobes, start, left_out = plan(options)
     kind, why = choose_renderer(sample, options)
 
+    log = _Log()  # the clock starts here: building the renderers counts against the time limit
+
     def stage(subset, values, subpixels=options.subpixels, light_samples=DEFAULT_LIGHT_SAMPLES):
         # ``values``: half the BSDF part of an area or environment light's
         # directions is drawn for them, so they are as near the answer as is known.
-        return make_renderer(kind, sample, subset, values, subpixels, light_samples), subset
+        started = time.perf_counter()
+        renderer = make_renderer(kind, sample, subset, values, subpixels, light_samples)
+        return renderer, subset, time.perf_counter() - started
 
     # The solve's step depends only on the parameter count, known already:
     # compiled while the search renders, it is ready when the search ends.
@@ -598,7 +621,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     n_params = sum(Packing([n for n in FIT_NAMES if n in start], fit_gain).sizes) + fit_gain
     compiling = _compile_in_background(options.solver, n_params)
     # One ray per pixel, and a coarser quadrature, are enough to rank the basins.
-    run = _Run(*stage(subsample(targets, search_pixels(targets)), start, 1, SEARCH_LIGHT_SAMPLES), options, progress)
+    renderer, subset, build_s = stage(subsample(targets, search_pixels(targets)), start, 1, SEARCH_LIGHT_SAMPLES)
+    run = _Run(renderer, subset, options, progress, log, build_s)
     candidates, entering, screened = search(run, start, free, lobes)
     left_out.update(screened)
     if not run.out_of_time():  # else no solve follows: the search's pixels serve the rest
@@ -625,16 +649,25 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     every_pixel = run
     quadrature = any(quadrature_lights(t) for t in targets)
     if quadrature or any(a is not b for a, b in zip(run.targets, targets)):
-        every_pixel = run.stage(*stage(list(targets), chosen.values, light_samples=CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES))
-    # Past the time limit the uncertainties leave out the shading's own error
+        samples = CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES
+        if run.has_time_for(run.build_estimate(targets, options.subpixels, samples)):
+            every_pixel = run.stage(*stage(list(targets), chosen.values, light_samples=samples))
+        else:  # its renderer alone would overrun the limit (1 s of 48 photos of 176 px)
+            notes = [*notes, f"the time limit left no time to check every pixel: the loss, the verdict and the pictures are "
+                             f"of the {_pixels(run.targets)} pixels the fit used (of {_pixels(targets)})"]
+    # Near the time limit the uncertainties leave out the shading's own error
     # (its finer renderer took 2 s of 48 photos of 176 px).
-    late = run.out_of_time()
+    late = not run.has_time_for(run.build_estimate(run.targets, 2 * options.subpixels, DEFAULT_LIGHT_SAMPLES))
     if late and chosen.reason != "not solved":  # unsolved, it has no uncertainties at all
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     finer = run.stage(*stage(run.targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)
     result.renderer, result.renderer_reason = kind, why
     return result
+
+
+def _pixels(targets: Sequence[Target]) -> int:
+    return sum(int(np.count_nonzero(t.weight)) for t in targets)
 
 
 def _compile_in_background(solver: str, n_params: int) -> threading.Thread:
