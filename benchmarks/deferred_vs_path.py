@@ -99,6 +99,7 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline-python", default=PYTHON, help="the interpreter for the baseline's fits (default: this venv's)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--fits", default="deferred,path,baseline", help="which fits to run (the path tracer's take tens of minutes)")
+    parser.add_argument("--time-limits", default="2,5", help="--time-limit values also run on the 48-photo set (comma-separated)")
     args = parser.parse_args(argv)
     chosen = set(args.fits.split(","))
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,16 +107,21 @@ def main(argv=None) -> int:
         old = tmp / "baseline"
         subprocess.run(["git", "worktree", "add", "--detach", str(old), args.baseline], cwd=ROOT, check=True, capture_output=True)
         try:
+            stereo = photometric_stereo(tmp / "ps")
+            # (case, capture, --fit, repeats, limit of the slow fits, limit of every fit)
             cases = [
-                ("standard (lacquer, 128 px, 3 point lights, 1 photo)", ROOT / "examples" / "red_lacquer", FIVE, args.repeats, None),
-                ("photometric stereo (48 photos, 176 px, 1 directional light each)", photometric_stereo(tmp / "ps"), FIVE, 1, BASELINE_LIMIT),
+                ("standard (lacquer, 128 px, 3 point lights, 1 photo)", ROOT / "examples" / "red_lacquer", FIVE, args.repeats, None, None),
+                ("photometric stereo (48 photos, 176 px, 1 directional light each)", stereo, FIVE, 1, BASELINE_LIMIT, None),
+            ] + [
+                (f"photometric stereo, --time-limit {limit:g}", stereo, FIVE, 1, limit, limit)
+                for limit in (float(v) for v in args.time_limits.split(",") if v)
             ]
             rows = []
-            for name, capture, fit, repeats, limit in cases:
+            for name, capture, fit, repeats, limit, every_limit in cases:
                 truth = _truth(capture)
                 baseline = f"at {args.baseline}" + (f" ({args.baseline_python})" if args.baseline_python != PYTHON else "")
                 for key, label, source, renderer, case_limit, python in (
-                    ("deferred", "deferred (today)", ROOT, None, None, PYTHON),
+                    ("deferred", "deferred (today)", ROOT, None, every_limit, PYTHON),
                     ("path", "path tracer (today's fit)", ROOT, "path", limit, PYTHON),
                     ("baseline", baseline, old, None, limit, args.baseline_python),
                 ):

@@ -296,16 +296,6 @@ class _Progress:
             self.bar.update(self.task, description=f"fitting [bold]{phase}[/]  step {step}  loss {loss:.3e}")
 
 
-def _load_plotting_in_background() -> None:
-    """Import matplotlib (0.6-0.8 s) for the report's pictures while the fit
-    runs: the fit spends most of its time in Dr.Jit's kernels and in XLA,
-    which release the GIL. Not a daemon, so that an early exit waits for the
-    import rather than stop the interpreter under it."""
-    from ._report import load_pyplot
-
-    threading.Thread(target=load_pyplot, name="omats-fit matplotlib", daemon=False).start()
-
-
 def _load_scenes(capture) -> None:
     """Load the sample under each photo's lights once (a tiny camera, a plain
     BSDF), so that a broken mesh or environment map is named before the fit."""
@@ -391,8 +381,6 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     capture = load_capture(args.photos)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
-    if report is not None:
-        _load_plotting_in_background()
     _load_scenes(capture)
     _INTERRUPTS.check()
     with _stage("the fit failed"):
