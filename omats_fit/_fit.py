@@ -686,11 +686,4 @@ def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int 
     return fit_targets(capture.sample, targets, options, progress), targets
 
 
-def white_shading(renderer, values: dict, spp: int, seed: int) -> list[np.ndarray]:
-    """Renders of a white, rough, uncoated dielectric: about the irradiance / pi."""
-    white = {"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 1.0}
-    renderer.set({**values, **white, **{lobe: 0.0 for lobe in ("clearcoat", "sheen") if lobe in values}})
-    return renderer.render(spp=spp, seed=seed)
-
-
-__all__ = ["FIT_NAMES", "FitOptions", "FitResult", "MARGIN", "Objective", "Packing", "fit_capture", "fit_targets", "white_shading"]
+__all__ = ["FIT_NAMES", "FitOptions", "FitResult", "MARGIN", "Objective", "Packing", "fit_capture", "fit_targets"]

@@ -20,16 +20,17 @@ import mitsuba as mi
 import numpy as np
 
 from forward.materials import LUMINOUS_EFFICACY, RGB_TO_Y
-from forward.render import ViewRenderer
 from forward.scene import scene_dict
 
 from ._color import linear_to_srgb
-from ._fit import FIT_NAMES, FitOptions, FitResult, white_shading
+from ._fit import FIT_NAMES, FitOptions, FitResult, make_renderer
 from ._objective import Objective, Packing, loss_of
 from ._material import Material
 from ._scene_material import scene_material
 from ._targets import Target
 
+#: A white, rough, uncoated dielectric: its render is about the irradiance / pi.
+WHITE = {"base_color": (1.0, 1.0, 1.0), "metallic": 0.0, "roughness": 1.0}
 #: The albedo a reflecting sample would need, above which it is taken to emit.
 EMITTING_ALBEDO = 1.05
 
@@ -40,12 +41,16 @@ def looks_emissive(sample, targets: list[Target], spp: int = 16) -> bool:
         return True  # lit by nothing, yet seen
     if all(t.fit_gain for t in targets):
         return False  # an unknown exposure hides the absolute albedo: say --type illuminant
-    renderer = ViewRenderer(sample, [t.view for t in targets], {"type": "omats2"})
-    shading = white_shading(renderer, {}, spp, seed=0)
-    ratios = [
-        t.image[t.weight > 0].mean(axis=1) / np.maximum(s[t.weight > 0].mean(axis=1), 1e-9)
-        for t, s in zip(targets, shading)
-    ]
+    # Shaded as the fit shades (deferred, one ray per pixel, a coarse
+    # quadrature: a 5 % margin needs no more); the path tracer took 5.8 s of
+    # 48 photos of 176 px, as long as their fit.
+    kind = "path" if getattr(sample, "interreflection", False) else "deferred"
+    renderer = make_renderer(kind, sample, targets, WHITE, subpixels=1, light_samples=32)
+    if kind == "deferred":
+        shading = renderer.render_pixels()
+    else:
+        shading = [image[t.weight > 0] for image, t in zip(renderer.render(spp=spp, seed=0), targets)]
+    ratios = [t.image[t.weight > 0].mean(axis=1) / np.maximum(s.mean(axis=1), 1e-9) for t, s in zip(targets, shading)]
     return float(np.median(np.concatenate(ratios))) > EMITTING_ALBEDO
 
 
