@@ -487,3 +487,17 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     assert any("uncertainties leave out the shading's own error" in n for n in notes), notes
     assert len(built) == 2  # the search's and the solve's renderers: neither the every-pixel one nor the finer one
     assert np.isfinite(result.final_loss) and result.verdict["status"] in ("ok", "poor_fit")
+
+
+@pytest.mark.parametrize("scale, emissive", [(1.0, False), (0.8, False), (1.2, True)])
+def test_the_illuminant_test_reads_the_albedo(tmp_path, variant, scale, emissive):
+    """A white rough dielectric path-traced (albedo 1) reflects; 20 % brighter
+    than any reflector can be, it emits. The test shades with deferred
+    shading, so this also holds it to the path tracer's brightness."""
+    from omats_fit._capture import load_capture
+    from omats_fit._illuminant import looks_emissive
+    from omats_fit._targets import photo_targets
+
+    capture = make_capture(tmp_path / "c", "type common\ndif 1 1 1\nmetallic 0\nroughness 1\n", scale=scale)
+    loaded = load_capture(capture)
+    assert looks_emissive(loaded.sample, photo_targets(loaded)) is emissive
