@@ -99,6 +99,10 @@ REFINE_STEPS = 12
 #: A dielectric cannot show a Phong highlight whose specular colour is
 #: stronger than this (linear; F0 0.04 and a coat's 0.04 besides).
 DIELECTRIC_SPECULAR_LIMIT = 0.15
+#: Glossy stays glossy: where the analytic roughness (the Phong exponent's
+#: highlight width) is below GLOSSY_BELOW, the refit's roughness is kept
+#: within GLOSSY_BAND of it (see :func:`_keep_gloss`).
+GLOSSY_BELOW, GLOSSY_BAND = 0.4, 0.1
 #: Shininess and reflection levels of the export fit.
 SHININESS_LEVELS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 1024.0)
 REFLECTION_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -517,10 +521,57 @@ def _unmatched_notes(m: Material, written: dict) -> list[str]:
     spe = srgb_to_linear(np.array(m.value("specular_color")))
     if written.get("metallic", 0.0) >= 0.5 or float(spe.max()) <= DIELECTRIC_SPECULAR_LIMIT:
         return []
+    # The shares of the light in OMATS1's Phong highlight and in its mirror:
+    # where one exceeds F0, OMATS2's dielectric shows less of it.
+    level = float(spe.max())
+    shares = {"highlights": level * 2.0 / (m.value("shininess") + 2.0), "reflection": level * m.value("specular_factor")}
+    weaker = " and ".join(part for part, share in shares.items() if share > DIELECTRIC_F0)
+    consequence = f"its {weaker} are weaker in OMATS2" if weaker else "its highlight's level and colour are not matched"
     return [
-        f"OMATS1's specular colour (up to {float(spe.max()):.2f} linear) is stronger than a dielectric reflects "
-        f"(F0 = {DIELECTRIC_F0}; OMATS2 has no specular level): its highlights and reflection are weaker in "
-        "OMATS2; the closest dielectric is written"
+        f"OMATS1's specular colour (up to {level:.2f} linear) is stronger than a dielectric reflects "
+        f"(F0 = {DIELECTRIC_F0}; OMATS2 has no specular level): {consequence}; the closest dielectric is written"
+    ]
+
+
+def _keep_gloss(rig: Rig, targets: Sequence, candidates: dict, errors: dict, glossy: float, time_limit: float | None,
+                progress=None) -> list[str]:
+    """Glossy stays glossy. Where OMATS1's exponent gives a highlight
+    narrower than roughness :data:`GLOSSY_BELOW` (``glossy``: the analytic
+    roughness), the refits whose roughness is more than :data:`GLOSSY_BAND`
+    from it leave ``candidates`` (their errors stay in ``errors``), and if
+    none is left, the best of them is solved again with its roughness held
+    at the band's nearer edge.
+
+    Why: OMATS1's Phong highlight carries ``spe * 2 / (shi + 2)`` of the light
+    (under 1 % at ``spe`` 0.5, ``shi`` 128), and an OMATS2 dielectric's always
+    about F0 = 0.04, so a glossy OMATS2 twin shines more (spec appendix B:
+    converted materials "shine more intensely"). The image error's answer is
+    to spread the highlight until it blends into the diffuse (roughness 0.5
+    to 0.6 for ``shi`` 32 to 128): a glossy material made satin, which a
+    planner reads as another material. Returns the report's notes."""
+    if glossy >= GLOSSY_BELOW:
+        return []
+    band = (max(glossy - GLOSSY_BAND, 0.0), glossy + GLOSSY_BAND)
+    inside = {k: v for k, v in candidates.items() if band[0] - 1e-9 <= v["roughness"] <= band[1] + 1e-9}
+    freest = min(candidates, key=lambda k: errors[k])
+    if freest in inside:
+        return []
+    if not inside and time_limit != 0.0:
+        held = {**candidates[freest], "roughness": float(np.clip(candidates[freest]["roughness"], *band))}
+        values, _, _ = refine(rig, targets, held, ("base_color",), time_limit=time_limit, progress=progress)
+        inside["refit, gloss kept"] = values
+        errors["refit, gloss kept"] = image_error(rig, targets, values)
+    if not inside:
+        return []
+    kept, spread = min(inside, key=lambda k: errors[k]), candidates[freest]["roughness"]
+    for name in [k for k in candidates if k not in inside]:
+        del candidates[name]
+    candidates.update(inside)
+    return [
+        f"roughness kept within {GLOSSY_BAND} of OMATS1's highlight width ({glossy:.2f}): {inside[kept]['roughness']:.2f} "
+        f"({kept}, image error {errors[kept]:.4g}) rather than {spread:.2f} ({freest}, {errors[freest]:.4g}), which "
+        "matches OMATS1's faint highlight by spreading it; an OMATS2 dielectric's highlight carries at least "
+        f"F0 = {DIELECTRIC_F0} of the light, so its glossy twin's highlight is brighter"
     ]
 
 
@@ -563,9 +614,13 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
         candidates[f"refit from {name}"] = values
         errors[f"refit from {name}"] = image_error(r, targets, values)
 
+    gloss_notes = []
     if not candidates:  # the time limit ended it before any local solve
         candidates["search"] = found[0].values
         errors["search"] = image_error(r, targets, found[0].values)
+    else:
+        remaining = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 0.0)
+        gloss_notes = _keep_gloss(r, targets, candidates, errors, a_values["roughness"], remaining, progress)
 
     # 3. Keep the refit only where it beats the analytic derivation.
     best = min(candidates, key=lambda k: errors[k])
@@ -577,7 +632,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     else:
         method, written, chosen = "analytic", analytic, a_values
         notes = [f"analytic derivation written: its image error {errors['analytic']:.4g} is not beaten by the refit's {refit_error:.4g}"]
-    notes += _unmatched_notes(m, chosen)
+    notes += gloss_notes + _unmatched_notes(m, chosen)
     if m.maps():
         notes.append("texture maps are carried over unchanged; the fit used the material's plain colours")
     if (m.transparency or 0.0) > 0.0:

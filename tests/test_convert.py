@@ -232,3 +232,21 @@ def test_export_keys_are_fitted_to_the_omats2_renders(variant, monkeypatch):
     # Keys the material has are kept.
     kept = refit.omats1_from_omats2_fitted(m.replace(shininess=7.0))
     assert kept.material.shininess == 7.0
+
+
+@pytest.mark.slow
+def test_a_glossy_material_stays_glossy(variant):
+    """Grey spe 0.5 at shi 128: its Phong highlight carries 0.8 % of the light,
+    an OMATS2 dielectric's about 4 %, and the refit's best image error comes at
+    roughness 0.6, a satin. The written roughness stays within 0.1 of the
+    Phong width's (0.25), and the report gives both errors."""
+    from omats_fit._convert import roughness_from_shininess
+    from omats_fit._refit import GLOSSY_BAND
+
+    c = _convert("dif 0.5 0.5 0.5\nspe 0.5 0.5 0.5\nshi 128\nreflection 0\n")
+    glossy = roughness_from_shininess(128)
+    assert abs(c.material.roughness - glossy) <= GLOSSY_BAND + 1e-9
+    assert c.method == "refit" and c.refit_error < c.analytic_error
+    spread = [k for k, v in c.errors.items() if k.startswith("refit from") and v < c.refit_error]
+    assert spread, c.errors  # a rougher refit fitted the images better, and is in the report
+    assert any("roughness kept within" in n for n in c.notes), c.notes
