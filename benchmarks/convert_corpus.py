@@ -275,7 +275,10 @@ def write_markdown() -> None:
         better = [r for r in rows if r["refit_error"] < r["analytic_error"]]
         worse5 = [r for r in rows if min(r["refit_error"], r["analytic_error"]) > 1.05 * r["analytic_error"]]
         glossy = [r for r in rows if r["analytic"]["roughness"] < GLOSSY_BELOW]
-        glossy_ok = [r for r in glossy if abs(r["refit"]["roughness"] - r["analytic"]["roughness"]) <= GLOSSY_TOLERANCE]
+        # (+1e-9: convert holds a glossy roughness at the band's edge, analytic + 0.1 in floating point)
+        glossy_ok = [r for r in glossy if abs(r["refit"]["roughness"] - r["analytic"]["roughness"]) <= GLOSSY_TOLERANCE + 1e-9]
+        kept = [r for r in rows if any("roughness kept within" in note for note in r["notes"])]
+        freer = {r["name"]: min(v for k, v in r["candidates"].items() if k.startswith("refit from")) for r in kept}
         glossy_written_ok = [r for r in glossy if r["written"] == "refit" and r["refit"]["roughness"] < GLOSSY_BELOW + GLOSSY_TOLERANCE or r["written"] == "analytic"]
         chrome = [r for r in rows if r["name"] in CHROME_LIKE]
         chrome_ok = [r for r in chrome if (r["refit"]["metallic"] if r["written"] == "refit" else r["analytic"]["metallic"]) >= 0.9]
@@ -327,13 +330,15 @@ def write_markdown() -> None:
                   "\"materials shine more intensely\"), and its intermediate metallic values (0.3–0.9 for most grey or "
                   "coloured `spe`) tint the reflections. The refit is held to metallic 0 or 1; where the formula's "
                   "half-metal fits better (grey_shi002) the formula is written.",
-                  "* **Glossy within 0.1.** Missed where the analytic roughness describes a highlight OMATS1 barely shows: "
-                  "weak `spe` (white_spe010/025, wood_veneer: below or near a dielectric's own 4 %), or a high `shi` whose "
-                  "unnormalised highlight is dimmer than any OMATS2 dielectric lobe of that width (grey_shi032…128). "
-                  "OMATS2 cannot make a lobe dimmer than F0 = 0.04 without spreading it, so the best image match is "
-                  "rougher (0.45–0.6) and nearly independent of `shi`. The roughest refits of 'glossy' materials (0.7–0.9: "
-                  "white_spe010, white_spe025, wood_veneer) are of materials whose OMATS1 highlight is fainter than "
-                  "any OMATS2 dielectric's; a strong glossy white (white_spe075/100, tight_highlight) stays glossy.",
+                  "* **Glossy within 0.1.** OMATS1's Phong highlight carries `spe` · 2/(`shi` + 2) of the light (0.8 % at "
+                  "grey `spe` 0.5, `shi` 128), an OMATS2 dielectric's about F0 = 4 %, so no OMATS2 dielectric makes a highlight "
+                  "that faint at that width. The freest image match spreads it until it blends into the diffuse (0.45–0.9, "
+                  "nearly independent of `shi`): a glossy material made satin. `convert` therefore keeps a glossy material's "
+                  "roughness within 0.1 of the analytic one (`_refit._keep_gloss`), solving again at the band's edge, and "
+                  f"reports the freer refit's error beside it. That happened for {len(kept)} materials; their written image error "
+                  + (f"is {min(r['refit_error'] / freer[r['name']] for r in kept):.1f}–{max(r['refit_error'] / freer[r['name']] for r in kept):.1f}x "
+                     f"the freer refit's, and {min(r['analytic_error'] / r['refit_error'] for r in kept):.1f}–"
+                     f"{max(r['analytic_error'] / r['refit_error'] for r in kept):.0f}x below the analytic one's." if kept else "."),
                   "* **Metals.** With the close-ups auto-exposed, chrome, polished chrome, gold, brass, copper, steel and "
                   "aluminium refit as metals at the analytic roughness ± 0.1. black_chrome (`spe` 0.21 linear over a "
                   "black diffuse) fits better as a black glossy dielectric (r 0.24): its 21 % mirror looks, in these "
