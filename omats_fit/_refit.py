@@ -546,9 +546,9 @@ def _keep_gloss(rig: Rig, targets: Sequence, candidates: dict, errors: dict, glo
     (under 1 % at ``spe`` 0.5, ``shi`` 128), and an OMATS2 dielectric's always
     about F0 = 0.04, so a glossy OMATS2 twin shines more (spec appendix B:
     converted materials "shine more intensely"). The image error's answer is
-    to spread the highlight until it blends into the diffuse (roughness 0.5
-    to 0.6 for ``shi`` 32 to 128): a glossy material made satin, which a
-    planner reads as another material. Returns the report's notes."""
+    to spread the highlight until it blends into the diffuse (roughness 0.45
+    to 0.9 on the corpus): a glossy material made satin, which a planner
+    reads as another material. Returns the report's notes."""
     if glossy >= GLOSSY_BELOW:
         return []
     band = (max(glossy - GLOSSY_BAND, 0.0), glossy + GLOSSY_BAND)
@@ -570,7 +570,7 @@ def _keep_gloss(rig: Rig, targets: Sequence, candidates: dict, errors: dict, glo
     return [
         f"roughness kept within {GLOSSY_BAND} of OMATS1's highlight width ({glossy:.2f}): {inside[kept]['roughness']:.2f} "
         f"({kept}, image error {errors[kept]:.4g}) rather than {spread:.2f} ({freest}, {errors[freest]:.4g}), which "
-        "matches OMATS1's faint highlight by spreading it; an OMATS2 dielectric's highlight carries at least "
+        "matches OMATS1's faint highlight by spreading it; an OMATS2 highlight carries at least a dielectric's "
         f"F0 = {DIELECTRIC_F0} of the light, so its glossy twin's highlight is brighter"
     ]
 
