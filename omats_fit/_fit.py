@@ -652,9 +652,12 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         samples = CHECK_LIGHT_SAMPLES if quadrature else DEFAULT_LIGHT_SAMPLES
         if run.has_time_for(run.build_estimate(targets, options.subpixels, samples)):
             every_pixel = run.stage(*stage(list(targets), chosen.values, light_samples=samples))
-        else:  # its renderer alone would overrun the limit (1 s of 48 photos of 176 px)
+        elif _pixels(run.targets) < _pixels(targets):  # its renderer alone would overrun the limit (1 s of 48 photos of 176 px)
             notes = [*notes, f"the time limit left no time to check every pixel: the loss, the verdict and the pictures are "
                              f"of the {_pixels(run.targets)} pixels the fit used (of {_pixels(targets)})"]
+        else:
+            notes = [*notes, f"the time limit left no time for the final check's finer quadrature ({samples} directions per "
+                             "pixel for area and environment lights): the loss and the verdict are of the fit's own"]
     # Near the time limit the uncertainties leave out the shading's own error
     # (its finer renderer took 2 s of 48 photos of 176 px).
     late = not run.has_time_for(run.build_estimate(run.targets, 2 * options.subpixels, DEFAULT_LIGHT_SAMPLES))

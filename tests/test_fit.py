@@ -462,11 +462,15 @@ def test_the_written_material_renders_as_the_fit_did(tmp_path, variant):
     np.testing.assert_allclose(ratio, 1.0, atol=0.02)  # the two quadratures' directions differ, not the material
 
 
-def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(tmp_path, variant, monkeypatch):
+@pytest.mark.parametrize("solve_pixels, note", [
+    (50_000, "the time limit left no time for the final check's finer quadrature"),  # the solve had every pixel
+    (500, "the time limit left no time to check every pixel: the loss, the verdict and the pictures are of the"),
+])
+def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(tmp_path, variant, monkeypatch, solve_pixels, note):
     """Under an environment the final check builds a renderer of every pixel
-    at a finer quadrature; for 48 photos of 176 px it alone took 1 s, past a
-    2 s limit. When the limit leaves less time than it is foreseen to take,
-    the fit reports on the pixels it used instead, and says so."""
+    at a finer quadrature (for 48 photos of 176 px such a build alone took
+    1 s, past a 2 s limit). When the limit leaves less time than it is
+    foreseen to take, the fit reports on what it used instead, and says so."""
     from omats_fit import _fit
     from omats_fit._capture import load_capture
     from omats_fit._roundtrip import write_captures
@@ -481,9 +485,10 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
 
     monkeypatch.setattr(_fit, "make_renderer", counted)
     monkeypatch.setattr(_fit._Run, "build_estimate", lambda self, targets, subpixels, samples: 1e6)
+    monkeypatch.setattr(_fit, "SOLVE_PIXELS", solve_pixels)
     result, targets = _fit.fit_capture(capture, _fit.FitOptions(time_limit=600.0), resolution=48)
     notes = result.verdict["notes"]
-    assert any("no time to check every pixel" in n for n in notes), notes
+    assert any(n.startswith(note) for n in notes), notes
     assert any("uncertainties leave out the shading's own error" in n for n in notes), notes
     assert len(built) == 2  # the search's and the solve's renderers: neither the every-pixel one nor the finer one
     assert np.isfinite(result.final_loss) and result.verdict["status"] in ("ok", "poor_fit")
