@@ -132,6 +132,9 @@ class FitResult:
     verdict: dict = field(default_factory=dict)
     renderer: str = "deferred"
     renderer_reason: str = ""
+    #: The pixels ``renders`` and the verdict compare (the photos' own, or,
+    #: where the time limit left no every-pixel check, the fit's subset).
+    checked: list[Target] = field(repr=False, default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -441,6 +444,7 @@ def finish(
         reason=solution.reason,
         renders=shown,
         verdict=result_verdict,
+        checked=list(every_pixel.targets),
     )
 
 

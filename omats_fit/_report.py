@@ -85,7 +85,8 @@ def write_report(path: Path, result: FitResult, targets: list[Target], *, staged
     loss_plot, comparisons = report_paths(path, [t.name for t in targets])
     atomic_write_text(staged(path), json.dumps(report_dict(result, **extra), indent=2) + "\n")
     plot_trace(staged(loss_plot), result.trace)
-    plot_comparisons([staged(out) for out in comparisons], targets, result.renders)
+    # Against the pixels the final check compared: grey where it did not.
+    plot_comparisons([staged(out) for out in comparisons], getattr(result, "checked", None) or targets, result.renders)
     return [path, loss_plot, *comparisons[: len(result.renders)]]
 
 

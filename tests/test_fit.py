@@ -489,6 +489,9 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     result, targets = _fit.fit_capture(capture, _fit.FitOptions(time_limit=600.0), resolution=48)
     notes = result.verdict["notes"]
     assert any(n.startswith(note) for n in notes), notes
+    # The pictures and the verdict compare the pixels the fit used, no others.
+    checked, every = (sum(int((t.weight > 0).sum()) for t in ts) for ts in (result.checked, targets))
+    assert (checked < every) == (solve_pixels < every) and checked > 0
     assert any("uncertainties leave out the shading's own error" in n for n in notes), notes
     assert len(built) == 2  # the search's and the solve's renderers: neither the every-pixel one nor the finer one
     assert np.isfinite(result.final_loss) and result.verdict["status"] in ("ok", "poor_fit")
