@@ -354,10 +354,11 @@ def write_markdown() -> None:
                   "| engine | materials | wall time | materials / minute | 1-min load after |", "|---|---|---|---|---|"]
         for r in throughput["runs"]:
             lines.append(f"| {r['engine']} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | **{r['per_minute']:.1f}** | {r['load_1min']} |")
-        lines += ["", "Other sessions' fits and benchmarks kept both cores busy throughout (1-min load 5–9 on 2 cores), so a "
-                  "second worker had no idle core to use and the engines differ mostly by the load of the moment; on an idle "
-                  "machine each worker converts one material in 10–15 s. Every worker pays about 10 s once for Mitsuba's "
-                  "start-up and its first kernels.", ""]
+        loads = [r["load_1min"] for r in throughput["runs"]]
+        lines += ["", f"The engines ran one after the other (1-min load {min(loads)}–{max(loads)} after each, on "
+                  f"{m['cores']} cores: the load is the run's own workers). Every worker pays Mitsuba's start-up and its "
+                  "first kernels once, so short batches understate what a long one reaches (the 1,000-file batch's "
+                  "restart, below, converted 10.6 a minute with 2 workers).", ""]
     for path in resumes:
         r = json.loads(path.read_text())
         lines += [f"## A batch of {r['materials']} killed half-way and restarted", "",
