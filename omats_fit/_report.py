@@ -90,7 +90,7 @@ def write_report(path: Path, result: FitResult, targets: list[Target], *, staged
     return [path, loss_plot, *comparisons[: len(result.renders)]]
 
 
-def load_pyplot():
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")  # files only, no display
@@ -114,7 +114,7 @@ def plot_trace(path: Path, trace: list[dict]) -> Path:
     """Loss against wall time on a log scale, one colour per phase, each
     phase's start marked and named (phases differ in resolution and samples
     per pixel, so the loss may jump between them)."""
-    plt = load_pyplot()
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     colors: dict[str, str] = {}
     for phase, entries in _phase_runs(trace):
@@ -168,7 +168,7 @@ def _display(image: np.ndarray, scale: float, k: int) -> np.ndarray:
 def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
     """Photo | fitted render | residual heat map with its colour bar, each
     panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling)."""
-    figure = _Comparison(load_pyplot(), target.image.shape[:2])
+    figure = _Comparison(_pyplot(), target.image.shape[:2])
     try:
         return figure.draw(path, target, render)
     finally:
@@ -179,7 +179,7 @@ def plot_comparisons(paths: list[Path], targets: list[Target], renders: list[np.
     """:func:`plot_comparison` for each photo, drawing one figure again for
     every photo of one size (building a figure costs more than drawing it:
     48 photos took 29 s, one figure each)."""
-    plt, figures = load_pyplot(), {}
+    plt, figures = _pyplot(), {}
     try:
         for path, target, render in zip(paths, targets, renders):
             shape = target.image.shape[:2]
