@@ -23,7 +23,7 @@ from forward.materials import LUMINOUS_EFFICACY, RGB_TO_Y
 from forward.scene import scene_dict
 
 from ._color import linear_to_srgb
-from ._fit import FIT_NAMES, FitOptions, FitResult, make_renderer
+from ._fit import FIT_NAMES, FitOptions, FitResult, choose_renderer, make_renderer
 from ._objective import Objective, Packing, loss_of
 from ._material import Material
 from ._scene_material import scene_material
@@ -43,8 +43,9 @@ def looks_emissive(sample, targets: list[Target], spp: int = 16) -> bool:
         return False  # an unknown exposure hides the absolute albedo: say --type illuminant
     # Shaded as the fit shades (deferred, one ray per pixel, a coarse
     # quadrature: a 5 % margin needs no more); the path tracer took 5.8 s of
-    # 48 photos of 176 px, as long as their fit.
-    kind = "path" if getattr(sample, "interreflection", False) else "deferred"
+    # 48 photos of 176 px, as long as their fit. A sample that reflects light
+    # onto itself keeps the path tracer, as the fit does.
+    kind, _ = choose_renderer(sample, FitOptions())
     renderer = make_renderer(kind, sample, targets, WHITE, subpixels=1, light_samples=32)
     if kind == "deferred":
         shading = renderer.render_pixels()

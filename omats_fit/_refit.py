@@ -586,6 +586,11 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
 
     t0 = time.perf_counter()
     time_limit = getattr(options, "time_limit", None)
+
+    def remaining() -> float | None:
+        """Seconds of the time limit left for the local solves (None: no limit)."""
+        return None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 0.0)
+
     r = load_rig(Path(rig))
     targets = targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
 
@@ -607,10 +612,10 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     # analytic answer, metallic held at 0 or 1: physically plausible materials only.
     candidates = {}
     for name in [k for k in starts if k != "analytic"] + ["analytic"]:
-        remaining = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 0.0)
-        if remaining == 0.0:
+        left = remaining()
+        if left == 0.0:
             break
-        values, _, _ = refine(r, targets, starts[name], ("base_color", "roughness"), time_limit=remaining, progress=progress)
+        values, _, _ = refine(r, targets, starts[name], ("base_color", "roughness"), time_limit=left, progress=progress)
         candidates[f"refit from {name}"] = values
         errors[f"refit from {name}"] = image_error(r, targets, values)
 
@@ -619,8 +624,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
         candidates["search"] = found[0].values
         errors["search"] = image_error(r, targets, found[0].values)
     else:
-        remaining = None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 0.0)
-        gloss_notes = _keep_gloss(r, targets, candidates, errors, a_values["roughness"], remaining, progress)
+        gloss_notes = _keep_gloss(r, targets, candidates, errors, a_values["roughness"], remaining(), progress)
 
     # 3. Keep the refit only where it beats the analytic derivation.
     best = min(candidates, key=lambda k: errors[k])
