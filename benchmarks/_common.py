@@ -161,8 +161,8 @@ class Trajectory:
             me.add(candidates[0].loss, candidates[0].values, "search")
             return candidates
 
-        def solve(residual_fn, jacobian_fn, theta0, *args, callback=None, **kwargs):
-            objective = getattr(residual_fn, "__self__", None)
+        def solve(jacobian_fn, theta0, *args, callback=None, **kwargs):
+            objective = getattr(jacobian_fn, "__self__", None)
 
             def traced(step, loss, theta):
                 if objective is not None and theta is not None:
@@ -171,7 +171,7 @@ class Trajectory:
                 if callback is not None:
                     callback(step, loss, theta)
 
-            return real_solve(residual_fn, jacobian_fn, theta0, *args, callback=traced, **kwargs)
+            return real_solve(jacobian_fn, theta0, *args, callback=traced, **kwargs)
 
         class RecordingAdam(real_optimizer):  # the optimiser adam_solve makes, remembered
             def __init__(self, *args, **kwargs):

@@ -6,8 +6,10 @@ Each module is imported in ``N`` fresh processes (NumPy already imported for
 the others, so each row is that module's own cost), timed inside the process
 with ``time.perf_counter``; medians are reported. ``--python`` adds
 interpreters to compare side by side, e.g. a scratch venv with another
-version of one library; a module it lacks is shown as "-". Results go to
-``benchmarks/results_import.md``.
+version of one library; a module it lacks is shown as "-". The last two rows
+time a process's first solver step, with empty caches and with an earlier
+run's (the compiled and the traced steps: ``omats_fit/_steps.py``). Results
+go to ``benchmarks/results_import.md``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,12 +35,21 @@ MODULES = [
     ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report"),
     ("the command line alone (--help, check)", "", "import omats_fit.cli"),
 ]
+#: A process's first solve, after its imports (code run before the timer,
+#: code timed): one Levenberg-Marquardt step of a QR-reduced 7-parameter
+#: problem, as a fit's first. With empty caches it traces the step (importing
+#: optimistix) and XLA compiles it; with an earlier run's it loads both.
+FIRST_SOLVE = (
+    "import numpy as np\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
+    "_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(7), max_steps=1, reduce=True)",
+)
+FIRST_SOLVES = ("first solve, caches empty (its step traced and compiled)", "first solve, with an earlier run's caches")
 
 
-def time_import(python: str, before: str, code: str) -> float | None:
+def time_import(python: str, before: str, code: str, env: dict | None = None) -> float | None:
     """Seconds ``code`` takes in a fresh ``python`` after ``before``; None if it fails."""
     script = f"{before}\nimport time\nt = time.perf_counter()\n{code}\nprint('SECONDS', time.perf_counter() - t)"
-    done = subprocess.run([python, "-c", script], capture_output=True, text=True, cwd=ROOT)
+    done = subprocess.run([python, "-c", script], capture_output=True, text=True, cwd=ROOT, env=env)
     lines = [line for line in done.stdout.splitlines() if line.startswith("SECONDS ")]
     return float(lines[-1].split()[1]) if done.returncode == 0 and lines else None
 
@@ -54,14 +66,29 @@ def main(argv=None) -> None:
         probe = "import numpy; print(numpy.__version__)\ntry:\n import ml_dtypes; print(ml_dtypes.__version__)\nexcept ImportError: print('-')"
         versions[label] = subprocess.run([python, "-c", probe], capture_output=True, text=True).stdout.split()
     rows = []
-    for name, before, code in MODULES:
+
+    def row(name: str, measure) -> None:
+        """A table row: ``measure(python)`` gives one run's seconds (None if it failed)."""
         cells = []
-        for label, python in pythons:
-            times = [time_import(python, before, code) for _ in range(args.repeats)]
+        for _, python in pythons:
+            times = [measure(python) for _ in range(args.repeats)]
             ok = [t for t in times if t is not None]
             cells.append(f"{statistics.median(ok):.3f}" if len(ok) == len(times) else "-")
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
         print(rows[-1], flush=True)
+
+    for name, before, code in MODULES:
+        row(name, lambda python: time_import(python, before, code))
+
+    def first_solve(python: str, folder: str) -> float | None:
+        return time_import(python, *FIRST_SOLVE, env={**os.environ, "JAX_COMPILATION_CACHE_DIR": folder})
+
+    with tempfile.TemporaryDirectory() as scratch:
+        row(FIRST_SOLVES[0], lambda python: first_solve(python, tempfile.mkdtemp(dir=scratch)))
+        filled = {python: tempfile.mkdtemp(dir=scratch) for _, python in pythons}
+        for python, folder in filled.items():
+            first_solve(python, folder)
+        row(FIRST_SOLVES[1], lambda python: first_solve(python, filled[python]))
     head = " | ".join(f"{label} (NumPy {v[0]}, ml_dtypes {v[1]})" if len(v) == 2 else label for (label, _), v in zip(pythons, versions.values()))
     text = "\n".join([
         "# Start-up: import times",

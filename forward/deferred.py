@@ -674,9 +674,9 @@ def _summing_matrix(index: np.ndarray, n: int) -> scipy.sparse.csr_array:
 
 def _sum_lanes(summing: scipy.sparse.csr_array, rows: np.ndarray) -> np.ndarray:
     """``summing`` applied to each row of ``rows`` (k, lanes), as columns
-    (pixels, k). Row by row: the rows are contiguous, and a product with
-    their transpose would copy them first (scipy wants C order)."""
-    return np.stack([summing @ row for row in rows], axis=1)
+    (pixels, k). One product with a C-order copy of their transpose (what
+    scipy wants): a quarter faster than one product per row, copy included."""
+    return summing @ np.ascontiguousarray(rows.T)
 
 
 def _bincount(index: np.ndarray, value: np.ndarray, n: int) -> np.ndarray:

@@ -47,7 +47,8 @@ from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
 from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
-from ._solve import is_compiled, sandwich_uncertainty, solve, warm_up
+from ._solve import sandwich_uncertainty, solve, warm_up
+from ._steps import is_ready
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 from ._verdict import traded_pairs, verdict
 
@@ -216,7 +217,7 @@ class _Run:
         left = self.remaining()
         if left is None or self.options.solver == "adam":
             return left != 0.0
-        compiled = is_compiled(self.options.solver, SOLVER_RTOL, SOLVER_ATOL, n_params, n_params + 1)
+        compiled = is_ready(self.options.solver, SOLVER_RTOL, SOLVER_ATOL, n_params, n_params + 1)
         return left > (0.0 if compiled else COMPILE_S)
 
     def objective(self, free: Sequence[str], values: dict) -> Objective:
@@ -325,7 +326,7 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
         theta = objective.packing.pack(fitted, gain)
     else:
         result = solve(
-            objective.residuals, objective.jacobian, theta0, solver=run.options.solver, rtol=SOLVER_RTOL,
+            objective.jacobian, theta0, solver=run.options.solver, rtol=SOLVER_RTOL,
             atol=SOLVER_ATOL, max_steps=max_steps, time_limit=run.remaining(), callback=callback, x_scale="jac",
             stall=STALL, reduce=True,
         )

@@ -100,16 +100,20 @@ class PhotoTerms:
         """Residuals (pixels, 3) of ``gain * image`` and d(residual)/d(gain * image)."""
         return self.pixel_residual_and_slope(image[self.mask], gain)
 
-    def pixel_residual_and_slope(self, pixels: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`residual_and_slope` of the masked pixels alone, (pixels, 3)."""
-        x = gain * pixels
-        z = np.log1p(np.maximum(x, 0.0) / self.tau)
+    def pixel_residual(self, pixels: np.ndarray, gain: float) -> np.ndarray:
+        """The residuals of ``gain * pixels``, the masked pixels alone, (pixels, 3)."""
+        z = np.log1p(np.maximum(gain * pixels, 0.0) / self.tau)
         d = z - self.goal
         d = np.where(self.above & (d > 0), 0.0, d)  # brighter than the clip level: consistent
         d = np.where(self.below, np.maximum(z - self.ceiling, 0.0), d)  # darker than a step: consistent
-        active = d != 0.0
-        slope = np.where(active, self.scale / (self.tau + np.maximum(x, 0.0)), 0.0)
-        return d * self.scale, slope
+        return d * self.scale
+
+    def pixel_residual_and_slope(self, pixels: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`residual_and_slope` of the masked pixels alone, (pixels, 3)."""
+        r = self.pixel_residual(pixels, gain)
+        # Zero where censored pixels agree with the photo (and wherever scale is 0).
+        slope = np.where(r != 0.0, self.scale / (self.tau + np.maximum(gain * pixels, 0.0)), 0.0)
+        return r, slope
 
 
 class Objective:
@@ -198,7 +202,7 @@ class Objective:
     def pixel_residuals(self, pixels: Sequence[np.ndarray], gain: float = 1.0) -> np.ndarray:
         """All residuals, from :meth:`pixels`."""
         return np.concatenate(
-            [p.pixel_residual_and_slope(x, g)[0].ravel() for p, x, g in zip(self.terms, pixels, self._gains(gain))]
+            [p.pixel_residual(x, g).ravel() for p, x, g in zip(self.terms, pixels, self._gains(gain))]
         )
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:

@@ -442,8 +442,9 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     gain, _ = best_gain(objective, renderer.render())
     callback = None if progress is None else (lambda step, loss, theta: progress("refine", step, loss))
     result = solve(
-        objective.residuals, objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
+        objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
         atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
+        reduce=True,  # the same steps; one small compiled step serves every rig and material
     )
     fitted, _ = objective.packing.unpack(result.theta)
     fitted = {k: v for k, v in fitted.items() if k in objective.free}  # held ones keep their exact values

@@ -88,7 +88,7 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
     losses = np.zeros(n)
     for terms, a, b in zip(objective.terms, slope, zero):
         g = gains[:, None, None] if terms.target.fit_gain else 1.0
-        r = terms.pixel_residual_and_slope(a * base[:, None, :] + b, g)[0]
+        r = terms.pixel_residual(a * base[:, None, :] + b, g)
         losses += 0.5 * np.einsum("pij,pij->p", r, r)
     return [
         Candidate({**p, "base_color": tuple(float(c) for c in colour)}, float(g), float(loss))

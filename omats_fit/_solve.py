@@ -1,17 +1,23 @@
 """Renderer-agnostic nonlinear least squares over a NumPy black box.
 
-The renderer is seen only through two NumPy-level callables of the unconstrained
-parameters ``theta`` (float64, shape ``(P,)``):
+The renderer is seen only through one NumPy-level callable of the unconstrained
+parameters ``theta`` (float64, shape ``(P,)``): ``jacobian_fn(theta) -> (r, J)``,
+the weighted residuals, shape ``(M,)``, and their Jacobian, shape ``(M, P)``,
+computed together because a renderer gets both in one go.
 
-* ``residual_fn(theta) -> r``, the weighted residuals, shape ``(M,)``;
-* ``jacobian_fn(theta) -> (r, J)``, the residuals and their Jacobian, shape
-  ``(M, P)``, computed together because a renderer gets both in one go.
-
-:class:`JaxResidual` turns them into a JAX function that optimistix can
-differentiate, and :func:`solve` runs an optimistix solver on it one step at a
-time, so that it can keep a trace, report progress and stop at a time limit.
-Losses are ``0.5 * sum(r**2)`` throughout, as in optimistix. The module also
-holds the Gauss-Newton uncertainty estimate and the transforms between bounded
+:func:`solve` runs an optimistix solver on it one step at a time, so that it can
+keep a trace, report progress and stop at a time limit. Every optimistix step
+evaluates its function once, at the point the previous step chose
+(``state.y_eval``), and linearises it there. So the renderer is called in
+NumPy before each step, at that point, and the step is handed the affine model
+``r + J (theta - y_eval)``, which has the renderer's value and Jacobian there.
+The compiled step then holds no call back into Python: it is pure JAX, one
+per problem shape, which JAX's persistent compilation cache keeps across
+processes (it keeps nothing that holds a host callback), and which
+:mod:`omats_fit._steps` exports and stores, so that a later process neither
+traces it nor imports optimistix. Losses are
+``0.5 * sum(r**2)`` throughout, as in optimistix. The module also holds the
+cluster-robust uncertainty estimate and the transforms between bounded
 physical parameters and ``theta``.
 
 Importing this module turns on JAX's float64 mode (``jax_enable_x64``): the
@@ -28,21 +34,21 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
+
+from ._constants import SOLVER_NAMES
+from ._steps import is_ready, steps_for
 
 jax.config.update("jax_enable_x64", True)
 
 
 def _use_compilation_cache() -> None:
-    """Keep XLA's compiled solver steps on disk between runs (about a third of
-    a step's 1.5 s compile; a catalogue's worker processes each compile
-    anew): in ``$JAX_COMPILATION_CACHE_DIR`` if set, else the user's cache
-    folder; nothing if that cannot be made."""
+    """Keep XLA's compiled solver steps on disk between runs (0.3 s of a
+    process's first solve; ``_steps`` stores the traced steps beside them): in
+    ``$JAX_COMPILATION_CACHE_DIR`` if set, else the user's cache folder;
+    nothing if that cannot be made."""
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return  # JAX reads it itself
     folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "omats-fit" / "jax"
@@ -56,19 +62,7 @@ def _use_compilation_cache() -> None:
 
 _use_compilation_cache()
 
-ResidualFn = Callable[[np.ndarray], np.ndarray]
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
-
-#: Solver names accepted by :func:`solve`.
-SOLVER_NAMES = ("lm", "gn", "dogleg", "bfgs")
-
-#: Levenberg-Marquardt grows its trust region (lowers the damping) when a step
-#: achieves this fraction of the predicted reduction. optimistix's default, 0.99,
-#: almost never triggers on a nonlinear problem, so the damping stays near its
-#: initial value and the solve crawls; 0.75 is the classical value (Moré 1978;
-#: Nocedal & Wright, Algorithm 4.1) and cut the steps by half or more on the
-#: test problems.
-LM_GROW_RATIO = 0.75
 
 #: Relative margin of the interval transforms: the logistic curve's values
 #: ``INTERVAL_MARGIN`` and ``1 - INTERVAL_MARGIN`` are stretched onto the bounds,
@@ -78,25 +72,6 @@ LM_GROW_RATIO = 0.75
 #: answer on a bound; a larger one brings the flat, clipped zone beyond the
 #: bounds (``|theta| > 4.6`` here) within reach of ordinary steps.
 INTERVAL_MARGIN = 1e-2
-
-
-def _make_solver(name: str, rtol: float, atol: float):
-    if name == "lm":
-        lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-        search = optx.ClassicalTrustRegion(high_cutoff=LM_GROW_RATIO)
-        return eqx.tree_at(lambda s: s.search, lm, search)
-    # SVD rather than the default QR: a parameter clipped to a bound has a zero
-    # Jacobian column, on which QR returns NaN.
-    if name == "gn":
-        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.SVD())
-    if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol, linear_solver=lx.SVD())
-    if name == "bfgs":
-        return optx.BFGS(rtol=rtol, atol=atol)
-    raise ValueError(
-        f"solve(): unknown solver {name!r}; expected one of "
-        + ", ".join(repr(n) for n in SOLVER_NAMES)
-    )
 
 
 def _loss(r: np.ndarray) -> float:
@@ -109,204 +84,51 @@ def _loss(r: np.ndarray) -> float:
 class _Evaluation:
     theta: np.ndarray
     residuals: np.ndarray
-    jacobian: np.ndarray | None
+    jacobian: np.ndarray
     loss: float
 
 
-class JaxResidual:
-    """A NumPy-level renderer as a differentiable JAX function of ``theta``.
+class _Evaluations:
+    """The renderer as a solve sees it: ``jacobian_fn`` checked, counted, its
+    latest evaluation kept (a step may ask again for the point it was given),
+    and the lowest finite loss remembered."""
 
-    Calling the object inside or outside ``jax.jit`` returns the residuals. It is a
-    ``jax.custom_jvp`` function: the primal is a ``jax.pure_callback`` to
-    ``residual_fn``, and the JVP is ``J @ t`` with ``J`` from a second callback to
-    ``jacobian_fn``. ``J`` does not depend on the tangent ``t``, so when JAX
-    linearises the function (as optimistix's Gauss-Newton solvers and BFGS do) the
-    Jacobian callback runs once per linearisation, and materialising the linear
-    operator (``vmap`` over the ``P`` basis vectors) only batches the matrix
-    product. The JVP is linear in ``t``, so reverse mode works by transposition.
-
-    Both callbacks use ``vmap_method="sequential"``: under ``jax.vmap`` over
-    ``theta`` the renderer is called once per ``theta`` and never sees a batch.
-
-    Parameters
-    ----------
-    residual_fn : callable
-        ``residual_fn(theta) -> r`` with ``theta`` of shape ``(P,)`` and ``r`` of
-        shape ``(n_residuals,)``.
-    jacobian_fn : callable
-        ``jacobian_fn(theta) -> (r, J)`` with ``J`` of shape ``(n_residuals, P)``.
-    n_residuals : int or None
-        ``M``, the number of residuals. ``None`` learns it from the first
-        NumPy-level call of :meth:`residuals` or :meth:`jacobian`, which must then
-        come before the object is called from JAX.
-    cache_size : int, optional
-        How many recent residual vectors are kept, keyed on the bytes of
-        ``theta``, so that asking for the residuals at a ``theta`` that was just
-        rendered (for instance by ``jacobian_fn``) does not render again. Only the
-        latest Jacobian is kept. (Default: 4)
-
-    Attributes
-    ----------
-    n_renders : int
-        Calls of ``residual_fn`` so far.
-    n_jacobians : int
-        Calls of ``jacobian_fn`` so far.
-    best : _Evaluation or None
-        The evaluation with the lowest loss ``0.5 * sum(r**2)`` so far, whether
-        it came from ``residual_fn`` or ``jacobian_fn``; non-finite losses never
-        count as best.
-    """
-
-    def __init__(
-        self,
-        residual_fn: ResidualFn,
-        jacobian_fn: JacobianFn,
-        n_residuals: int | None,
-        *,
-        cache_size: int = 4,
-    ):
-        if cache_size < 1:
-            raise ValueError(
-                f"JaxResidual(): cache_size must be at least 1, got {cache_size}"
-            )
-        self.residual_fn = residual_fn
+    def __init__(self, jacobian_fn: JacobianFn, n_params: int):
         self.jacobian_fn = jacobian_fn
-        self.n_residuals = n_residuals
-        self.n_renders = 0
-        self.n_jacobians = 0
+        self.n_params = n_params
+        self.n_residuals: int | None = None
+        self.count = 0
         self.best: _Evaluation | None = None
-        self._cache_size = cache_size
-        self._residual_cache: collections.OrderedDict[bytes, np.ndarray] = (
-            collections.OrderedDict()
-        )
-        self._jacobian_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        self._latest: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
-        self._fn = jax.custom_jvp(self._jax_primal)
-        self._fn.defjvp(self._jax_jvp)
-
-    def __call__(self, theta: jax.Array) -> jax.Array:
-        return self._fn(theta)
-
-    def reset(self, residual_fn: ResidualFn, jacobian_fn: JacobianFn) -> None:
-        """Point this object at another problem of the same shape: a step
-        compiled around it then serves that problem too (see :func:`solve`)."""
-        self.residual_fn, self.jacobian_fn = residual_fn, jacobian_fn
-        self.n_renders = self.n_jacobians = 0
-        self.best = None
-        self._residual_cache.clear()
-        self._jacobian_cache = None
-
-    # ---- NumPy level: counting, caching, best so far ----
-
-    def residuals(self, theta: np.ndarray) -> np.ndarray:
-        """Return the residuals at ``theta``, rendering only on a cache miss."""
+    def __call__(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         theta = np.ascontiguousarray(theta, dtype=np.float64)
         key = theta.tobytes()
-        if key in self._residual_cache:
-            self._residual_cache.move_to_end(key)
-            return self._residual_cache[key]
-        self.n_renders += 1
-        r = self._check_residuals(self.residual_fn(theta), "residual_fn")
-        self._remember(theta, key, r, None)
-        return r
-
-    def jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return the residuals and Jacobian at ``theta``, rendering on a miss."""
-        theta = np.ascontiguousarray(theta, dtype=np.float64)
-        key = theta.tobytes()
-        if self._jacobian_cache is not None and self._jacobian_cache[0] == key:
-            return self._jacobian_cache[1:]
-        self.n_jacobians += 1
-        r, jac = self.jacobian_fn(theta)
-        r = self._check_residuals(r, "jacobian_fn")
-        jac = np.asarray(jac, dtype=np.float64)
-        if jac.shape != (r.size, theta.size):
-            raise ValueError(
-                f"jacobian_fn(): returned a Jacobian of shape {jac.shape}; "
-                f"expected (n_residuals, n_params) = {(r.size, theta.size)}"
-            )
-        self._jacobian_cache = (key, r, jac)
-        self._remember(theta, key, r, jac)
-        return r, jac
-
-    def _check_residuals(self, r: np.ndarray, name: str) -> np.ndarray:
-        r = np.asarray(r, dtype=np.float64)
-        if self.n_residuals is None and r.ndim == 1:
-            self.n_residuals = r.size
-        if r.shape != (self.n_residuals,):
-            raise ValueError(
-                f"{name}(): returned residuals of shape {r.shape}; expected "
-                f"({self.n_residuals},)"
-            )
-        return r
-
-    def _remember(
-        self, theta: np.ndarray, key: bytes, r: np.ndarray, jac: np.ndarray | None
-    ) -> None:
-        self._residual_cache[key] = r
-        self._residual_cache.move_to_end(key)
-        while len(self._residual_cache) > self._cache_size:
-            self._residual_cache.popitem(last=False)
+        if self._latest is not None and self._latest[0] == key:
+            return self._latest[1:]
+        self.count += 1
+        r, jac = _checked(*self.jacobian_fn(theta), self.n_params, self.n_residuals)
+        self.n_residuals = r.size
+        self._latest = (key, r, jac)
         loss = _loss(r)
         if np.isfinite(loss) and (self.best is None or loss < self.best.loss):
             self.best = _Evaluation(theta.copy(), r, jac, loss)
-
-    # ---- JAX level ----
-
-    def _structs(self, theta: jax.Array):
-        if self.n_residuals is None:
-            raise ValueError(
-                "JaxResidual(): n_residuals is unknown; pass it, or call "
-                ".residuals(theta) or .jacobian(theta) once before using JAX"
-            )
-        if theta.ndim != 1:
-            raise ValueError(
-                f"JaxResidual(): theta must be one-dimensional, got shape "
-                f"{theta.shape}"
-            )
-        r = jax.ShapeDtypeStruct((self.n_residuals,), jnp.float64)
-        jac = jax.ShapeDtypeStruct((self.n_residuals, theta.shape[0]), jnp.float64)
         return r, jac
 
-    def _jax_primal(self, theta: jax.Array) -> jax.Array:
-        r_struct, _ = self._structs(theta)
-        return jax.pure_callback(
-            self.residuals, r_struct, theta, vmap_method="sequential"
+
+def _checked(r, jac, n_params: int, n_residuals: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """A renderer's ``(r, J)`` as float64 arrays, or an error naming what is wrong."""
+    r, jac = np.asarray(r, dtype=np.float64), np.asarray(jac, dtype=np.float64)
+    if r.ndim != 1 or (n_residuals is not None and r.size != n_residuals):
+        raise ValueError(
+            f"jacobian_fn(): returned residuals of shape {r.shape}; expected ({n_residuals or 'n_residuals'},)"
         )
-
-    def _jax_jvp(self, primals, tangents):
-        (theta,), (t,) = primals, tangents
-        structs = self._structs(theta)
-        # Depends on theta only, so linearisation keeps it out of the linear part.
-        r, jac = jax.pure_callback(
-            self.jacobian, structs, theta, vmap_method="sequential"
+    if jac.shape != (r.size, n_params):
+        raise ValueError(
+            f"jacobian_fn(): returned a Jacobian of shape {jac.shape}; expected (n_residuals, n_params) = "
+            f"{(r.size, n_params)}"
         )
-        return r, jac @ t
-
-
-def make_jax_residual(
-    residual_fn: ResidualFn, jacobian_fn: JacobianFn, n_residuals: int
-) -> JaxResidual:
-    """Wrap a NumPy-level renderer as a differentiable JAX function.
-
-    Parameters
-    ----------
-    residual_fn : callable
-        ``residual_fn(theta) -> r``, ``theta`` of shape ``(P,)``, ``r`` of shape
-        ``(n_residuals,)``.
-    jacobian_fn : callable
-        ``jacobian_fn(theta) -> (r, J)``, ``J`` of shape ``(n_residuals, P)``.
-    n_residuals : int
-        The number of residuals ``M``.
-
-    Returns
-    -------
-    JaxResidual
-        ``r(theta)`` usable under ``jax.jit``, ``jax.jvp``, ``jax.grad``,
-        ``jax.jacfwd``/``jacrev`` and ``jax.vmap``, with call counters
-        ``n_renders`` and ``n_jacobians``.
-    """
-    return JaxResidual(residual_fn, jacobian_fn, n_residuals)
+    return r, jac
 
 
 @dataclasses.dataclass(frozen=True)
@@ -331,7 +153,8 @@ class SolveResult:
         started (the first step includes JIT compilation), the step number from 1,
         and the lowest loss evaluated so far.
     n_renders : int
-        Calls of ``residual_fn``.
+        Renders of the residuals alone (by the Adam solver of ``_adam``; the
+        solvers here render only with the Jacobian, so 0).
     n_jacobians : int
         Calls of ``jacobian_fn``.
     residuals : ndarray of shape (M,)
@@ -361,7 +184,6 @@ def step_cap(max_steps: int) -> str:
 
 
 def solve(
-    residual_fn: ResidualFn,
     jacobian_fn: JacobianFn,
     theta0: np.ndarray,
     *,
@@ -375,27 +197,29 @@ def solve(
     x_scale: str | None = None,
     reduce: bool = False,
 ) -> SolveResult:
-    """Minimise ``0.5 * sum(residual_fn(theta)**2)`` with an optimistix solver.
+    """Minimise ``0.5 * sum(r(theta)**2)`` with an optimistix solver.
 
     The solver's ``init``/``step``/``terminate`` are driven from a Python loop
     (one jitted step per iteration) rather than by ``optimistix.least_squares``,
     whose loop is a single ``jax.lax.while_loop``; that is what makes the trace,
     the progress callback and the time limit possible. Each step evaluates the
-    renderer once, through ``jacobian_fn``. The residuals are evaluated once
-    before the loop, by ``jacobian_fn`` at ``theta0``, to learn ``M``; the first
+    renderer once, through ``jacobian_fn``, at the point the step will
+    evaluate (``state.y_eval``), and is handed its affine model there (see the
+    module docstring): the same steps as optimistix's own loop on a JAX
+    function, with no host callback in the compiled step. The residuals are
+    evaluated once before the loop, at ``theta0``, to learn ``M``; the first
     step reuses that evaluation.
 
     Parameters
     ----------
-    residual_fn : callable
-        ``residual_fn(theta) -> r``, the weighted residuals, shape ``(M,)``.
     jacobian_fn : callable
-        ``jacobian_fn(theta) -> (r, J)``, ``J`` of shape ``(M, P)``.
+        ``jacobian_fn(theta) -> (r, J)``: the weighted residuals, shape
+        ``(M,)``, and their Jacobian, shape ``(M, P)``.
     theta0 : array_like of shape (P,)
         The starting point, in unconstrained parameters.
     solver : {"lm", "gn", "dogleg", "bfgs"}, optional
         ``optimistix.LevenbergMarquardt`` (with its trust region grown at
-        ``LM_GROW_RATIO``), ``GaussNewton`` or ``Dogleg`` (both with an SVD
+        ``_steps.LM_GROW_RATIO``), ``GaussNewton`` or ``Dogleg`` (both with an SVD
         linear solve, which tolerates a parameter clipped to a bound), or
         ``BFGS`` on the loss. Gauss-Newton and Dogleg take the fewest steps on
         well-posed problems; Levenberg-Marquardt is the most robust, since its
@@ -446,20 +270,17 @@ def solve(
         )
     if max_steps < 1:
         raise ValueError(f"solve(): max_steps must be at least 1, got {max_steps}")
+    if solver not in SOLVER_NAMES:
+        raise ValueError(f"solve(): unknown solver {solver!r}; expected one of " + ", ".join(map(repr, SOLVER_NAMES)))
 
     start = time.perf_counter()
     if reduce:
         jacobian_fn = _qr_reduced(jacobian_fn)
-        residual_fn = lambda theta: jacobian_fn(theta)[0]  # noqa: E731
-    r0, jac0 = jacobian_fn(theta0)
-    r0, jac0 = np.asarray(r0, dtype=np.float64), np.asarray(jac0, dtype=np.float64)
+    r0, jac0 = _checked(*jacobian_fn(theta0), theta0.size, None)
     if not np.all(np.isfinite(r0)):
         raise ValueError("solve(): the residuals at theta0 are not all finite")
     scale = _column_scale(jac0) if x_scale == "jac" else np.ones(theta0.size)
     y0 = theta0 * scale
-
-    def scaled_residuals(y):
-        return residual_fn(y / scale)
 
     def scaled_jacobian(y):
         if np.array_equal(y, y0):  # the start, evaluated above
@@ -467,30 +288,24 @@ def solve(
         r, jac = jacobian_fn(y / scale)
         return r, np.asarray(jac) / scale
 
-    cached = _compiled_step(solver, rtol, atol, theta0.size, r0.size)
-    residual, fn = cached.residual, cached.fn
-    residual.reset(scaled_residuals, scaled_jacobian)
-    residual.jacobian(y0)
-    optimiser = cached.optimiser
-    y = jnp.asarray(y0)
-    state = optimiser.init(fn, y, None, {}, cached.f_struct, None, frozenset())
-    dynamic, static = eqx.partition(state, eqx.is_array)
-    if cached.step is None:
-        cached.step = _make_step(optimiser, fn, static)
-    step = cached.step
+    evaluate = _Evaluations(scaled_jacobian, theta0.size)
+    steps = steps_for(solver, rtol, atol, theta0.size, r0.size)
+    y, at = jnp.asarray(y0), y0
+    state = steps.init(y, *evaluate(at), at)
 
     trace = []
     converged = False
     reason = step_cap(max_steps)
     for n in range(1, max_steps + 1):
-        y, dynamic, terminate, result = step(y, dynamic)
-        best = residual.best
+        y, state, following, terminate, code = steps.step(y, state, *evaluate(at), at)
+        at = np.asarray(following)  # the point the next step evaluates
+        best = evaluate.best
         elapsed = time.perf_counter() - start
         trace.append({"time_s": elapsed, "step": n, "loss": best.loss})
         if callback is not None:
             callback(n, best.loss, best.theta / scale)
-        if result != optx.RESULTS.successful:
-            reason = optx.RESULTS[result]
+        if int(code) != 0:
+            reason = steps.messages.get(int(code), f"optimistix result {int(code)}")
             break
         if terminate:
             converged = True
@@ -506,7 +321,7 @@ def solve(
             reason = "time limit"
             break
 
-    best = residual.best
+    best = evaluate.best
     return SolveResult(
         theta=best.theta / scale,
         loss=best.loss,
@@ -514,10 +329,10 @@ def solve(
         converged=converged,
         reason=reason,
         trace=trace,
-        n_renders=residual.n_renders,
-        n_jacobians=residual.n_jacobians,
+        n_renders=0,
+        n_jacobians=evaluate.count,
         residuals=best.residuals,
-        jacobian=None if best.jacobian is None else best.jacobian * scale,
+        jacobian=best.jacobian * scale,
     )
 
 
@@ -560,80 +375,18 @@ def _column_scale(jac: np.ndarray) -> np.ndarray:
     return np.maximum(norms, 1e-2 * max(float(norms.max(initial=0.0)), 1e-30))
 
 
-@dataclasses.dataclass
-class _CompiledStep:
-    optimiser: object
-    residual: JaxResidual
-    fn: Callable
-    f_struct: object
-    step: Callable | None
-
-
-#: One compiled solver step per (solver, tolerances, parameters, residuals):
-#: a fit solves many problems of the same shape, and compiling a step costs
-#: about 0.3 s. Each entry's ``residual`` is re-pointed at the problem at hand.
-_STEPS: dict[tuple, _CompiledStep] = {}
-
-
-def is_compiled(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> bool:
-    """Whether a solve of this shape finds its step compiled (no first-step
-    compilation, which costs seconds)."""
-    entry = _STEPS.get((solver, rtol, atol, n_params, n_residuals))
-    return entry is not None and entry.step is not None
-
-
-def _compiled_step(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> _CompiledStep:
-    key = (solver, rtol, atol, n_params, n_residuals)
-    if key in _STEPS:
-        return _STEPS[key]
-    optimiser = _make_solver(solver, rtol, atol)
-    residual = JaxResidual(lambda t: None, lambda t: None, n_residuals=n_residuals)
-    if isinstance(optimiser, optx.AbstractMinimiser):
-
-        def fn(theta, args):
-            r = residual(theta)
-            return 0.5 * jnp.dot(r, r), None
-
-        f_struct = jax.ShapeDtypeStruct((), jnp.float64)
-    else:
-
-        def fn(theta, args):
-            return residual(theta), None
-
-        f_struct = jax.ShapeDtypeStruct((n_residuals,), jnp.float64)
-    _STEPS[key] = _CompiledStep(optimiser, residual, fn, f_struct, None)
-    return _STEPS[key]
-
-
 def warm_up(solver: str, rtol: float, atol: float, n_params: int) -> None:
     """Compile the step of a QR-reduced solve (``reduce=True``) with
     ``n_params`` parameters, on a small linear problem: a fit knows its
     parameter count before its search, and can compile (seconds of tracing and
     XLA) while the search renders. Not thread-safe with a solve of the same
     shape: wait for it before solving."""
-    if is_compiled(solver, rtol, atol, n_params, n_params + 1):
+    if is_ready(solver, rtol, atol, n_params, n_params + 1):
         return
     rows = np.vstack([np.eye(n_params), np.ones((1, n_params))])
     target = np.arange(n_params + 1, dtype=np.float64)
-    solve(lambda t: rows @ t - target, lambda t: (rows @ t - target, rows), np.zeros(n_params),
-          solver=solver, rtol=rtol, atol=atol, max_steps=1, reduce=True)
-
-
-def _make_step(optimiser, fn, static) -> Callable:
-    """One solver step, jitted. As optimistix's own loop does, only the array
-    part of the state is an argument; the static part (functions, shapes) is
-    the same for every problem of one shape, so it is closed over."""
-
-    @eqx.filter_jit
-    def step(y, dynamic):
-        state = eqx.combine(dynamic, static)
-        y, state, _ = optimiser.step(fn, y, None, {}, state, frozenset())
-        terminate, result = optimiser.terminate(fn, y, None, {}, state, frozenset())
-        finite = jnp.all(jnp.isfinite(y))
-        result = optx.RESULTS.where(finite, result, optx.RESULTS.nonfinite)
-        return y, eqx.filter(state, eqx.is_array), terminate, result
-
-    return step
+    solve(lambda t: (rows @ t - target, rows), np.zeros(n_params), solver=solver, rtol=rtol, atol=atol,
+          max_steps=1, reduce=True)
 
 
 # ---- Uncertainty ----

@@ -6,12 +6,11 @@ check how often the solver layer renders, not only what it returns.
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 import pytest
 
-from omats_fit import _solve
+from omats_fit import _solve, _steps
 
 SOLVERS = list(_solve.SOLVER_NAMES)
 # BFGS only sees the loss and its gradient, so it converges far more slowly and
@@ -151,113 +150,80 @@ def five_black_box():
     )
 
 
-# ---- The JAX bridge ----
+# ---- The renderer seen by optimistix ----
 
 
-def test_jax_residual_matches_pure_jax_autodiff():
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_the_steps_are_optimistix_own_on_the_same_function(solver):
+    """The affine model handed to each step (the renderer's value and Jacobian
+    at the point the step evaluates) leads optimistix along the path its own
+    loop takes on the JAX function: same steps, same answer, and the
+    renderer called once per step."""
+    # Tolerances well above rounding, and a noisy target, whose answer has a
+    # loss above zero: else the last steps' termination tests compare
+    # rounding errors (the paths agree to 1e-15 but end a few steps apart).
+    rtol, atol = 1e-6, 1e-9
     box = exp_black_box()
-    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
-    theta = jnp.array([1.7, 0.8, 0.2])
-    tangent = jnp.array([0.3, -1.0, 2.0])
-
-    np.testing.assert_allclose(r(theta), exp_residual_jax(theta), rtol=1e-14)
-    np.testing.assert_allclose(
-        jax.jacfwd(r)(theta), jax.jacfwd(exp_residual_jax)(theta), rtol=1e-12
+    box.target = box.target + 0.01 * np.random.default_rng(0).standard_normal(X_EXP.size)
+    reference = optx.least_squares(
+        lambda theta, args: exp_residual_jax(theta) + exp_model(TRUE_EXP) - box.target,
+        _steps.make_solver(solver, rtol, atol), jnp.asarray(THETA0_EXP), max_steps=300,
     )
-    np.testing.assert_allclose(
-        jax.jacrev(r)(theta), jax.jacrev(exp_residual_jax)(theta), rtol=1e-12
-    )
-    _, jvp = jax.jvp(r, (theta,), (tangent,))
-    _, jvp_ref = jax.jvp(exp_residual_jax, (theta,), (tangent,))
-    np.testing.assert_allclose(jvp, jvp_ref, rtol=1e-12)
-
-    def loss(f):
-        return lambda t: 0.5 * jnp.sum(f(t) ** 2)
-
-    np.testing.assert_allclose(
-        jax.grad(loss(r))(theta), jax.grad(loss(exp_residual_jax))(theta), rtol=1e-12
-    )
+    result = _solve.solve(box.jacobian, THETA0_EXP, solver=solver, rtol=rtol, atol=atol, max_steps=300)
+    assert result.converged
+    assert result.steps == int(reference.stats["num_steps"])
+    np.testing.assert_allclose(result.theta, reference.value, rtol=1e-9, atol=1e-12)
+    assert box.n_jacobians == result.n_jacobians == result.steps  # the first step reuses theta0's
 
 
-@pytest.mark.parametrize(
-    "materialise",
-    [
-        pytest.param(lambda r, t: jax.jacfwd(r)(t), id="jacfwd"),
-        pytest.param(lambda r, t: jax.jit(jax.jacfwd(r))(t), id="jit-jacfwd"),
-        pytest.param(lambda r, t: jax.jacrev(r)(t), id="jacrev"),
-        pytest.param(
-            # What optimistix's Gauss-Newton solvers do with jac="fwd", and what
-            # lineax does to materialise the operator: vmap over P basis vectors.
-            lambda r, t: lx.FunctionLinearOperator(
-                jax.linearize(r, t)[1], jax.eval_shape(lambda: t)
-            ).as_matrix(),
-            id="linearize-as_matrix",
-        ),
-    ],
-)
-def test_jacobian_is_rendered_once_not_once_per_parameter(materialise):
-    box = exp_black_box()
-    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
-    theta = jnp.array([1.7, 0.8, 0.2])
-    jac = materialise(r, theta)
-    np.testing.assert_allclose(jac, exp_model_jacobian(theta), rtol=1e-12)
-    assert box.n_jacobians == 1
-    assert box.n_residuals == 0
-    assert r.n_jacobians == 1
+@pytest.fixture
+def step_store(tmp_path, monkeypatch):
+    """An empty folder for stored steps, and none in this process."""
+    monkeypatch.setattr(_steps, "_folder", lambda: str(tmp_path))
+    monkeypatch.setattr(_steps, "_IN_PROCESS", {})
+    return tmp_path / "omats-fit-steps"
 
 
-@pytest.mark.parametrize(
-    "solver",
-    [
-        optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12),
-        optx.GaussNewton(rtol=1e-10, atol=1e-12),
-        optx.Dogleg(rtol=1e-10, atol=1e-12),
-        optx.BFGS(rtol=1e-10, atol=1e-12),
-    ],
-    ids=lambda solver: type(solver).__name__,
-)
-def test_optimistix_solvers_take_the_bridge_with_default_options(solver):
-    box = exp_black_box()
-    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
-    sol = optx.least_squares(
-        lambda theta, args: r(theta), solver, jnp.asarray(THETA0_EXP), max_steps=200
-    )
-    np.testing.assert_allclose(sol.value, TRUE_EXP, atol=1e-6)
-    assert box.n_jacobians == int(sol.stats["num_steps"])
+def test_a_stored_step_takes_the_same_steps_without_tracing(step_store, monkeypatch):
+    """A later process loads the exported steps and traces nothing (it needs
+    no optimistix); they hold no callback into Python, which JAX's compilation
+    cache would refuse to keep."""
+    step_store.mkdir()
+    (step_store / "lm-1e-06-1e-09-3x40-0123456789abcdef0123.npz").write_bytes(b"another version's")
+    built = _solve.solve(exp_black_box().jacobian, THETA0_EXP, solver="lm")
+    (stored,) = step_store.glob("lm-1e-06-1e-09-3x40-*.npz")  # and the other version's is gone
+    with np.load(stored) as data:
+        assert "callback" not in jax.export.deserialize(bytearray(data["step"].tobytes())).mlir_module()
+    monkeypatch.setattr(_steps, "_IN_PROCESS", {})
+    monkeypatch.setattr(_steps, "_build", lambda *key: pytest.fail("built again"))
+    loaded = _solve.solve(exp_black_box().jacobian, THETA0_EXP, solver="lm")
+    assert _steps.steps_for("lm", 1e-6, 1e-9, 3, 40).stored
+    np.testing.assert_array_equal(loaded.theta, built.theta)
+    assert loaded.steps == built.steps and loaded.reason == built.reason == "converged"
 
 
-def test_vmap_renders_one_theta_at_a_time():
-    box = exp_black_box()
-    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
-    thetas = jnp.array([[1.0, 1.0, 0.0], [2.0, 1.3, 0.5], [0.5, 0.2, 0.1]])
-    out = jax.vmap(r)(thetas)
-    assert out.shape == (3, X_EXP.size)
-    assert box.n_residuals == 3
-    assert box.shapes == [(3,)] * 3
-    np.testing.assert_allclose(out[1], 0.0, atol=1e-15)
+def test_a_damaged_stored_step_is_built_again(step_store, monkeypatch):
+    built = _solve.solve(exp_black_box().jacobian, THETA0_EXP, solver="gn")
+    (stored,) = step_store.glob("gn-1e-06-1e-09-3x40-*.npz")
+    stored.write_bytes(b"not a step")
+    monkeypatch.setattr(_steps, "_IN_PROCESS", {})
+    again = _solve.solve(exp_black_box().jacobian, THETA0_EXP, solver="gn")
+    np.testing.assert_array_equal(again.theta, built.theta)
+    assert not _steps.steps_for("gn", 1e-6, 1e-9, 3, 40).stored
+    assert _steps._load("gn", 1e-6, 1e-9, 3, 40) is not None  # replaced by a good one
 
 
-def test_residual_after_jacobian_is_not_rendered_again():
-    box = exp_black_box()
-    r = _solve.make_jax_residual(box.residual, box.jacobian, X_EXP.size)
-    theta = np.array([1.7, 0.8, 0.2])
-    residuals, _ = r.jacobian(theta)
-    np.testing.assert_array_equal(r(jnp.asarray(theta)), residuals)
-    assert (box.n_residuals, box.n_jacobians) == (0, 1)
+def test_a_renderer_of_the_wrong_shape_is_named():
+    with pytest.raises(ValueError, match=r"jacobian_fn\(\): returned a Jacobian of shape \(7, 2\); expected .*\(7, 3\)"):
+        _solve.solve(lambda t: (np.zeros(7), np.zeros((7, 2))), np.zeros(3))
+    sizes = iter([7, 5])  # theta0, then the second step's point (the first reuses theta0)
 
-    other = jnp.array([1.0, 1.0, 1.0])
-    r(other)
-    r(other)
-    assert (box.n_residuals, box.n_jacobians) == (1, 1)
-    assert r.n_renders == 1
+    def shrinking(theta):
+        m = next(sizes)
+        return np.full(m, float(theta.sum()) + 1.0), np.ones((m, 3))
 
-
-def test_wrong_residual_shape_names_the_callable():
-    r = _solve.make_jax_residual(
-        lambda t: np.zeros(7), lambda t: (np.zeros(7), np.zeros((7, 3))), 5
-    )
-    with pytest.raises(ValueError, match=r"residual_fn\(\): .*\(7,\).*\(5,\)"):
-        r.residuals(np.zeros(3))
+    with pytest.raises(ValueError, match=r"jacobian_fn\(\): returned residuals of shape \(5,\); expected \(7,\)"):
+        _solve.solve(shrinking, np.zeros(3), solver="gn")
 
 
 # ---- solve ----
@@ -268,7 +234,6 @@ def test_solve_recovers_exponential(solver):
     box = exp_black_box()
     jacobians_after_step = []
     result = _solve.solve(
-        box.residual,
         box.jacobian,
         THETA0_EXP,
         solver=solver,
@@ -293,7 +258,6 @@ def test_solve_recovers_exponential(solver):
 def test_solve_recovers_bounded_parameters_on_their_bounds(solver):
     box = five_black_box()
     result = _solve.solve(
-        box.residual,
         box.jacobian,
         to_theta(START_FIVE),
         solver=solver,
@@ -311,7 +275,7 @@ def test_solve_recovers_bounded_parameters_on_their_bounds(solver):
 def test_trace_times_increase_and_end_at_the_reported_loss():
     box = five_black_box()
     result = _solve.solve(
-        box.residual, box.jacobian, to_theta(START_FIVE), rtol=1e-10, atol=1e-12
+        box.jacobian, to_theta(START_FIVE), rtol=1e-10, atol=1e-12
     )
     times = [entry["time_s"] for entry in result.trace]
     losses = [entry["loss"] for entry in result.trace]
@@ -328,7 +292,7 @@ def test_trace_times_increase_and_end_at_the_reported_loss():
 def test_time_limit_stops_after_the_first_step_with_the_best_so_far():
     box = five_black_box()
     theta0 = to_theta(START_FIVE)
-    result = _solve.solve(box.residual, box.jacobian, theta0, time_limit=0.0)
+    result = _solve.solve(box.jacobian, theta0, time_limit=0.0)
     assert result.steps == 1
     assert result.reason == "time limit"
     assert not result.converged
@@ -341,7 +305,7 @@ def test_time_limit_stops_after_the_first_step_with_the_best_so_far():
 def test_stopping_early_returns_the_lowest_loss_evaluated():
     box = five_black_box()
     result = _solve.solve(
-        box.residual, box.jacobian, to_theta(START_FIVE), solver="gn", max_steps=3
+        box.jacobian, to_theta(START_FIVE), solver="gn", max_steps=3
     )
     assert (result.steps, result.reason) == (3, "step cap reached (3 steps)")
     thetas, losses = zip(*box.evaluated)
@@ -353,9 +317,9 @@ def test_stopping_early_returns_the_lowest_loss_evaluated():
 def test_solve_rejects_bad_arguments():
     box = exp_black_box()
     with pytest.raises(ValueError, match="unknown solver 'adam'; expected one of"):
-        _solve.solve(box.residual, box.jacobian, THETA0_EXP, solver="adam")
+        _solve.solve(box.jacobian, THETA0_EXP, solver="adam")
     with pytest.raises(ValueError, match="one-dimensional"):
-        _solve.solve(box.residual, box.jacobian, THETA0_EXP[None, :])
+        _solve.solve(box.jacobian, THETA0_EXP[None, :])
 
 
 # ---- Uncertainty ----
@@ -479,9 +443,9 @@ def test_stall_stops_a_solve_that_no_longer_gains():
     noise = 0.05 * np.random.default_rng(3).standard_normal(X_EXP.size)
     box = exp_black_box()
     box.target = box.target + noise
-    loose = _solve.solve(box.residual, box.jacobian, THETA0_EXP, stall=(3, 0.1), rtol=1e-12, atol=1e-14)
+    loose = _solve.solve(box.jacobian, THETA0_EXP, stall=(3, 0.1), rtol=1e-12, atol=1e-14)
     box.n_jacobians = 0
-    tight = _solve.solve(box.residual, box.jacobian, THETA0_EXP, rtol=1e-12, atol=1e-14, max_steps=60)
+    tight = _solve.solve(box.jacobian, THETA0_EXP, rtol=1e-12, atol=1e-14, max_steps=60)
     assert loose.reason == "converged (stalled)" and loose.converged
     assert loose.steps < tight.steps
     trace = [e["loss"] for e in loose.trace]
@@ -490,7 +454,7 @@ def test_stall_stops_a_solve_that_no_longer_gains():
 
 
 @pytest.mark.parametrize("solver", ["lm", "gn"])
-def test_a_compiled_step_serves_every_problem_of_its_shape(solver):
+def test_a_compiled_step_serves_every_problem_of_its_shape(solver, step_store):
     """The second problem of one shape reuses the first one's compiled step,
     and gets exactly what a fresh compilation gives."""
     import time
@@ -500,17 +464,16 @@ def test_a_compiled_step_serves_every_problem_of_its_shape(solver):
         box.target = exp_model(target)
         return box
 
-    _solve._STEPS.clear()
     t0 = time.perf_counter()
-    first = _solve.solve(box_for(TRUE_EXP).residual, box_for(TRUE_EXP).jacobian, THETA0_EXP, solver=solver)
+    first = _solve.solve(box_for(TRUE_EXP).jacobian, THETA0_EXP, solver=solver)
     t_first = time.perf_counter() - t0
     other = np.array([1.5, 0.8, 0.2])
     t0 = time.perf_counter()
-    reused = _solve.solve(box_for(other).residual, box_for(other).jacobian, THETA0_EXP, solver=solver)
+    reused = _solve.solve(box_for(other).jacobian, THETA0_EXP, solver=solver)
     t_reused = time.perf_counter() - t0
-    assert len(_solve._STEPS) == 1
-    _solve._STEPS.clear()
-    fresh = _solve.solve(box_for(other).residual, box_for(other).jacobian, THETA0_EXP, solver=solver)
+    assert len(_steps._IN_PROCESS) == 1
+    _steps._IN_PROCESS.clear()
+    fresh = _solve.solve(box_for(other).jacobian, THETA0_EXP, solver=solver)
     np.testing.assert_array_equal(reused.theta, fresh.theta)
     assert reused.steps == fresh.steps
     np.testing.assert_allclose(first.theta, TRUE_EXP, rtol=1e-6)
@@ -520,8 +483,8 @@ def test_a_compiled_step_serves_every_problem_of_its_shape(solver):
 
 def test_jacobian_scaling_gives_the_same_answer():
     box = exp_black_box()
-    plain = _solve.solve(box.residual, box.jacobian, THETA0_EXP)
-    scaled = _solve.solve(box.residual, box.jacobian, THETA0_EXP, x_scale="jac")
+    plain = _solve.solve(box.jacobian, THETA0_EXP)
+    scaled = _solve.solve(box.jacobian, THETA0_EXP, x_scale="jac")
     np.testing.assert_allclose(scaled.theta, plain.theta, rtol=1e-6)
     assert scaled.jacobian.shape == plain.jacobian.shape
     np.testing.assert_allclose(scaled.jacobian, box.jacobian(scaled.theta)[1], rtol=1e-6)
@@ -532,11 +495,26 @@ def test_the_qr_reduced_problem_takes_the_same_steps(solver):
     """Same loss, gradient and Gauss-Newton matrix at every point: the same
     path to the same answer, with P + 1 residuals for the solver."""
     box = exp_black_box()
-    full = _solve.solve(box.residual, box.jacobian, THETA0_EXP, solver=solver, rtol=1e-10, atol=1e-12)
-    reduced = _solve.solve(box.residual, box.jacobian, THETA0_EXP, solver=solver, rtol=1e-10, atol=1e-12, reduce=True)
+    full = _solve.solve(box.jacobian, THETA0_EXP, solver=solver, rtol=1e-10, atol=1e-12)
+    reduced = _solve.solve(box.jacobian, THETA0_EXP, solver=solver, rtol=1e-10, atol=1e-12, reduce=True)
     np.testing.assert_allclose(reduced.theta, full.theta, rtol=1e-8)
     assert reduced.loss == pytest.approx(full.loss, rel=1e-6, abs=1e-20)
     assert reduced.residuals.shape == (THETA0_EXP.size + 1,)
     full_losses = [e["loss"] for e in full.trace][:5]
     reduced_losses = [e["loss"] for e in reduced.trace][:5]
     np.testing.assert_allclose(reduced_losses, full_losses, rtol=1e-6)
+
+
+def test_a_failed_step_says_what_optimistix_says():
+    """A Jacobian that turns NaN reaches the linear solve: the solve stops with
+    optimistix's own message (stored with the steps) and the best point so far."""
+    box = exp_black_box()
+
+    def breaking(theta):
+        r, jac = box.jacobian(theta)
+        return r, jac if box.n_jacobians < 3 else np.full_like(jac, np.nan)
+
+    result = _solve.solve(breaking, THETA0_EXP, solver="gn")
+    assert not result.converged
+    assert "received non-finite (NaN or inf) input" in result.reason  # lineax's, through optimistix
+    assert np.isfinite(result.loss) and result.loss == min(loss for _, loss in box.evaluated)
