@@ -40,7 +40,9 @@ MODULES = [
 #: problem, as a fit's first. With empty caches it traces the step (importing
 #: optimistix) and XLA compiles it; with an earlier run's it loads both.
 FIRST_SOLVE = (
-    "import numpy as np\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
+    # scipy.linalg as in a fit (scikit-image and deferred shading import it): JAX's
+    # first linear algebra imports it otherwise, 0.3 s that are not the step's.
+    "import numpy as np, scipy.linalg\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
     "_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(7), max_steps=1, reduce=True)",
 )
 FIRST_SOLVES = ("first solve, caches empty (its step traced and compiled)", "first solve, with an earlier run's caches")

@@ -49,6 +49,8 @@ def _use_compilation_cache() -> None:
     process's first solve; ``_steps`` stores the traced steps beside them): in
     ``$JAX_COMPILATION_CACHE_DIR`` if set, else the user's cache folder;
     nothing if that cannot be made."""
+    # Every step, however fast it compiled (JAX keeps only those over 1 s).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return  # JAX reads it itself
     folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "omats-fit" / "jax"
@@ -57,7 +59,6 @@ def _use_compilation_cache() -> None:
     except OSError:
         return
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 _use_compilation_cache()
