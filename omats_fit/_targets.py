@@ -8,7 +8,7 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from skimage.morphology import disk, erosion
+from scipy import ndimage
 
 from forward.render import View
 from forward.rig import Camera, Sample
@@ -70,8 +70,16 @@ def silhouette_weight(sample: Sample, camera: Camera) -> np.ndarray:
 @functools.lru_cache(maxsize=64)
 def _silhouette(sample: Sample, camera: Camera) -> np.ndarray:
     # A light stage has one camera for all its photos: rendered once.
-    inside = coverage(sample, camera, spp=16) >= 0.999
-    return erosion(inside, disk(1)).astype(np.float32)
+    return eroded(coverage(sample, camera, spp=16) >= 0.999).astype(np.float32)
+
+
+def eroded(inside: np.ndarray) -> np.ndarray:
+    """``inside`` less its pixels with a 4-neighbour outside it; the photo's
+    border does not erode. As ``skimage.morphology.erosion(inside, disk(1))``,
+    whose import took 0.15-0.3 s of every fit's start (scipy.ndimage's takes
+    under 0.1 s beside the scipy the fit imports anyway)."""
+    cross = ndimage.generate_binary_structure(2, 1)
+    return ndimage.binary_erosion(inside, cross, border_value=1)
 
 
 def crop_box(weight: np.ndarray, margin: int = 1) -> tuple[int, int, int, int]:

@@ -509,3 +509,22 @@ def test_the_illuminant_test_reads_the_albedo(tmp_path, variant, scale, emissive
     capture = make_capture(tmp_path / "c", "type common\ndif 1 1 1\nmetallic 0\nroughness 1\n", scale=scale)
     loaded = load_capture(capture)
     assert looks_emissive(loaded.sample, photo_targets(loaded)) is emissive
+
+
+def test_the_silhouette_is_eroded_as_scikit_image_erodes_it():
+    """One pixel off the silhouette's edge, none off the photo's border (a
+    plane can fill the photo), on random masks: scikit-image's erosion with
+    disk(1) is the reference."""
+    from skimage.morphology import disk, erosion
+
+    from omats_fit._targets import eroded
+
+    rng = np.random.default_rng(0)
+    for k in range(100):
+        inside = rng.random((23, 31)) > rng.uniform(0.05, 0.6)
+        inside[:, : 5 * (k % 2)] = True  # touching the border
+        np.testing.assert_array_equal(eroded(inside), erosion(inside, disk(1)))
+    full = np.ones((5, 6), bool)
+    assert eroded(full).all()
+    full[2, 3] = False
+    assert eroded(full).sum() == full.size - 5
