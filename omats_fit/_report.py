@@ -9,6 +9,8 @@ photos share a name or one is called ``loss`` (:func:`report_paths`).
 from __future__ import annotations
 
 import json
+import signal
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,6 +28,10 @@ COLOR_ENCODING = "srgb"
 ROUGHNESS_ENCODING = "perceptual: the GGX alpha is roughness^2 (as in glTF and Mitsuba's principled BSDF)"
 #: Each panel of a comparison image is at least this many pixels wide or high.
 PANEL_PX = 256
+#: Pictures a :class:`PictureHelper` draws in the time this process takes to
+#: import matplotlib (0.5-0.8 s, 0.16 s a picture): of more, this process
+#: draws a share too.
+HEAD_START = 4
 
 
 def report_paths(report: Path, photo_names: list[str]) -> tuple[Path, list[Path]]:
@@ -75,19 +81,125 @@ def report_dict(result: FitResult, **extra) -> dict:
     }
 
 
-def write_report(path: Path, result: FitResult, targets: list[Target], *, staged=None, **extra) -> list[Path]:
+def write_report(path: Path, result: FitResult, targets: list[Target], *, staged=None, helper=None, **extra) -> list[Path]:
     """Write the JSON report and its pictures; returns every file written.
 
     ``staged(final)`` gives the path to write ``final`` to for now
-    (:meth:`omats_fit._outputs.Staging.path`); by default the file itself."""
+    (:meth:`omats_fit._outputs.Staging.path`); by default the file itself.
+    ``helper``, a :class:`PictureHelper`, draws the pictures (or some)."""
     staged = staged or (lambda p: p)
     path = Path(path)
     loss_plot, comparisons = report_paths(path, [t.name for t in targets])
     atomic_write_text(staged(path), json.dumps(report_dict(result, **extra), indent=2) + "\n")
-    plot_trace(staged(loss_plot), result.trace)
     # Against the pixels the final check compared: grey where it did not.
-    plot_comparisons([staged(out) for out in comparisons], getattr(result, "checked", None) or targets, result.renders)
+    checked = getattr(result, "checked", None) or targets
+    jobs = [("loss", staged(loss_plot), result.trace)]
+    jobs += [("comparison", staged(out), picture(t, r)) for out, t, r in zip(comparisons, checked, result.renders)]
+    draw(jobs, helper)
     return [path, loss_plot, *comparisons[: len(result.renders)]]
+
+
+def draw(jobs: list[tuple], helper: PictureHelper | None = None) -> None:
+    """Draw ``jobs`` (see :func:`_draw`): in ``helper`` where there is one,
+    this process drawing a share of many; all here if the helper fails."""
+    if helper is None:
+        return _draw(jobs)
+    mine = max(0, (len(jobs) - HEAD_START) // 2)
+    theirs, jobs = jobs[: len(jobs) - mine], jobs[len(jobs) - mine :]
+    sent = helper.send(theirs)
+    _draw(jobs if sent else theirs + jobs)
+    if sent and not helper.receive():
+        _draw(theirs)
+
+
+def _draw(jobs: list[tuple]) -> None:
+    """Draw each ``(kind, path, data)``: ``("loss", path, trace)`` or
+    ``("comparison", path, Picture)``, a comparison figure drawn again for
+    every photo of one size (building one costs more than drawing it: 48
+    photos took 29 s, one figure each)."""
+    plt, figures = _pyplot(), {}
+    try:
+        for kind, path, data in jobs:
+            if kind == "loss":
+                plot_trace(path, data)
+                continue
+            shape = data.image.shape[:2]
+            figure = figures.get(shape) or figures.setdefault(shape, _Comparison(plt, shape))
+            figure.draw(path, data)
+    finally:
+        for figure in figures.values():
+            figure.close()
+
+
+class PictureHelper:
+    """A process that draws a report's pictures. Started before the fit, it
+    imports matplotlib (0.5-0.8 s) while the fit runs, which then costs this
+    process nothing. If it cannot start or dies, this process draws."""
+
+    def __init__(self):
+        import multiprocessing
+
+        # spawn, not fork: this process may hold threads (Dr.Jit's, JAX's) by then.
+        context = multiprocessing.get_context("spawn")
+        self._connection, child = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child,), name="omats-fit pictures", daemon=True)
+        # Born ignoring Ctrl-C (an ignored signal stays ignored across exec, and
+        # Python then installs no handler): the command handles it, and the
+        # helper is ended with it, printing nothing.
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            self._process.start()
+        finally:
+            signal.signal(signal.SIGINT, handler)
+        child.close()
+
+    @classmethod
+    def start(cls) -> PictureHelper | None:
+        """A started helper, or None where none can start (this process draws then)."""
+        try:
+            return cls()
+        except (OSError, RuntimeError, ValueError):
+            return None
+
+    def send(self, jobs: list[tuple]) -> bool:
+        """Hand it ``jobs``; False if it is gone."""
+        try:
+            self._connection.send(jobs)
+            return True
+        except OSError:
+            return False
+
+    def receive(self) -> bool:
+        """Wait for the jobs sent; False if it died on them. Raises what
+        drawing raised there (a full disk, a folder gone)."""
+        try:
+            error = self._connection.recv()
+        except (EOFError, OSError):
+            return False
+        if error is not None:
+            raise error
+        return True
+
+    def close(self) -> None:
+        self._connection.close()
+        self._process.terminate()
+        self._process.join(timeout=5)
+
+
+def _serve(connection) -> None:
+    """The helper's loop: import matplotlib, then draw what comes."""
+    _pyplot()
+    while True:
+        try:
+            jobs = connection.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            _draw(jobs)
+        except Exception as exc:  # noqa: BLE001 - the command reports it
+            connection.send(exc)
+        else:
+            connection.send(None)
 
 
 def _pyplot():
@@ -165,29 +277,33 @@ def _display(image: np.ndarray, scale: float, k: int) -> np.ndarray:
     return np.repeat(np.repeat(shown, k, axis=0), k, axis=1)
 
 
+@dataclass(frozen=True)
+class Picture:
+    """What a comparison shows, with no fit objects in it (a helper process
+    draws it): the photo, its mask, the fitted render and the residual map."""
+
+    name: str
+    image: np.ndarray
+    mask: np.ndarray
+    render: np.ndarray
+    heat: np.ndarray
+
+
+def picture(target: Target, render: np.ndarray) -> Picture:
+    render = np.asarray(render)
+    return Picture(target.name, target.image, target.weight > 0, render, residual_map(target, render))
+
+
 def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
     """Photo | fitted render | residual heat map with its colour bar, each
     panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling)."""
-    figure = _Comparison(_pyplot(), target.image.shape[:2])
-    try:
-        return figure.draw(path, target, render)
-    finally:
-        figure.close()
+    _draw([("comparison", path, picture(target, render))])
+    return path
 
 
 def plot_comparisons(paths: list[Path], targets: list[Target], renders: list[np.ndarray]) -> list[Path]:
-    """:func:`plot_comparison` for each photo, drawing one figure again for
-    every photo of one size (building a figure costs more than drawing it:
-    48 photos took 29 s, one figure each)."""
-    plt, figures = _pyplot(), {}
-    try:
-        for path, target, render in zip(paths, targets, renders):
-            shape = target.image.shape[:2]
-            figure = figures.get(shape) or figures.setdefault(shape, _Comparison(plt, shape))
-            figure.draw(path, target, render)
-    finally:
-        for figure in figures.values():
-            figure.close()
+    """:func:`plot_comparison` for each photo."""
+    _draw([("comparison", p, picture(t, r)) for p, t, r in zip(paths, targets, renders)])
     return list(paths[: len(renders)])
 
 
@@ -218,12 +334,10 @@ class _Comparison:
             ax.set_yticks([])
         self.suptitle = self.fig.suptitle("", fontsize=10, y=1.0 - 0.05 / height, va="top")
 
-    def draw(self, path: Path, target: Target, render: np.ndarray) -> Path:
-        photo, render = target.image, np.asarray(render)
-        mask = target.weight > 0
+    def draw(self, path: Path, picture: Picture) -> Path:
+        photo, render, mask, heat = picture.image, picture.render, picture.mask, picture.heat
         bright = float(np.percentile(photo[mask], 99)) if mask.any() else 1.0
         scale = 1.0 / bright if bright > 1.0 else 1.0  # HDR photos: their 99th percentile shown white
-        heat = residual_map(target, render)
         note = f" (x{scale:.3g} for display)" if scale != 1.0 else ""
         for ax, shown, image, title in zip(self.axes, self.images, (photo, render), ("photo" + note, "fit" + note)):
             shown.set_data(_display(image, scale, self.k))
@@ -232,7 +346,7 @@ class _Comparison:
         self.images[2].set_data(np.repeat(np.repeat(heat, self.k, axis=0), self.k, axis=1))
         self.images[2].set_clim(0.0, max(top, 1e-12))
         self.axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10)
-        self.suptitle.set_text(target.name)
+        self.suptitle.set_text(picture.name)
         atomic_write(path, lambda tmp: self.fig.savefig(tmp, format="png"))
         return path
 

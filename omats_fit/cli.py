@@ -333,8 +333,9 @@ def _fit(args: argparse.Namespace, capture):
     return kind, result, targets, omats1_from_omats2(result.material)
 
 
-def _write_fit(out: Path, report: Path | None, material, result, targets, **extra) -> list[Path]:
-    """The .mat file and the report, moved into place together."""
+def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, **extra) -> list[Path]:
+    """The .mat file and the report, moved into place together; ``helper``
+    (a ``_report.PictureHelper``) draws the report's pictures."""
     from ._matfile import write_material
     from ._report import write_report
 
@@ -342,7 +343,7 @@ def _write_fit(out: Path, report: Path | None, material, result, targets, **extr
         written = [staging.write(out, lambda path: write_material(path, material))]
         if report is not None:
             try:
-                written += write_report(report, result, targets, staged=staging.path, **extra)
+                written += write_report(report, result, targets, staged=staging.path, helper=helper, **extra)
             except OSError as exc:
                 raise OutputError(report, f"cannot write the report: {exc.strerror or exc}") from None
         _INTERRUPTS.check()
@@ -376,6 +377,18 @@ def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
+    from ._report import PictureHelper
+
+    # Started first, it has imported matplotlib when the fit ends.
+    helper = PictureHelper.start() if args.report else None
+    try:
+        return _fit_and_write(args, helper)
+    finally:
+        if helper is not None:
+            helper.close()
+
+
+def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ._capture import load_capture
 
     capture = load_capture(args.photos)
@@ -385,7 +398,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, capture=str(capture.path), material_type=kind)
+    written = _write_fit(out, report, material, result, targets, helper, capture=str(capture.path), material_type=kind)
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":

@@ -549,6 +549,67 @@ def test_loss_plot_marks_each_phase(tmp_path):
     assert (tmp_path / "l.png").stat().st_size > 1000
 
 
+def _pictures(tmp_path, n):
+    from omats_fit._report import picture
+
+    rng = np.random.default_rng(3)
+    jobs = []
+    for i in range(n):
+        image = rng.uniform(0.1, 0.6, (30, 36, 3)).astype(np.float32)
+        target = SimpleNamespace(name=f"p{i}", view=None, image=image, weight=np.ones((30, 36), np.float32), fit_gain=False)
+        jobs.append(("comparison", tmp_path / f"p{i}.png", picture(target, image * (1.0 + 0.05 * i))))
+    trace = [{"time_s": 0.1 * k, "step": k, "loss": 1.0 / (k + 1), "phase": "solve"} for k in range(5)]
+    return [("loss", tmp_path / "loss.png", trace), *jobs]
+
+
+@pytest.mark.parametrize("n", [1, 9])  # all in the helper; a share drawn here too
+def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
+    """The same pictures, pixel for pixel, from the helper process and from
+    this one; of many photos both draw."""
+    from PIL import Image
+
+    from omats_fit._report import PictureHelper, draw
+
+    (tmp_path / "here").mkdir()
+    (tmp_path / "there").mkdir()
+    draw(_pictures(tmp_path / "here", n))
+    helper = PictureHelper()
+    try:
+        draw(_pictures(tmp_path / "there", n), helper)
+        assert helper._process.is_alive()
+    finally:
+        helper.close()
+    assert not helper._process.is_alive()
+    names = sorted(p.name for p in (tmp_path / "here").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "there").iterdir()) and len(names) == n + 1
+    for name in names:
+        here, there = (np.asarray(Image.open(tmp_path / d / name).convert("RGB")) for d in ("here", "there"))
+        np.testing.assert_array_equal(here, there)
+
+
+def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
+    from omats_fit._report import PictureHelper, draw
+
+    helper = PictureHelper()
+    helper._process.kill()
+    helper._process.join()
+    draw(_pictures(tmp_path, 2), helper)
+    helper.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["loss.png", "p0.png", "p1.png"]
+
+
+def test_a_picture_helper_that_cannot_write_says_why(tmp_path):
+    from omats_fit._report import PictureHelper, draw
+
+    jobs = _pictures(tmp_path / "gone", 1)  # a folder that does not exist
+    helper = PictureHelper()
+    try:
+        with pytest.raises(OSError):
+            draw(jobs, helper)
+    finally:
+        helper.close()
+
+
 def test_report_module_does_not_import_matplotlib():
     code = "import sys, omats_fit._report\nprint('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
