@@ -30,7 +30,8 @@ MODULES = [
     ("ml_dtypes", "import numpy", "import ml_dtypes"),
     ("jax", "import numpy", "import jax"),
     ("drjit + mitsuba (variant set)", "import numpy", "import mitsuba as mi; mi.set_variant('llvm_ad_rgb')"),
-    ("skimage (transform, morphology)", "import numpy", "import skimage.transform, skimage.morphology"),
+    # scikit-image loads its submodules on first use: the row times one call.
+    ("skimage.transform (with a first resize)", "import numpy", "import skimage.transform; skimage.transform.resize_local_mean(numpy.zeros((4, 4)), (2, 2))"),
     ("matplotlib (Agg)", "import numpy", "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"),
     ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report"),
     ("the command line alone (--help, check)", "", "import omats_fit.cli"),
