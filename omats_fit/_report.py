@@ -117,6 +117,8 @@ def _draw(jobs: list[tuple]) -> None:
     ``("comparison", path, Picture)``, a comparison figure drawn again for
     every photo of one size (building one costs more than drawing it: 48
     photos took 29 s, one figure each)."""
+    if not jobs:  # nothing to draw here: no matplotlib to import
+        return
     plt, figures = _pyplot(), {}
     try:
         for kind, path, data in jobs:

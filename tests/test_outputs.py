@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -636,3 +637,20 @@ def test_every_data_file_is_shipped():
     for f in (ROOT / "omats_fit" / "data").iterdir():
         if f.is_file() and f.suffix != ".py":
             assert any(fnmatch.fnmatch(f.name, p) for p in patterns), f"{f.name} is not in pyproject's package-data"
+
+
+def test_with_a_helper_a_few_pictures_leave_matplotlib_out_of_the_command(tmp_path):
+    """The helper's point: the command then never imports matplotlib itself."""
+    code = textwrap.dedent(f"""
+        import sys
+        from pathlib import Path
+        import numpy as np
+        from omats_fit._report import PictureHelper, draw
+        trace = [{{"time_s": 0.1, "step": 1, "loss": 0.5, "phase": "solve"}}]
+        helper = PictureHelper()
+        draw([("loss", Path({str(tmp_path / "loss.png")!r}), trace)], helper)
+        helper.close()
+        print("matplotlib" in sys.modules, Path({str(tmp_path / "loss.png")!r}).is_file())
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.stdout.split() == ["False", "True"], done.stderr
