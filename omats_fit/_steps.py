@@ -19,8 +19,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib.metadata
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,6 +28,7 @@ import numpy as np
 from jax import export
 
 from ._constants import SOLVER_NAMES
+from ._io import atomic_write
 
 #: Levenberg-Marquardt grows its trust region (lowers the damping) when a step
 #: achieves this fraction of the predicted reduction. optimistix's default, 0.99,
@@ -225,26 +224,25 @@ def _folder() -> str | None:
 
 def _store(path: Path | None, exported, messages: dict[int, str]) -> None:
     """Write the exported steps atomically (a worker beside this one may be
-    writing the same file); nothing if the folder cannot be written."""
+    writing the same file), and remove other versions' of this shape; nothing
+    if the folder cannot be written."""
     if path is None:
         return
     codes = sorted(messages)
+    arrays = {
+        "init": np.frombuffer(exported[0].serialize(), np.uint8),
+        "step": np.frombuffer(exported[1].serialize(), np.uint8),
+        "codes": np.array(codes),
+        "messages": np.array([messages[c] for c in codes]),
+    }
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, init=np.frombuffer(exported[0].serialize(), np.uint8),
-                     step=np.frombuffer(exported[1].serialize(), np.uint8),
-                     codes=np.array(codes), messages=np.array([messages[c] for c in codes]))
-        os.replace(tmp, path)
-        for stale in path.parent.glob(path.name.rsplit("-", 1)[0] + "-*.npz"):  # by other versions: one file a shape
+        atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
+        for stale in path.parent.glob(path.name.rsplit("-", 1)[0] + "-*.npz"):
             if stale != path:
                 stale.unlink(missing_ok=True)
     except OSError:
-        try:
-            os.unlink(tmp)
-        except (OSError, NameError):
-            pass
+        pass
 
 
 def _load(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> Steps | None:
