@@ -120,24 +120,25 @@ def main(argv=None) -> int:
             for name, capture, fit, repeats, limit, every_limit in cases:
                 truth = _truth(capture)
                 baseline = f"at {args.baseline}" + (f" ({args.baseline_python})" if args.baseline_python != PYTHON else "")
-                for key, label, source, renderer, case_limit, python in (
+                fits = [
                     ("deferred", "deferred (today)", ROOT, None, every_limit, PYTHON),
                     ("path", "path tracer (today's fit)", ROOT, "path", limit, PYTHON),
                     ("baseline", baseline, old, None, limit, args.baseline_python),
-                ):
-                    if key not in chosen:
-                        continue
-                    runs = []
-                    for k in range(repeats):
-                        out = tmp / f"out_{len(rows)}_{k}"
+                ]
+                fits = [f for f in fits if f[0] in chosen]
+                runs = {key: [] for key, *_ in fits}
+                for k in range(repeats):  # interleaved: a change in the machine's load falls on every fit alike
+                    for key, label, source, renderer, case_limit, python in fits:
+                        out = tmp / f"out_{len(rows)}_{key}_{k}"
                         out.mkdir()
-                        runs.append(run_fit(capture, out, source=source, renderer=renderer, fit=fit, limit=case_limit, python=python))
-                        print(name, label, runs[-1]["fit_s"], file=sys.stderr)
+                        runs[key].append(run_fit(capture, out, source=source, renderer=renderer, fit=fit, limit=case_limit, python=python))
+                        print(name, label, runs[key][-1]["fit_s"], file=sys.stderr)
+                for key, label, source, renderer, case_limit, python in fits:
                     rows.append({
                         "case": name, "renderer": label + (f", --time-limit {case_limit}" if case_limit else ""),
-                        "fit_s": statistics.median(r["fit_s"] for r in runs),
-                        "wall_s": statistics.median(r["wall_s"] for r in runs),
-                        "error": max(_error(truth, r["material"]) for r in runs),
+                        "fit_s": statistics.median(r["fit_s"] for r in runs[key]),
+                        "wall_s": statistics.median(r["wall_s"] for r in runs[key]),
+                        "error": max(_error(truth, r["material"]) for r in runs[key]),
                         "n": repeats,
                     })
         finally:
@@ -146,7 +147,7 @@ def main(argv=None) -> int:
         "# Deferred shading against path tracing",
         "",
         "`.venv/bin/python -m benchmarks.deferred_vs_path` (this machine: 2 shared cores; medians of `n` fresh",
-        "processes, side by side in one run). `fit s`: the fit's own time (report `time_s`); `command s`: the",
+        "processes, side by side in one run, the fits of a case interleaved). `fit s`: the fit's own time (report `time_s`); `command s`: the",
         "whole command, imports and report included; `error`: the largest parameter error against the truth",
         "(sRGB colours as written).",
         "",
