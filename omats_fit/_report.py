@@ -9,7 +9,11 @@ photos share a name or one is called ``loss`` (:func:`report_paths`).
 from __future__ import annotations
 
 import json
+import os
+import pickle
 import signal
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -136,37 +140,41 @@ def _draw(jobs: list[tuple]) -> None:
 class PictureHelper:
     """A process that draws a report's pictures. Started before the fit, it
     imports matplotlib (0.5-0.8 s) while the fit runs, which then costs this
-    process nothing. If it cannot start or dies, this process draws."""
+    process nothing. If it cannot start or dies, this process draws.
+
+    A plain ``python -c`` child that imports this module, talking pickles over
+    its stdin and stdout: multiprocessing's spawn would run the caller's main
+    script again in the child, and a script that calls the command without an
+    ``if __name__ == "__main__"`` guard would fit twice."""
 
     def __init__(self):
-        import multiprocessing
-
-        # spawn, not fork: this process may hold threads (Dr.Jit's, JAX's) by then.
-        context = multiprocessing.get_context("spawn")
-        self._connection, child = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child,), name="omats-fit pictures", daemon=True)
+        root = str(Path(__file__).resolve().parent.parent)  # this omats_fit, whatever the child's path
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
         # Born ignoring Ctrl-C (an ignored signal stays ignored across exec, and
-        # Python then installs no handler): the command handles it, and the
-        # helper is ended with it, printing nothing.
+        # Python then installs no handler): the command handles it, and ends
+        # the helper, which prints nothing.
         handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
-            self._process.start()
+            self._process = subprocess.Popen(
+                [sys.executable, "-c", "from omats_fit._report import _serve; _serve()"],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+            )
         finally:
             signal.signal(signal.SIGINT, handler)
-        child.close()
 
     @classmethod
     def start(cls) -> PictureHelper | None:
         """A started helper, or None where none can start (this process draws then)."""
         try:
             return cls()
-        except (OSError, RuntimeError, ValueError):
+        except (OSError, ValueError):
             return None
 
     def send(self, jobs: list[tuple]) -> bool:
         """Hand it ``jobs``; False if it is gone."""
         try:
-            self._connection.send(jobs)
+            pickle.dump(jobs, self._process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self._process.stdin.flush()
             return True
         except OSError:
             return False
@@ -175,33 +183,45 @@ class PictureHelper:
         """Wait for the jobs sent; False if it died on them. Raises what
         drawing raised there (a full disk, a folder gone)."""
         try:
-            error = self._connection.recv()
-        except (EOFError, OSError):
+            error = pickle.load(self._process.stdout)
+        except (EOFError, OSError, pickle.UnpicklingError):
             return False
         if error is not None:
             raise error
         return True
 
     def close(self) -> None:
-        self._connection.close()
+        for stream in (self._process.stdin, self._process.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
         self._process.terminate()
-        self._process.join(timeout=5)
+        try:
+            self._process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
 
 
-def _serve(connection) -> None:
-    """The helper's loop: import matplotlib, then draw what comes."""
+def _serve() -> None:
+    """The helper's loop: import matplotlib, then draw the jobs that come on
+    stdin, answering each batch on stdout with None or the error raised."""
+    requests, answers = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # nothing else may write to the answers
     _pyplot()
     while True:
         try:
-            jobs = connection.recv()
+            jobs = pickle.load(requests)
         except (EOFError, OSError):
             return
         try:
             _draw(jobs)
+            answer = None
         except Exception as exc:  # noqa: BLE001 - the command reports it
-            connection.send(exc)
-        else:
-            connection.send(None)
+            answer = exc
+        pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
+        answers.flush()
 
 
 def _pyplot():

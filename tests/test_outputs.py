@@ -577,10 +577,10 @@ def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
     helper = PictureHelper()
     try:
         draw(_pictures(tmp_path / "there", n), helper)
-        assert helper._process.is_alive()
+        assert helper._process.poll() is None  # still serving
     finally:
         helper.close()
-    assert not helper._process.is_alive()
+    assert helper._process.poll() is not None
     names = sorted(p.name for p in (tmp_path / "here").iterdir())
     assert names == sorted(p.name for p in (tmp_path / "there").iterdir()) and len(names) == n + 1
     for name in names:
@@ -593,7 +593,7 @@ def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
 
     helper = PictureHelper()
     helper._process.kill()
-    helper._process.join()
+    helper._process.wait()
     draw(_pictures(tmp_path, 2), helper)
     helper.close()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["loss.png", "p0.png", "p1.png"]
@@ -654,3 +654,21 @@ def test_with_a_helper_a_few_pictures_leave_matplotlib_out_of_the_command(tmp_pa
     """)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.stdout.split() == ["False", "True"], done.stderr
+
+
+def test_a_script_without_a_main_guard_runs_once_beside_its_helper(tmp_path):
+    """The helper is not a multiprocessing child, which would run the caller's
+    script again (a second fit, where the script calls the command)."""
+    script = tmp_path / "run.py"
+    script.write_text(textwrap.dedent(f"""
+        from pathlib import Path
+        print("run", flush=True)
+        from omats_fit._report import PictureHelper, draw
+        helper = PictureHelper()
+        draw([("loss", Path({str(tmp_path / "loss.png")!r}), [{{"time_s": 0.1, "step": 1, "loss": 0.5}}])], helper)
+        helper.close()
+    """))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["run"]
+    assert (tmp_path / "loss.png").is_file()
