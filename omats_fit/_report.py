@@ -312,27 +312,16 @@ class Picture:
 
 
 def picture(target: Target, render: np.ndarray) -> Picture:
+    """The comparison of ``render`` with ``target``'s photo, for :func:`draw`."""
     render = np.asarray(render)
     return Picture(target.name, target.image, target.weight > 0, render, residual_map(target, render))
 
 
-def plot_comparison(path: Path, target: Target, render: np.ndarray) -> Path:
-    """Photo | fitted render | residual heat map with its colour bar, each
-    panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling)."""
-    _draw([("comparison", path, picture(target, render))])
-    return path
-
-
-def plot_comparisons(paths: list[Path], targets: list[Target], renders: list[np.ndarray]) -> list[Path]:
-    """:func:`plot_comparison` for each photo."""
-    _draw([("comparison", p, picture(t, r)) for p, t, r in zip(paths, targets, renders)])
-    return list(paths[: len(renders)])
-
-
 class _Comparison:
-    """The figure of :func:`plot_comparison` for photos of one size, laid out
-    once (a fixed layout: matplotlib's constrained layout took most of the
-    time of each picture)."""
+    """Photo | fitted render | residual heat map with its colour bar, each
+    panel at least :data:`PANEL_PX` pixels (nearest-neighbour upscaling): the
+    figure for photos of one size, laid out once (a fixed layout:
+    matplotlib's constrained layout took most of the time of each picture)."""
 
     def __init__(self, plt, shape: tuple[int, int]):
         h, w = shape

@@ -27,7 +27,6 @@ tolerances of the solvers are meaningless in float32.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import os
 import time

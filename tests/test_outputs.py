@@ -502,7 +502,7 @@ def test_a_real_fit_prints_a_short_summary(tmp_path, capsys, variant):
 def test_comparison_is_large_enough_to_read(tmp_path):
     from PIL import Image
 
-    from omats_fit._report import plot_comparison, residual_map
+    from omats_fit._report import draw, picture, residual_map
 
     rng = np.random.default_rng(1)
     photo = rng.uniform(0.1, 0.6, (40, 48, 3)).astype(np.float32)
@@ -512,7 +512,7 @@ def test_comparison_is_large_enough_to_read(tmp_path):
     render = photo * 1.1
     heat = residual_map(target, render)
     assert np.isnan(heat[:5]).all() and np.all(heat[5:] >= 0)
-    plot_comparison(tmp_path / "c.png", target, render)
+    draw([("comparison", tmp_path / "c.png", picture(target, render))])
     width, height = Image.open(tmp_path / "c.png").size
     assert width >= 3 * 256 and height >= 256
 
@@ -522,14 +522,14 @@ def test_comparisons_of_many_photos_each_show_their_own(tmp_path):
     show its own photo (and photos of another size get their own figure)."""
     from PIL import Image
 
-    from omats_fit._report import plot_comparisons
+    from omats_fit._report import draw, picture
 
     rng = np.random.default_rng(2)
     targets = [SimpleNamespace(name=f"p{i}", view=None, image=rng.uniform(0.1, 0.6, shape).astype(np.float32),
                                weight=np.ones(shape[:2], np.float32), fit_gain=False)
                for i, shape in enumerate([(40, 48, 3), (40, 48, 3), (30, 30, 3)])]
     paths = [tmp_path / f"{t.name}.png" for t in targets]
-    plot_comparisons(paths, targets, [t.image * 1.1 for t in targets])
+    draw([("comparison", p, picture(t, t.image * 1.1)) for p, t in zip(paths, targets)])
     pictures = [np.asarray(Image.open(p).convert("RGB"), float) for p in paths]
     assert pictures[0].shape == pictures[1].shape != pictures[2].shape
     assert np.abs(pictures[0] - pictures[1]).mean() > 1.0  # not the first photo drawn twice
