@@ -91,6 +91,14 @@ CHECK_LIGHT_SAMPLES = 512
 #: Also stop when 3 steps together gained less than this fraction of the loss:
 #: Levenberg-Marquardt's own test can keep rejecting ever smaller steps.
 STALL = (3, 1e-6)
+#: And stop once the step still to go is a hundredth of the parameters'
+#: standard errors (``_solve.relative_offset``): the lacquer's solve then ends
+#: after 8 steps, not 11, at the same values to 4 decimals.
+RELATIVE_OFFSET = 0.01
+#: The solves that only decide (a lobe's test, the other kind) stop at a
+#: relative offset of 1: the loss is then within ``rank / dof`` of its
+#: minimum (2e-4 of the lacquer's), far finer than the 2 % they decide by.
+DECISION_OFFSET = 1.0
 
 
 @dataclass(frozen=True)
@@ -310,8 +318,9 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha
     return chosen
 
 
-def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[str], max_steps: int) -> Solution:
-    """A local solve of ``free`` from ``values``."""
+def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[str], max_steps: int,
+               offset: float = RELATIVE_OFFSET) -> Solution:
+    """A local solve of ``free`` from ``values``, to a relative offset of ``offset``."""
     objective = run.objective(free, values)
     theta0 = objective.packing.pack(values, gain)
     t_start = run.elapsed()
@@ -328,7 +337,7 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
         result = solve(
             objective.jacobian, theta0, solver=run.options.solver, rtol=SOLVER_RTOL,
             atol=SOLVER_ATOL, max_steps=max_steps, time_limit=run.remaining(), callback=callback, x_scale="jac",
-            stall=STALL, reduce=True,
+            stall=STALL, reduce=True, offset=offset,
         )
         theta = result.theta
     for entry in result.trace:
@@ -346,7 +355,7 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     untested) and the lobes ``best`` kept."""
     dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
     free = tuple(n for n in best.free if n != "metallic")
-    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps)
+    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET)
     return replace(other, free=best.free)
 
 
@@ -359,12 +368,15 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str]) -> tuple[Solut
             continue
         rest = tuple(n for n in solution.free if n not in LOBES[lobe])
         trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
-        without = solve_from(run, f"without {lobe}", trial, solution.gain, rest, run.options.elimination_steps)
+        phase = f"without {lobe}"
+        without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET)
         increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
         if increase < LOBE_GAIN:
             why = f"no improvement worth its parameters (fits within {max(increase, 0.0):.1%} without it)"
             left_out.update({n: why for n in LOBES[lobe]})
             solution = without
+            if not run.out_of_time():  # it is the answer now: solved on to the fit's precision
+                solution = solve_from(run, phase, without.values, without.gain, rest, run.options.elimination_steps)
     return solution, left_out
 
 

@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
-from skimage.transform import resize_local_mean
 
 from ._color import linear_to_srgb, srgb_to_linear
 from ._diagnostics import Diagnostic, InputError
@@ -214,6 +213,10 @@ def resample(image: PhotoImage, width: int, height: int) -> PhotoImage:
     under it was (its mean is then a lower bound)."""
     if image.weight.shape == (height, width):
         return image
+    # Imported here: it brings scipy.ndimage and scipy.spatial (0.2-0.4 s),
+    # which a photo at the fit's size never needs.
+    from skimage.transform import resize_local_mean
+
     rgb = resize_local_mean(image.rgb, (height, width), channel_axis=2)
     coverage = resize_local_mean(image.weight, (height, width))
     weight = (coverage > 0.999).astype(np.float32)

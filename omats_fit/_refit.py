@@ -433,7 +433,7 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     """A local solve (Levenberg-Marquardt) of ``free`` (and the auto-exposed
     views' gain) on every view from ``values``, the environment quadrature
     drawn at ``values``. Returns ``(values, loss, steps)``."""
-    from ._fit import SOLVER_ATOL, SOLVER_RTOL, STALL
+    from ._fit import RELATIVE_OFFSET, SOLVER_ATOL, SOLVER_RTOL, STALL
     from ._solve import solve
 
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
@@ -444,7 +444,7 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     result = solve(
         objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
         atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
-        reduce=True,  # the same steps; one small compiled step serves every rig and material
+        reduce=True, offset=RELATIVE_OFFSET,  # reduced: the same steps; one small compiled step serves every rig and material
     )
     fitted, _ = objective.packing.unpack(result.theta)
     fitted = {k: v for k, v in fitted.items() if k in objective.free}  # held ones keep their exact values

@@ -265,7 +265,11 @@ def plot_trace(path: Path, trace: list[dict]) -> Path:
     ax.set_yscale("log")
     ax.set_xlabel("wall time (s)")
     ax.set_ylabel("loss (mean squared log error)")
-    ax.set_title("Loss by phase (phases differ in resolution and samples per pixel)", fontsize=9)
+    # Title and labels at fixed places: placing them by the tick labels'
+    # extents took half of the plot's time.
+    ax.set_title("Loss by phase (phases differ in resolution and samples per pixel)", fontsize=9, y=1.0, pad=6)
+    ax.xaxis.set_label_coords(0.5, -0.09)
+    ax.yaxis.set_label_coords(-0.085, 0.5)
     ax.grid(True, which="both", alpha=0.3)
     if colors:
         ax.legend(fontsize=8, loc="lower left")
@@ -352,11 +356,12 @@ class _Comparison:
         note = f" (x{scale:.3g} for display)" if scale != 1.0 else ""
         for ax, shown, image, title in zip(self.axes, self.images, (photo, render), ("photo" + note, "fit" + note)):
             shown.set_data(_display(image, scale, self.k))
-            ax.set_title(title, fontsize=10)
+            ax.set_title(title, fontsize=10, y=1.0, pad=6)  # a fixed place: see plot_trace
         top = float(np.nanpercentile(heat, 99.5)) if mask.any() else 1.0
         self.images[2].set_data(np.repeat(np.repeat(heat, self.k, axis=0), self.k, axis=1))
         self.images[2].set_clim(0.0, max(top, 1e-12))
-        self.axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10)
+        self.axes[2].set_title(f"residual (mean {np.nanmean(heat) if mask.any() else 0:.3g} = this photo's loss)", fontsize=10,
+                               y=1.0, pad=6)
         self.suptitle.set_text(picture.name)
         atomic_write(path, lambda tmp: self.fig.savefig(tmp, format="png"))
         return path

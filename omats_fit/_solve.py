@@ -196,6 +196,7 @@ def solve(
     stall: tuple[int, float] | None = None,
     x_scale: str | None = None,
     reduce: bool = False,
+    offset: float | None = None,
 ) -> SolveResult:
     """Minimise ``0.5 * sum(r(theta)**2)`` with an optimistix solver.
 
@@ -257,6 +258,13 @@ def solve(
         ``P`` parameters. Each evaluation then needs the Jacobian. The
         returned ``residuals`` and ``jacobian`` are the reduced ones.
         (Default: False)
+    offset : float or None, optional
+        Also stop, as converged, when :func:`relative_offset` at the best
+        point is below this: the Gauss-Newton step still to go is that
+        fraction of the parameters' statistical uncertainty, and further
+        steps cannot move the answer by anything the data resolve (Bates and
+        Watts 1981, R's ``nls``). Needs ``reduce``. ``None`` turns this off.
+        (Default: None)
 
     Returns
     -------
@@ -273,9 +281,12 @@ def solve(
     if solver not in SOLVER_NAMES:
         raise ValueError(f"solve(): unknown solver {solver!r}; expected one of " + ", ".join(map(repr, SOLVER_NAMES)))
 
+    if offset is not None and not reduce:
+        raise ValueError("solve(): offset needs reduce=True (it reads the QR-reduced residuals)")
+
     start = time.perf_counter()
     if reduce:
-        jacobian_fn = _qr_reduced(jacobian_fn)
+        jacobian_fn = reduced = _QRReduced(jacobian_fn)
     r0, jac0 = _checked(*jacobian_fn(theta0), theta0.size, None)
     if not np.all(np.isfinite(r0)):
         raise ValueError("solve(): the residuals at theta0 are not all finite")
@@ -311,6 +322,10 @@ def solve(
             converged = True
             reason = "converged"
             break
+        if offset is not None and relative_offset(best.residuals, best.jacobian, reduced.n_residuals) < offset:
+            converged = True
+            reason = "converged (relative offset)"
+            break
         if stall is not None and n > stall[0]:
             earlier = trace[-1 - stall[0]]["loss"]
             if earlier - best.loss <= stall[1] * earlier:
@@ -336,18 +351,23 @@ def solve(
     )
 
 
-def _qr_reduced(jacobian_fn: JacobianFn) -> JacobianFn:
+class _QRReduced:
     """``jacobian_fn`` reduced by the QR decomposition of its Jacobian (see
-    :func:`solve`'s ``reduce``); remembers its last evaluation."""
-    last: list = []
+    :func:`solve`'s ``reduce``); remembers its last evaluation, and how many
+    residuals it had before (``n_residuals``)."""
 
-    def reduced(theta):
+    def __init__(self, jacobian_fn: JacobianFn):
+        self.jacobian_fn = jacobian_fn
+        self.n_residuals = 0
+        self._last: tuple[np.ndarray, tuple] | None = None
+
+    def __call__(self, theta):
         theta = np.asarray(theta, dtype=np.float64)
-        if last and np.array_equal(last[0], theta):
-            return last[1]
-        r, jac = jacobian_fn(theta)
+        if self._last is not None and np.array_equal(self._last[0], theta):
+            return self._last[1]
+        r, jac = self.jacobian_fn(theta)
         r, jac = np.asarray(r, dtype=np.float64), np.asarray(jac, dtype=np.float64)
-        n = jac.shape[1]
+        self.n_residuals, n = r.size, jac.shape[1]
         if r.size > n:
             # R of [J | r] is [[R, Q^T r], [0, +-|r - Q Q^T r|]]: Q is never
             # formed (a third of the time of np.linalg.qr's reduced mode), and
@@ -359,10 +379,33 @@ def _qr_reduced(jacobian_fn: JacobianFn) -> JacobianFn:
             along = q.T @ r
             rest = float(np.linalg.norm(r - q @ along))
         out = (np.append(along, rest), np.vstack([upper, np.zeros((1, n))]))
-        last[:] = [theta.copy(), out]
+        self._last = (theta.copy(), out)
         return out
 
-    return reduced
+
+def relative_offset(residuals: np.ndarray, jacobian: np.ndarray, n_residuals: int) -> float:
+    """Bates and Watts' relative offset of a QR-reduced point (``residuals``
+    ``(Q^T r, rest)`` and ``jacobian`` ``(R; 0)``, as :func:`solve`'s ``reduce``
+    makes them, of ``n_residuals`` residuals before the reduction).
+
+    The part of ``r`` in the Jacobian's column space, per parameter, against
+    the rest, per degree of freedom: the length of the Gauss-Newton step still
+    to go, measured by the parameters' (Gauss-Newton) standard errors, over
+    ``sqrt(p)``. It is 0 at a least-squares solution, however large the
+    residuals. Columns the parameters do not move (held ones, or clipped at a
+    bound) do not count. Infinite where the residuals outside that space are
+    zero: an exact fit has no scale to measure a step by."""
+    along, rest = residuals[:-1], float(residuals[-1])
+    u, s, _ = np.linalg.svd(jacobian[:-1])
+    rank = int(np.count_nonzero(s > 1e-10 * s[0])) if s.size and s[0] > 0 else 0
+    if rank == 0:
+        return 0.0  # nothing moves: nothing to go
+    inside = u[:, :rank].T @ along
+    outside = rest**2 + float(along @ along - inside @ inside)
+    dof = n_residuals - rank
+    if dof <= 0 or outside <= 0.0:
+        return float("inf")
+    return float(np.sqrt(inside @ inside / rank) / np.sqrt(outside / dof))
 
 
 def _column_scale(jac: np.ndarray) -> np.ndarray:

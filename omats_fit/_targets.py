@@ -8,7 +8,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from forward.render import View
 from forward.rig import Camera, Sample
@@ -75,11 +74,16 @@ def _silhouette(sample: Sample, camera: Camera) -> np.ndarray:
 
 def eroded(inside: np.ndarray) -> np.ndarray:
     """``inside`` less its pixels with a 4-neighbour outside it; the photo's
-    border does not erode. As ``skimage.morphology.erosion(inside, disk(1))``,
-    whose import took 0.15-0.3 s of every fit's start (scipy.ndimage's takes
-    under 0.1 s beside the scipy the fit imports anyway)."""
-    cross = ndimage.generate_binary_structure(2, 1)
-    return ndimage.binary_erosion(inside, cross, border_value=1)
+    border does not erode. As ``skimage.morphology.erosion(inside, disk(1))``
+    (tested), in four shifted ANDs: importing scikit-image's or
+    scipy.ndimage's took 0.1-0.3 s of every fit's start."""
+    inside = np.asarray(inside, dtype=bool)
+    out = inside.copy()
+    out[1:] &= inside[:-1]
+    out[:-1] &= inside[1:]
+    out[:, 1:] &= inside[:, :-1]
+    out[:, :-1] &= inside[:, 1:]
+    return out
 
 
 def crop_box(weight: np.ndarray, margin: int = 1) -> tuple[int, int, int, int]:

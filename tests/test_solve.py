@@ -453,6 +453,55 @@ def test_stall_stops_a_solve_that_no_longer_gains():
     assert loose.loss == pytest.approx(tight.loss, rel=0.1)  # and little was lost by stopping
 
 
+def _reduced(r, jac):
+    """What solve(reduce=True) hands its solver: (Q^T r, rest) and (R; 0)."""
+    q, upper = np.linalg.qr(jac)
+    return np.append(q.T @ r, np.linalg.norm(r - q @ (q.T @ r))), np.vstack([upper, np.zeros((1, jac.shape[1]))])
+
+
+def test_the_relative_offset_is_the_step_still_to_go_in_standard_errors():
+    """At theta + delta of a linear problem's least-squares solution theta, the
+    relative offset is |J delta| / sqrt(p) over the residuals' standard
+    deviation: 0 at the solution, and the same for any scale of the columns."""
+    rng = np.random.default_rng(5)
+    jac = rng.standard_normal((200, 3))
+    y = jac @ np.array([1.0, -2.0, 0.5]) + 0.1 * rng.standard_normal(200)
+    solution, *_ = np.linalg.lstsq(jac, y, rcond=None)
+    s = np.linalg.norm(jac @ solution - y) / np.sqrt(200 - 3)
+    assert _solve.relative_offset(*_reduced(jac @ solution - y, jac), 200) == pytest.approx(0.0, abs=1e-12)
+    delta = np.array([0.01, -0.02, 0.03])
+    expected = np.linalg.norm(jac @ delta) / np.sqrt(3) / s
+    at = jac @ (solution + delta) - y
+    assert _solve.relative_offset(*_reduced(at, jac), 200) == pytest.approx(expected, rel=1e-10)
+    assert _solve.relative_offset(*_reduced(at, jac * [1.0, 100.0, 1e-3]), 200) == pytest.approx(expected, rel=1e-8)
+    # A column the parameters do not move (held, or clipped at a bound) does
+    # not count, whatever the QR puts in its row.
+    held = np.column_stack([jac, np.zeros(200)])
+    assert _solve.relative_offset(*_reduced(at, held), 200) == pytest.approx(expected, rel=1e-8)
+    # An exact fit has no scale (its rest is rounding): never "close enough".
+    assert _solve.relative_offset(*_reduced(jac @ delta, jac), 200) > 1e6
+    assert _solve.relative_offset(np.zeros(4), np.vstack([jac[:3], np.zeros((1, 3))]), 200) == np.inf
+
+
+def test_the_relative_offset_stops_a_solve_as_soon_as_steps_stop_mattering():
+    """Noisy data: the solve stops (converged) at a relative offset below the
+    tolerance, sooner than optimistix's tight test, at the same answer to a
+    small fraction of its standard error."""
+    noise = 0.05 * np.random.default_rng(3).standard_normal(X_EXP.size)
+    box = exp_black_box()
+    box.target = box.target + noise
+    early = _solve.solve(box.jacobian, THETA0_EXP, reduce=True, offset=0.01, rtol=1e-12, atol=1e-14, max_steps=60)
+    tight = _solve.solve(box.jacobian, THETA0_EXP, reduce=True, rtol=1e-12, atol=1e-14, max_steps=60)
+    assert early.reason == "converged (relative offset)" and early.converged
+    assert early.steps < tight.steps
+    assert _solve.relative_offset(early.residuals, early.jacobian, X_EXP.size) < 0.01
+    r, jac = box.jacobian(tight.theta)
+    sigma = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)) * (r @ r) / (X_EXP.size - 3))
+    assert np.all(np.abs(early.theta - tight.theta) < 0.02 * sigma)
+    with pytest.raises(ValueError, match="offset needs reduce"):
+        _solve.solve(box.jacobian, THETA0_EXP, offset=0.01)
+
+
 @pytest.mark.parametrize("solver", ["lm", "gn"])
 def test_a_compiled_step_serves_every_problem_of_its_shape(solver, step_store):
     """The second problem of one shape reuses the first one's compiled step,
