@@ -404,11 +404,12 @@ def _srgb(color) -> list[float]:
 
 def finish(
     run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str],
-    finer: _Run | None = None,
+    resampled: _Run | None = None,
 ) -> FitResult:
     """Uncertainties (on the solve's pixels), the written values, the verdict
-    and the final loss (on every pixel). ``finer``: the solve's pixels shaded
-    at twice the subpixels, to estimate the model's own discretisation error.
+    and the final loss (on every pixel). ``resampled``: the solve's pixels
+    shaded at half the subpixels (twice, where that is one), to estimate
+    the model's own discretisation error.
     A fit the time limit stopped before its local solve gets no uncertainties:
     its values are a grid point, where Gauss-Newton's say nothing."""
     objective = run.objective(solution.free, solution.values)
@@ -424,7 +425,7 @@ def finish(
         notes = [*notes, "the time limit ended the fit before the local solve: these are the grid search's values"]
         solution = replace(solution, reason="time limit")
     else:
-        uncertainty, traded = _uncertainties(run, every_pixel, objective, final, solution, images, finer)
+        uncertainty, traded = _uncertainties(run, every_pixel, objective, final, solution, images, resampled)
 
     free = list(solution.free)
     reported = {}
@@ -462,7 +463,8 @@ def finish(
 
 
 def _uncertainties(
-    run: _Run, every_pixel: _Run, objective: Objective, final: Objective, solution: Solution, images: list, finer: _Run | None,
+    run: _Run, every_pixel: _Run, objective: Objective, final: Objective, solution: Solution, images: list,
+    resampled: _Run | None,
 ) -> tuple[dict, list]:
     """Each free parameter's standard error, as written (sRGB for colours;
     None where not determined), and the pairs that trade against each other."""
@@ -477,14 +479,16 @@ def _uncertainties(
     # vanishing column.
     physical_J = J / objective.packing.derivative(theta)[keep]
     sigma = _uncertainty(objective, physical_J, r) * subset
-    if finer is not None:
-        # Shading a pixel at k x k points errs about as 1/k (measured against
-        # the path tracer: 0.35 %, 0.17 %, 0.07 % at k = 2, 4, 8): twice the
-        # change from k to 2k is the error at k. The parameters it moves, by
-        # the Gauss-Newton step that absorbs it, add to the uncertainty.
-        fine = finer.objective(solution.free, solution.values)
-        finer.renderer.set(solution.values)
-        error = 2.0 * (fine.pixel_residuals(fine.pixels(), solution.gain) - r)
+    if resampled is not None:
+        # Shading a pixel at k x k points errs about as C / k (measured against
+        # the path tracer: 0.35 %, 0.17 %, 0.07 % at k = 2, 4, 8), so the change
+        # to k' points, C (1/k' - 1/k), gives the error at k: the change times
+        # k' / (k - k') (at k' = 1 for k = 2, the change itself). The parameters
+        # it moves, by the Gauss-Newton step that absorbs it, add to the uncertainty.
+        k, other = run.renderer.subpixels, resampled.renderer.subpixels
+        shaded = resampled.objective(solution.free, solution.values)
+        resampled.renderer.set(solution.values)
+        error = (shaded.pixel_residuals(shaded.pixels(), solution.gain) - r) * other / (k - other)
         shift, *_ = np.linalg.lstsq(physical_J, error, rcond=None)
         # And the model's accuracy against the path tracer that the photos
         # are compared with in our round trips (tests/test_deferred.py holds
@@ -675,13 +679,16 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         else:
             notes = [*notes, f"the time limit left no time for the final check's finer quadrature ({samples} directions per "
                              "pixel for area and environment lights): the loss and the verdict are of the fit's own"]
-    # Near the time limit the uncertainties leave out the shading's own error
-    # (its finer renderer took 2 s of 48 photos of 176 px).
-    late = not run.has_time_for(run.build_estimate(run.targets, 2 * options.subpixels, DEFAULT_LIGHT_SAMPLES))
+    # The shading's own error, from the solve's pixels at other subpixels:
+    # half as many where that is one or more (a quarter of the rays; twice as
+    # many took 0.16 s of the lacquer's 1.4 s fit). Near the time limit the
+    # uncertainties leave it out.
+    other = options.subpixels // 2 or 2 * options.subpixels
+    late = not run.has_time_for(run.build_estimate(run.targets, other, DEFAULT_LIGHT_SAMPLES))
     if late and chosen.reason != "not solved":  # unsolved, it has no uncertainties at all
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
-    finer = run.stage(*stage(run.targets, chosen.values, 2 * options.subpixels)) if kind == "deferred" and not late else None
-    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, finer)
+    resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
+    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, resampled)
     result.renderer, result.renderer_reason = kind, why
     return result
 
