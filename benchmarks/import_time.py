@@ -31,6 +31,7 @@ MODULES = [
     ("jax", "import numpy", "import jax"),
     ("drjit + mitsuba (variant set)", "import numpy", "import mitsuba as mi; mi.set_variant('llvm_ad_rgb')"),
     # scikit-image loads its submodules on first use: the row times one call.
+    # A fit imports it only for photos it resizes.
     ("skimage.transform (with a first resize)", "import numpy", "import skimage.transform; skimage.transform.resize_local_mean(numpy.zeros((4, 4)), (2, 2))"),
     ("matplotlib (Agg)", "import numpy", "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"),
     ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report"),
@@ -41,9 +42,9 @@ MODULES = [
 #: problem, as a fit's first. With empty caches it traces the step (importing
 #: optimistix) and XLA compiles it; with an earlier run's it loads both.
 FIRST_SOLVE = (
-    # scipy.linalg as in a fit (scikit-image and deferred shading import it): JAX's
-    # first linear algebra imports it otherwise, 0.3 s that are not the step's.
-    "import numpy as np, scipy.linalg\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
+    # scipy.sparse as in a fit (deferred shading imports it); the scipy.linalg
+    # that JAX's LAPACK imports at the first solve is counted, as in a fit.
+    "import numpy as np, scipy.sparse\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
     "_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(7), max_steps=1, reduce=True)",
 )
 FIRST_SOLVES = ("first solve, caches empty (its step traced and compiled)", "first solve, with an earlier run's caches")

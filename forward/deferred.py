@@ -443,17 +443,28 @@ class DeferredRenderer(ViewRenderer):
             out += self._shade_points(list(points[start : start + per_chunk]))
         return out
 
-    def _shade_points(self, points: list[dict]) -> list[list[np.ndarray]]:
+    def render_pixels_affine_at(self, points: Sequence[dict], name: str) -> tuple[list, list]:
+        """``(at_zero, slope)``: :meth:`render_pixels_at` of ``points`` with
+        the colour ``name`` at 0, and the change per unit of each of its
+        channels, for a colour that each channel of the render is affine in
+        (the base colour: ``render = at_zero + slope * colour``). Both from
+        one forward-mode pass, which costs less than shading the points twice."""
+        per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
+        at_zero, slope = [], []
+        for start in range(0, len(points), per_chunk):
+            zero, one = self._shade_points(list(points[start : start + per_chunk]), affine=name)
+            at_zero += zero
+            slope += one
+        return at_zero, slope
+
+    def _shade_points(self, points: list[dict], affine: str | None = None):
+        """Per point, per view, the masked pixels; with ``affine``, that colour
+        at 0 and the slope in it (see :meth:`render_pixels_affine_at`)."""
         bsdf, lanes = self._bsdf, self._all
-        names = sorted({name for p in points for name in p})
+        names = sorted({name for p in points for name in p} | ({affine} if affine else set()))
         saved = {name: getattr(bsdf, name) for name in names}
         if any(isinstance(v, mi.Texture) for v in saved.values()):  # a texture has no per-lane value to swap
-            out = []
-            for p in points:
-                self.set(p)
-                out.append(self.render_pixels())
-            self.set({name: _scalar(v) for name, v in saved.items() if not isinstance(v, mi.Texture)})
-            return out
+            return self._shade_points_one_by_one(points, saved, affine)
         n_lanes, n_points = dr.width(lanes.hit), len(points)
         index = dr.arange(mi.UInt32, n_points * n_lanes)
         per_point = dr.opaque(mi.UInt32, n_lanes)  # not a literal: one kernel for any number of lanes
@@ -461,6 +472,8 @@ class DeferredRenderer(ViewRenderer):
         lane = index - point * per_point
         try:
             for name, current in saved.items():
+                if name == affine:
+                    continue
                 value = _scalar(current)
                 table = np.array([p.get(name, value) for p in points], np.float32)
                 cls = type(current)
@@ -468,16 +481,50 @@ class DeferredRenderer(ViewRenderer):
             with dr.suspend_grad():
                 si = dr.gather(mi.SurfaceInteraction3f, lanes.si, dr.gather(mi.UInt32, lanes.hit, lane))
                 wo = dr.gather(mi.Vector3f, lanes.wo, lane)
-                per_lane = np.array(bsdf.eval(mi.BSDFContext(), si, wo) * dr.gather(mi.Color3f, lanes.factor, lane), dtype=np.float64)
+                factor = dr.gather(mi.Color3f, lanes.factor, lane)
+            if affine is None:
+                with dr.suspend_grad():
+                    per_lane = [bsdf.eval(mi.BSDFContext(), si, wo) * factor]
+            else:
+                colour = type(saved[affine])(0.0)
+                dr.enable_grad(colour)
+                setattr(bsdf, affine, colour)
+                dr.set_grad(colour, 1.0)  # every channel at once: each channel of the render depends on its own
+                value = bsdf.eval(mi.BSDFContext(), si, wo) * factor
+                dr.forward_to(value)
+                per_lane = [dr.detach(value), dr.grad(value)]
+                dr.eval(*per_lane)  # one kernel for both
+            per_lane = np.concatenate([np.array(v, dtype=np.float64) for v in per_lane])
         finally:
             for name, value in saved.items():
                 setattr(bsdf, name, value)
         summing, counts, backgrounds = self._compact
-        n = sum(counts)
-        # (channel, point, lane) in Dr.Jit's layout: each point's lanes are contiguous.
-        sums = _sum_lanes(summing, per_lane.reshape(3 * n_points, n_lanes)).reshape(n, 3, n_points).transpose(2, 0, 1)
+        n, parts = sum(counts), len(per_lane) // 3
+        # (part, channel, point, lane) in Dr.Jit's layout: each point's lanes are contiguous.
+        sums = _sum_lanes(summing, per_lane.reshape(3 * parts * n_points, n_lanes)).reshape(n, parts, 3, n_points)
+        sums = sums.transpose(1, 3, 0, 2)  # (part, point, pixel, channel)
         cuts = np.cumsum(counts)[:-1]
-        return [[v + b for v, b in zip(np.split(s, cuts), backgrounds)] for s in sums]
+        shaded = [[v + b for v, b in zip(np.split(s, cuts), backgrounds)] for s in sums[0]]
+        if affine is None:
+            return shaded
+        return shaded, [np.split(s, cuts) for s in sums[1]]
+
+    def _shade_points_one_by_one(self, points: list[dict], saved: dict, affine: str | None):
+        """:meth:`_shade_points` where a parameter is a texture map (it has no
+        per-lane value to swap): one render per point, two with ``affine``."""
+        out = []
+        for value in [0.0, 1.0] if affine else [None]:
+            colour = {} if affine is None else {affine: (value,) * 3}
+            shaded = []
+            for p in points:
+                self.set({**p, **colour})
+                shaded.append(self.render_pixels())
+            out.append(shaded)
+        self.set({name: _scalar(v) for name, v in saved.items() if not isinstance(v, mi.Texture)})
+        if affine is None:
+            return out[0]
+        zero, one = out
+        return zero, [[b - a for a, b in zip(z, o)] for z, o in zip(zero, one)]
 
     def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """:meth:`jacobian` of the masked pixels alone: per view, values

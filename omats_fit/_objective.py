@@ -95,6 +95,7 @@ class PhotoTerms:
         floor = float(getattr(target, "floor", 0.0) or 0.0)
         self.below = (pixels <= 0.0) & (floor > 0.0) & ~self.above
         self.ceiling = np.log1p(floor / self.tau) * np.ones_like(self.goal)
+        self.censored = bool(self.above.any() or self.below.any())
 
     def residual_and_slope(self, image: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (pixels, 3) of ``gain * image`` and d(residual)/d(gain * image)."""
@@ -102,7 +103,15 @@ class PhotoTerms:
 
     def pixel_residual(self, pixels: np.ndarray, gain: float) -> np.ndarray:
         """The residuals of ``gain * pixels``, the masked pixels alone, (pixels, 3)."""
-        z = np.log1p(np.maximum(gain * pixels, 0.0) / self.tau)
+        # In place: the grid search passes (points, pixels, 3) at once.
+        z = np.multiply(pixels, gain, dtype=np.float64)
+        np.maximum(z, 0.0, out=z)
+        z /= self.tau
+        np.log1p(z, out=z)
+        if not self.censored:
+            z -= self.goal
+            z *= self.scale
+            return z
         d = z - self.goal
         d = np.where(self.above & (d > 0), 0.0, d)  # brighter than the clip level: consistent
         d = np.where(self.below, np.maximum(z - self.ceiling, 0.0), d)  # darker than a step: consistent
@@ -192,6 +201,18 @@ class Objective:
             self.renderer.set(p)
             out.append(self.pixels())
         return out
+
+    def affine_pixels_at(self, points: Sequence[dict], name: str) -> tuple[list, list]:
+        """``(at_zero, slope)``: per point, per photo, the masked pixels with
+        the colour ``name`` at 0, and their change per unit of each channel of
+        it (a colour the render is affine in, channel by channel: the base
+        colour). In one pass where the renderer can, else from renders at 0
+        and at 1."""
+        if self._compact and hasattr(self.renderer, "render_pixels_affine_at"):
+            return self.renderer.render_pixels_affine_at(points, name)
+        zero = self.pixels_at([{**p, name: (0.0, 0.0, 0.0)} for p in points])
+        one = self.pixels_at([{**p, name: (1.0, 1.0, 1.0)} for p in points])
+        return zero, [[b - a for a, b in zip(z, o)] for z, o in zip(zero, one)]
 
     def _pixel_jacobian(self, names) -> tuple[list[np.ndarray], list[np.ndarray]]:
         if self._compact:

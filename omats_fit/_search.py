@@ -5,8 +5,8 @@ colour and the exposure gain solved in closed form at every grid point
 For fixed metallic, roughness, coat and sheen, every term of the glTF model is
 affine in the base colour, channel by channel (``render = A b + B``: the
 diffuse and the metal's F0 scale with it, the coat and sheen do not), and the
-exposure gain multiplies the whole render. Two renders (base 0 and base 1)
-give ``A`` and ``B``; the best base colour (and gain) is then a small weighted
+exposure gain multiplies the whole render. One forward-mode pass at base 0
+gives ``B`` and ``A`` (:meth:`Objective.affine_pixels_at`); the best base colour (and gain) is then a small weighted
 linear least-squares problem. Its weights linearise the objective's
 ``log1p(x / tau)`` residual at the photo (``d/dx = 1 / (tau + x)``), and
 censored pixels (clipped, or black in an integer photo) are left out of it;
@@ -66,12 +66,10 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
     """At each of ``points``, the best base colour (and gain, when the photos
     ask for one) for its other parameters, and its loss; the points are
     shaded together, and projected together (arrays with a leading point axis)."""
-    black = [{**p, "base_color": (0.0, 0.0, 0.0)} for p in points]
-    white = [{**p, "base_color": (1.0, 1.0, 1.0)} for p in points]
-    pixels = objective.pixels_at(black + white)
+    at_zero, slopes = objective.affine_pixels_at(points, "base_color")
     n, photos = len(points), range(len(objective.terms))
-    zero = [np.stack([pixels[k][i] for k in range(n)]) for i in photos]  # per photo (points, pixels, 3)
-    slope = [np.stack([pixels[n + k][i] for k in range(n)]) - z for i, z in zip(photos, zero)]
+    zero = [np.stack([at_zero[k][i] for k in range(n)]) for i in photos]  # per photo (points, pixels, 3)
+    slope = [np.stack([slopes[k][i] for k in range(n)]) for i in photos]
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
     rows = [1.0 if fit_gain or not terms.target.fit_gain else gain for terms in objective.terms]
     A = np.concatenate([g * a for g, a in zip(rows, slope)], axis=1)

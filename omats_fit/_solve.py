@@ -371,9 +371,14 @@ class _QRReduced:
         if r.size > n:
             # R of [J | r] is [[R, Q^T r], [0, +-|r - Q Q^T r|]]: Q is never
             # formed (a third of the time of np.linalg.qr's reduced mode), and
-            # the rest comes directly, not by a subtraction of squares.
-            augmented = np.linalg.qr(np.column_stack([jac, r]), mode="r")
-            upper, along, rest = augmented[:n, :n], augmented[:n, n], abs(float(augmented[n, n]))
+            # the rest comes directly, not by a subtraction of squares. Zero
+            # columns (held parameters) are left out of it and get zero rows.
+            moving = np.flatnonzero(np.any(jac != 0.0, axis=0))
+            k = moving.size
+            augmented = np.linalg.qr(np.column_stack([jac[:, moving], r]), mode="r")
+            upper, along = np.zeros((n, n)), np.zeros(n)
+            upper[np.ix_(moving, moving)], along[moving] = augmented[:k, :k], augmented[:k, k]
+            rest = abs(float(augmented[k, k]))
         else:
             q, upper = np.linalg.qr(jac)
             along = q.T @ r

@@ -332,6 +332,50 @@ def test_points_shaded_together_render_as_one_at_a_time(variant, monkeypatch):
         assert not np.allclose(shaded[0], before[0], rtol=1e-2)
 
 
+@pytest.mark.parametrize("roughness_map", [False, True])
+def test_the_base_colours_affine_pass_matches_renders_at_black_and_white(variant, monkeypatch, tmp_path, roughness_map):
+    """render_pixels_affine_at (the grid search's projection): the pixels at
+    base colour 0 and their slope per channel, from one forward-mode pass (two
+    renders per point under a texture map), as renders at 0 and 1 give them,
+    for points that set any lobe, across a chunk boundary; the renderer's
+    values untouched."""
+    import drjit as dr
+
+    import forward.deferred as deferred
+    from forward.render import View, omats2_bsdf
+    from omats_fit._photos import write_image
+
+    views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"))]
+    masks = [np.random.default_rng(6).random((24, 24)) < 0.5 for _ in views]
+    bsdf = omats2_bsdf(VALUES)
+    if roughness_map:
+        write_image(tmp_path / "r.png", np.broadcast_to(np.linspace(0.1, 0.9, 16)[None, :, None], (16, 16, 3)), encoding="linear")
+        bsdf["roughness"] = {"type": "omats_map", "kind": "gray", "filename": str(tmp_path / "r.png"), "mapping": "import"}
+    renderer = deferred.DeferredRenderer(_sample("sphere"), views, bsdf, pixel_masks=masks)
+    before = renderer.render_pixels()
+    points = [
+        {"roughness": 0.1, "metallic": 1.0},
+        {"clearcoat": 1.0, "clearcoat_roughness": 0.05, "metallic": 0.5},
+        {"sheen": 1.0, "sheen_roughness": 0.9, "sheen_color": (0.2, 0.5, 1.0), "roughness": 1.0, "metallic": 0.0},
+    ]
+    if roughness_map:  # the map holds the roughness
+        points = [{k: v for k, v in p.items() if k != "roughness"} for p in points]
+    monkeypatch.setattr(deferred, "BATCH_LANES", dr.width(renderer._all.hit) * 2)  # two points per kernel
+    at_zero, slope = renderer.render_pixels_affine_at(points, "base_color")
+    for a, b in zip(renderer.render_pixels(), before):
+        np.testing.assert_array_equal(a, b)
+    held = {k: v for k, v in VALUES.items() if not (roughness_map and k == "roughness")}
+    for point, zero, per_unit in zip(points, at_zero, slope):
+        renderer.set({**held, **point, "base_color": (0.0, 0.0, 0.0)})
+        black = renderer.render_pixels()
+        renderer.set({**held, **point, "base_color": (1.0, 1.0, 1.0)})
+        white = renderer.render_pixels()
+        for z, a, b, w in zip(zero, per_unit, black, white):
+            np.testing.assert_allclose(z, b, rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(a, w - b, rtol=1e-4, atol=1e-7)
+            assert np.abs(a).max() > 0.01  # the base colour shows
+
+
 def test_a_light_that_reaches_no_visible_hit_renders_black(variant):
     """A light behind the sample, in a view of its own: no lanes, no crash."""
     from forward.deferred import DeferredRenderer

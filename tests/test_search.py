@@ -115,9 +115,10 @@ def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant
     objective, start = _objective({"base_color": (0.6, 0.3, 0.1), "metallic": 0.0, "roughness": 0.3, "clearcoat": 0.0, "sheen": 0.0})
     points = [{**start, "clearcoat": 0.0, "sheen": 0.0, "metallic": m, "roughness": r} for m, r in ((0.0, 0.3), (1.0, 0.5), (0.5, 0.85), (0.0, 0.02))]
     y, w = _projection_weights(objective)
-    for point, found in zip(points, project_points(objective, points)):
-        [zero], [one] = objective.pixels_at([{**point, "base_color": (0.0,) * 3}, {**point, "base_color": (1.0,) * 3}])
-        a = one - zero
+    # Its input, the render at base 0 and the slope, is tested against renders
+    # at 0 and 1 in test_deferred.py; here the projection of that input.
+    at_zero, slopes = objective.affine_pixels_at(points, "base_color")
+    for point, found, [zero], [a] in zip(points, project_points(objective, points), at_zero, slopes):
         expected = [np.clip(np.linalg.lstsq((w * a)[:, [c]], (w * (y - zero))[:, c], rcond=None)[0][0], 0, 1) for c in range(3)]
         np.testing.assert_allclose(found.values["base_color"], expected, rtol=1e-9, atol=1e-12)
         [shaded] = objective.pixels_at([found.values])

@@ -459,6 +459,17 @@ def _reduced(r, jac):
     return np.append(q.T @ r, np.linalg.norm(r - q @ (q.T @ r))), np.vstack([upper, np.zeros((1, jac.shape[1]))])
 
 
+def test_the_qr_reduction_keeps_loss_gradient_and_gauss_newton_matrix_with_a_held_column():
+    rng = np.random.default_rng(8)
+    jac = np.column_stack([rng.standard_normal((50, 2)), np.zeros(50), rng.standard_normal(50)])
+    r = rng.standard_normal(50)
+    along_rest, upper = _solve._QRReduced(lambda theta: (r, jac))(np.zeros(4))
+    assert along_rest @ along_rest == pytest.approx(r @ r, rel=1e-12)
+    np.testing.assert_allclose(upper.T @ along_rest, jac.T @ r, atol=1e-12)
+    np.testing.assert_allclose(upper.T @ upper, jac.T @ jac, atol=1e-12)
+    assert np.all(upper[2] == 0.0) and along_rest[2] == 0.0 and np.allclose(upper, np.triu(upper))
+
+
 def test_the_relative_offset_is_the_step_still_to_go_in_standard_errors():
     """At theta + delta of a linear problem's least-squares solution theta, the
     relative offset is |J delta| / sqrt(p) over the residuals' standard
