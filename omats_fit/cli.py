@@ -13,6 +13,7 @@ command imports what it needs (JAX, Mitsuba, scikit-image) itself, so that
 from __future__ import annotations
 
 import argparse
+import atexit
 import math
 import os
 import signal
@@ -739,15 +740,30 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default: the program's arguments) and
-    return its exit code. Run as a program (``argv`` None), an interrupted run
-    ends at once with 130, skipping the interpreter's shut-down: a library
-    stopped half-way through a call (Dr.Jit, XLA) can crash it there."""
+    return its exit code. Run as a program (``argv`` None), it ends without
+    the interpreter's shut-down (:func:`_end_program`)."""
     status = _main(sys.argv[1:] if argv is None else list(argv))
-    if status == EXIT_INTERRUPTED and argv is None:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
+    if argv is None:
+        _end_program(status)
     return status
+
+
+def _end_program(status: int) -> None:
+    """End the process with ``status``, skipping the interpreter's teardown of
+    its modules: XLA's and Dr.Jit's took 0.25-0.45 s of a 3.5 s lacquer fit.
+    What shut-down does that matters still happens: threads that are not
+    daemons finish, ``atexit`` handlers run (Ray's, for one), and the standard
+    streams are flushed; every file was closed by then. An interrupted run
+    ends at once: a library stopped half-way through a call (Dr.Jit, XLA) can
+    crash in its teardown, and in a thread's."""
+    if status != EXIT_INTERRUPTED:
+        for thread in threading.enumerate():
+            if thread is not threading.main_thread() and not thread.daemon:
+                thread.join()
+        atexit._run_exitfuncs()  # what sys.exit would run; private, but in every CPython
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
 
 
 def _main(argv: list[str]) -> int:

@@ -200,6 +200,25 @@ def test_module_runs_as_a_script():
     assert result.returncode == 0 and result.stdout.startswith("omats-fit ")
 
 
+def test_a_program_run_skips_teardown_but_not_what_shut_down_must_do(tmp_path):
+    """Run as a program the command ends with os._exit (XLA's and Dr.Jit's
+    teardown took 0.25-0.45 s), yet a thread that is not a daemon finishes,
+    atexit handlers run, and what was printed is not lost; the exit code is
+    the command's. A failing command keeps its code."""
+    code = (
+        "import atexit, sys, threading, time\nfrom pathlib import Path\nfrom omats_fit import main\n"
+        f"folder = Path({str(tmp_path)!r})\n"
+        "atexit.register(lambda: (folder / 'atexit').write_text('ran'))\n"
+        "threading.Thread(target=lambda: (time.sleep(0.3), (folder / 'thread').write_text('done'))).start()\n"
+        "print('buffered', end='')\nsys.exit(main())\n"
+    )
+    ok = subprocess.run([sys.executable, "-c", code, "--version"], capture_output=True, text=True)
+    assert ok.returncode == 0 and ok.stdout.startswith("bufferedomats-fit ")
+    assert (tmp_path / "atexit").read_text() == "ran" and (tmp_path / "thread").read_text() == "done"
+    failed = subprocess.run([sys.executable, "-c", code, "check", str(tmp_path / "absent.mat")], capture_output=True, text=True)
+    assert failed.returncode == 1 and "absent.mat: " in failed.stdout
+
+
 def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
     from omats_fit.cli import _with_command
 
