@@ -216,7 +216,7 @@ def test_a_program_run_skips_teardown_but_not_what_shut_down_must_do(tmp_path):
     assert ok.returncode == 0 and ok.stdout.startswith("bufferedomats-fit ")
     assert (tmp_path / "atexit").read_text() == "ran" and (tmp_path / "thread").read_text() == "done"
     failed = subprocess.run([sys.executable, "-c", code, "check", str(tmp_path / "absent.mat")], capture_output=True, text=True)
-    assert failed.returncode == 1 and "absent.mat: " in failed.stdout
+    assert failed.returncode == 1 and "absent.mat:1:1: error: cannot read file" in failed.stdout
 
 
 def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
