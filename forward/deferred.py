@@ -437,34 +437,39 @@ class DeferredRenderer(ViewRenderer):
         kernel launch and one transfer between them, not one each. The
         renderer's own values are left as they were; parameters a point does
         not name take them."""
-        per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
-        out = []
-        for start in range(0, len(points), per_chunk):
-            out += self._shade_points(list(points[start : start + per_chunk]))
-        return out
+        [shaded] = self._shade_points(points)
+        return [[view[k] for view in shaded] for k in range(len(points))]
 
-    def render_pixels_affine_at(self, points: Sequence[dict], name: str) -> tuple[list, list]:
-        """``(at_zero, slope)``: :meth:`render_pixels_at` of ``points`` with
-        the colour ``name`` at 0, and the change per unit of each of its
+    def render_pixels_affine_at(self, points: Sequence[dict], name: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """``(at_zero, slope)``, per view, (points, pixels, 3): the masked
+        pixels at each of ``points`` (as :meth:`render_pixels_at`) with the
+        colour ``name`` at 0, and their change per unit of each of its
         channels, for a colour that each channel of the render is affine in
         (the base colour: ``render = at_zero + slope * colour``). Both from
         one forward-mode pass, which costs less than shading the points twice."""
-        per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
-        at_zero, slope = [], []
-        for start in range(0, len(points), per_chunk):
-            zero, one = self._shade_points(list(points[start : start + per_chunk]), affine=name)
-            at_zero += zero
-            slope += one
-        return at_zero, slope
+        return self._shade_points(points, affine=name)
 
-    def _shade_points(self, points: list[dict], affine: str | None = None):
-        """Per point, per view, the masked pixels; with ``affine``, that colour
-        at 0 and the slope in it (see :meth:`render_pixels_affine_at`)."""
+    def _shade_points(self, points: Sequence[dict], affine: str | None = None) -> list[list[np.ndarray]]:
+        """Per view, (points, pixels, 3): the shaded pixels, and with
+        ``affine`` also their slope in that colour (set to 0), in chunks of
+        :data:`BATCH_LANES` lanes."""
+        per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
+        chunks = [self._shade_chunk(list(points[i : i + per_chunk]), affine) for i in range(0, len(points), per_chunk)]
+        summing, counts, backgrounds = self._compact
+        sums = np.concatenate(chunks, axis=1)  # (part, point, pixel, channel)
+        cuts = np.cumsum(counts)[:-1]
+        views = [np.split(part, cuts, axis=1) for part in sums]
+        views[0] = [v + b for v, b in zip(views[0], backgrounds)]
+        return views
+
+    def _shade_chunk(self, points: list[dict], affine: str | None) -> np.ndarray:
+        """:meth:`_shade_points` of one chunk, backgrounds left out: (parts,
+        points, pixels, 3) over every view's masked pixels."""
         bsdf, lanes = self._bsdf, self._all
         names = sorted({name for p in points for name in p} | ({affine} if affine else set()))
         saved = {name: getattr(bsdf, name) for name in names}
         if any(isinstance(v, mi.Texture) for v in saved.values()):  # a texture has no per-lane value to swap
-            return self._shade_points_one_by_one(points, saved, affine)
+            return self._shade_chunk_one_by_one(points, saved, affine)
         n_lanes, n_points = dr.width(lanes.hit), len(points)
         index = dr.arange(mi.UInt32, n_points * n_lanes)
         per_point = dr.opaque(mi.UInt32, n_lanes)  # not a literal: one kernel for any number of lanes
@@ -498,19 +503,14 @@ class DeferredRenderer(ViewRenderer):
         finally:
             for name, value in saved.items():
                 setattr(bsdf, name, value)
-        summing, counts, backgrounds = self._compact
-        n, parts = sum(counts), len(per_lane) // 3
+        summing = self._compact[0]
+        parts = len(per_lane) // 3
         # (part, channel, point, lane) in Dr.Jit's layout: each point's lanes are contiguous.
-        sums = _sum_lanes(summing, per_lane.reshape(3 * parts * n_points, n_lanes)).reshape(n, parts, 3, n_points)
-        sums = sums.transpose(1, 3, 0, 2)  # (part, point, pixel, channel)
-        cuts = np.cumsum(counts)[:-1]
-        shaded = [[v + b for v, b in zip(np.split(s, cuts), backgrounds)] for s in sums[0]]
-        if affine is None:
-            return shaded
-        return shaded, [np.split(s, cuts) for s in sums[1]]
+        sums = _sum_lanes(summing, per_lane.reshape(3 * parts * n_points, n_lanes))
+        return sums.reshape(-1, parts, 3, n_points).transpose(1, 3, 0, 2)
 
-    def _shade_points_one_by_one(self, points: list[dict], saved: dict, affine: str | None):
-        """:meth:`_shade_points` where a parameter is a texture map (it has no
+    def _shade_chunk_one_by_one(self, points: list[dict], saved: dict, affine: str | None) -> np.ndarray:
+        """:meth:`_shade_chunk` where a parameter is a texture map (it has no
         per-lane value to swap): one render per point, two with ``affine``."""
         out = []
         for value in [0.0, 1.0] if affine else [None]:
@@ -518,13 +518,11 @@ class DeferredRenderer(ViewRenderer):
             shaded = []
             for p in points:
                 self.set({**p, **colour})
-                shaded.append(self.render_pixels())
-            out.append(shaded)
+                with dr.suspend_grad():
+                    shaded.append(np.concatenate(self._pixel_values(self._shade(), background=False)))
+            out.append(np.stack(shaded))
         self.set({name: _scalar(v) for name, v in saved.items() if not isinstance(v, mi.Texture)})
-        if affine is None:
-            return out[0]
-        zero, one = out
-        return zero, [[b - a for a, b in zip(z, o)] for z, o in zip(zero, one)]
+        return np.stack(out if affine is None else [out[0], out[1] - out[0]])
 
     def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """:meth:`jacobian` of the masked pixels alone: per view, values

@@ -202,17 +202,18 @@ class Objective:
             out.append(self.pixels())
         return out
 
-    def affine_pixels_at(self, points: Sequence[dict], name: str) -> tuple[list, list]:
-        """``(at_zero, slope)``: per point, per photo, the masked pixels with
-        the colour ``name`` at 0, and their change per unit of each channel of
-        it (a colour the render is affine in, channel by channel: the base
-        colour). In one pass where the renderer can, else from renders at 0
-        and at 1."""
+    def affine_pixels_at(self, points: Sequence[dict], name: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """``(at_zero, slope)``, per photo, (points, pixels, 3): the masked
+        pixels at each of ``points`` with the colour ``name`` at 0, and their
+        change per unit of each channel of it (a colour the render is affine
+        in, channel by channel: the base colour). In one pass where the
+        renderer can, else from renders at 0 and at 1."""
         if self._compact and hasattr(self.renderer, "render_pixels_affine_at"):
             return self.renderer.render_pixels_affine_at(points, name)
         zero = self.pixels_at([{**p, name: (0.0, 0.0, 0.0)} for p in points])
         one = self.pixels_at([{**p, name: (1.0, 1.0, 1.0)} for p in points])
-        return zero, [[b - a for a, b in zip(z, o)] for z, o in zip(zero, one)]
+        at_zero = [np.stack([z[i] for z in zero]) for i in range(len(self.terms))]
+        return at_zero, [np.stack([o[i] for o in one]) - z for i, z in enumerate(at_zero)]
 
     def _pixel_jacobian(self, names) -> tuple[list[np.ndarray], list[np.ndarray]]:
         if self._compact:

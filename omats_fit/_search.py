@@ -66,10 +66,8 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
     """At each of ``points``, the best base colour (and gain, when the photos
     ask for one) for its other parameters, and its loss; the points are
     shaded together, and projected together (arrays with a leading point axis)."""
-    at_zero, slopes = objective.affine_pixels_at(points, "base_color")
-    n, photos = len(points), range(len(objective.terms))
-    zero = [np.stack([at_zero[k][i] for k in range(n)]) for i in photos]  # per photo (points, pixels, 3)
-    slope = [np.stack([slopes[k][i] for k in range(n)]) for i in photos]
+    zero, slope = objective.affine_pixels_at(points, "base_color")  # per photo (points, pixels, 3)
+    n = len(points)
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
     rows = [1.0 if fit_gain or not terms.target.fit_gain else gain for terms in objective.terms]
     A = np.concatenate([g * a for g, a in zip(rows, slope)], axis=1)

@@ -365,12 +365,13 @@ def test_the_base_colours_affine_pass_matches_renders_at_black_and_white(variant
     for a, b in zip(renderer.render_pixels(), before):
         np.testing.assert_array_equal(a, b)
     held = {k: v for k, v in VALUES.items() if not (roughness_map and k == "roughness")}
-    for point, zero, per_unit in zip(points, at_zero, slope):
+    assert [z.shape for z in at_zero] == [a.shape for a in slope] == [(len(points), m.sum(), 3) for m in masks]
+    for k, point in enumerate(points):
         renderer.set({**held, **point, "base_color": (0.0, 0.0, 0.0)})
         black = renderer.render_pixels()
         renderer.set({**held, **point, "base_color": (1.0, 1.0, 1.0)})
         white = renderer.render_pixels()
-        for z, a, b, w in zip(zero, per_unit, black, white):
+        for z, a, b, w in zip([z[k] for z in at_zero], [a[k] for a in slope], black, white):
             np.testing.assert_allclose(z, b, rtol=1e-6, atol=1e-9)
             np.testing.assert_allclose(a, w - b, rtol=1e-4, atol=1e-7)
             assert np.abs(a).max() > 0.01  # the base colour shows

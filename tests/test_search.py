@@ -118,7 +118,7 @@ def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant
     # Its input, the render at base 0 and the slope, is tested against renders
     # at 0 and 1 in test_deferred.py; here the projection of that input.
     at_zero, slopes = objective.affine_pixels_at(points, "base_color")
-    for point, found, [zero], [a] in zip(points, project_points(objective, points), at_zero, slopes):
+    for point, found, zero, a in zip(points, project_points(objective, points), at_zero[0], slopes[0]):
         expected = [np.clip(np.linalg.lstsq((w * a)[:, [c]], (w * (y - zero))[:, c], rcond=None)[0][0], 0, 1) for c in range(3)]
         np.testing.assert_allclose(found.values["base_color"], expected, rtol=1e-9, atol=1e-12)
         [shaded] = objective.pixels_at([found.values])
