@@ -216,12 +216,47 @@ def _serve() -> None:
         except (EOFError, OSError):
             return
         try:
-            _draw(jobs)
+            _draw_in_two(jobs)
             answer = None
         except Exception as exc:  # noqa: BLE001 - the command reports it
             answer = exc
         pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
         answers.flush()
+
+
+def _draw_in_two(jobs: list[tuple]) -> None:
+    """:func:`_draw`, half of the jobs in a forked copy of this process
+    (matplotlib imported already: a fork costs milliseconds) while the
+    command waits: the lacquer's loss plot and comparison then take the time
+    of one. Raises what either half raised. Without ``os.fork``, one by one."""
+    if len(jobs) < 2 or not hasattr(os, "fork"):
+        return _draw(jobs)
+    mine, theirs = jobs[: len(jobs) // 2], jobs[len(jobs) // 2 :]
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the copy: draw, answer, and end without the parent's clean-up
+        os.close(read)
+        try:
+            _draw(theirs)
+            answer = None
+        except Exception as exc:  # noqa: BLE001 - the parent raises it
+            answer = exc
+        with os.fdopen(write, "wb") as out:
+            pickle.dump(answer, out)
+        os._exit(0)
+    os.close(write)
+    try:
+        _draw(mine)
+    finally:
+        with os.fdopen(read, "rb") as answers:
+            try:
+                answer = pickle.load(answers)
+            except (EOFError, pickle.UnpicklingError):  # the copy died: its share is drawn here
+                answer = None
+                _draw(theirs)
+        os.waitpid(pid, 0)
+    if answer is not None:
+        raise answer
 
 
 def _pyplot():
