@@ -1,7 +1,8 @@
 """Deferred shading against path tracing, and against the fit before deferred
 shading (issue 7's targets), measured side by side in one run.
 
-    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--baseline-python PATH] [--repeats N] [--fits deferred,path,baseline]
+    .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--baseline-python PATH] [--repeats N]
+        [--stereo-repeats N] [--fits deferred,path,baseline]
 
 Two captures: the standard case (the bundled red lacquer: 128 x 128, three
 point lights, one photo, 5 free parameters) and a synthetic photometric-stereo
@@ -97,7 +98,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default="be7d260", help="commit of the fit before deferred shading")
     parser.add_argument("--baseline-python", default=PYTHON, help="the interpreter for the baseline's fits (default: this venv's)")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each fit of the lacquer")
+    parser.add_argument("--stereo-repeats", type=int, default=1, help="runs of each fit of the 48-photo set (13 s or more each)")
     parser.add_argument("--fits", default="deferred,path,baseline", help="which fits to run (the path tracer's take tens of minutes)")
     parser.add_argument("--time-limits", default="2,5", help="--time-limit values also run on the 48-photo set (comma-separated)")
     args = parser.parse_args(argv)
@@ -111,9 +113,9 @@ def main(argv=None) -> int:
             # (case, capture, --fit, repeats, limit of the slow fits, limit of every fit)
             cases = [
                 ("standard (lacquer, 128 px, 3 point lights, 1 photo)", ROOT / "examples" / "red_lacquer", FIVE, args.repeats, None, None),
-                ("photometric stereo (48 photos, 176 px, 1 directional light each)", stereo, FIVE, 1, BASELINE_LIMIT, None),
+                ("photometric stereo (48 photos, 176 px, 1 directional light each)", stereo, FIVE, args.stereo_repeats, BASELINE_LIMIT, None),
             ] + [
-                (f"photometric stereo, --time-limit {limit:g}", stereo, FIVE, 1, limit, limit)
+                (f"photometric stereo, --time-limit {limit:g}", stereo, FIVE, args.stereo_repeats, limit, limit)
                 for limit in (float(v) for v in args.time_limits.split(",") if v)
             ]
             rows = []

@@ -146,8 +146,10 @@ class SolveResult:
     converged : bool
         Whether the solver's own termination test passed.
     reason : str
-        ``"converged"``, ``"time limit"``, :func:`step_cap` (the phase's step
-        cap was reached first), or optimistix's message for a failed solve.
+        ``"converged"`` (optimistix's own test; ``"converged (relative
+        offset)"`` and ``"converged (stalled)"`` for ``offset`` and ``stall``),
+        ``"time limit"``, :func:`step_cap` (the phase's step cap was reached
+        first), or optimistix's message for a failed solve.
     trace : list of dict
         One ``{"time_s", "step", "loss"}`` per step: seconds since :func:`solve`
         started (the first step includes JIT compilation), the step number from 1,
