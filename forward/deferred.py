@@ -455,7 +455,7 @@ class DeferredRenderer(ViewRenderer):
         :data:`BATCH_LANES` lanes."""
         per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
         chunks = [self._shade_chunk(list(points[i : i + per_chunk]), affine) for i in range(0, len(points), per_chunk)]
-        summing, counts, backgrounds = self._compact
+        _, counts, backgrounds = self._compact
         sums = np.concatenate(chunks, axis=1)  # (part, point, pixel, channel)
         cuts = np.cumsum(counts)[:-1]
         views = [np.split(part, cuts, axis=1) for part in sums]
