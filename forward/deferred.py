@@ -46,6 +46,7 @@ import mitsuba as mi
 import numpy as np
 import scipy.sparse
 
+from ._prb_tangents import FREEZE_WARN_AFTER
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
 
@@ -222,6 +223,9 @@ class DeferredRenderer(ViewRenderer):
         #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
         self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
         self._compact = self._compact_index() if self.pixel_masks is not None else None
+        # This renderer's BSDF only: Python state of the plugin that Dr.Jit
+        # does not see (which lobes it has) cannot differ between replays.
+        self._frozen_passes = dr.freeze(_shading_passes, warn_after=FREEZE_WARN_AFTER)
 
     def set(self, values: dict) -> None:
         """Set material parameters (linear colours) in the scene whose BSDF
@@ -527,10 +531,13 @@ class DeferredRenderer(ViewRenderer):
     def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """:meth:`jacobian` of the masked pixels alone: per view, values
         (pixels, 3) and derivatives (pixels, 3, columns)."""
-        params = self.params[0]
-        tangents = self._tangents(params, names)
-        values = self.render_pixels()
-        grads = [self._tangent_pass(params, key, t, self._pixel_values) for _, key, t in tangents]
+        tangents = self._tangents(self.params[0], names)
+        # Keys of the BSDF's own parameters ("roughness"), not the scene's ("material.roughness").
+        sources = tuple((key.split(".", 1)[1], tangent) for _, key, tangent in tangents)
+        lanes = self._all
+        shaded, *derivatives = self._frozen_passes(self._bsdf, lanes.si, lanes.hit, lanes.wo, lanes.factor, sources)
+        values = self._pixel_values(shaded)
+        grads = [self._pixel_values(d, background=False) for d in derivatives]
         return values, [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
 
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
@@ -559,6 +566,40 @@ class DeferredRenderer(ViewRenderer):
         finally:
             dr.disable_grad(parameter)
             params.update()
+
+
+def _shading_passes(bsdf: mi.BSDF, si: mi.SurfaceInteraction3f, hit: mi.UInt32, wo: mi.Vector3f, factor: mi.Color3f,
+                    sources: tuple) -> list[mi.Color3f]:
+    """Per lane, ``bsdf``'s value times ``factor``, and its derivative along
+    each ``(key, tangent)`` of ``sources`` (forward mode, one tangent seeded
+    at a time), in one kernel. :class:`DeferredRenderer` freezes it
+    (``dr.freeze``): later calls replay the recorded kernel with the BSDF's
+    current values instead of tracing the BSDF's Python again for every pass
+    (about 5 of a Jacobian's 18 ms on the lacquer)."""
+    params = mi.traverse(bsdf)
+    items = []
+    for key, tangent in sources:
+        value = params[key]
+        items.append((value, type(value)(*tangent) if isinstance(tangent, tuple) else type(value)(tangent)))
+    ctx = mi.BSDFContext()
+    with dr.suspend_grad():
+        si = dr.gather(mi.SurfaceInteraction3f, si, hit)
+        outputs = [bsdf.eval(ctx, si, wo) * factor]
+    for value, _ in items:
+        dr.enable_grad(value)
+    try:
+        for value, tangent in items:
+            for other, _ in items:
+                dr.clear_grad(other)
+            dr.set_grad(value, tangent)
+            shaded = bsdf.eval(ctx, si, wo) * factor
+            dr.forward_to(shaded)
+            outputs.append(dr.grad(shaded))
+    finally:
+        for value, _ in items:
+            dr.disable_grad(value)
+    dr.eval(*outputs)
+    return outputs
 
 
 @dataclass

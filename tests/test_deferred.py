@@ -296,6 +296,38 @@ def test_masked_pixels_alone_match_the_whole_images(variant):
         assert p.shape == (mask.sum(), 3)
 
 
+def test_the_frozen_jacobian_replays_with_the_values_set_since(variant):
+    """jacobian_pixels replays a recording (dr.freeze): after set() it must
+    give what tracing every pass gives (jacobian), for every lobe's
+    parameters, to float32 rounding (one kernel for all passes rounds a few
+    lanes differently from one kernel each), and the same bits every time;
+    another set of parameters is recorded apart."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+
+    views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"))]
+    masks = [np.random.default_rng(4).random((24, 24)) < 0.4 for _ in views]
+    renderer = DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES), pixel_masks=masks, n_light_samples=16)
+    for names in (NAMES, ["base_color", "roughness"]):
+        for k, roughness in enumerate((0.3, 0.55, 0.8)):
+            renderer.set({"roughness": roughness, "clearcoat": 0.2 + 0.3 * k, "sheen_color": (0.1 + 0.1 * k, 0.5, 0.9)})
+            images, jacobians, _ = renderer.jacobian(names)
+            pixels, pixel_jacobians = renderer.jacobian_pixels(names)
+            for mask, image, jacobian, p, pj in zip(masks, images, jacobians, pixels, pixel_jacobians):
+                np.testing.assert_array_equal(p, image[mask])
+                np.testing.assert_allclose(pj, jacobian[mask], rtol=1e-6, atol=1e-6 * np.abs(jacobian).max())
+            for a, b in zip(renderer.jacobian_pixels(names)[1], pixel_jacobians):
+                np.testing.assert_array_equal(a, b)
+    # New values are replayed, not recorded again (the traced passes above,
+    # between the calls, may change how a parameter is held, and with it the
+    # recording's inputs; a fit calls only jacobian_pixels).
+    recordings = renderer._frozen_passes.n_recordings
+    for roughness in (0.2, 0.4, 0.9):
+        renderer.set({"roughness": roughness, "clearcoat": roughness / 2})
+        renderer.jacobian_pixels(NAMES)
+    assert renderer._frozen_passes.n_recordings <= recordings + 1
+
+
 def test_the_mixture_floors_alpha_as_the_plugin_does(variant):
     import forward.deferred as deferred
     from forward import omats2_bsdf
