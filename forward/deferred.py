@@ -553,8 +553,9 @@ class DeferredRenderer(ViewRenderer):
     jacobian_passes = jacobian
 
     def _tangent_pass(self, params, key: str, tangent, gather) -> list[np.ndarray]:
-        """One forward-mode pass: ``gather`` (:meth:`_images` or
-        :meth:`_pixel_values`) of the derivative along ``tangent``."""
+        """One forward-mode pass, traced: ``gather`` (:meth:`_images`) of the
+        derivative along ``tangent``. (:meth:`jacobian_pixels` replays
+        :func:`_shading_passes` instead.)"""
         parameter = params[key]
         dr.enable_grad(parameter)
         params.update()
