@@ -77,12 +77,7 @@ def _tangent_images(scene: mi.Scene, sources: tuple, spp: int, seed, state) -> l
     keys of the BSDF), equal to ``render_forward`` with that tangent alone,
     given the primal ``state`` of :func:`primal_with_state` for the same
     ``spp`` and ``seed``."""
-    params = mi.traverse(scene)
-    items = []
-    for key, tangent in sources:
-        value = params[key]
-        items.append((value, type(value)(*tangent) if isinstance(tangent, tuple) else type(value)(tangent)))
-    tangents = _Tangents(items)
+    tangents = Tangents.of(mi.traverse(scene), sources)
     integrator, sensor = scene.integrator(), scene.sensors()[0]
     film = sensor.film()
     tangents.enable()
@@ -102,7 +97,7 @@ def _tangent_images(scene: mi.Scene, sources: tuple, spp: int, seed, state) -> l
         tangents.disable()
 
 
-class _Tangents:
+class Tangents:
     """The differentiated parameters and a tangent for each; a plain object, so
     that ``dr.syntax`` does not make them loop state (its copies would not be
     the variables the BSDF reads)."""
@@ -110,6 +105,16 @@ class _Tangents:
     def __init__(self, items):
         self.items = items  # [(parameter variable, tangent)], a variable may repeat
         self.n = len(items)
+
+    @classmethod
+    def of(cls, params: mi.SceneParameters, sources: tuple) -> "Tangents":
+        """The parameters ``params[key]`` of ``sources``' ``(key, tangent)``
+        pairs, each with its tangent as an array of its type."""
+        items = []
+        for key, tangent in sources:
+            value = params[key]
+            items.append((value, type(value)(*tangent) if isinstance(tangent, tuple) else type(value)(tangent)))
+        return cls(items)
 
     def enable(self):
         for value, _ in self.items:

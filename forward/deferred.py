@@ -46,7 +46,7 @@ import mitsuba as mi
 import numpy as np
 import scipy.sparse
 
-from ._prb_tangents import FREEZE_WARN_AFTER
+from ._prb_tangents import FREEZE_WARN_AFTER, Tangents
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
 
@@ -577,28 +577,20 @@ def _shading_passes(bsdf: mi.BSDF, si: mi.SurfaceInteraction3f, hit: mi.UInt32, 
     (``dr.freeze``): later calls replay the recorded kernel with the BSDF's
     current values instead of tracing the BSDF's Python again for every pass
     (about 5 of a Jacobian's 18 ms on the lacquer)."""
-    params = mi.traverse(bsdf)
-    items = []
-    for key, tangent in sources:
-        value = params[key]
-        items.append((value, type(value)(*tangent) if isinstance(tangent, tuple) else type(value)(tangent)))
+    tangents = Tangents.of(mi.traverse(bsdf), sources)
     ctx = mi.BSDFContext()
     with dr.suspend_grad():
         si = dr.gather(mi.SurfaceInteraction3f, si, hit)
         outputs = [bsdf.eval(ctx, si, wo) * factor]
-    for value, _ in items:
-        dr.enable_grad(value)
+    tangents.enable()
     try:
-        for value, tangent in items:
-            for other, _ in items:
-                dr.clear_grad(other)
-            dr.set_grad(value, tangent)
+        for k in range(tangents.n):
+            tangents.seed(k)
             shaded = bsdf.eval(ctx, si, wo) * factor
             dr.forward_to(shaded)
             outputs.append(dr.grad(shaded))
     finally:
-        for value, _ in items:
-            dr.disable_grad(value)
+        tangents.disable()
     dr.eval(*outputs)
     return outputs
 
