@@ -355,19 +355,15 @@ def solve(
 
 class _QRReduced:
     """``jacobian_fn`` reduced by the QR decomposition of its Jacobian (see
-    :func:`solve`'s ``reduce``); remembers its last evaluation, and how many
-    residuals it had before (``n_residuals``)."""
+    :func:`solve`'s ``reduce``), remembering how many residuals it had before
+    (``n_residuals``). It keeps no evaluation: ``solve`` keeps its latest."""
 
     def __init__(self, jacobian_fn: JacobianFn):
         self.jacobian_fn = jacobian_fn
         self.n_residuals = 0
-        self._last: tuple[np.ndarray, tuple] | None = None
 
     def __call__(self, theta):
-        theta = np.asarray(theta, dtype=np.float64)
-        if self._last is not None and np.array_equal(self._last[0], theta):
-            return self._last[1]
-        r, jac = self.jacobian_fn(theta)
+        r, jac = self.jacobian_fn(np.asarray(theta, dtype=np.float64))
         r, jac = np.asarray(r, dtype=np.float64), np.asarray(jac, dtype=np.float64)
         self.n_residuals, n = r.size, jac.shape[1]
         if r.size > n:
@@ -385,9 +381,7 @@ class _QRReduced:
             q, upper = np.linalg.qr(jac)
             along = q.T @ r
             rest = float(np.linalg.norm(r - q @ along))
-        out = (np.append(along, rest), np.vstack([upper, np.zeros((1, n))]))
-        self._last = (theta.copy(), out)
-        return out
+        return np.append(along, rest), np.vstack([upper, np.zeros((1, n))])
 
 
 def relative_offset(residuals: np.ndarray, jacobian: np.ndarray, n_residuals: int) -> float:
