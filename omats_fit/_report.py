@@ -215,13 +215,19 @@ def _serve() -> None:
             jobs = pickle.load(requests)
         except (EOFError, OSError):
             return
-        try:
-            _draw_in_two(jobs)
-            answer = None
-        except Exception as exc:  # noqa: BLE001 - the command reports it
-            answer = exc
-        pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
-        answers.flush()
+        _draw_and_answer(_draw_in_two, jobs, answers)
+
+
+def _draw_and_answer(draw, jobs: list[tuple], answers) -> None:
+    """``draw(jobs)``, then None or the error it raised, pickled to ``answers``
+    (the stream that the process waiting for these pictures reads)."""
+    try:
+        draw(jobs)
+        answer = None
+    except Exception as exc:  # noqa: BLE001 - the reader raises it
+        answer = exc
+    pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
+    answers.flush()
 
 
 def _draw_in_two(jobs: list[tuple]) -> None:
@@ -236,13 +242,8 @@ def _draw_in_two(jobs: list[tuple]) -> None:
     pid = os.fork()
     if pid == 0:  # the copy: draw, answer, and end without the parent's clean-up
         os.close(read)
-        try:
-            _draw(theirs)
-            answer = None
-        except Exception as exc:  # noqa: BLE001 - the parent raises it
-            answer = exc
         with os.fdopen(write, "wb") as out:
-            pickle.dump(answer, out)
+            _draw_and_answer(_draw, theirs, out)
         os._exit(0)
     os.close(write)
     try:
