@@ -44,7 +44,6 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-import scipy.sparse
 
 from ._prb_tangents import FREEZE_WARN_AFTER, Tangents
 from .render import View, ViewRenderer, _columns, _stack_columns
@@ -406,10 +405,9 @@ class DeferredRenderer(ViewRenderer):
     # (and whole Jacobians, mostly zeros) of many large photos cost more than
     # shading them.
 
-    def _compact_index(self) -> tuple[scipy.sparse.csr_array, list[int], list[np.ndarray]]:
-        """The matrix that sums lanes into all views' masked pixels (a row
-        per pixel, a column per lane); per view, the number of those pixels
-        and their backgrounds."""
+    def _compact_index(self) -> tuple[_Segments, list[int], list[np.ndarray]]:
+        """Where the lanes of all views' masked pixels lie; per view, the
+        number of those pixels and their backgrounds."""
         compact = np.full(self._all.n_pixels, -1, np.int64)
         counts, backgrounds, start = [], [], 0
         for lanes, mask in zip(self.lanes, self.pixel_masks):
@@ -419,19 +417,21 @@ class DeferredRenderer(ViewRenderer):
             backgrounds.append(lanes.background.reshape(-1, 3)[flat])
             start += lanes.n_pixels
         lane_index = compact[np.asarray(self._all.pixel)]
-        return _summing_matrix(lane_index, sum(counts)), counts, backgrounds
+        return _Segments.of(lane_index, sum(counts)), counts, backgrounds
 
-    def _pixel_values(self, per_lane: mi.Color3f, background: bool = True) -> list[np.ndarray]:
-        summing, counts, backgrounds = self._compact
-        sums = _sum_lanes(summing, np.array(per_lane, dtype=np.float64))
-        out = np.split(sums, np.cumsum(counts)[:-1])
-        return [v + b for v, b in zip(out, backgrounds)] if background else out
+    def _pixel_values(self, *per_lane: mi.Color3f, background: bool = True) -> list[list[np.ndarray]]:
+        """Per array of ``per_lane``, per view, its masked pixels' sums (pixels, 3)."""
+        segments, counts, backgrounds = self._compact
+        cuts = np.cumsum(counts)[:-1]
+        out = [np.split(sums[0], cuts) for sums in _sum_lanes(segments, per_lane)]
+        return [[v + b for v, b in zip(views, backgrounds)] for views in out] if background else out
 
     def render_pixels(self) -> list[np.ndarray]:
         """Per view, the values of the pixels of its mask (row-major order),
         (pixels, 3); needs ``pixel_masks``."""
         with dr.suspend_grad():
-            return self._pixel_values(self._shade())
+            [views] = self._pixel_values(self._shade())
+            return views
 
     def render_pixels_at(self, points: Sequence[dict]) -> list[list[np.ndarray]]:
         """:meth:`render_pixels` at each of ``points`` (values as :meth:`set`
@@ -460,15 +460,15 @@ class DeferredRenderer(ViewRenderer):
         per_chunk = max(1, BATCH_LANES // max(dr.width(self._all.hit), 1))
         chunks = [self._shade_chunk(list(points[i : i + per_chunk]), affine) for i in range(0, len(points), per_chunk)]
         _, counts, backgrounds = self._compact
-        sums = np.concatenate(chunks, axis=1)  # (part, point, pixel, channel)
-        cuts = np.cumsum(counts)[:-1]
-        views = [np.split(part, cuts, axis=1) for part in sums]
-        views[0] = [v + b for v, b in zip(views[0], backgrounds)]
+        parts = [np.concatenate(part) if len(chunks) > 1 else part[0] for part in zip(*chunks)]  # (point, pixel, channel)
+        views = [np.split(part, np.cumsum(counts)[:-1], axis=1) for part in parts]
+        for view, background in zip(views[0], backgrounds):
+            view += background  # in place: the sums are this call's own
         return views
 
-    def _shade_chunk(self, points: list[dict], affine: str | None) -> np.ndarray:
-        """:meth:`_shade_points` of one chunk, backgrounds left out: (parts,
-        points, pixels, 3) over every view's masked pixels."""
+    def _shade_chunk(self, points: list[dict], affine: str | None) -> list[np.ndarray]:
+        """:meth:`_shade_points` of one chunk, backgrounds left out: per part,
+        (points, pixels, 3) over every view's masked pixels."""
         bsdf, lanes = self._bsdf, self._all
         names = sorted({name for p in points for name in p} | ({affine} if affine else set()))
         saved = {name: getattr(bsdf, name) for name in names}
@@ -502,18 +502,12 @@ class DeferredRenderer(ViewRenderer):
                 value = bsdf.eval(mi.BSDFContext(), si, wo) * factor
                 dr.forward_to(value)
                 per_lane = [dr.detach(value), dr.grad(value)]
-                dr.eval(*per_lane)  # one kernel for both
-            per_lane = np.concatenate([np.array(v, dtype=np.float64) for v in per_lane])
+            return _sum_lanes(self._compact[0], per_lane, n_points)  # each point's lanes are contiguous
         finally:
             for name, value in saved.items():
                 setattr(bsdf, name, value)
-        summing = self._compact[0]
-        parts = len(per_lane) // 3
-        # (part, channel, point, lane) in Dr.Jit's layout: each point's lanes are contiguous.
-        sums = _sum_lanes(summing, per_lane.reshape(3 * parts * n_points, n_lanes))
-        return sums.reshape(-1, parts, 3, n_points).transpose(1, 3, 0, 2)
 
-    def _shade_chunk_one_by_one(self, points: list[dict], saved: dict, affine: str | None) -> np.ndarray:
+    def _shade_chunk_one_by_one(self, points: list[dict], saved: dict, affine: str | None) -> list[np.ndarray]:
         """:meth:`_shade_chunk` where a parameter is a texture map (it has no
         per-lane value to swap): one render per point, two with ``affine``."""
         out = []
@@ -523,10 +517,11 @@ class DeferredRenderer(ViewRenderer):
             for p in points:
                 self.set({**p, **colour})
                 with dr.suspend_grad():
-                    shaded.append(np.concatenate(self._pixel_values(self._shade(), background=False)))
+                    [views] = self._pixel_values(self._shade(), background=False)
+                    shaded.append(np.concatenate(views))
             out.append(np.stack(shaded))
         self.set({name: _scalar(v) for name, v in saved.items() if not isinstance(v, mi.Texture)})
-        return np.stack(out if affine is None else [out[0], out[1] - out[0]])
+        return out if affine is None else [out[0], out[1] - out[0]]
 
     def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """:meth:`jacobian` of the masked pixels alone: per view, values
@@ -536,8 +531,8 @@ class DeferredRenderer(ViewRenderer):
         sources = tuple((key.split(".", 1)[1], tangent) for _, key, tangent in tangents)
         lanes = self._all
         shaded, *derivatives = self._frozen_passes(self._bsdf, lanes.si, lanes.hit, lanes.wo, lanes.factor, sources)
-        values = self._pixel_values(shaded)
-        grads = [self._pixel_values(d, background=False) for d in derivatives]
+        [values] = self._pixel_values(shaded)
+        grads = self._pixel_values(*derivatives, background=False)
         return values, [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
 
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
@@ -611,7 +606,7 @@ def _merge(views: list[_Lanes]) -> _Merged:
     parts = [(part, offset) for v, offset in zip(views, np.cumsum([0] + [v.n_pixels for v in views])) for part in v.parts]
     if len(parts) == 1:
         p = parts[0][0]
-        return _Merged(p.si, p.hit, p.wo, p.factor, p.pixel, views[0].n_pixels)
+        return _by_pixel(_Merged(p.si, p.hit, p.wo, p.factor, p.pixel, views[0].n_pixels))
     unique, offsets, start = [], {}, 0
     for part, _ in parts:
         if id(part.si) not in offsets:
@@ -627,7 +622,20 @@ def _merge(views: list[_Lanes]) -> _Merged:
         n_pixels=int(sum(v.n_pixels for v in views)),
     )
     dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)
-    return merged
+    return _by_pixel(merged)
+
+
+def _by_pixel(lanes: _Merged) -> _Merged:
+    """``lanes`` reordered by pixel, each pixel's in their order before: a
+    pixel's lanes are then contiguous, for :func:`_sum_lanes`."""
+    order = np.argsort(np.asarray(lanes.pixel), kind="stable").astype(np.uint32)
+    if np.array_equal(order, np.arange(order.size)):
+        return lanes
+    order = mi.UInt32(order)
+    out = _Merged(lanes.si, dr.gather(mi.UInt32, lanes.hit, order), dr.gather(mi.Vector3f, lanes.wo, order),
+                  dr.gather(mi.Color3f, lanes.factor, order), dr.gather(mi.UInt32, lanes.pixel, order), lanes.n_pixels)
+    dr.eval(out.hit, out.wo, out.factor, out.pixel)
+    return out
 
 
 def _concat_struct(items: list, cls):
@@ -743,19 +751,48 @@ def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray
     return _bincount(np.asarray(pixel), _numpy(value), n_pixels)
 
 
-def _summing_matrix(index: np.ndarray, n: int) -> scipy.sparse.csr_array:
-    """The (n, lanes) matrix of ones that sums each lane into pixel
-    ``index[lane]`` (lanes with index -1 into none). A CSR product adds each
-    row's lanes in lane order: deterministic, as Dr.Jit's atomic sums are not."""
-    lanes = np.flatnonzero(index >= 0)
-    return scipy.sparse.csr_array((np.ones(lanes.size), (index[lanes], lanes)), shape=(n, index.size))
+@dataclass(frozen=True)
+class _Segments:
+    """Where each of ``n`` pixels' lanes lie among lanes ordered by pixel
+    (:func:`_by_pixel`): from ``starts``, ``counts`` of them."""
+
+    starts: mi.UInt32
+    counts: mi.UInt32
+    n: int
+
+    @classmethod
+    def of(cls, index: np.ndarray, n: int) -> "_Segments":
+        """From each lane's pixel ``index`` in ``range(n)``, contiguous per pixel."""
+        pixels, starts, counts = np.unique(index, return_index=True, return_counts=True)
+        if pixels.size and (pixels[0] < 0 or np.any(np.diff(starts) != counts[:-1])):
+            raise ValueError("_Segments.of(): lanes outside the pixels, or not in pixel order")
+        first, count = np.zeros(n, np.uint32), np.zeros(n, np.uint32)
+        first[pixels], count[pixels] = starts, counts
+        return cls(mi.UInt32(first), mi.UInt32(count), n)
 
 
-def _sum_lanes(summing: scipy.sparse.csr_array, rows: np.ndarray) -> np.ndarray:
-    """``summing`` applied to each row of ``rows`` (k, lanes), as columns
-    (pixels, k). One product with a C-order copy of their transpose (what
-    scipy wants): a quarter faster than one product per row, copy included."""
-    return summing @ np.ascontiguousarray(rows.T)
+def _sum_lanes(segments: _Segments, per_lane: Sequence[mi.Color3f], rows: int = 1) -> list[np.ndarray]:
+    """Each of ``per_lane`` (``rows`` copies of the lanes, one after another)
+    summed into its pixels, (rows, pixels, 3) in float64. One Dr.Jit
+    kernel, each pixel's lanes added in lane order by one thread:
+    deterministic, as Dr.Jit's atomic scatters are not, and the lanes never
+    travel to NumPy (a fifth of the time of a sparse product there)."""
+    dr.eval(*per_lane)  # one kernel for all of them, before the sums read them
+    n, n_lanes = segments.n, dr.width(per_lane[0]) // rows
+    # Opaque sizes: one kernel for any number of pixels, lanes and rows.
+    out = dr.arange(mi.UInt32, rows * n)
+    row = out // dr.opaque(mi.UInt32, n)
+    pixel = out - row * dr.opaque(mi.UInt32, n)
+    lane = row * dr.opaque(mi.UInt32, n_lanes) + dr.gather(mi.UInt32, segments.starts, pixel)
+    end = lane + dr.gather(mi.UInt32, segments.counts, pixel)
+
+    def add(lane, *totals):
+        return (lane + 1, *(t + mi.Color3d(dr.gather(mi.Color3f, v, lane)) for t, v in zip(totals, per_lane)))
+
+    _, *totals = dr.while_loop((lane, *[mi.Color3d(0.0) for _ in per_lane]), lambda lane, *_: lane < end, add)
+    flat = [dr.ravel(t, order="F") for t in totals]  # (pixel, channel) order
+    dr.eval(*flat)
+    return [f.numpy().reshape(rows, n, 3) for f in flat]
 
 
 def _bincount(index: np.ndarray, value: np.ndarray, n: int) -> np.ndarray:

@@ -107,7 +107,11 @@ class PhotoTerms:
         z = np.multiply(pixels, gain, dtype=np.float64)
         np.maximum(z, 0.0, out=z)
         z /= self.tau
-        np.log1p(z, out=z)
+        # log1p(z) as log(1 + z): NumPy vectorises log and not log1p (2.5x
+        # here), and a residual, a difference of logs, sees the absolute
+        # error (1e-16), not the relative one.
+        z += 1.0
+        np.log(z, out=z)
         if not self.censored:
             z -= self.goal
             z *= self.scale

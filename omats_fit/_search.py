@@ -70,26 +70,37 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
     n = len(points)
     fit_gain = objective.packing.fit_gain and all(t.fit_gain for t in objective.targets)
     rows = [1.0 if fit_gain or not terms.target.fit_gain else gain for terms in objective.terms]
-    A = np.concatenate([g * a for g, a in zip(rows, slope)], axis=1)
-    B = np.concatenate([g * b for g, b in zip(rows, zero)], axis=1)
+    A, B = _joined(rows, slope), _joined(rows, zero)
     Y, W = _projection_weights(objective)
+    AW = A * (W * W)
     if fit_gain:
-        solved = [_solve_with_gain(a, b, Y, W) for a, b in zip(A, B)]
-        base, gains = np.array([b for b, _ in solved]), np.array([g for _, g in solved])
+        base, gains = _solve_with_gain(A, B, AW, Y, W)
     else:
-        base = np.clip(np.sum(W**2 * A * (Y - B), axis=1) / np.maximum(np.sum(W**2 * A**2, axis=1), 1e-300), 0.0, 1.0)
+        # Weighted least squares per point and channel: sum(W^2 A (Y - B)) / sum(W^2 A^2).
+        toward = np.einsum("pic,ic->pc", AW, Y) - np.einsum("pic,pic->pc", AW, B)
+        base = np.clip(toward / np.maximum(np.einsum("pic,pic->pc", AW, A), 1e-300), 0.0, 1.0)
         gains = np.full(n, float(gain))
     # The exact loss of each projected colour, as Objective.pixel_residuals
     # computes it, for all points at once.
     losses = np.zeros(n)
     for terms, a, b in zip(objective.terms, slope, zero):
         g = gains[:, None, None] if terms.target.fit_gain else 1.0
-        r = terms.pixel_residual(a * base[:, None, :] + b, g)
+        x = a * base[:, None, :]
+        x += b
+        r = terms.pixel_residual(x, g)
         losses += 0.5 * np.einsum("pij,pij->p", r, r)
     return [
         Candidate({**p, "base_color": tuple(float(c) for c in colour)}, float(g), float(loss))
         for p, colour, g, loss in zip(points, base, gains, losses)
     ]
+
+
+def _joined(gains: list[float], per_photo: list[np.ndarray]) -> np.ndarray:
+    """The photos' (points, pixels, 3) arrays side by side along the pixels,
+    each times its gain (one photo at gain 1: itself, not a copy)."""
+    if len(per_photo) == 1 and gains[0] == 1.0:
+        return per_photo[0]
+    return np.concatenate([g * a for g, a in zip(gains, per_photo)], axis=1)
 
 
 def _projection_weights(objective: Objective) -> tuple[np.ndarray, np.ndarray]:
@@ -103,19 +114,26 @@ def _projection_weights(objective: Objective) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ys), np.concatenate(ws)
 
 
-def _solve_with_gain(A, B, Y, W) -> tuple[np.ndarray, float]:
-    """``Y ~ g (A b + B)`` per channel, in ``u = g b`` and ``g``: linear."""
-    n = A.shape[0]
-    M = np.zeros((3 * n, 4))
+def _solve_with_gain(A, B, AW, Y, W) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, ``Y ~ g (A b + B)`` per channel, in ``u = g b`` and ``g``:
+    linear. Its normal equations (4 x 4 per point, ``AW = A W^2``), solved
+    together; ``(base colours, gains)``."""
+    BW = B * (W * W)
+    normal = np.zeros((A.shape[0], 4, 4))
+    right = np.zeros((A.shape[0], 4))
     for c in range(3):
-        M[c * n : (c + 1) * n, c] = A[:, c] * W[:, c]
-        M[c * n : (c + 1) * n, 3] = B[:, c] * W[:, c]
-    y = (Y * W).T.ravel()
-    x, *_ = np.linalg.lstsq(M, y, rcond=None)
-    gain = max(float(x[3]), MIN_GAIN)
-    if x[3] <= MIN_GAIN:  # no specular term to fix the gain: take the brightest colour as 1
-        gain = max(float(np.max(x[:3])), MIN_GAIN)
-    return np.clip(x[:3] / gain, 0.0, 1.0), gain
+        normal[:, c, c] = np.einsum("pi,pi->p", AW[:, :, c], A[:, :, c])
+        normal[:, c, 3] = normal[:, 3, c] = np.einsum("pi,pi->p", AW[:, :, c], B[:, :, c])
+        right[:, c] = AW[:, :, c] @ Y[:, c]
+    normal[:, 3, 3] = np.einsum("pic,pic->p", BW, B)
+    right[:, 3] = np.einsum("pic,ic->p", BW, Y)
+    # The pseudo-inverse: a channel that the base colour does not reach
+    # (zero column) gets 0, as least squares gives it.
+    x = np.einsum("pij,pj->pi", np.linalg.pinv(normal, rcond=1e-12, hermitian=True), right)
+    gains = np.maximum(x[:, 3], MIN_GAIN)
+    flat = x[:, 3] <= MIN_GAIN  # no specular term to fix the gain: take the brightest colour as 1
+    gains[flat] = np.maximum(np.max(x[flat, :3], axis=1), MIN_GAIN)
+    return np.clip(x[:, :3] / gains[:, None], 0.0, 1.0), gains
 
 
 def grid_search(

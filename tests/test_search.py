@@ -124,3 +124,34 @@ def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant
         [shaded] = objective.pixels_at([found.values])
         assert found.loss == pytest.approx(loss_of(objective.pixel_residuals(shaded, found.gain)), rel=1e-5)
     assert project_points(objective, points)[0].loss < 1e-5  # the truth's point
+
+
+@pytest.mark.parametrize("case", ["general", "a channel out of reach", "no specular term"])
+def test_the_gain_projection_is_each_points_least_squares(case):
+    """_solve_with_gain solves every point's 4 x 4 normal equations at once:
+    each answer must be that point's least-squares ``Y ~ g (A b + B)`` (in
+    ``u = g b`` and ``g``), as lstsq gives it on the point's own rows."""
+    from omats_fit._search import MIN_GAIN, _solve_with_gain
+
+    rng = np.random.default_rng(7)
+    points, pixels = 5, 300
+    A, B = rng.uniform(0.0, 1.0, (points, pixels, 3)), rng.uniform(0.0, 0.3, (points, pixels, 3))
+    if case == "a channel out of reach":
+        A[:, :, 1] = 0.0
+    if case == "no specular term":
+        B[:] = 0.0
+    truth = rng.uniform(0.1, 0.9, (points, 3))
+    Y = 2.0 * (A[0] * truth[0] + B[0]) * rng.uniform(0.95, 1.05, (pixels, 3))
+    W = rng.uniform(0.5, 2.0, (pixels, 3))
+    base, gains = _solve_with_gain(A, B, A * W * W, Y, W)
+    for p in range(points):
+        M = np.zeros((3 * pixels, 4))
+        for c in range(3):
+            M[c * pixels : (c + 1) * pixels, c] = A[p, :, c] * W[:, c]
+            M[c * pixels : (c + 1) * pixels, 3] = B[p, :, c] * W[:, c]
+        x = np.linalg.lstsq(M, (Y * W).T.ravel(), rcond=None)[0]
+        gain = x[3] if x[3] > MIN_GAIN else max(np.max(x[:3]), MIN_GAIN)
+        assert gains[p] == pytest.approx(gain, rel=1e-8)
+        np.testing.assert_allclose(base[p], np.clip(x[:3] / gain, 0.0, 1.0), rtol=1e-8, atol=1e-12)
+    if case == "general":
+        assert gains[0] == pytest.approx(2.0, rel=0.05)  # the point that made the photo
