@@ -637,10 +637,11 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         return renderer, subset, time.perf_counter() - started
 
     # The solve's step depends only on the parameter count, known already:
-    # compiled while the search renders, it is ready when the search ends.
+    # compiled while the search renders (if no caller started it sooner), it
+    # is ready when the search ends.
     fit_gain = any(t.fit_gain for t in targets)
-    n_params = sum(Packing([n for n in FIT_NAMES if n in start], fit_gain).sizes) + fit_gain
-    compiling = _compile_in_background(options.solver, n_params)
+    n_params = parameter_count(options, fit_gain)
+    compiling = start_compiling(options, fit_gain)
     # One ray per pixel, and a coarser quadrature, are enough to rank the basins.
     renderer, subset, build_s = stage(subsample(targets, search_pixels(targets)), start, 1, SEARCH_LIGHT_SAMPLES)
     run = _Run(renderer, subset, options, progress, log, build_s)
@@ -697,18 +698,39 @@ def _pixels(targets: Sequence[Target]) -> int:
     return sum(int(np.count_nonzero(t.weight)) for t in targets)
 
 
-def _compile_in_background(solver: str, n_params: int) -> threading.Thread:
-    """A started thread compiling the solver's step (see ``_solve.warm_up``).
-    Not a daemon: a fit the time limit ends before the compile does must not
-    let the interpreter shut down under XLA's compiler (an abort, exit 134)."""
-    target = (lambda: None) if solver == "adam" else (lambda: warm_up(solver, SOLVER_RTOL, SOLVER_ATOL, n_params))
-    thread = threading.Thread(target=target, name="omats-fit compile", daemon=False)
-    thread.start()
-    return thread
+def parameter_count(options: FitOptions, fit_gain: bool) -> int:
+    """The length of the solver's parameter vector: every parameter the fit
+    may free (the held ones keep zero columns), and the gain with ``fit_gain``."""
+    _, _, start, _ = plan(options)
+    return sum(Packing([n for n in FIT_NAMES if n in start], fit_gain).sizes) + fit_gain
+
+
+#: The compiles started in this process, by (solver, parameter count).
+_COMPILING: dict[tuple[str, int], threading.Thread] = {}
+
+
+def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
+    """The thread compiling the solver's step (see ``_solve.warm_up``) for a
+    fit with ``options`` of photos with (``fit_gain``) or without an unknown
+    exposure, unless one for its shape is under way. A caller that knows
+    these before it reads the photos (:func:`fit_capture`, the command line)
+    starts it then, and the fit finds it done or under way: on two cores
+    its 0.24 s no longer share the search's. Not a daemon: a fit the time
+    limit ends before the compile does must not let the interpreter shut down
+    under XLA's compiler (an abort, exit 134)."""
+    n_params = parameter_count(options, fit_gain)
+    key = (options.solver, n_params)
+    if key not in _COMPILING or not _COMPILING[key].is_alive():  # once compiled, a new one returns at once
+        solver = options.solver
+        target = (lambda: None) if solver == "adam" else (lambda: warm_up(solver, SOLVER_RTOL, SOLVER_ATOL, n_params))
+        _COMPILING[key] = threading.Thread(target=target, name="omats-fit compile", daemon=False)
+        _COMPILING[key].start()
+    return _COMPILING[key]
 
 
 def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int = DEFAULT_RESOLUTION, progress=None):
     """Fit a Common material to a capture's photos. Returns ``(result, targets)``."""
+    start_compiling(options, any(photo.exposure == "fit" for photo in capture.photos))  # while the photos are read
     targets = photo_targets(capture, resolution=resolution)
     return fit_targets(capture.sample, targets, options, progress), targets
 

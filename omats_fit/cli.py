@@ -315,13 +315,13 @@ def _load_scenes(capture) -> None:
 def _fit(args: argparse.Namespace, capture):
     """Returns ``(type, result, targets, material to write)``."""
     from ._convert import omats1_from_omats2
-    from ._fit import FitOptions, fit_targets
+    from ._fit import fit_targets
     from ._illuminant import fit_illuminant, looks_emissive
     from ._targets import photo_targets
 
     targets = photo_targets(capture, resolution=args.resolution)
     _INTERRUPTS.check()
-    options = FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
+    options = _fit_options(args)
     kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
     _INTERRUPTS.check()
     if kind == "illuminant":
@@ -332,6 +332,12 @@ def _fit(args: argparse.Namespace, capture):
     with _Progress(args.quiet) as progress:
         result = fit_targets(capture.sample, targets, options, progress)
     return kind, result, targets, omats1_from_omats2(result.material)
+
+
+def _fit_options(args: argparse.Namespace):
+    from ._fit import FitOptions
+
+    return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
 
 
 def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, **extra) -> list[Path]:
@@ -395,6 +401,10 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     capture = load_capture(args.photos)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
+    if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read
+        from ._fit import start_compiling
+
+        start_compiling(_fit_options(args), any(photo.exposure == "fit" for photo in capture.photos))
     _load_scenes(capture)
     _INTERRUPTS.check()
     with _stage("the fit failed"):
