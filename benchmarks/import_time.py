@@ -42,9 +42,9 @@ MODULES = [
 #: problem, as a fit's first. With empty caches it traces the step (importing
 #: optimistix) and XLA compiles it; with an earlier run's it loads both.
 FIRST_SOLVE = (
-    # scipy.sparse as in a fit (deferred shading imports it); the scipy.linalg
-    # that JAX's LAPACK imports at the first solve is counted, as in a fit.
-    "import numpy as np, scipy.sparse\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
+    # The LAPACK bindings that JAX's CPU kernels load at the first solve are
+    # counted, as in a fit (without the rest of scipy.linalg: _solve).
+    "import numpy as np\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
     "_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(7), max_steps=1, reduce=True)",
 )
 FIRST_SOLVES = ("first solve, caches empty (its step traced and compiled)", "first solve, with an earlier run's caches")

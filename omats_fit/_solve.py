@@ -28,7 +28,10 @@ tolerances of the solvers are meaningless in float32.
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import importlib.util
 import os
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -61,6 +64,32 @@ def _use_compilation_cache() -> None:
 
 
 _use_compilation_cache()
+
+
+def _load_lapack_alone() -> None:
+    """Import ``scipy.linalg.cython_blas`` and ``cython_lapack`` without
+    ``scipy.linalg``'s ``__init__``. jaxlib's CPU kernels take their BLAS and
+    LAPACK functions from those two modules, at a process's first solve; importing it the usual way runs
+    all of scipy.linalg first (0.22 s of a 2.5 s command, holding the GIL
+    that the search beside it needs), and nothing else in a fit uses
+    scipy.linalg. A bare module with the package's path stands in for the
+    package while its submodule loads, and is then removed, so that a later
+    ``import scipy.linalg`` imports the real one. Where anything fails,
+    jaxlib imports it as usual."""
+    if "scipy.linalg" in sys.modules:
+        return
+    try:
+        sys.modules["scipy.linalg"] = importlib.util.module_from_spec(importlib.util.find_spec("scipy.linalg"))
+        try:
+            for name in ("cython_blas", "cython_lapack"):
+                importlib.import_module(f"scipy.linalg.{name}")
+        finally:
+            del sys.modules["scipy.linalg"]
+    except Exception:  # noqa: BLE001 - only a start-up shortcut
+        pass
+
+
+_load_lapack_alone()
 
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 

@@ -578,3 +578,32 @@ def test_a_failed_step_says_what_optimistix_says():
     assert not result.converged
     assert "received non-finite (NaN or inf) input" in result.reason  # lineax's, through optimistix
     assert np.isfinite(result.loss) and result.loss == min(loss for _, loss in box.evaluated)
+
+
+def test_a_solve_loads_lapack_without_the_rest_of_scipy_linalg(tmp_path):
+    """jaxlib's CPU kernels need only scipy.linalg's BLAS and LAPACK bindings;
+    _solve loads them alone (scipy.linalg itself costs 0.22 s of a command).
+    In a fresh process, a solve must work without scipy.linalg imported, and
+    scipy.linalg must import whole afterwards, bindings included."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = """
+import sys
+import numpy as np
+from omats_fit import _solve
+rows = np.vstack([np.eye(3), np.ones((1, 3))])
+truth = np.array([1.0, 2.0, 3.0])
+result = _solve.solve(lambda t: (rows @ (t - truth), rows), np.zeros(3), max_steps=20, reduce=True)
+np.testing.assert_allclose(result.theta, truth, atol=1e-5)
+assert "scipy.linalg" not in sys.modules and "scipy.linalg.cython_lapack" in sys.modules
+import scipy.linalg
+from scipy.linalg import cython_lapack, cython_blas
+assert scipy.linalg.qr(np.eye(2))[0].shape == (2, 2) and "dgeqrf" in cython_lapack.__pyx_capi__
+print("OK")
+"""
+    root = Path(__file__).resolve().parent.parent
+    env = {**__import__("os").environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path)}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=root, env=env, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip().endswith("OK"), done.stderr[-2000:]
