@@ -19,12 +19,14 @@ from forward.deferred import DELTA_LIGHTS
 
 from ._targets import Target
 
-#: Pixels the grid search compares: enough to rank the basins ...
-SEARCH_PIXELS = 6_000
+#: Pixels the grid search compares: enough to rank the basins (the round
+#: trips' error tables came out the same at 3,000 as at 6,000, which took
+#: twice the search's time) ...
+SEARCH_PIXELS = 3_000
 #: ... unless they would make more lanes (pixel x light direction) than this:
 #: a pixel under an environment is SEARCH_LIGHT_SAMPLES lanes, one under a
 #: point light one; but never fewer than MIN_SEARCH_PIXELS pixels.
-SEARCH_LANES, MIN_SEARCH_PIXELS = 18_000, 1_000
+SEARCH_LANES, MIN_SEARCH_PIXELS = 9_000, 1_000
 #: Pixels the local solve compares.
 SOLVE_PIXELS = 50_000
 #: Directions per pixel of area and environment lights in the search (the
