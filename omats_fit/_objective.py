@@ -247,11 +247,15 @@ class Objective:
         for p, x, jac, g in zip(self.terms, pixels, jacobians, self._gains(gain)):
             r, slope = p.pixel_residual_and_slope(x, g)
             rs.append(r.ravel())
-            block = np.zeros((r.size, sum(self.packing.sizes)))
-            block[:, columns] = (g * jac * slope[:, :, None]).reshape(-1, jac.shape[-1])
-            if self.packing.fit_gain:  # d(g x)/dg = x, for the photos that share the gain
-                column = (x * slope).ravel() if p.target.fit_gain else np.zeros(block.shape[0])
-                block = np.column_stack([block, column])
-            blocks.append(block * d)
-        self._last = (key, (np.concatenate(rs), np.concatenate(blocks)))
-        return self._last[1]
+            # d(residual)/d(theta): the residual's slope, times the gain, times
+            # the render's derivative, times d(value)/d(theta); in one pass.
+            scaled = jac.reshape(r.size, -1) * (g * slope).reshape(-1, 1)
+            scaled *= d[columns]
+            block = np.zeros((r.size, d.size))
+            block[:, columns] = scaled
+            if self.packing.fit_gain and p.target.fit_gain:  # d(g x)/dg = x, for the photos that share the gain
+                block[:, -1] = (x * slope).ravel() * d[-1]
+            blocks.append(block)
+        both = (rs[0], blocks[0]) if len(rs) == 1 else (np.concatenate(rs), np.concatenate(blocks))
+        self._last = (key, both)
+        return both
