@@ -47,7 +47,7 @@ from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
 from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
-from ._solve import sandwich_uncertainty, solve, warm_up
+from ._solve import one_blas_thread, sandwich_uncertainty, solve, warm_up
 from ._steps import is_ready
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 from ._verdict import traded_pairs, verdict
@@ -622,6 +622,7 @@ def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict, su
     return ViewRenderer(sample, views, omats2_bsdf(values), max_depth=4 if sample.interreflection else 2)
 
 
+@one_blas_thread()
 def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOptions(), progress: Callable | None = None) -> FitResult:
     """Fit a Common OMATS2 material to ``targets``; see the module docstring."""
     free, lobes, start, left_out = plan(options)

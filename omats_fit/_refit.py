@@ -434,18 +434,19 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     views' gain) on every view from ``values``, the environment quadrature
     drawn at ``values``. Returns ``(values, loss, steps)``."""
     from ._fit import RELATIVE_OFFSET, SOLVER_ATOL, SOLVER_RTOL, STALL
-    from ._solve import solve
+    from ._solve import one_blas_thread, solve
 
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
     objective = _objective(renderer, targets, values, free)
     renderer.set(values)
     gain, _ = best_gain(objective, renderer.render())
     callback = None if progress is None else (lambda step, loss, theta: progress("refine", step, loss))
-    result = solve(
-        objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
-        atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
-        reduce=True, offset=RELATIVE_OFFSET,  # reduced: the same steps; one small compiled step serves every rig and material
-    )
+    with one_blas_thread():
+        result = solve(
+            objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
+            atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
+            reduce=True, offset=RELATIVE_OFFSET,  # reduced: the same steps; one small compiled step serves every rig and material
+        )
     fitted, _ = objective.packing.unpack(result.theta)
     fitted = {k: v for k, v in fitted.items() if k in objective.free}  # held ones keep their exact values
     return {**values, **fitted}, result.loss, result.steps

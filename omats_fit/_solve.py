@@ -27,7 +27,9 @@ tolerances of the solvers are meaningless in float32.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import importlib
 import importlib.util
 import os
@@ -39,6 +41,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import threadpoolctl
 
 from ._constants import SOLVER_NAMES
 from ._steps import is_ready, steps_for
@@ -90,6 +93,25 @@ def _load_lapack_alone() -> None:
 
 
 _load_lapack_alone()
+
+
+@functools.cache
+def _blas_libraries() -> threadpoolctl.ThreadpoolController:
+    """The BLAS libraries loaded (NumPy's OpenBLAS, SciPy's), found once (7 ms)."""
+    return threadpoolctl.ThreadpoolController()
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """Within it (or a function it decorates), BLAS runs in one thread. A
+    fit's BLAS work is small (a QR of 30,000 x 9 per step: faster in one
+    thread than in two), and OpenBLAS's idle threads spin for a while after
+    each call: on two cores they took the cores from the Dr.Jit kernels that
+    follow, and the lacquer's 8 solver steps took 0.24 s instead of 0.11 s
+    (the fit 0.70 s instead of 0.50 s: ``OPENBLAS_NUM_THREADS=1``, 3 runs each,
+    *ad hoc*)."""
+    with _blas_libraries().limit(limits=1, user_api="blas"):
+        yield
 
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 

@@ -528,3 +528,27 @@ def test_the_silhouette_is_eroded_as_scikit_image_erodes_it():
     assert eroded(full).all()
     full[2, 3] = False
     assert eroded(full).sum() == full.size - 5
+
+
+def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
+    """OpenBLAS's idle threads spin after each call and took the cores from
+    the Dr.Jit kernels between solver steps: every solve of a fit and of a
+    conversion must run with one BLAS thread."""
+    import threadpoolctl
+
+    from omats_fit import _fit, _refit, _solve
+    from omats_fit._capture import load_capture
+    from omats_fit._matfile import parse_material
+
+    seen, real = [], _solve.solve
+
+    def spying(*args, **kwargs):
+        seen.append({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(_fit, "solve", spying)
+    monkeypatch.setattr(_solve, "solve", spying)  # refine imports it when it runs
+    _fit.fit_capture(load_capture(lacquer[0]), _fit.FitOptions(fit=("base_color", "roughness")))
+    fits = len(seen)
+    _refit.convert_material(parse_material("dif 0.5 0.4 0.3\nspe 0.2 0.2 0.2\nshi 20\n").material)
+    assert fits and len(seen) > fits and all(s == {1} for s in seen)

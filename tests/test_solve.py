@@ -607,3 +607,18 @@ print("OK")
     env = {**__import__("os").environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path)}
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=root, env=env, timeout=300)
     assert done.returncode == 0 and done.stdout.strip().endswith("OK"), done.stderr[-2000:]
+
+
+def _blas_threads() -> list[int]:
+    import threadpoolctl
+
+    return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_one_blas_thread_limits_blas_within_and_restores_it_after():
+    before = _blas_threads()
+    with _solve.one_blas_thread():
+        inside = _blas_threads()
+    assert inside and set(inside) == {1}
+    assert _blas_threads() == before
+
