@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline", default="be7d260", help="commit of the fit before deferred shading")
     parser.add_argument("--baseline-python", default=PYTHON, help="the interpreter for the baseline's fits (default: this venv's)")
     parser.add_argument("--repeats", type=int, default=3, help="runs of each fit of the lacquer")
-    parser.add_argument("--stereo-repeats", type=int, default=1, help="runs of each fit of the 48-photo set (13 s or more each)")
+    parser.add_argument("--stereo-repeats", type=int, default=1, help="runs of each fit of the 48-photo set (13 s or more each; 0: none)")
     parser.add_argument("--fits", default="deferred,path,baseline", help="which fits to run (the path tracer's take tens of minutes)")
     parser.add_argument("--time-limits", default="2,5", help="--time-limit values also run on the 48-photo set (comma-separated)")
     args = parser.parse_args(argv)
@@ -120,6 +120,8 @@ def main(argv=None) -> int:
             ]
             rows = []
             for name, capture, fit, repeats, limit, every_limit in cases:
+                if repeats == 0:  # --stereo-repeats 0: the lacquer alone
+                    continue
                 truth = _truth(capture)
                 baseline = f"at {args.baseline}" + (f" ({args.baseline_python})" if args.baseline_python != PYTHON else "")
                 fits = [

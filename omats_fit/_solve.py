@@ -72,13 +72,13 @@ _use_compilation_cache()
 def _load_lapack_alone() -> None:
     """Import ``scipy.linalg.cython_blas`` and ``cython_lapack`` without
     ``scipy.linalg``'s ``__init__``. jaxlib's CPU kernels take their BLAS and
-    LAPACK functions from those two modules, at a process's first solve; importing it the usual way runs
-    all of scipy.linalg first (0.22 s of a 2.5 s command, holding the GIL
-    that the search beside it needs), and nothing else in a fit uses
-    scipy.linalg. A bare module with the package's path stands in for the
-    package while its submodule loads, and is then removed, so that a later
-    ``import scipy.linalg`` imports the real one. Where anything fails,
-    jaxlib imports it as usual."""
+    LAPACK functions from those two modules at a process's first solve;
+    imported the usual way, they run all of scipy.linalg first (0.22 s of a
+    2.5 s command, holding the GIL that the search beside it needs), and
+    nothing else in a fit uses scipy.linalg. A bare module with the
+    package's path stands in for the package while they load, and is then
+    removed, so that a later ``import scipy.linalg`` imports the real one.
+    Where anything fails, jaxlib imports them as usual."""
     if "scipy.linalg" in sys.modules:
         return
     try:
@@ -112,6 +112,7 @@ def one_blas_thread():
     *ad hoc*)."""
     with _blas_libraries().limit(limits=1, user_api="blas"):
         yield
+
 
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -474,14 +475,16 @@ def warm_up(solver: str, rtol: float, atol: float, n_params: int) -> None:
     """Compile the step of a QR-reduced solve (``reduce=True``) with
     ``n_params`` parameters, on a small linear problem: a fit knows its
     parameter count before its search, and can compile (seconds of tracing and
-    XLA) while the search renders. Not thread-safe with a solve of the same
-    shape: wait for it before solving."""
+    XLA) while the search renders. Two steps: JAX compiles the step once for
+    the state that ``init`` returns and once for the one a step returns (the
+    second took 20-35 ms of a fit's second step). Not thread-safe with a
+    solve of the same shape: wait for it before solving."""
     if is_ready(solver, rtol, atol, n_params, n_params + 1):
         return
     rows = np.vstack([np.eye(n_params), np.ones((1, n_params))])
     target = np.arange(n_params + 1, dtype=np.float64)
     solve(lambda t: (rows @ t - target, rows), np.zeros(n_params), solver=solver, rtol=rtol, atol=atol,
-          max_steps=1, reduce=True)
+          max_steps=2, reduce=True)
 
 
 # ---- Uncertainty ----

@@ -622,3 +622,20 @@ def test_one_blas_thread_limits_blas_within_and_restores_it_after():
     assert inside and set(inside) == {1}
     assert _blas_threads() == before
 
+
+
+def test_after_warm_up_a_solve_of_its_shape_compiles_nothing(caplog):
+    """The step is compiled for the state init returns and for the one a
+    step returns; warm_up must leave neither to the solve (it cost 20-35 ms
+    of a fit's second step). A shape and tolerance no other test uses."""
+    import logging
+
+    rtol, atol, n = 3e-5, 1e-10, 5
+    _solve.warm_up("lm", rtol, atol, n)
+    rng = np.random.default_rng(1)
+    A = rng.uniform(0.5, 1.5, (40, n))
+    with jax.log_compiles(True), caplog.at_level(logging.DEBUG):
+        result = _solve.solve(lambda t: (np.sin(A @ t) - 0.5, np.cos(A @ t)[:, None] * A), np.zeros(n), rtol=rtol,
+                              atol=atol, max_steps=6, reduce=True)
+    assert result.steps >= 3
+    assert not [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
