@@ -272,7 +272,8 @@ class DeferredRenderer(ViewRenderer):
                     raise ValueError(f"DeferredRenderer(): a pixel mask of shape {np.shape(mask)} for a {shape} window")
                 on_sample &= dr.gather(mi.Bool, mi.Bool(np.ravel(mask).astype(bool)), pixel)
             idx = dr.compress(on_sample)
-            hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx))
+            # (Mitsuba cannot trace no rays: a view that misses the sample has no hits.)
+            hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx)) if dr.width(idx) else dr.zeros(mi.SurfaceInteraction3f, 0)
             hit_pixel = dr.gather(mi.UInt32, pixel, idx)
             hit_weight = dr.gather(mi.Spectrum, weight, idx)
             dr.eval(si, on_sample, hits, hit_pixel, hit_weight)
@@ -378,9 +379,18 @@ class DeferredRenderer(ViewRenderer):
 
     # ---- Evaluation ----
 
+    @property
+    def _no_lanes(self) -> bool:
+        """Whether no view has a lane (it misses the sample, or no light
+        reaches what it sees of it): every image is then its background, and
+        nothing is shaded (the plugins cannot evaluate no lanes)."""
+        return dr.width(self._all.hit) == 0
+
     def _shade(self) -> mi.Color3f:
         """Per lane of every view, the BSDF value times its fixed factor."""
         lanes = self._all
+        if self._no_lanes:
+            return dr.zeros(mi.Color3f, 0)
         si = dr.gather(mi.SurfaceInteraction3f, lanes.si, lanes.hit)
         return self._bsdf.eval(mi.BSDFContext(), si, lanes.wo) * lanes.factor
 
@@ -474,6 +484,8 @@ class DeferredRenderer(ViewRenderer):
         saved = {name: getattr(bsdf, name) for name in names}
         if any(isinstance(v, mi.Texture) for v in saved.values()):  # a texture has no per-lane value to swap
             return self._shade_chunk_one_by_one(points, saved, affine)
+        if self._no_lanes:
+            return [np.zeros((len(points), self._compact[0].n, 3)) for _ in range(1 if affine is None else 2)]
         n_lanes, n_points = dr.width(lanes.hit), len(points)
         index = dr.arange(mi.UInt32, n_points * n_lanes)
         per_point = dr.opaque(mi.UInt32, n_lanes)  # not a literal: one kernel for any number of lanes
@@ -530,7 +542,10 @@ class DeferredRenderer(ViewRenderer):
         # Keys of the BSDF's own parameters ("roughness"), not the scene's ("material.roughness").
         sources = tuple((key.split(".", 1)[1], tangent) for _, key, tangent in tangents)
         lanes = self._all
-        shaded, *derivatives = self._frozen_passes(self._bsdf, lanes.si, lanes.hit, lanes.wo, lanes.factor, sources)
+        if self._no_lanes:
+            shaded, *derivatives = [dr.zeros(mi.Color3f, 0) for _ in range(1 + len(tangents))]
+        else:
+            shaded, *derivatives = self._frozen_passes(self._bsdf, lanes.si, lanes.hit, lanes.wo, lanes.factor, sources)
         [values] = self._pixel_values(shaded)
         grads = self._pixel_values(*derivatives, background=False)
         return values, [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
@@ -551,6 +566,8 @@ class DeferredRenderer(ViewRenderer):
         """One forward-mode pass, traced: ``gather`` (:meth:`_images`) of the
         derivative along ``tangent``. (:meth:`jacobian_pixels` replays
         :func:`_shading_passes` instead.)"""
+        if self._no_lanes:
+            return gather(dr.zeros(mi.Color3f, 0), background=False)
         parameter = params[key]
         dr.enable_grad(parameter)
         params.update()
@@ -777,6 +794,8 @@ def _sum_lanes(segments: _Segments, per_lane: Sequence[mi.Color3f], rows: int = 
     kernel, each pixel's lanes added in lane order by one thread:
     deterministic, as Dr.Jit's atomic scatters are not, and the lanes never
     travel to NumPy (a fifth of the time of a sparse product there)."""
+    if dr.width(per_lane[0]) == 0:  # no lanes (Dr.Jit gathers from none)
+        return [np.zeros((rows, segments.n, 3)) for _ in per_lane]
     dr.eval(*per_lane)  # one kernel for all of them, before the sums read them
     n, n_lanes = segments.n, dr.width(per_lane[0]) // rows
     # Opaque sizes: one kernel for any number of pixels, lanes and rows.

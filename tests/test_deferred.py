@@ -421,3 +421,38 @@ def test_a_light_that_reaches_no_visible_hit_renders_black(variant):
     dark, lit = renderer.render()
     assert dark.sum() == 0.0 and lit.sum() > 0.0
     assert all(np.all(np.isfinite(j)) for j in renderer.jacobian(["roughness"])[1])
+
+
+@pytest.mark.parametrize("case", ["camera looks away", "no light reaches the sample"])
+def test_views_with_nothing_to_shade_render_their_background(variant, case):
+    """No lane at all (Mitsuba traces no empty ray batch, the plugins
+    evaluate none): every image is its background, every derivative 0, and
+    nothing crashes; under a constant light the background is its radiance."""
+    import dataclasses
+
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+    from forward.rig import Light
+
+    camera, lights = _camera(size=16), _lights("point")
+    if case == "camera looks away":
+        camera = dataclasses.replace(camera, target=(0.0, -9.0, 1.2))
+        lights = (Light("constant", radiance=(0.25, 0.5, 0.75)),)
+    else:
+        lights = (Light("point", position=(0.0, 5.0, 0.0), intensity=(5.0,) * 3),)
+    background = np.zeros(3) if case != "camera looks away" else np.array([0.25, 0.5, 0.75])
+    mask = np.ones((16, 16), bool)
+    for masks in (None, [mask]):
+        renderer = DeferredRenderer(_sample("sphere"), [View(camera, lights)], omats2_bsdf(VALUES), pixel_masks=masks)
+        images, jacobians, _ = renderer.jacobian(["roughness", "base_color"])
+        np.testing.assert_allclose(images[0], np.broadcast_to(background, images[0].shape), rtol=1e-5)
+        assert np.all(jacobians[0] == 0.0)
+        if masks is not None:
+            [pixels] = renderer.render_pixels()
+            np.testing.assert_allclose(pixels, np.broadcast_to(background, pixels.shape), rtol=1e-5)
+            [values], [jacobian] = renderer.jacobian_pixels(["roughness"])
+            np.testing.assert_array_equal(values, pixels)
+            assert np.all(jacobian == 0.0)
+            [zero], [slope] = renderer.render_pixels_affine_at([VALUES, {**VALUES, "roughness": 0.2}], "base_color")
+            np.testing.assert_array_equal(zero, np.broadcast_to(pixels, zero.shape))
+            assert np.all(slope == 0.0)
