@@ -715,8 +715,8 @@ def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
     fit with ``options`` of photos with (``fit_gain``) or without an unknown
     exposure, unless one for its shape is under way. A caller that knows
     these before it reads the photos (:func:`fit_capture`, the command line)
-    starts it then, and the fit finds it done or under way: on two cores
-    its 0.24 s no longer share the search's. Not a daemon: a fit the time
+    starts it then, and the fit finds it done or under way: its 0.24 s no
+    longer share two cores with the search. Not a daemon: a fit the time
     limit ends before the compile does must not let the interpreter shut down
     under XLA's compiler (an abort, exit 134)."""
     n_params = parameter_count(options, fit_gain)
