@@ -32,12 +32,6 @@ COLOR_ENCODING = "srgb"
 ROUGHNESS_ENCODING = "perceptual: the GGX alpha is roughness^2 (as in glTF and Mitsuba's principled BSDF)"
 #: Each panel of a comparison image is at least this many pixels wide or high.
 PANEL_PX = 256
-#: Pictures a :class:`PictureHelper` draws in the time this process takes to
-#: import matplotlib (0.5-0.8 s, 0.16 s a picture): of more, this process
-#: draws a share too.
-HEAD_START = 4
-
-
 def report_paths(report: Path, photo_names: list[str]) -> tuple[Path, list[Path]]:
     """The loss plot's path and each photo's comparison image's path."""
     report = Path(report)
@@ -104,16 +98,11 @@ def write_report(path: Path, result: FitResult, targets: list[Target], *, staged
 
 
 def draw(jobs: list[tuple], helper: PictureHelper | None = None) -> None:
-    """Draw ``jobs`` (see :func:`_draw`): in ``helper`` where there is one,
-    this process drawing a share of many; all here if the helper fails."""
-    if helper is None:
-        return _draw(jobs)
-    mine = max(0, (len(jobs) - HEAD_START) // 2)
-    theirs, jobs = jobs[: len(jobs) - mine], jobs[len(jobs) - mine :]
-    sent = helper.send(theirs)
-    _draw(jobs if sent else theirs + jobs)
-    if sent and not helper.receive():
-        _draw(theirs)
+    """Draw ``jobs`` (see :func:`_draw`): in ``helper`` where there is one
+    (it spreads them over the cores, and this process imports no
+    matplotlib), else here; here too if the helper fails."""
+    if helper is None or not helper.send(jobs) or not helper.receive():
+        _draw(jobs)
 
 
 def _draw(jobs: list[tuple]) -> None:
@@ -215,7 +204,7 @@ def _serve() -> None:
             jobs = pickle.load(requests)
         except (EOFError, OSError):
             return
-        _draw_and_answer(_draw_in_two, jobs, answers)
+        _draw_and_answer(_draw_in_parts, jobs, answers)
 
 
 def _draw_and_answer(draw, jobs: list[tuple], answers) -> None:
@@ -230,34 +219,49 @@ def _draw_and_answer(draw, jobs: list[tuple], answers) -> None:
     answers.flush()
 
 
-def _draw_in_two(jobs: list[tuple]) -> None:
-    """:func:`_draw`, half of the jobs in a forked copy of this process
-    (matplotlib imported already: a fork costs milliseconds) while the
-    command waits: the lacquer's loss plot and comparison then take the time
-    of one. Raises what either half raised. Without ``os.fork``, one by one."""
-    if len(jobs) < 2 or not hasattr(os, "fork"):
+def _draw_in_parts(jobs: list[tuple]) -> None:
+    """:func:`_draw`, the jobs split over this process and forked copies of
+    it, one part per core (matplotlib is imported already: a fork costs
+    milliseconds), while the command waits. The lacquer's loss plot and
+    comparison take the time of one; 48 photos' pictures took 2.9-3.0 s,
+    against 3.3-3.6 s when the command drew a share beside the helper's two
+    (2 cores, *ad hoc*). Raises what a part raised; a copy that died has
+    its part drawn here. Without ``os.fork``, one by one."""
+    n = min(len(jobs), os.cpu_count() or 1)
+    if n < 2 or not hasattr(os, "fork"):
         return _draw(jobs)
-    mine, theirs = jobs[: len(jobs) // 2], jobs[len(jobs) // 2 :]
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the copy: draw, answer, and end without the parent's clean-up
-        os.close(read)
-        with os.fdopen(write, "wb") as out:
-            _draw_and_answer(_draw, theirs, out)
-        os._exit(0)
-    os.close(write)
+    parts = [jobs[k * len(jobs) // n : (k + 1) * len(jobs) // n] for k in range(n)]
+    copies = []  # (pid, the pipe its answer comes on, its part)
+    for part in parts[1:]:
+        read, write = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the copy: draw, answer, and end without the parent's clean-up
+            os.close(read)
+            with os.fdopen(write, "wb") as out:
+                _draw_and_answer(_draw, part, out)
+            os._exit(0)
+        os.close(write)
+        copies.append((pid, read, part))
     try:
-        _draw(mine)
+        _draw(parts[0])
     finally:
-        with os.fdopen(read, "rb") as answers:
-            try:
-                answer = pickle.load(answers)
-            except (EOFError, pickle.UnpicklingError):  # the copy died: its share is drawn here
-                answer = None
-                _draw(theirs)
-        os.waitpid(pid, 0)
-    if answer is not None:
-        raise answer
+        answers = [_answer_of(*copy) for copy in copies]
+    for answer in answers:
+        if answer is not None:
+            raise answer
+
+
+def _answer_of(pid: int, read: int, part: list[tuple]):
+    """A forked copy's answer (None, or the error it raised), once it ended;
+    if it died, its part drawn here."""
+    with os.fdopen(read, "rb") as answers:
+        try:
+            answer = pickle.load(answers)
+        except (EOFError, pickle.UnpicklingError):
+            answer = None
+            _draw(part)
+    os.waitpid(pid, 0)
+    return answer
 
 
 def _pyplot():

@@ -563,10 +563,10 @@ def _pictures(tmp_path, n):
     return [("loss", tmp_path / "loss.png", trace), *jobs]
 
 
-@pytest.mark.parametrize("n", [1, 9])  # all in the helper; a share drawn here too
+@pytest.mark.parametrize("n", [1, 9])  # the helper, and the copies it forks for many
 def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
-    """The same pictures, pixel for pixel, from the helper process and from
-    this one; of many photos both draw."""
+    """The same pictures, pixel for pixel, from the helper process (spread
+    over the cores) and from this one."""
     from PIL import Image
 
     from omats_fit._report import PictureHelper, draw
@@ -586,6 +586,21 @@ def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
     for name in names:
         here, there = (np.asarray(Image.open(tmp_path / d / name).convert("RGB")) for d in ("here", "there"))
         np.testing.assert_array_equal(here, there)
+
+
+def test_with_a_helper_this_process_draws_nothing(tmp_path, monkeypatch):
+    """All pictures go to the helper (it spreads them over the cores): this
+    process neither draws nor imports matplotlib for them."""
+    from omats_fit import _report
+
+    drawn_here = []
+    monkeypatch.setattr(_report, "_draw", lambda jobs: drawn_here.extend(jobs))
+    helper = _report.PictureHelper()
+    try:
+        _report.draw(_pictures(tmp_path, 9), helper)
+    finally:
+        helper.close()
+    assert drawn_here == [] and len(list(tmp_path.iterdir())) == 10
 
 
 def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
