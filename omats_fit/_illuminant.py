@@ -22,6 +22,7 @@ import numpy as np
 from forward.materials import LUMINOUS_EFFICACY, RGB_TO_Y
 from forward.scene import scene_dict
 
+from ._budget import search_pixels, subsample
 from ._color import linear_to_srgb
 from ._fit import FIT_NAMES, FitOptions, FitResult, choose_renderer, make_renderer
 from ._objective import Objective, Packing, loss_of
@@ -41,10 +42,12 @@ def looks_emissive(sample, targets: list[Target], spp: int = 16) -> bool:
         return True  # lit by nothing, yet seen
     if all(t.fit_gain for t in targets):
         return False  # an unknown exposure hides the absolute albedo: say --type illuminant
-    # Shaded as the fit shades (deferred, one ray per pixel, a coarse
-    # quadrature: a 5 % margin needs no more); the path tracer took 5.8 s of
-    # 48 photos of 176 px, as long as their fit. A sample that reflects light
-    # onto itself keeps the path tracer, as the fit does.
+    # Shaded as the fit's search shades (deferred, one ray per pixel, a
+    # coarse quadrature, its stratified subset of the pixels: a median with a
+    # 5 % margin needs no more; every pixel of 48 photos of 176 px took 0.4 s,
+    # and the path tracer 5.8 s). A sample that reflects light onto itself
+    # keeps the path tracer, as the fit does.
+    targets = subsample(targets, search_pixels(targets))
     kind, _ = choose_renderer(sample, FitOptions())
     renderer = make_renderer(kind, sample, targets, WHITE, subpixels=1, light_samples=32)
     if kind == "deferred":

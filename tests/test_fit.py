@@ -497,16 +497,19 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     assert np.isfinite(result.final_loss) and result.verdict["status"] in ("ok", "poor_fit")
 
 
-@pytest.mark.parametrize("scale, emissive", [(1.0, False), (0.8, False), (1.2, True)])
-def test_the_illuminant_test_reads_the_albedo(tmp_path, variant, scale, emissive):
+@pytest.mark.parametrize("scale, emissive, size", [(1.0, False, 64), (0.8, False, 64), (1.2, True, 64), (1.0, False, 96), (1.2, True, 96)])
+def test_the_illuminant_test_reads_the_albedo(tmp_path, variant, scale, emissive, size):
     """A white rough dielectric path-traced (albedo 1) reflects; 20 % brighter
     than any reflector can be, it emits. The test shades with deferred
-    shading, so this also holds it to the path tracer's brightness."""
+    shading, so this also holds it to the path tracer's brightness. At 96 px
+    it compares the search's subset of the pixels (3,000 of about 4,000)."""
+    from omats_fit._budget import SEARCH_PIXELS
     from omats_fit._capture import load_capture
     from omats_fit._illuminant import looks_emissive
     from omats_fit._targets import photo_targets
 
-    capture = make_capture(tmp_path / "c", "type common\ndif 1 1 1\nmetallic 0\nroughness 1\n", scale=scale)
+    capture = make_capture(tmp_path / "c", "type common\ndif 1 1 1\nmetallic 0\nroughness 1\n", scale=scale, size=size)
+    assert (sum(int((t.weight > 0).sum()) for t in photo_targets(load_capture(capture))) > SEARCH_PIXELS) == (size == 96)
     loaded = load_capture(capture)
     assert looks_emissive(loaded.sample, photo_targets(loaded)) is emissive
 
