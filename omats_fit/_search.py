@@ -28,8 +28,12 @@ METALLIC_LEVELS = (0.0, 0.5, 1.0)
 #: Perceptual roughness levels, finer near 0, where a highlight's width
 #: (alpha = roughness^2) changes fastest.
 ROUGHNESS_LEVELS = (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
-#: (clearcoat, clearcoat_roughness) levels of the lobe grid.
-COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1))
+#: (clearcoat, clearcoat_roughness) levels of the lobe grid. The weak ones
+#: stand for faint coats, sharp and rough: without (0.3, 0.5) a coat of 0.30
+#: at roughness 0.475 on a base of 0.93 (round-trip seed 11, unseen seeds
+#: 10-29) gained nothing at any level, was left out, and the base's roughness
+#: came back 0.65, with the truth's loss 0.68 times the answer's.
+COAT_LEVELS = ((1.0, 0.03), (1.0, 0.1), (1.0, 0.2), (1.0, 0.3), (1.0, 0.5), (0.3, 0.1), (0.3, 0.5))
 #: (sheen, sheen_roughness) levels, with a white sheen colour. The weakest
 #: stands for faint sheens of any colour: without it a faint red sheen on a
 #: cyan metal (round-trip seed 5, environment, PNG) gained nothing at any
