@@ -47,8 +47,10 @@ SHEEN_LEVELS = ((1.0, 0.3), (1.0, 0.7), (0.5, 0.5), (0.15, 0.5))
 LOBE_ROUGHNESS_LEVELS = ROUGHNESS_LEVELS[::2]
 REFINE = 3
 #: Points shaded together between two checks of the time limit (deferred
-#: shading shades a batch in one kernel).
-BATCH = 32
+#: shading shades a batch in one kernel). 64 rather than 32: half the kernels
+#: and NumPy passes, the lacquer's search 20-30 ms shorter, and a batch still
+#: takes tens of milliseconds.
+BATCH = 64
 #: Unknown gains are kept above this, so that a base colour can be divided out.
 MIN_GAIN = 1e-6
 
