@@ -714,11 +714,11 @@ def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
     """The thread compiling the solver's step (see ``_solve.warm_up``) for a
     fit with ``options`` of photos with (``fit_gain``) or without an unknown
     exposure, unless one for its shape is under way. A caller that knows
-    these before it reads the photos (:func:`fit_capture`, the command line)
-    starts it then, and the fit finds it done or under way: its 0.24 s no
-    longer share two cores with the search. Not a daemon: a fit the time
-    limit ends before the compile does must not let the interpreter shut down
-    under XLA's compiler (an abort, exit 134)."""
+    these before it reads the photos (:func:`fit_capture`, the command line:
+    :func:`start_compiling_for`) starts it then, and the fit finds it done or
+    under way: its 0.24 s no longer share two cores with the search. Not a
+    daemon: a fit the time limit ends before the compile does must not let
+    the interpreter shut down under XLA's compiler (an abort, exit 134)."""
     n_params = parameter_count(options, fit_gain)
     key = (options.solver, n_params)
     if key not in _COMPILING or not _COMPILING[key].is_alive():  # once compiled, a new one returns at once
@@ -729,9 +729,14 @@ def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
     return _COMPILING[key]
 
 
+def start_compiling_for(capture, options: FitOptions) -> threading.Thread:
+    """:func:`start_compiling` for a fit of ``capture``'s photos, before they are read."""
+    return start_compiling(options, any(photo.exposure == "fit" for photo in capture.photos))
+
+
 def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int = DEFAULT_RESOLUTION, progress=None):
     """Fit a Common material to a capture's photos. Returns ``(result, targets)``."""
-    start_compiling(options, any(photo.exposure == "fit" for photo in capture.photos))  # while the photos are read
+    start_compiling_for(capture, options)  # while the photos are read
     targets = photo_targets(capture, resolution=resolution)
     return fit_targets(capture.sample, targets, options, progress), targets
 

@@ -402,9 +402,9 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
     if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read
-        from ._fit import start_compiling
+        from ._fit import start_compiling_for
 
-        start_compiling(_fit_options(args), any(photo.exposure == "fit" for photo in capture.photos))
+        start_compiling_for(capture, _fit_options(args))
     _load_scenes(capture)
     _INTERRUPTS.check()
     with _stage("the fit failed"):
