@@ -799,9 +799,9 @@ def _sum_lanes(segments: _Segments, per_lane: Sequence[mi.Color3f], rows: int = 
     dr.eval(*per_lane)  # one kernel for all of them, before the sums read them
     n, n_lanes = segments.n, dr.width(per_lane[0]) // rows
     # Opaque sizes: one kernel for any number of pixels, lanes and rows.
-    out = dr.arange(mi.UInt32, rows * n)
-    row = out // dr.opaque(mi.UInt32, n)
-    pixel = out - row * dr.opaque(mi.UInt32, n)
+    out, pixels = dr.arange(mi.UInt32, rows * n), dr.opaque(mi.UInt32, n)
+    row = out // pixels
+    pixel = out - row * pixels
     lane = row * dr.opaque(mi.UInt32, n_lanes) + dr.gather(mi.UInt32, segments.starts, pixel)
     end = lane + dr.gather(mi.UInt32, segments.counts, pixel)
 

@@ -32,6 +32,8 @@ COLOR_ENCODING = "srgb"
 ROUGHNESS_ENCODING = "perceptual: the GGX alpha is roughness^2 (as in glTF and Mitsuba's principled BSDF)"
 #: Each panel of a comparison image is at least this many pixels wide or high.
 PANEL_PX = 256
+
+
 def report_paths(report: Path, photo_names: list[str]) -> tuple[Path, list[Path]]:
     """The loss plot's path and each photo's comparison image's path."""
     report = Path(report)
