@@ -96,6 +96,11 @@ class PhotoTerms:
         self.below = (pixels <= 0.0) & (floor > 0.0) & ~self.above
         self.ceiling = np.log1p(floor / self.tau) * np.ones_like(self.goal)
         self.censored = bool(self.above.any() or self.below.any())
+        # Full (pixels, 3) copies for the residuals: NumPy broadcasts a (3,)
+        # or (pixels, 1) operand over the last axis in inner loops of 3
+        # elements, 8x slower on the search's (points, pixels, 3) arrays.
+        self._tau = np.ascontiguousarray(np.broadcast_to(self.tau, self.goal.shape))
+        self._scale = np.ascontiguousarray(np.broadcast_to(self.scale, self.goal.shape))
 
     def residual_and_slope(self, image: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (pixels, 3) of ``gain * image`` and d(residual)/d(gain * image)."""
@@ -106,7 +111,7 @@ class PhotoTerms:
         # In place: the grid search passes (points, pixels, 3) at once.
         z = np.multiply(pixels, gain, dtype=np.float64)
         np.maximum(z, 0.0, out=z)
-        z /= self.tau
+        z /= self._tau
         # log1p(z) as log(1 + z): NumPy vectorises log and not log1p (2.5x
         # here), and a residual, a difference of logs, sees the absolute
         # error (1e-16), not the relative one.
@@ -114,18 +119,18 @@ class PhotoTerms:
         np.log(z, out=z)
         if not self.censored:
             z -= self.goal
-            z *= self.scale
+            z *= self._scale
             return z
         d = z - self.goal
         d = np.where(self.above & (d > 0), 0.0, d)  # brighter than the clip level: consistent
         d = np.where(self.below, np.maximum(z - self.ceiling, 0.0), d)  # darker than a step: consistent
-        return d * self.scale
+        return d * self._scale
 
     def pixel_residual_and_slope(self, pixels: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`residual_and_slope` of the masked pixels alone, (pixels, 3)."""
         r = self.pixel_residual(pixels, gain)
         # Zero where censored pixels agree with the photo (and wherever scale is 0).
-        slope = np.where(r != 0.0, self.scale / (self.tau + np.maximum(gain * pixels, 0.0)), 0.0)
+        slope = np.where(r != 0.0, self._scale / (self._tau + np.maximum(gain * pixels, 0.0)), 0.0)
         return r, slope
 
 

@@ -78,20 +78,15 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
     rows = [1.0 if fit_gain or not terms.target.fit_gain else gain for terms in objective.terms]
     A, B = _joined(rows, slope), _joined(rows, zero)
     Y, W = _projection_weights(objective)
-    AW = A * (W * W)
-    if fit_gain:
-        base, gains = _solve_with_gain(A, B, AW, Y, W)
-    else:
-        # Weighted least squares per point and channel: sum(W^2 A (Y - B)) / sum(W^2 A^2).
-        toward = np.einsum("pic,ic->pc", AW, Y) - np.einsum("pic,pic->pc", AW, B)
-        base = np.clip(toward / np.maximum(np.einsum("pic,pic->pc", AW, A), 1e-300), 0.0, 1.0)
-        gains = np.full(n, float(gain))
+    base, gains = _base_and_gains(A, B, Y, W, fit_gain, gain)
     # The exact loss of each projected colour, as Objective.pixel_residuals
     # computes it, for all points at once.
     losses = np.zeros(n)
     for terms, a, b in zip(objective.terms, slope, zero):
         g = gains[:, None, None] if terms.target.fit_gain else 1.0
-        x = a * base[:, None, :]
+        x = np.empty_like(a)
+        for c in range(3):  # a channel at a time: (points, 1, 3) broadcasts in inner loops of 3
+            np.multiply(a[:, :, c], base[:, c, None], out=x[:, :, c])
         x += b
         r = terms.pixel_residual(x, g)
         losses += 0.5 * np.einsum("pij,pij->p", r, r)
@@ -99,6 +94,12 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
         Candidate({**p, "base_color": tuple(float(c) for c in colour)}, float(g), float(loss))
         for p, colour, g, loss in zip(points, base, gains, losses)
     ]
+
+
+def _pixel_sums(x: np.ndarray) -> np.ndarray:
+    """(points, pixels, 3) summed over the pixels: a matrix product, 30x
+    faster than ``x.sum(axis=1)`` (which adds in inner loops of 3)."""
+    return np.ones(x.shape[1]) @ x
 
 
 def _joined(gains: list[float], per_photo: list[np.ndarray]) -> np.ndarray:
@@ -120,19 +121,24 @@ def _projection_weights(objective: Objective) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ys), np.concatenate(ws)
 
 
-def _solve_with_gain(A, B, AW, Y, W) -> tuple[np.ndarray, np.ndarray]:
-    """Per point, ``Y ~ g (A b + B)`` per channel, in ``u = g b`` and ``g``:
-    linear. Its normal equations (4 x 4 per point, ``AW = A W^2``), solved
-    together; ``(base colours, gains)``."""
+def _base_and_gains(A, B, Y, W, fit_gain: bool, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, the base colour (and the gain, with ``fit_gain``) of the
+    weighted least squares ``W Y ~ W g (A b + B)``, per channel; ``A`` and
+    ``B`` (points, pixels, 3), ``Y`` and ``W`` (pixels, 3). ``(base colours, gains)``."""
+    AW = A * (W * W)
+    AY, AB, AA = (_pixel_sums(AW * X) for X in (Y, B, A))  # (points, 3) each
+    if not fit_gain:
+        return np.clip((AY - AB) / np.maximum(AA, 1e-300), 0.0, 1.0), np.full(A.shape[0], float(gain))
+    # With the gain: linear in u = g b and g. The normal equations, 4 x 4
+    # per point, solved together.
     BW = B * (W * W)
     normal = np.zeros((A.shape[0], 4, 4))
     right = np.zeros((A.shape[0], 4))
     for c in range(3):
-        normal[:, c, c] = np.einsum("pi,pi->p", AW[:, :, c], A[:, :, c])
-        normal[:, c, 3] = normal[:, 3, c] = np.einsum("pi,pi->p", AW[:, :, c], B[:, :, c])
-        right[:, c] = AW[:, :, c] @ Y[:, c]
-    normal[:, 3, 3] = np.einsum("pic,pic->p", BW, B)
-    right[:, 3] = np.einsum("pic,ic->p", BW, Y)
+        normal[:, c, c] = AA[:, c]
+        normal[:, c, 3] = normal[:, 3, c] = AB[:, c]
+    normal[:, 3, 3] = _pixel_sums(BW * B).sum(axis=1)
+    right[:, :3], right[:, 3] = AY, _pixel_sums(BW * Y).sum(axis=1)
     # The pseudo-inverse: a channel that the base colour does not reach
     # (zero column) gets 0, as least squares gives it.
     x = np.einsum("pij,pj->pi", np.linalg.pinv(normal, rcond=1e-12, hermitian=True), right)

@@ -128,10 +128,10 @@ def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant
 
 @pytest.mark.parametrize("case", ["general", "a channel out of reach", "no specular term"])
 def test_the_gain_projection_is_each_points_least_squares(case):
-    """_solve_with_gain solves every point's 4 x 4 normal equations at once:
+    """_base_and_gains solves every point's 4 x 4 normal equations at once:
     each answer must be that point's least-squares ``Y ~ g (A b + B)`` (in
     ``u = g b`` and ``g``), as lstsq gives it on the point's own rows."""
-    from omats_fit._search import MIN_GAIN, _solve_with_gain
+    from omats_fit._search import MIN_GAIN, _base_and_gains
 
     rng = np.random.default_rng(7)
     points, pixels = 5, 300
@@ -143,7 +143,7 @@ def test_the_gain_projection_is_each_points_least_squares(case):
     truth = rng.uniform(0.1, 0.9, (points, 3))
     Y = 2.0 * (A[0] * truth[0] + B[0]) * rng.uniform(0.95, 1.05, (pixels, 3))
     W = rng.uniform(0.5, 2.0, (pixels, 3))
-    base, gains = _solve_with_gain(A, B, A * W * W, Y, W)
+    base, gains = _base_and_gains(A, B, Y, W, fit_gain=True)
     for p in range(points):
         M = np.zeros((3 * pixels, 4))
         for c in range(3):
