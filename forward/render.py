@@ -224,10 +224,15 @@ def _columns(names: Sequence[str]) -> list[str]:
 
 def _stack_columns(tangents, grads) -> np.ndarray:
     """The Jacobian (height, width, 3, n_columns) from one gradient image per tangent."""
-    cols = []
+    width = sum(3 if name in CHANNEL_SEPARABLE else 1 for name, _, _ in tangents)
+    jacobian = np.zeros((*np.shape(grads[0]), width))
+    column = 0
     for (name, _, _), grad in zip(tangents, grads):
         if name in CHANNEL_SEPARABLE:  # channel c of the image depends on component c only
-            cols += [grad * (np.arange(3) == c) for c in range(3)]
+            for c in range(3):
+                jacobian[..., c, column + c] = grad[..., c]
+            column += 3
         else:
-            cols.append(grad)
-    return np.stack(cols, axis=-1)
+            jacobian[..., column] = grad
+            column += 1
+    return jacobian

@@ -47,7 +47,7 @@ from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
 from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
-from ._solve import one_blas_thread, sandwich_uncertainty, solve, warm_up
+from ._solve import blas_libraries, one_blas_thread, sandwich_uncertainty, solve, warm_up
 from ._steps import is_ready
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 from ._verdict import traded_pairs, verdict
@@ -711,7 +711,8 @@ _COMPILING: dict[tuple[str, int], threading.Thread] = {}
 
 
 def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
-    """The thread compiling the solver's step (see ``_solve.warm_up``) for a
+    """The thread compiling the solver's step (see ``_solve.warm_up``), and finding the
+    BLAS libraries that :func:`one_blas_thread` limits, for a
     fit with ``options`` of photos with (``fit_gain``) or without an unknown
     exposure, unless one for its shape is under way. A caller that knows
     these before it reads the photos (:func:`fit_capture`, the command line:
@@ -722,11 +723,16 @@ def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
     n_params = parameter_count(options, fit_gain)
     key = (options.solver, n_params)
     if key not in _COMPILING or not _COMPILING[key].is_alive():  # once compiled, a new one returns at once
-        solver = options.solver
-        target = (lambda: None) if solver == "adam" else (lambda: warm_up(solver, SOLVER_RTOL, SOLVER_ATOL, n_params))
-        _COMPILING[key] = threading.Thread(target=target, name="omats-fit compile", daemon=False)
+        _COMPILING[key] = threading.Thread(target=_prepare_solver, args=(options.solver, n_params), name="omats-fit compile",
+                                           daemon=False)
         _COMPILING[key].start()
     return _COMPILING[key]
+
+
+def _prepare_solver(solver: str, n_params: int) -> None:
+    blas_libraries()  # one_blas_thread's search of the loaded libraries: 12 ms, here rather than in the fit
+    if solver != "adam":
+        warm_up(solver, SOLVER_RTOL, SOLVER_ATOL, n_params)
 
 
 def start_compiling_for(capture, options: FitOptions) -> threading.Thread:

@@ -96,8 +96,8 @@ _load_lapack_alone()
 
 
 @functools.cache
-def _blas_libraries() -> threadpoolctl.ThreadpoolController:
-    """The BLAS libraries loaded (NumPy's OpenBLAS, SciPy's), found once (7 ms)."""
+def blas_libraries() -> threadpoolctl.ThreadpoolController:
+    """The BLAS libraries loaded (NumPy's OpenBLAS, SciPy's), found once (12 ms)."""
     return threadpoolctl.ThreadpoolController()
 
 
@@ -110,7 +110,7 @@ def one_blas_thread():
     follow, and the lacquer's 8 solver steps took 0.24 s instead of 0.11 s
     (the fit 0.70 s instead of 0.50 s: ``OPENBLAS_NUM_THREADS=1``, 3 runs each,
     *ad hoc*)."""
-    with _blas_libraries().limit(limits=1, user_api="blas"):
+    with blas_libraries().limit(limits=1, user_api="blas"):
         yield
 
 
