@@ -67,6 +67,12 @@ LOBE_START = {
 SCREEN_GAIN = 0.01
 #: A lobe stays if the fit without it (refitted) is worse by this fraction.
 LOBE_GAIN = 0.02
+#: The lobe test runs on the search's pixels (its solves cost a fifth), and
+#: within this factor of LOBE_GAIN (0.5 % to 8 %) again on the solve's. In
+#: 140 tests of the round trips (seeds 0-29, ad hoc) the two increases were
+#: on the same side of LOBE_GAIN except once (3.1 % against 1.6 %), and
+#: within a factor 2.7 of each other wherever either was 1 % to 30 %.
+CONFIRM = 4.0
 #: Two explanations whose losses differ by less than this fraction fit alike.
 AMBIGUOUS_GAIN = 0.02
 #: The other kind (metal or dielectric) is solved too unless its best grid
@@ -236,6 +242,11 @@ class _Run:
         packing = Packing(names, self.fit_gain)
         return Objective(self.renderer, self.targets, packing, {k: v for k, v in values.items() if k not in names}, o.spp, o.seed, free)
 
+    def loss_at(self, solution: "Solution") -> float:
+        """``solution``'s loss on these pixels."""
+        objective = self.objective(solution.free, solution.values)
+        return loss_of(objective.residuals(objective.packing.pack(solution.values, solution.gain)))
+
     def record(self, phase: str, loss: float, step: int | None = None) -> None:
         self.trace.append({"time_s": self.elapsed(), "step": self.steps if step is None else step, "loss": loss, "phase": phase})
 
@@ -359,25 +370,38 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     return replace(other, free=best.free)
 
 
-def select_lobes(run: _Run, solution: Solution, lobes: list[str]) -> tuple[Solution, dict]:
+def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run | None = None) -> tuple[Solution, dict]:
     """Backward elimination: each lobe in turn is removed (weight 0) and the
-    rest refitted; a lobe that does not pay by :data:`LOBE_GAIN` goes."""
+    rest refitted; a lobe that does not pay by :data:`LOBE_GAIN` goes.
+    With ``screen`` (the search's pixels, whose solves cost a fifth), the
+    test runs there first, and again on ``run``'s pixels only when it comes
+    within a factor :data:`CONFIRM` of :data:`LOBE_GAIN`."""
     left_out = {}
     for lobe in lobes:
         if run.out_of_time() or not set(LOBES[lobe]) & set(solution.free):
             continue
         rest = tuple(n for n in solution.free if n not in LOBES[lobe])
-        trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
         phase = f"without {lobe}"
-        without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET)
-        increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
+        increase, without = _increase_without(screen or run, solution, lobe, rest, phase)
+        if screen is not None and 1.0 / CONFIRM < increase / LOBE_GAIN < CONFIRM and not run.out_of_time():
+            increase, without = _increase_without(run, solution, lobe, rest, phase)
         if increase < LOBE_GAIN:
             why = f"no improvement worth its parameters (fits within {max(increase, 0.0):.1%} without it)"
             left_out.update({n: why for n in LOBES[lobe]})
-            solution = without
-            if not run.out_of_time():  # it is the answer now: solved on to the fit's precision
+            if run.out_of_time():  # its values are the answer: their loss, on the fit's pixels
+                solution = replace(without, loss=run.loss_at(without))
+            else:  # solved on to the fit's precision
                 solution = solve_from(run, phase, without.values, without.gain, rest, run.options.elimination_steps)
     return solution, left_out
+
+
+def _increase_without(run: _Run, solution: Solution, lobe: str, rest: tuple, phase: str) -> tuple[float, Solution]:
+    """The loss without ``lobe`` (weight 0, the ``rest`` refitted), relative
+    to ``solution``'s, both on ``run``'s pixels; and that refit."""
+    trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
+    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET)
+    loss = run.loss_at(solution)
+    return (without.loss - loss) / max(loss, 1e-300), without
 
 
 def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tuple[Solution, list[dict], list[str]]:
@@ -647,6 +671,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     renderer, subset, build_s = stage(subsample(targets, search_pixels(targets)), start, 1, SEARCH_LIGHT_SAMPLES)
     run = _Run(renderer, subset, options, progress, log, build_s)
     candidates, entering, screened = search(run, start, free, lobes)
+    searched = run
     left_out.update(screened)
     if not run.out_of_time():  # else no solve follows: the search's pixels serve the rest
         run = run.stage(*stage(subsample(targets, SOLVE_PIXELS), candidates[0].values))
@@ -658,7 +683,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if run.can_solve(n_params):
         best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
-        best, dropped = select_lobes(run, best, entering)
+        best, dropped = select_lobes(run, best, entering, searched if searched is not run else None)
         left_out.update(dropped)
     other = None
     if len(points) > 1 and not run.out_of_time():

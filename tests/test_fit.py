@@ -555,3 +555,35 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     fits = len(seen)
     _refit.convert_material(parse_material("dif 0.5 0.4 0.3\nspe 0.2 0.2 0.2\nshi 20\n").material)
     assert fits and len(seen) > fits and all(s == {1} for s in seen)
+
+
+@pytest.mark.parametrize(
+    "screened, confirmed, kept",
+    [(0.5, None, True), (0.001, None, False), (0.03, 0.01, False), (0.01, 0.03, True)],
+)
+def test_the_lobe_test_is_confirmed_on_the_solves_pixels_only_near_its_threshold(monkeypatch, screened, confirmed, kept):
+    """select_lobes decides on the search's pixels, and only an increase
+    within CONFIRM of LOBE_GAIN is measured again on the solve's, whose
+    answer then decides; a lobe that goes is solved on with the solve's pixels."""
+    from omats_fit import _fit
+
+    screen, run = (_fit._Run(None, [], _fit.FitOptions(), None) for _ in range(2))
+    measured, solved = [], []
+
+    def increase_without(where, solution, lobe, rest, phase):
+        measured.append(where)
+        without = _fit.replace(solution, values={**solution.values, lobe: 0.0}, free=rest)
+        return (screened if where is screen else confirmed), without
+
+    def solve_from(where, phase, values, gain, free, max_steps, offset=None):
+        solved.append(where)
+        return _fit.Solution(values, gain, tuple(free), 1.0)
+
+    monkeypatch.setattr(_fit, "_increase_without", increase_without)
+    monkeypatch.setattr(_fit, "solve_from", solve_from)
+    solution = _fit.Solution({"clearcoat": 0.5, "clearcoat_roughness": 0.1, "roughness": 0.3}, 1.0,
+                             ("roughness", "clearcoat", "clearcoat_roughness"), 1.0)
+    answer, left_out = _fit.select_lobes(run, solution, ["clearcoat"], screen)
+    assert measured == ([screen] if confirmed is None else [screen, run])
+    assert ("clearcoat" in answer.free) is kept and ("clearcoat" not in left_out) is kept
+    assert solved == ([] if kept else [run])
