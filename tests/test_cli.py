@@ -243,3 +243,42 @@ def test_render_with_deferred_shading_matches_the_path_tracer(tmp_path, variant)
 
     lit = erosion(path.mean(axis=2) > 0.01, disk(1)).astype(bool)  # edge pixels alias differently
     np.testing.assert_allclose(deferred[lit].sum(axis=0), path[lit].sum(axis=0), rtol=0.01)
+
+
+KEPT = """
+import ctypes, sys
+import numpy as np
+from omats_fit.cli import keep_freed_memory
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+if sys.argv[1] == "kept":
+    assert keep_freed_memory()
+mapped = []
+for _ in range(2):  # NumPy temporaries of 8 MB, freed in turn
+    a = np.ones(1 << 20)
+    mapped.append(libc.mallinfo2().hblkhd)
+    del a
+several = [np.ones(1 << 20) for _ in range(4)]
+del several
+print(max(mapped) - libc.mallinfo2().hblkhd, libc.mallinfo2().fordblks)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_the_program_keeps_the_memory_it_frees():
+    """keep_freed_memory (which the program calls first): arrays of 8 MB then
+    come from malloc's heap, which keeps them when freed, not from blocks
+    mapped for them (or a heap trimmed of them) and new pages each time."""
+    mapped, free = {}, {}
+    for how in ("default", "kept"):
+        out = subprocess.run([sys.executable, "-c", KEPT, how], capture_output=True, text=True, check=True).stdout
+        mapped[how], free[how] = (int(v) for v in out.split())
+    # glibc's default: a block mapped for the first array, and the heap's
+    # free top given back once it holds 32 MB.
+    assert mapped["default"] >= 8 << 20 and free["default"] < 8 << 20
+    assert mapped["kept"] == 0 and free["kept"] >= 32 << 20
