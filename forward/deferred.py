@@ -631,7 +631,7 @@ def _merge(views: list[_Lanes]) -> _Merged:
             unique.append(part.si)
             start += dr.width(part.si)
     merged = _Merged(
-        si=unique[0] if len(unique) == 1 else _concat_struct(unique, mi.SurfaceInteraction3f),
+        si=_concat(unique),
         hit=mi.UInt32(np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts]).astype(np.uint32)),
         wo=_concat([p.wo for p, _ in parts]),
         factor=_concat([p.factor for p, _ in parts]),
@@ -652,19 +652,6 @@ def _by_pixel(lanes: _Merged) -> _Merged:
     out = _Merged(lanes.si, dr.gather(mi.UInt32, lanes.hit, order), dr.gather(mi.Vector3f, lanes.wo, order),
                   dr.gather(mi.Color3f, lanes.factor, order), dr.gather(mi.UInt32, lanes.pixel, order), lanes.n_pixels)
     dr.eval(out.hit, out.wo, out.factor, out.pixel)
-    return out
-
-
-def _concat_struct(items: list, cls):
-    """Dr.Jit structs (``SurfaceInteraction3f``) joined along their lanes;
-    pointers (the hit's shape) and empty fields are left out."""
-    out = cls()
-    for name, field_type in cls.DRJIT_STRUCT.items():
-        values = [getattr(x, name) for x in items]
-        if hasattr(field_type, "DRJIT_STRUCT"):
-            setattr(out, name, _concat_struct(values, field_type))
-        elif field_type is not mi.ShapePtr and dr.size_v(field_type) != 0:
-            setattr(out, name, _concat(values))
     return out
 
 
@@ -756,11 +743,22 @@ def _keep(hit, wo, factor):
 
 
 def _concat(arrays: list):
-    """Dr.Jit arrays joined along their lanes, through NumPy: ``dr.concat``
-    bakes each offset into a kernel of its own, and it refuses 3-vectors."""
-    first = arrays[0]
-    axis = 0 if dr.depth_v(first) == 1 else 1
-    return type(first)(np.concatenate([np.array(a) for a in arrays], axis=axis))
+    """Dr.Jit arrays, or structs (``SurfaceInteraction3f``), joined along
+    their lanes, in one kernel: each lane gathers from the array it falls in.
+    The offsets are opaque, so any sizes share the kernel (``dr.concat``
+    bakes each into a kernel of its own)."""
+    if len(arrays) == 1:
+        return arrays[0]
+    cls, sizes = type(arrays[0]), [dr.width(a) for a in arrays]
+    lane = dr.arange(mi.UInt32, sum(sizes))
+    out, start = dr.zeros(cls, sum(sizes)), 0
+    for array, size in zip(arrays, sizes):
+        if size:  # (Dr.Jit gathers from no lanes only with an error)
+            begin, end = dr.opaque(mi.UInt32, start), dr.opaque(mi.UInt32, start + size)
+            inside = (lane >= begin) & (lane < end)
+            out = dr.select(inside, dr.gather(cls, array, lane - begin, inside), out)
+        start += size
+    return out
 
 
 def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:

@@ -382,25 +382,28 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
             continue
         rest = tuple(n for n in solution.free if n not in LOBES[lobe])
         phase = f"without {lobe}"
-        increase, without = _increase_without(screen or run, solution, lobe, rest, phase)
+        # The solution's loss on run's pixels is its own, unless it is a grid point's (the search's pixels).
+        own = solution.loss if solution.reason != "not solved" else run.loss_at(solution)
+        where = screen or run
+        increase, without = _increase_without(where, solution, screen.loss_at(solution) if screen else own, lobe, rest, phase)
         if screen is not None and 1.0 / CONFIRM < increase / LOBE_GAIN < CONFIRM and not run.out_of_time():
-            increase, without = _increase_without(run, solution, lobe, rest, phase)
+            where = run
+            increase, without = _increase_without(run, solution, own, lobe, rest, phase)
         if increase < LOBE_GAIN:
             why = f"no improvement worth its parameters (fits within {max(increase, 0.0):.1%} without it)"
             left_out.update({n: why for n in LOBES[lobe]})
-            if run.out_of_time():  # its values are the answer: their loss, on the fit's pixels
-                solution = replace(without, loss=run.loss_at(without))
-            else:  # solved on to the fit's precision
+            if not run.out_of_time():  # solved on to the fit's precision
                 solution = solve_from(run, phase, without.values, without.gain, rest, run.options.elimination_steps)
+            else:  # its values are the answer, with their loss on the fit's pixels
+                solution = without if where is run else replace(without, loss=run.loss_at(without))
     return solution, left_out
 
 
-def _increase_without(run: _Run, solution: Solution, lobe: str, rest: tuple, phase: str) -> tuple[float, Solution]:
-    """The loss without ``lobe`` (weight 0, the ``rest`` refitted), relative
-    to ``solution``'s, both on ``run``'s pixels; and that refit."""
+def _increase_without(run: _Run, solution: Solution, loss: float, lobe: str, rest: tuple, phase: str) -> tuple[float, Solution]:
+    """The loss without ``lobe`` (weight 0, the ``rest`` refitted) on
+    ``run``'s pixels, relative to ``loss``, ``solution``'s there; and that refit."""
     trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
     without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET)
-    loss = run.loss_at(solution)
     return (without.loss - loss) / max(loss, 1e-300), without
 
 
@@ -683,7 +686,9 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if run.can_solve(n_params):
         best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
-        best, dropped = select_lobes(run, best, entering, searched if searched is not run else None)
+        # Deferred shading shades only the search's pixels: its solves there cost less.
+        screen = searched if kind == "deferred" and searched is not run else None
+        best, dropped = select_lobes(run, best, entering, screen)
         left_out.update(dropped)
     other = None
     if len(points) > 1 and not run.out_of_time():

@@ -570,7 +570,7 @@ def test_the_lobe_test_is_confirmed_on_the_solves_pixels_only_near_its_threshold
     screen, run = (_fit._Run(None, [], _fit.FitOptions(), None) for _ in range(2))
     measured, solved = [], []
 
-    def increase_without(where, solution, lobe, rest, phase):
+    def increase_without(where, solution, loss, lobe, rest, phase):
         measured.append(where)
         without = _fit.replace(solution, values={**solution.values, lobe: 0.0}, free=rest)
         return (screened if where is screen else confirmed), without
@@ -581,8 +581,9 @@ def test_the_lobe_test_is_confirmed_on_the_solves_pixels_only_near_its_threshold
 
     monkeypatch.setattr(_fit, "_increase_without", increase_without)
     monkeypatch.setattr(_fit, "solve_from", solve_from)
+    monkeypatch.setattr(_fit._Run, "loss_at", lambda self, solution: 1.0)
     solution = _fit.Solution({"clearcoat": 0.5, "clearcoat_roughness": 0.1, "roughness": 0.3}, 1.0,
-                             ("roughness", "clearcoat", "clearcoat_roughness"), 1.0)
+                             ("roughness", "clearcoat", "clearcoat_roughness"), 1.0, 5, "converged")
     answer, left_out = _fit.select_lobes(run, solution, ["clearcoat"], screen)
     assert measured == ([screen] if confirmed is None else [screen, run])
     assert ("clearcoat" in answer.free) is kept and ("clearcoat" not in left_out) is kept
