@@ -88,7 +88,6 @@ class _GBuffer:
     ray: mi.Ray3f
     weight: mi.Spectrum
     pixel: mi.UInt32
-    si: mi.SurfaceInteraction3f
     on_sample: mi.Bool
     shape: tuple[int, int]
     hits: mi.SurfaceInteraction3f
@@ -265,8 +264,9 @@ class DeferredRenderer(ViewRenderer):
         flat indices ``pixels``), where they hit the sample, and those hits."""
         with dr.suspend_grad():
             ray, weight, pixel, shape = self._camera_rays(scene, k, pixels)
-            si = scene.ray_intersect(ray)
-            on_sample = si.is_valid() & ~si.shape.is_emitter()
+            # Where each ray ends; full interactions only for the hits below.
+            first = scene.ray_intersect_preliminary(ray)
+            on_sample = first.is_valid() & ~first.shape.is_emitter()
             if mask is not None:
                 if np.shape(mask) != shape:
                     raise ValueError(f"DeferredRenderer(): a pixel mask of shape {np.shape(mask)} for a {shape} window")
@@ -276,11 +276,11 @@ class DeferredRenderer(ViewRenderer):
             hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx)) if dr.width(idx) else dr.zeros(mi.SurfaceInteraction3f, 0)
             hit_pixel = dr.gather(mi.UInt32, pixel, idx)
             hit_weight = dr.gather(mi.Spectrum, weight, idx)
-            dr.eval(si, on_sample, hits, hit_pixel, hit_weight)
+            dr.eval(on_sample, hits, hit_pixel, hit_weight)
             n_pixels = shape[0] * shape[1]
             hit_pixel_np = np.array(hit_pixel, np.int64)
             coverage = np.bincount(hit_pixel_np, minlength=n_pixels)[:n_pixels] / k**2
-        return _GBuffer(ray, weight, pixel, si, on_sample, shape, hits, hit_pixel, hit_weight, hit_pixel_np, coverage)
+        return _GBuffer(ray, weight, pixel, on_sample, shape, hits, hit_pixel, hit_weight, hit_pixel_np, coverage)
 
     def _look(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None) -> "_Look":
         """What one view sees of its G-buffer: the background, the coverage,
@@ -292,7 +292,8 @@ class DeferredRenderer(ViewRenderer):
             # area light or the environment; point-like lights cannot be seen).
             background = np.zeros((n_pixels, 3))
             if any(not _is_delta(e) for e in scene.emitters()):
-                seen = dr.select(g.on_sample, 0.0, g.si.emitter(scene).eval(g.si, ~g.on_sample) * g.weight)
+                si = scene.ray_intersect(g.ray, ~g.on_sample)
+                seen = dr.select(g.on_sample, 0.0, si.emitter(scene).eval(si, ~g.on_sample) * g.weight)
                 background = _pixel_sum(seen, g.pixel, n_pixels) / k2
             covered = g.coverage
             shaded = np.ones(n_pixels, bool) if mask is None else np.ravel(mask).astype(bool)
