@@ -106,10 +106,12 @@ class PhotoTerms:
         """Residuals (pixels, 3) of ``gain * image`` and d(residual)/d(gain * image)."""
         return self.pixel_residual_and_slope(image[self.mask], gain)
 
-    def pixel_residual(self, pixels: np.ndarray, gain: float) -> np.ndarray:
-        """The residuals of ``gain * pixels``, the masked pixels alone, (pixels, 3)."""
+    def pixel_residual(self, pixels: np.ndarray, gain: float, dtype=np.float64) -> np.ndarray:
+        """The residuals of ``gain * pixels``, the masked pixels alone, (pixels, 3),
+        computed in ``dtype`` (the grid search ranks its points in float32, in
+        which the photo's own ``goal`` is, at twice the speed)."""
         # In place: the grid search passes (points, pixels, 3) at once.
-        z = np.multiply(pixels, gain, dtype=np.float64)
+        z = np.multiply(pixels, gain, dtype=dtype)
         np.maximum(z, 0.0, out=z)
         z /= self._tau
         # log1p(z) as log(1 + z): NumPy vectorises log and not log1p (2.5x
@@ -119,12 +121,12 @@ class PhotoTerms:
         np.log(z, out=z)
         if not self.censored:
             z -= self.goal
-            z *= self._scale
+            z *= self._scale.astype(dtype, copy=False)
             return z
         d = z - self.goal
         d = np.where(self.above & (d > 0), 0.0, d)  # brighter than the clip level: consistent
         d = np.where(self.below, np.maximum(z - self.ceiling, 0.0), d)  # darker than a step: consistent
-        return d * self._scale
+        return d * self._scale.astype(dtype, copy=False)
 
     def pixel_residual_and_slope(self, pixels: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`residual_and_slope` of the masked pixels alone, (pixels, 3)."""

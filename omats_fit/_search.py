@@ -79,8 +79,8 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
     A, B = _joined(rows, slope), _joined(rows, zero)
     Y, W = _projection_weights(objective)
     base, gains = _base_and_gains(A, B, Y, W, fit_gain, gain)
-    # The exact loss of each projected colour, as Objective.pixel_residuals
-    # computes it, for all points at once.
+    # The loss of each projected colour, as Objective.pixel_residuals
+    # computes it (in float32: to 1e-7), for all points at once.
     losses = np.zeros(n)
     for terms, a, b in zip(objective.terms, slope, zero):
         g = gains[:, None, None] if terms.target.fit_gain else 1.0
@@ -88,8 +88,8 @@ def project_points(objective: Objective, points: list[dict], gain: float = 1.0) 
         for c in range(3):  # a channel at a time: (points, 1, 3) broadcasts in inner loops of 3
             np.multiply(a[:, :, c], base[:, c, None], out=x[:, :, c])
         x += b
-        r = terms.pixel_residual(x, g)
-        losses += 0.5 * np.einsum("pij,pij->p", r, r)
+        r = terms.pixel_residual(x, g, dtype=np.float32)
+        losses += 0.5 * np.einsum("pij,pij->p", r, r, dtype=np.float64)
     return [
         Candidate({**p, "base_color": tuple(float(c) for c in colour)}, float(g), float(loss))
         for p, colour, g, loss in zip(points, base, gains, losses)
