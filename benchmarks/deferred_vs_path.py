@@ -80,8 +80,11 @@ def _error(truth: dict, material: dict) -> float:
 
 
 def run_fit(capture: Path, out: Path, *, source: Path, renderer: str | None, fit: str, limit: int | None, python: str = PYTHON) -> dict:
-    """One fit in a fresh process: the report, and the command's wall time."""
-    args = ["-c", "import sys; from omats_fit.cli import main; sys.exit(main(sys.argv[1:]))", str(capture), "--out", str(out / "fit.mat"), "--report", str(out / "fit.json"), "--quiet", "--fit", fit]
+    """One fit in a fresh process, the command as ``omats-fit`` runs it (``python -m
+    omats_fit``: the program, with its settings for a whole process, which
+    ``main(argv)`` called from a script leaves alone): the report, and the
+    command's wall time."""
+    args = ["-m", "omats_fit", str(capture), "--out", str(out / "fit.mat"), "--report", str(out / "fit.json"), "--quiet", "--fit", fit]
     if limit is not None:
         args += ["--time-limit", str(limit)]
     if renderer is not None:

@@ -746,8 +746,10 @@ def start_compiling(options: FitOptions, fit_gain: bool) -> threading.Thread:
     fit with ``options`` of photos with (``fit_gain``) or without an unknown
     exposure, unless one for its shape is under way. A caller that knows
     these before it reads the photos (:func:`fit_capture`, the command line:
-    :func:`start_compiling_for`) starts it then, and the fit finds it done or
-    under way: its 0.24 s no longer share two cores with the search. Not a
+    :func:`start_compiling_for`) starts it then, and waits for it before
+    the fit: beside the search, its threads took the search's cores (0.1 to
+    0.3 s from JAX's cache). A fit finds it done, or (called alone) under
+    way, and then waits before its first solve. Not a
     daemon: a fit the time limit ends before the compile does must not let
     the interpreter shut down under XLA's compiler (an abort, exit 134)."""
     n_params = parameter_count(options, fit_gain)
@@ -772,8 +774,9 @@ def start_compiling_for(capture, options: FitOptions) -> threading.Thread:
 
 def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int = DEFAULT_RESOLUTION, progress=None):
     """Fit a Common material to a capture's photos. Returns ``(result, targets)``."""
-    start_compiling_for(capture, options)  # while the photos are read
+    compiling = start_compiling_for(capture, options)  # while the photos are read
     targets = photo_targets(capture, resolution=resolution)
+    compiling.join()  # not under way beside the fit, whose clock starts then
     return fit_targets(capture.sample, targets, options, progress), targets
 
 

@@ -128,10 +128,6 @@ def _draw(jobs: list[tuple]) -> None:
             figure.close()
 
 
-def _lowest_priority() -> None:
-    os.nice(19)
-
-
 class PictureHelper:
     """A process that draws a report's pictures. Started before the fit, it
     imports matplotlib (0.5-0.8 s) while the fit runs, which then costs this
@@ -151,11 +147,11 @@ class PictureHelper:
         handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             self._process = subprocess.Popen(
-                [sys.executable, "-c", "from omats_fit._report import _serve; _serve()"],
-                # At the lowest priority: its import of matplotlib (0.7 s) overlaps the fit and
-                # must take only the fit's idle core (at equal priority it made the lacquer's fit
-                # 0.30 -> 0.49 s). It then draws while this process waits: at full speed.
-                preexec_fn=_lowest_priority,
+                # At the lowest priority (os.nice there: a preexec_fn would fork this
+                # threaded process): its import of matplotlib (0.7 s) overlaps the fit and
+                # must take only what the fit leaves idle (at equal priority, the lacquer's
+                # fit took 0.54 s, not 0.37). It then draws while this process waits.
+                [sys.executable, "-c", "import os; os.nice(19); from omats_fit._report import _serve; _serve()"],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
             )
         finally:

@@ -315,7 +315,7 @@ def _load_scenes(capture) -> None:
 def _fit(args: argparse.Namespace, capture):
     """Returns ``(type, result, targets, material to write)``."""
     from ._convert import omats1_from_omats2
-    from ._fit import fit_targets
+    from ._fit import fit_targets, start_compiling_for
     from ._illuminant import fit_illuminant, looks_emissive
     from ._targets import photo_targets
 
@@ -329,6 +329,9 @@ def _fit(args: argparse.Namespace, capture):
         return kind, result, targets, result.material
     if not any(t.view.lights for t in targets):
         raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
+    # The solver's step, compiling since the engine loaded: waited for, so that
+    # its threads do not share the cores with the fit (its clock starts after).
+    start_compiling_for(capture, options).join()
     with _Progress(args.quiet) as progress:
         result = fit_targets(capture.sample, targets, options, progress)
     return kind, result, targets, omats1_from_omats2(result.material)

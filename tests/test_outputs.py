@@ -603,6 +603,22 @@ def test_with_a_helper_this_process_draws_nothing(tmp_path, monkeypatch):
     assert drawn_here == [] and len(list(tmp_path.iterdir())) == 10
 
 
+@pytest.mark.skipif(not hasattr(os, "getpriority"), reason="POSIX priorities")
+def test_the_picture_helper_runs_at_the_lowest_priority(tmp_path):
+    """It imports matplotlib while the fit runs, on what the fit leaves idle."""
+    from omats_fit._report import PictureHelper
+
+    helper = PictureHelper()
+    try:
+        deadline = time.monotonic() + 20.0
+        while os.getpriority(os.PRIO_PROCESS, helper._process.pid) != 19 and time.monotonic() < deadline:
+            time.sleep(0.01)  # (it lowers its own once its interpreter is up)
+        assert os.getpriority(os.PRIO_PROCESS, helper._process.pid) == 19
+    finally:
+        helper.close()
+    assert os.getpriority(os.PRIO_PROCESS, os.getpid()) < 19  # this process keeps its own
+
+
 def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
     from omats_fit._report import PictureHelper, draw
 
