@@ -2,7 +2,7 @@
 shading (issue 7's targets), measured side by side in one run.
 
     .venv/bin/python -m benchmarks.deferred_vs_path [--baseline COMMIT] [--baseline-python PATH] [--repeats N]
-        [--stereo-repeats N] [--fits deferred,path,baseline]
+        [--stereo-repeats N] [--fits deferred,path,baseline] [--stereo-fits deferred,baseline]
 
 Two captures: the standard case (the bundled red lacquer: 128 x 128, three
 point lights, one photo, 5 free parameters) and a synthetic photometric-stereo
@@ -104,9 +104,11 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="runs of each fit of the lacquer")
     parser.add_argument("--stereo-repeats", type=int, default=1, help="runs of each fit of the 48-photo set (13 s or more each; 0: none)")
     parser.add_argument("--fits", default="deferred,path,baseline", help="which fits to run (the path tracer's take tens of minutes)")
+    parser.add_argument("--stereo-fits", default=None, help="which fits to run on the 48-photo set (default: --fits)")
     parser.add_argument("--time-limits", default="2,5", help="--time-limit values also run on the 48-photo set (comma-separated)")
     args = parser.parse_args(argv)
     chosen = set(args.fits.split(","))
+    chosen_stereo = set((args.stereo_fits or args.fits).split(","))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         old = tmp / "baseline"
@@ -132,7 +134,7 @@ def main(argv=None) -> int:
                     ("path", "path tracer (today's fit)", ROOT, "path", limit, PYTHON),
                     ("baseline", baseline, old, None, limit, args.baseline_python),
                 ]
-                fits = [f for f in fits if f[0] in chosen]
+                fits = [f for f in fits if f[0] in (chosen_stereo if capture == stereo else chosen)]
                 runs = {key: [] for key, *_ in fits}
                 for k in range(repeats):  # interleaved: a change in the machine's load falls on every fit alike
                     for key, label, source, renderer, case_limit, python in fits:

@@ -382,11 +382,11 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
             continue
         rest = tuple(n for n in solution.free if n not in LOBES[lobe])
         phase = f"without {lobe}"
-        # The solution's loss on run's pixels is its own, unless it is a grid point's (the search's pixels).
+        # On run's pixels the solution's loss is its own, unless it is a grid point's (of the search's pixels).
         own = solution.loss if solution.reason != "not solved" else run.loss_at(solution)
-        where = screen or run
-        increase, without = _increase_without(where, solution, screen.loss_at(solution) if screen else own, lobe, rest, phase)
-        if screen is not None and 1.0 / CONFIRM < increase / LOBE_GAIN < CONFIRM and not run.out_of_time():
+        where, loss = (run, own) if screen is None else (screen, screen.loss_at(solution))
+        increase, without = _increase_without(where, solution, loss, lobe, rest, phase)
+        if where is screen and 1.0 / CONFIRM < increase / LOBE_GAIN < CONFIRM and not run.out_of_time():
             where = run
             increase, without = _increase_without(run, solution, own, lobe, rest, phase)
         if increase < LOBE_GAIN:

@@ -10,8 +10,8 @@ gives ``B`` and ``A`` (:meth:`Objective.affine_pixels_at`); the best base colour
 linear least-squares problem. Its weights linearise the objective's
 ``log1p(x / tau)`` residual at the photo (``d/dx = 1 / (tau + x)``), and
 censored pixels (clipped, or black in an integer photo) are left out of it;
-the exact loss of the projected colour is then computed as the fit computes
-it. With deferred shading the grid's points are shaded together, in a few
+the loss of the projected colour is then computed as the fit computes it
+(in float32, to 1e-7 of it). With deferred shading the grid's points are shaded together, in a few
 kernels: a point costs about a millisecond.
 """
 
