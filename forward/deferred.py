@@ -751,6 +751,7 @@ def _concat(arrays: list):
     if len(arrays) == 1:
         return arrays[0]
     cls, sizes = type(arrays[0]), [dr.width(a) for a in arrays]
+    dr.eval(*arrays)  # together, in one kernel: each would otherwise recompute what they share
     lane = dr.arange(mi.UInt32, sum(sizes))
     out, start = dr.zeros(cls, sum(sizes)), 0
     for array, size in zip(arrays, sizes):
