@@ -753,8 +753,9 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default: the program's arguments) and
-    return its exit code. Run as a program (``argv`` None), it ends without
-    the interpreter's shut-down (:func:`_end_program`)."""
+    return its exit code. Run as a program (``argv`` None), it keeps the
+    memory it frees (:func:`keep_freed_memory`) and ends without the
+    interpreter's shut-down (:func:`_end_program`)."""
     if argv is None:
         keep_freed_memory()
     status = _main(sys.argv[1:] if argv is None else list(argv))
@@ -769,9 +770,10 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
 def keep_freed_memory() -> bool:
     """Let this process reuse the memory it frees (glibc; elsewhere nothing
-    changes). By default glibc returns every freed block of more than a few
-    MB to the system, and the next one comes back as fresh pages that the
-    kernel must fault in and zero: the grid search's NumPy temporaries (a
+    changes). By default glibc gives large freed blocks back to the system
+    (those it mapped for themselves, and the heap's free top past a
+    threshold), and the next ones come as fresh pages that the kernel must
+    fault in and zero: the grid search's NumPy temporaries (a
     few MB each, a dozen per batch of points) spent half their time there
     (60 -> 34 ms for 256 points, *ad hoc*). Blocks up to 32 MB (glibc's
     largest) now come from the heap, which keeps up to 1 GB free. A
@@ -783,7 +785,7 @@ def keep_freed_memory() -> bool:
 
     try:
         mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+    except (OSError, AttributeError):  # a C library without mallopt
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
 
