@@ -665,8 +665,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         return renderer, subset, time.perf_counter() - started
 
     # The solve's step depends only on the parameter count, known already:
-    # compiled while the search renders (if no caller started it sooner), it
-    # is ready when the search ends.
+    # the command line and fit_capture compile it while the photos are read;
+    # called alone, the fit compiles it while the search renders.
     fit_gain = any(t.fit_gain for t in targets)
     n_params = parameter_count(options, fit_gain)
     compiling = start_compiling(options, fit_gain)

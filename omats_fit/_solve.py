@@ -474,8 +474,8 @@ def _column_scale(jac: np.ndarray) -> np.ndarray:
 def warm_up(solver: str, rtol: float, atol: float, n_params: int) -> None:
     """Compile the step of a QR-reduced solve (``reduce=True``) with
     ``n_params`` parameters, on a small linear problem: a fit knows its
-    parameter count before its search, and can compile (seconds of tracing and
-    XLA) while the search renders. Two steps: JAX compiles the step once for
+    parameter count before it reads the photos, and can compile (seconds of
+    tracing and XLA; tenths from JAX's cache) meanwhile. Two steps: JAX compiles the step once for
     the state that ``init`` returns and once for the one a step returns (the
     second took 20-35 ms of a fit's second step). Not thread-safe with a
     solve of the same shape: wait for it before solving."""
