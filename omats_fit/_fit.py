@@ -20,7 +20,9 @@ A fit is a short pipeline of named phases over explicit state:
    rules it out (:data:`OTHER_KIND_RATIO`); when the two fit within
    :data:`AMBIGUOUS_GAIN` of each other, the dielectric is the answer (the
    commoner material, and the one old applications render right) and the
-   metal is reported in ``ambiguous_with``.
+   metal is reported in ``ambiguous_with``. A metallic between 0 and 1 is
+   written as 0 or 1 unless the photos need the value between
+   (:func:`snap_metallic`).
 6. **verdict** (:mod:`._verdict`): the residual against the photos' noise
    floor, and what each parameter's uncertainty (a cluster-robust sandwich,
    see :func:`_uncertainty`) says.
@@ -50,7 +52,7 @@ from ._search import Candidate, grid_search
 from ._solve import blas_libraries, one_blas_thread, sandwich_uncertainty, solve, warm_up
 from ._steps import is_ready
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
-from ._verdict import traded_pairs, verdict
+from ._verdict import AT_BOUND, traded_pairs, verdict
 
 #: Every parameter the Common fit can free, in packing order.
 FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]
@@ -425,6 +427,40 @@ def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tupl
     return dielectric, [alternative], [note]
 
 
+def snap_metallic(run: _Run, solution: Solution, max_steps: int) -> tuple[Solution, list[str]]:
+    """Metallic 0 or 1 in place of a value between, unless the photos need it.
+
+    Spec 2.4: "for most materials, this value should be 0.0 or 1.0"; values
+    between stand for semi-metals and contaminated metals. A free metallic
+    that ends between (a black rubber, whose faint reflection a half-metal
+    explains as well as a dielectric does) is solved again held at each level;
+    the better of the two is written when it fits within
+    :data:`AMBIGUOUS_GAIN` of the value between."""
+    m = solution.values.get("metallic", 0.0)
+    if "metallic" not in solution.free:
+        return solution, []
+    if not AT_BOUND < m < 1.0 - AT_BOUND:  # within rounding of a level: that level, exactly
+        return replace(solution, values={**solution.values, "metallic": float(round(m))}), []
+    if run.out_of_time():
+        return solution, []
+    rest = tuple(n for n in solution.free if n != "metallic")
+    trials = [
+        solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain, rest,
+                   run.options.elimination_steps, DECISION_OFFSET)
+        for level in (0.0, 1.0)
+    ]
+    snapped = min(trials, key=lambda t: t.loss)
+    if snapped.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
+        return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a "
+                          f"contaminated metal; losses {trials[0].loss:.3g} at 0, {trials[1].loss:.3g} at 1, {solution.loss:.3g})"]
+    level = snapped.values["metallic"]
+    if not run.out_of_time():
+        snapped = solve_from(run, "solve (metallic held)", snapped.values, snapped.gain, rest, max_steps)
+    note = (f"metallic {m:.2f} fits no better than {level:.0f} (losses {solution.loss:.3g} and {snapped.loss:.3g}): "
+            f"{level:.0f} is written, as spec 2.4 asks of all but semi-metals")
+    return replace(snapped, free=solution.free), [note]
+
+
 def _srgb(color) -> list[float]:
     return [float(c) for c in linear_to_srgb(np.asarray(color, float))]
 
@@ -696,6 +732,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
     if chosen is other and not run.out_of_time():  # it won with metallic held: free it too
         chosen = solve_from(run, "solve (other kind, metallic free)", chosen.values, chosen.gain, chosen.free, options.max_steps)
+    chosen, snapped = snap_metallic(run, chosen, options.max_steps)
+    notes = [*notes, *snapped]
     # The final loss, the verdict and the report: every pixel, and under area
     # or environment lights a finer quadrature, whose own error (about 5 %
     # RMS per pixel at the solve's 128 directions) would pass for misfit.

@@ -316,16 +316,21 @@ def _fit(args: argparse.Namespace, capture):
     """Returns ``(type, result, targets, material to write)``."""
     from ._convert import omats1_from_omats2
     from ._fit import fit_targets, start_compiling_for
-    from ._illuminant import fit_illuminant, looks_emissive
+    from ._illuminant import EMITTING_ALBEDO, apparent_albedo, fit_illuminant
     from ._targets import photo_targets
 
     targets = photo_targets(capture, resolution=args.resolution)
     _INTERRUPTS.check()
     options = _fit_options(args)
-    kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
+    kind, unasked = args.type, None
+    if kind is None:
+        albedo = apparent_albedo(capture.sample, targets)
+        kind = "illuminant" if albedo > EMITTING_ALBEDO else "common"
+        if kind == "illuminant" and any(t.view.lights for t in targets):
+            unasked = albedo  # brighter than any reflector under the stated lights: said in the verdict
     _INTERRUPTS.check()
     if kind == "illuminant":
-        result = fit_illuminant(capture.sample, targets, options)
+        result = fit_illuminant(capture.sample, targets, options, unasked=unasked)
         return kind, result, targets, result.material
     if not any(t.view.lights for t in targets):
         raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
@@ -381,6 +386,8 @@ def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
         rms = verdict.get("relative_rms")
         lines.append(f"verdict: {verdict.get('status')}" + (f" (relative RMS {rms:.3g})" if isinstance(rms, (int, float)) else ""))
         lines += [f"  {note}" for note in verdict.get("notes", [])]
+        if verdict.get("status") == "underdetermined":
+            lines += [f"  {name} is not fixed by these photos: {fix}" for name, fix in verdict.get("undetermined", {}).items()]
     wrote = str(written[0]) + (f", report {written[1]} (+ {_count(len(written) - 2, 'image')})" if len(written) > 1 else "")
     lines.append(f"{_count(len(targets), 'photo')} in {result.time_s:.1f} s; wrote {wrote}")
     return lines
