@@ -36,6 +36,8 @@ _LAZY = {
     "FitResult": "._fit",
     "fit_capture": "._fit",
     "fit_targets": "._fit",
+    "export_gltf": ".export",
+    "export_mtlx": ".export",
 }
 __all__ = ["__version__", *_LAZY]
 
@@ -44,6 +46,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from ._convert import omats1_from_omats2, omats2_from_omats1
     from ._diagnostics import Diagnostic, InputError
     from ._fit import FitOptions, FitResult, fit_capture, fit_targets
+    from .export import export_gltf, export_mtlx
     from ._material import PARAMETERS, Mapping, Material, TextureMap, Transform
     from ._matfile import (
         MaterialLibrary,

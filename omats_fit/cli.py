@@ -28,7 +28,7 @@ from ._constants import DEFAULT_RESOLUTION, SOLVER_NAMES
 from ._diagnostics import Diagnostic, InputError
 from ._outputs import OutputError, OutputPlan, Staging, UsageError, names_a_folder, writable_folder
 
-COMMANDS = ("fit", "render", "convert", "check")
+COMMANDS = ("fit", "render", "convert", "check", "export")
 EXIT_INPUT, EXIT_USAGE, EXIT_POOR_FIT, EXIT_INTERRUPTED = 1, 2, 3, 130
 #: Largest image rendered (pixels): 4096 x 4096. More costs tens of GB.
 MAX_RENDER_PIXELS = 4096 * 4096
@@ -239,6 +239,8 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 
     plan = OutputPlan(_capture_inputs(capture, toml))
     out = plan.file(args.out, "--out")
+    if args.gltf:
+        _plan_gltf(plan, args.gltf)
     if not args.report:
         return out, None
     report = plan.file(args.report, "--report")
@@ -343,14 +345,20 @@ def _fit_options(args: argparse.Namespace):
     return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
 
 
-def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, **extra) -> list[Path]:
-    """The .mat file and the report, moved into place together; ``helper``
-    (a ``_report.PictureHelper``) draws the report's pictures."""
+def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, gltf=None, **extra) -> list[Path]:
+    """The .mat file, the report (and with ``gltf``, the glTF export), moved
+    into place together; ``helper`` (a ``_report.PictureHelper``) draws the
+    report's pictures."""
     from ._matfile import write_material
     from ._report import write_report
 
     with Staging() as staging:
         written = [staging.write(out, lambda path: write_material(path, material))]
+        if gltf:
+            from .export import gltf_files
+
+            for path, data in gltf_files(material, gltf).items():
+                staging.write(path, lambda staged, data=data: staged.write_bytes(data))
         if report is not None:
             try:
                 written += write_report(report, result, targets, staged=staging.path, helper=helper, **extra)
@@ -412,7 +420,7 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, helper, capture=str(capture.path), material_type=kind)
+    written = _write_fit(out, report, material, result, targets, helper, gltf=args.gltf, capture=str(capture.path), material_type=kind)
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":
@@ -596,6 +604,9 @@ def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path,
     plan = OutputPlan((f, f"the input {f.name}") for f in files)
     for f in files:
         plan.output(out_dir / f.name, f"the conversion of {f}")
+        if args.gltf:
+            plan.output((out_dir / f.name).with_suffix(".gltf"), f"the glTF export of {f}")
+            plan.output((out_dir / f.name).with_suffix(".bin"), f"the glTF buffer of {f}")
     return out_dir, plan.file(args.report, "--report") if args.report else None
 
 
@@ -615,6 +626,10 @@ def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None)
             errors = entry.get("image_error")
             detail = f" (image error {errors['written']:.3g}, analytic {errors['analytic']:.3g})" if errors else ""
             print(f"{entry['file']} -> {entry['out']}: {entry.get('written', entry['method'])}{detail}")
+        if args.gltf and entry["status"] in ("converted", "skipped"):
+            gltf_failures.extend(_convert_gltf(entry))
+
+    gltf_failures: list[str] = []
 
     result = convert_batch(
         args.materials, out_dir, workers=args.workers, cluster=args.cluster, report=report,
@@ -623,7 +638,25 @@ def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None)
     if not args.quiet:
         s = result.summary
         print(f"{s['converted']} converted, {s['skipped']} skipped (already done), {s['failed']} failed; {result.engine}, {result.time_s:.0f} s", file=sys.stderr)
-    return 1 if result.failed else 0
+    return 1 if result.failed or gltf_failures else 0
+
+
+def _convert_gltf(entry: dict) -> list[str]:
+    """Write a converted material's glTF beside it (``--gltf``), its images
+    found beside the input; a skipped one's only if missing. The failure, if
+    any, is one line on stderr."""
+    from .export import export_gltf
+
+    gltf = Path(entry["out"]).with_suffix(".gltf")
+    if entry["status"] == "skipped" and gltf.is_file():
+        return []
+    try:
+        export_gltf(entry["out"], gltf, image_dir=Path(entry["file"]).parent)
+    except (InputError, OutputError, OSError) as exc:
+        line = str(exc).splitlines()[0]
+        print(line if line.startswith(str(entry["out"])) else f"{gltf}: error: {line}", file=sys.stderr)
+        return [line]
+    return []
 
 
 #: The name the tests patch to see that nothing converts before the outputs are checked.
@@ -634,6 +667,61 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     files = _mat_inputs(args.materials)
     out_dir, report = _convert_outputs(args, files)  # checked before anything converts
     return _convert_one(args, out_dir, report)
+
+
+# ---------------------------------------------------------------- export
+
+
+def _export_files(mat_file: Path, gltf: str | None, mtlx: str | None, library=()) -> dict[Path, bytes]:
+    """The files of a glTF and/or MaterialX export (omats_fit.export), none written."""
+    from .export import gltf_files, mtlx_files
+
+    files: dict[Path, bytes] = {}
+    if gltf:
+        files.update(gltf_files(mat_file, gltf, library=library))
+    if mtlx:
+        files.update(mtlx_files(mat_file, mtlx, library=library))
+    return files
+
+
+def _check_export_outputs(plan: OutputPlan, files: dict[Path, bytes], given: dict[Path, str]) -> None:
+    for path in files:
+        plan.output(path, given.get(Path(path), f"the exported file {Path(path).name}"))
+
+
+def _export_suffix(option: str, text: str | None, suffixes: tuple[str, ...]) -> None:
+    if text is not None and Path(text).suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {text}: the file must end in {' or '.join(suffixes)}")
+
+
+def _plan_gltf(plan: OutputPlan, text: str) -> None:
+    """Check ``--gltf`` and the buffer a ``.gltf`` has beside it (a fitted material has no images)."""
+    from .export import GLTF_SUFFIXES
+
+    _export_suffix("--gltf", text, GLTF_SUFFIXES)
+    path = plan.file(text, "--gltf")
+    if path.suffix.lower() == ".gltf":
+        plan.output(path.with_suffix(".bin"), f"the buffer of --gltf {text} ({path.with_suffix('.bin').name})")
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from ._matfile import read_material
+    from .export import GLTF_SUFFIXES, MTLX_SUFFIXES, write_files
+
+    if not (args.gltf or args.mtlx):
+        raise UsageError("give --gltf OUT.gltf|OUT.glb, --mtlx OUT.mtlx, or both")
+    _export_suffix("--gltf", args.gltf, GLTF_SUFFIXES)
+    _export_suffix("--mtlx", args.mtlx, MTLX_SUFFIXES)
+    mat_file = Path(args.material)
+    plan = OutputPlan([(mat_file, "the material")])
+    given = {plan.file(text, option): f"{option} {text}" for option, text in (("--gltf", args.gltf), ("--mtlx", args.mtlx)) if text}
+    material = read_material(mat_file, textures=False)  # images: beside it or in --library
+    files = _export_files(mat_file, args.gltf, args.mtlx, args.library)
+    plan = OutputPlan([(mat_file, "the material"), *((p, f"the image {p.name}") for p in _texture_files(material, mat_file))])
+    _check_export_outputs(plan, files, given)
+    for path in write_files(files):
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
 
 
 # ---------------------------------------------------------------- parser
@@ -654,6 +742,7 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
                      help="auto (default): deferred shading, or the path tracer where [sample] says interreflection = true")
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    fit.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="also write the fitted material on a sphere as glTF 2.0")
 
 
 def _add_render_arguments(render: argparse.ArgumentParser) -> None:
@@ -697,11 +786,19 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--workers", type=_positive_int, metavar="N", help="parallel worker processes (default: the number of cores)")
     convert.add_argument("--cluster", metavar="ray://HOST:PORT", help="one Ray task per material on this cluster (default: $RAY_ADDRESS if set)")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    convert.add_argument("--gltf", action="store_true", help="also write each converted material as NEW/NAME.gltf (+ .bin, images) beside its .mat")
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
     check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check")
     check.set_defaults(run=_cmd_check, parser=check)
+
+    export = sub.add_parser("export", help="write a material as glTF 2.0 (on a sphere) and/or MaterialX")
+    export.add_argument("material", metavar="MATERIAL.mat", help="the material (its images beside it, or in --library)")
+    export.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="glTF 2.0: OUT.gltf with OUT.bin and images beside it, or one OUT.glb")
+    export.add_argument("--mtlx", metavar="OUT.mtlx", help="a MaterialX document (gltf_pbr), its images copied beside it")
+    export.add_argument("--library", action="append", default=[], metavar="DIR", help="a folder to look for images in (repeatable)")
+    export.set_defaults(run=_cmd_export, parser=export)
     return parser
 
 

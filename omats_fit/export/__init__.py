@@ -13,7 +13,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from .._material import Material
-from .._matfile import read_material
+from .._diagnostics import InputError
+from .._matfile import load_material, read_material
 from .._outputs import Staging
 
 GLTF_SUFFIXES = (".gltf", ".glb")
@@ -26,12 +27,17 @@ def _gltf_values(material: Material | str | Path, image_dir, library):
     from ._images import find_images
     from ._pbr import pbr_material
 
-    source = "<material>"
-    if not isinstance(material, Material):
-        source = str(material)
-        image_dir = Path(material).parent if image_dir is None else image_dir
-        material = read_material(material, textures=False)  # images: looked up in the library too
-    return pbr_material(material, find_images(material, image_dir, library, source=source))
+    if isinstance(material, Material):
+        return pbr_material(material, find_images(material, image_dir, library))
+    mat_file = Path(material)
+    image_dir = mat_file.parent if image_dir is None else image_dir
+    material = read_material(mat_file, textures=False)  # images: looked up in the library too
+    try:
+        images = find_images(material, image_dir, library, source=str(mat_file))
+    except InputError as exc:  # the loader knows the line and column of each map's key
+        located = {d.message: d for d in load_material(mat_file).errors}
+        raise InputError([located.get(d.message, d) for d in exc.diagnostics]) from None
+    return pbr_material(material, images)
 
 
 def _name(material, path: Path) -> str:
