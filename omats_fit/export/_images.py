@@ -125,6 +125,7 @@ def _png(codes: np.ndarray) -> bytes:
     try:
         out = oiio.ImageOutput.create(name)
         spec = oiio.ImageSpec(codes.shape[1], codes.shape[0], codes.shape[2], oiio.UINT8)
+        spec.attribute("oiio:UnassociatedAlpha", 1)  # PNG's alpha is straight: colours as they are
         if out is None or not out.open(name, spec) or not out.write_image(np.ascontiguousarray(codes)):
             raise OSError(f"cannot encode PNG: {(out.geterror() if out else '') or oiio.geterror()}")
         out.close()
