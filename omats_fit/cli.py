@@ -354,10 +354,12 @@ def _write_fit(out: Path, report: Path | None, material, result, targets, helper
 
     with Staging() as staging:
         written = [staging.write(out, lambda path: write_material(path, material))]
-        if gltf:
+        if gltf:  # the material as the .mat file holds it (values rounded as written)
+            from ._matfile import format_material, parse_material
             from .export import gltf_files
 
-            for path, data in gltf_files(material, gltf).items():
+            as_written = parse_material(format_material(material)).material
+            for path, data in gltf_files(as_written, gltf).items():
                 staging.write(path, lambda staged, data=data: staged.write_bytes(data))
         if report is not None:
             try:

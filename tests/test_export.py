@@ -385,3 +385,36 @@ def test_blender_imports_the_same_values(exported):
     np.testing.assert_allclose(values["base"], _linear([0.72, 0.06, 0.05]), atol=1e-6)
     assert values["metallic"] == pytest.approx(0.0) and values["roughness"] == pytest.approx(0.45)
     assert values["coat"] == pytest.approx(0.8) and values["coat_roughness"] == pytest.approx(0.15)
+
+
+def test_fit_gltf_is_checked_before_the_fit(tmp_path):
+    run = _cli("fit", ROOT / "examples" / "red_lacquer", "--out", tmp_path / "x.mat", "--gltf", tmp_path / "x.mat")
+    assert run.returncode == 2 and "--gltf" in run.stderr
+    run = _cli("fit", ROOT / "examples" / "red_lacquer", "--out", tmp_path / "x.bin", "--gltf", tmp_path / "x.gltf")
+    assert run.returncode == 2 and "x.bin" in run.stderr  # the buffer beside x.gltf would replace --out
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_fit_writes_the_fitted_material_as_gltf(tmp_path):
+    run = _cli("fit", ROOT / "examples" / "red_lacquer", "--out", tmp_path / "fit.mat", "--gltf", tmp_path / "fit.gltf", "--quiet")
+    assert run.returncode in (0, 3), run.stderr
+    fitted = read_material(tmp_path / "fit.mat")
+    gltf, blob = load(tmp_path / "fit.gltf")
+    validate_gltf(gltf, blob)
+    pbr = gltf.materials[0].pbrMetallicRoughness
+    np.testing.assert_allclose(pbr.baseColorFactor[:3], _linear(fitted.base_color), atol=1e-6)
+    assert pbr.roughnessFactor == pytest.approx(fitted.roughness, abs=1e-4)
+
+
+@pytest.mark.slow
+def test_convert_writes_gltf_beside_each_mat(tmp_path):
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "plastic.mat").write_text("type common\ndif 0.2 0.4 0.8\nspe 0.5 0.5 0.5\nshi 40\n")
+    run = _cli("convert", old, "--out-dir", tmp_path / "new", "--gltf", "--workers", "1", "--time-limit", "1", "--quiet")
+    assert run.returncode == 0, run.stderr
+    converted = read_material(tmp_path / "new" / "plastic.mat")
+    gltf, blob = load(tmp_path / "new" / "plastic.gltf")
+    validate_gltf(gltf, blob)
+    assert gltf.materials[0].pbrMetallicRoughness.roughnessFactor == pytest.approx(converted.roughness, abs=1e-4)
