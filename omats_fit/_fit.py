@@ -427,38 +427,37 @@ def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tupl
     return dielectric, [alternative], [note]
 
 
-def snap_metallic(run: _Run, solution: Solution, max_steps: int) -> tuple[Solution, list[str]]:
+def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_steps: int) -> tuple[Solution, list[str]]:
     """Metallic 0 or 1 in place of a value between, unless the photos need it.
 
     Spec 2.4: "for most materials, this value should be 0.0 or 1.0"; values
     between stand for semi-metals and contaminated metals. A free metallic
     that ends between (a black rubber, whose faint reflection a half-metal
-    explains as well as a dielectric does) is solved again held at each level;
-    the better of the two is written when it fits within
-    :data:`AMBIGUOUS_GAIN` of the value between."""
+    explains about as well as a dielectric does) is compared with the fit
+    held at the nearer level (``held``: solutions already solved at a level,
+    the other kind's; else it is solved), which is written when it fits
+    within :data:`AMBIGUOUS_GAIN` of the value between."""
     m = solution.values.get("metallic", 0.0)
     if "metallic" not in solution.free:
         return solution, []
     if not AT_BOUND < m < 1.0 - AT_BOUND:  # within rounding of a level: that level, exactly
         return replace(solution, values={**solution.values, "metallic": float(round(m))}), []
-    if run.out_of_time():
-        return solution, []
+    level = float(round(m))
     rest = tuple(n for n in solution.free if n != "metallic")
-    trials = [
-        solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain, rest,
-                   run.options.elimination_steps, DECISION_OFFSET)
-        for level in (0.0, 1.0)
-    ]
-    snapped = min(trials, key=lambda t: t.loss)
-    if snapped.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
-        return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a "
-                          f"contaminated metal; losses {trials[0].loss:.3g} at 0, {trials[1].loss:.3g} at 1, {solution.loss:.3g})"]
-    level = snapped.values["metallic"]
-    if not run.out_of_time():
-        snapped = solve_from(run, "solve (metallic held)", snapped.values, snapped.gain, rest, max_steps)
-    note = (f"metallic {m:.2f} fits no better than {level:.0f} (losses {solution.loss:.3g} and {snapped.loss:.3g}): "
+    trial = next((h for h in held if h.values.get("metallic") == level), None)
+    if trial is None:
+        if run.out_of_time():
+            return solution, []
+        trial = solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain,
+                           rest, run.options.elimination_steps, DECISION_OFFSET)
+    if trial.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
+        return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a contaminated "
+                          f"metal: held at {level:.0f}, the loss is {trial.loss / solution.loss - 1:.1%} higher)"]
+    if not run.out_of_time():  # the decision's precision is coarse: on to the fit's
+        trial = solve_from(run, "solve (metallic held)", trial.values, trial.gain, rest, max_steps)
+    note = (f"metallic {m:.2f} fits no better than {level:.0f} (losses {solution.loss:.3g} and {trial.loss:.3g}): "
             f"{level:.0f} is written, as spec 2.4 asks of all but semi-metals")
-    return replace(snapped, free=solution.free), [note]
+    return replace(trial, free=solution.free), [note]
 
 
 def _srgb(color) -> list[float]:
@@ -732,7 +731,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
     if chosen is other and not run.out_of_time():  # it won with metallic held: free it too
         chosen = solve_from(run, "solve (other kind, metallic free)", chosen.values, chosen.gain, chosen.free, options.max_steps)
-    chosen, snapped = snap_metallic(run, chosen, options.max_steps)
+    chosen, snapped = snap_metallic(run, chosen, [other] if other is not None else [], options.max_steps)
     notes = [*notes, *snapped]
     # The final loss, the verdict and the report: every pixel, and under area
     # or environment lights a finer quadrature, whose own error (about 5 %
