@@ -6,6 +6,20 @@ from dataclasses import dataclass
 from typing import Literal
 
 
+#: The most characters of a user's value that a message quotes: a 30 MB value
+#: or a 1 MB key is cut to this (with "..." and its full length).
+QUOTED_LIMIT = 80
+
+
+def clip(text: str, limit: int = QUOTED_LIMIT) -> str:
+    """``text`` as a message quotes it: whole if short, else its start,
+    "..." and how long it was."""
+    text = str(text)
+    if len(text) <= limit:
+        return text
+    return f"{text[: limit - 3]}... ({len(text)} characters)"
+
+
 @dataclass(frozen=True)
 class Diagnostic:
     """One problem found in an input file; ``line`` and ``col`` are 1-based."""

@@ -39,7 +39,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ._diagnostics import Diagnostic, InputError
+from ._diagnostics import Diagnostic, InputError, clip
+from ._io import read_regular_file
 from ._io import atomic_write_text
 from ._material import (
     AUTO_VARIANTS,
@@ -53,14 +54,23 @@ from ._material import (
     Transform,
 )
 
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
-_INTEGER = re.compile(r"[+-]?\d+\Z")
+# No two parts of the number pattern can match the same digits, so a long run
+# of digits that fails at its end is given up in linear time: the earlier
+# "\d+\.?\d*" split N digits between two runs in N ways, each tried to the end
+# (quadratic: 4 s for 10,000 digits).
+_NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?\Z")
+# Integers of up to 18 digits (int() refuses more than 4300 digits anyway).
+_INTEGER = re.compile(r"[+-]?\d{1,18}\Z")
 _LINE_END = re.compile(r"\r\n|\r|\n")
 _KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 # C0 controls but tab (line ends never reach a statement), DEL and C1 controls.
 _CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
 # What varies between diagnostics of one kind: quoted text, numbers, code points.
 _VARYING = re.compile(r"'[^']*'|U\+[0-9A-F]+|\d+(?:\.\d+)?")
+
+#: The largest .mat file read (bytes): the biggest real ones are a few kB; a
+#: file of more is a mistake (or /dev/zero behind a link).
+MAX_MAT_BYTES = 16 * 1024 * 1024
 
 #: Diagnostics of one kind (one message template) listed before the rest are counted only.
 SHOWN_PER_KIND = 5
@@ -107,6 +117,11 @@ class ParseResult:
 class _Token:
     text: str
     col: int
+
+    @property
+    def shown(self) -> str:
+        """The text as a message quotes it: a long one is cut short."""
+        return clip(self.text)
 
 
 class _Parser:
@@ -192,7 +207,7 @@ class _Parser:
             return
         key = head.text.lower()
         if key != head.text:
-            self.warning(line, head.col, f"key '{head.text}' should be written in lower case: '{key}'")
+            self.warning(line, head.col, f"key '{head.shown}' should be written in lower case: '{key}'")
         args = tokens[1:]
         if key == "ref":
             self.warning(line, head.col, "key 'ref' is deprecated since OMATS 2.2; use 'refraction'")
@@ -211,7 +226,7 @@ class _Parser:
         elif key in _MAPPING_KEYS:
             self._mapping(key, head, args, line)
         else:
-            self.warning(line, head.col, f"unknown key '{head.text}' (kept as it is)")
+            self.warning(line, head.col, f"unknown key '{head.shown}' (kept as it is)")
             self.verbatim.append(text.strip())
 
     def _control_character(self, char: str, line: int, col: int) -> None:
@@ -251,11 +266,11 @@ class _Parser:
 
     def _number(self, key: str, name: str, token: _Token, line: int) -> float | None:
         if not _NUMBER.match(token.text):
-            self.error(line, token.col, f"'{key}': {name} must be a decimal number, got '{token.text}'")
+            self.error(line, token.col, f"'{key}': {name} must be a decimal number, got '{token.shown}'")
             return None
         value = float(token.text)
         if not math.isfinite(value):
-            self.error(line, token.col, f"'{key}': {name} = {token.text} is out of range")
+            self.error(line, token.col, f"'{key}': {name} = {token.shown} is out of range")
             return None
         return value
 
@@ -269,14 +284,14 @@ class _Parser:
         ok = True
         for name, token, value in zip(names, args, values):
             if not 0.0 <= value <= 1.0:
-                self.error(line, token.col, f"'{key}': {name} = {token.text} is outside [0, 1]")
+                self.error(line, token.col, f"'{key}': {name} = {token.shown} is outside [0, 1]")
                 ok = False
         return ok
 
     def _symbol(self, token: _Token, line: int, what: str) -> str:
         symbol = token.text.lower()
         if symbol != token.text:
-            self.warning(line, token.col, f"{what} '{token.text}' should be written in lower case: '{symbol}'")
+            self.warning(line, token.col, f"{what} '{token.shown}' should be written in lower case: '{symbol}'")
         return symbol
 
     def _one_of(self, key, head, args, line, name, what, choices) -> str | None:
@@ -285,7 +300,7 @@ class _Parser:
             return None
         symbol = self._symbol(args[0], line, what)
         if symbol not in choices:
-            self.error(line, args[0].col, f"unknown {what} '{args[0].text}'; expected one of {', '.join(choices)}")
+            self.error(line, args[0].col, f"unknown {what} '{args[0].shown}'; expected one of {', '.join(choices)}")
             return None
         return symbol
 
@@ -312,7 +327,7 @@ class _Parser:
                 return
             if p.kind == "float" and value < p.minimum:
                 why = "of vacuum" if p.minimum == 1.0 else "allowed"
-                self.error(line, args[0].col, f"'{key}': {args[0].text} is below {p.minimum:g}, the smallest value {why}")
+                self.error(line, args[0].col, f"'{key}': {args[0].shown} is below {p.minimum:g}, the smallest value {why}")
                 return
         else:
             value = self._sound(head, args, line)
@@ -326,7 +341,7 @@ class _Parser:
             return None
         count_token = args[0]
         if not _INTEGER.match(count_token.text) or int(count_token.text) < 1:
-            self.error(line, count_token.col, f"'sndabsorb': the count must be a positive integer, got '{count_token.text}'")
+            self.error(line, count_token.col, f"'sndabsorb': the count must be a positive integer, got '{count_token.shown}'")
             return None
         count, rest = int(count_token.text), args[1:]
         if len(rest) != 2 * count:
@@ -338,13 +353,13 @@ class _Parser:
         pairs = []
         for freq, coeff in zip(rest[::2], rest[1::2]):
             if not _INTEGER.match(freq.text) or int(freq.text) < 1:
-                self.error(line, freq.col, f"'sndabsorb': frequency must be a positive integer (Hz), got '{freq.text}'")
+                self.error(line, freq.col, f"'sndabsorb': frequency must be a positive integer (Hz), got '{freq.shown}'")
                 return None
             c = self._number("sndabsorb", "coefficient", coeff, line)
             if c is None:
                 return None
             if c < 0:
-                self.error(line, coeff.col, f"'sndabsorb': absorption coefficient {coeff.text} is negative")
+                self.error(line, coeff.col, f"'sndabsorb': absorption coefficient {coeff.shown} is negative")
                 return None
             pairs.append((int(freq.text), c))
         return tuple(pairs)
@@ -355,10 +370,10 @@ class _Parser:
             self.error(line, token.col, "file type 'any' was removed in OMATS 2.2; use png or jpg")
             return None
         if ft not in FILE_TYPES:
-            self.error(line, token.col, f"unknown file type '{token.text}'; expected png or jpg")
+            self.error(line, token.col, f"unknown file type '{token.shown}'; expected png or jpg")
             return None
         if ft != token.text:
-            self.warning(line, token.col, f"file type '{token.text}' should be written in lower case: '{ft}'")
+            self.warning(line, token.col, f"file type '{token.shown}' should be written in lower case: '{ft}'")
         return ft
 
     def _map(self, role, head, args, line) -> None:
@@ -384,7 +399,7 @@ class _Parser:
         for name, token, value in zip(names, args, values):
             if name == "0" and value != 0.0:
                 what = "rotation is about the W axis only" if component == "rotate" else "UV has no third axis"
-                self.error(line, token.col, f"'{key}': {what}; this argument must be 0, got '{token.text}'")
+                self.error(line, token.col, f"'{key}': {what}; this argument must be 0, got '{token.shown}'")
                 return
         if component == "rotate":
             value = values[2]
@@ -517,7 +532,7 @@ def find_texture(directory: Path, name: str, file_types) -> Path | None:
 def missing_texture_message(name: str, file_types) -> str:
     """The error for a texture :func:`find_texture` does not find."""
     stem = name.split("::")[-1]
-    wanted = " or ".join(f"{stem}.{t}" for t in file_types)
+    wanted = clip(" or ".join(f"{stem}.{t}" for t in file_types))
     return f"texture image {wanted} not found beside the material"
 
 
@@ -570,12 +585,20 @@ def load_material(path: str | Path, *, textures: bool = True) -> ParseResult:
 
     With ``textures`` (the default), each texture map whose image is not
     beside the file (see :func:`find_texture`) is an error at its key.
+    Only a regular file (or a link to one) of at most :data:`MAX_MAT_BYTES`
+    is read: a device or FIFO (``/dev/zero``) would read without end.
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        return ParseResult(Material(), (Diagnostic("error", f"cannot read file: {exc.strerror}", str(path)),))
+        data = read_regular_file(path, MAX_MAT_BYTES, "a .mat file")
+    except InputError as exc:
+        return ParseResult(Material(), tuple(exc.diagnostics))
+    return parse_material_bytes(data, path, textures=textures)
+
+
+def parse_material_bytes(data: bytes, path: Path, *, textures: bool = True) -> ParseResult:
+    """Parse the bytes of a ``.mat`` file read from ``path`` (texture images
+    are looked for beside it); ``check -`` passes standard input's."""
     problem = _not_text(data)
     if problem is not None:
         return ParseResult(Material(), (Diagnostic("error", problem, str(path)),))

@@ -252,12 +252,27 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 # ---------------------------------------------------------------- check
 
 
+def _check_stdin():
+    """``check -``: the material on standard input (texture images are
+    looked for in the current folder), at most as much as a file."""
+    from ._matfile import MAX_MAT_BYTES, parse_material_bytes
+
+    data = sys.stdin.buffer.read(MAX_MAT_BYTES + 1)
+    if len(data) > MAX_MAT_BYTES:
+        return None
+    return parse_material_bytes(data, Path("<stdin>"))
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
-    from ._matfile import load_material
+    from ._matfile import MAX_MAT_BYTES, load_material
 
     status = 0
     for path in args.files:
-        result = load_material(path)
+        result = load_material(path) if path != "-" else _check_stdin()
+        if result is None:
+            print(f"<stdin>: error: more than {MAX_MAT_BYTES} bytes; a .mat file is at most that", file=sys.stderr)
+            status = 1
+            continue
         for diagnostic in sorted(result.diagnostics, key=lambda d: (d.line, d.col)):
             print(diagnostic)  # errors and warnings on one stream, in file order
         if not result.ok:
@@ -700,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
-    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check")
+    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check ('-': standard input; './-' for a file named -)")
     check.set_defaults(run=_cmd_check, parser=check)
     return parser
 

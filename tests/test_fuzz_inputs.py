@@ -8,6 +8,7 @@ import copy
 import io
 import math
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -247,3 +248,36 @@ def test_mesh_bytes_are_accepted_or_refused_cleanly(variant, suffix, head, body)
                 return
         assert code == 1, err.getvalue()
         assert f"m{suffix}" in err.getvalue() and "Traceback" not in err.getvalue(), err.getvalue()
+
+
+# -- .mat lines built to make a parser backtrack (issue 24) -------------------
+
+from omats_fit._matfile import parse_material  # noqa: E402
+
+_KEYS = st.sampled_from(["roughness", "dif", "prj", "sndabsorb 1", "sndabsorb 1 1", "tex image png", "vendor", "9", "Roughness"])
+_UNITS = st.sampled_from(["9", "0", ".", "9.", ".9", "e", "9e", "e9", "-", "+9", "a", " 9", "::", "'", ";", "\t9"])
+_TAILS = st.sampled_from(["", "x", "e", ".", "e+", "-", "9", "\x01"])
+
+
+def _parse_seconds(text: str) -> float:
+    """The least of a few parse times (the machine's other load only adds)."""
+    best = math.inf
+    for _ in range(5):
+        start = time.perf_counter()
+        parse_material(text)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(key=_KEYS, unit=_UNITS, tail=_TAILS)
+def test_a_long_adversarial_line_parses_in_linear_time(key, unit, tail):
+    """Four times the line, at most about four times the time: the number
+    pattern took N squared for "roughness 999...9x" (10,000 digits: 4 s)."""
+    n = 4000 // len(unit)
+    short, long = (f"{key} {unit * k}{tail}\n" for k in (n, 4 * n))
+    t_short, t_long = _parse_seconds(short), _parse_seconds(long)
+    # Linear is 4x, quadratic 16x; the millisecond covers timer noise on tiny times.
+    assert t_long < 10 * t_short + 1e-3, (key, unit, tail, t_short, t_long)
+    result = parse_material(long)
+    assert all(len(d.message) < 400 for d in result.diagnostics)  # a message quotes a few characters of the line
