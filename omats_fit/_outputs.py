@@ -7,6 +7,9 @@ a run's files appear together at the end or not at all.
 * :class:`Staging` writes each file beside its final place and moves them all
   into place at the end, so a failed or interrupted run leaves nothing behind
   (and an older file of the same name untouched).
+* Only regular files are replaced: an output that is a character device or a
+  FIFO (``--out /dev/null``) is written into at the end, one that is a block
+  device or a socket is refused, and so is a read-only file.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from ._diagnostics import InputError
+from ._io import copy_into, special_kind, streams_into
 
 
 class UsageError(Exception):
@@ -57,6 +61,17 @@ def writable_folder(folder: Path, shown: Path | str) -> None:
         raise OutputError(shown, f"cannot write to the folder {existing}: {exc.strerror or exc}") from None
 
 
+def _read_only(path: Path) -> bool:
+    """Whether the existing file at ``path`` is read-only: no write bit set
+    (root may write it anyway, so ``os.access`` alone would not say), or not
+    writable by this user."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not mode & 0o222 or not os.access(path, os.W_OK)
+
+
 class OutputPlan:
     """The files of one run: its inputs, and its outputs checked one by one."""
 
@@ -81,6 +96,14 @@ class OutputPlan:
             raise UsageError(f"{what} and {self.outputs[key]} are the same file ({path}); choose another path")
         if path.is_dir():
             raise UsageError(f"{what} is a folder ({path}); give a file name")
+        kind = special_kind(path)
+        if kind and not streams_into(path):
+            raise UsageError(f"{what} is {kind}, not a regular file, and would not be replaced ({path}); choose a file")
+        if kind:  # a device or FIFO is written into, in place: its folder (/dev) need not be writable
+            self.outputs[key] = what
+            return path
+        if _read_only(path):
+            raise OutputError(path, "the file is read-only, and is not replaced; make it writable or choose another path")
         writable_folder(path.parent, path)
         self.outputs[key] = what
         return path
@@ -128,8 +151,14 @@ class Staging:
             self.made.append(m)
 
     def path(self, final: Path) -> Path:
-        """Where to write ``final`` for now (the same file name, in a hidden folder beside it)."""
+        """Where to write ``final`` for now (the same file name, in a hidden
+        folder beside it; for a device or FIFO, in the temporary folder)."""
         final = Path(final)
+        if streams_into(final):
+            folder = Path(tempfile.mkdtemp(prefix="omats-fit-", suffix=".partial"))
+            self.temporary.append(folder)
+            self.moves.append((folder / final.name, final))
+            return folder / final.name
         try:
             self._make_folder(final.parent)
             folder = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
@@ -154,7 +183,10 @@ class Staging:
         """Move every staged file into place."""
         for staged, final in self.moves:
             try:
-                os.replace(staged, final)
+                if streams_into(final):
+                    copy_into(staged, final)  # never replaced: /dev/null stays a device
+                else:
+                    os.replace(staged, final)
             except OSError as exc:
                 raise OutputError(final, f"cannot write: {exc.strerror}") from None
         self.moves = []

@@ -75,3 +75,76 @@ def test_an_integer_of_thousands_of_digits_is_an_error_not_a_crash():
 def test_clip_keeps_short_text_and_cuts_long_text():
     assert clip("abc") == "abc"
     assert clip("x" * 81).startswith("x" * 77 + "...") and "81 characters" in clip("x" * 81)
+
+
+# -- outputs that are not regular files ---------------------------------------
+
+import socket  # noqa: E402
+import stat  # noqa: E402
+import tempfile  # noqa: E402
+import threading  # noqa: E402
+
+from omats_fit._io import atomic_write_text  # noqa: E402
+from omats_fit._outputs import OutputError, OutputPlan, Staging, UsageError  # noqa: E402
+
+
+def _read_fifo_in_background(fifo: Path) -> dict:
+    """Read what is written into ``fifo`` (as ``cat fifo`` would), in a thread."""
+    got: dict = {}
+
+    def read():
+        with open(fifo, "rb") as f:
+            got["data"] = f.read()
+
+    got["thread"] = threading.Thread(target=read, daemon=True)
+    got["thread"].start()
+    return got
+
+
+def test_an_output_fifo_is_written_into_and_stays_a_fifo(tmp_path):
+    fifo = _fifo(tmp_path / "out.mat")
+    path = OutputPlan().file(str(fifo), "--out")
+    reader = _read_fifo_in_background(fifo)
+    with Staging() as staging:
+        staging.write(path, lambda p: p.write_text("roughness 0.5\n"))
+        staging.commit()
+    reader["thread"].join(10)
+    assert reader["data"] == b"roughness 0.5\n"
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)  # not replaced by a regular file
+    assert [p.name for p in tmp_path.iterdir()] == ["out.mat"]  # no staging folder left beside it
+
+
+def test_a_character_device_output_is_written_into_not_replaced(tmp_path, monkeypatch):
+    """As for /dev/null, without touching it: a FIFO stands in, and the check
+    is told it is a character device."""
+    import omats_fit._io as io_module
+
+    fifo = _fifo(tmp_path / "null.mat")
+    monkeypatch.setattr(io_module, "_special_kind", lambda mode: "a character device" if stat.S_ISFIFO(mode) else None)
+    reader = _read_fifo_in_background(fifo)
+    atomic_write_text(fifo, "x\n")
+    reader["thread"].join(10)
+    assert reader["data"] == b"x\n" and stat.S_ISFIFO(os.stat(fifo).st_mode)
+
+
+def test_a_socket_output_is_refused_naming_the_path():
+    folder = tempfile.mkdtemp(prefix="h")  # short: a socket's path is at most 107 bytes
+    path = Path(folder) / "s.mat"
+    with socket.socket(socket.AF_UNIX) as s:
+        s.bind(str(path))
+        with pytest.raises(UsageError, match="is a socket, not a regular file"):
+            OutputPlan().file(str(path), "--out")
+        with pytest.raises(OSError, match="not a regular file"):
+            atomic_write_text(path, "x")
+        assert stat.S_ISSOCK(os.stat(path).st_mode)
+    path.unlink()
+    os.rmdir(folder)
+
+
+def test_a_read_only_report_is_refused_not_replaced(tmp_path):
+    report = tmp_path / "rep.json"
+    report.write_text("{}")
+    report.chmod(0o444)
+    with pytest.raises(OutputError, match="read-only"):
+        OutputPlan().file(str(report), "--report")
+    assert stat.S_IMODE(report.stat().st_mode) == 0o444 and report.read_text() == "{}"
