@@ -34,6 +34,11 @@ EXIT_INPUT, EXIT_USAGE, EXIT_POOR_FIT, EXIT_INTERRUPTED = 1, 2, 3, 130
 MAX_RENDER_PIXELS = 4096 * 4096
 #: Largest fitting resolution (longest side, pixels).
 MAX_RESOLUTION = 4096
+#: Smallest: the fit needs 8 px on a photo's shorter side (``_targets.MIN_FIT_SIDE``).
+MIN_RESOLUTION = 8
+#: A --time-limit above this (seconds, about 4 months) or inf means no limit:
+#: more overflows the clocks that threads wait on (1e10 raised OverflowError).
+NO_TIME_LIMIT_ABOVE = 1e7
 #: Mitsuba's sampler seed is an unsigned 32-bit integer.
 MAX_SEED = 2**32 - 1
 #: Image types `render --out` writes.
@@ -62,21 +67,37 @@ def _positive_int(text: str) -> int:
 
 
 def _resolution(text: str) -> int:
-    return _integer(text, 1, MAX_RESOLUTION, f"a number of pixels from 1 to {MAX_RESOLUTION}")
+    return _integer(text, MIN_RESOLUTION, MAX_RESOLUTION, f"a number of pixels from {MIN_RESOLUTION} to {MAX_RESOLUTION}")
 
 
 def _seed(text: str) -> int:
     return _integer(text, 0, MAX_SEED, f"an integer from 0 to {MAX_SEED} (2^32 - 1)")
 
 
-def _seconds(text: str) -> float:
+def _seconds(text: str) -> float | None:
+    """A time limit in seconds; None (no limit) for inf or more than
+    :data:`NO_TIME_LIMIT_ABOVE`."""
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}")
-    return value
+    if not value >= 0:  # nan too
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0 (or inf for no limit), got {_clip(text)!r}")
+    return None if value > NO_TIME_LIMIT_ABOVE else value
+
+
+def _clip(text: str) -> str:
+    from ._diagnostics import clip
+
+    return clip(text)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line, ``omats-fit: error: ...`` and where to look,
+    not argparse's usage block first."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
 def _fit_names(text: str) -> tuple[str, ...]:
@@ -662,9 +683,9 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--type", choices=("common", "illuminant"), help="the material type (default: from the photos)")
     fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
     fit.add_argument("--solver", choices=(*SOLVER_NAMES, "adam"), default="lm", help="least-squares solver, or the adam baseline (default: lm)")
-    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop fitting after S seconds (the final check may add about 1 s; start-up, about 3 s, comes before), keeping the best so far")
+    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop fitting after S seconds (the final check may add about 1 s; start-up, about 3 s, comes before), keeping the best so far; inf: no limit")
     fit.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, metavar="PX",
-                     help=f"longest image side fitted, at most {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
+                     help=f"longest image side fitted, {MIN_RESOLUTION} to {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
     fit.add_argument("--renderer", choices=("auto", "deferred", "path"), default="auto",
                      help="auto (default): deferred shading, or the path tracer where [sample] says interreflection = true")
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
@@ -686,7 +707,7 @@ def _add_render_arguments(render: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="omats-fit",
         description="Fit OMATS2 materials to photos of a known sample, render and check OFML materials.",
         epilog="'omats-fit PHOTOS_DIR --out OUT.mat' is short for 'omats-fit fit PHOTOS_DIR --out OUT.mat'. "
@@ -724,7 +745,7 @@ def _with_command(argv: list[str]) -> list[str]:
     """``argv`` with ``fit`` in front when its first positional argument is
     not a command: the main job needs none, and its options may come first
     (``omats-fit --quiet photos --out x.mat``)."""
-    probe = argparse.ArgumentParser(add_help=False)
+    probe = _Parser(add_help=False)
     _add_fit_arguments(probe)
     takes_value = {s for a in probe._actions if a.nargs != 0 for s in a.option_strings}
     i = 0
@@ -743,8 +764,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         return args.run(args)
     except UsageError as exc:
-        args.parser.print_usage(sys.stderr)
-        print(f"{args.parser.prog}: error: {exc}", file=sys.stderr)
+        print(f"{args.parser.prog}: error: {exc} (see '{args.parser.prog} --help')", file=sys.stderr)
         return EXIT_USAGE
     except InputError as exc:
         for diagnostic in exc.diagnostics:

@@ -148,3 +148,38 @@ def test_a_read_only_report_is_refused_not_replaced(tmp_path):
     with pytest.raises(OutputError, match="read-only"):
         OutputPlan().file(str(report), "--report")
     assert stat.S_IMODE(report.stat().st_mode) == 0o444 and report.read_text() == "{}"
+
+
+# -- the command line's arguments ---------------------------------------------
+
+from omats_fit import cli  # noqa: E402
+
+
+@pytest.mark.parametrize("text", ["1e10", "1e308", "inf", "Infinity"])
+def test_a_huge_time_limit_means_no_limit(text):
+    assert cli._seconds(text) is None  # 1e10 ended in OverflowError: timestamp out of range
+
+
+def test_a_usage_error_is_one_line_with_a_hint(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "photos", "--out", "o.mat", "--time-limit", "nan"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines() == [
+        "omats-fit fit: error: argument --time-limit: expected a number of seconds >= 0 (or inf for no limit), "
+        "got 'nan' (see 'omats-fit fit --help')"
+    ]
+
+
+@pytest.mark.parametrize("value", ["1", "7"])
+def test_a_resolution_the_fit_cannot_use_is_refused_by_the_parser(value, capsys, monkeypatch):
+    monkeypatch.setattr(cli, "_cmd_fit", lambda args: pytest.fail("the command started"))
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "photos", "--out", "o.mat", "--resolution", value])
+    assert exc.value.code == 2 and "from 8 to 4096" in capsys.readouterr().err
+
+
+def test_the_smallest_resolution_is_what_the_fit_needs():
+    from omats_fit._targets import MIN_FIT_SIDE
+
+    assert cli.MIN_RESOLUTION == MIN_FIT_SIDE
