@@ -30,6 +30,8 @@ from ._outputs import OutputError, OutputPlan, Staging, UsageError, names_a_fold
 
 COMMANDS = ("fit", "render", "convert", "check")
 EXIT_INPUT, EXIT_USAGE, EXIT_POOR_FIT, EXIT_INTERRUPTED = 1, 2, 3, 130
+#: Ended by SIGTERM: 128 + 15, as a shell reports a process killed by it.
+EXIT_TERMINATED = 143
 #: Largest image rendered (pixels): 4096 x 4096. More costs tens of GB.
 MAX_RENDER_PIXELS = 4096 * 4096
 #: Largest fitting resolution (longest side, pixels).
@@ -137,27 +139,35 @@ class _Interrupts:
 
     def __init__(self):
         self.hit = False
+        self.signum = signal.SIGINT
         self.installed = False
+        self.terminate = False
         self.holding = False
 
     def __enter__(self) -> _Interrupts:
-        self.hit = False
-        self.installed = (
-            threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        )
+        self.hit, self.signum = False, signal.SIGINT
+        main = threading.current_thread() is threading.main_thread()
+        self.installed = main and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        # SIGTERM (kill, a batch system) ends the run as Ctrl-C does, so that
+        # its staged files are removed too: by default it killed the process
+        # and left the .NAME.XXXX.partial/ folders behind.
+        self.terminate = main and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
         if self.installed:
             signal.signal(signal.SIGINT, self._handler)
             self.unraisable, sys.unraisablehook = sys.unraisablehook, self._unraisable
+        if self.terminate:
+            signal.signal(signal.SIGTERM, self._handler)
         return self
 
     def __exit__(self, *exc) -> None:
         if self.installed:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             sys.unraisablehook = self.unraisable
+        if self.terminate:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     def _handler(self, signum, frame):
-        self.hit = True
+        self.hit, self.signum = True, signum
         if not self.holding:
             raise KeyboardInterrupt
 
@@ -833,7 +843,19 @@ def _end_program(status: int) -> None:
     streams are flushed; every file was closed by then. An interrupted run
     ends at once: a library stopped half-way through a call (Dr.Jit, XLA) can
     crash in its teardown, and in a thread's."""
-    if status != EXIT_INTERRUPTED:
+    # Past this point the files are in place and the status is decided: a
+    # Ctrl-C or SIGTERM now ends the process at once with that status. With
+    # Python's default handler, a KeyboardInterrupt inside an atexit handler
+    # was printed as ignored (exit 0), and one in a thread's join was a traceback.
+    def end_now(signum, frame):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(signum) in (signal.default_int_handler, signal.SIG_DFL):
+            signal.signal(signum, end_now)
+    if status not in (EXIT_INTERRUPTED, EXIT_TERMINATED):
         for thread in threading.enumerate():
             if thread is not threading.main_thread() and not thread.daemon:
                 thread.join()
@@ -854,6 +876,9 @@ def _main(argv: list[str]) -> int:
             raise
     except KeyboardInterrupt:
         pass
+    if _INTERRUPTS.hit and _INTERRUPTS.signum == signal.SIGTERM:
+        print("omats-fit: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     print("omats-fit: interrupted", file=sys.stderr)
     return EXIT_INTERRUPTED
 

@@ -334,19 +334,58 @@ def _wait_for_libraries(pid: int, names=("mitsuba", "drjit", "jaxlib"), timeout:
         time.sleep(0.05)
 
 
+#: A command line whose function ``omats_fit.MODULE.NAME`` first says so on
+#: stderr and then waits: a signal sent after that line arrives during that
+#: phase, however fast or loaded the machine (a fixed 1 s after the libraries
+#: loaded once fell after the fit on a loaded machine).
+PAUSED_COMMAND = """
+import sys, time
+import omats_fit.{module} as m
+real = m.{name}
+def paused(*args, **kwargs):
+    print("test: {name} reached", file=sys.stderr, flush=True)
+    time.sleep(120)  # the test's signal ends this
+    return real(*args, **kwargs)
+m.{name} = paused
+from omats_fit.cli import main
+main()
+"""
+
+
+def run_paused(module: str, name: str, args: list[str], signum: int) -> tuple[int, str]:
+    """Run the command line ``args`` paused in ``module.name``, send it
+    ``signum`` once it is there; returns its exit status and the rest of stderr."""
+    code = PAUSED_COMMAND.format(module=module, name=name)
+    process = subprocess.Popen([sys.executable, "-c", code, *args], stderr=subprocess.PIPE, text=True)
+    marker = process.stderr.readline()
+    assert marker.strip() == f"test: {name} reached", marker + process.communicate(timeout=60)[1]
+    process.send_signal(signum)
+    err = process.communicate(timeout=60)[1]
+    return process.returncode, err
+
+
 def test_ctrl_c_during_a_fit(tmp_path):
     capture = tmp_path / "cap"
     shutil.copytree(LACQUER, capture)
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "omats_fit", str(capture), "--out", str(out / "a.mat"), "--report", str(out / "a.json"), "--quiet"]
-    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-    _wait_for_libraries(process.pid)  # the command has started: past Python's own start-up
-    time.sleep(1.0)
-    process.send_signal(signal.SIGINT)
-    err = process.communicate(timeout=120)[1]
-    assert process.returncode == 130, err
+    args = [str(capture), "--out", str(out / "a.mat"), "--report", str(out / "a.json"), "--quiet"]
+    status, err = run_paused("_fit", "fit_targets", args, signal.SIGINT)
+    assert status == 130, err
     assert err.strip() == "omats-fit: interrupted"
     assert not out.exists()
+
+
+def test_sigterm_while_writing_removes_the_staged_files(tmp_path):
+    capture = tmp_path / "cap"
+    shutil.copytree(LACQUER, capture)
+    out = tmp_path / "out"
+    out.mkdir()
+    args = [str(capture), "--out", str(out / "a.mat"), "--report", str(out / "a.json"), "--quiet"]
+    # Paused in the report's writing: a.mat is already staged in out/.a.mat.XXXX.partial/.
+    status, err = run_paused("_report", "write_report", args, signal.SIGTERM)
+    assert status == 143, err
+    assert err.strip() == "omats-fit: terminated"
+    assert list(out.iterdir()) == []  # no .partial folder left
 
 
 def test_ctrl_c_waits_for_the_libraries_start_up():
