@@ -26,6 +26,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
+from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,6 +137,11 @@ def _init_pool_worker() -> None:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
         except (OSError, AttributeError):
             pass
+    # Ctrl-C reaches the whole process group: the batch decides (it keeps
+    # what is done and ends the workers), not a traceback in each worker.
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     init_worker()
 
 
@@ -198,20 +204,39 @@ def _in_process(jobs: Sequence[Job]):
 
 def _process_pool(jobs: Sequence[Job], workers: int):
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_pool_worker) as pool:
-        pending = {pool.submit(convert_job, job): job for job in jobs}
-        try:
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    job = pending.pop(future)
-                    try:
-                        yield job, future.result()
-                    except Exception as exc:  # the worker process died (killed, out of memory)
-                        yield job, {"entry": _failed(job.source, job.out, f"worker failed: {type(exc).__name__}: {exc}"), "text": None, "textures": []}
-        finally:
-            for future in pending:
-                future.cancel()
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_pool_worker)
+    pending = {pool.submit(convert_job, job): job for job in jobs}
+    try:
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                job = pending.pop(future)
+                try:
+                    yield job, future.result()
+                except Exception as exc:  # the worker process died (killed, out of memory)
+                    yield job, {"entry": _failed(job.source, job.out, f"worker failed: {type(exc).__name__}: {exc}"), "text": None, "textures": []}
+    except KeyboardInterrupt:
+        # Ctrl-C: hand over the conversions already back (they are written),
+        # then stop; the ones under way are abandoned.
+        for future in [f for f in pending if f.done() and not f.cancelled() and f.exception() is None]:
+            yield pending.pop(future), future.result()
+        raise
+    finally:
+        _stop(pool, abandon=bool(pending))
+
+
+def _stop(pool: ProcessPoolExecutor, *, abandon: bool) -> None:
+    """Shut ``pool`` down; with ``abandon``, at once: its workers are ended
+    rather than waited for (a Ctrl-C waited 13 s for the conversions under way)."""
+    if not abandon:
+        pool.shutdown(wait=True)
+        return
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # private, but in every CPython since 3.2
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(5)
 
 
 def ray_address(cluster: str | None) -> str | None:
@@ -268,6 +293,12 @@ def convert_batch(
     out_dir = Path(out_dir)
     files, entries = gather_inputs(inputs)
     previous = _previous_entries(Path(report)) if report else {}
+    # Made first: the report is written after the first result, a failure
+    # perhaps, and a missing folder then ended the batch (the good ones lost).
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if report:
+        Path(report).parent.mkdir(parents=True, exist_ok=True)
+    own = {str(f) for f in files} | {e["file"] for e in entries}
     jobs, seen = [], {}
     for f in files:
         out = out_dir / f.name
@@ -301,7 +332,7 @@ def convert_batch(
     exit_after = int(os.environ.get(EXIT_AFTER_ENV, "0") or 0)
     written = 0
     result = BatchResult(entries, 0.0, workers, engine)
-    with _Bar(len(jobs), progress) as bar:
+    with _Bar(len(jobs), progress) as bar, _closing(stream):
         for job, outcome in stream:
             entry = outcome["entry"]
             if outcome["text"] is not None:
@@ -321,7 +352,7 @@ def convert_batch(
                 on_entry(entry)
             bar.advance(Path(job.source).name, entry["status"])
             if report:
-                _write_report(Path(report), result, t0)
+                _write_report(Path(report), result, t0, own)
             if exit_after and written >= exit_after:
                 os._exit(137)  # the test of resumability: as if killed here
     order = {str(f): i for i, f in enumerate(files)}
@@ -329,8 +360,20 @@ def convert_batch(
     result.time_s = time.perf_counter() - t0
     result.summary = _summary(result, len(jobs))
     if report:
-        _write_report(Path(report), result, t0)
+        _write_report(Path(report), result, t0, own)
     return result
+
+
+@contextmanager
+def _closing(stream):
+    """Close the engine's generator when the loop ends, normally or by
+    Ctrl-C: its pool is shut down then, not when it is collected."""
+    try:
+        yield stream
+    finally:
+        close = getattr(stream, "close", None)
+        if close is not None:
+            close()
 
 
 def _summary(result: BatchResult, n_jobs: int) -> dict:
@@ -347,9 +390,44 @@ def _summary(result: BatchResult, n_jobs: int) -> dict:
     }
 
 
-def _write_report(path: Path, result: BatchResult, t0: float) -> None:
+def _write_report(path: Path, result: BatchResult, t0: float, own: set[str]) -> None:
+    """Write the batch report, keeping the entries another run wrote there
+    for files this run does not convert (``own``): two runs sharing one
+    ``--report`` lost each other's entries (the last writer won). Read,
+    merged and replaced under a lock on the report's folder."""
     summary = result.summary or {"engine": result.engine, "workers": result.workers, "time_s": time.perf_counter() - t0, "in_progress": True}
-    atomic_write_text(path, json.dumps({"summary": summary, "materials": result.entries}, indent=2, default=_json) + "\n")
+    with _locked(path.parent):
+        others = [e for e in _report_entries(path) if e.get("file") not in own]
+        if others:
+            summary = {**summary, "entries_of_other_runs": len(others)}
+        text = json.dumps({"summary": summary, "materials": [*result.entries, *others]}, indent=2, default=_json) + "\n"
+        atomic_write_text(path, text)
+
+
+@contextmanager
+def _locked(folder: Path):
+    """An exclusive lock (flock) on ``folder`` while the block runs; none
+    where the system has no flock."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _report_entries(path: Path) -> list[dict]:
+    """The entries of the report at ``path`` now (none if it is missing or not one)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return [e for e in data.get("materials", []) if isinstance(e, dict)]
+    except (OSError, ValueError, TypeError, AttributeError):
+        return []
 
 
 def _json(value):

@@ -3,8 +3,10 @@ stop the rest, a report of every material; processes and Ray."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -177,3 +179,51 @@ def test_ray_refits_an_omats1_material(tmp_path, local_ray):
     result = convert_batch([tmp_path / "old"], tmp_path / "new", cluster="local", progress=False)
     [entry] = result.entries
     assert entry["status"] == "converted" and "image_error" in entry
+
+
+# -- issue 24: a missing out-dir, a shared report, Ctrl-C with workers ----------
+
+
+def test_a_missing_out_dir_is_made_and_a_first_failure_loses_nothing(tmp_path):
+    (tmp_path / "a.mat").write_text("dif 0.5 0.5\n")  # bad: converted (and failed) first
+    (tmp_path / "b.mat").write_text(OMATS2)
+    new = tmp_path / "NEW"
+    code = main(["convert", str(tmp_path / "a.mat"), str(tmp_path / "b.mat"), "--out-dir", f"{new}/",
+                 "--report", str(new / "rep.json"), "--workers", "1", "--quiet"])
+    assert code == 1
+    assert (new / "b.mat").read_text() and not (new / "a.mat").exists()
+    statuses = {Path(e["file"]).name: e["status"] for e in json.loads((new / "rep.json").read_text())["materials"]}
+    assert statuses == {"a.mat": "failed", "b.mat": "converted"}
+
+
+def test_two_runs_sharing_a_report_keep_each_others_entries(tmp_path):
+    report = tmp_path / "rep.json"
+    first, second = _inputs(tmp_path / "one", 2), _inputs(tmp_path / "two", 1)
+    convert_batch(first, tmp_path / "new1", workers=1, report=report, progress=False)
+    convert_batch(second, tmp_path / "new2", workers=1, report=report, progress=False)
+    data = json.loads(report.read_text())
+    assert sorted(e["file"] for e in data["materials"]) == sorted(map(str, first + second))
+    assert data["summary"]["converted"] == 1 and data["summary"]["entries_of_other_runs"] == 2
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_a_batch_with_two_workers_ends_promptly_keeping_what_is_done(tmp_path):
+    src, out = tmp_path / "old", tmp_path / "new"
+    _inputs(src, 1, OMATS2)  # m0.mat: copied at once
+    for i in range(1, 4):
+        (src / f"o{i}.mat").write_text(OMATS1)  # refitted: seconds each
+    process = subprocess.Popen(
+        [sys.executable, "-m", "omats_fit", "convert", str(src), "--out-dir", str(out), "--workers", "2", "--quiet"],
+        cwd=REPO, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    deadline = time.monotonic() + 300
+    while not (out / "m0.mat").exists() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    assert (out / "m0.mat").exists(), process.communicate()[1]
+    os.killpg(process.pid, signal.SIGINT)  # as Ctrl-C does: the whole process group
+    sent = time.monotonic()
+    err = process.communicate(timeout=60)[1]
+    assert process.returncode == 130, err
+    assert time.monotonic() - sent < 5, "took more than a few seconds"  # 13 s before (waited for the workers)
+    assert err.strip().splitlines()[-1] == "omats-fit: interrupted" and "Traceback" not in err
+    assert complete_output(out / "m0.mat")
