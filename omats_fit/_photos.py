@@ -25,7 +25,7 @@ import OpenImageIO as oiio
 
 from ._color import linear_to_srgb, srgb_to_linear
 from ._diagnostics import Diagnostic, InputError
-from ._io import atomic_write
+from ._io import atomic_write, read_regular_file
 
 #: An integer photo's channel at or above this fraction of full scale is
 #: clipped: sensors and JPEG encoders roll off or overshoot in the last
@@ -34,6 +34,15 @@ SATURATION = 0.99
 #: Larger photos are refused: they cost memory and carry no more information
 #: than the fitting resolution (at most a few hundred pixels) can use.
 MAX_PIXELS = 16384
+#: And so are photos of more pixels in all than this (8192 x 8192, 64 Mpx: more
+#: than any camera's 50 Mpx), before decoding: a 1.5 MB PNG whose header said
+#: 16000 x 16000 x 16-bit took 27 s and 6.3 GB to decode. The fit uses at most
+#: 4096 px a side.
+MAX_PHOTO_PIXELS = 8192 * 8192
+#: The largest photo file read (bytes); a device or FIFO is not read at all.
+MAX_PHOTO_BYTES = 1 << 30
+#: Alpha at or above this counts as opaque: an RGBA photo's alpha is a mask.
+OPAQUE = 0.5
 #: The standard deviation of uniform rounding error, in units of one step.
 _ROUNDING_SD = 1.0 / np.sqrt(12.0)
 #: The median absolute deviation of normal noise, in units of its standard
@@ -59,6 +68,22 @@ class PhotoImage:
     floor: float = 0.0
     encoding: str = "linear"
     step: float = 0.0
+    #: Whether an alpha channel left some pixels out (see :data:`OPAQUE`).
+    alpha_masked: bool = False
+
+
+def alpha_note(path: Path) -> str | None:
+    """The report's note for a photo with an alpha channel (from its header), or None."""
+    with _quiet_stderr():
+        inp = oiio.ImageInput.open(str(path))
+        if inp is None:
+            return None
+        try:
+            spec = inp.spec()
+            alpha = spec.alpha_channel >= 0 or spec.nchannels in (2, 4)
+        finally:
+            inp.close()
+    return f"{Path(path).name}: its alpha channel is used as a mask (pixels with alpha below {OPAQUE:g} are not fitted)" if alpha else None
 
 
 def _error(path: Path, message: str) -> InputError:
@@ -133,6 +158,9 @@ def _decode_quietly(path: Path):
                 raise _error(path, "CMYK JPEG: photos must be RGB (YCbCr) JPEGs")
             if max(spec.width, spec.height) > MAX_PIXELS:
                 raise _error(path, f"image is {spec.width} x {spec.height} px; at most {MAX_PIXELS} px a side are accepted")
+            if spec.width * spec.height > MAX_PHOTO_PIXELS:
+                raise _error(path, f"image is {spec.width} x {spec.height} = {spec.width * spec.height} px; at most "
+                                   f"{MAX_PHOTO_PIXELS} (8192 x 8192) are decoded: scale it down (the fit uses at most 4096 px a side)")
             if min(spec.width, spec.height) < 1 or spec.nchannels < 1:
                 raise _error(path, f"image is {spec.width} x {spec.height} px with {spec.nchannels} channels: it holds no pixel")
             pixels = inp.read_image(format=oiio.FLOAT)
@@ -152,10 +180,7 @@ def read_photo(path: Path, *, encoding: str | None = None, allow_black: bool = F
     """Read one photo at its own resolution (``allow_black`` for a mask)."""
     path = Path(path)
     suffix = path.suffix.lower()
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise _error(path, f"cannot read image: {exc.strerror or exc}") from None
+    data = read_regular_file(path, MAX_PHOTO_BYTES, "an image")
     if suffix == ".png" and _is_animated_png(data):
         raise _error(path, "animated PNG: a photo must be a single image")
     if suffix in (".jpg", ".jpeg") and (_jpeg_frame_marker(data) or 0) >= 0xC9:
@@ -170,9 +195,10 @@ def read_photo(path: Path, *, encoding: str | None = None, allow_black: bool = F
         pixels = oiio.ImageBufAlgo.reorient(buf).get_pixels(oiio.FLOAT)
     pixels = np.asarray(pixels, dtype=np.float32).reshape(pixels.shape[0], pixels.shape[1], -1)
     channels = pixels.shape[2]
+    alpha = None
     if channels in (1, 2):  # grey, grey + alpha
         rgb = np.repeat(pixels[..., :1], 3, axis=2)
-    elif channels in (3, 4):  # RGB, RGBA (alpha is not a weight: a mask file is)
+    elif channels in (3, 4):  # RGB, RGBA
         rgb = pixels[..., :3]
     else:
         raise _error(path, f"image has {channels} channels; expected grey, RGB or RGBA")
@@ -195,8 +221,14 @@ def read_photo(path: Path, *, encoding: str | None = None, allow_black: bool = F
         floor = float(decode(step))
     if encoding == "srgb":
         rgb = srgb_to_linear(np.clip(rgb, 0.0, 1.0)).astype(np.float32)
-    weight = np.ones(rgb.shape[:2], np.float32)
-    return PhotoImage(np.ascontiguousarray(rgb), weight, clipped, floor, encoding, step)
+    if channels in (2, 4) and not allow_black:  # a photo's alpha (a mask file's is ignored: its grey is the mask)
+        alpha = pixels[..., -1]
+    # Transparent pixels were read as black at full weight (a poor_fit at 57 %
+    # RMS): an alpha channel is a mask, intersected with the sample's silhouette.
+    weight = np.ones(rgb.shape[:2], np.float32) if alpha is None else (alpha >= OPAQUE).astype(np.float32)
+    if alpha is not None and not weight.any():
+        raise _error(path, "the photo's alpha channel is transparent everywhere: no pixel to fit")
+    return PhotoImage(np.ascontiguousarray(rgb), weight, clipped, floor, encoding, step, alpha_masked=alpha is not None and not weight.all())
 
 
 def check_aspect(path: Path, image: PhotoImage, width: int, height: int) -> None:

@@ -444,6 +444,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             helper.close()
 
 
+def _photo_notes(capture) -> dict:
+    """The report's ``notes`` on how photos were read (an alpha channel used as a mask)."""
+    from ._photos import alpha_note
+
+    notes = [n for n in (alpha_note(p.file) for p in capture.photos) if n]
+    return {"notes": notes} if notes else {}
+
+
 def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ._capture import load_capture
 
@@ -458,7 +466,8 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, helper, capture=str(capture.path), material_type=kind)
+    written = _write_fit(out, report, material, result, targets, helper, capture=str(capture.path), material_type=kind,
+                         **_photo_notes(capture))
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":

@@ -183,3 +183,74 @@ def test_the_smallest_resolution_is_what_the_fit_needs():
     from omats_fit._targets import MIN_FIT_SIDE
 
     assert cli.MIN_RESOLUTION == MIN_FIT_SIDE
+
+
+# -- photos: alpha, pixel budget, special files --------------------------------
+
+import textwrap  # noqa: E402
+
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from omats_fit import InputError  # noqa: E402
+from omats_fit._capture import load_capture  # noqa: E402
+from omats_fit._photos import alpha_note, read_photo  # noqa: E402
+
+SPHERE_RIG = """
+[sample]
+shape = "sphere"
+radius = 1.0
+
+[camera]
+position = [0.0, -4.0, 0.0]
+fov = 30.0
+
+[[light]]
+type = "point"
+position = [3.0, -3.0, 3.0]
+intensity = [20.0, 20.0, 20.0]
+
+[[photo]]
+file = "front.png"
+"""
+
+
+def _rgba_capture(tmp_path: Path, size: int = 32) -> Path:
+    """A sphere photographed grey, with its right half transparent (and black there)."""
+    rgba = np.zeros((size, size, 4), np.uint8)
+    rgba[..., :3], rgba[..., 3] = 128, 255
+    rgba[:, size // 2 :] = 0
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "front.png")
+    (tmp_path / "capture.toml").write_text(textwrap.dedent(SPHERE_RIG))
+    return tmp_path
+
+
+def test_a_png_alpha_channel_is_a_mask_intersected_with_the_silhouette(tmp_path, variant):
+    from omats_fit._targets import photo_targets
+
+    capture = load_capture(_rgba_capture(tmp_path))
+    photo = read_photo(capture.photos[0].file)
+    assert photo.alpha_masked and photo.weight[:, :16].all() and not photo.weight[:, 16:].any()
+    [target] = photo_targets(capture, resolution=32)
+    x0, _, w, _ = target.view.crop
+    columns = np.arange(x0, x0 + w)
+    assert target.weight.any() and not target.weight[:, columns >= 16].any()  # transparent: not fitted
+    assert "alpha channel is used as a mask" in alpha_note(capture.photos[0].file)
+
+
+def test_an_image_whose_header_declares_too_many_pixels_is_refused_before_decoding(tmp_path, monkeypatch):
+    import omats_fit._photos as photos
+
+    path = tmp_path / "huge.png"
+    Image.fromarray(np.full((4, 4, 3), 100, np.uint8)).save(path)
+    monkeypatch.setattr(photos, "MAX_PHOTO_PIXELS", 15)  # this 16-pixel header is "too many"
+    decoded = []
+    monkeypatch.setattr(photos.oiio.ImageInput, "read_image", lambda *a, **k: decoded.append(1))
+    with pytest.raises(InputError, match="at most 15"):
+        read_photo(path)
+    assert not decoded
+
+
+def test_a_photo_that_is_a_fifo_is_not_a_regular_file(tmp_path):
+    with pytest.raises(InputError, match="not a regular file"):
+        read_photo(_fifo(tmp_path / "front.png"))
