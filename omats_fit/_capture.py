@@ -17,10 +17,13 @@ import numpy as np
 
 from forward.rig import CAMERA_TYPES, LIGHT_TYPES, SHAPES, Camera, Light, Sample
 
-from ._diagnostics import Diagnostic, InputError
+from ._diagnostics import Diagnostic, InputError, clip
+from ._io import read_regular_file, special_kind
 from ._photos import MAX_PIXELS
 
 CAPTURE_FILE = "capture.toml"
+#: The largest capture.toml read (bytes): a light stage's hundreds of photos take a few hundred kB.
+MAX_TOML_BYTES = 16 * 1024 * 1024
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".hdr")
 
 #: |exposure| in EV at most: 2^64 (1.8e19) is far beyond any real exposure
@@ -139,18 +142,18 @@ class _Checker:
     def keys(self, table: dict, allowed: set[str], where: str) -> None:
         for key in table:
             if key not in allowed:
-                self.fail(where, key, f"unknown key '{key}'; expected one of {', '.join(sorted(allowed))}")
+                self.fail(where, key, f"unknown key '{clip(key)}'; expected one of {', '.join(sorted(allowed))}")
 
     def number(self, table, key, where, default, *, minimum=None, maximum=None, positive=False):
         value = table.get(key, default)
         if not _is_number(value):
-            self.fail(where, key, f"'{key}' must be a number, got {value!r}")
+            self.fail(where, key, f"'{key}' must be a number, got {clip(repr(value))}")
         if positive and value <= 0:
-            self.fail(where, key, f"'{key}' must be positive, got {value!r}")
+            self.fail(where, key, f"'{key}' must be positive, got {clip(repr(value))}")
         if minimum is not None and value < minimum:
-            self.fail(where, key, f"'{key}' must be at least {minimum:g}, got {value!r}")
+            self.fail(where, key, f"'{key}' must be at least {minimum:g}, got {clip(repr(value))}")
         if maximum is not None and value > maximum:
-            self.fail(where, key, f"'{key}' must be at most {maximum:g}, got {value!r}")
+            self.fail(where, key, f"'{key}' must be at most {maximum:g}, got {clip(repr(value))}")
         return float(value)
 
     def length(self, table, key, where, default):
@@ -160,9 +163,9 @@ class _Checker:
     def integer(self, table, key, where, default, *, maximum=None):
         value = table.get(key, default)
         if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            self.fail(where, key, f"'{key}' must be a positive integer, got {value!r}")
+            self.fail(where, key, f"'{key}' must be a positive integer, got {clip(repr(value))}")
         if maximum is not None and value > maximum:
-            self.fail(where, key, f"'{key}' must be at most {maximum}, got {value!r}")
+            self.fail(where, key, f"'{key}' must be at most {maximum}, got {clip(repr(value))}")
         return value
 
     def vector(self, table, key, where, default, *, nonnegative=False, nonzero=False, bound=MAX_COORDINATE):
@@ -174,11 +177,11 @@ class _Checker:
             or len(value) != 3
             or not all(_is_number(v) for v in value)
         ):
-            self.fail(where, key, f"'{key}' must be a list of 3 numbers, got {value!r}")
+            self.fail(where, key, f"'{key}' must be a list of 3 numbers, got {clip(repr(value))}")
         if nonnegative and min(value) < 0:
-            self.fail(where, key, f"'{key}' must not be negative, got {value!r}")
+            self.fail(where, key, f"'{key}' must not be negative, got {clip(repr(value))}")
         if max(abs(v) for v in value) > bound:
-            self.fail(where, key, f"'{key}' must have components of at most {bound:g} in size, got {value!r}")
+            self.fail(where, key, f"'{key}' must have components of at most {bound:g} in size, got {clip(repr(value))}")
         if nonzero and math.hypot(*value) < MIN_LENGTH:
             self.fail(where, key, f"'{key}' must not be the zero vector (its length must be at least {MIN_LENGTH:g})")
         return tuple(float(v) for v in value)
@@ -189,7 +192,7 @@ class _Checker:
         if value is None and None not in choices:
             self.fail(where, key, f"missing required key '{key}' ({' | '.join(names)})", line=self.locate_table(where))
         if value not in choices:
-            self.fail(where, key, f"'{key}' must be one of {', '.join(names)}, got {value!r}")
+            self.fail(where, key, f"'{key}' must be one of {', '.join(names)}, got {clip(repr(value))}")
         return value
 
     def file(self, table, key, where, *, required=True, must_exist=True):
@@ -197,16 +200,18 @@ class _Checker:
         if value is None and not required:
             return None
         if not isinstance(value, str) or not value:
-            self.fail(where, key, f"'{key}' must be a file name, got {value!r}")
+            self.fail(where, key, f"'{key}' must be a file name, got {clip(repr(value))}")
         path = self.source.parent / value
         try:
             is_dir, is_file = path.is_dir(), path.is_file()
         except (OSError, ValueError) as exc:  # a name too long, or with a NUL
             self.fail(where, key, f"'{key}' is not a usable file name: {getattr(exc, 'strerror', None) or exc}")
         if must_exist and is_dir:
-            self.fail(where, key, f"'{value}' is a directory, not a file")
+            self.fail(where, key, f"'{clip(value)}' is a directory, not a file")
+        if must_exist and not is_file and special_kind(path):
+            self.fail(where, key, f"'{clip(value)}' is not a regular file: it is {special_kind(path)}")
         if must_exist and not is_file:
-            self.fail(where, key, f"file '{value}' not found (looked for {path})")
+            self.fail(where, key, f"file '{clip(value)}' not found (looked for {clip(str(path))})")
         return path
 
     def table(self, parent, key, where) -> dict:
@@ -227,7 +232,7 @@ def _sample(c: _Checker, t: dict) -> Sample:
     c.keys(t, _SAMPLE_KEYS, where)
     shape = c.choice(t, "shape", where, "sphere", SHAPES)
     if shape == "mesh" and Path(str(t.get("file", ""))).suffix.lower() not in (".obj", ".ply"):
-        c.fail(where, "file", f"a mesh sample must be an .obj or .ply file, got {t.get('file')!r}")
+        c.fail(where, "file", f"a mesh sample must be an .obj or .ply file, got {clip(repr(t.get('file')))}")
     d = Sample()
     return Sample(
         shape=shape,
@@ -245,7 +250,7 @@ def _sample(c: _Checker, t: dict) -> Sample:
 def _flag(c: _Checker, t: dict, key: str, where: str) -> bool:
     value = t.get(key, False)
     if not isinstance(value, bool):
-        c.fail(where, key, f"expected true or false, got {value!r}")
+        c.fail(where, key, f"expected true or false, got {clip(repr(value))}")
     return value
 
 
@@ -388,7 +393,7 @@ def _light(c: _Checker, t: dict, where: str, sample: Sample) -> Light:
 def _read_toml(source: Path) -> tuple[str, dict]:
     """The text (a UTF-8 byte order mark dropped, as editors on Windows write
     it) and its TOML data; an InputError located in the file otherwise."""
-    data = source.read_bytes()
+    data = read_regular_file(source, MAX_TOML_BYTES, "a capture file")
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -406,7 +411,40 @@ def _read_toml(source: Path) -> tuple[str, dict]:
         message = str(exc)[: m.start()].strip() if m else str(exc)
         raise InputError(Diagnostic("error", f"invalid TOML: {message}", str(source), line, col)) from None
     except RecursionError:
-        raise InputError(Diagnostic("error", "invalid TOML: arrays or tables nested too deeply", str(source))) from None
+        line, col = _deepest_nesting(text)
+        raise InputError(Diagnostic("error", "invalid TOML: arrays or tables nested too deeply", str(source), line, col)) from None
+
+
+def _refuse_duplicates(c: _Checker, photos: list[Photo]) -> None:
+    """Refuse a [[photo]] that repeats an earlier one (the same file, camera,
+    lights and exposure): it would count its pixels twice, without a word."""
+    seen: dict = {}
+    for i, photo in enumerate(photos, start=1):
+        key = (photo.file.resolve(), photo.camera, photo.lights, photo.mask, photo.encoding, photo.exposure)
+        if key in seen:
+            c.fail(f"[[photo]] #{i}", "file", f"repeats [[photo]] #{seen[key]} (the same file, camera and lights): "
+                   "its pixels would count twice; remove one")
+        seen[key] = i
+
+
+def _deepest_nesting(text: str, limit: int = 100) -> tuple[int, int]:
+    """Where brackets or braces first nest ``limit`` deep (1-based line and
+    column; strings are not looked into: this only places a message), else
+    the deepest point."""
+    depth, best, where, line, col = 0, -1, (1, 1), 1, 0
+    for char in text:
+        col += 1
+        if char == "\n":
+            line, col = line + 1, 0
+        elif char in "[{":
+            depth += 1
+            if depth > best:
+                best, where = depth, (line, col)
+            if depth >= limit:
+                return line, col
+        elif char in "]}":
+            depth = max(depth - 1, 0)
+    return where
 
 
 def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture:
@@ -416,12 +454,14 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
     """
     path = Path(path)
     source = path / CAPTURE_FILE if path.is_dir() else path
-    if not source.is_file():
+    if not source.is_file() and not special_kind(source):  # a FIFO or device: "not a regular file", below
         what = "directory" if path.is_dir() else "path"
         raise InputError(Diagnostic("error", f"no {CAPTURE_FILE} in this {what}", str(path)))
     text, data = _read_toml(source)
     c = _Checker(source, text)
     c.keys(data, {"sample", "camera", "light", "photo"}, "top level")
+    if "sample" not in data:  # fitting the default sphere to a photo of something else fits nonsense
+        c.fail("top level", "sample", "no [sample] table: say what was photographed (shape = \"sphere\", radius, ...)", line=1)
     sample = _sample(c, c.table(data, "sample", "top level"))
     camera = _camera(c, c.table(data, "camera", "top level"), "[camera]", Camera(width=0, height=0))
     lights = tuple(
@@ -437,9 +477,9 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
         exposure = t.get("exposure", 0.0)
         if exposure != "fit":
             if not _is_number(exposure):
-                c.fail(where, "exposure", f"'exposure' must be a number (EV) or \"fit\", got {exposure!r}")
+                c.fail(where, "exposure", f"'exposure' must be a number (EV) or \"fit\", got {clip(repr(exposure))}")
             if abs(exposure) > MAX_EV:
-                c.fail(where, "exposure", f"'exposure' must be within +-{MAX_EV:g} EV, got {exposure!r}")
+                c.fail(where, "exposure", f"'exposure' must be within +-{MAX_EV:g} EV, got {clip(repr(exposure))}")
             exposure = float(exposure)
         photo_lights = lights
         if "light" in t:
@@ -459,6 +499,7 @@ def load_capture(path: str | Path, *, photos_must_exist: bool = True) -> Capture
                 exposure=exposure,
             )
         )
+    _refuse_duplicates(c, photos)
     if not photos:  # the rig's camera is the one rendered
         _check_view(c, camera, sample, "[camera]")
     return Capture(source.parent, sample, camera, lights, tuple(photos))

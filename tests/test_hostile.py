@@ -254,3 +254,58 @@ def test_an_image_whose_header_declares_too_many_pixels_is_refused_before_decodi
 def test_a_photo_that_is_a_fifo_is_not_a_regular_file(tmp_path):
     with pytest.raises(InputError, match="not a regular file"):
         read_photo(_fifo(tmp_path / "front.png"))
+
+
+# -- capture.toml ---------------------------------------------------------------
+
+
+def _toml(tmp_path: Path, text: str) -> Path:
+    (tmp_path / "capture.toml").write_text(textwrap.dedent(text))
+    return tmp_path
+
+
+def test_a_capture_without_a_sample_is_an_error(tmp_path):
+    text = SPHERE_RIG.replace('[sample]\nshape = "sphere"\nradius = 1.0\n', "")
+    with pytest.raises(InputError, match=r"no \[sample\] table"):
+        load_capture(_toml(tmp_path, text), photos_must_exist=False)
+
+
+def test_a_repeated_photo_is_an_error_at_its_line(tmp_path):
+    text = SPHERE_RIG + '\n[[photo]]\nfile = "front.png"\n'
+    with pytest.raises(InputError) as exc:
+        load_capture(_toml(tmp_path, text), photos_must_exist=False)
+    [d] = exc.value.diagnostics
+    assert "repeats [[photo]] #1" in d.message and d.line == text.count("\n", 0, text.rindex("file =")) + 1
+
+
+def test_one_file_under_two_lights_is_two_photos(tmp_path):
+    text = SPHERE_RIG + '\n[[photo]]\nfile = "front.png"\n[[photo.light]]\ntype = "point"\nposition = [-3.0, -3.0, 3.0]\nintensity = [20.0, 20.0, 20.0]\n'
+    assert len(load_capture(_toml(tmp_path, text), photos_must_exist=False).photos) == 2
+
+
+def test_a_huge_unknown_key_and_value_are_quoted_in_part(tmp_path):
+    for line in ("k" * 1_000_000 + " = 1", 'radius = "' + "x" * 1_000_000 + '"'):
+        text = SPHERE_RIG.replace("radius = 1.0", line)
+        with pytest.raises(InputError) as exc:
+            load_capture(_toml(tmp_path, text), photos_must_exist=False)
+        assert len(str(exc.value)) < 400, str(exc.value)[:200]
+
+
+def test_too_deep_nesting_points_at_its_line(tmp_path):
+    text = SPHERE_RIG + "\nx = " + "[" * 5000 + "]" * 5000 + "\n"
+    with pytest.raises(InputError) as exc:
+        load_capture(_toml(tmp_path, text), photos_must_exist=False)
+    [d] = exc.value.diagnostics
+    assert "nested too deeply" in d.message and d.line == text.count("\n", 0, text.index("x = [")) + 1 and d.col > 4
+
+
+def test_a_photo_file_that_is_a_fifo_is_named_so(tmp_path):
+    _fifo(tmp_path / "front.png")
+    with pytest.raises(InputError, match="is not a regular file: it is a FIFO"):
+        load_capture(_toml(tmp_path, SPHERE_RIG))
+
+
+def test_a_capture_toml_that_is_a_fifo_is_not_waited_on(tmp_path):
+    _fifo(tmp_path / "capture.toml")
+    with pytest.raises(InputError, match="not a regular file"):
+        load_capture(tmp_path)
