@@ -9,6 +9,7 @@ photos share a name or one is called ``loss`` (:func:`report_paths`).
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 import signal
@@ -57,6 +58,28 @@ def linear_values(values: dict) -> dict:
     return linear
 
 
+#: Significant digits of the report's numbers: far beyond what a fit
+#: determines (its uncertainties are percent), and 0.719782 reads better than
+#: 0.7197818390586871. Times (keys ending in "time_s" or "_s") keep milliseconds.
+REPORT_DIGITS = 6
+
+
+def rounded(value, key: str = ""):
+    """``value`` (the report's JSON data) with floats to :data:`REPORT_DIGITS`
+    significant digits, and times in seconds to the millisecond."""
+    if isinstance(value, dict):
+        return {k: rounded(v, str(k)) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v, key) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and math.isfinite(value):
+        if key == "time_s" or key.endswith("_s"):
+            return round(value, 3)
+        return float(f"{value:.{REPORT_DIGITS}g}")
+    return value
+
+
 def report_dict(result: FitResult, **extra) -> dict:
     """The report's JSON object."""
     optional = {name: getattr(result, name) for name in ("renderer", "renderer_reason", "verdict") if getattr(result, name, None) is not None}
@@ -90,7 +113,7 @@ def write_report(path: Path, result: FitResult, targets: list[Target], *, staged
     staged = staged or (lambda p: p)
     path = Path(path)
     loss_plot, comparisons = report_paths(path, [t.name for t in targets])
-    atomic_write_text(staged(path), json.dumps(report_dict(result, **extra), indent=2) + "\n")
+    atomic_write_text(staged(path), json.dumps(rounded(report_dict(result, **extra)), indent=2) + "\n")
     # Against the pixels the final check compared: grey where it did not.
     checked = getattr(result, "checked", None) or targets
     jobs = [("loss", staged(loss_plot), result.trace)]

@@ -491,17 +491,29 @@ def _photo_size(photo) -> tuple[int, int] | None:
     return None
 
 
-def _shot_size(photo, camera, toml: Path) -> tuple[int, int]:
-    """A render's size: the camera's, else its photo's; refuses one too large."""
+def _shot_size(photo, camera, toml: Path, index: int = 0) -> tuple[int, int]:
+    """A render's size: the camera's, else its photo's; refuses one too large,
+    at the line of its ``[[photo]]`` (``index``, from 1) or of ``[camera]``."""
     size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
+    line = _table_line(toml, f"[[photo]] #{index}" if photo is not None else "[camera]")
     if not size or not all(size):
-        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml)))
+        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml), line))
     w, h = size
     if w * h > MAX_RENDER_PIXELS:
         what = f"the render of {photo.file.name}" if photo is not None else "the render"
         message = f"{what} would be {w} x {h} = {w * h} pixels; at most {MAX_RENDER_PIXELS} (4096 x 4096) can be rendered"
-        raise InputError(Diagnostic("error", message, str(toml)))
+        raise InputError(Diagnostic("error", message, str(toml), line))
     return w, h
+
+
+def _table_line(toml: Path, where: str) -> int:
+    """The line of the table ``where`` names in ``toml`` (1 if not found)."""
+    from ._capture import _Checker
+
+    try:
+        return _Checker(toml, toml.read_text(encoding="utf-8-sig")).locate_table(where) or 1
+    except (OSError, ValueError):
+        return 1
 
 
 def _render_name(photo, capture) -> Path:
@@ -614,7 +626,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     outputs = _render_outputs(args, capture, material, shots)
     toml = _capture_file(args.capture)
     _load_engine(solver=False)
-    sizes = [_shot_size(photo, camera, toml) for _, camera, _, photo in shots]  # every photo read before any is replaced
+    sizes = [_shot_size(photo, camera, toml, i) for i, (_, camera, _, photo) in enumerate(shots, start=1)]  # every photo read before any is replaced
     with Staging() as staging:
         for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):
             _INTERRUPTS.check()

@@ -309,3 +309,15 @@ def test_a_capture_toml_that_is_a_fifo_is_not_waited_on(tmp_path):
     _fifo(tmp_path / "capture.toml")
     with pytest.raises(InputError, match="not a regular file"):
         load_capture(tmp_path)
+
+
+# -- the report's numbers --------------------------------------------------------
+
+
+def test_report_numbers_are_rounded_times_to_the_millisecond():
+    from omats_fit._report import rounded
+
+    data = rounded({"roughness": 0.7197818390586871, "time_s": 0.5973428140000578, "trace": [{"t_s": 1.23456789, "loss": 1.234567891e-7}],
+                    "steps": 12, "ok": True, "base_color": (0.1234567891, np.float32(0.5), 1e-300)})
+    assert data == {"roughness": 0.719782, "time_s": 0.597, "trace": [{"t_s": 1.235, "loss": 1.23457e-07}],
+                    "steps": 12, "ok": True, "base_color": [0.123457, 0.5, 1e-300]}

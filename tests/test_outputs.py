@@ -277,6 +277,9 @@ def test_render_refuses_a_huge_image_before_rendering(tmp_path, capsys, variant)
     assert main(["render", str(tmp_path / "truth.mat"), "--capture", str(capture), "--out", str(tmp_path / "r.exr")]) == 1
     err = capsys.readouterr().err
     assert "the render would be 8192 x 8192 = 67108864 pixels; at most 16777216 (4096 x 4096)" in err
+    # At the [camera] table's line, not 1:1 (issue 24).
+    line = (capture / "capture.toml").read_text().splitlines().index("[camera]") + 1
+    assert f"capture.toml:{line}:1: error:" in err and line > 1
 
 
 # ---------------------------------------------------------------- 3. errors and Ctrl-C
