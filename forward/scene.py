@@ -183,3 +183,22 @@ def coverage(sample: Sample, camera: Camera, *, spp: int = 16) -> np.ndarray:
     # Disks/rectangles emit on one side only: take any channel of any hit.
     return np.clip(image[..., 0], 0.0, 1.0)
 
+
+
+def inward_facing(mesh) -> bool:
+    """Whether a closed triangle mesh (every edge shared by exactly two
+    triangles) has its triangles wound inward: a negative signed volume
+    (the sum of v0 . (v1 x v2) / 6). Such a sample renders black, its
+    normals pointing away from every camera. An open mesh (a swatch) has no
+    inside to face: False."""
+    vertices = np.asarray(mesh.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(mesh.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        return False
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    if not np.all(counts == 2):
+        return False
+    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
+    volume = np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() / 6.0
+    return bool(volume < 0)

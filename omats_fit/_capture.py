@@ -234,6 +234,10 @@ def _sample(c: _Checker, t: dict) -> Sample:
     if shape == "mesh" and Path(str(t.get("file", ""))).suffix.lower() not in (".obj", ".ply"):
         c.fail(where, "file", f"a mesh sample must be an .obj or .ply file, got {clip(repr(t.get('file')))}")
     d = Sample()
+    file = c.file(t, "file", where, required=shape == "mesh")
+    if shape == "mesh" and file.stat().st_size == 0:
+        # Mitsuba's own words: "[parser.cpp:1718] ... Could not map ... to memory!"
+        c.fail(where, "file", f"the mesh file '{file.name}' is empty: it holds no triangle")
     return Sample(
         shape=shape,
         radius=c.length(t, "radius", where, d.radius),
@@ -241,7 +245,7 @@ def _sample(c: _Checker, t: dict) -> Sample:
         size=c.length(t, "size", where, d.size),
         height=c.length(t, "height", where, d.height),
         normal=c.vector(t, "normal", where, list(d.normal), nonzero=True),
-        file=c.file(t, "file", where, required=shape == "mesh"),
+        file=file,
         scale=c.length(t, "scale", where, d.scale),
         interreflection=_flag(c, t, "interreflection", where),
     )

@@ -355,7 +355,21 @@ def _load_scenes(capture) -> None:
     camera = dataclasses.replace(capture.camera, width=4, height=4)
     for lights in dict.fromkeys(p.lights for p in capture.photos) or [capture.lights]:
         with _stage("cannot build the scene", capture.sample, lights):
-            mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+            scene = mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+    _check_mesh(capture, scene)
+
+
+def _check_mesh(capture, scene) -> None:
+    """Refuse a closed mesh whose triangles face inward: it rendered black
+    (exit 0), and a fit said the sample covers no pixel."""
+    from forward.scene import inward_facing
+
+    if capture.sample.shape != "mesh":
+        return
+    if any(inward_facing(shape) for shape in scene.shapes() if shape.is_mesh()):
+        message = ("[sample]: the mesh's triangles face inward (its signed volume is negative), so its normals point "
+                   "away from the cameras: reverse the triangles' vertex order (or flip the normals in the modeller)")
+        raise InputError(Diagnostic("error", message, str(capture.sample.file)))
 
 
 def _fit(args: argparse.Namespace, capture):
@@ -626,6 +640,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     outputs = _render_outputs(args, capture, material, shots)
     toml = _capture_file(args.capture)
     _load_engine(solver=False)
+    _load_scenes(capture)  # a broken or inward-facing mesh is named before rendering
     sizes = [_shot_size(photo, camera, toml, i) for i, (_, camera, _, photo) in enumerate(shots, start=1)]  # every photo read before any is replaced
     with Staging() as staging:
         for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):

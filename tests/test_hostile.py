@@ -321,3 +321,46 @@ def test_report_numbers_are_rounded_times_to_the_millisecond():
                     "steps": 12, "ok": True, "base_color": (0.1234567891, np.float32(0.5), 1e-300)})
     assert data == {"roughness": 0.719782, "time_s": 0.597, "trace": [{"t_s": 1.235, "loss": 1.23457e-07}],
                     "steps": 12, "ok": True, "base_color": [0.123457, 0.5, 1e-300]}
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply"])
+def test_an_empty_mesh_file_is_named_as_empty(tmp_path, suffix):
+    (tmp_path / f"m{suffix}").write_bytes(b"")
+    text = SPHERE_RIG.replace('shape = "sphere"\nradius = 1.0', f'shape = "mesh"\nfile = "m{suffix}"')
+    with pytest.raises(InputError, match=f"the mesh file 'm{suffix}' is empty"):
+        load_capture(_toml(tmp_path, text), photos_must_exist=False)
+
+
+# -- a mesh wound inward ----------------------------------------------------------
+
+_CUBE_VERTICES = [(x, y, z) for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]
+# Counter-clockwise seen from outside: outward normals (1-based OBJ indices).
+_CUBE_FACES = [(1, 2, 4), (1, 4, 3), (5, 7, 8), (5, 8, 6), (1, 5, 6), (1, 6, 2),
+               (3, 4, 8), (3, 8, 7), (1, 3, 7), (1, 7, 5), (2, 6, 8), (2, 8, 4)]
+
+
+def _cube_obj(path: Path, inward: bool) -> Path:
+    faces = [tuple(reversed(f)) if inward else f for f in _CUBE_FACES]
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in _CUBE_VERTICES) + "".join(f"f {a} {b} {c}\n" for a, b, c in faces))
+    return path
+
+
+@pytest.mark.parametrize("inward", [False, True])
+def test_a_closed_mesh_wound_inward_is_detected(tmp_path, variant, inward):
+    import mitsuba as mi
+
+    from forward.scene import inward_facing
+
+    mesh = mi.load_dict({"type": "obj", "filename": str(_cube_obj(tmp_path / "cube.obj", inward))})
+    assert inward_facing(mesh) == inward
+
+
+def test_render_of_an_inward_mesh_says_so(tmp_path, variant, capsys):
+    _cube_obj(tmp_path / "cube.obj", inward=True)
+    text = SPHERE_RIG.replace('shape = "sphere"\nradius = 1.0', 'shape = "mesh"\nfile = "cube.obj"').replace(
+        "fov = 30.0", "fov = 30.0\nwidth = 16\nheight = 16").replace('[[photo]]\nfile = "front.png"\n', "")
+    _toml(tmp_path, text)
+    (tmp_path / "m.mat").write_text("dif 0.5 0.5 0.5\n")
+    assert main(["render", str(tmp_path / "m.mat"), "--capture", str(tmp_path), "--out", str(tmp_path / "r.exr"), "--spp", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "cube.obj" in err and "face inward" in err and not (tmp_path / "r.exr").exists()
