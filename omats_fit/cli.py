@@ -30,10 +30,17 @@ from ._outputs import OutputError, OutputPlan, Staging, UsageError, names_a_fold
 
 COMMANDS = ("fit", "render", "convert", "check", "export")
 EXIT_INPUT, EXIT_USAGE, EXIT_POOR_FIT, EXIT_INTERRUPTED = 1, 2, 3, 130
+#: Ended by SIGTERM: 128 + 15, as a shell reports a process killed by it.
+EXIT_TERMINATED = 143
 #: Largest image rendered (pixels): 4096 x 4096. More costs tens of GB.
 MAX_RENDER_PIXELS = 4096 * 4096
 #: Largest fitting resolution (longest side, pixels).
 MAX_RESOLUTION = 4096
+#: Smallest: the fit needs 8 px on a photo's shorter side (``_targets.MIN_FIT_SIDE``).
+MIN_RESOLUTION = 8
+#: A --time-limit above this (seconds, about 4 months) or inf means no limit:
+#: more overflows the clocks that threads wait on (1e10 raised OverflowError).
+NO_TIME_LIMIT_ABOVE = 1e7
 #: Mitsuba's sampler seed is an unsigned 32-bit integer.
 MAX_SEED = 2**32 - 1
 #: Image types `render --out` writes.
@@ -62,21 +69,37 @@ def _positive_int(text: str) -> int:
 
 
 def _resolution(text: str) -> int:
-    return _integer(text, 1, MAX_RESOLUTION, f"a number of pixels from 1 to {MAX_RESOLUTION}")
+    return _integer(text, MIN_RESOLUTION, MAX_RESOLUTION, f"a number of pixels from {MIN_RESOLUTION} to {MAX_RESOLUTION}")
 
 
 def _seed(text: str) -> int:
     return _integer(text, 0, MAX_SEED, f"an integer from 0 to {MAX_SEED} (2^32 - 1)")
 
 
-def _seconds(text: str) -> float:
+def _seconds(text: str) -> float | None:
+    """A time limit in seconds; None (no limit) for inf or more than
+    :data:`NO_TIME_LIMIT_ABOVE`."""
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}")
-    return value
+    if not value >= 0:  # nan too
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0 (or inf for no limit), got {_clip(text)!r}")
+    return None if value > NO_TIME_LIMIT_ABOVE else value
+
+
+def _clip(text: str) -> str:
+    from ._diagnostics import clip
+
+    return clip(text)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line, ``omats-fit: error: ...`` and where to look,
+    not argparse's usage block first."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
 def _fit_names(text: str) -> tuple[str, ...]:
@@ -116,27 +139,35 @@ class _Interrupts:
 
     def __init__(self):
         self.hit = False
+        self.signum = signal.SIGINT
         self.installed = False
+        self.terminate = False
         self.holding = False
 
     def __enter__(self) -> _Interrupts:
-        self.hit = False
-        self.installed = (
-            threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        )
+        self.hit, self.signum = False, signal.SIGINT
+        main = threading.current_thread() is threading.main_thread()
+        self.installed = main and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        # SIGTERM (kill, a batch system) ends the run as Ctrl-C does, so that
+        # its staged files are removed too: by default it killed the process
+        # and left the .NAME.XXXX.partial/ folders behind.
+        self.terminate = main and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
         if self.installed:
             signal.signal(signal.SIGINT, self._handler)
             self.unraisable, sys.unraisablehook = sys.unraisablehook, self._unraisable
+        if self.terminate:
+            signal.signal(signal.SIGTERM, self._handler)
         return self
 
     def __exit__(self, *exc) -> None:
         if self.installed:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             sys.unraisablehook = self.unraisable
+        if self.terminate:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     def _handler(self, signum, frame):
-        self.hit = True
+        self.hit, self.signum = True, signum
         if not self.holding:
             raise KeyboardInterrupt
 
@@ -254,12 +285,27 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 # ---------------------------------------------------------------- check
 
 
+def _check_stdin():
+    """``check -``: the material on standard input (texture images are
+    looked for in the current folder), at most as much as a file."""
+    from ._matfile import MAX_MAT_BYTES, parse_material_bytes
+
+    data = sys.stdin.buffer.read(MAX_MAT_BYTES + 1)
+    if len(data) > MAX_MAT_BYTES:
+        return None
+    return parse_material_bytes(data, Path("<stdin>"))
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
-    from ._matfile import load_material
+    from ._matfile import MAX_MAT_BYTES, load_material
 
     status = 0
     for path in args.files:
-        result = load_material(path)
+        result = load_material(path) if path != "-" else _check_stdin()
+        if result is None:
+            print(f"<stdin>: error: more than {MAX_MAT_BYTES} bytes; a .mat file is at most that", file=sys.stderr)
+            status = 1
+            continue
         for diagnostic in sorted(result.diagnostics, key=lambda d: (d.line, d.col)):
             print(diagnostic)  # errors and warnings on one stream, in file order
         if not result.ok:
@@ -311,7 +357,21 @@ def _load_scenes(capture) -> None:
     camera = dataclasses.replace(capture.camera, width=4, height=4)
     for lights in dict.fromkeys(p.lights for p in capture.photos) or [capture.lights]:
         with _stage("cannot build the scene", capture.sample, lights):
-            mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+            scene = mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+    _check_mesh(capture, scene)
+
+
+def _check_mesh(capture, scene) -> None:
+    """Refuse a closed mesh whose triangles face inward: it rendered black
+    (exit 0), and a fit said the sample covers no pixel."""
+    from forward.scene import inward_facing
+
+    if capture.sample.shape != "mesh":
+        return
+    if any(inward_facing(shape) for shape in scene.shapes() if shape.is_mesh()):
+        message = ("[sample]: the mesh's triangles face inward (its signed volume is negative), so its normals point "
+                   "away from the cameras: reverse the triangles' vertex order (or flip the normals in the modeller)")
+        raise InputError(Diagnostic("error", message, str(capture.sample.file)))
 
 
 def _fit(args: argparse.Namespace, capture):
@@ -415,6 +475,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             helper.close()
 
 
+def _photo_notes(capture) -> dict:
+    """The report's ``notes`` on how photos were read (an alpha channel used as a mask)."""
+    from ._photos import alpha_note
+
+    notes = [n for n in (alpha_note(p.file) for p in capture.photos) if n]
+    return {"notes": notes} if notes else {}
+
+
 def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ._capture import load_capture
 
@@ -429,7 +497,8 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, helper, gltf=args.gltf, capture=str(capture.path), material_type=kind)
+    written = _write_fit(out, report, material, result, targets, helper, gltf=args.gltf, capture=str(capture.path),
+                         material_type=kind, **_photo_notes(capture))
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":
@@ -453,17 +522,29 @@ def _photo_size(photo) -> tuple[int, int] | None:
     return None
 
 
-def _shot_size(photo, camera, toml: Path) -> tuple[int, int]:
-    """A render's size: the camera's, else its photo's; refuses one too large."""
+def _shot_size(photo, camera, toml: Path, index: int = 0) -> tuple[int, int]:
+    """A render's size: the camera's, else its photo's; refuses one too large,
+    at the line of its ``[[photo]]`` (``index``, from 1) or of ``[camera]``."""
     size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
+    line = _table_line(toml, f"[[photo]] #{index}" if photo is not None else "[camera]")
     if not size or not all(size):
-        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml)))
+        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml), line))
     w, h = size
     if w * h > MAX_RENDER_PIXELS:
         what = f"the render of {photo.file.name}" if photo is not None else "the render"
         message = f"{what} would be {w} x {h} = {w * h} pixels; at most {MAX_RENDER_PIXELS} (4096 x 4096) can be rendered"
-        raise InputError(Diagnostic("error", message, str(toml)))
+        raise InputError(Diagnostic("error", message, str(toml), line))
     return w, h
+
+
+def _table_line(toml: Path, where: str) -> int:
+    """The line of the table ``where`` names in ``toml`` (1 if not found)."""
+    from ._capture import _Checker
+
+    try:
+        return _Checker(toml, toml.read_text(encoding="utf-8-sig")).locate_table(where) or 1
+    except (OSError, ValueError):
+        return 1
 
 
 def _render_name(photo, capture) -> Path:
@@ -576,7 +657,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     outputs = _render_outputs(args, capture, material, shots)
     toml = _capture_file(args.capture)
     _load_engine(solver=False)
-    sizes = [_shot_size(photo, camera, toml) for _, camera, _, photo in shots]  # every photo read before any is replaced
+    _load_scenes(capture)  # a broken or inward-facing mesh is named before rendering
+    sizes = [_shot_size(photo, camera, toml, i) for i, (_, camera, _, photo) in enumerate(shots, start=1)]  # every photo read before any is replaced
     with Staging() as staging:
         for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):
             _INTERRUPTS.check()
@@ -744,9 +826,9 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--type", choices=("common", "illuminant"), help="the material type (default: from the photos)")
     fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
     fit.add_argument("--solver", choices=(*SOLVER_NAMES, "adam"), default="lm", help="least-squares solver, or the adam baseline (default: lm)")
-    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop fitting after S seconds (the final check may add about 1 s; start-up, about 3 s, comes before), keeping the best so far")
+    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop fitting after S seconds (the final check may add about 1 s; start-up, about 3 s, comes before), keeping the best so far; inf: no limit")
     fit.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, metavar="PX",
-                     help=f"longest image side fitted, at most {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
+                     help=f"longest image side fitted, {MIN_RESOLUTION} to {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
     fit.add_argument("--renderer", choices=("auto", "deferred", "path"), default="auto",
                      help="auto (default): deferred shading, or the path tracer where [sample] says interreflection = true")
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
@@ -769,7 +851,7 @@ def _add_render_arguments(render: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="omats-fit",
         description="Fit OMATS2 materials to photos of a known sample, render and check OFML materials.",
         epilog="'omats-fit PHOTOS_DIR --out OUT.mat' is short for 'omats-fit fit PHOTOS_DIR --out OUT.mat'. "
@@ -799,7 +881,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
-    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check")
+    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check ('-': standard input; './-' for a file named -)")
     check.set_defaults(run=_cmd_check, parser=check)
 
     export = sub.add_parser("export", help="write a material as glTF 2.0 (on a sphere) and/or MaterialX")
@@ -815,7 +897,7 @@ def _with_command(argv: list[str]) -> list[str]:
     """``argv`` with ``fit`` in front when its first positional argument is
     not a command: the main job needs none, and its options may come first
     (``omats-fit --quiet photos --out x.mat``)."""
-    probe = argparse.ArgumentParser(add_help=False)
+    probe = _Parser(add_help=False)
     _add_fit_arguments(probe)
     takes_value = {s for a in probe._actions if a.nargs != 0 for s in a.option_strings}
     i = 0
@@ -834,8 +916,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         return args.run(args)
     except UsageError as exc:
-        args.parser.print_usage(sys.stderr)
-        print(f"{args.parser.prog}: error: {exc}", file=sys.stderr)
+        print(f"{args.parser.prog}: error: {exc} (see '{args.parser.prog} --help')", file=sys.stderr)
         return EXIT_USAGE
     except InputError as exc:
         for diagnostic in exc.diagnostics:
@@ -904,7 +985,19 @@ def _end_program(status: int) -> None:
     streams are flushed; every file was closed by then. An interrupted run
     ends at once: a library stopped half-way through a call (Dr.Jit, XLA) can
     crash in its teardown, and in a thread's."""
-    if status != EXIT_INTERRUPTED:
+    # Past this point the files are in place and the status is decided: a
+    # Ctrl-C or SIGTERM now ends the process at once with that status. With
+    # Python's default handler, a KeyboardInterrupt inside an atexit handler
+    # was printed as ignored (exit 0), and one in a thread's join was a traceback.
+    def end_now(signum, frame):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(signum) in (signal.default_int_handler, signal.SIG_DFL):
+            signal.signal(signum, end_now)
+    if status not in (EXIT_INTERRUPTED, EXIT_TERMINATED):
         for thread in threading.enumerate():
             if thread is not threading.main_thread() and not thread.daemon:
                 thread.join()
@@ -925,6 +1018,9 @@ def _main(argv: list[str]) -> int:
             raise
     except KeyboardInterrupt:
         pass
+    if _INTERRUPTS.hit and _INTERRUPTS.signum == signal.SIGTERM:
+        print("omats-fit: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     print("omats-fit: interrupted", file=sys.stderr)
     return EXIT_INTERRUPTED
 
