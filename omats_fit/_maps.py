@@ -1,0 +1,300 @@
+"""Base colour maps of a flat swatch (``omats-fit --maps base_color``).
+
+1. The uniform material is fitted as always (:func:`._fit.fit_targets`).
+2. The photos are read again at their own resolution, and with the uniform
+   parameters fixed the base colour of every texel is solved in closed form
+   (:mod:`._texels`: the render is affine in it).
+3. The uniform parameters are refitted with the map held: the photos are
+   *flattened*, each pixel less what the map adds over the uniform colour
+   (``A (W c - c_uniform)``, at the fit's own resolution), and fitted again;
+   then the map is solved again at the new values. :data:`ALTERNATIONS`
+   rounds of this make the uniform parameters and the map a joint fit (to
+   first order in the change of ``A``, the render's slope in the base colour,
+   which the other parameters move little).
+4. What no usable pixel reaches is inpainted and marked in the coverage map;
+   per texel a standard error; a map whose variation the photos cannot tell
+   from their noise is not written (the uniform colour is).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._color import linear_to_srgb, srgb_to_linear
+from ._diagnostics import Diagnostic, InputError
+from ._material import TextureMap
+from ._solve import one_blas_thread
+from ._texels import (
+    SEEN_WEIGHT,
+    PhotoRows,
+    footprint_matrix,
+    make_tileable,
+    noise_gain,
+    plane_mapping,
+    residual_sd,
+    solve_texels,
+)
+
+#: Maps ``--maps`` can fit.
+MAP_NAMES = ("base_color",)
+#: Rounds of (refit the uniform parameters with the map held, solve the map again).
+ALTERNATIONS = 2
+#: The largest map side, by default and on request (spec 2.2 allows 4096;
+#: the issue asks at most 2048 by default).
+MAX_MAP_SIZE = 2048
+#: A map is written only if its texels vary by more than this many of their
+#: standard errors (RMS over seen texels): else it is noise about the uniform value.
+NOISE_SIGMAS = 2.0
+#: The sigma picture's full scale, in sRGB-encoded base colour.
+SIGMA_FULL_SCALE = 0.05
+
+
+@dataclass(frozen=True)
+class MapOptions:
+    maps: tuple[str, ...] = ("base_color",)
+    size: int | None = None  # texels per side; None: what the photos resolve
+    tileable: bool = False
+    alternations: int = ALTERNATIONS
+
+
+@dataclass
+class MapResult:
+    """The material with its maps, the uniform fit (with the map held) and what
+    to write: ``images`` by file suffix (``_base_color`` -> 8-bit sRGB codes),
+    ``pictures`` for the report (``_base_color_sigma``, ``_coverage``, 8-bit)."""
+
+    material: object
+    result: object
+    report: dict
+    images: dict = field(default_factory=dict)
+    pictures: dict = field(default_factory=dict)
+    colour: np.ndarray | None = None  # the map, linear (n, n, 3), before filling and tiling
+    sigma: np.ndarray | None = None  # its standard error, linear (n, n, 3)
+    seen: np.ndarray | None = None  # bool (n, n): reached by unclipped pixels
+
+
+def map_files(out: Path, report: Path | None, maps=MAP_NAMES) -> tuple[list[Path], list[Path]]:
+    """The files a map fit writes: beside ``out`` (``NAME_base_color.png``)
+    and, with a report, beside it (``REPORT_base_color_sigma.png``, ``REPORT_coverage.png``)."""
+    out = Path(out)
+    images = [out.with_name(f"{out.stem}_{name}.png") for name in maps]
+    pictures = [] if report is None else [Path(report).with_name(f"{Path(report).stem}_{s}.png")
+                                         for s in [f"{name}_sigma" for name in maps] + ["coverage"]]
+    return images, pictures
+
+
+def check_sample(capture) -> None:
+    """Maps are fitted on flat swatches only, for now."""
+    if capture.sample.shape != "plane":
+        raise InputError(Diagnostic("error", f'--maps needs a flat swatch ([sample] shape = "plane"); this sample is a '
+                                    f"{capture.sample.shape}", str(capture.path / "capture.toml")))
+
+
+@one_blas_thread()
+def fit_maps(capture, result, targets, options, map_options: MapOptions = MapOptions(), name: str = "material",
+             progress=None) -> MapResult:
+    """Fit the maps of ``capture`` (a plane) from the uniform fit ``result``
+    of ``targets`` (the photos at the fit's resolution); ``name`` is the
+    ``.mat`` file's stem, which the maps' file names extend."""
+    from ._fit import fit_targets
+    from ._targets import photo_targets
+
+    check_sample(capture)
+    started = time.perf_counter()
+    sample = capture.sample
+    full = photo_targets(capture, resolution=4096)
+    mapping = plane_mapping(sample)
+    n = map_options.size or default_size(full)
+    full_rows = _Rows(sample, full, mapping, n)
+    fit_rows = _Rows(sample, targets, mapping, n)
+    solution, photos = full_rows.solve(result)
+    # The refits free what the first fit freed: a lobe is chosen against the
+    # photos themselves (flattened, a 2 % gain in their much smaller loss is
+    # within what the map's own error leaves: a coat appeared on the oak).
+    refit = dataclasses.replace(options, fit=tuple(result.fitted))
+    for _ in range(map_options.alternations):
+        flat = fit_rows.flattened(result, solution.colour)
+        result = fit_targets(sample, flat, refit, progress)
+        solution, photos = full_rows.solve(result)
+    result = fit_rows.with_map(result, targets, solution.colour)
+    return _finish(result, solution, photos, mapping, n, map_options, name, time.perf_counter() - started)
+
+
+def default_size(targets) -> int:
+    """What the photos resolve on the sample: the power of two nearest to the
+    side, in pixels, of the largest view of it, at most :data:`MAX_MAP_SIZE`."""
+    side = max(np.sqrt(np.count_nonzero(t.weight)) for t in targets)
+    return int(min(2 ** round(np.log2(max(side, 2.0))), MAX_MAP_SIZE))
+
+
+class _Rows:
+    """The per-texel problem of one set of photos (at one resolution): each
+    photo's footprints, and a renderer of its pixels for the render's affine parts."""
+
+    def __init__(self, sample, targets, mapping, n: int):
+        self.sample, self.targets, self.n = sample, list(targets), n
+        self.footprints = [footprint_matrix(sample, t.view, t.weight > 0, mapping, n) for t in self.targets]
+        self.renderers = {}
+
+    def affine(self, result) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Per photo, ``(A, B)`` (pixels, 3) at the uniform fit's values, its gain included."""
+        from ._fit import make_renderer
+
+        values = _linear(result.material)
+        key = tuple(sorted(values))  # a refit may add or drop a lobe: the BSDF has other parameters
+        if key not in self.renderers:
+            self.renderers[key] = make_renderer("deferred", self.sample, self.targets, values)
+        zero, slope = self.renderers[key].render_pixels_affine_at([values], "base_color")
+        gains = [(result.gain or 1.0) if t.fit_gain else 1.0 for t in self.targets]
+        return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
+
+    def solve(self, result):
+        """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``,
+        weighted by the photos' noise, then by what the map leaves (a model
+        error larger than the noise weighs its photo down)."""
+        slopes, zeros = self.affine(result)
+        photos = []
+        for t, W, A, B in zip(self.targets, self.footprints, slopes, zeros):
+            mask = t.weight > 0
+            usable = np.ones(A.shape, bool) if t.clipped is None else ~t.clipped[mask]
+            usable &= ~((t.image[mask] <= 0.0) & (t.floor > 0.0))  # black in an integer photo: only a bound
+            photos.append(PhotoRows(W, A, B, t.image[mask].astype(np.float64), usable, 1.0))
+        prior = np.asarray(_linear(result.material)["base_color"])
+        for p, t in zip(photos, self.targets):
+            p.weight = 1.0 / max(t.noise, 1e-4 * float(np.mean(p.I))) ** 2
+        solution = solve_texels(photos, self.n, prior)
+        for p, t in zip(photos, self.targets):
+            p.weight = 1.0 / max(t.noise, residual_sd(p, solution.colour), 1e-12) ** 2
+        return solve_texels(photos, self.n, prior), photos
+
+    def map_term(self, result, colour: np.ndarray) -> list[np.ndarray]:
+        """Per photo, what the map adds to each pixel over the uniform base colour."""
+        slopes, _ = self.affine(result)
+        uniform = np.asarray(_linear(result.material)["base_color"])
+        return [A * (W @ colour - uniform) for A, W in zip(slopes, self.footprints)]
+
+    def flattened(self, result, colour: np.ndarray) -> list:
+        """The photos less what the map adds: what a uniform material of the
+        fit's colour would show (clipped pixels keep their flag)."""
+        out = []
+        for t, term in zip(self.targets, self.map_term(result, colour)):
+            image = t.image.copy()
+            image[t.weight > 0] -= term.astype(image.dtype)
+            out.append(dataclasses.replace(t, image=np.maximum(image, 0.0)))
+        return out
+
+    def with_map(self, result, targets, colour: np.ndarray):
+        """``result`` with its renders and checked pixels those of the
+        material with the map, against the photos themselves."""
+        if len(result.renders) != len(self.targets) or any(r.shape[:2] != t.weight.shape for r, t in zip(result.renders, self.targets)):
+            return result  # the time limit left the check on a subset: keep the flattened comparison
+        renders = [r.copy() for r in result.renders]
+        for r, t, term in zip(renders, self.targets, self.map_term(result, colour)):
+            r[t.weight > 0] += term
+        return dataclasses.replace(result, renders=renders, checked=list(targets))
+
+
+def _linear(material) -> dict:
+    from ._scene_material import LOBES, linear_values, used_lobes
+
+    return linear_values(material, [n for lobe in used_lobes(material) for n in LOBES[lobe]])
+
+
+def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, name: str, elapsed: float) -> MapResult:
+    """The map filled, tested against noise, made tileable if asked, and the
+    material and report that describe it."""
+    from ._convert import omats1_from_omats2
+    from ._texels import fill_unseen
+
+    seen = (solution.seen >= SEEN_WEIGHT).reshape(n, n)
+    censored_only = ~seen & (solution.censored >= SEEN_WEIGHT).reshape(n, n)
+    colour = np.clip(solution.colour, 0.0, 1.0).reshape(n, n, 3)
+    gain = noise_gain(photos, solution, n)
+    with np.errstate(divide="ignore"):
+        sigma = np.sqrt(gain / solution.diagonal).reshape(n, n, 3)
+    uniform = np.asarray(_linear(result.material)["base_color"])
+    variation = _variation_in_sigmas(colour, sigma, seen, uniform)
+    written = bool(seen.any()) and variation > NOISE_SIGMAS
+    image = fill_unseen(colour, ~seen)
+    if map_options.tileable:
+        image = make_tileable(image)
+    srgb_sigma = sigma * _srgb_slope(colour)
+    material = omats1_from_omats2(result.material)
+    notes = []
+    if written:
+        material = material.replace(base_color_map=TextureMap(("png",), (f"{name}_base_color",)), mapping=mapping.mapping,
+                                    transform=mapping.transform)
+    else:
+        notes.append(f"the base colour map is not written: its texels vary by {variation:.2f} of their standard errors "
+                     f"(RMS), at most {NOISE_SIGMAS:g}: the photos show no texture beyond their noise; the uniform value is written")
+    sigma_seen = np.max(srgb_sigma, axis=2)[seen]
+    report = {
+        "base_color": {
+            "written": written,
+            "file": f"{name}_base_color.png" if written else None,
+            "size": [n, n],
+            "color_encoding": "srgb",
+            "mapping": {"method": mapping.method, "vector": mapping.vector, "rotate": mapping.rotate,
+                        "offset": list(mapping.transform.offset), "scale": list(mapping.transform.scale),
+                        "repeat_m": mapping.size},
+            "sigma": {
+                "median": float(np.median(sigma_seen)) if sigma_seen.size else None,
+                "p95": float(np.percentile(sigma_seen, 95)) if sigma_seen.size else None,
+                "units": "sRGB-encoded base colour, the largest channel's standard error per texel",
+                "picture_full_scale": SIGMA_FULL_SCALE,
+                "noise_gain": gain,
+            },
+            "variation_sigmas": variation,
+            "coverage": {"seen": float(seen.mean()), "censored_only": float(censored_only.mean()),
+                         "filled": float((~seen).mean())},
+            "tileable": map_options.tileable,
+            "cg_iterations": solution.iterations,
+        },
+        "alternations": map_options.alternations,
+        "time_s": elapsed,
+        "notes": notes,
+    }
+    codes = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255).astype(np.uint8)  # noqa: E731
+    coverage = np.where(seen, 255, np.where(censored_only, 128, 0)).astype(np.uint8)
+    return MapResult(
+        material=material, result=result, report=report,
+        images={"_base_color": codes(linear_to_srgb(image))} if written else {},
+        pictures={"_base_color_sigma": codes(np.max(srgb_sigma, axis=2) / SIGMA_FULL_SCALE), "_coverage": coverage},
+        colour=colour, sigma=sigma, seen=seen,
+    )
+
+
+def _variation_in_sigmas(colour, sigma, seen, uniform) -> float:
+    """The RMS over seen texels of ``(c - mean) / sigma``, the largest channel's."""
+    if not seen.any():
+        return 0.0
+    c, s = colour[seen], sigma[seen]
+    z = (c - c.mean(axis=0)) / np.maximum(s, 1e-12)
+    return float(np.max(np.sqrt(np.mean(z**2, axis=0))))
+
+
+def _srgb_slope(linear: np.ndarray) -> np.ndarray:
+    h = 1e-4
+    return (linear_to_srgb(np.clip(linear + h, 0, 1)) - linear_to_srgb(np.clip(linear - h, 0, 1))) / (2 * h)
+
+
+def srgb_codes_to_linear(codes: np.ndarray) -> np.ndarray:
+    """An 8-bit sRGB map back to linear colour (for tests and benchmarks)."""
+    return srgb_to_linear(np.asarray(codes, float) / 255.0)
+
+
+def write_png(path: Path, codes: np.ndarray) -> None:
+    """An 8-bit PNG (RGB or grayscale)."""
+    import OpenImageIO as oiio
+
+    data = np.ascontiguousarray(codes if codes.ndim == 3 else codes[..., None])
+    spec = oiio.ImageSpec(data.shape[1], data.shape[0], data.shape[2], oiio.UINT8)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), spec) or not out.write_image(data):
+        raise OSError(f"cannot write PNG: {(out.geterror() if out else '') or oiio.geterror()}")
+    out.close()

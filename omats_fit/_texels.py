@@ -1,0 +1,272 @@
+"""Texels of a flat swatch's maps: the plane mapping that lays a map on the
+sample, where each photo pixel falls in the map, and the base colour of every
+texel in closed form.
+
+With every other parameter fixed, each channel of a pixel's render is affine
+in the base colour (``render = B + A c``, :mod:`._search`). A texture is looked
+up bilinearly at each of a pixel's subpixel hits, so a pixel's colour is
+``sum_t W[p, t] c_t``, with ``W`` the pixel's footprint in the map: the mean
+over its k x k subpixels of their bilinear weights. The map is then the
+weighted linear least squares ``min sum_p w_p (I_p - B_p - A_p (W c)_p)^2``
+per channel (``A`` is taken constant over a pixel: true of the diffuse part,
+which is what the base colour scales). Its normal equations are sparse (a
+texel couples to its neighbours only) and solved by conjugate gradients.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sparse
+from scipy.sparse.linalg import cg
+
+from forward.scene import SAMPLE_ID, sample_shapes, scene_dict
+
+from ._material import Mapping, Transform
+
+#: Subpixels per pixel side of a footprint: the deferred renderer's own 2 x 2,
+#: so that the map's model of a pixel is the render's.
+FOOTPRINT_SUBPIXELS = 2
+#: Ridge towards the uniform colour, relative to a seen texel's typical
+#: weight: it decides only the texels no photo sees (filled afterwards).
+RIDGE = 1e-6
+#: Conjugate-gradient tolerance (relative residual of the normal equations).
+CG_RTOL = 1e-5
+#: A texel is seen when unclipped pixels cover at least this fraction of one
+#: pixel's footprint on it (over all photos).
+SEEN_WEIGHT = 0.1
+
+
+@dataclass(frozen=True)
+class PlaneMapping:
+    """A plane mapping that lays one repeat of a map on the swatch: the
+    plane's own square (side ``size`` metres) is UV ``[0, 1]^2``."""
+
+    method: str  # prjx, prjy, prjz or prj (spec section 3.1)
+    vector: tuple[float, float, float] | None  # the prj normal, OFML axes
+    rotate: float  # degrees: the square's edges along U and V
+    size: float
+    center: tuple[float, float, float]
+
+    @property
+    def mapping(self) -> Mapping:
+        return Mapping(self.method, vector=self.vector)
+
+    @property
+    def transform(self) -> Transform:
+        half = self.size / 2
+        return Transform(rotate=self.rotate, offset=(half, half), scale=(1.0 / self.size, 1.0 / self.size))
+
+    def uv(self, points: np.ndarray) -> np.ndarray:
+        """OMATS texture coordinates (u right, v up; spec figure 1) of world
+        points (n, 3), as ``forward.textures`` computes them."""
+        from forward.textures import Z_UP_TO_OFML, plane_axes, uv_transform
+
+        local = (np.asarray(points, float) - self.center) @ Z_UP_TO_OFML[:3, :3].T
+        u_axis, v_axis = plane_axes(self.method, self.vector)
+        t = self.transform
+        matrix, shift = uv_transform(t.rotate, t.offset, t.scale)
+        return np.stack([local @ u_axis, local @ v_axis], axis=1) @ matrix.T + shift
+
+
+def plane_mapping(sample) -> PlaneMapping:
+    """The mapping of a ``plane`` sample: a plane projection along its normal
+    (prjx, prjy or prjz where the normal is an OFML axis, else prj), rotated
+    so that the square's edges run along U and V."""
+    from forward.textures import Z_UP_TO_OFML, plane_axes
+
+    rotation = Z_UP_TO_OFML[:3, :3]
+    normal = rotation @ np.asarray(sample.normal, float)
+    normal /= np.linalg.norm(normal)
+    axis = int(np.argmax(np.abs(normal)))
+    if np.isclose(abs(normal[axis]), 1.0, atol=1e-9):
+        method, vector = "prj" + "xyz"[axis], None
+    else:
+        method, vector = "prj", tuple(float(round(v, 6)) for v in normal)
+    u_axis, v_axis = plane_axes(method, vector)
+    to_world = sample_shapes(sample, {})[SAMPLE_ID]["to_world"].matrix
+    edge = rotation @ np.asarray(to_world, float)[:3, 0]  # the rectangle's local x edge
+    angle = np.degrees(np.arctan2(edge @ v_axis, edge @ u_axis))
+    rotate = float(round(-angle, 6)) % 360.0
+    return PlaneMapping(method, vector, rotate, float(sample.size), tuple(float(c) for c in sample.center))
+
+
+def subpixel_points(sample, view, mask: np.ndarray, k: int = FOOTPRINT_SUBPIXELS) -> tuple[np.ndarray, np.ndarray]:
+    """Where rays through k x k stratified positions of each masked pixel of
+    ``view``'s window hit the sample (as the deferred renderer places them):
+    ``(row, points)``, the index of the pixel among the masked ones (in
+    ``np.nonzero`` order) and the hit (n, 3), for the rays that hit."""
+    import mitsuba as mi
+
+    scene = mi.load_dict(scene_dict(sample, view.camera, (), {"bsdf": {"type": "diffuse"}}, crop=view.crop))
+    sensor = scene.sensors()[0]
+    width, height = (int(v) for v in sensor.film().crop_size())
+    pixels = np.flatnonzero(mask)
+    slot = np.repeat(np.arange(pixels.size), k * k)
+    sub = np.tile(np.arange(k * k), pixels.size)
+    x = (pixels[slot] % width + (sub % k + 0.5) / k) / width
+    y = (pixels[slot] // width + (sub // k + 0.5) / k) / height
+    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(mi.Float(x), mi.Float(y)), mi.Point2f(0.5, 0.5), True)
+    si = scene.ray_intersect(ray)
+    hit = np.array(si.is_valid(), bool)
+    points = np.array(si.p, np.float64).T
+    return slot[hit], points[hit]
+
+
+def bilinear_weights(uv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The texels (flat, row 0 at the top) and weights of a bilinear,
+    repeating lookup of an n x n map at ``uv`` (n, 2): ``(texels, weights)``,
+    each (n_points, 4). Texel centres lie at ``(i + 0.5) / n``, as Dr.Jit's
+    textures place them."""
+    x = uv[:, 0] * n - 0.5
+    y = (1.0 - uv[:, 1]) * n - 0.5  # rows run down the image, v up
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = x - x0, y - y0
+    texels, weights = [], []
+    for dy, wy in ((0, 1.0 - fy), (1, fy)):
+        for dx, wx in ((0, 1.0 - fx), (1, fx)):
+            row, col = (y0.astype(np.int64) + dy) % n, (x0.astype(np.int64) + dx) % n
+            texels.append(row * n + col)
+            weights.append(wy * wx)
+    return np.stack(texels, axis=1), np.stack(weights, axis=1)
+
+
+def footprint_matrix(sample, view, mask: np.ndarray, mapping: PlaneMapping, n: int) -> sparse.csr_matrix:
+    """``W``: per masked pixel (rows, ``np.nonzero`` order), its footprint in
+    an n x n map (columns, flat texels): the mean of its subpixel hits'
+    bilinear weights."""
+    k = FOOTPRINT_SUBPIXELS
+    row, points = subpixel_points(sample, view, mask, k)
+    texels, weights = bilinear_weights(mapping.uv(points), n)
+    rows = np.repeat(row, 4)
+    matrix = sparse.coo_matrix((weights.ravel() / k**2, (rows, texels.ravel())), shape=(int(np.count_nonzero(mask)), n * n))
+    return matrix.tocsr()  # duplicates summed
+
+
+@dataclass
+class PhotoRows:
+    """One photo's rows of the per-texel problem: its footprints ``W``, the
+    render's affine parts ``A`` and ``B`` (pixels, 3; the exposure gain
+    included), the photo ``I``, ``usable`` (pixels, 3; False where clipped or
+    black: only a bound) and the weight of its pixels (1 / noise variance)."""
+
+    W: sparse.csr_matrix
+    A: np.ndarray
+    B: np.ndarray
+    I: np.ndarray
+    usable: np.ndarray
+    weight: float
+
+
+@dataclass
+class TexelSolution:
+    """The map (texels, 3) in linear colour, per texel and channel the
+    weight of its normal equation's diagonal (``sum w A^2 W^2``, the inverse
+    of its variance when neighbours are held), the footprint weight of
+    usable and of censored pixels, and the CG iterations."""
+
+    colour: np.ndarray
+    diagonal: np.ndarray
+    seen: np.ndarray
+    censored: np.ndarray
+    iterations: int
+
+
+def solve_texels(photos: list[PhotoRows], n: int, prior: np.ndarray) -> TexelSolution:
+    """The least-squares base colour of every texel, per channel, with the
+    uniform ``prior`` (linear, 3) only where no usable pixel reaches."""
+    W = sparse.vstack([p.W for p in photos]).tocsr()
+    A = np.concatenate([p.A for p in photos])
+    Y = np.concatenate([p.I - p.B for p in photos])
+    usable = np.concatenate([p.usable for p in photos])
+    w = np.concatenate([np.full(p.W.shape[0], p.weight) for p in photos])
+    colour, diagonal, iterations = np.zeros((n * n, 3)), np.zeros((n * n, 3)), 0
+    for c in range(3):
+        a = np.where(usable[:, c], A[:, c], 0.0)
+        normal, rhs = _normal_equations(W, a * w, a, Y[:, c])
+        diagonal[:, c] = normal.diagonal()
+        colour[:, c], its = _ridge_solve(normal, rhs, prior[c])
+        iterations += its
+    footprint = np.asarray(W.sum(axis=0)).ravel() / len(photos)
+    all_usable = usable.all(axis=1).astype(float)
+    seen = W.T @ all_usable / len(photos)
+    return TexelSolution(colour, diagonal, seen, footprint - seen, iterations)
+
+
+def _normal_equations(W: sparse.csr_matrix, left: np.ndarray, right: np.ndarray, y: np.ndarray):
+    """``(Wᵀ diag(left * right) W, Wᵀ (left * y))``."""
+    scaled = sparse.diags(left * right) @ W
+    return (W.T @ scaled).tocsr(), W.T @ (left * y)
+
+
+def _ridge_solve(normal: sparse.csr_matrix, rhs: np.ndarray, prior: float) -> tuple[np.ndarray, int]:
+    """``(normal + r I) x = rhs + r prior`` by Jacobi-preconditioned CG,
+    started from the diagonal solution; ``r`` = :data:`RIDGE` times the
+    median seen diagonal."""
+    d = normal.diagonal()
+    ridge = RIDGE * float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
+    system = (normal + sparse.identity(normal.shape[0], format="csr") * ridge).tocsr()
+    b = rhs + ridge * prior
+    inverse = 1.0 / (d + ridge)
+    count = [0]
+
+    def step(_):
+        count[0] += 1
+
+    x, info = cg(system, b, x0=b * inverse, rtol=CG_RTOL, maxiter=2000, M=sparse.diags(inverse), callback=step)
+    return x, count[0]
+
+
+def noise_gain(photos: list[PhotoRows], solution: TexelSolution, n: int, seed: int = 0) -> float:
+    """How much the joint solve amplifies noise over what ``1 / diagonal``
+    says (neighbouring texels share pixels, and bilinear footprints trade
+    against each other): the mean of ``e_t^2 * diagonal_t`` over seen texels,
+    where ``e`` is the solve of one draw of unit-weighted noise (green
+    channel). Its square root scales the per-texel standard errors."""
+    rng = np.random.default_rng(seed)
+    W = sparse.vstack([p.W for p in photos]).tocsr()
+    a = np.concatenate([np.where(p.usable[:, 1], p.A[:, 1], 0.0) for p in photos])
+    w = np.concatenate([np.full(p.W.shape[0], p.weight) for p in photos])
+    noise = rng.standard_normal(a.size) / np.sqrt(w)  # each pixel's own variance 1 / w
+    normal, rhs = _normal_equations(W, a * w, a, noise)
+    error, _ = _ridge_solve(normal, rhs, 0.0)
+    seen = solution.seen >= SEEN_WEIGHT
+    if not seen.any():
+        return 1.0
+    return float(max(np.mean(error[seen] ** 2 * solution.diagonal[seen, 1]), 1.0))
+
+
+def residual_sd(photo: PhotoRows, colour: np.ndarray) -> float:
+    """The RMS of a photo's usable residuals against the map's render."""
+    r = photo.I - photo.B - photo.A * (photo.W @ colour)
+    return float(np.sqrt(np.mean(r[photo.usable] ** 2))) if photo.usable.any() else 0.0
+
+
+def fill_unseen(image: np.ndarray, unseen: np.ndarray) -> np.ndarray:
+    """``image`` (n, n, 3) with the ``unseen`` texels inpainted from the seen
+    ones (scikit-image's biharmonic inpainting, which continues their
+    gradients smoothly); periodic, as the map repeats."""
+    if not unseen.any() or unseen.all():
+        return image
+    from skimage.restoration import inpaint_biharmonic
+
+    n = image.shape[0]
+    # Tiled 3 x 3, so that a hole at an edge is filled from across it too.
+    tiled = inpaint_biharmonic(np.tile(image, (3, 3, 1)), np.tile(unseen, (3, 3)), channel_axis=-1)
+    return np.clip(tiled[n : 2 * n, n : 2 * n], 0.0, 1.0)
+
+
+def make_tileable(image: np.ndarray) -> np.ndarray:
+    """A map that repeats without seams: the image cross-faded with its
+    copies shifted by half a period along u, v and both, with separable
+    weights ``s(x) s(y)`` (``s = sin^2``, 1 at the centre, 0 at the edges).
+    Each copy weighs 0 along its own seams, so none shows; the cost is some
+    loss of contrast where copies mix (a quarter of the way in)."""
+    n_rows, n_cols = image.shape[:2]
+    sy = np.sin(np.pi * (np.arange(n_rows) + 0.5) / n_rows) ** 2
+    sx = np.sin(np.pi * (np.arange(n_cols) + 0.5) / n_cols) ** 2
+    wx, wy = sx[None, :, None], sy[:, None, None]
+    shift_x, shift_y = np.roll(image, n_cols // 2, axis=1), np.roll(image, n_rows // 2, axis=0)
+    both = np.roll(shift_x, n_rows // 2, axis=0)
+    return wy * wx * image + wy * (1 - wx) * shift_x + (1 - wy) * wx * shift_y + (1 - wy) * (1 - wx) * both
