@@ -28,17 +28,9 @@ import numpy as np
 from ._color import linear_to_srgb, srgb_to_linear
 from ._diagnostics import Diagnostic, InputError
 from ._material import TextureMap
-from ._solve import one_blas_thread
-from ._texels import (
-    SEEN_WEIGHT,
-    PhotoRows,
-    footprint_matrix,
-    make_tileable,
-    noise_gain,
-    plane_mapping,
-    residual_sd,
-    solve_texels,
-)
+
+# (._texels and the fit import Mitsuba and JAX: imported where used, so that
+# the command line can check --maps without them.)
 
 #: Maps ``--maps`` can fit.
 MAP_NAMES = ("base_color",)
@@ -95,14 +87,21 @@ def check_sample(capture) -> None:
                                     f"{capture.sample.shape}", str(capture.path / "capture.toml")))
 
 
-@one_blas_thread()
 def fit_maps(capture, result, targets, options, map_options: MapOptions = MapOptions(), name: str = "material",
              progress=None) -> MapResult:
     """Fit the maps of ``capture`` (a plane) from the uniform fit ``result``
     of ``targets`` (the photos at the fit's resolution); ``name`` is the
     ``.mat`` file's stem, which the maps' file names extend."""
+    from ._solve import one_blas_thread
+
+    with one_blas_thread():  # OpenBLAS's spinning threads took the cores: the oak's maps 101 s, not 11
+        return _fit_maps(capture, result, targets, options, map_options, name, progress)
+
+
+def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: str, progress) -> MapResult:
     from ._fit import fit_targets
     from ._targets import photo_targets
+    from ._texels import plane_mapping
 
     check_sample(capture)
     started = time.perf_counter()
@@ -137,6 +136,8 @@ class _Rows:
     photo's footprints, and a renderer of its pixels for the render's affine parts."""
 
     def __init__(self, sample, targets, mapping, n: int):
+        from ._texels import footprint_matrix
+
         self.sample, self.targets, self.n = sample, list(targets), n
         self.footprints = [footprint_matrix(sample, t.view, t.weight > 0, mapping, n) for t in self.targets]
         self.renderers = {}
@@ -157,6 +158,8 @@ class _Rows:
         """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``,
         weighted by the photos' noise, then by what the map leaves (a model
         error larger than the noise weighs its photo down)."""
+        from ._texels import PhotoRows, residual_sd, solve_texels
+
         slopes, zeros = self.affine(result)
         photos = []
         for t, W, A, B in zip(self.targets, self.footprints, slopes, zeros):
@@ -209,7 +212,7 @@ def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, 
     """The map filled, tested against noise, made tileable if asked, and the
     material and report that describe it."""
     from ._convert import omats1_from_omats2
-    from ._texels import fill_unseen
+    from ._texels import SEEN_WEIGHT, fill_unseen, make_tileable, noise_gain
 
     seen = (solution.seen >= SEEN_WEIGHT).reshape(n, n)
     censored_only = ~seen & (solution.censored >= SEEN_WEIGHT).reshape(n, n)

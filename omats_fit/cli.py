@@ -79,6 +79,20 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _map_names(text: str) -> tuple[str, ...]:
+    from ._maps import MAP_NAMES  # numpy only: --help stays quick
+
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in MAP_NAMES]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: maps that can be fitted: {', '.join(MAP_NAMES)}")
+    return names
+
+
+def _map_size(text: str) -> int:
+    return _integer(text, 8, 2048, "a map size")
+
+
 def _fit_names(text: str) -> tuple[str, ...]:
     with _INTERRUPTS.held():
         from ._fit import FIT_NAMES
@@ -239,6 +253,14 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 
     plan = OutputPlan(_capture_inputs(capture, toml))
     out = plan.file(args.out, "--out")
+    if getattr(args, "maps", None):
+        from ._maps import map_files
+
+        images, pictures = map_files(out, Path(args.report) if args.report else None, args.maps)
+        for image in images:
+            plan.output(image, f"a map of --out ({image.name})")
+        for picture in pictures:
+            plan.output(picture, f"a map picture of --report ({picture.name})")
     if not args.report:
         return out, None
     report = plan.file(args.report, "--report")
@@ -337,20 +359,40 @@ def _fit(args: argparse.Namespace, capture):
     return kind, result, targets, omats1_from_omats2(result.material)
 
 
+def _fit_maps(args: argparse.Namespace, capture, kind: str, result, targets, out: Path, report: Path | None):
+    """``(material, result, files, report entries)`` of ``--maps``: the
+    uniform fit refitted with the maps held, and the maps' files."""
+    from ._maps import MapOptions, fit_maps, write_png
+
+    if kind != "common":
+        raise UsageError(f"--maps fits the maps of a Common material; these photos are of an {kind}")
+    with _Progress(args.quiet) as progress:
+        maps = fit_maps(capture, result, targets, _fit_options(args), MapOptions(args.maps, args.map_size, args.tileable),
+                        out.stem, progress)
+    files = [(out.with_name(f"{out.stem}{suffix}.png"), lambda path, codes=codes: write_png(path, codes))
+             for suffix, codes in maps.images.items()]
+    if report is not None:
+        files += [(report.with_name(f"{report.stem}{suffix}.png"), lambda path, codes=codes: write_png(path, codes))
+                  for suffix, codes in maps.pictures.items()]
+    return maps.material, maps.result, files, {"maps": maps.report}
+
+
 def _fit_options(args: argparse.Namespace):
     from ._fit import FitOptions
 
     return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
 
 
-def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, **extra) -> list[Path]:
+def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, files=(), **extra) -> list[Path]:
     """The .mat file and the report, moved into place together; ``helper``
-    (a ``_report.PictureHelper``) draws the report's pictures."""
+    (a ``_report.PictureHelper``) draws the report's pictures; ``files``,
+    ``(path, write(path))`` pairs, are written with them (the maps)."""
     from ._matfile import write_material
     from ._report import write_report
 
     with Staging() as staging:
         written = [staging.write(out, lambda path: write_material(path, material))]
+        written += [staging.write(path, write) for path, write in files]
         if report is not None:
             try:
                 written += write_report(report, result, targets, staged=staging.path, helper=helper, **extra)
@@ -402,6 +444,10 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ._capture import load_capture
 
     capture = load_capture(args.photos)
+    if args.maps:
+        from ._maps import check_sample
+
+        check_sample(capture)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
     if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read
@@ -412,7 +458,11 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, helper, capture=str(capture.path), material_type=kind)
+    files, extra = [], {}
+    if args.maps:
+        with _stage("the map fit failed"):
+            material, result, files, extra = _fit_maps(args, capture, kind, result, targets, out, report)
+    written = _write_fit(out, report, material, result, targets, helper, files, capture=str(capture.path), material_type=kind, **extra)
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":
@@ -654,6 +704,9 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
                      help="auto (default): deferred shading, or the path tracer where [sample] says interreflection = true")
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps of a flat swatch (base_color), written beside --out")
+    fit.add_argument("--map-size", type=_map_size, metavar="PX", help="texels per map side (default: what the photos resolve, at most 2048)")
+    fit.add_argument("--tileable", action="store_true", help="make the maps repeat without seams (--maps)")
 
 
 def _add_render_arguments(render: argparse.ArgumentParser) -> None:
