@@ -212,14 +212,16 @@ def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, 
     """The map filled, tested against noise, made tileable if asked, and the
     material and report that describe it."""
     from ._convert import omats1_from_omats2
-    from ._texels import SEEN_WEIGHT, fill_unseen, make_tileable, noise_gain
+    from ._texels import SEEN_WEIGHT, fill_unseen, make_tileable, noise_gain, photo_sandwich_variance
 
     seen = (solution.seen >= SEEN_WEIGHT).reshape(n, n)
     censored_only = ~seen & (solution.censored >= SEEN_WEIGHT).reshape(n, n)
     colour = np.clip(solution.colour, 0.0, 1.0).reshape(n, n, 3)
     gain = noise_gain(photos, solution, n)
     with np.errstate(divide="ignore"):
-        sigma = np.sqrt(gain / solution.diagonal).reshape(n, n, 3)
+        # The larger of what the noise implies and what the photos' disagreement shows.
+        variance = np.maximum(1.0 / solution.diagonal, photo_sandwich_variance(photos, solution))
+    sigma = np.sqrt(gain * variance).reshape(n, n, 3)
     uniform = np.asarray(_linear(result.material)["base_color"])
     variation = _variation_in_sigmas(colour, sigma, seen, uniform)
     written = bool(seen.any()) and variation > NOISE_SIGMAS

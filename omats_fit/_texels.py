@@ -270,3 +270,22 @@ def make_tileable(image: np.ndarray) -> np.ndarray:
     shift_x, shift_y = np.roll(image, n_cols // 2, axis=1), np.roll(image, n_rows // 2, axis=0)
     both = np.roll(shift_x, n_rows // 2, axis=0)
     return wy * wx * image + wy * (1 - wx) * shift_x + (1 - wy) * wx * shift_y + (1 - wy) * (1 - wx) * both
+
+
+def photo_sandwich_variance(photos: list[PhotoRows], solution: TexelSolution) -> np.ndarray:
+    """Per texel and channel, the variance of its colour from the photos'
+    disagreement: the sandwich estimator clustered by photo, taken on the
+    diagonal (``sum_k g_k^2 / D^2 * K / (K - 1)``, ``g_k`` photo k's share of
+    the normal equations' residual). Unlike ``1 / D`` it holds where a photo's
+    errors are correlated over a texel (8-bit quantisation of smooth shading
+    is a slow sawtooth, not independent noise) or are model error; with one
+    photo it is not defined (zeros)."""
+    k = len(photos)
+    total = np.zeros_like(solution.diagonal)
+    if k < 2:
+        return total
+    for p in photos:
+        r = np.where(p.usable, p.I - p.B - p.A * (p.W @ solution.colour), 0.0)
+        total += (p.W.T @ (p.weight * p.A * r)) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(solution.diagonal > 0, total / solution.diagonal**2 * k / (k - 1), 0.0)

@@ -1,0 +1,148 @@
+"""Base colour maps of a flat swatch (omats_fit._maps, ._texels): round trips
+through ``omats-fit render`` and ``omats-fit --maps``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from omats_fit.cli import main
+
+MAP = 32  # texels per side, about what the 64 px photos resolve of the swatch
+
+CAPTURE = """\
+[sample]
+shape = "plane"
+size = 0.2
+normal = [0.0, 0.0, 1.0]
+
+[camera]
+type = "perspective"
+position = [0.0, -0.02, 0.32]
+target = [0.0, 0.0, 0.0]
+up = [0.0, 1.0, 0.0]
+fov = 40.0
+width = 64
+height = 64
+"""
+
+
+def _swatch(folder: Path, texture: np.ndarray, suffix: str) -> Path:
+    """A capture of four photos under one point light each, rendered from a
+    material with ``texture`` (sRGB, 0-1) as its base colour map."""
+    import forward
+
+    forward.use_variant()
+    from omats_fit._capture import load_capture
+    from omats_fit._texels import plane_mapping
+
+    folder.mkdir()
+    photos = "".join(f'\n[[photo]]\nfile = "light_{i}.{suffix}"\n[[photo.light]]\ntype = "point"\nposition = [{x}, {y}, 0.3]\n'
+                     "intensity = [0.4, 0.4, 0.4]\n" for i, (x, y) in enumerate([(0.3, 0), (0, 0.3), (-0.3, 0), (0, -0.3)]))
+    (folder / "capture.toml").write_text(CAPTURE + photos)
+    mapping = plane_mapping(load_capture(folder, photos_must_exist=False).sample)
+    t = mapping.transform
+    Image.fromarray(np.round(texture * 255).astype(np.uint8), "RGB").save(folder / "truth_color.png")
+    (folder / "truth.mat").write_text(
+        f"type common\ndif 0.6 0.5 0.4\nmetallic 0\nroughness 0.4\ntex image png truth_color\n{mapping.method}\n"
+        f"offset {t.offset[0]} {t.offset[1]} 0\nscale {t.scale[0]} {t.scale[1]} 0\n")
+    assert main(["render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--renderer", "deferred", "--spp", "4"]) == 0
+    return folder
+
+
+def _fit(folder: Path, out: Path) -> dict:
+    out.mkdir()
+    status = main([str(folder), "--out", str(out / "swatch.mat"), "--report", str(out / "swatch.json"), "--maps", "base_color",
+                   "--map-size", str(MAP), "--quiet"])
+    assert status == 0
+    return json.loads((out / "swatch.json").read_text())
+
+
+def _linear(srgb):
+    from omats_fit._color import srgb_to_linear
+
+    return srgb_to_linear(np.asarray(srgb, float))
+
+
+@pytest.fixture(scope="module")
+def textured(tmp_path_factory):
+    """A wood-like texture (stripes and blobs, smooth at the map's scale)."""
+    rng = np.random.default_rng(0)
+    u, v = np.meshgrid(np.arange(MAP) / MAP, np.arange(MAP) / MAP)
+    w = 0.5 + 0.5 * np.sin(2 * np.pi * (3 * u + 0.3 * np.sin(2 * np.pi * v)))
+    texture = np.clip(w[..., None] * [0.75, 0.55, 0.35] + (1 - w[..., None]) * [0.4, 0.25, 0.12]
+                      + 0.02 * rng.standard_normal((MAP, MAP, 1)), 0, 1)
+    base = tmp_path_factory.mktemp("textured")
+    folder = _swatch(base / "photos", texture, "exr")
+    return folder, base / "fit", _fit(folder, base / "fit"), texture
+
+
+def test_round_trip_recovers_the_map(textured):
+    folder, out, report, texture = textured
+    entry = report["maps"]["base_color"]
+    assert entry["written"] and entry["size"] == [MAP, MAP]
+    fitted = _linear(np.asarray(Image.open(out / "swatch_base_color.png"), float) / 255)
+    seen = np.asarray(Image.open(out / "swatch_coverage.png")) == 255
+    assert seen.mean() > 0.9
+    error = (fitted - _linear(texture))[seen]
+    psnr = 10 * np.log10(1.0 / np.mean(error**2))
+    assert psnr > 45.0, psnr  # measured 52.1 dB (EXR photos; the map written in 8 bits)
+    assert abs(report["material"]["roughness"] - 0.4) < 0.03
+    assert entry["sigma"]["median"] > 0 and entry["sigma"]["p95"] >= entry["sigma"]["median"]
+
+
+def test_written_material_is_valid_and_renders_the_photos(textured, tmp_path):
+    folder, out, report, _ = textured
+    mat = out / "swatch.mat"
+    text = mat.read_text()
+    assert "tex image png swatch_base_color" in text and "prjy" in text
+    assert main(["check", str(mat)]) == 0
+    assert main(["render", str(mat), "--capture", str(folder), "--out", f"{tmp_path}/", "--renderer", "deferred", "--spp", "4"]) == 0
+    from omats_fit._photos import read_photo
+
+    for i in range(4):
+        photo = read_photo(folder / f"light_{i}.exr").rgb
+        render = read_photo(tmp_path / f"light_{i}.exr").rgb
+        inside = photo.sum(axis=2) > 0.02 * photo.sum(axis=2).max()
+        relative = np.sqrt(np.mean((render - photo)[inside] ** 2)) / np.sqrt(np.mean(photo[inside] ** 2))
+        # The fit's own render of the same photos, as the report gives it, and what the edges add.
+        print("REL", relative, report["verdict"]["relative_rms"])
+        assert relative < max(2.0 * report["verdict"]["relative_rms"], 0.03), (i, relative)
+
+
+def test_a_noise_only_texture_is_not_written(tmp_path):
+    """A uniform swatch in 8-bit photos: the map would be quantisation noise."""
+    folder = _swatch(tmp_path / "photos", np.full((MAP, MAP, 3), [0.6, 0.45, 0.3]), "png")
+    report = _fit(folder, tmp_path / "fit")
+    entry = report["maps"]["base_color"]
+    assert not entry["written"] and entry["variation_sigmas"] < 2.0  # measured 1.62 (1.94 with the noise's sigma alone)
+    assert not (tmp_path / "fit" / "swatch_base_color.png").exists()
+    assert "tex " not in (tmp_path / "fit" / "swatch.mat").read_text()
+    assert any("not written" in note for note in report["maps"]["notes"])
+
+
+def test_maps_need_a_plane(tmp_path, capsys):
+    example = Path(__file__).resolve().parents[1] / "examples" / "red_lacquer"
+    assert main([str(example), "--out", str(tmp_path / "x.mat"), "--maps", "base_color", "--quiet"]) == 1
+    assert 'shape = "plane"' in capsys.readouterr().err
+    assert not (tmp_path / "x.mat").exists()
+
+
+def test_tileable_map_has_no_seam():
+    """A ramp jumps from 1 to 0 across the wrap; made tileable, it steps
+    across the wrap no more than between neighbours inside."""
+    from omats_fit._texels import make_tileable
+
+    n = 32
+    ramp = np.add.outer(np.arange(n), np.arange(n)) / (2.0 * n)
+    image = np.repeat(ramp[..., None], 3, axis=2)
+    tiled = make_tileable(image)
+    seam = max(np.abs(tiled[:, 0] - tiled[:, -1]).max(), np.abs(tiled[0] - tiled[-1]).max())
+    inside = max(np.abs(np.diff(tiled, axis=1)).max(), np.abs(np.diff(tiled, axis=0)).max())
+    assert np.abs(image[:, 0] - image[:, -1]).max() > 0.45  # the ramp's own seam
+    assert seam <= 1.01 * inside, (seam, inside)
+    assert np.allclose(tiled[n // 2, n // 2], image[n // 2, n // 2], atol=0.02)  # the centre is the map's own
