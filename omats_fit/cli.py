@@ -102,6 +102,20 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+def _map_names(text: str) -> tuple[str, ...]:
+    from ._maps import MAP_NAMES  # numpy only: --help stays quick
+
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in MAP_NAMES]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: maps that can be fitted: {', '.join(MAP_NAMES)}")
+    return names
+
+
+def _map_size(text: str) -> int:
+    return _integer(text, 8, 2048, "a map size")
+
+
 def _fit_names(text: str) -> tuple[str, ...]:
     with _INTERRUPTS.held():
         from ._fit import FIT_NAMES
@@ -272,6 +286,14 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
     out = plan.file(args.out, "--out")
     if args.gltf:
         _plan_gltf(plan, args.gltf)
+    if getattr(args, "maps", None):
+        from ._maps import map_files
+
+        images, pictures = map_files(out, Path(args.report) if args.report else None, args.maps)
+        for image in images:
+            plan.output(image, f"a map of --out ({image.name})")
+        for picture in pictures:
+            plan.output(picture, f"a map picture of --report ({picture.name})")
     if not args.report:
         return out, None
     report = plan.file(args.report, "--report")
@@ -404,16 +426,36 @@ def _fit(args: argparse.Namespace, capture):
     return kind, result, targets, omats1_from_omats2(result.material)
 
 
+def _fit_maps(args: argparse.Namespace, capture, kind: str, result, targets, out: Path, report: Path | None):
+    """``(material, result, files, report entries)`` of ``--maps``: the
+    uniform fit refitted with the maps held, and the maps' files."""
+    from ._maps import MapOptions, fit_maps, write_png
+
+    if kind != "common":
+        raise UsageError(f"--maps fits the maps of a Common material; these photos are of an {kind}")
+    with _Progress(args.quiet) as progress:
+        maps = fit_maps(capture, result, targets, _fit_options(args), MapOptions(args.maps, args.map_size, args.tileable),
+                        out.stem, progress)
+    files = [(out.with_name(f"{out.stem}{suffix}.png"), lambda path, codes=codes: write_png(path, codes))
+             for suffix, codes in maps.images.items()]
+    if report is not None:
+        files += [(report.with_name(f"{report.stem}{suffix}.png"), lambda path, codes=codes: write_png(path, codes))
+                  for suffix, codes in maps.pictures.items()]
+    return maps.material, maps.result, files, {"maps": maps.report}
+
+
 def _fit_options(args: argparse.Namespace):
     from ._fit import FitOptions
 
     return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
 
 
-def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, gltf=None, **extra) -> list[Path]:
+def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, gltf=None, files=(),
+               **extra) -> list[Path]:
     """The .mat file, the report (and with ``gltf``, the glTF export), moved
     into place together; ``helper`` (a ``_report.PictureHelper``) draws the
-    report's pictures."""
+    report's pictures; ``files``, ``(path, write(path))`` pairs, are written
+    with them (the maps)."""
     from ._matfile import write_material
     from ._report import write_report
 
@@ -426,6 +468,7 @@ def _write_fit(out: Path, report: Path | None, material, result, targets, helper
             as_written = parse_material(format_material(material)).material
             for path, data in gltf_files(as_written, gltf).items():
                 staging.write(path, lambda staged, data=data: staged.write_bytes(data))
+        written += [staging.write(path, write) for path, write in files]
         if report is not None:
             try:
                 written += write_report(report, result, targets, staged=staging.path, helper=helper, **extra)
@@ -487,6 +530,10 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ._capture import load_capture
 
     capture = load_capture(args.photos)
+    if args.maps:
+        from ._maps import check_sample
+
+        check_sample(capture)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
     if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read
@@ -497,8 +544,13 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, helper, gltf=args.gltf, capture=str(capture.path),
-                         material_type=kind, **_photo_notes(capture))
+    files, extra = [], _photo_notes(capture)
+    if args.maps:
+        with _stage("the map fit failed"):
+            material, result, files, maps_entry = _fit_maps(args, capture, kind, result, targets, out, report)
+        extra.update(maps_entry)
+    written = _write_fit(out, report, material, result, targets, helper, gltf=args.gltf, files=files,
+                         capture=str(capture.path), material_type=kind, **extra)
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":
@@ -834,6 +886,9 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     fit.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="also write the fitted material on a sphere as glTF 2.0")
+    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps of a flat swatch (base_color), written beside --out")
+    fit.add_argument("--map-size", type=_map_size, metavar="PX", help="texels per map side (default: what the photos resolve, at most 2048)")
+    fit.add_argument("--tileable", action="store_true", help="make the maps repeat without seams (--maps)")
 
 
 def _add_render_arguments(render: argparse.ArgumentParser) -> None:
