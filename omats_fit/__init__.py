@@ -31,7 +31,13 @@ _LAZY = {
     "parse_material": "._matfile",
     "read_material": "._matfile",
     "write_material": "._matfile",
+    "Capture": "._capture",
     "load_capture": "._capture",
+    "Fitted": "._api",
+    "convert": "._api",
+    "fit": "._api",
+    "iter_renders": "._api",
+    "render_capture": "._api",
     "FitOptions": "._fit",
     "FitResult": "._fit",
     "fit_capture": "._fit",
@@ -42,7 +48,8 @@ _LAZY = {
 __all__ = ["__version__", *_LAZY]
 
 if TYPE_CHECKING:  # what the names are, for type checkers and editors
-    from ._capture import load_capture
+    from ._api import Fitted, convert, fit, iter_renders, render_capture
+    from ._capture import Capture, load_capture
     from ._convert import omats1_from_omats2, omats2_from_omats1
     from ._diagnostics import Diagnostic, InputError
     from ._fit import FitOptions, FitResult, fit_capture, fit_targets

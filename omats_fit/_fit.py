@@ -331,9 +331,19 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha
     return chosen
 
 
+def deciding(threshold: float, below: bool = True) -> Callable[[float, float], bool]:
+    """When a solve that only decides which side of ``threshold`` its loss
+    ends on may stop: once it is below (with ``below``: further steps only
+    lower it), or above by more than twice the decrease a Gauss-Newton step
+    still promises. On real photos, whose residual no model explains, such
+    solves crawled on for their whole step budget (11 of 15 steps)."""
+    return lambda loss, predicted: (below and loss < threshold) or loss - 2.0 * predicted > threshold
+
+
 def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[str], max_steps: int,
-               offset: float = RELATIVE_OFFSET) -> Solution:
-    """A local solve of ``free`` from ``values``, to a relative offset of ``offset``."""
+               offset: float = RELATIVE_OFFSET, decided: Callable[[float, float], bool] | None = None) -> Solution:
+    """A local solve of ``free`` from ``values``, to a relative offset of
+    ``offset``, or until ``decided`` (see :func:`deciding`)."""
     objective = run.objective(free, values)
     theta0 = objective.packing.pack(values, gain)
     t_start = run.elapsed()
@@ -350,7 +360,7 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
         result = solve(
             objective.jacobian, theta0, solver=run.options.solver, rtol=SOLVER_RTOL,
             atol=SOLVER_ATOL, max_steps=max_steps, time_limit=run.remaining(), callback=callback, x_scale="jac",
-            stall=STALL, reduce=True, offset=offset,
+            stall=STALL, reduce=True, offset=offset, decided=decided,
         )
         theta = result.theta
     for entry in result.trace:
@@ -368,7 +378,10 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     untested) and the lobes ``best`` kept."""
     dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
     free = tuple(n for n in best.free if n != "metallic")
-    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET)
+    # Stopped early only when clearly worse: below the threshold, which kind is better matters.
+    decided = deciding((1.0 + AMBIGUOUS_GAIN) * best.loss, below=False)
+    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET,
+                       decided)
     return replace(other, free=best.free)
 
 
@@ -405,7 +418,8 @@ def _increase_without(run: _Run, solution: Solution, loss: float, lobe: str, res
     """The loss without ``lobe`` (weight 0, the ``rest`` refitted) on
     ``run``'s pixels, relative to ``loss``, ``solution``'s there; and that refit."""
     trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
-    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET)
+    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET,
+                         deciding((1.0 + LOBE_GAIN) * loss))
     return (without.loss - loss) / max(loss, 1e-300), without
 
 
@@ -425,6 +439,20 @@ def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tupl
         f"(losses {metal.loss:.3g} and {dielectric.loss:.3g}): the dielectric is written"
     )
     return dielectric, [alternative], [note]
+
+
+def refine_held_kind(run: _Run, held: Solution, max_steps: int) -> Solution:
+    """The other kind, which won with metallic held at its level, solved to
+    the fit's precision: with metallic free, if that fits better by
+    :data:`AMBIGUOUS_GAIN` (a semi-metal; the solve stops as soon as it cannot),
+    else held."""
+    threshold = (1.0 - AMBIGUOUS_GAIN) * held.loss
+    freed = solve_from(run, "solve (other kind, metallic free)", held.values, held.gain, held.free, max_steps,
+                       decided=deciding(threshold, below=False))
+    if freed.loss < threshold or run.out_of_time():
+        return freed
+    rest = tuple(n for n in held.free if n != "metallic")
+    return replace(solve_from(run, "solve (metallic held)", held.values, held.gain, rest, max_steps), free=held.free)
 
 
 def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_steps: int) -> tuple[Solution, list[str]]:
@@ -449,7 +477,7 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
         if run.out_of_time():
             return solution, []
         trial = solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain,
-                           rest, run.options.elimination_steps, DECISION_OFFSET)
+                           rest, run.options.elimination_steps, DECISION_OFFSET, deciding((1.0 + AMBIGUOUS_GAIN) * solution.loss))
     if trial.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
         return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a contaminated "
                           f"metal: held at {level:.0f}, the loss is {trial.loss / solution.loss - 1:.1%} higher)"]
@@ -729,8 +757,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if len(points) > 1 and not run.out_of_time():
         other = solve_other_kind(run, points[1], best, entering, options.max_steps)
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
-    if chosen is other and not run.out_of_time():  # it won with metallic held: free it too
-        chosen = solve_from(run, "solve (other kind, metallic free)", chosen.values, chosen.gain, chosen.free, options.max_steps)
+    if chosen is other and not run.out_of_time():
+        chosen = refine_held_kind(run, other, options.max_steps)
     chosen, snapped = snap_metallic(run, chosen, [other] if other is not None else [], options.max_steps)
     notes = [*notes, *snapped]
     # The final loss, the verdict and the report: every pixel, and under area

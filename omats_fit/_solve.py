@@ -251,6 +251,7 @@ def solve(
     x_scale: str | None = None,
     reduce: bool = False,
     offset: float | None = None,
+    decided: Callable[[float, float], bool] | None = None,
 ) -> SolveResult:
     """Minimise ``0.5 * sum(r(theta)**2)`` with an optimistix solver.
 
@@ -319,6 +320,13 @@ def solve(
         steps cannot move the answer by anything the data resolve (Bates and
         Watts 1981, R's ``nls``). Needs ``reduce``. ``None`` turns this off.
         (Default: None)
+    decided : callable or None, optional
+        ``decided(loss, predicted)`` after each step, with the lowest loss so
+        far and the decrease a full Gauss-Newton step from there would bring
+        (``0.5 |Q^T r|^2``); stop when it returns True. For solves that only
+        answer a question ("is the loss without this lobe 2 % higher?"):
+        they can stop once the answer is known. Needs ``reduce``.
+        (Default: None)
 
     Returns
     -------
@@ -335,8 +343,8 @@ def solve(
     if solver not in SOLVER_NAMES:
         raise ValueError(f"solve(): unknown solver {solver!r}; expected one of " + ", ".join(map(repr, SOLVER_NAMES)))
 
-    if offset is not None and not reduce:
-        raise ValueError("solve(): offset needs reduce=True (it reads the QR-reduced residuals)")
+    if (offset is not None or decided is not None) and not reduce:
+        raise ValueError("solve(): offset and decided need reduce=True (they read the QR-reduced residuals)")
 
     start = time.perf_counter()
     if reduce:
@@ -379,6 +387,10 @@ def solve(
         if offset is not None and relative_offset(best.residuals, best.jacobian, reduced.n_residuals) < offset:
             converged = True
             reason = "converged (relative offset)"
+            break
+        if decided is not None and decided(best.loss, 0.5 * float(best.residuals[:-1] @ best.residuals[:-1])):
+            converged = True
+            reason = "converged (decided)"
             break
         if stall is not None and n > stall[0]:
             earlier = trace[-1 - stall[0]]["loss"]

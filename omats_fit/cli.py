@@ -397,33 +397,12 @@ def _check_mesh(capture, scene) -> None:
 
 
 def _fit(args: argparse.Namespace, capture):
-    """Returns ``(type, result, targets, material to write)``."""
-    from ._convert import omats1_from_omats2
-    from ._fit import fit_targets, start_compiling_for
-    from ._illuminant import EMITTING_ALBEDO, apparent_albedo, fit_illuminant
-    from ._targets import photo_targets
+    """Returns ``(type, result, targets, material to write)``: :func:`omats_fit.fit`."""
+    from ._api import fit
 
-    targets = photo_targets(capture, resolution=args.resolution)
-    _INTERRUPTS.check()
-    options = _fit_options(args)
-    kind, unasked = args.type, None
-    if kind is None:
-        albedo = apparent_albedo(capture.sample, targets)
-        kind = "illuminant" if albedo > EMITTING_ALBEDO else "common"
-        if kind == "illuminant" and any(t.view.lights for t in targets):
-            unasked = albedo  # brighter than any reflector under the stated lights: said in the verdict
-    _INTERRUPTS.check()
-    if kind == "illuminant":
-        result = fit_illuminant(capture.sample, targets, options, unasked=unasked)
-        return kind, result, targets, result.material
-    if not any(t.view.lights for t in targets):
-        raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
-    # The solver's step, compiling since the engine loaded: waited for, so that
-    # its threads do not share the cores with the fit (its clock starts after).
-    start_compiling_for(capture, options).join()
     with _Progress(args.quiet) as progress:
-        result = fit_targets(capture.sample, targets, options, progress)
-    return kind, result, targets, omats1_from_omats2(result.material)
+        fitted = fit(capture, _fit_options(args), type=args.type, resolution=args.resolution, progress=progress)
+    return fitted.kind, fitted.result, fitted.targets, fitted.material
 
 
 def _fit_maps(args: argparse.Namespace, capture, kind: str, result, targets, out: Path, report: Path | None):
@@ -664,42 +643,9 @@ def _write_render(path: Path, image, encoding: str | None) -> None:
         write_image(path, image, encoding=encoding)
 
 
-def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
-    import mitsuba as mi
-    import numpy as np
-
-    from forward.scene import scene_dict
-
-    from ._scene_material import image_resolver, path_depth, scene_material
-
-    with _stage("cannot build the scene", capture.sample, lights):
-        shading = scene_material(material, resolve_image=image_resolver(Path(args.material)), center=capture.sample.center)
-        if args.renderer == "deferred":
-            return _render_deferred(args, capture, material, shading, camera, lights)
-        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp, max_depth=path_depth(material)))
-    with _stage("rendering failed"):
-        return np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
-
-
-def _render_deferred(args: argparse.Namespace, capture, material, shading, camera, lights):
-    """What the fit draws: deferred shading, sqrt(spp) x sqrt(spp) rays per pixel."""
-    import numpy as np
-
-    from forward.deferred import DeferredRenderer
-    from forward.render import View
-
-    from ._scene_material import material_type
-
-    if material_type(material) != "common" or "emitter" in shading:
-        raise UsageError(f"--renderer deferred draws Common materials only; {args.material} is {material_type(material)}: use --renderer path")
-    subpixels = max(1, round(args.spp**0.5))
-    renderer = DeferredRenderer(capture.sample, [View(camera, tuple(lights))], shading["bsdf"], subpixels=subpixels, seed=args.seed)
-    return renderer.render()[0].astype(np.float32)
-
-
 def _cmd_render(args: argparse.Namespace) -> int:
-    import dataclasses
-
+    """``omats-fit render``: :func:`omats_fit.iter_renders`, each image staged."""
+    from ._api import RendererError, iter_renders
     from ._capture import load_capture
     from ._matfile import read_material
 
@@ -711,12 +657,15 @@ def _cmd_render(args: argparse.Namespace) -> int:
     _load_engine(solver=False)
     _load_scenes(capture)  # a broken or inward-facing mesh is named before rendering
     sizes = [_shot_size(photo, camera, toml, i) for i, (_, camera, _, photo) in enumerate(shots, start=1)]  # every photo read before any is replaced
+    renders = iter_renders(args.material, capture, renderer=args.renderer, spp=args.spp, seed=args.seed, sizes=sizes)
     with Staging() as staging:
-        for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):
+        for (_, _, lights, photo), target in zip(shots, outputs):
             _INTERRUPTS.check()
-            image = _render_shot(args, capture, material, dataclasses.replace(camera, width=w, height=h), lights)
-            if photo is not None and photo.exposure != "fit":
-                image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
+            with _stage("rendering failed", capture.sample, lights):
+                try:
+                    image = next(renders)
+                except RendererError as exc:
+                    raise UsageError(f"--renderer deferred: {exc}") from None
             encoding = photo.encoding if photo is not None else None
             staging.write(target, lambda path: _write_render(path, image, encoding))
         _INTERRUPTS.check()
