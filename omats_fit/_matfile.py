@@ -25,8 +25,9 @@ Where the spec is silent, this module decides (and the README repeats it):
   not a key (letters, digits, ``_``).
 * Each kind of diagnostic is listed at most :data:`SHOWN_PER_KIND` times; one
   last diagnostic counts the rest.
-* :func:`load_material` also checks that each texture map's image is beside
-  the file (``NAME.TYPE``, as :func:`find_texture` looks for it).
+* :func:`load_material` also checks each texture map's image names
+  (:mod:`._images`): an unsafe name is an error, an image not found beside
+  the file or under the library roots a warning.
 * Numbers are written with the fewest digits that keep them within 1e-4
   (relative 1e-4 above 1), never with an exponent.
 """
@@ -40,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ._diagnostics import Diagnostic, InputError
+from ._images import find_image, image_problem, missing_image_message
 from ._io import atomic_write_text
 from ._material import (
     AUTO_VARIANTS,
@@ -502,23 +504,18 @@ def parse_material(text: str, *, source: str = "<string>") -> ParseResult:
     return _parse_lines(text, source).result()
 
 
-def find_texture(directory: Path, name: str, file_types) -> Path | None:
-    """The image of texture ``name`` beside a material file in ``directory``:
-    ``NAME.TYPE`` for the last component of the OFML name, as written or in
-    lower case, for each file type in order; None if there is none."""
-    stem = name.split("::")[-1]
-    for file_type in file_types:
-        for candidate in (Path(directory) / f"{stem}.{file_type}", Path(directory) / f"{stem.lower()}.{file_type}"):
-            if candidate.is_file():
-                return candidate
-    return None
+def find_texture(directory: Path, name: str, file_types, roots=()) -> Path | None:
+    """The image of texture ``name`` for a material file in ``directory``:
+    ``NAME.TYPE`` beside it for an unqualified OFML name, under the library
+    ``roots`` (``ROOT/a/b/NAME.TYPE`` for ``::a::b::NAME``, then beside it)
+    for a qualified one; as written or in lower case, for each file type in
+    order; None if there is none or the name is unsafe (:mod:`._images`)."""
+    return find_image(name, file_types, Path(directory), roots)
 
 
-def missing_texture_message(name: str, file_types) -> str:
-    """The error for a texture :func:`find_texture` does not find."""
-    stem = name.split("::")[-1]
-    wanted = " or ".join(f"{stem}.{t}" for t in file_types)
-    return f"texture image {wanted} not found beside the material"
+def missing_texture_message(name: str, file_types, roots=()) -> str:
+    """The message for a texture :func:`find_texture` does not find."""
+    return missing_image_message(name, file_types, roots)
 
 
 #: Finds the base material of a modifier by its fully qualified name.
@@ -565,11 +562,14 @@ def parse_inline(text: str, *, resolve: Resolver | None = None, source: str = "<
     return parser.result()
 
 
-def load_material(path: str | Path, *, textures: bool = True) -> ParseResult:
+def load_material(path: str | Path, *, textures: bool = True, library=(), strict_images: bool = False) -> ParseResult:
     """Read and parse a ``.mat`` file; an unreadable file is an error diagnostic.
 
-    With ``textures`` (the default), each texture map whose image is not
-    beside the file (see :func:`find_texture`) is an error at its key.
+    With ``textures`` (the default), each texture map's image names are
+    checked (:mod:`._images`): a name that reaches outside the material's
+    folder or the ``library`` roots is an error at its key; an image that is
+    not found (the first name: the image a render loads) is a warning there,
+    an error with ``strict_images``.
     """
     path = Path(path)
     try:
@@ -581,19 +581,29 @@ def load_material(path: str | Path, *, textures: bool = True) -> ParseResult:
         return ParseResult(Material(), (Diagnostic("error", problem, str(path)),))
     parser = _parse_lines(decode_material_bytes(data), str(path))
     if textures:
-        for role in sorted(MAP_ROLES, key=lambda r: parser.positions.get(r.name, (0, 0))):  # in line order
-            texture_map = parser.values.get(role.name)
-            # Only the first name: it is the image a render loads.
-            if texture_map is not None and find_texture(path.parent, texture_map.file_names[0], texture_map.file_types) is None:
-                line, col = parser.positions[role.name]
-                parser.error(line, col, missing_texture_message(texture_map.file_names[0], texture_map.file_types))
+        _check_images(parser, path.parent, library, strict_images)
     return parser.result()
 
 
-def read_material(path: str | Path, *, textures: bool = True) -> Material:
+def _check_images(parser: _Parser, directory: Path, library, strict: bool) -> None:
+    for role in sorted(MAP_ROLES, key=lambda r: parser.positions.get(r.name, (0, 0))):  # in line order
+        texture_map = parser.values.get(role.name)
+        if texture_map is None:
+            continue
+        line, col = parser.positions[role.name]
+        for i, name in enumerate(texture_map.file_names):
+            found = image_problem(name, texture_map.file_types, directory, library)
+            if found is None or (i > 0 and found[0] == "warning"):
+                continue
+            severity, message = found
+            (parser.error if severity == "error" or strict else parser.warning)(line, col, message)
+
+
+def read_material(path: str | Path, *, textures: bool = True, library=()) -> Material:
     """Read a ``.mat`` file; raises :class:`InputError` if it has errors
-    (with ``textures``, a missing texture image is one; see :func:`load_material`)."""
-    result = load_material(path, textures=textures)
+    (an image name that leaves the material's folder is one; an image not
+    found is only a warning, see :func:`load_material`)."""
+    result = load_material(path, textures=textures, library=library)
     if not result.ok:
         raise InputError(result.errors)
     return result.material

@@ -103,6 +103,19 @@ DIELECTRIC_SPECULAR_LIMIT = 0.15
 #: highlight width) is below GLOSSY_BELOW, the refit's roughness is kept
 #: within GLOSSY_BAND of it (see :func:`_keep_gloss`).
 GLOSSY_BELOW, GLOSSY_BAND = 0.4, 0.1
+#: Chrome is metal (issue 21): an OMATS1 material whose mirror term
+#: (``reflection * spe``, largest channel, linear: the weight of the
+#: ``omats1`` plugin's mirror sample) is at least this converts as a metal.
+#: No OMATS2 dielectric, coat included, reflects more than about 8 % at
+#: normal incidence; spec appendix B asks for metallic 1.0 on such surfaces.
+METAL_MIRROR = 0.5
+#: A lacquer, not a metal: OMATS1's diffuse colour is visible (largest linear
+#: channel at least LACQUER_DIFFUSE) and its chromaticity (rgb / sum) differs
+#: from the specular colour's by more than LACQUER_HUE in some channel.
+LACQUER_DIFFUSE, LACQUER_HUE = 0.03, 0.2
+#: Metal and dielectric this close in image error (relative) are both
+#: listed in the report, with why the written one won.
+KIND_TIE = 0.10
 #: Shininess and reflection levels of the export fit.
 SHININESS_LEVELS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 1024.0)
 REFLECTION_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -478,6 +491,9 @@ class Conversion:
     notes: list[str]
     time_s: float
     renders: dict = dataclasses.field(default_factory=dict, repr=False)  # name -> images, for the contact sheet
+    #: Where metal and dielectric came within KIND_TIE: the best of each,
+    #: ``{"metal": {"candidate", "image_error", "material"}, "dielectric": ...}``.
+    kinds: dict = dataclasses.field(default_factory=dict)
 
     @property
     def analytic_loss(self) -> float:  # the earlier name
@@ -497,6 +513,7 @@ class Conversion:
             "refit": dict(self.refit),
             "analytic": analytic,
             "candidates": dict(self.errors),
+            "kinds": dict(self.kinds),
             "notes": list(self.notes),
             "loss": written_error,  # the names of the earlier report
             "analytic_loss": self.analytic_error,
@@ -577,12 +594,96 @@ def _keep_gloss(rig: Rig, targets: Sequence, candidates: dict, errors: dict, glo
     ]
 
 
-def convert_material(m: Material, options=None, progress: Callable | None = None, *, rig: Path = CONVERT_RIG, keep_renders: bool = False) -> Conversion:
+def mirror_term(m: Material) -> float:
+    """OMATS1's mirror weight: ``reflection * spe``, largest channel, linear
+    (what the ``omats1`` plugin's mirror sample weighs, before ``tra``)."""
+    return float(m.value("specular_factor")) * float(srgb_to_linear(np.array(m.value("specular_color"))).max())
+
+
+def _chromaticity(c: np.ndarray) -> np.ndarray:
+    return c / max(float(c.sum()), 1e-12)
+
+
+def diffuse_rules_out_metal(m: Material) -> bool:
+    """Whether OMATS1's diffuse colour is one no metal shows: visible, and
+    of another hue than its reflections (a red lacquer under a grey mirror).
+    A metal has no diffuse lobe and reflects in its base colour, so such a
+    material is a coloured dielectric under a clear reflection, however
+    strong the mirror (below :data:`METAL_MIRROR`): in the rig's mirror
+    views a red metal would match OMATS1's grey reflection better than any
+    dielectric can (F0 4 %), but it is another material."""
+    dif = srgb_to_linear(np.array(m.value("base_color")))
+    spe = srgb_to_linear(np.array(m.value("specular_color")))
+    if float(dif.max()) < LACQUER_DIFFUSE or float(spe.max()) <= 0.0:
+        return False
+    return float(np.abs(_chromaticity(dif) - _chromaticity(spe)).max()) > LACQUER_HUE
+
+
+def _base_color_image(m: Material, resolve_image) -> tuple[Material, list[str]]:
+    """``m`` with the mean linear colour of its base colour image as ``dif``
+    (the renders' diffuse colour), and the report's note; ``m`` unchanged and
+    a note when there is no image or it cannot be found."""
+    if m.base_color_map is None:
+        return m, []
+    name = m.base_color_map.file_names[0]
+    path = None
+    if resolve_image is not None:
+        from ._diagnostics import InputError
+
+        try:
+            path = resolve_image(name, tuple(m.base_color_map.file_types))
+        except InputError:
+            path = None
+    if path is None:
+        dif = ", ".join(f"{v:.3g}" for v in m.value("base_color"))
+        return m, [f"base colour image {name} not found: converted from the uniform keys (dif {dif}); the image key is carried over unchanged"]
+    from forward.textures import load_image
+
+    mean = np.clip(load_image(path, "color").reshape(-1, 3).mean(axis=0), 0.0, 1.0)
+    dif = tuple(float(c) for c in linear_to_srgb(mean))
+    shown = ", ".join(f"{v:.3g}" for v in dif)
+    return m.replace(base_color=dif), [
+        f"base colour image {path.name}: its mean colour (sRGB {shown}) is the diffuse colour of the renders and the fit "
+        "(the rig's 48-pixel views do not resolve the texture); the image key is carried over unchanged"
+    ]
+
+
+def _kinds_compared(candidates: dict, errors: dict) -> tuple[dict, list[str]]:
+    """The best metal and best dielectric candidate with their errors, and a
+    note, where they are within :data:`KIND_TIE` of each other; empty otherwise."""
+    best = {}
+    for name, values in candidates.items():
+        kind = "metal" if values.get("metallic", 0.0) >= 0.5 else "dielectric"
+        if kind not in best or errors[name] < errors[best[kind]]:
+            best[kind] = name
+    if len(best) < 2:
+        return {}, []
+    metal, dielectric = errors[best["metal"]], errors[best["dielectric"]]
+    if abs(metal - dielectric) > KIND_TIE * min(metal, dielectric):
+        return {}, []
+    kinds = {k: {"candidate": n, "image_error": errors[n], "material": _srgb_values(candidates[n])} for k, n in best.items()}
+    won, lost = ("metal", "dielectric") if metal <= dielectric else ("dielectric", "metal")
+    return kinds, [
+        f"metal (image error {metal:.4g}, {best['metal']}) and dielectric ({dielectric:.4g}, {best['dielectric']}) "
+        f"are within {KIND_TIE:.0%} of each other: of the refits the {won} is kept because its image error is "
+        f"{abs(metal - dielectric) / max(errors[best[lost]], 1e-300):.1%} lower"
+    ]
+
+
+def convert_material(m: Material, options=None, progress: Callable | None = None, *, rig: Path = CONVERT_RIG,
+                     keep_renders: bool = False, resolve_image=None) -> Conversion:
     """Refit ``m``'s OMATS1 look as OMATS2; keep every key it had, add the
     OMATS2 ones of the better of refit and analytic derivation.
 
     ``options``: a :class:`omats_fit._fit.FitOptions`; only its
     ``time_limit`` (seconds for the local solves) is used.
+    ``resolve_image``: ``(name, file_types) -> Path`` (see
+    :func:`omats_fit._scene_material.image_resolver`); with it, the base
+    colour image's mean colour is the renders' diffuse colour where the image
+    is found (:func:`_base_color_image`). A material whose mirror term
+    (:func:`mirror_term`) is at least :data:`METAL_MIRROR` converts as a
+    metal: only metals are candidates, and the analytic derivation it is
+    measured against is the metal one (metallic 1, base colour ``spe``).
     """
     from ._scene_material import LOBES
 
@@ -594,19 +695,28 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
         return None if time_limit is None else max(time_limit - (time.perf_counter() - t0), 0.0)
 
     r = load_rig(Path(rig))
-    targets = targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
+    shown, image_notes = _base_color_image(m, resolve_image)  # m as it is rendered
+    targets = targets_of(omats1_renders(omats1_values(shown, opaque=True), r), r)
 
-    analytic = omats2_from_omats1(m)
+    mirror = mirror_term(m)
+    forced_metal = mirror >= METAL_MIRROR and m.metallic is None
+    analytic = omats2_from_omats1(shown.replace(metallic=1.0) if forced_metal else shown)
     a_values = omats2_values(analytic.replace(clearcoat=None, sheen=None), LOBES["core"])
     errors = {"analytic": image_error(r, targets, a_values)}
 
     # 1. The global search, with a pure dielectric and, where OMATS1's
-    # specular colour is at least a dielectric's F0, a pure metal.
+    # specular colour is at least a dielectric's F0, a pure metal; only the
+    # metal where OMATS1's mirror is stronger than a dielectric's can be.
     kinds = {"dielectric": 0.0}
     if float(srgb_to_linear(np.array(m.value("specular_color"))).max()) >= DIELECTRIC_F0:
         kinds["metal"] = 1.0
+    lacquer = not forced_metal and "metal" in kinds and diffuse_rules_out_metal(shown)
+    if forced_metal:
+        kinds = {"metal": 1.0}
+    elif lacquer:
+        del kinds["metal"]
     found = search(r, targets, a_values, tuple(kinds.values()))
-    starts = {"analytic": {**a_values, "metallic": float(round(a_values["metallic"]))}}
+    starts = {"analytic": {**a_values, "metallic": float(round(a_values["metallic"])) if "metal" in kinds else 0.0}}
     for kind, metallic in kinds.items():
         starts[f"search {kind}"] = next(c for c in found if c.values["metallic"] == metallic).values
 
@@ -630,6 +740,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
 
     # 3. Keep the refit only where it beats the analytic derivation.
     best = min(candidates, key=lambda k: errors[k])
+    compared, kind_notes = _kinds_compared(candidates, errors)
     refit = _srgb_values(candidates[best])
     refit_error = errors[best]
     if refit_error < errors["analytic"]:
@@ -638,9 +749,19 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     else:
         method, written, chosen = "analytic", analytic, a_values
         notes = [f"analytic derivation written: its image error {errors['analytic']:.4g} is not beaten by the refit's {refit_error:.4g}"]
-    notes += gloss_notes + _unmatched_notes(m, chosen)
+    if forced_metal:
+        notes.append(
+            f"OMATS1's mirror term (reflection x spe, {mirror:.2f} linear) is at least {METAL_MIRROR}: more mirror than "
+            "any OMATS2 dielectric shows, so it converts as a metal (spec appendix B: chrome needs metallic 1.0)"
+        )
+    if lacquer:
+        notes.append(
+            "a dielectric: OMATS1's diffuse colour has another hue than its reflections (spe), which no metal shows "
+            "(a metal reflects in its base colour and has no diffuse), so only dielectrics were refitted"
+        )
+    notes += kind_notes + gloss_notes + _unmatched_notes(m, chosen) + image_notes
     if m.maps():
-        notes.append("texture maps are carried over unchanged; the fit used the material's plain colours")
+        notes.append("texture maps and their mapping keys are carried over unchanged")
     if (m.transparency or 0.0) > 0.0:
         notes.append("transparency is carried over unchanged (alpha blending in both models); the opaque look was fitted")
     renders = {}
@@ -649,6 +770,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     return Conversion(
         material=written, method=method, refit_error=refit_error, analytic_error=errors["analytic"], refit=refit,
         analytic=analytic, errors=errors, notes=notes, time_s=time.perf_counter() - t0, renders=renders,
+        kinds=compared,
     )
 
 

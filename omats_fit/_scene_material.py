@@ -8,6 +8,7 @@ frees them).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from ._color import srgb_to_linear
 from ._diagnostics import Diagnostic, InputError
 from ._convert import omats2_from_omats1
 from ._material import MAP_ROLES_BY_NAME, Mapping, Material
+from ._images import unsafe_name_problem
 from ._matfile import find_texture, load_material, missing_texture_message
 
 #: OMATS2 Common parameters by lobe; the ``core`` lobe is always present.
@@ -110,20 +112,23 @@ def _translation(offset) -> np.ndarray:
     return t
 
 
-def image_resolver(mat_file: Path):
-    """``resolve_image(name, file_types)`` for maps named in ``mat_file``: the
-    image is ``NAME.TYPE`` (the last component of an OFML name) beside it
-    (:func:`omats_fit._matfile.find_texture`)."""
+def image_resolver(mat_file: Path, library=()):
+    """``resolve_image(name, file_types)`` for maps named in ``mat_file``:
+    the image of an OFML name beside it or under the ``library`` roots
+    (:mod:`omats_fit._images`). An image that must be drawn and is not found
+    is an error (``InputError``) at the line and column of its key."""
     mat_file = Path(mat_file)
 
     def resolve(name: str, file_types) -> Path:
-        found = find_texture(mat_file.parent, name, file_types)
+        found = find_texture(mat_file.parent, name, file_types, library)
         if found is not None:
             return found
-        message = missing_texture_message(name, file_types)
-        # The loader reports it at the line and column of the key that names it.
-        located = [d for d in load_material(mat_file).errors if d.message == message]
-        raise InputError(located[:1] or Diagnostic("error", message, str(mat_file)))
+        problem = unsafe_name_problem(name)
+        message = problem or missing_texture_message(name, file_types, library)
+        # The loader reports it (as a warning, or an error for an unsafe name)
+        # at the line and column of the key that names it.
+        located = [d for d in load_material(mat_file, library=library).diagnostics if d.message == message]
+        raise InputError([dataclasses.replace(d, severity="error") for d in located[:1]] or Diagnostic("error", message, str(mat_file)))
 
     return resolve
 

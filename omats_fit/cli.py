@@ -257,7 +257,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     status = 0
     for path in args.files:
-        result = load_material(path)
+        result = load_material(path, library=args.library, strict_images=args.strict)
         for diagnostic in sorted(result.diagnostics, key=lambda d: (d.line, d.col)):
             print(diagnostic)  # errors and warnings on one stream, in file order
         if not result.ok:
@@ -460,10 +460,10 @@ def _render_name(photo, capture) -> Path:
         return Path(photo.file.name)
 
 
-def _texture_files(material, mat_file: Path) -> list[Path]:
+def _texture_files(material, mat_file: Path, library=()) -> list[Path]:
     from ._matfile import find_texture
 
-    found = (find_texture(mat_file.parent, name, m.file_types) for m in material.maps().values() for name in m.file_names)
+    found = (find_texture(mat_file.parent, name, m.file_types, library) for m in material.maps().values() for name in m.file_names)
     return [f for f in found if f is not None]
 
 
@@ -473,7 +473,7 @@ def _render_outputs(args: argparse.Namespace, capture, material, shots) -> list[
     the capture may not."""
     plan = OutputPlan(_capture_inputs(capture, _capture_file(args.capture), photos=False))
     plan.add_input(Path(args.material), "the material")
-    for texture in _texture_files(material, Path(args.material)):
+    for texture in _texture_files(material, Path(args.material), args.library):
         plan.add_input(texture, f"the texture {texture.name}")
     folder = Path(args.out)
     if not (names_a_folder(args.out) or folder.is_dir()):
@@ -523,7 +523,7 @@ def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
     from ._scene_material import image_resolver, path_depth, scene_material
 
     with _stage("cannot build the scene", capture.sample, lights):
-        shading = scene_material(material, resolve_image=image_resolver(Path(args.material)), center=capture.sample.center)
+        shading = scene_material(material, resolve_image=image_resolver(Path(args.material), args.library), center=capture.sample.center)
         if args.renderer == "deferred":
             return _render_deferred(args, capture, material, shading, camera, lights)
         scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp, max_depth=path_depth(material)))
@@ -553,7 +553,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from ._capture import load_capture
     from ._matfile import read_material
 
-    material = read_material(args.material)
+    material = read_material(args.material, library=args.library)
     capture = load_capture(args.capture, photos_must_exist=False)
     shots = [(p.file.name, p.camera, p.lights, p) for p in capture.photos] or [("render", capture.camera, capture.lights, None)]
     outputs = _render_outputs(args, capture, material, shots)
@@ -618,7 +618,7 @@ def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None)
 
     result = convert_batch(
         args.materials, out_dir, workers=args.workers, cluster=args.cluster, report=report,
-        time_limit=args.time_limit, progress=not args.quiet, on_entry=show,
+        time_limit=args.time_limit, progress=not args.quiet, on_entry=show, library=args.library,
     )
     if not args.quiet:
         s = result.summary
@@ -665,9 +665,17 @@ def _add_render_arguments(render: argparse.ArgumentParser) -> None:
                              "named and typed like the photo's file, so DIR/ may be the capture itself")
     render.add_argument("--spp", type=_positive_int, default=64, metavar="N", help="samples per pixel (default: 64)")
     render.add_argument("--seed", type=_seed, default=0, metavar="N", help=f"sampler seed, 0 to {MAX_SEED} (default: 0)")
+    _add_library_argument(render)
     render.add_argument("--renderer", choices=("path", "deferred"), default="path",
                         help="path: the path tracer (default); deferred: deferred shading, as the fit draws "
                              "(Common materials; sqrt(spp) x sqrt(spp) rays per pixel)")
+
+
+def _add_library_argument(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--library", action="append", type=Path, default=[], metavar="DIR",
+        help="a library root (repeatable): qualified image names ::a::b::NAME are DIR/a/b/NAME.TYPE (docs/images.md)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -697,10 +705,13 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--workers", type=_positive_int, metavar="N", help="parallel worker processes (default: the number of cores)")
     convert.add_argument("--cluster", metavar="ray://HOST:PORT", help="one Ray task per material on this cluster (default: $RAY_ADDRESS if set)")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    _add_library_argument(convert)
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
     check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check")
+    check.add_argument("--strict", action="store_true", help="an image that is not found is an error, not a warning")
+    _add_library_argument(check)
     check.set_defaults(run=_cmd_check, parser=check)
     return parser
 

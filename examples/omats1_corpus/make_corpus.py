@@ -57,6 +57,26 @@ _add("aluminium", (0.3, 0.3, 0.3), (0.8, 0.8, 0.8), 24, 0.5, group="metal")
 _add("brass", (0.25, 0.18, 0.05), (0.9, 0.75, 0.4), 64, 0.8, group="metal")
 _add("gold", (0.3, 0.2, 0.05), (1.0, 0.8, 0.35), 100, 0.9, group="metal")
 _add("copper", (0.3, 0.12, 0.06), (0.95, 0.6, 0.45), 48, 0.7, group="metal")
+# Chrome, polished steel and dark mirrors (issue 21): little diffuse, a strong
+# mirror. Mirror term (reflection x spe, linear) >= 0.5 for chrome and
+# polished steel, 0.15 to 0.5 for the dark mirrors.
+_add("chrome_satin", (0.15, 0.15, 0.15), (0.9, 0.9, 0.9), 40, 0.8, group="chrome")
+_add("chrome_tap", (0.08, 0.08, 0.08), (1.0, 1.0, 1.0), 200, 1.0, group="chrome")
+_add("chrome_bright_dif", (0.5, 0.5, 0.5), (0.95, 0.95, 0.95), 128, 0.9, group="chrome")
+_add("polished_steel", (0.12, 0.12, 0.13), (0.85, 0.86, 0.88), 96, 0.85, group="chrome")
+_add("polished_steel_warm", (0.1, 0.09, 0.08), (0.88, 0.85, 0.8), 64, 0.9, group="chrome")
+_add("nickel", (0.1, 0.09, 0.07), (0.85, 0.82, 0.74), 80, 0.8, group="chrome")
+_add("dark_mirror", (0.05, 0.05, 0.05), (0.7, 0.7, 0.7), 64, 0.6, group="dark mirror")
+_add("smoked_mirror", (0.03, 0.03, 0.03), (0.6, 0.6, 0.62), 128, 0.9, group="dark mirror")
+_add("black_nickel", (0.04, 0.04, 0.04), (0.65, 0.64, 0.62), 96, 0.7, group="dark mirror")
+_add("gunmetal", (0.06, 0.06, 0.07), (0.55, 0.56, 0.6), 48, 1.0, group="dark mirror")
+_add("tinted_mirror_bronze", (0.04, 0.03, 0.02), (0.7, 0.6, 0.45), 128, 0.8, group="dark mirror")
+_add("dark_steel", (0.08, 0.08, 0.08), (0.75, 0.75, 0.76), 32, 0.5, group="dark mirror")
+# Lacquers: a visible colour under a strong grey reflection; they stay dielectric.
+_add("red_piano_lacquer", (0.55, 0.05, 0.05), (0.7, 0.7, 0.7), 128, 0.9, group="lacquer")
+_add("green_car_paint", (0.05, 0.35, 0.12), (0.8, 0.8, 0.8), 100, 0.7, group="lacquer")
+_add("yellow_lacquer", (0.8, 0.65, 0.1), (0.6, 0.6, 0.6), 80, 1.0, group="lacquer")
+_add("blue_gloss_lacquer", (0.08, 0.15, 0.55), (0.75, 0.75, 0.75), 128, 0.8, group="lacquer")
 # Transparent.
 _add("clear_acrylic", (0.9, 0.9, 0.9), (0.8, 0.8, 0.8), 100, 0.5, 0.8, group="transparent")
 _add("smoked_glass", (0.2, 0.2, 0.2), (0.6, 0.6, 0.6), 128, 1.0, 0.6, group="transparent")

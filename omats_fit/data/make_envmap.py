@@ -1,5 +1,6 @@
-"""Write ``studio_env.exr``, the environment of the conversion rig
-(``convert_rig.toml``): a small, smooth, synthetic studio.
+"""Write the environments of the conversion rig (``convert_rig.toml``):
+``studio_env.exr``, a small, smooth, synthetic studio, and ``panels_env.exr``,
+a room of hard-edged window panels for the rig's mirror views.
 
 OMATS1's ``reflection`` is a mirror reflection of the surroundings, so the rig
 needs surroundings for a mirror to show: a grey room, brighter overhead, a
@@ -12,8 +13,16 @@ The map is equirectangular in Mitsuba's ``envmap`` layout (local +Y up); the
 rig's ``to_world`` turns local +Y to world +Z. The radiance is defined here in
 world directions (z up) and sampled through the same transform.
 
-Run ``python omats_fit/data/make_envmap.py`` to regenerate it; the output is
-deterministic.
+The panels (:func:`panels_radiance`) are what an OFML application's reflection
+map shows: bright rectangles with edges under a degree wide (one map pixel)
+on a dim room. A mirror shows their edges; a blurred or diffuse grey shows
+their average, however well its level is matched, so the mirror views tell a
+metal from a dielectric whose base colour imitates the reflection's mean
+(issue 21). Their edges are one pixel of a 512 x 256 map wide, and still
+sub-pixel in the rig's 48-pixel views.
+
+Run ``python omats_fit/data/make_envmap.py`` to regenerate both; the output
+is deterministic.
 """
 
 from __future__ import annotations
@@ -56,16 +65,52 @@ def radiance(d: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Window panels: (azimuth, elevation) of the centre in degrees (world,
+#: azimuth from +x towards +y), half width and half height in degrees, RGB
+#: radiance. Placed so that both mirror views see several edges on the sphere.
+PANELS = (
+    ((-100.0, 15.0), 12.0, 20.0, (4.0, 4.0, 4.0)),  # behind the front camera, left
+    ((-70.0, 40.0), 8.0, 8.0, (3.0, 3.2, 3.6)),
+    ((-125.0, -5.0), 6.0, 14.0, (2.5, 2.5, 2.2)),
+    ((-20.0, 25.0), 10.0, 6.0, (3.6, 3.4, 3.0)),  # towards the side camera
+    ((-45.0, 5.0), 4.0, 12.0, (4.0, 4.0, 4.0)),
+    ((60.0, 30.0), 15.0, 10.0, (2.5, 2.8, 3.2)),
+    ((160.0, 10.0), 10.0, 15.0, (3.0, 3.0, 3.0)),
+    ((0.0, 75.0), 40.0, 8.0, (3.0, 3.0, 3.0)),  # a strip overhead
+)
+PANELS_WIDTH, PANELS_HEIGHT = 512, 256
+
+
+def panels_radiance(d: np.ndarray) -> np.ndarray:
+    """Linear RGB radiance of the panel room towards world directions ``d``:
+    a dim room (a hard horizon between a grey wall and a darker floor) with
+    the bright rectangles of :data:`PANELS` (hard edges in azimuth and elevation)."""
+    azimuth = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    elevation = np.degrees(np.arcsin(np.clip(d[..., 2], -1.0, 1.0)))
+    out = np.where(elevation[..., None] >= 0.0, np.array([0.25, 0.25, 0.27]), np.array([0.08, 0.07, 0.06]))
+    out = np.broadcast_to(out, d.shape).copy()
+    for (az, el), half_w, half_h, rgb in PANELS:
+        delta = (azimuth - az + 180.0) % 360.0 - 180.0
+        inside = (np.abs(delta) <= half_w) & (np.abs(elevation - el) <= half_h)
+        out[inside] = rgb
+    return out
+
+
 def envmap(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
     """The studio as a float32 (height, width, 3) image."""
     world = local_directions(width, height) @ TO_WORLD.T
     return radiance(world).astype(np.float32)
 
 
-def main(out: Path = Path(__file__).with_name("studio_env.exr")) -> None:
+def panels_envmap(width: int = PANELS_WIDTH, height: int = PANELS_HEIGHT) -> np.ndarray:
+    """The panel room as a float32 (height, width, 3) image."""
+    world = local_directions(width, height) @ TO_WORLD.T
+    return panels_radiance(world).astype(np.float32)
+
+
+def write_exr(out: Path, image: np.ndarray) -> None:
     import OpenImageIO as oiio
 
-    image = envmap()
     spec = oiio.ImageSpec(image.shape[1], image.shape[0], 3, oiio.FLOAT)
     spec.attribute("compression", "zip")
     writer = oiio.ImageOutput.create(str(out))
@@ -74,6 +119,11 @@ def main(out: Path = Path(__file__).with_name("studio_env.exr")) -> None:
     writer.write_image(image)
     writer.close()
     print(f"wrote {out} ({image.shape[1]} x {image.shape[0]})")
+
+
+def main(here: Path = Path(__file__).parent) -> None:
+    write_exr(here / "studio_env.exr", envmap())
+    write_exr(here / "panels_env.exr", panels_envmap())
 
 
 if __name__ == "__main__":
