@@ -35,8 +35,13 @@ CORPUS = ROOT / "examples" / "omats1_corpus"
 RESULTS = ROOT / "benchmarks" / "results"
 MARKDOWN = ROOT / "benchmarks" / "results_convert.md"
 SHEET = ROOT / "benchmarks" / "convert_contact_sheet.png"
-#: Chrome-like corpus materials: they must come out metallic >= 0.9.
-CHROME_LIKE = ("chrome", "polished_chrome", "black_chrome")
+#: Chrome is metal (issue 21): a mirror term (reflection x spe, linear) of at
+#: least METAL_MIRROR must come out metallic >= 0.9, and so must a dark mirror
+#: (diffuse at most DARK_DIF, sRGB, and a mirror term of DARK_MIRROR or more);
+#: the coloured lacquers (group "lacquer", navy_lacquer, oxblood_gloss) stay
+#: dielectric (metallic <= 0.1).
+METAL_MIRROR, DARK_MIRROR, DARK_DIF = 0.5, 0.15, 0.1
+LACQUERS = ("navy_lacquer", "oxblood_gloss")
 #: "Glossy stays glossy": where the analytic roughness is below this, the
 #: refit's must be within GLOSSY_TOLERANCE of it.
 GLOSSY_BELOW, GLOSSY_TOLERANCE = 0.4, 0.1
@@ -90,12 +95,12 @@ def _display(image: np.ndarray, size: int = 48) -> np.ndarray:
     return np.round(out * 255).astype(np.uint8)
 
 
-def run_corpus(names: list[str] | None = None) -> None:
+def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
     import forward
 
     TABLE = _corpus_module().CORPUS
     from omats_fit import read_material
-    from omats_fit._refit import convert_material, load_rig, omats1_from_omats2_fitted
+    from omats_fit._refit import convert_material, load_rig, mirror_term, omats1_from_omats2_fitted
 
     forward.use_variant()
     load_rig()
@@ -112,7 +117,7 @@ def run_corpus(names: list[str] | None = None) -> None:
         # Export: the OMATS1 keys of the written OMATS2 material, fitted or analytic.
         omats2 = c.material.replace(specular_color=None, shininess=None, specular_factor=None)
         t0 = time.perf_counter()
-        export = omats1_from_omats2_fitted(omats2)
+        exported = omats1_from_omats2_fitted(omats2) if export else None
         t_export = time.perf_counter() - t0
         refit = c.refit
         row = {
@@ -120,15 +125,17 @@ def run_corpus(names: list[str] | None = None) -> None:
             "omats1": {"dif": m.value("base_color"), "spe": m.value("specular_color"), "shi": m.value("shininess"), "reflection": m.value("specular_factor"), "tra": m.value("transparency")},
             "analytic": {"metallic": c.analytic.metallic, "roughness": c.analytic.roughness, "base_color": c.analytic.base_color},
             "refit": refit, "analytic_error": c.analytic_error, "refit_error": c.refit_error, "written": c.method,
-            "candidates": c.errors, "notes": c.notes, "time_s": t_convert,
-            "export": {"method": export.method, "fitted_error": export.fitted_error, "analytic_error": export.analytic_error,
-                       "fitted": export.fitted, "analytic": export.analytic, "time_s": t_export},
+            "candidates": c.errors, "notes": c.notes, "time_s": t_convert, "mirror_term": mirror_term(m), "kinds": c.kinds,
+            "export": None if exported is None else {
+                "method": exported.method, "fitted_error": exported.fitted_error, "analytic_error": exported.analytic_error,
+                "fitted": exported.fitted, "analytic": exported.analytic, "time_s": t_export},
         }
         rows.append(row)
         sheet.append((f.stem, [np.concatenate([_display(img) for img in c.renders[k]], axis=1) for k in ("omats1", "analytic", "refit")]))
         print(f"[{i + 1}/{len(files)}] {f.stem}: analytic {c.analytic_error:.4g}, refit {c.refit_error:.4g} -> {c.method} "
               f"(m {refit['metallic']:.2f}, r {refit['roughness']:.3f}; analytic m {c.analytic.metallic:.2f}, r {c.analytic.roughness:.3f}); "
-              f"export {export.method} {export.fitted_error:.3g}/{export.analytic_error:.3g}; {t_convert:.1f}+{t_export:.1f} s", flush=True)
+              + (f"export {exported.method} {exported.fitted_error:.3g}/{exported.analytic_error:.3g}; " if exported else "")
+              + f"{t_convert:.1f}+{t_export:.1f} s", flush=True)
     _save("corpus", {"machine": _machine(), "time_s": time.perf_counter() - t_all, "rows": rows})
     _contact_sheet(sheet)
 
@@ -280,9 +287,17 @@ def write_markdown() -> None:
         kept = [r for r in rows if any("roughness kept within" in note for note in r["notes"])]
         freer = {r["name"]: min(v for k, v in r["candidates"].items() if k.startswith("refit from")) for r in kept}
         glossy_written_ok = [r for r in glossy if r["written"] == "refit" and r["refit"]["roughness"] < GLOSSY_BELOW + GLOSSY_TOLERANCE or r["written"] == "analytic"]
-        chrome = [r for r in rows if r["name"] in CHROME_LIKE]
-        chrome_ok = [r for r in chrome if (r["refit"]["metallic"] if r["written"] == "refit" else r["analytic"]["metallic"]) >= 0.9]
-        exports = [r["export"] for r in rows]
+        def written_metallic(r):
+            return r["analytic"]["metallic"] if r["written"] == "analytic" else r["refit"]["metallic"]
+
+        mirrors = [r for r in rows if r.get("mirror_term", 0.0) >= METAL_MIRROR]
+        dark = [r for r in rows if DARK_MIRROR <= r.get("mirror_term", 0.0) < METAL_MIRROR and max(r["omats1"]["dif"]) <= DARK_DIF]
+        lacquers = [r for r in rows if r["group"] == "lacquer" or r["name"] in LACQUERS]
+        mirrors_ok = [r for r in mirrors if written_metallic(r) >= 0.9]
+        dark_ok = [r for r in dark if written_metallic(r) >= 0.9]
+        lacquers_ok = [r for r in lacquers if written_metallic(r) <= 0.1]
+        ties = [r for r in rows if r.get("kinds")]
+        exports = [r["export"] for r in rows if r["export"]]
         m = corpus["machine"]
         lines += [
             "## Corpus", "",
@@ -295,29 +310,34 @@ def write_markdown() -> None:
             f"| written answer never worse than analytic by > 5 % | {n - len(worse5)}/{n} (the keep-the-better rule) |",
             f"| glossy stays glossy: refit roughness within {GLOSSY_TOLERANCE} of analytic where analytic < {GLOSSY_BELOW} | {len(glossy_ok)}/{len(glossy)} |",
             f"| … written answer still glossy (roughness < {GLOSSY_BELOW + GLOSSY_TOLERANCE}, or the analytic one) | {len(glossy_written_ok)}/{len(glossy)} |",
-            f"| chrome-like ({', '.join(CHROME_LIKE)}) written with metallic ≥ 0.9 | {len(chrome_ok)}/{len(chrome)} |",
-            f"| export: fitted OMATS1 keys written (vs analytic where as low) | fitted {sum(e['method'] == 'fitted' for e in exports)}, analytic {sum(e['method'] == 'analytic' for e in exports)} |",
+            f"| mirror term (reflection × spe, linear) ≥ {METAL_MIRROR} written with metallic ≥ 0.9 | {len(mirrors_ok)}/{len(mirrors)} |",
+            f"| dark mirrors (dif ≤ {DARK_DIF}, mirror term {DARK_MIRROR}–{METAL_MIRROR}) written with metallic ≥ 0.9 | {len(dark_ok)}/{len(dark)} ({', '.join(r['name'] for r in dark)}) |",
+            f"| coloured lacquers stay dielectric (metallic ≤ 0.1) | {len(lacquers_ok)}/{len(lacquers)} ({', '.join(r['name'] for r in lacquers)}) |",
+            f"| metal and dielectric within 10 %: both listed in the report | {len(ties)} ({', '.join(r['name'] for r in ties) or 'none'}) |",
+            (f"| export: fitted OMATS1 keys written (vs analytic where as low) | fitted {sum(e['method'] == 'fitted' for e in exports)}, analytic {sum(e['method'] == 'analytic' for e in exports)} |"
+             if exports else "| export | not run (`--no-export`) |"),
             "",
             "Image error: the fit's loss (0.5 Σ r², log-compressed residuals per channel, every view "
             "counting the same) of the OMATS2 renders against the OMATS1 renders in the conversion rig. "
             "*Written*: the answer in the output file. Export: the OMATS1 keys fitted to the written OMATS2 "
             "material's renders, against `omats1_from_omats2`.", "",
-            "| material | group | OMATS1 spe · shi · refl | analytic m / r | error | refit m / r | error | written | export fitted / analytic error |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| material | group | OMATS1 spe · shi · refl | mirror | analytic m / r | error | refit m / r | error | written | export fitted / analytic error |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:
             o, a, f, e = r["omats1"], r["analytic"], r["refit"], r["export"]
+            exported = f"{e['fitted_error']:.3g} / {e['analytic_error']:.3g} ({e['method']})" if e else "—"
             lines.append(
-                f"| {r['name']} | {r['group']} | {max(o['spe']):.2f} · {o['shi']:g} · {o['reflection']:g} | "
+                f"| {r['name']} | {r['group']} | {max(o['spe']):.2f} · {o['shi']:g} · {o['reflection']:g} | {r.get('mirror_term', float('nan')):.2f} | "
                 f"{a['metallic']:.2f} / {a['roughness']:.2f} | {r['analytic_error']:.3g} | {f['metallic']:.2f} / {f['roughness']:.2f} | "
-                f"{r['refit_error']:.3g} | {r['written']} | {e['fitted_error']:.3g} / {e['analytic_error']:.3g} ({e['method']}) |"
+                f"{r['refit_error']:.3g} | {r['written']} | {exported} |"
             )
         missed = [r for r in glossy if r not in glossy_ok]
-        metals = [r for r in rows if r["group"] == "metal"]
+        metals = [r for r in rows if r["group"] in ("metal", "chrome", "dark mirror")]
         lines += ["", f"Materials with the note that OMATS2 cannot match their specular level: "
                   f"{sum(any('stronger than a dielectric' in n for n in r['notes']) for r in rows)}.", "",
-                  "Metals (group `metal`): " + ", ".join(
-                      f"{r['name']} m {r['refit']['metallic']:.0f} r {r['refit']['roughness']:.2f}" for r in metals) + ".", "",
+                  "Metals, chrome and dark mirrors (written metallic, refit roughness): " + ", ".join(
+                      f"{r['name']} m {written_metallic(r):.0f} r {r['refit']['roughness']:.2f}" for r in metals) + ".", "",
                   "Glossy materials whose refit roughness is more than "
                   f"{GLOSSY_TOLERANCE} from the analytic one (analytic → refit, OMATS1 reflection): " + (", ".join(
                       f"{r['name']} {r['analytic']['roughness']:.2f} → {r['refit']['roughness']:.2f} (refl {r['omats1']['reflection']:g})"
@@ -339,10 +359,16 @@ def write_markdown() -> None:
                   + (f"is {min(r['refit_error'] / freer[r['name']] for r in kept):.1f}–{max(r['refit_error'] / freer[r['name']] for r in kept):.1f}x "
                      f"the freer refit's, and {min(r['analytic_error'] / r['refit_error'] for r in kept):.1f}–"
                      f"{max(r['analytic_error'] / r['refit_error'] for r in kept):.0f}x below the analytic one's." if kept else "."),
-                  "* **Metals.** With the close-ups auto-exposed, chrome, polished chrome, gold, brass, copper, steel and "
-                  "aluminium refit as metals at the analytic roughness ± 0.1. black_chrome (`spe` 0.21 linear over a "
-                  "black diffuse) fits better as a black glossy dielectric (r 0.24): its 21 % mirror looks, in these "
-                  "views, like a dielectric's Fresnel reflection.",
+                  "* **Chrome is metal.** A mirror term of 0.5 or more is more mirror than any OMATS2 dielectric shows "
+                  "(F0 4 %, a coat's 4 % besides), so such materials convert as metals (`_refit.METAL_MIRROR`) and are "
+                  "measured against the metal derivation (base colour = `spe`). Below that the refit decides, in a rig "
+                  "with two views of the sphere in a room of hard-edged window panels and no point light "
+                  "(`front_mirror`, `side_mirror`): a mirror shows the panels' edges, a diffuse grey only their mean, "
+                  "so a dark mirror is no longer matched by a black lacquer whose base colour imitates its reflection "
+                  "(before: black_chrome was written as a dielectric, m 0 r 0.24). A visible diffuse colour of another "
+                  "hue than `spe` (a red lacquer under a grey mirror) rules the metal out (`_refit.diffuse_rules_out_metal`): "
+                  "in the mirror views a red metal matches OMATS1's 40 % grey mirror better than a dielectric's 4 % can, "
+                  "but a metal has no diffuse and reflects in its own colour.",
                   "* **Export.** For every written OMATS2 material the fitted OMATS1 keys render closer to it than "
                   "`omats1_from_omats2`'s (spe = F0 is far too faint for a Phong highlight; reflection = 1 - roughness "
                   "is too strong for rough ones), so the fitted keys are the ones a `convert`/`fit` report would name.",
@@ -385,6 +411,7 @@ def main(argv=None) -> None:
     parser.add_argument("--report", action="store_true", help="only rewrite results_convert.md")
     parser.add_argument("--sheet", action="store_true", help="redraw the contact sheet from the saved corpus results")
     parser.add_argument("--only", nargs="*", metavar="NAME", help="corpus materials to run (default: all)")
+    parser.add_argument("--no-export", action="store_true", help="corpus: skip the OMATS2 -> OMATS1 export fit (about as long as the import)")
     args = parser.parse_args(argv)
     if args.throughput:
         run_throughput(args.throughput, args.engines)
@@ -393,7 +420,7 @@ def main(argv=None) -> None:
     if args.sheet:
         redraw_sheet()
     if not (args.throughput or args.resume or args.report or args.sheet):
-        run_corpus(args.only)
+        run_corpus(args.only, export=not args.no_export)
     write_markdown()
 
 

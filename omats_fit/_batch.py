@@ -47,6 +47,7 @@ class Job:
     out: str
     rig: str = str(CONVERT_RIG)
     time_limit: float | None = None
+    library: tuple[str, ...] = ()  # roots for qualified image names (--library)
 
 
 @dataclass
@@ -163,7 +164,7 @@ def _convert(job: Job) -> tuple[dict, str, list[str]]:
     from ._convert import omats2_from_omats1
     from ._matfile import find_texture, format_material, read_material
     from ._refit import convert_material
-    from ._scene_material import material_type
+    from ._scene_material import image_resolver, material_type
 
     source = Path(job.source)
     m = read_material(source)  # InputError (with line and column) for a bad file
@@ -177,7 +178,7 @@ def _convert(job: Job) -> tuple[dict, str, list[str]]:
     else:
         from ._fit import FitOptions
 
-        conversion = convert_material(m, FitOptions(time_limit=job.time_limit), rig=Path(job.rig))
+        conversion = convert_material(m, FitOptions(time_limit=job.time_limit), rig=Path(job.rig), resolve_image=image_resolver(source, job.library))
         entry.update(conversion.evidence())
         converted = conversion.material
     textures = []
@@ -256,6 +257,7 @@ def convert_batch(
     rig: str | Path = CONVERT_RIG,
     progress: bool = True,
     on_entry: Callable[[dict], None] | None = None,
+    library: Sequence[str | Path] = (),
 ) -> BatchResult:
     """Convert every material of ``inputs`` (files, or directories of
     ``.mat`` files) into ``out_dir``, same file names; see the module
@@ -282,7 +284,7 @@ def convert_batch(
             entry.setdefault("notes", []).append("a complete output exists: skipped (delete it to convert again)")
             entries.append(entry)
         else:
-            jobs.append(Job(str(f), str(out), str(rig), time_limit))
+            jobs.append(Job(str(f), str(out), str(rig), time_limit, tuple(str(d) for d in library)))
     for e in entries:
         if on_entry:
             on_entry(e)

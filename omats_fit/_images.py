@@ -15,8 +15,9 @@ to. So:
 For each directory the name is tried as written and in lower case (OFML's
 file names are lower case), for each of the map's file types in order.
 
-Names are confined: an absolute path, a drive letter, or ``..`` that climbs
-out of the material's folder or the library root is refused (an error, not a
+Names are confined: an absolute path, a drive letter, a package component
+that is a path, or ``..`` that climbs out of the directory the name is looked
+up in (the material's folder, a series' directory) is refused (an error, not a
 missing image), so a catalogue cannot make a command read arbitrary files.
 A name with ``/`` that stays inside (``woods/oak``) is allowed.
 
@@ -58,15 +59,16 @@ def unsafe_name_problem(name: str) -> str | None:
             return f"image name '{name}' has an empty component"
         if component.startswith(("/", "\\")) or _DRIVE.match(component):
             return f"image name '{name}' is an absolute path; an OFML image name is a name or ::package::name"
-    depth = 0
     for component in package:
         if _SEPARATORS.search(component) or component in (".", ".."):
             return f"image name '{name}': a package component may not be a path ('{component}')"
-        depth += 1
+    # The last component is looked up in one directory (the material's
+    # folder, a series' directory under a root): it may not climb out of it.
+    depth = 0
     for part in _SEPARATORS.split(last):
         depth += -1 if part == ".." else (0 if part in ("", ".") else 1)
         if depth < 0:
-            where = "the library root" if package else "the material's folder"
+            where = "its series' directory" if package else "the material's folder"
             return f"image name '{name}' leaves {where} ('..'); images must lie inside it"
     return None
 

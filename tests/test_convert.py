@@ -95,11 +95,53 @@ def test_rig_shows_environment_and_highlight_closeups(variant):
     from omats_fit._refit import load_rig
 
     rig = load_rig()
-    assert rig.names == ("front", "side", "key_closeup", "top_closeup")
-    assert rig.environment == (True, True, False, False)
-    assert rig.fit_gain == (False, False, True, True)  # the close-ups are auto-exposed
-    for weight in rig.weights[2:]:  # a close-up sees only the sphere
+    assert rig.names == ("front", "side", "key_closeup", "top_closeup", "front_mirror", "side_mirror")
+    assert rig.environment == (True, True, False, False, True, True)
+    assert rig.fit_gain == (False, False, True, True, False, False)  # the close-ups are auto-exposed
+    for weight in rig.weights[2:4]:  # a close-up sees only the sphere
         assert weight.mean() > 0.85
+    # The mirror views: the panel room alone, no point light (issue 21).
+    for view in rig.views[4:]:
+        assert [light.type for light in view.lights] == ["envmap"]
+
+
+def test_panel_room_has_hard_edges_and_is_reproducible():
+    import OpenImageIO as oiio
+
+    from omats_fit._constants import CONVERT_RIG
+    from omats_fit.data.make_envmap import panels_envmap
+
+    committed = oiio.ImageBuf(str(CONVERT_RIG.parent / "panels_env.exr")).get_pixels(oiio.FLOAT)
+    np.testing.assert_allclose(committed, panels_envmap(), rtol=1e-6)
+    # Panels at least 10x the room, switching within one map pixel: a mirror shows edges a diffuse grey cannot.
+    steps = np.abs(np.diff(committed[..., 1], axis=1))
+    assert committed.max() > 10 * np.median(committed) and steps.max() > 0.9 * (committed.max() - np.median(committed))
+
+
+@pytest.mark.parametrize(("text", "mirror", "lacquer"), [
+    ("dif 0.5 0.5 0.5\nspe 0.95 0.95 0.95\nshi 128\nreflection 0.9\n", 0.80, False),  # the issue's chrome
+    ("dif 0.02 0.02 0.02\nspe 0.5 0.5 0.52\nshi 128\nreflection 1\n", 0.233, False),  # black chrome
+    ("dif 0.55 0.05 0.05\nspe 0.7 0.7 0.7\nshi 128\nreflection 0.9\n", 0.403, True),  # red lacquer, grey mirror
+    ("dif 0.3 0.2 0.05\nspe 1 0.8 0.35\nshi 100\nreflection 0.9\n", 0.9, False),  # gold: diffuse of its reflection's hue
+])
+def test_mirror_term_and_lacquer_rule(text, mirror, lacquer):
+    from omats_fit import parse_material
+    from omats_fit._refit import diffuse_rules_out_metal, mirror_term
+
+    m = parse_material(text).material
+    assert mirror_term(m) == pytest.approx(mirror, abs=0.005)  # linear, as the omats1 plugin weighs its mirror
+    assert diffuse_rules_out_metal(m) is lacquer
+
+
+def test_close_metal_and_dielectric_are_both_reported():
+    from omats_fit._refit import _kinds_compared
+
+    candidates = {"refit from search metal": {"metallic": 1.0, "base_color": (0.2,) * 3, "roughness": 0.2},
+                  "refit from search dielectric": {"metallic": 0.0, "base_color": (0.05,) * 3, "roughness": 0.25}}
+    kinds, notes = _kinds_compared(candidates, {"refit from search metal": 0.100, "refit from search dielectric": 0.108})
+    assert kinds["metal"]["image_error"] == 0.100 and kinds["dielectric"]["image_error"] == 0.108
+    assert "the metal is kept because its image error is 7.4% lower" in notes[0]
+    assert _kinds_compared(candidates, {"refit from search metal": 0.100, "refit from search dielectric": 0.2}) == ({}, [])
 
 
 @pytest.fixture(scope="module")
@@ -250,3 +292,20 @@ def test_a_glossy_material_stays_glossy(variant):
     spread = [k for k, v in c.errors.items() if k.startswith("refit from") and v < c.refit_error]
     assert spread, c.errors  # a rougher refit fitted the images better, and is in the report
     assert any("roughness kept within" in n for n in c.notes), c.notes
+
+
+@pytest.mark.slow
+def test_chrome_is_metal_and_a_red_lacquer_stays_dielectric(variant):
+    """Issue 21: a mirror term of 0.5 or more converts as a metal, whatever the
+    diffuse (the issue's chrome, with a grey 0.5 diffuse, was written m 0 r 0.26);
+    a dark mirror is a metal by its image error in the panel room (black
+    chrome was written as a dielectric before the mirror views); a red
+    lacquer under a strong grey mirror stays a dielectric."""
+    chrome = _convert("dif 0.5 0.5 0.5\nspe 0.95 0.95 0.95\nshi 128\nreflection 0.9\n")
+    assert chrome.material.metallic == 1.0 and set(chrome.errors) == {"analytic", "refit from search metal", "refit from analytic"}
+    assert any("converts as a metal" in n for n in chrome.notes)
+    dark = _convert("dif 0.02 0.02 0.02\nspe 0.5 0.5 0.52\nshi 128\nreflection 1\n")
+    assert dark.material.metallic == 1.0 and dark.errors["refit from search metal"] < dark.errors["refit from search dielectric"]
+    lacquer = _convert("dif 0.55 0.05 0.05\nspe 0.7 0.7 0.7\nshi 128\nreflection 0.9\n")
+    assert lacquer.material.metallic == 0.0 and lacquer.material.base_color[0] > 3 * lacquer.material.base_color[1]
+    assert any("no metal shows" in n for n in lacquer.notes)

@@ -599,16 +599,19 @@ def test_a_written_number_has_no_exponent_and_keeps_1e4(x):
 # -- textures -------------------------------------------------------------------
 
 
-def test_missing_texture_is_an_error_at_its_key(tmp_path):
+def test_missing_texture_is_a_warning_at_its_key(tmp_path):
+    # Issue 21: an image not found may be in a library not at hand; an error only when strict.
     (tmp_path / "rough.jpg").write_bytes(b"")
     (tmp_path / "m.mat").write_text("dif 1 1 1\n  bumps png nowhere\nroughness image jpg ::pkg::Rough\ntex image png jpg ::p::gone\n")
     result = load_material(tmp_path / "m.mat")
-    assert [str(d) for d in result.diagnostics] == [
-        f"{tmp_path / 'm.mat'}:2:3: error: texture image nowhere.png not found beside the material",
-        f"{tmp_path / 'm.mat'}:4:1: error: texture image gone.png or gone.jpg not found beside the material",
+    assert result.ok and [str(d) for d in result.diagnostics] == [
+        f"{tmp_path / 'm.mat'}:2:3: warning: texture image nowhere.png not found beside the material",
+        f"{tmp_path / 'm.mat'}:4:1: warning: texture image ::p::gone (gone.png or gone.jpg) not found in p/ under a "
+        "library root (none given: --library DIR) or beside the material",
     ]
-    assert find_texture(tmp_path, "::pkg::Rough", ("jpg",)) == tmp_path / "rough.jpg"
-    assert load_material(tmp_path / "m.mat", textures=False).ok
+    assert [d.severity for d in load_material(tmp_path / "m.mat", strict_images=True).diagnostics] == ["error", "error"]
+    assert find_texture(tmp_path, "::pkg::Rough", ("jpg",)) == tmp_path / "rough.jpg"  # its own series: beside it
+    assert load_material(tmp_path / "m.mat", textures=False).diagnostics == ()
 
 
 def test_render_resolver_reports_a_missing_texture_at_its_key(tmp_path):
