@@ -3,11 +3,17 @@
 An OMATS1 material is rendered the way older real-time applications showed it
 (the ``omats1`` Phong plugin) in the conversion rig (``data/convert_rig.toml``):
 the whole sphere from two sides under three point lights and a studio
-environment (where OMATS1's mirror ``reflection`` shows), and two close-ups
+environment (where OMATS1's mirror ``reflection`` shows), two close-ups
 of single highlights (where the highlight's shape weighs as much as the rest
-of the sphere). Those renders are the photos of an OMATS2 fit.
+of the sphere), and the same two sides in a room of hard-edged window panels
+without point lights (where a mirror shows edges that a diffuse or blurred
+grey cannot). Those renders are the photos of an OMATS2 fit.
 
 Import (:func:`convert_material`)
+    0. Which kinds are candidates: a mirror term (:func:`mirror_term`) of at
+       least :data:`METAL_MIRROR` is a metal, and is measured against the
+       metal derivation; a visible diffuse of another hue than ``spe``
+       (:func:`diffuse_rules_out_metal`) a dielectric; otherwise both.
     1. A global search (:func:`search`): roughness levels for a pure
        dielectric and, where OMATS1's specular colour is at least a
        dielectric's F0, a pure metal; the base colour solved per channel on
@@ -23,6 +29,8 @@ Import (:func:`convert_material`)
        :mod:`._objective`) against the OMATS1 renders, every view and pixel.
        The refit is written only if its image error is lower than the
        analytic one's; otherwise the analytic answer is, and the report says so.
+       Where the best metal and dielectric are within :data:`KIND_TIE`, the
+       report lists both (:func:`_kinds_compared`).
 
     The fit's own pipeline (:func:`omats_fit._fit.fit_targets`) is not used:
     it draws an environment's quadrature once, at roughness 0.5, and a
@@ -57,8 +65,9 @@ environment view (path traced once per process, material-independent) times
 sample weighs.
 
 Transparency (``tra``, the same key and alpha-blending meaning in both models)
-and texture maps are carried over unchanged; the fit is of the opaque,
-untextured look.
+and texture maps are carried over unchanged; the fit is of the opaque look,
+with the base colour image's mean colour as the diffuse where the image is
+found (:func:`_base_color_image`), else the uniform ``dif``.
 """
 
 from __future__ import annotations
@@ -865,7 +874,8 @@ def omats1_from_omats2_fitted(m: Material, *, rig: Path = CONVERT_RIG) -> Export
 
 
 __all__ = [
-    "Conversion", "Export", "Rig", "RigRenderer", "convert_material", "image_error", "load_rig", "mirror_images",
+    "Conversion", "Export", "Rig", "RigRenderer", "convert_material", "diffuse_rules_out_metal", "image_error", "load_rig",
+    "mirror_images", "mirror_term",
     "omats1_from_omats2_fitted", "omats1_renders", "omats1_values", "omats2_renders", "reference_targets", "refine",
     "rig_renderer", "search",
 ]

@@ -60,12 +60,13 @@ def test_bad_files_are_reported_one_line_each_and_the_rest_go_on(tmp_path, capsy
     src = tmp_path / "old"
     _inputs(src, 3)
     (src / "short.mat").write_text("dif 0.5 0.5\n")
-    (src / "textured.mat").write_text("dif 0.5 0.5 0.5\ntex image png nowhere\n")
+    # An image not found converts (issue 21); a name that leaves the folder is refused.
+    (src / "textured.mat").write_text("dif 0.5 0.5 0.5\ntex image png ../nowhere\n")
     # Not text at all: once "converted" by copying the bytes into the output.
     (src / "noise.mat").write_bytes(np.random.default_rng(1).integers(0, 256, 400, dtype=np.uint8).tobytes())
     (src / "image.mat").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
     (src / "wide.mat").write_text("dif 0.5 0.5 0.5\n", encoding="utf-16")
-    bad = {"short.mat": "'dif' expects 3 arguments", "textured.mat": "nowhere", "noise.mat": "error", "image.mat": "error", "wide.mat": "UTF-16"}
+    bad = {"short.mat": "'dif' expects 3 arguments", "textured.mat": "leaves the material's folder", "noise.mat": "error", "image.mat": "error", "wide.mat": "UTF-16"}
     report = tmp_path / "report.json"
     code = main(["convert", str(src), "--out-dir", str(tmp_path / "new"), "--workers", "1", "--report", str(report), "--quiet"])
     assert code == 1
