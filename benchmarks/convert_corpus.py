@@ -101,6 +101,7 @@ def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
     TABLE = _corpus_module().CORPUS
     from omats_fit import read_material
     from omats_fit._refit import convert_material, load_rig, mirror_term, omats1_from_omats2_fitted
+    from omats_fit._scene_material import image_resolver
 
     forward.use_variant()
     load_rig()
@@ -112,7 +113,7 @@ def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
     for i, f in enumerate(files):
         m = read_material(f)
         t0 = time.perf_counter()
-        c = convert_material(m, keep_renders=True)
+        c = convert_material(m, keep_renders=True, resolve_image=image_resolver(f))  # as convert: the images beside it
         t_convert = time.perf_counter() - t0
         # Export: the OMATS1 keys of the written OMATS2 material, fitted or analytic.
         omats2 = c.material.replace(specular_color=None, shininess=None, specular_factor=None)
@@ -136,8 +137,15 @@ def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
               f"(m {refit['metallic']:.2f}, r {refit['roughness']:.3f}; analytic m {c.analytic.metallic:.2f}, r {c.analytic.roughness:.3f}); "
               + (f"export {exported.method} {exported.fitted_error:.3g}/{exported.analytic_error:.3g}; " if exported else "")
               + f"{t_convert:.1f}+{t_export:.1f} s", flush=True)
-    _save("corpus", {"machine": _machine(), "time_s": time.perf_counter() - t_all, "rows": rows})
-    _contact_sheet(sheet)
+    result = {"machine": _machine(), "time_s": time.perf_counter() - t_all, "rows": rows}
+    saved = _load("corpus")
+    if names and saved:  # --only: these rows replace theirs in the saved run (its time and machine stay)
+        fresh = {r["name"]: r for r in rows}
+        rows = [fresh.pop(r["name"], r) for r in saved["rows"]] + list(fresh.values())
+        result = {**saved, "rows": rows, "rerun": {"names": sorted(names), **_machine()}}
+    _save("corpus", result)
+    if not names:  # with --only, redraw the whole sheet with --sheet
+        _contact_sheet(sheet)
 
 
 def redraw_sheet() -> None:
@@ -155,7 +163,8 @@ def redraw_sheet() -> None:
         m = read_material(CORPUS / f"{row['name']}.mat")
         targets = targets_of(omats1_renders(omats1_values(m, opaque=True), rig), rig)
         core = ("base_color", "metallic", "roughness")
-        analytic = omats2_values(omats2_from_omats1(m).replace(clearcoat=None, sheen=None), core)
+        saved = {k: v for k, v in row["analytic"].items() if v is not None}  # as measured (the metal one for chrome)
+        analytic = omats2_values(omats2_from_omats1(m.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})).replace(clearcoat=None, sheen=None), core)
         refit = omats2_values(Material(**{k: tuple(v) if isinstance(v, list) else v for k, v in row["refit"].items()}), core)
         strips = [[t.image for t in targets], omats2_renders(rig, analytic, targets), omats2_renders(rig, refit, targets)]
         sheet.append((row["name"], [np.concatenate([_display(img) for img in images], axis=1) for images in strips]))
