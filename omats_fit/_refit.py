@@ -120,8 +120,10 @@ GLOSSY_BELOW, GLOSSY_BAND = 0.4, 0.1
 METAL_MIRROR = 0.5
 #: A lacquer, not a metal: OMATS1's diffuse colour is visible (largest linear
 #: channel at least LACQUER_DIFFUSE) and its chromaticity (rgb / sum) differs
-#: from the specular colour's by more than LACQUER_HUE in some channel.
-LACQUER_DIFFUSE, LACQUER_HUE = 0.03, 0.2
+#: from the specular colour's by more than LACQUER_HUE in some channel (a
+#: grey mirror over a coloured diffuse: 0.5 and more; gold, brass, copper,
+#: whose diffuse has about their reflection's hue: 0.15 at most).
+LACQUER_DIFFUSE, LACQUER_HUE = 0.03, 0.3
 #: Metal and dielectric this close in image error (relative) are both
 #: listed in the report, with why the written one won.
 KIND_TIE = 0.10
@@ -707,23 +709,29 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     shown, image_notes = _base_color_image(m, resolve_image)  # m as it is rendered
     targets = targets_of(omats1_renders(omats1_values(shown, opaque=True), r), r)
 
-    mirror = mirror_term(m)
-    forced_metal = mirror >= METAL_MIRROR and m.metallic is None
-    analytic = omats2_from_omats1(shown.replace(metallic=1.0) if forced_metal else shown)
-    a_values = omats2_values(analytic.replace(clearcoat=None, sheen=None), LOBES["core"])
-    errors = {"analytic": image_error(r, targets, a_values)}
-
-    # 1. The global search, with a pure dielectric and, where OMATS1's
+    # 0. Which kinds are candidates: a pure dielectric and, where OMATS1's
     # specular colour is at least a dielectric's F0, a pure metal; only the
-    # metal where OMATS1's mirror is stronger than a dielectric's can be.
+    # metal where OMATS1's mirror is stronger than a dielectric's can be, only
+    # the dielectric where its diffuse has a colour no metal shows. The
+    # analytic answer measured is then the derivation of that kind.
     kinds = {"dielectric": 0.0}
     if float(srgb_to_linear(np.array(m.value("specular_color"))).max()) >= DIELECTRIC_F0:
         kinds["metal"] = 1.0
-    lacquer = not forced_metal and "metal" in kinds and diffuse_rules_out_metal(shown)
+    mirror = mirror_term(m)
+    forced_metal = mirror >= METAL_MIRROR and m.metallic is None
+    lacquer = not forced_metal and "metal" in kinds and m.metallic is None and diffuse_rules_out_metal(shown)
     if forced_metal:
         kinds = {"metal": 1.0}
     elif lacquer:
         del kinds["metal"]
+    analytic = omats2_from_omats1(shown.replace(metallic=1.0) if forced_metal else shown.replace(metallic=0.0) if lacquer else shown)
+    a_values = omats2_values(analytic.replace(clearcoat=None, sheen=None), LOBES["core"])
+    errors = {"analytic": image_error(r, targets, a_values)}
+    if forced_metal or lacquer:  # the unrestricted formula's error, for the report
+        formula = omats2_values(omats2_from_omats1(shown).replace(clearcoat=None, sheen=None), LOBES["core"])
+        errors[f"analytic, formula's metallic {formula['metallic']:.2f}"] = image_error(r, targets, formula)
+
+    # 1. The global search over those kinds.
     found = search(r, targets, a_values, tuple(kinds.values()))
     starts = {"analytic": {**a_values, "metallic": float(round(a_values["metallic"])) if "metal" in kinds else 0.0}}
     for kind, metallic in kinds.items():
@@ -761,12 +769,14 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     if forced_metal:
         notes.append(
             f"OMATS1's mirror term (reflection x spe, {mirror:.2f} linear) is at least {METAL_MIRROR}: more mirror than "
-            "any OMATS2 dielectric shows, so it converts as a metal (spec appendix B: chrome needs metallic 1.0)"
+            "any OMATS2 dielectric shows, so it converts as a metal (spec appendix B: chrome needs metallic 1.0); "
+            "the analytic answer compared is the metal derivation (base colour spe)"
         )
     if lacquer:
         notes.append(
             "a dielectric: OMATS1's diffuse colour has another hue than its reflections (spe), which no metal shows "
-            "(a metal reflects in its base colour and has no diffuse), so only dielectrics were refitted"
+            "(a metal reflects in its base colour and has no diffuse), so only dielectrics were refitted, and the "
+            "analytic answer compared is the dielectric derivation (metallic 0)"
         )
     notes += kind_notes + gloss_notes + _unmatched_notes(m, chosen) + image_notes
     if m.maps():

@@ -123,6 +123,7 @@ def test_panel_room_has_hard_edges_and_is_reproducible():
     ("dif 0.02 0.02 0.02\nspe 0.5 0.5 0.52\nshi 128\nreflection 1\n", 0.233, False),  # black chrome
     ("dif 0.55 0.05 0.05\nspe 0.7 0.7 0.7\nshi 128\nreflection 0.9\n", 0.403, True),  # red lacquer, grey mirror
     ("dif 0.3 0.2 0.05\nspe 1 0.8 0.35\nshi 100\nreflection 0.9\n", 0.9, False),  # gold: diffuse of its reflection's hue
+    ("dif 0.6 0.1 0.05\nspe 0.8 0.5 0.2\nshi 40\nreflection 0.2\n", 0.12, False),  # red under orange: 0.25 apart, a metal may be
 ])
 def test_mirror_term_and_lacquer_rule(text, mirror, lacquer):
     from omats_fit import parse_material
