@@ -144,7 +144,7 @@ def iter_renders(material, capture, *, renderer: str = "path", spp: int = 64, se
     mat_file = None
     if not hasattr(material, "maps"):
         mat_file = Path(material)
-        material = read_material(mat_file)
+        material = read_material(mat_file, library=library)
     capture = capture if isinstance(capture, Capture) else load_capture(capture, photos_must_exist=False)
     shots = [(p.camera, p.lights, p) for p in capture.photos] or [(capture.camera, capture.lights, None)]
     # Images of a Material built in Python are looked for in the capture's folder.

@@ -323,7 +323,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     status = 0
     for path in args.files:
-        result = load_material(path) if path != "-" else _check_stdin()
+        result = load_material(path, library=args.library, strict_images=args.strict) if path != "-" else _check_stdin()
         if result is None:
             print(f"<stdin>: error: more than {MAX_MAT_BYTES} bytes; a .mat file is at most that", file=sys.stderr)
             status = 1
@@ -589,10 +589,10 @@ def _render_name(photo, capture) -> Path:
         return Path(photo.file.name)
 
 
-def _texture_files(material, mat_file: Path) -> list[Path]:
+def _texture_files(material, mat_file: Path, library=()) -> list[Path]:
     from ._matfile import find_texture
 
-    found = (find_texture(mat_file.parent, name, m.file_types) for m in material.maps().values() for name in m.file_names)
+    found = (find_texture(mat_file.parent, name, m.file_types, library) for m in material.maps().values() for name in m.file_names)
     return [f for f in found if f is not None]
 
 
@@ -602,7 +602,7 @@ def _render_outputs(args: argparse.Namespace, capture, material, shots) -> list[
     the capture may not."""
     plan = OutputPlan(_capture_inputs(capture, _capture_file(args.capture), photos=False))
     plan.add_input(Path(args.material), "the material")
-    for texture in _texture_files(material, Path(args.material)):
+    for texture in _texture_files(material, Path(args.material), args.library):
         plan.add_input(texture, f"the texture {texture.name}")
     folder = Path(args.out)
     if not (names_a_folder(args.out) or folder.is_dir()):
@@ -649,7 +649,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from ._capture import load_capture
     from ._matfile import read_material
 
-    material = read_material(args.material)
+    material = read_material(args.material, library=args.library)
     capture = load_capture(args.capture, photos_must_exist=False)
     shots = [(p.file.name, p.camera, p.lights, p) for p in capture.photos] or [("render", capture.camera, capture.lights, None)]
     outputs = _render_outputs(args, capture, material, shots)
@@ -657,7 +657,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     _load_engine(solver=False)
     _load_scenes(capture)  # a broken or inward-facing mesh is named before rendering
     sizes = [_shot_size(photo, camera, toml, i) for i, (_, camera, _, photo) in enumerate(shots, start=1)]  # every photo read before any is replaced
-    renders = iter_renders(args.material, capture, renderer=args.renderer, spp=args.spp, seed=args.seed, sizes=sizes)
+    renders = iter_renders(args.material, capture, renderer=args.renderer, spp=args.spp, seed=args.seed,
+                           library=args.library, sizes=sizes)
     with Staging() as staging:
         for (_, _, lights, photo), target in zip(shots, outputs):
             _INTERRUPTS.check()
@@ -725,7 +726,7 @@ def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None)
 
     result = convert_batch(
         args.materials, out_dir, workers=args.workers, cluster=args.cluster, report=report,
-        time_limit=args.time_limit, progress=not args.quiet, on_entry=show,
+        time_limit=args.time_limit, progress=not args.quiet, on_entry=show, library=args.library,
     )
     if not args.quiet:
         s = result.summary
@@ -849,9 +850,17 @@ def _add_render_arguments(render: argparse.ArgumentParser) -> None:
                              "named and typed like the photo's file, so DIR/ may be the capture itself")
     render.add_argument("--spp", type=_positive_int, default=64, metavar="N", help="samples per pixel (default: 64)")
     render.add_argument("--seed", type=_seed, default=0, metavar="N", help=f"sampler seed, 0 to {MAX_SEED} (default: 0)")
+    _add_library_argument(render)
     render.add_argument("--renderer", choices=("path", "deferred"), default="path",
                         help="path: the path tracer (default); deferred: deferred shading, as the fit draws "
                              "(Common materials; sqrt(spp) x sqrt(spp) rays per pixel)")
+
+
+def _add_library_argument(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--library", action="append", type=Path, default=[], metavar="DIR",
+        help="a library root (repeatable): qualified image names ::a::b::NAME are DIR/a/b/NAME.TYPE (docs/images.md)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -882,17 +891,20 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--cluster", metavar="ray://HOST:PORT", help="one Ray task per material on this cluster (default: $RAY_ADDRESS if set)")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
     convert.add_argument("--gltf", action="store_true", help="also write each converted material as NEW/NAME.gltf (+ .bin, images) beside its .mat")
+    _add_library_argument(convert)
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
     check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check ('-': standard input; './-' for a file named -)")
+    check.add_argument("--strict", action="store_true", help="an image that is not found is an error, not a warning")
+    _add_library_argument(check)
     check.set_defaults(run=_cmd_check, parser=check)
 
     export = sub.add_parser("export", help="write a material as glTF 2.0 (on a sphere) and/or MaterialX")
     export.add_argument("material", metavar="MATERIAL.mat", help="the material (its images beside it, or in --library)")
     export.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="glTF 2.0: OUT.gltf with OUT.bin and images beside it, or one OUT.glb")
     export.add_argument("--mtlx", metavar="OUT.mtlx", help="a MaterialX document (gltf_pbr), its images copied beside it")
-    export.add_argument("--library", action="append", default=[], metavar="DIR", help="a folder to look for images in (repeatable)")
+    _add_library_argument(export)
     export.set_defaults(run=_cmd_export, parser=export)
     return parser
 

@@ -25,19 +25,21 @@ MIME_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
 
 def find_images(m: Material, image_dir: Path | None, library=(), *, source: str = "<material>") -> dict[str, Path]:
     """The image file of each of ``m``'s maps (the first file name, the one
-    a render loads): beside the material in ``image_dir``, else in each
-    ``library`` folder in turn. A missing image is an :class:`InputError`
-    naming ``source``."""
-    folders = ([Path(image_dir)] if image_dir is not None else []) + [Path(d) for d in library]
+    a render loads), found as every command finds images
+    (:func:`omats_fit._matfile.find_texture`: beside the material in
+    ``image_dir``, the current folder if None; a qualified name under the
+    ``library`` roots). A missing image is an :class:`InputError` naming
+    ``source``."""
+    directory = Path(image_dir) if image_dir is not None else Path.cwd()
     found, missing = {}, []
     for role in MAP_ROLES:
         texture_map = getattr(m, role.name)
         if texture_map is None:
             continue
         name = texture_map.file_names[0]
-        path = next((p for p in (find_texture(f, name, texture_map.file_types) for f in folders) if p), None)
+        path = find_texture(directory, name, texture_map.file_types, library)
         if path is None:
-            missing.append(Diagnostic("error", missing_texture_message(name, texture_map.file_types), source))
+            missing.append(Diagnostic("error", missing_texture_message(name, texture_map.file_types, library), source))
         else:
             found[role.name] = path
     if missing:
