@@ -593,12 +593,13 @@ def load_material(path: str | Path, *, textures: bool = True, library=(), strict
         data = read_regular_file(path, MAX_MAT_BYTES, "a .mat file")
     except InputError as exc:
         return ParseResult(Material(), tuple(exc.diagnostics))
-    return parse_material_bytes(data, path, textures=textures)
+    return parse_material_bytes(data, path, textures=textures, library=library, strict_images=strict_images)
 
 
-def parse_material_bytes(data: bytes, path: Path, *, textures: bool = True) -> ParseResult:
+def parse_material_bytes(data: bytes, path: Path, *, textures: bool = True, library=(), strict_images: bool = False) -> ParseResult:
     """Parse the bytes of a ``.mat`` file read from ``path`` (texture images
-    are looked for beside it); ``check -`` passes standard input's."""
+    are looked for beside it, and under ``library``; see
+    :func:`load_material`); ``check -`` passes standard input's."""
     problem = _not_text(data)
     if problem is not None:
         return ParseResult(Material(), (Diagnostic("error", problem, str(path)),))

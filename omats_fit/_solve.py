@@ -343,8 +343,10 @@ def solve(
     if solver not in SOLVER_NAMES:
         raise ValueError(f"solve(): unknown solver {solver!r}; expected one of " + ", ".join(map(repr, SOLVER_NAMES)))
 
-    if (offset is not None or decided is not None) and not reduce:
-        raise ValueError("solve(): offset and decided need reduce=True (they read the QR-reduced residuals)")
+    if offset is not None and not reduce:
+        raise ValueError("solve(): offset needs reduce=True (it reads the QR-reduced residuals)")
+    if decided is not None and not reduce:
+        raise ValueError("solve(): decided needs reduce=True (it reads the QR-reduced residuals)")
 
     start = time.perf_counter()
     if reduce:

@@ -307,15 +307,15 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 # ---------------------------------------------------------------- check
 
 
-def _check_stdin():
+def _check_stdin(args: argparse.Namespace):
     """``check -``: the material on standard input (texture images are
-    looked for in the current folder), at most as much as a file."""
+    looked for in the current folder and under --library), at most as much as a file."""
     from ._matfile import MAX_MAT_BYTES, parse_material_bytes
 
     data = sys.stdin.buffer.read(MAX_MAT_BYTES + 1)
     if len(data) > MAX_MAT_BYTES:
         return None
-    return parse_material_bytes(data, Path("<stdin>"))
+    return parse_material_bytes(data, Path("<stdin>"), library=args.library, strict_images=args.strict)
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -323,7 +323,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     status = 0
     for path in args.files:
-        result = load_material(path, library=args.library, strict_images=args.strict) if path != "-" else _check_stdin()
+        result = load_material(path, library=args.library, strict_images=args.strict) if path != "-" else _check_stdin(args)
         if result is None:
             print(f"<stdin>: error: more than {MAX_MAT_BYTES} bytes; a .mat file is at most that", file=sys.stderr)
             status = 1

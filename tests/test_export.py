@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -359,7 +360,10 @@ def test_cli_export_finds_images_in_a_library(tmp_path):
     mat = tmp_path / "m.mat"
     mat.write_text("type common\ntex image png ::egr::wood::oak_normal\n")
     assert _cli("export", mat, "--gltf", tmp_path / "out" / "m.gltf").returncode == 1
-    run = _cli("export", mat, "--gltf", tmp_path / "out" / "m.gltf", "--library", MATERIALS)
+    series = tmp_path / "library" / "egr" / "wood"  # ::egr::wood::NAME is ROOT/egr/wood/NAME.TYPE (docs/images.md)
+    series.mkdir(parents=True)
+    shutil.copy(MATERIALS / "oak_normal.png", series)
+    run = _cli("export", mat, "--gltf", tmp_path / "out" / "m.gltf", "--library", tmp_path / "library")
     assert run.returncode == 0, run.stderr
     assert (tmp_path / "out" / "m_base_color.png").read_bytes() == (MATERIALS / "oak_normal.png").read_bytes()
 

@@ -35,7 +35,7 @@ def _gltf_values(material: Material | str | Path, image_dir, library):
     try:
         images = find_images(material, image_dir, library, source=str(mat_file))
     except InputError as exc:  # the loader knows the line and column of each map's key
-        located = {d.message: d for d in load_material(mat_file).errors}
+        located = {d.message: d for d in load_material(mat_file, library=library, strict_images=True).errors}
         raise InputError([located.get(d.message, d) for d in exc.diagnostics]) from None
     return pbr_material(material, images)
 
