@@ -46,6 +46,9 @@ SPURIOUS_LOBE = 0.15
 MISS_FLAGS = {"unconstrained", "ambiguous", "underdetermined"}
 #: Verdicts that excuse every miss.
 EXCUSING_STATUS = {"poor_fit"}
+#: The floor is path-traced: at 256 spp its own noise (3 to 4 % RMS under
+#: the point lights, measured on rough_steel and white_matte_paint) is in it,
+#: so it is an upper bound of the model error there.
 FLOOR_SPP = 256
 
 
@@ -60,10 +63,12 @@ def fit_case(capture: Path, out: Path, renderer: str) -> dict:
     return {"exit_code": done.returncode, "wall_s": round(time.time() - start, 2), "stderr": done.stderr.strip()[-400:]}
 
 
-def floor_image(case: Path) -> np.ndarray:
+def floor_image(case: Path, reuse: bool = False) -> np.ndarray:
     """omats-fit's path-traced render of the truth in the case's rig."""
     path = case / f"omats_path_{FLOOR_SPP}.exr"
     if not path.is_file():
+        if reuse:
+            raise OSError(f"{path}: not rendered (--reuse)")
         omats_render(case / "truth.mat", case / "exr", path, spp=FLOOR_SPP, seed=1)
     return render.read_exr(path)
 
@@ -115,8 +120,10 @@ def run_case(source: str, rig: str, material: str, fmt: str, fitter: str, reuse:
     capture = case / fmt
     out = FITS / source / rig / material / f"{fmt}_{fitter}"
     report_path = out.with_suffix(".json")
-    if reuse and report_path.is_file():
-        fit = json.loads(out.with_suffix(".run.json").read_text()) if out.with_suffix(".run.json").is_file() else {"exit_code": None, "wall_s": None, "stderr": ""}
+    if reuse:
+        if not report_path.is_file() or not out.with_suffix(".run.json").is_file():
+            return None  # not fitted yet: --reuse only tabulates
+        fit = json.loads(out.with_suffix(".run.json").read_text())
     else:
         report_path.unlink(missing_ok=True)
         fit = fit_case(capture, out, fitter)
@@ -125,7 +132,7 @@ def run_case(source: str, rig: str, material: str, fmt: str, fitter: str, reuse:
     row = {"source": source, "rig": rig, "material": material, "format": fmt, "fitter": fitter,
            **score(jobs.effective_truth(BY_NAME[material], source), report, fit)}
     try:
-        row["truth_relative_rms"] = relative_rms(capture, [floor_image(case)])
+        row["truth_relative_rms"] = relative_rms(capture, [floor_image(case, reuse)])
     except (subprocess.CalledProcessError, OSError, ValueError) as e:
         row["truth_relative_rms"] = None
         row["floor_error"] = str(e)[-200:]
@@ -162,13 +169,13 @@ def main(argv=None) -> None:
     ap.add_argument("--renderer", default="auto", choices=("auto", "deferred", "path"), help="omats-fit's renderer")
     ap.add_argument("--path-subset", default="sky_sun/exr", help="RIG/FORMAT cases also fitted with --renderer path")
     ap.add_argument("--workers", type=int, default=2, choices=(1, 2))
-    ap.add_argument("--reuse", action="store_true", help="tabulate existing fits instead of fitting again")
+    ap.add_argument("--reuse", action="store_true", help="only tabulate the fits already made (skip the rest)")
     args = ap.parse_args(argv)
     todo, missing = cases(args)
     print(f"{len(todo)} fits, {len(missing)} cases not rendered", flush=True)
     start = time.time()
     with ThreadPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(lambda c: run_case(*c, args.reuse), todo))
+        rows = [r for r in pool.map(lambda c: run_case(*c, args.reuse), todo) if r is not None]
     from .report import write_results
 
     write_results(rows, missing, vars(args), time.time() - start, RESULTS_JSON, RESULTS_MD)
