@@ -9,8 +9,10 @@ Every fit ends in one of three states (``status``):
   render stays far below pixels the photo shows clipped (censored values it
   must reach). The files are written, and the command exits 3.
 * ``underdetermined``: the photos are explained, but some written parameter
-  is not fixed by them. Each is named in ``undetermined`` with the photo that
-  would fix it. Exit 0.
+  is not fixed by them (its uncertainty is wider than omats-fit's stated
+  accuracy, another explanation fits as well, or it stopped at the model's
+  limit, :data:`AT_LIMIT`). Each is named in ``undetermined`` with the photo
+  (or the check) that would fix it. Exit 0.
 * ``ok``: explained, and every written parameter is determined. Exit 0.
 
 Each fitted parameter is ``constrained``, ``at_bound`` (determined, at a
@@ -65,6 +67,19 @@ ADVICE = {
     "sheen_color": "add a photo with a light behind the sample or at a grazing angle, where sheen shows",
     "sheen_roughness": "add a photo with a light behind the sample or at a grazing angle, where sheen shows",
     "exposure_gain": "give one photo a known exposure (or photograph a grey card with it)",
+}
+#: Parameters whose upper bound is the model's limit rather than a value a
+#: material has: a fit that ends there asked for more than the model allows
+#: (photos brighter than a white base colour: an exposure or light intensity
+#: off, or a renderer's diffuse brighter than OMATS2's), so the value written
+#: is not a measurement. Metallic's bounds are its usual values, and a
+#: roughness of 1 is a material's.
+AT_LIMIT = {
+    "base_color": "the photos are brighter than a white base colour makes them: check the capture's exposure and "
+                  "light intensities (the value written is the model's limit, not a measurement)",
+    "clearcoat": "a full coat, and the photos ask for more specular reflection than one gives: check the lights' "
+                 "intensities, or whether the sample has a feature the model lacks",
+    "sheen": "full sheen, and the photos ask for more light at grazing angles than it gives",
 }
 #: Advice where most pixels of the photos are clipped or black.
 EXPOSURE_ADVICE = {
@@ -242,6 +257,9 @@ def verdict(
     if "exposure_gain" in uncertainty:
         parameters["exposure_gain"] = parameter_status("exposure_gain", None, uncertainty["exposure_gain"], ambiguous)
     undetermined = {name: advice(name, summary) for name, s in parameters.items() if s in ("ambiguous", "unconstrained")}
+    for name in AT_LIMIT:
+        if parameters.get(name) == "at_bound" and np.max(values[name]) > 1.0 - AT_BOUND:
+            undetermined[name] = AT_LIMIT[name]
     if summary["informative"] < MIN_INFORMATIVE:
         notes.append(
             f"only {summary['informative']:.0%} of the pixels are neither clipped nor black: "

@@ -143,3 +143,19 @@ def test_an_illuminant_asked_for_and_explained_is_ok(tmp_path, variant):
     v = report["verdict"]
     assert status == 0 and v["status"] == "ok", v
     assert report["material"]["luminance"] == pytest.approx(700, rel=0.02)
+
+
+def test_a_base_colour_at_its_upper_bound_is_not_a_measurement():
+    """Photos brighter than a white base colour makes them (Mitsuba's Disney
+    diffuse is 10 % brighter than OMATS2's; or the exposure is off): the fit
+    ends at base colour 1, which is the model's limit, not the sample's colour."""
+    from omats_fit._verdict import AT_LIMIT
+
+    photo = _photo()
+    values = {"base_color": [1.0, 0.9, 0.8], "roughness": 0.4}
+    uncertainty = {"base_color": [0.001, 0.001, 0.001], "roughness": 0.002}
+    v = verdict([_terms(photo)], [photo * 1.002], values, uncertainty, ["base_color", "roughness"], [], [])
+    assert v["parameters"]["base_color"] == "at_bound"
+    assert v["status"] == "underdetermined" and v["undetermined"] == {"base_color": AT_LIMIT["base_color"]}
+    values["base_color"] = [0.95, 0.9, 0.8]  # below the bound: a measurement
+    assert verdict([_terms(photo)], [photo * 1.002], values, uncertainty, ["base_color", "roughness"], [], [])["status"] == "ok"
