@@ -587,7 +587,16 @@ def _uncertainties(
         objective.renderer.set(solution.values)
         brighter = objective.pixel_residuals([x * (1.0 + MODEL_ACCURACY) for x in objective.pixels()], solution.gain) - r
         bias, *_ = np.linalg.lstsq(physical_J, brighter, rcond=None)
-        sigma = np.sqrt(sigma**2 + shift**2 + bias**2)
+        # Model error: renderers that agree on every parameter still differ
+        # in how the light spreads between a sample's highlights and its body
+        # (a diffuse model's falloff, a multiple-scattering term): a render
+        # whose brighter pixels are brighter, and darker ones darker, by
+        # MODEL_SHAPE_ERROR RMS. A parameter that such a difference moves
+        # beyond its stated accuracy is not fixed by the photos of a real
+        # sample (under point lights, a rough dielectric's roughness).
+        shaped = [x * (1.0 + MODEL_SHAPE_ERROR * _brightness_rank(x)) for x in objective.pixels()]
+        shape, *_ = np.linalg.lstsq(physical_J, objective.pixel_residuals(shaped, solution.gain) - r, rcond=None)
+        sigma = np.sqrt(sigma**2 + shift**2 + bias**2 + shape**2)
     if every_pixel is not run and any(quadrature_lights(t) for t in objective.targets):
         # Likewise the quadrature of area and environment lights: the check's
         # renders use four times the directions (half the error), so their
@@ -633,8 +642,22 @@ def _below_resolution(solution: Solution, alpha_floor: float) -> list[str]:
 #: Relative accuracy of deferred shading's renders (channel sums against the
 #: path tracer, tests/test_deferred.py).
 MODEL_ACCURACY = 3e-3
+#: RMS of the model error in the spread of light between highlight and body
+#: that the uncertainties allow for (see :func:`_uncertainties`): the
+#: difference of independent renderers drawing the same parameters
+#: (benchmarks/independent/README.md's validation: Cycles against omats-fit,
+#: 1.2 % for a white diffuse and 1.3 % for a rough steel under point lights).
+MODEL_SHAPE_ERROR = 0.01
 #: Side of the pixel blocks whose residuals are taken as correlated.
 CLUSTER_BLOCK = 8
+
+
+def _brightness_rank(pixels: np.ndarray) -> np.ndarray:
+    """Each pixel's brightness rank among ``pixels`` (n, 3), centred and
+    scaled to unit RMS (uniform on [-sqrt 3, sqrt 3]), as a column."""
+    order = np.argsort(np.argsort(pixels.sum(axis=1)))
+    u = (order + 0.5) / max(len(order), 1) - 0.5
+    return (u * np.sqrt(12.0))[:, None]
 
 
 def _uncertainty(objective: Objective, jacobian: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -760,7 +783,6 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if chosen is other and not run.out_of_time():
         chosen = refine_held_kind(run, other, options.max_steps)
     chosen, snapped = snap_metallic(run, chosen, [other] if other is not None else [], options.max_steps)
-    notes = [*notes, *snapped]
     # The final loss, the verdict and the report: every pixel, and under area
     # or environment lights a finer quadrature, whose own error (about 5 %
     # RMS per pixel at the solve's 128 directions) would pass for misfit.
@@ -785,9 +807,32 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if late and chosen.reason != "not solved":  # unsolved, it has no uncertainties at all
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
-    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, resampled)
+    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, *snapped], resampled)
+    held = hold_undetermined_metallic(run, chosen, result, options.max_steps)
+    if held is not None:  # it replaces what snap_metallic said
+        chosen, note = held
+        result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, note], resampled)
     result.renderer, result.renderer_reason = kind, why
     return result
+
+
+def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, max_steps: int) -> tuple[Solution, str] | None:
+    """A metallic between 0 and 1 that the photos do not fix (its
+    uncertainty, model error included, beyond omats-fit's stated accuracy)
+    is no evidence of a semi-metal: the fit held at the nearer level, and
+    the note that says so; None where metallic is at a level or fixed."""
+    m = solution.values.get("metallic", 0.0)
+    status = result.verdict.get("parameters", {}).get("metallic")
+    if status not in ("unconstrained", "ambiguous") or not AT_BOUND < m < 1.0 - AT_BOUND or run.out_of_time():
+        return None
+    level = float(round(m))
+    rest = tuple(n for n in solution.free if n != "metallic")
+    held = solve_from(run, "solve (metallic held)", {**solution.values, "metallic": level}, solution.gain, rest, max_steps)
+    sigma = result.uncertainty.get("metallic")
+    given = f" (+-{sigma:.2f})" if isinstance(sigma, float) else ""
+    note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
+            "but semi-metals")
+    return replace(held, free=solution.free), note
 
 
 def _pixels(targets: Sequence[Target]) -> int:
