@@ -34,7 +34,9 @@ from ._material import TextureMap
 
 #: Maps ``--maps`` can fit.
 MAP_NAMES = ("base_color",)
-#: Rounds of (refit the uniform parameters with the map held, solve the map again).
+#: At most this many rounds of (refit the uniform parameters with the map
+#: held, solve the map again); a refit that moves no parameter by more than its
+#: standard error ends them.
 ALTERNATIONS = 2
 #: The largest map side, by default and on request (spec 2.2 allows 4096;
 #: the issue asks at most 2048 by default).
@@ -104,7 +106,7 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
     from ._texels import plane_mapping
 
     check_sample(capture)
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.process_time()
     sample = capture.sample
     full = photo_targets(capture, resolution=4096)
     mapping = plane_mapping(sample)
@@ -116,12 +118,35 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
     # photos themselves (flattened, a 2 % gain in their much smaller loss is
     # within what the map's own error leaves: a coat appeared on the oak).
     refit = dataclasses.replace(options, fit=tuple(result.fitted))
-    for _ in range(map_options.alternations):
+    rounds = 0
+    for rounds in range(1, map_options.alternations + 1):
         flat = fit_rows.flattened(result, solution.colour)
-        result = fit_targets(sample, flat, refit, progress)
-        solution, photos = full_rows.solve(result)
+        previous, result = result, fit_targets(sample, flat, refit, progress)
+        if not moved(previous, result):
+            break  # the map solved at the previous values is the map at these, within their uncertainty
+        solution, photos = full_rows.solve(result, (solution, photos))
     result = fit_rows.with_map(result, targets, solution.colour)
-    return _finish(result, solution, photos, mapping, n, map_options, name, time.perf_counter() - started)
+    maps = _finish(result, solution, photos, mapping, n, dataclasses.replace(map_options, alternations=rounds), name,
+                   time.perf_counter() - started)
+    maps.report["cpu_s"] = time.process_time() - started_cpu  # core-seconds: on a shared machine, time_s counts waits
+    return maps
+
+
+def moved(before, after) -> bool:
+    """Whether a refit moved a uniform parameter by more than its standard
+    error or a tenth of the accuracy omats-fit states for it (``_verdict.PRECISION``:
+    the photos of a swatch fix roughness to 1e-4, far below what matters), or
+    changed which lobes are fitted."""
+    from ._verdict import PRECISION
+
+    if set(before.values) != set(after.values):
+        return True
+    for name, value in after.values.items():
+        sigma = np.nan_to_num(np.asarray(after.uncertainty.get(name, np.nan), dtype=float), nan=0.0)
+        change = np.abs(np.asarray(value, float) - np.asarray(before.values[name], float))
+        if np.any(~(change <= np.maximum(sigma, 0.1 * PRECISION.get(name, 0.0)))):
+            return True
+    return False
 
 
 def default_size(targets) -> int:
@@ -139,7 +164,15 @@ class _Rows:
         from ._texels import footprint_matrix
 
         self.sample, self.targets, self.n = sample, list(targets), n
-        self.footprints = [footprint_matrix(sample, t.view, t.weight > 0, mapping, n) for t in self.targets]
+        # One matrix per camera and mask (photos under other lights share it, and a solve sums them first).
+        shared = {}
+        for t in self.targets:
+            mask = t.weight > 0
+            key = (t.view.camera, t.view.crop, mask.shape, mask.tobytes())
+            if key not in shared:
+                shared[key] = footprint_matrix(sample, t.view, mask, mapping, n)
+        self.footprints = [shared[(t.view.camera, t.view.crop, (t.weight > 0).shape, (t.weight > 0).tobytes())]
+                           for t in self.targets]
         self.renderers = {}
 
     def affine(self, result) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -154,11 +187,14 @@ class _Rows:
         gains = [(result.gain or 1.0) if t.fit_gain else 1.0 for t in self.targets]
         return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
 
-    def solve(self, result):
-        """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``,
-        weighted by the photos' noise, then by what the map leaves (a model
-        error larger than the noise weighs its photo down)."""
-        from ._texels import PhotoRows, residual_sd, solve_texels
+    def solve(self, result, previous=None):
+        """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``.
+        Each photo weighs ``1 / s^2``, ``s`` the larger of its noise and what
+        the map leaves of it (a model error larger than the noise weighs its
+        photo down): the map is solved with the noise's weights, then again
+        with these. ``previous``, the ``(TexelSolution, PhotoRows)`` of an
+        earlier solve: its map gives the weights and the start, one solve."""
+        from ._texels import PhotoRows, solve_texels
 
         slopes, zeros = self.affine(result)
         photos = []
@@ -168,12 +204,20 @@ class _Rows:
             usable &= ~((t.image[mask] <= 0.0) & (t.floor > 0.0))  # black in an integer photo: only a bound
             photos.append(PhotoRows(W, A, B, t.image[mask].astype(np.float64), usable, 1.0))
         prior = np.asarray(_linear(result.material)["base_color"])
+        if previous is None:
+            for p, t in zip(photos, self.targets):
+                p.weight = 1.0 / max(t.noise, 1e-4 * float(np.mean(p.I))) ** 2
+            start = solve_texels(photos, self.n, prior).colour
+        else:
+            start = previous[0].colour
+        self._weigh_by_residual(photos, start)
+        return solve_texels(photos, self.n, prior, start), photos
+
+    def _weigh_by_residual(self, photos, colour: np.ndarray) -> None:
+        from ._texels import residual_sd
+
         for p, t in zip(photos, self.targets):
-            p.weight = 1.0 / max(t.noise, 1e-4 * float(np.mean(p.I))) ** 2
-        solution = solve_texels(photos, self.n, prior)
-        for p, t in zip(photos, self.targets):
-            p.weight = 1.0 / max(t.noise, residual_sd(p, solution.colour), 1e-12) ** 2
-        return solve_texels(photos, self.n, prior), photos
+            p.weight = 1.0 / max(t.noise, residual_sd(p, colour), 1e-12) ** 2
 
     def map_term(self, result, colour: np.ndarray) -> list[np.ndarray]:
         """Per photo, what the map adds to each pixel over the uniform base colour."""

@@ -11,6 +11,8 @@ weighted linear least squares ``min sum_p w_p (I_p - B_p - A_p (W c)_p)^2``
 per channel (``A`` is taken constant over a pixel: true of the diffuse part,
 which is what the base colour scales). Its normal equations are sparse (a
 texel couples to its neighbours only) and solved by conjugate gradients.
+Photos from one view share ``W``: their weights are summed per pixel before
+``Wᵀ D W`` is formed, once per view and channel.
 """
 
 from __future__ import annotations
@@ -29,8 +31,14 @@ from ._material import Mapping, Transform
 #: so that the map's model of a pixel is the render's.
 FOOTPRINT_SUBPIXELS = 2
 #: Ridge towards the uniform colour, relative to a seen texel's typical
-#: weight: it decides only the texels no photo sees (filled afterwards).
-RIDGE = 1e-6
+#: weight (the median diagonal). Where photos see a texel well it moves it by
+#: about this fraction of its difference from the uniform colour; it damps the
+#: modes bilinear footprints barely see (a texel-scale checkerboard, texels at
+#: the edge of the view), which noise excited. 512 px oak, one solve (green):
+#: 1e-6 gave 38.5 dB on seen texels (a few edge texels off by up to 0.74),
+#: noise gain 9.4, 1300 CG steps for the noise draw; 1e-3: 51.1 dB, gain 2.1,
+#: 100 steps; 1e-2: 49.5 dB (the bias shows).
+RIDGE = 1e-3
 #: Conjugate-gradient tolerance (relative residual of the normal equations).
 CG_RTOL = 1e-5
 #: A texel is seen when unclipped pixels cover at least this fraction of one
@@ -173,37 +181,52 @@ class TexelSolution:
     iterations: int
 
 
-def solve_texels(photos: list[PhotoRows], n: int, prior: np.ndarray) -> TexelSolution:
+def solve_texels(photos: list[PhotoRows], n: int, prior: np.ndarray, start: np.ndarray | None = None) -> TexelSolution:
     """The least-squares base colour of every texel, per channel, with the
-    uniform ``prior`` (linear, 3) only where no usable pixel reaches."""
-    W = sparse.vstack([p.W for p in photos]).tocsr()
-    A = np.concatenate([p.A for p in photos])
-    Y = np.concatenate([p.I - p.B for p in photos])
-    usable = np.concatenate([p.usable for p in photos])
-    w = np.concatenate([np.full(p.W.shape[0], p.weight) for p in photos])
+    uniform ``prior`` (linear, 3) only where no usable pixel reaches;
+    ``start`` (texels, 3), a map near the solution (the previous alternation's),
+    where the conjugate gradients start."""
+    views = _views(photos)
     colour, diagonal, iterations = np.zeros((n * n, 3)), np.zeros((n * n, 3)), 0
     for c in range(3):
-        a = np.where(usable[:, c], A[:, c], 0.0)
-        normal, rhs = _normal_equations(W, a * w, a, Y[:, c])
+        normal, rhs = _normal_equations(views, c, lambda p: p.I[:, c] - p.B[:, c])
         diagonal[:, c] = normal.diagonal()
-        colour[:, c], its = _ridge_solve(normal, rhs, prior[c])
+        colour[:, c], its = _ridge_solve(normal, rhs, prior[c], None if start is None else start[:, c])
         iterations += its
-    footprint = np.asarray(W.sum(axis=0)).ravel() / len(photos)
-    all_usable = usable.all(axis=1).astype(float)
-    seen = W.T @ all_usable / len(photos)
+    footprint = sum(np.asarray(p.W.sum(axis=0)).ravel() for p in photos) / len(photos)
+    seen = sum(p.W.T @ p.usable.all(axis=1).astype(float) for p in photos) / len(photos)
     return TexelSolution(colour, diagonal, seen, footprint - seen, iterations)
 
 
-def _normal_equations(W: sparse.csr_matrix, left: np.ndarray, right: np.ndarray, y: np.ndarray):
-    """``(Wᵀ diag(left * right) W, Wᵀ (left * y))``."""
-    scaled = sparse.diags(left * right) @ W
-    return (W.T @ scaled).tocsr(), W.T @ (left * y)
+def _views(photos: list[PhotoRows]) -> list[tuple[sparse.csr_matrix, list[PhotoRows]]]:
+    """The photos grouped by footprint matrix (one per view: photos from one
+    camera under other lights share it): ``(W, photos)``."""
+    groups: dict[int, tuple[sparse.csr_matrix, list[PhotoRows]]] = {}
+    for p in photos:
+        groups.setdefault(id(p.W), (p.W, []))[1].append(p)
+    return list(groups.values())
 
 
-def _ridge_solve(normal: sparse.csr_matrix, rhs: np.ndarray, prior: float) -> tuple[np.ndarray, int]:
+def _normal_equations(views, channel: int, target) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """``(Σ Wᵀ diag(w a²) W, Σ Wᵀ (w a y))`` of one channel, ``a`` a photo's
+    slope where usable (0 elsewhere), ``y = target(photo)``: the photos of a
+    view summed per pixel first, so that each view costs one sparse product."""
+    normal, rhs = 0, 0
+    for W, members in views:
+        weight, moment = np.zeros(W.shape[0]), np.zeros(W.shape[0])
+        for p in members:
+            a = np.where(p.usable[:, channel], p.A[:, channel], 0.0)
+            weight += p.weight * a * a
+            moment += p.weight * a * target(p)
+        normal = normal + W.T @ W.multiply(weight[:, None]).tocsr()
+        rhs = rhs + W.T @ moment
+    return normal.tocsr(), rhs
+
+
+def _ridge_solve(normal: sparse.csr_matrix, rhs: np.ndarray, prior: float, start: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """``(normal + r I) x = rhs + r prior`` by Jacobi-preconditioned CG,
-    started from the diagonal solution; ``r`` = :data:`RIDGE` times the
-    median seen diagonal."""
+    started from ``start``, else from the diagonal solution; ``r`` =
+    :data:`RIDGE` times the median seen diagonal."""
     d = normal.diagonal()
     ridge = RIDGE * float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
     system = (normal + sparse.identity(normal.shape[0], format="csr") * ridge).tocsr()
@@ -214,7 +237,8 @@ def _ridge_solve(normal: sparse.csr_matrix, rhs: np.ndarray, prior: float) -> tu
     def step(_):
         count[0] += 1
 
-    x, info = cg(system, b, x0=b * inverse, rtol=CG_RTOL, maxiter=2000, M=sparse.diags(inverse), callback=step)
+    x0 = b * inverse if start is None else start
+    x, info = cg(system, b, x0=x0, rtol=CG_RTOL, maxiter=2000, M=sparse.diags(inverse), callback=step)
     return x, count[0]
 
 
@@ -225,11 +249,8 @@ def noise_gain(photos: list[PhotoRows], solution: TexelSolution, n: int, seed: i
     where ``e`` is the solve of one draw of unit-weighted noise (green
     channel). Its square root scales the per-texel standard errors."""
     rng = np.random.default_rng(seed)
-    W = sparse.vstack([p.W for p in photos]).tocsr()
-    a = np.concatenate([np.where(p.usable[:, 1], p.A[:, 1], 0.0) for p in photos])
-    w = np.concatenate([np.full(p.W.shape[0], p.weight) for p in photos])
-    noise = rng.standard_normal(a.size) / np.sqrt(w)  # each pixel's own variance 1 / w
-    normal, rhs = _normal_equations(W, a * w, a, noise)
+    noise = {id(p): rng.standard_normal(p.W.shape[0]) / np.sqrt(p.weight) for p in photos}  # each pixel's variance 1 / w
+    normal, rhs = _normal_equations(_views(photos), 1, lambda p: noise[id(p)])
     error, _ = _ridge_solve(normal, rhs, 0.0)
     seen = solution.seen >= SEEN_WEIGHT
     if not seen.any():
@@ -243,18 +264,62 @@ def residual_sd(photo: PhotoRows, colour: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r[photo.usable] ** 2))) if photo.usable.any() else 0.0
 
 
+#: The most unseen texels filled by one sparse direct solve (about 0.7 s for
+#: 39 000, 4 s for 156 000 on one core: its cost grows faster than their number);
+#: more are filled at half resolution, then interpolated.
+MAX_FILLED_DIRECTLY = 65536
+
+
 def fill_unseen(image: np.ndarray, unseen: np.ndarray) -> np.ndarray:
-    """``image`` (n, n, 3) with the ``unseen`` texels inpainted from the seen
-    ones (scikit-image's biharmonic inpainting, which continues their
-    gradients smoothly); periodic, as the map repeats."""
+    """``image`` (n, n, channels) with the ``unseen`` texels inpainted from
+    the seen ones: the biharmonic fill (``Δ²x = 0`` in the holes, which
+    continues the seen texels' values and gradients smoothly), on the torus,
+    as the map repeats."""
     if not unseen.any() or unseen.all():
         return image
-    from skimage.restoration import inpaint_biharmonic
+    if np.count_nonzero(unseen) > MAX_FILLED_DIRECTLY and all(m % 2 == 0 for m in unseen.shape):
+        coarse, coarse_unseen = _halve(image, unseen)
+        return np.where(unseen[..., None], _double(fill_unseen(coarse, coarse_unseen)), image)
+    from scipy.sparse.linalg import splu
 
-    n = image.shape[0]
-    # Tiled 3 x 3, so that a hole at an edge is filled from across it too.
-    tiled = inpaint_biharmonic(np.tile(image, (3, 3, 1)), np.tile(unseen, (3, 3)), channel_axis=-1)
-    return np.clip(tiled[n : 2 * n, n : 2 * n], 0.0, 1.0)
+    laplacian = _periodic_laplacian(*unseen.shape)
+    biharmonic = (laplacian @ laplacian).tocsr()
+    holes, known = np.flatnonzero(unseen), np.flatnonzero(~unseen)
+    rows = biharmonic[holes]
+    flat = image.reshape(-1, image.shape[-1]).astype(np.float64)
+    filled = flat.copy()
+    filled[holes] = splu(rows[:, holes].tocsc()).solve(-(rows[:, known] @ flat[known]))
+    return np.clip(filled.reshape(image.shape), 0.0, 1.0)
+
+
+def _periodic_laplacian(rows: int, cols: int) -> sparse.csr_matrix:
+    """The 5-point Laplacian of a rows x cols grid that wraps around."""
+
+    def ring(m: int) -> sparse.csr_matrix:
+        step = sparse.diags([np.ones(m - 1), np.ones(m - 1)], [-1, 1], shape=(m, m), format="csr")
+        wrap = sparse.csr_matrix((np.ones(2), ([0, m - 1], [m - 1, 0])), shape=(m, m))
+        return step + wrap - 2.0 * sparse.identity(m, format="csr")
+
+    return (sparse.kron(ring(rows), sparse.identity(cols)) + sparse.kron(sparse.identity(rows), ring(cols))).tocsr()
+
+
+def _halve(image: np.ndarray, unseen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """2 x 2 blocks: the mean of their seen texels, unseen where none is."""
+    r, c = unseen.shape
+    seen = (~unseen).astype(float).reshape(r // 2, 2, c // 2, 2)
+    total = (image.reshape(r // 2, 2, c // 2, 2, -1) * seen[..., None]).sum(axis=(1, 3))
+    count = seen.sum(axis=(1, 3))
+    return total / np.maximum(count, 1.0)[..., None], count == 0
+
+
+def _double(image: np.ndarray) -> np.ndarray:
+    """Twice the resolution, bilinear and periodic (texel centres kept)."""
+    out = image
+    for axis in (0, 1):
+        before, after = np.roll(out, 1, axis=axis), np.roll(out, -1, axis=axis)
+        even, odd = 0.75 * out + 0.25 * before, 0.75 * out + 0.25 * after
+        out = np.stack([even, odd], axis=axis + 1).reshape(*out.shape[:axis], -1, *out.shape[axis + 1 :])
+    return out
 
 
 def make_tileable(image: np.ndarray) -> np.ndarray:

@@ -146,3 +146,91 @@ def test_tileable_map_has_no_seam():
     assert np.abs(image[:, 0] - image[:, -1]).max() > 0.45  # the ramp's own seam
     assert seam <= 1.01 * inside, (seam, inside)
     assert np.allclose(tiled[n // 2, n // 2], image[n // 2, n // 2], atol=0.02)  # the centre is the map's own
+
+
+def _box_problem(n: int, noise: float, share: float, spread: float, seed: int = 0):
+    """Photos of an n x n map, one pixel per texel, each pixel's footprint
+    ``share +- spread`` of a texel and the rest of its neighbour along u (near
+    0.5 the texel-scale alternation is all but unseen); two photos from one
+    view, under lights of other strength: ``(photos, truth)``."""
+    import scipy.sparse as sparse
+
+    from omats_fit._texels import PhotoRows
+
+    rng = np.random.default_rng(seed)
+    truth = 0.3 + 0.2 * rng.random((n * n, 3))
+    rows, cols, vals = [], [], []
+    for t in range(n * n):
+        r, c = divmod(t, n)
+        own = share + spread * (2 * rng.random() - 1)
+        rows += [t, t]
+        cols += [t, r * n + (c + 1) % n]
+        vals += [own, 1.0 - own]
+    W = sparse.csr_matrix((vals, (rows, cols)), shape=(n * n, n * n))
+    photos = []
+    for gain in (1.0, 0.7):
+        A = np.full((n * n, 3), gain)
+        B = np.full((n * n, 3), 0.01)
+        I = B + A * (W @ truth) + noise * rng.standard_normal((n * n, 3))
+        photos.append(PhotoRows(W, A, B, I, np.ones((n * n, 3), bool), 1.0 / noise**2))
+    return photos, truth
+
+
+def test_texel_solve_is_the_least_squares_map():
+    """Photos that share a view are summed before the normal equations:
+    the map is still the weighted least squares of all their pixels."""
+    from omats_fit._texels import solve_texels
+
+    photos, truth = _box_problem(6, 1e-3, 0.85, 0.1)
+    solution = solve_texels(photos, 6, np.array([0.4, 0.4, 0.4]))
+    W = photos[0].W.toarray()
+    for c in range(3):
+        design = np.vstack([p.A[:, c, None] * W for p in photos])
+        y = np.concatenate([p.I[:, c] - p.B[:, c] for p in photos])
+        exact = np.linalg.lstsq(design, y, rcond=None)[0]
+        assert np.abs(solution.colour[:, c] - exact).max() < 1e-3, np.abs(solution.colour[:, c] - exact).max()
+
+
+def test_texel_solve_damps_what_footprints_barely_see():
+    """Footprints straddling two texels nearly equally leave the texel-scale
+    alternation nearly unseen: the ridge (1e-3) damps the noise it would
+    amplify (the map's error 4.8 times the pixels' noise; 19 with a ridge of 1e-6)."""
+    from omats_fit import _texels
+
+    noise = 0.01
+    photos, truth = _box_problem(16, noise, 0.5, 0.05)
+    error = _texels.solve_texels(photos, 16, np.full(3, 0.4)).colour - truth
+    rms = float(np.sqrt(np.mean(error**2)))
+    assert rms < 8.0 * noise, rms / noise
+
+
+def test_fill_continues_a_smooth_map_across_its_wrap(monkeypatch):
+    """The unseen texels, a disc and a band across the map's edge (it
+    repeats), are filled from the seen ones, directly and at half resolution."""
+    from omats_fit import _texels
+
+    n = 64
+    u, v = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
+    image = 0.5 + 0.4 * np.stack([np.sin(2 * np.pi * u), np.cos(2 * np.pi * v), np.sin(2 * np.pi * (u + v))], axis=-1)
+    holes = ((u - 0.5) ** 2 + (v - 0.5) ** 2 < 0.04) | (u > 0.93) | (u < 0.03)
+    direct = _texels.fill_unseen(image, holes)
+    assert np.array_equal(direct[~holes], image[~holes])
+    assert np.abs(direct - image)[holes].max() < 0.03  # measured 0.017
+    monkeypatch.setattr(_texels, "MAX_FILLED_DIRECTLY", 100)
+    coarse = _texels.fill_unseen(image, holes)
+    assert np.array_equal(coarse[~holes], image[~holes])
+    assert np.abs(coarse - image)[holes].max() < 0.12  # measured 0.089
+
+
+def test_alternations_stop_when_the_refit_moves_nothing():
+    from types import SimpleNamespace
+
+    from omats_fit._maps import moved
+
+    before = SimpleNamespace(values={"base_color": [0.6, 0.5, 0.4], "roughness": 0.45}, uncertainty={})
+    after = lambda values, sigma: SimpleNamespace(values=values, uncertainty=sigma)  # noqa: E731
+    assert not moved(before, after({"base_color": [0.6, 0.5, 0.4], "roughness": 0.4504}, {"roughness": 1e-4}))  # < 0.1 x 0.03
+    assert moved(before, after({"base_color": [0.6, 0.5, 0.4], "roughness": 0.46}, {"roughness": 1e-3}))
+    assert not moved(before, after({"base_color": [0.6, 0.5, 0.4], "roughness": 0.46}, {"roughness": 0.02}))
+    assert moved(before, after({"base_color": [0.6, 0.5, 0.43], "roughness": 0.45}, {"base_color": [0.001] * 3}))
+    assert moved(before, after({"base_color": [0.6, 0.5, 0.4], "roughness": 0.45, "clearcoat": 0.1}, {}))
