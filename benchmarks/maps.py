@@ -1,16 +1,23 @@
-"""Base colour maps of flat swatches: round trips through ``omats-fit render``
-(the path tracer) and ``omats-fit --maps base_color``.
+"""Maps of flat swatches: round trips through ``omats-fit render`` (the path
+tracer) and ``omats-fit --maps base_color[,roughness]``.
 
 ``python -m benchmarks.maps`` writes ``benchmarks/results_maps.md`` and
 ``benchmarks/plots/maps_oak.png`` (photo | fitted render | map | uncertainty).
-Per case: the map's PSNR (linear, on texels seen unclipped), the uniform
-parameters' errors, and the command's time (wall; start-up included) with the
-report's map time (``maps.time_s``: after the uniform fit, its refits included).
+Per case: the maps' PSNR (linear base colour, perceptual roughness, on texels
+seen unclipped), the uniform parameters' errors, the verdict, and the
+command's time (wall; start-up included) with the report's map time
+(``maps.time_s``, ``maps.cpu_s``: after the uniform fit, its refits included).
+
+``python -m benchmarks.maps --speed --against REV`` fits the 512 px case with
+this checkout and with revision REV on the same photos (its speed section).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -24,7 +31,6 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "examples" / "oak_swatch"))
 from make_swatch import CAPTURE, LIGHTS, oak  # noqa: E402
 
-#: name, texture, photo px, map px, photo type, extra truth keys
 def _fabric(n):
     u, v = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
     weave = (np.sin(2 * np.pi * 16 * u) * np.sin(2 * np.pi * 16 * v) > 0).astype(float)
@@ -36,13 +42,18 @@ def _laminate(n):
     return np.clip(0.55 + 0.25 * np.sin(2 * np.pi * (2 * u + 0.2 * np.sin(2 * np.pi * 3 * v)))[..., None] * [1, 0.9, 0.8], 0, 1)
 
 
+#: name, texture, photo px, map px, photo type, truth keys, maps fitted
 CASES = [
-    ("wood, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}),
-    ("wood, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}),
-    ("woven fabric with sheen, EXR", _fabric, 192, 128, "exr", {"roughness": 0.8, "sheen": 0.6, "sheen_roughness": 0.5}),
-    ("laminate with a roughness pattern, PNG", _laminate, 192, 128, "png", {"roughness": 0.3, "roughness_map": True}),
-    ("wood, 512 px photos, EXR (speed)", lambda n: oak(n), 512, 512, "exr", {"roughness": 0.45}),
+    ("wood, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color"),
+    ("wood, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color"),
+    ("woven fabric with sheen, EXR", _fabric, 192, 128, "exr", {"roughness": 0.8, "sheen": 0.6, "sheen_roughness": 0.5}, "base_color"),
+    ("laminate with a roughness pattern, PNG", _laminate, 192, 128, "png", {"roughness": 0.3, "roughness_map": True},
+     "base_color,roughness"),
+    ("laminate with a roughness pattern, EXR", _laminate, 192, 128, "exr", {"roughness": 0.3, "roughness_map": True},
+     "base_color,roughness"),
+    ("wood, 512 px photos, EXR (speed)", lambda n: oak(n), 512, 512, "exr", {"roughness": 0.45}, "base_color"),
 ]
+SPEED_CASE = CASES[5]
 
 
 def _truth(folder: Path, texture: np.ndarray, keys: dict) -> None:
@@ -59,44 +70,80 @@ def _truth(folder: Path, texture: np.ndarray, keys: dict) -> None:
     if "sheen" in keys:
         lines += [f"sheen {keys['sheen']}", f"sheen_roughness {keys['sheen_roughness']}"]
     if keys.get("roughness_map"):
-        n = texture.shape[0]
-        u, _ = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
-        Image.fromarray(np.round(255 * (0.25 + 0.3 * (np.sin(2 * np.pi * 4 * u) > 0))).astype(np.uint8), "L").save(folder / "truth_rough.png")
+        Image.fromarray(np.round(255 * _laminate_roughness(texture.shape[0])).astype(np.uint8), "L").save(folder / "truth_rough.png")
         lines.append("roughness image png truth_rough")
     lines += [mapping.method, f"offset {t.offset[0]} {t.offset[1]} 0", f"scale {t.scale[0]} {t.scale[1]} 0"]
     (folder / "truth.mat").write_text("\n".join(lines) + "\n")
 
 
-def run_case(name, make, photo_px, map_px, suffix, keys, work: Path) -> dict:
-    from omats_fit._color import srgb_to_linear
+def _laminate_roughness(n: int) -> np.ndarray:
+    """Perceptual roughness: stripes of 0.25 and 0.55 along u (four periods)."""
+    u, _ = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
+    return 0.25 + 0.3 * (np.sin(2 * np.pi * 4 * u) > 0)
 
-    folder = work / "photos"
+
+def make_photos(case, folder: Path) -> None:
+    """The case's capture.toml, truth.mat and path-traced photos in ``folder``."""
+    name, make, photo_px, map_px, suffix, keys, _ = case
     folder.mkdir(parents=True)
     photos = "".join(f'\n[[photo]]\nfile = "light_{i}.{suffix}"\n[[photo.light]]\ntype = "point"\nposition = {list(p)}\n'
                      "intensity = [0.4, 0.4, 0.4]\n" for i, p in enumerate(LIGHTS))
     (folder / "capture.toml").write_text(CAPTURE.format(photo=photo_px, photos=photos).replace("[0.0, -0.06, 0.34]", "[0.0, -0.02, 0.3]"))
-    texture = make(map_px)
-    _truth(folder, texture, keys)
-    cli = [sys.executable, "-m", "omats_fit"]
-    subprocess.run([*cli, "render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--spp", "64"],
+    _truth(folder, make(map_px), keys)
+    subprocess.run([*CLI, "render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--spp", "64"],
                    check=True, capture_output=True)
-    out = work / "fit"
-    out.mkdir()
+
+
+CLI = [sys.executable, "-m", "omats_fit"]
+
+
+def fit(folder: Path, out: Path, maps: str, map_px: int, code: Path | None = None) -> tuple[dict, float, float, int]:
+    """``omats-fit FOLDER --maps MAPS`` (with ``code`` on PYTHONPATH: another
+    revision's omats_fit): ``(report, wall s, CPU s of the command, exit)``."""
+    out.mkdir(parents=True)
+    env = dict(os.environ, PYTHONPATH=str(code or HERE.parent))
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
-    run = subprocess.run([*cli, str(folder), "--out", str(out / "swatch.mat"), "--report", str(out / "swatch.json"), "--maps",
-                          "base_color", "--map-size", str(map_px), "--quiet"], capture_output=True, text=True)
+    run = subprocess.run([*CLI, str(folder), "--out", str(out / "swatch.mat"), "--report", str(out / "swatch.json"), "--maps",
+                          maps, "--map-size", str(map_px), "--quiet"], capture_output=True, text=True, env=env,
+                         cwd=str(code or HERE.parent))  # python -m puts the working folder before PYTHONPATH
     wall = time.perf_counter() - started
-    report = json.loads((out / "swatch.json").read_text())
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if not (out / "swatch.json").exists():
+        raise RuntimeError(f"omats-fit failed ({run.returncode}): {run.stderr[-2000:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return json.loads((out / "swatch.json").read_text()), wall, cpu, run.returncode
+
+
+def _psnr(error: np.ndarray) -> float:
+    return float(10 * np.log10(1.0 / np.mean(error**2)))
+
+
+def run_case(case, work: Path) -> dict:
+    from omats_fit._color import srgb_to_linear
+
+    name, make, photo_px, map_px, suffix, keys, maps = case
+    folder, out = work / "photos", work / "fit"
+    make_photos(case, folder)
+    report, wall, cpu, status = fit(folder, out, maps, map_px)
     entry = report["maps"]["base_color"]
     seen = np.asarray(Image.open(out / "swatch_coverage.png")) == 255
-    row = {"case": name, "exit": run.returncode, "written": entry["written"], "wall_s": wall, "maps_s": report["maps"]["time_s"],
-           "fit_s": report["time_s"], "roughness": report["material"].get("roughness"), "roughness_truth": keys["roughness"],
+    verdict = report["verdict"]
+    row = {"case": name, "exit": status, "written": entry["written"], "wall_s": wall, "cpu_s": cpu,
+           "maps_s": report["maps"]["time_s"], "maps_cpu_s": report["maps"].get("cpu_s"), "fit_s": report["time_s"],
+           "roughness": report["material"].get("roughness"), "roughness_truth": keys["roughness"],
            "sheen": report["material"].get("sheen"), "sigma_median": entry["sigma"]["median"], "sigma_p95": entry["sigma"]["p95"],
-           "seen": float(seen.mean()), "verdict": report["verdict"]["status"]}
+           "seen": float(seen.mean()), "verdict": verdict["status"], "map_verdicts": verdict.get("maps", {})}
     if entry["written"]:
         fitted = srgb_to_linear(np.asarray(Image.open(out / "swatch_base_color.png"), float) / 255)
-        error = (fitted - srgb_to_linear(texture))[seen]
-        row["psnr_db"] = float(10 * np.log10(1.0 / np.mean(error**2)))
+        row["psnr_db"] = _psnr((fitted - srgb_to_linear(make(map_px)))[seen])
+    rough = report["maps"].get("roughness")
+    if rough:
+        row["roughness_map"] = rough
+        if rough.get("written"):
+            fitted = np.asarray(Image.open(out / "swatch_roughness.png"), float) / 255
+            truth = np.asarray(Image.open(folder / "truth_rough.png"), float) / 255 if keys.get("roughness_map") else keys["roughness"]
+            row["roughness_psnr_db"] = _psnr((fitted - truth)[seen])
     row["files"] = (folder, out)
     return row
 
@@ -124,28 +171,98 @@ def picture(row: dict, path: Path) -> None:
     sheet.save(path)
 
 
-def main() -> None:
+def _table(rows: list[dict]) -> list[str]:
+    lines = ["| case | maps | map PSNR dB | roughness map PSNR dB | roughness (truth) | sheen | sigma median / p95 (sRGB) | seen "
+             "| verdict (maps) | maps s (CPU) | wall s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        psnr = f"{r['psnr_db']:.1f}" if "psnr_db" in r else "not written"
+        rough = r.get("roughness_map")
+        rpsnr = "-" if not rough else f"{r['roughness_psnr_db']:.1f}" if "roughness_psnr_db" in r else "not written"
+        sheen = "-" if r["sheen"] is None else f"{r['sheen']:.2f}"
+        maps = ", ".join(f"{k} {v['status']}" for k, v in r["map_verdicts"].items()) or "-"
+        cpu = "" if r.get("maps_cpu_s") is None else f" ({r['maps_cpu_s']:.1f})"
+        lines.append(f"| {r['case']} | {'+'.join(k for k in ('base_color', 'roughness') if k == 'base_color' or rough)} | {psnr} | "
+                     f"{rpsnr} | {r['roughness']:.3f} ({r['roughness_truth']}) | {sheen} | {r['sigma_median']:.4f} / "
+                     f"{r['sigma_p95']:.4f} | {r['seen']:.3f} | {r['verdict']} ({maps}) | {r['maps_s']:.1f}{cpu} | {r['wall_s']:.1f} |")
+    return lines
+
+
+def speed(against: str, repeats: int) -> list[str]:
+    """The 512 px case fitted by this checkout and by revision ``against``
+    (``git archive`` into a temporary folder, on PYTHONPATH), alternately, on
+    the same photos: markdown lines."""
+    from omats_fit._color import srgb_to_linear
+
+    name, make, photo_px, map_px, suffix, keys, maps = SPEED_CASE
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, case in enumerate(CASES):
-            row = run_case(*case, Path(tmp) / str(i))
-            print(row, flush=True)
+        tmp = Path(tmp)
+        old = tmp / "old"
+        old.mkdir()
+        archive = subprocess.run(["git", "-C", str(HERE.parent), "archive", against], check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(old)], input=archive, check=True)
+        make_photos(SPEED_CASE, tmp / "photos")
+        truth = srgb_to_linear(make(map_px))
+        for i in range(repeats):
+            for label, code in ((against, old), ("this checkout", None)):
+                out = tmp / f"fit_{i}_{'old' if code else 'new'}"
+                report, wall, cpu, _ = fit(tmp / "photos", out, maps, map_px, code)
+                seen = np.asarray(Image.open(out / "swatch_coverage.png")) == 255
+                fitted = srgb_to_linear(np.asarray(Image.open(out / "swatch_base_color.png"), float) / 255)
+                row = (label, report["maps"]["time_s"], report["maps"].get("cpu_s"), wall, cpu, _psnr((fitted - truth)[seen]),
+                       os.getloadavg()[0])
+                print(row, flush=True)
+                rows.append(row)
+    lines = [f"`python -m benchmarks.maps --speed --against {against}`: {name}, {map_px} x {map_px} map; the map stage's wall "
+             "time (report `maps.time_s`) and CPU time (`maps.cpu_s`, core-seconds; `-` where that revision did not report "
+             "it), the command's wall and CPU time (start-up and uniform fit included), the map's PSNR on texels seen "
+             "unclipped, and the machine's 1-minute load average after the run (2 cores, shared).", "",
+             "| code | maps s | maps CPU s | command wall s | command CPU s | PSNR dB | load |", "|---|---|---|---|---|---|---|"]
+    for label, maps_s, maps_cpu, wall, cpu, psnr, load in rows:
+        lines.append(f"| {label} | {maps_s:.1f} | {'-' if maps_cpu is None else f'{maps_cpu:.1f}'} | {wall:.1f} | {cpu:.1f} | "
+                     f"{psnr:.1f} | {load:.1f} |")
+    return lines
+
+
+SPEED_MARK = "## Speed"
+
+
+def _write(results: list[str] | None = None, speed_lines: list[str] | None = None) -> None:
+    """results_maps.md: the cases' section and the speed section, each kept when not rerun."""
+    path = HERE / "results_maps.md"
+    text = path.read_text() if path.exists() else ""
+    cases, _, rest = text.partition(SPEED_MARK)
+    cases = "\n".join(results) + "\n\n" if results else cases
+    rest = "\n".join(["", ""] + speed_lines) + "\n" if speed_lines else rest
+    path.write_text(cases.rstrip("\n") + "\n\n" + SPEED_MARK + rest)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--speed", action="store_true", help="only the 512 px case, this checkout against --against")
+    parser.add_argument("--against", default="30bfbed", help="the revision to compare with (default: the first slice of maps)")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--cases", help="comma-separated indices into CASES (default: all)")
+    args = parser.parse_args()
+    if args.speed:
+        _write(speed_lines=speed(args.against, args.repeats))
+        return
+    rows = []
+    chosen = [int(i) for i in args.cases.split(",")] if args.cases else range(len(CASES))
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in chosen:
+            row = run_case(CASES[i], Path(tmp) / str(i))
+            print({k: v for k, v in row.items() if k != "files"}, flush=True)
             if i == 0:
                 picture(row, HERE / "plots" / "maps_oak.png")
             rows.append(row)
-    lines = ["# Base colour maps of flat swatches", "", "`python -m benchmarks.maps` (2 cores, shared machine). Photos path-traced "
-             "(`omats-fit render`, 64 spp) from a truth `.mat` whose base colour map has the fitted map's size; four photos, "
-             "one point light each (examples/oak_swatch's rig); fitted with `--maps base_color --map-size N`. PSNR: linear, "
-             "texels seen unclipped. `maps s`: the map stage (after the uniform fit; its two refits included); `wall s`: the "
-             "whole command, start-up included.", "",
-             "| case | map PSNR dB | roughness (truth) | sheen | sigma median / p95 (sRGB) | seen | verdict | maps s | wall s |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        psnr = f"{r['psnr_db']:.1f}" if "psnr_db" in r else "not written"
-        sheen = "-" if r["sheen"] is None else f"{r['sheen']:.2f}"
-        lines.append(f"| {r['case']} | {psnr} | {r['roughness']:.3f} ({r['roughness_truth']}) | {sheen} | "
-                     f"{r['sigma_median']:.4f} / {r['sigma_p95']:.4f} | {r['seen']:.3f} | {r['verdict']} | {r['maps_s']:.1f} | {r['wall_s']:.1f} |")
-    (HERE / "results_maps.md").write_text("\n".join(lines) + "\n")
+    _write(results=[
+        "# Maps of flat swatches", "", "`python -m benchmarks.maps` (2 cores, shared machine). Photos path-traced "
+        "(`omats-fit render`, 64 spp) from a truth `.mat` whose maps have the fitted maps' size; four photos, one point "
+        "light each (examples/oak_swatch's rig); fitted with `--maps MAPS --map-size N`. PSNR: linear base colour, "
+        "perceptual roughness, on texels seen unclipped. `maps s`: the map stage's wall time (after the uniform fit, its "
+        "refits included), in brackets its CPU time (core-seconds: the machine is shared, so wall time counts waits); "
+        "`wall s`: the whole command, start-up included.", "", *_table(rows)])
 
 
 if __name__ == "__main__":
