@@ -33,7 +33,7 @@ from ._material import TextureMap
 # the command line can check --maps without them.)
 
 #: Maps ``--maps`` can fit.
-MAP_NAMES = ("base_color",)
+MAP_NAMES = ("base_color", "roughness")
 #: At most this many rounds of (refit the uniform parameters with the map
 #: held, solve the map again); a refit that moves no parameter by more than its
 #: standard error ends them.
@@ -44,8 +44,11 @@ MAX_MAP_SIZE = 2048
 #: A map is written only if its texels vary by more than this many of their
 #: standard errors (RMS over seen texels): else it is noise about the uniform value.
 NOISE_SIGMAS = 2.0
-#: The sigma picture's full scale, in sRGB-encoded base colour.
-SIGMA_FULL_SCALE = 0.05
+#: The sigma pictures' full scale: sRGB-encoded base colour, perceptual roughness.
+SIGMA_FULL_SCALE = {"base_color": 0.05, "roughness": 0.15}
+#: Rounds of (roughness map with the base colour map held, base colour map at
+#: each pixel's roughness).
+ROUGHNESS_ROUNDS = 2
 
 
 @dataclass(frozen=True)
@@ -126,10 +129,81 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
             break  # the map solved at the previous values is the map at these, within their uncertainty
         solution, photos = full_rows.solve(result, (solution, photos))
     result = fit_rows.with_map(result, targets, solution.colour)
+    rough = None
+    if "roughness" in map_options.maps:
+        solution, photos, rough = _fit_roughness(full_rows, result, solution, photos)
     maps = _finish(result, solution, photos, mapping, n, dataclasses.replace(map_options, alternations=rounds), name,
                    time.perf_counter() - started)
+    if rough is not None:
+        _add_roughness(maps, rough, mapping, n, map_options, name)
+    maps.result = dataclasses.replace(maps.result, verdict=with_map_verdicts(maps.result.verdict, maps.report))
     maps.report["cpu_s"] = time.process_time() - started_cpu  # core-seconds: on a shared machine, time_s counts waits
     return maps
+
+
+def _fit_roughness(rows: "_Rows", result, solution, photos):
+    """The roughness map with the base colour map held, then the base colour
+    map at each pixel's roughness, :data:`ROUGHNESS_ROUNDS` times:
+    ``(TexelSolution, PhotoRows, RoughnessSolution)``."""
+    from ._texels import search_roughness, solve_roughness, solve_texels
+
+    table = rows.roughness_rows(result, photos)
+    uniform = float(_linear(result.material)["roughness"])
+    prior = np.asarray(_linear(result.material)["base_color"])
+    start = search_roughness(table, uniform)
+    for _ in range(ROUGHNESS_ROUNDS):
+        for t, p in zip(table, photos):
+            t.weight = p.weight
+        rough = solve_roughness(table, solution.colour, uniform, start)
+        start = rough.roughness
+        photos = [dataclasses.replace(p, A=A.astype(np.float64), B=B.astype(np.float64))
+                  for p, t in zip(photos, table) for A, B, _, _ in [t.at(t.W @ rough.roughness)]]
+        rows._weigh_by_residual(photos, solution.colour)
+        solution = solve_texels(photos, rows.n, prior, solution.colour)
+    return solution, photos, rough
+
+
+def _add_roughness(maps: MapResult, rough, mapping, n: int, map_options: MapOptions, name: str) -> None:
+    """The roughness map's image, sigma picture, report entry and key."""
+    from ._texels import ROUGHNESS_PRIOR_SD, fill_unseen, make_tileable
+
+    seen = maps.seen
+    values = rough.roughness.reshape(n, n)
+    # The posterior's standard deviation: the prior's where no highlight shows a texel.
+    sigma = np.sqrt(1.0 / (rough.information + 1.0 / ROUGHNESS_PRIOR_SD**2)).reshape(n, n)
+    uniform = float(maps.result.values.get("roughness", np.mean(values)))
+    variation = _variation_in_sigmas(values[..., None], sigma[..., None], seen, uniform)
+    written = bool(seen.any()) and variation > NOISE_SIGMAS
+    from ._verdict import PRECISION
+
+    fixed = seen & (2 * sigma <= PRECISION["roughness"])
+    image = fill_unseen(values[..., None], ~seen)[..., 0]
+    if map_options.tileable:
+        image = make_tileable(image[..., None])[..., 0]
+    codes = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255).astype(np.uint8)  # noqa: E731
+    if written:
+        maps.images["_roughness"] = codes(image)
+        maps.material = maps.material.replace(roughness_map=TextureMap(("png",), (f"{name}_roughness",)), mapping=mapping.mapping,
+                                              transform=mapping.transform)
+    else:
+        maps.report["notes"].append(f"the roughness map is not written: its texels vary by {variation:.2f} of their standard "
+                                    f"errors (RMS), at most {NOISE_SIGMAS:g}; the uniform value is written")
+    maps.pictures["_roughness_sigma"] = codes(sigma / SIGMA_FULL_SCALE["roughness"])
+    s = sigma[seen]
+    maps.report["roughness"] = {
+        "written": written,
+        "file": f"{name}_roughness.png" if written else None,
+        "size": [n, n],
+        "encoding": "perceptual roughness, 8-bit grayscale",
+        "sigma": {"median": float(np.median(s)) if s.size else None, "p95": float(np.percentile(s, 95)) if s.size else None,
+                  "units": "perceptual roughness; the prior's where no highlight shows a texel",
+                  "prior": ROUGHNESS_PRIOR_SD, "picture_full_scale": SIGMA_FULL_SCALE["roughness"]},
+        "fixed": float(fixed.sum() / max(seen.sum(), 1)),
+        "variation_sigmas": variation,
+        "coverage": maps.report["base_color"]["coverage"],
+        "cg_iterations": rough.iterations,
+    }
+    maps.report["roughness_rounds"] = ROUGHNESS_ROUNDS
 
 
 def moved(before, after) -> bool:
@@ -147,6 +221,51 @@ def moved(before, after) -> bool:
         if np.any(~(change <= np.maximum(sigma, 0.1 * PRECISION.get(name, 0.0)))):
             return True
     return False
+
+
+#: What photo would fix a map the photos leave open.
+MAP_ADVICE = {
+    "base_color": "add photos under other lights or from closer, so that every texel is seen in several unclipped pixels",
+    "roughness": "add photos under lights whose mirror reflections fall across the rest of the swatch (a texel's "
+                 "roughness shows only in a highlight that covers it)",
+}
+
+
+def map_verdict(name: str, entry: dict) -> dict:
+    """A map's verdict: ``constrained`` when the photos fix its median seen
+    texel to the accuracy omats-fit states for the parameter
+    (``_verdict.PRECISION``: its 2-sigma interval within it), else
+    ``underdetermined`` with what photo would fix it; ``filled``, the
+    fraction of texels no photo sees (inpainted)."""
+    from ._verdict import PRECISION
+
+    median = entry["sigma"]["median"]
+    fixed = median is not None and 2 * median <= PRECISION[name]
+    out = {"status": "constrained" if fixed else "underdetermined", "sigma_median": median,
+           "filled": entry["coverage"]["filled"], "written": entry["written"]}
+    if "fixed" in entry:
+        out["fixed"] = entry["fixed"]
+    if not fixed:
+        out["fix"] = MAP_ADVICE[name]
+    return out
+
+
+def with_map_verdicts(verdict: dict, report: dict) -> dict:
+    """The fit's verdict with a ``maps`` entry per map (:func:`map_verdict`):
+    a map the photos leave open makes an ``ok`` fit ``underdetermined``,
+    named in ``undetermined`` as ``NAME_map``."""
+    verdict = dict(verdict, maps={}, undetermined=dict(verdict.get("undetermined", {})), notes=list(verdict.get("notes", [])))
+    for name in MAP_NAMES:
+        if name in report:
+            entry = verdict["maps"][name] = map_verdict(name, report[name])
+            if entry["status"] == "underdetermined":
+                verdict["undetermined"][f"{name}_map"] = entry["fix"]
+            if entry["filled"] > 0:
+                verdict["notes"].append(f"{entry['filled']:.1%} of the {name} map's texels are seen by no usable pixel: filled "
+                                        "from their neighbours (the report's coverage picture)")
+    if verdict.get("status") == "ok" and verdict["undetermined"]:
+        verdict["status"] = "underdetermined"
+    return verdict
 
 
 def default_size(targets) -> int:
@@ -177,15 +296,38 @@ class _Rows:
 
     def affine(self, result) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Per photo, ``(A, B)`` (pixels, 3) at the uniform fit's values, its gain included."""
+        values = _linear(result.material)
+        zero, slope = self._renderer(values).render_pixels_affine_at([values], "base_color")
+        gains = self._gains(result)
+        return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
+
+    def _renderer(self, values: dict):
         from ._fit import make_renderer
 
-        values = _linear(result.material)
         key = tuple(sorted(values))  # a refit may add or drop a lobe: the BSDF has other parameters
         if key not in self.renderers:
             self.renderers[key] = make_renderer("deferred", self.sample, self.targets, values)
-        zero, slope = self.renderers[key].render_pixels_affine_at([values], "base_color")
-        gains = [(result.gain or 1.0) if t.fit_gain else 1.0 for t in self.targets]
-        return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
+        return self.renderers[key]
+
+    def _gains(self, result) -> list[float]:
+        return [(result.gain or 1.0) if t.fit_gain else 1.0 for t in self.targets]
+
+    def roughness_rows(self, result, photos) -> list:
+        """Per photo, its :class:`._texels.RoughnessRows`: ``A`` and ``B`` at
+        each roughness of the grid (the other parameters the uniform fit's),
+        three grid values at a time (float64 renders of every pixel)."""
+        from ._texels import ROUGHNESS_GRID, RoughnessRows
+
+        values = _linear(result.material)
+        zeros, slopes = [[] for _ in photos], [[] for _ in photos]
+        for i in range(0, len(ROUGHNESS_GRID), 3):
+            points = [{**values, "roughness": r} for r in ROUGHNESS_GRID[i : i + 3]]
+            zero, slope = self._renderer(values).render_pixels_affine_at(points, "base_color")
+            for k, g in enumerate(self._gains(result)):
+                zeros[k].append((g * zero[k]).astype(np.float32))
+                slopes[k].append((g * slope[k]).astype(np.float32))
+        return [RoughnessRows(p.W, np.concatenate(a), np.concatenate(b), p.I, p.usable, p.weight)
+                for p, a, b in zip(photos, slopes, zeros)]
 
     def solve(self, result, previous=None):
         """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``.
@@ -295,7 +437,7 @@ def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, 
                 "median": float(np.median(sigma_seen)) if sigma_seen.size else None,
                 "p95": float(np.percentile(sigma_seen, 95)) if sigma_seen.size else None,
                 "units": "sRGB-encoded base colour, the largest channel's standard error per texel",
-                "picture_full_scale": SIGMA_FULL_SCALE,
+                "picture_full_scale": SIGMA_FULL_SCALE["base_color"],
                 "noise_gain": gain,
             },
             "variation_sigmas": variation,
@@ -313,7 +455,7 @@ def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, 
     return MapResult(
         material=material, result=result, report=report,
         images={"_base_color": codes(linear_to_srgb(image))} if written else {},
-        pictures={"_base_color_sigma": codes(np.max(srgb_sigma, axis=2) / SIGMA_FULL_SCALE), "_coverage": coverage},
+        pictures={"_base_color_sigma": codes(np.max(srgb_sigma, axis=2) / SIGMA_FULL_SCALE["base_color"]), "_coverage": coverage},
         colour=colour, sigma=sigma, seen=seen,
     )
 

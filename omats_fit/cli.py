@@ -109,6 +109,8 @@ def _map_names(text: str) -> tuple[str, ...]:
     unknown = [n for n in names if n not in MAP_NAMES]
     if not names or unknown:
         raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: maps that can be fitted: {', '.join(MAP_NAMES)}")
+    if "roughness" in names and "base_color" not in names:
+        raise argparse.ArgumentTypeError("a roughness map is fitted with the base colour map held: --maps base_color,roughness")
     return names
 
 
@@ -886,7 +888,7 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     fit.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="also write the fitted material on a sphere as glTF 2.0")
-    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps of a flat swatch (base_color), written beside --out")
+    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps of a flat swatch (base_color, or base_color,roughness), written beside --out")
     fit.add_argument("--map-size", type=_map_size, metavar="PX", help="texels per map side (default: what the photos resolve, at most 2048)")
     fit.add_argument("--tileable", action="store_true", help="make the maps repeat without seams (--maps)")
 
