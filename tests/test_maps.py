@@ -234,3 +234,46 @@ def test_alternations_stop_when_the_refit_moves_nothing():
     assert not moved(before, after({"base_color": [0.6, 0.5, 0.4], "roughness": 0.46}, {"roughness": 0.02}))
     assert moved(before, after({"base_color": [0.6, 0.5, 0.43], "roughness": 0.45}, {"base_color": [0.001] * 3}))
     assert moved(before, after({"base_color": [0.6, 0.5, 0.4], "roughness": 0.45, "clearcoat": 0.1}, {}))
+
+
+def test_an_open_map_makes_the_verdict_underdetermined():
+    from omats_fit._maps import with_map_verdicts
+
+    def entry(sigma, filled=0.0):
+        return {"written": True, "sigma": {"median": sigma}, "coverage": {"filled": filled}}
+
+    ok = {"status": "ok", "undetermined": {}, "notes": []}
+    verdict = with_map_verdicts(ok, {"base_color": entry(0.004, 0.15), "roughness": entry(0.05)})
+    assert verdict["status"] == "underdetermined" and ok["status"] == "ok"
+    assert verdict["maps"]["base_color"]["status"] == "constrained" and verdict["maps"]["base_color"]["filled"] == 0.15
+    assert verdict["maps"]["roughness"]["status"] == "underdetermined"
+    assert "mirror reflections" in verdict["undetermined"]["roughness_map"]
+    assert any("15.0% of the base_color map" in note for note in verdict["notes"])
+    assert with_map_verdicts(ok, {"base_color": entry(0.004)})["status"] == "ok"
+    assert with_map_verdicts({**ok, "status": "poor_fit"}, {"roughness": entry(0.05)})["status"] == "poor_fit"
+
+
+def test_a_roughness_map_from_one_light_is_underdetermined(tmp_path):
+    """One photo under one light: its highlight covers a few texels, so the
+    roughness map is written but the verdict says the photos leave it open."""
+    texture = np.full((MAP, MAP, 3), [0.6, 0.45, 0.3])
+    texture[:, : MAP // 2] *= 0.6
+    folder = _swatch(tmp_path / "photos", texture, "exr")
+    toml = (folder / "capture.toml").read_text()
+    (folder / "capture.toml").write_text(toml[: toml.index("[[photo]]", toml.index("[[photo]]") + 1)])  # the first photo only
+    out = tmp_path / "fit"
+    out.mkdir()
+    assert main([str(folder), "--out", str(out / "s.mat"), "--report", str(out / "s.json"), "--maps", "base_color,roughness",
+                 "--map-size", str(MAP), "--quiet"]) == 0
+    report = json.loads((out / "s.json").read_text())
+    verdict = report["verdict"]
+    assert verdict["status"] == "underdetermined"
+    assert verdict["maps"]["roughness"]["status"] == "underdetermined" and "roughness_map" in verdict["undetermined"]
+    assert report["maps"]["roughness"]["fixed"] < 0.5
+    assert (out / "s_roughness_sigma.png").exists()
+
+
+def test_a_roughness_map_needs_the_base_colour_map(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["photos", "--out", "x.mat", "--maps", "roughness"])
+    assert exit_.value.code == 2 and "--maps base_color,roughness" in capsys.readouterr().err
