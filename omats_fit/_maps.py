@@ -33,8 +33,10 @@ from ._material import TextureMap
 # the command line can check --maps without them.)
 
 #: Maps ``--maps`` can fit.
-MAP_NAMES = ("base_color",)
-#: Rounds of (refit the uniform parameters with the map held, solve the map again).
+MAP_NAMES = ("base_color", "roughness")
+#: At most this many rounds of (refit the uniform parameters with the map
+#: held, solve the map again); a refit that moves no parameter by more than its
+#: standard error ends them.
 ALTERNATIONS = 2
 #: The largest map side, by default and on request (spec 2.2 allows 4096;
 #: the issue asks at most 2048 by default).
@@ -42,8 +44,11 @@ MAX_MAP_SIZE = 2048
 #: A map is written only if its texels vary by more than this many of their
 #: standard errors (RMS over seen texels): else it is noise about the uniform value.
 NOISE_SIGMAS = 2.0
-#: The sigma picture's full scale, in sRGB-encoded base colour.
-SIGMA_FULL_SCALE = 0.05
+#: The sigma pictures' full scale: sRGB-encoded base colour, perceptual roughness.
+SIGMA_FULL_SCALE = {"base_color": 0.05, "roughness": 0.15}
+#: Rounds of (roughness map with the base colour map held, base colour map at
+#: each pixel's roughness).
+ROUGHNESS_ROUNDS = 2
 
 
 @dataclass(frozen=True)
@@ -104,7 +109,7 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
     from ._texels import plane_mapping
 
     check_sample(capture)
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.process_time()
     sample = capture.sample
     full = photo_targets(capture, resolution=4096)
     mapping = plane_mapping(sample)
@@ -116,12 +121,151 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
     # photos themselves (flattened, a 2 % gain in their much smaller loss is
     # within what the map's own error leaves: a coat appeared on the oak).
     refit = dataclasses.replace(options, fit=tuple(result.fitted))
-    for _ in range(map_options.alternations):
+    rounds = 0
+    for rounds in range(1, map_options.alternations + 1):
         flat = fit_rows.flattened(result, solution.colour)
-        result = fit_targets(sample, flat, refit, progress)
-        solution, photos = full_rows.solve(result)
+        previous, result = result, fit_targets(sample, flat, refit, progress)
+        if not moved(previous, result):
+            break  # the map solved at the previous values is the map at these, within their uncertainty
+        solution, photos = full_rows.solve(result, (solution, photos))
     result = fit_rows.with_map(result, targets, solution.colour)
-    return _finish(result, solution, photos, mapping, n, map_options, name, time.perf_counter() - started)
+    rough = None
+    if "roughness" in map_options.maps:
+        solution, photos, rough = _fit_roughness(full_rows, result, solution, photos)
+    maps = _finish(result, solution, photos, mapping, n, dataclasses.replace(map_options, alternations=rounds), name,
+                   time.perf_counter() - started)
+    if rough is not None:
+        _add_roughness(maps, rough, mapping, n, map_options, name)
+    maps.result = dataclasses.replace(maps.result, verdict=with_map_verdicts(maps.result.verdict, maps.report))
+    maps.report["cpu_s"] = time.process_time() - started_cpu  # core-seconds: on a shared machine, time_s counts waits
+    return maps
+
+
+def _fit_roughness(rows: "_Rows", result, solution, photos):
+    """The roughness map with the base colour map held, then the base colour
+    map at each pixel's roughness, :data:`ROUGHNESS_ROUNDS` times:
+    ``(TexelSolution, PhotoRows, RoughnessSolution)``."""
+    from ._texels import search_roughness, solve_roughness, solve_texels
+
+    table = rows.roughness_rows(result, photos)
+    uniform = float(_linear(result.material)["roughness"])
+    prior = np.asarray(_linear(result.material)["base_color"])
+    start = search_roughness(table, uniform)
+    for _ in range(ROUGHNESS_ROUNDS):
+        for t, p in zip(table, photos):
+            t.weight = p.weight
+        rough = solve_roughness(table, solution.colour, uniform, start)
+        start = rough.roughness
+        photos = [dataclasses.replace(p, A=A.astype(np.float64), B=B.astype(np.float64))
+                  for p, t in zip(photos, table) for A, B, _, _ in [t.at(t.W @ rough.roughness)]]
+        rows._weigh_by_residual(photos, solution.colour)
+        solution = solve_texels(photos, rows.n, prior, solution.colour)
+    return solution, photos, rough
+
+
+def _add_roughness(maps: MapResult, rough, mapping, n: int, map_options: MapOptions, name: str) -> None:
+    """The roughness map's image, sigma picture, report entry and key."""
+    from ._texels import ROUGHNESS_PRIOR_SD, fill_unseen, make_tileable
+
+    seen = maps.seen
+    values = rough.roughness.reshape(n, n)
+    # The posterior's standard deviation: the prior's where no highlight shows a texel.
+    sigma = np.sqrt(1.0 / (rough.information + 1.0 / ROUGHNESS_PRIOR_SD**2)).reshape(n, n)
+    uniform = float(maps.result.values.get("roughness", np.mean(values)))
+    variation = _variation_in_sigmas(values[..., None], sigma[..., None], seen, uniform)
+    written = bool(seen.any()) and variation > NOISE_SIGMAS
+    from ._verdict import PRECISION
+
+    fixed = seen & (2 * sigma <= PRECISION["roughness"])
+    image = fill_unseen(values[..., None], ~seen)[..., 0]
+    if map_options.tileable:
+        image = make_tileable(image[..., None])[..., 0]
+    codes = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255).astype(np.uint8)  # noqa: E731
+    if written:
+        maps.images["_roughness"] = codes(image)
+        maps.material = maps.material.replace(roughness_map=TextureMap(("png",), (f"{name}_roughness",)), mapping=mapping.mapping,
+                                              transform=mapping.transform)
+    else:
+        maps.report["notes"].append(f"the roughness map is not written: its texels vary by {variation:.2f} of their standard "
+                                    f"errors (RMS), at most {NOISE_SIGMAS:g}; the uniform value is written")
+    maps.pictures["_roughness_sigma"] = codes(sigma / SIGMA_FULL_SCALE["roughness"])
+    s = sigma[seen]
+    maps.report["roughness"] = {
+        "written": written,
+        "file": f"{name}_roughness.png" if written else None,
+        "size": [n, n],
+        "encoding": "perceptual roughness, 8-bit grayscale",
+        "sigma": {"median": float(np.median(s)) if s.size else None, "p95": float(np.percentile(s, 95)) if s.size else None,
+                  "units": "perceptual roughness; the prior's where no highlight shows a texel",
+                  "prior": ROUGHNESS_PRIOR_SD, "picture_full_scale": SIGMA_FULL_SCALE["roughness"]},
+        "fixed": float(fixed.sum() / max(seen.sum(), 1)),
+        "variation_sigmas": variation,
+        "coverage": maps.report["base_color"]["coverage"],
+        "cg_iterations": rough.iterations,
+    }
+    maps.report["roughness_rounds"] = ROUGHNESS_ROUNDS
+
+
+def moved(before, after) -> bool:
+    """Whether a refit moved a uniform parameter by more than its standard
+    error or a tenth of the accuracy omats-fit states for it (``_verdict.PRECISION``:
+    the photos of a swatch fix roughness to 1e-4, far below what matters), or
+    changed which lobes are fitted."""
+    from ._verdict import PRECISION
+
+    if set(before.values) != set(after.values):
+        return True
+    for name, value in after.values.items():
+        sigma = np.nan_to_num(np.asarray(after.uncertainty.get(name, np.nan), dtype=float), nan=0.0)
+        change = np.abs(np.asarray(value, float) - np.asarray(before.values[name], float))
+        if np.any(~(change <= np.maximum(sigma, 0.1 * PRECISION.get(name, 0.0)))):
+            return True
+    return False
+
+
+#: What photo would fix a map the photos leave open.
+MAP_ADVICE = {
+    "base_color": "add photos under other lights or from closer, so that every texel is seen in several unclipped pixels",
+    "roughness": "add photos under lights whose mirror reflections fall across the rest of the swatch (a texel's "
+                 "roughness shows only in a highlight that covers it)",
+}
+
+
+def map_verdict(name: str, entry: dict) -> dict:
+    """A map's verdict: ``constrained`` when the photos fix its median seen
+    texel to the accuracy omats-fit states for the parameter
+    (``_verdict.PRECISION``: its 2-sigma interval within it), else
+    ``underdetermined`` with what photo would fix it; ``filled``, the
+    fraction of texels no photo sees (inpainted)."""
+    from ._verdict import PRECISION
+
+    median = entry["sigma"]["median"]
+    fixed = median is not None and 2 * median <= PRECISION[name]
+    out = {"status": "constrained" if fixed else "underdetermined", "sigma_median": median,
+           "filled": entry["coverage"]["filled"], "written": entry["written"]}
+    if "fixed" in entry:
+        out["fixed"] = entry["fixed"]
+    if not fixed:
+        out["fix"] = MAP_ADVICE[name]
+    return out
+
+
+def with_map_verdicts(verdict: dict, report: dict) -> dict:
+    """The fit's verdict with a ``maps`` entry per map (:func:`map_verdict`):
+    a map the photos leave open makes an ``ok`` fit ``underdetermined``,
+    named in ``undetermined`` as ``NAME_map``."""
+    verdict = dict(verdict, maps={}, undetermined=dict(verdict.get("undetermined", {})), notes=list(verdict.get("notes", [])))
+    for name in MAP_NAMES:
+        if name in report:
+            entry = verdict["maps"][name] = map_verdict(name, report[name])
+            if entry["status"] == "underdetermined":
+                verdict["undetermined"][f"{name}_map"] = entry["fix"]
+            if entry["filled"] > 0:
+                verdict["notes"].append(f"{entry['filled']:.1%} of the {name} map's texels are seen by no usable pixel: filled "
+                                        "from their neighbours (the report's coverage picture)")
+    if verdict.get("status") == "ok" and verdict["undetermined"]:
+        verdict["status"] = "underdetermined"
+    return verdict
 
 
 def default_size(targets) -> int:
@@ -139,26 +283,60 @@ class _Rows:
         from ._texels import footprint_matrix
 
         self.sample, self.targets, self.n = sample, list(targets), n
-        self.footprints = [footprint_matrix(sample, t.view, t.weight > 0, mapping, n) for t in self.targets]
+        # One matrix per camera and mask (photos under other lights share it, and a solve sums them first).
+        shared = {}
+        for t in self.targets:
+            mask = t.weight > 0
+            key = (t.view.camera, t.view.crop, mask.shape, mask.tobytes())
+            if key not in shared:
+                shared[key] = footprint_matrix(sample, t.view, mask, mapping, n)
+        self.footprints = [shared[(t.view.camera, t.view.crop, (t.weight > 0).shape, (t.weight > 0).tobytes())]
+                           for t in self.targets]
         self.renderers = {}
 
     def affine(self, result) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Per photo, ``(A, B)`` (pixels, 3) at the uniform fit's values, its gain included."""
+        values = _linear(result.material)
+        zero, slope = self._renderer(values).render_pixels_affine_at([values], "base_color")
+        gains = self._gains(result)
+        return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
+
+    def _renderer(self, values: dict):
         from ._fit import make_renderer
 
-        values = _linear(result.material)
         key = tuple(sorted(values))  # a refit may add or drop a lobe: the BSDF has other parameters
         if key not in self.renderers:
             self.renderers[key] = make_renderer("deferred", self.sample, self.targets, values)
-        zero, slope = self.renderers[key].render_pixels_affine_at([values], "base_color")
-        gains = [(result.gain or 1.0) if t.fit_gain else 1.0 for t in self.targets]
-        return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
+        return self.renderers[key]
 
-    def solve(self, result):
-        """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``,
-        weighted by the photos' noise, then by what the map leaves (a model
-        error larger than the noise weighs its photo down)."""
-        from ._texels import PhotoRows, residual_sd, solve_texels
+    def _gains(self, result) -> list[float]:
+        return [(result.gain or 1.0) if t.fit_gain else 1.0 for t in self.targets]
+
+    def roughness_rows(self, result, photos) -> list:
+        """Per photo, its :class:`._texels.RoughnessRows`: ``A`` and ``B`` at
+        each roughness of the grid (the other parameters the uniform fit's),
+        three grid values at a time (float64 renders of every pixel)."""
+        from ._texels import ROUGHNESS_GRID, RoughnessRows
+
+        values = _linear(result.material)
+        zeros, slopes = [[] for _ in photos], [[] for _ in photos]
+        for i in range(0, len(ROUGHNESS_GRID), 3):
+            points = [{**values, "roughness": r} for r in ROUGHNESS_GRID[i : i + 3]]
+            zero, slope = self._renderer(values).render_pixels_affine_at(points, "base_color")
+            for k, g in enumerate(self._gains(result)):
+                zeros[k].append((g * zero[k]).astype(np.float32))
+                slopes[k].append((g * slope[k]).astype(np.float32))
+        return [RoughnessRows(p.W, np.concatenate(a), np.concatenate(b), p.I, p.usable, p.weight)
+                for p, a, b in zip(photos, slopes, zeros)]
+
+    def solve(self, result, previous=None):
+        """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``.
+        Each photo weighs ``1 / s^2``, ``s`` the larger of its noise and what
+        the map leaves of it (a model error larger than the noise weighs its
+        photo down): the map is solved with the noise's weights, then again
+        with these. ``previous``, the ``(TexelSolution, PhotoRows)`` of an
+        earlier solve: its map gives the weights and the start, one solve."""
+        from ._texels import PhotoRows, solve_texels
 
         slopes, zeros = self.affine(result)
         photos = []
@@ -168,12 +346,20 @@ class _Rows:
             usable &= ~((t.image[mask] <= 0.0) & (t.floor > 0.0))  # black in an integer photo: only a bound
             photos.append(PhotoRows(W, A, B, t.image[mask].astype(np.float64), usable, 1.0))
         prior = np.asarray(_linear(result.material)["base_color"])
+        if previous is None:
+            for p, t in zip(photos, self.targets):
+                p.weight = 1.0 / max(t.noise, 1e-4 * float(np.mean(p.I))) ** 2
+            start = solve_texels(photos, self.n, prior).colour
+        else:
+            start = previous[0].colour
+        self._weigh_by_residual(photos, start)
+        return solve_texels(photos, self.n, prior, start), photos
+
+    def _weigh_by_residual(self, photos, colour: np.ndarray) -> None:
+        from ._texels import residual_sd
+
         for p, t in zip(photos, self.targets):
-            p.weight = 1.0 / max(t.noise, 1e-4 * float(np.mean(p.I))) ** 2
-        solution = solve_texels(photos, self.n, prior)
-        for p, t in zip(photos, self.targets):
-            p.weight = 1.0 / max(t.noise, residual_sd(p, solution.colour), 1e-12) ** 2
-        return solve_texels(photos, self.n, prior), photos
+            p.weight = 1.0 / max(t.noise, residual_sd(p, colour), 1e-12) ** 2
 
     def map_term(self, result, colour: np.ndarray) -> list[np.ndarray]:
         """Per photo, what the map adds to each pixel over the uniform base colour."""
@@ -251,7 +437,7 @@ def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, 
                 "median": float(np.median(sigma_seen)) if sigma_seen.size else None,
                 "p95": float(np.percentile(sigma_seen, 95)) if sigma_seen.size else None,
                 "units": "sRGB-encoded base colour, the largest channel's standard error per texel",
-                "picture_full_scale": SIGMA_FULL_SCALE,
+                "picture_full_scale": SIGMA_FULL_SCALE["base_color"],
                 "noise_gain": gain,
             },
             "variation_sigmas": variation,
@@ -269,7 +455,7 @@ def _finish(result, solution, photos, mapping, n: int, map_options: MapOptions, 
     return MapResult(
         material=material, result=result, report=report,
         images={"_base_color": codes(linear_to_srgb(image))} if written else {},
-        pictures={"_base_color_sigma": codes(np.max(srgb_sigma, axis=2) / SIGMA_FULL_SCALE), "_coverage": coverage},
+        pictures={"_base_color_sigma": codes(np.max(srgb_sigma, axis=2) / SIGMA_FULL_SCALE["base_color"]), "_coverage": coverage},
         colour=colour, sigma=sigma, seen=seen,
     )
 
