@@ -274,7 +274,7 @@ def _parse_seconds(text: str) -> float:
 def test_a_long_adversarial_line_parses_in_linear_time(key, unit, tail):
     """Four times the line, at most about four times the time: the number
     pattern took N squared for "roughness 999...9x" (10,000 digits: 4 s)."""
-    n = 4000 // len(unit)
+    n = 20000 // len(unit)  # long enough that caches and the timer no longer decide the ratio (4000: 7.5x when linear)
     short, long = (f"{key} {unit * k}{tail}\n" for k in (n, 4 * n))
     t_short, t_long = _parse_seconds(short), _parse_seconds(long)
     # Linear is 4x, quadratic 16x; the millisecond covers timer noise on tiny times.
