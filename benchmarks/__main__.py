@@ -37,7 +37,7 @@ def main(argv=None) -> int:
         parser.error(f"unknown section(s): {', '.join(unknown)}")
     suffix = "_quick" if args.quick else ""
     if not args.report_only:
-        import forward
+        from omats_fit import forward
 
         forward.use_variant()
         for name in chosen:

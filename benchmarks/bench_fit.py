@@ -23,10 +23,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import forward  # noqa: E402
-from omats_fit._capture import load_capture  # noqa: E402
-from omats_fit._fit import FIT_NAMES, FitOptions, fit_capture  # noqa: E402
-from omats_fit._matfile import read_material  # noqa: E402
+from omats_fit import forward  # noqa: E402
+from omats_fit.capture.capture_file import load_capture  # noqa: E402
+from omats_fit.fitting.common_fit import FIT_NAMES, FitOptions, fit_capture  # noqa: E402
+from omats_fit.mat.matfile import read_material  # noqa: E402
 
 
 def errors(truth, values: dict) -> dict:

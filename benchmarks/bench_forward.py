@@ -22,7 +22,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-import forward
+from omats_fit import forward
 
 RES, SPP = 128, 16
 

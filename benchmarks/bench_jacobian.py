@@ -51,7 +51,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-import forward
+from omats_fit import forward
 
 RES, SPP, GRAD_SPP, SEED = 128, 16, 8, 2
 
@@ -107,8 +107,8 @@ VARIANTS = ["passes", "freeze", "reuse", "reuse+freeze", "one pass", "one pass+f
 
 
 def renderer(values: dict):
-    from forward.render import View, ViewRenderer, omats2_bsdf
-    from forward.rig import Camera, Light, Sample
+    from omats_fit.forward.render import View, ViewRenderer, omats2_bsdf
+    from omats_fit.forward.rig import Camera, Light, Sample
 
     camera = Camera(position=(0.0, -5.0, 0.8), target=(0.0, 0.0, 0.0), fov=28.0, width=RES, height=RES)
     lights = (
@@ -137,7 +137,7 @@ def _pass(scene, key, tangent, spp, seed):
 
 def _replay(scene, key, tangent, spp, seed, state):
     """PRB's differential replay alone, given the primal state (2 and 3)."""
-    from forward._prb_tangents import _splat
+    from omats_fit.forward._prb_tangents import _splat
 
     params = mi.traverse(scene)
     value = params[key]
@@ -164,8 +164,8 @@ class Variants:
         self.frozen_replay = [dr.freeze(_replay, warn_after=100) for _ in r.scenes]
 
     def run(self, variant: str):
-        import forward._prb_tangents as pt
-        import forward.render as fr
+        import omats_fit.forward._prb_tangents as pt
+        import omats_fit.forward.render as fr
 
         r, names = self.r, self.names
         if variant == "passes":

@@ -12,7 +12,7 @@ contact sheet ``benchmarks/convert_contact_sheet.png`` (per material: the
 OMATS1 render | the analytic derivation | the refit, each in the rig's four
 views, the auto-exposed close-ups at the gain they are compared at;
 ``--sheet`` redraws it from the saved results). The image error is the fit's loss against the OMATS1 renders
-(:func:`omats_fit._refit.image_error`).
+(:func:`omats_fit.conversion.refit.image_error`).
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def _plain(value):
 
 def _display(image: np.ndarray, size: int = 48) -> np.ndarray:
     """Linear RGB to 8-bit sRGB, padded to ``size`` x ``size``."""
-    from omats_fit._color import linear_to_srgb
+    from omats_fit.common.color import linear_to_srgb
 
     out = np.zeros((size, size, 3))
     h, w = min(image.shape[0], size), min(image.shape[1], size)
@@ -96,12 +96,12 @@ def _display(image: np.ndarray, size: int = 48) -> np.ndarray:
 
 
 def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
-    import forward
+    from omats_fit import forward
 
     TABLE = _corpus_module().CORPUS
     from omats_fit import read_material
-    from omats_fit._refit import convert_material, load_rig, mirror_term, omats1_from_omats2_fitted
-    from omats_fit._scene_material import image_resolver
+    from omats_fit.conversion.refit import convert_material, load_rig, mirror_term, omats1_from_omats2_fitted
+    from omats_fit.render.scene_material import image_resolver
 
     forward.use_variant()
     load_rig()
@@ -150,11 +150,18 @@ def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
 
 def redraw_sheet() -> None:
     """The contact sheet again from ``convert_corpus.json`` (no fitting)."""
-    import forward
+    from omats_fit import forward
 
     from omats_fit import Material, read_material
-    from omats_fit._convert import omats2_from_omats1
-    from omats_fit._refit import load_rig, omats1_renders, omats1_values, omats2_renders, omats2_values, targets_of
+    from omats_fit.mat.omats1 import omats2_from_omats1
+    from omats_fit.conversion.refit import (
+        load_rig,
+        omats1_renders,
+        omats1_values,
+        omats2_renders,
+        omats2_values,
+        targets_of,
+    )
 
     forward.use_variant()
     rig = load_rig()

@@ -8,7 +8,7 @@ with ``time.perf_counter``; medians are reported. ``--python`` adds
 interpreters to compare side by side, e.g. a scratch venv with another
 version of one library; a module it lacks is shown as "-". The last two rows
 time a process's first solver step, with empty caches and with an earlier
-run's (the compiled and the traced steps: ``omats_fit/_steps.py``). Results
+run's (the compiled and the traced steps: ``omats_fit/fitting/steps.py``). Results
 go to ``benchmarks/results_import.md``.
 """
 
@@ -34,7 +34,7 @@ MODULES = [
     # A fit imports it only for photos it resizes.
     ("skimage.transform (with a first resize)", "import numpy", "import skimage.transform; skimage.transform.resize_local_mean(numpy.zeros((4, 4)), (2, 2))"),
     ("matplotlib (Agg)", "import numpy", "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"),
-    ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report"),
+    ("everything a fit imports", "", "from omats_fit import forward; import omats_fit.capture.photos; forward.use_variant(); import omats_fit.fitting.common_fit, omats_fit.report.report"),
     ("the command line alone (--help, check)", "", "import omats_fit.cli"),
 ]
 #: A process's first solve, after its imports (code run before the timer,
@@ -44,7 +44,7 @@ MODULES = [
 FIRST_SOLVE = (
     # The LAPACK bindings that JAX's CPU kernels load at the first solve are
     # counted, as in a fit (without the rest of scipy.linalg: _solve).
-    "import numpy as np\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
+    "import numpy as np\nfrom omats_fit.fitting import solve as _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
     "_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(7), max_steps=1, reduce=True)",
 )
 FIRST_SOLVES = ("first solve, caches empty (its step traced and compiled)", "first solve, with an earlier run's caches")

@@ -57,11 +57,11 @@ SPEED_CASE = CASES[5]
 
 
 def _truth(folder: Path, texture: np.ndarray, keys: dict) -> None:
-    import forward
+    from omats_fit import forward
 
     forward.use_variant()
-    from omats_fit._capture import load_capture
-    from omats_fit._texels import plane_mapping
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.maps.texels import plane_mapping
 
     mapping = plane_mapping(load_capture(folder, photos_must_exist=False).sample)
     t = mapping.transform
@@ -120,7 +120,7 @@ def _psnr(error: np.ndarray) -> float:
 
 
 def run_case(case, work: Path) -> dict:
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
     name, make, photo_px, map_px, suffix, keys, maps = case
     folder, out = work / "photos", work / "fit"
@@ -153,8 +153,8 @@ def picture(row: dict, path: Path) -> None:
     folder, out = row["files"]
     photo = Image.open(next(folder.glob("light_0.*"))).convert("RGB") if (folder / "light_0.png").exists() else None
     if photo is None:
-        from omats_fit._color import linear_to_srgb
-        from omats_fit._photos import read_photo
+        from omats_fit.common.color import linear_to_srgb
+        from omats_fit.capture.photos import read_photo
 
         rgb = read_photo(folder / "light_0.exr").rgb
         photo = Image.fromarray(np.round(linear_to_srgb(np.clip(rgb, 0, 1)) * 255).astype(np.uint8))
@@ -191,7 +191,7 @@ def speed(against: str, repeats: int) -> list[str]:
     """The 512 px case fitted by this checkout and by revision ``against``
     (``git archive`` into a temporary folder, on PYTHONPATH), alternately, on
     the same photos: markdown lines."""
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
     name, make, photo_px, map_px, suffix, keys, maps = SPEED_CASE
     rows = []

@@ -28,16 +28,16 @@ TRUTH = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}
 
 
 def main() -> int:
-    import forward
+    from omats_fit import forward
 
     forward.use_variant()
-    from forward.deferred import DeferredRenderer
-    from forward.render import omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import omats2_bsdf
 
     from omats_fit import _roundtrip as rt
-    from omats_fit._capture import load_capture
-    from omats_fit._objective import Objective, Packing, loss_of
-    from omats_fit._targets import photo_targets
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.fitting.objective import Objective, Packing, loss_of
+    from omats_fit.capture.targets import photo_targets
 
     directory = ROOT / "out" / "benchmarks" / "quadrature_bias"
     capture = load_capture(rt.write_captures(directory, TRUTH, "envmap", ("exr",), spp=512, size=96)["exr"])

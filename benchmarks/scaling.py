@@ -25,7 +25,7 @@ PARAMETER_SETS = (
     ("base_color", "roughness", "metallic", "clearcoat", "clearcoat_roughness", "sheen"),
 )
 #: The truth for that series; each set's capture holds the rest at the fit's
-#: held values (omats_fit._fit.HELD, LOBE_START), so that only the free ones are unknown.
+#: held values (omats_fit.fitting.common_fit.HELD, LOBE_START), so that only the free ones are unknown.
 PARAMETER_TRUTH = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.35, "clearcoat": 0.7,
                    "clearcoat_roughness": 0.15, "sheen": 0.4}
 RESOLUTION_TRUTH = {"base_color": (0.75, 0.55, 0.3), "metallic": 1.0, "roughness": 0.4}
@@ -61,7 +61,7 @@ def _count(names) -> int:
 
 def _set_truth(names) -> dict:
     """The truth for a parameter set: free values from PARAMETER_TRUTH, the rest where the fit holds them."""
-    from omats_fit._fit import HELD, LOBE_START
+    from omats_fit.fitting.common_fit import HELD, LOBE_START
 
     truth = {"base_color": (1.0, 1.0, 1.0), "metallic": HELD["metallic"], "roughness": HELD["roughness"]}
     for name in ("base_color", "metallic", "roughness"):
@@ -188,8 +188,8 @@ def run(quick: bool = False, log=print) -> dict:
 CATEGORIES = (
     ("render and Jacobian (forward/, Mitsuba, Dr.Jit kernels)", ("/forward/", "/mitsuba/", "/drjit/")),
     ("solver step (optimistix, lineax, equinox, JAX dispatch and tracing)", ("/jax/", "/jaxlib/", "/optimistix/", "/lineax/", "/equinox/", "/jaxtyping/")),
-    ("residuals, projection, Jacobian assembly (NumPy in _objective, _search)", ("omats_fit/_objective.py", "omats_fit/_search.py")),
-    ("solve loop (omats_fit/_solve.py, Python)", ("omats_fit/_solve.py",)),
+    ("residuals, projection, Jacobian assembly (NumPy in _objective, _search)", ("omats_fit/fitting/objective.py", "omats_fit/fitting/search.py")),
+    ("solve loop (omats_fit/fitting/solve.py, Python)", ("omats_fit/fitting/solve.py",)),
     ("photos, targets, verdict, pipeline (Python, NumPy, scikit-image)", ("omats_fit/", "/skimage/", "/scipy/")),
 )
 

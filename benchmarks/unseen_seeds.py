@@ -6,7 +6,7 @@ The round trips of BENCHMARKS.md (section 4) use seeds 0-9, which earlier
 changes were checked on. This fits ``omats_fit._roundtrip.random_material(seed)``
 for other seeds, path-traced at 512 spp into ``three_points`` (96 px) and
 ``multiview`` (64 px), EXR and PNG, once per search budget
-(``omats_fit._budget.SEARCH_PIXELS``, with ``SEARCH_LANES`` three times it),
+(``omats_fit.fitting.budget.SEARCH_PIXELS``, with ``SEARCH_LANES`` three times it),
 and scores them as section 4 does. Reported: the totals per budget, every miss,
 and every fit whose outcome differs between the budgets. Results go to
 ``benchmarks/results_unseen.md``.
@@ -41,10 +41,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", default="10-29", help="a range of seeds, FIRST-LAST")
     parser.add_argument("--budgets", default="3000,6000", help="search pixel budgets to compare (comma-separated)")
     args = parser.parse_args(argv)
-    import forward
+    from omats_fit import forward
 
     forward.use_variant()
-    from omats_fit import _budget
+    from omats_fit.fitting import budget as _budget
     from omats_fit import _roundtrip as rt
 
     budgets = [int(b) for b in args.budgets.split(",")]

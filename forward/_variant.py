@@ -8,7 +8,11 @@ import mitsuba as mi
 
 #: Plugin modules registered by :func:`use_variant`, each ending in its own
 #: ``mi.register_bsdf`` call (Mitsuba's convention: one plugin per file).
-PLUGIN_MODULES: list[str] = ["forward.omats1_bsdf", "forward.omats2_bsdf", "forward.textures"]
+PLUGIN_MODULES: list[str] = [
+    "omats_fit.forward.omats1_bsdf",
+    "omats_fit.forward.omats2_bsdf",
+    "omats_fit.forward.textures",
+]
 
 
 def _cuda_available() -> bool:

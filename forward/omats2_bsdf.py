@@ -11,7 +11,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from forward import _sheen_table
+from . import _sheen_table
 
 #: Smallest GGX ``alpha = roughness**2``; roughness 0 would make D a delta.
 #: It is also the floor of ``mi.MicrofacetDistribution``, used for sampling.

@@ -13,49 +13,49 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 _LAZY = {
-    "omats1_from_omats2": "._convert",
-    "omats2_from_omats1": "._convert",
-    "Diagnostic": "._diagnostics",
-    "InputError": "._diagnostics",
-    "PARAMETERS": "._material",
-    "Mapping": "._material",
-    "Material": "._material",
-    "TextureMap": "._material",
-    "Transform": "._material",
-    "MaterialLibrary": "._matfile",
-    "ParseResult": "._matfile",
-    "format_inline": "._matfile",
-    "format_material": "._matfile",
-    "load_material": "._matfile",
-    "parse_inline": "._matfile",
-    "parse_material": "._matfile",
-    "read_material": "._matfile",
-    "write_material": "._matfile",
-    "Capture": "._capture",
-    "load_capture": "._capture",
-    "Fitted": "._api",
-    "convert": "._api",
-    "fit": "._api",
-    "iter_renders": "._api",
-    "render_capture": "._api",
-    "FitOptions": "._fit",
-    "FitResult": "._fit",
-    "fit_capture": "._fit",
-    "fit_targets": "._fit",
+    "omats1_from_omats2": ".mat.omats1",
+    "omats2_from_omats1": ".mat.omats1",
+    "Diagnostic": ".common.diagnostics",
+    "InputError": ".common.diagnostics",
+    "PARAMETERS": ".mat.material",
+    "Mapping": ".mat.material",
+    "Material": ".mat.material",
+    "TextureMap": ".mat.material",
+    "Transform": ".mat.material",
+    "MaterialLibrary": ".mat.matfile",
+    "ParseResult": ".mat.matfile",
+    "format_inline": ".mat.matfile",
+    "format_material": ".mat.matfile",
+    "load_material": ".mat.matfile",
+    "parse_inline": ".mat.matfile",
+    "parse_material": ".mat.matfile",
+    "read_material": ".mat.matfile",
+    "write_material": ".mat.matfile",
+    "Capture": ".capture.capture_file",
+    "load_capture": ".capture.capture_file",
+    "Fitted": ".fitting.api",
+    "convert": ".fitting.api",
+    "fit": ".fitting.api",
+    "iter_renders": ".fitting.api",
+    "render_capture": ".fitting.api",
+    "FitOptions": ".fitting.common_fit",
+    "FitResult": ".fitting.common_fit",
+    "fit_capture": ".fitting.common_fit",
+    "fit_targets": ".fitting.common_fit",
     "export_gltf": ".export",
     "export_mtlx": ".export",
 }
 __all__ = ["__version__", *_LAZY]
 
 if TYPE_CHECKING:  # what the names are, for type checkers and editors
-    from ._api import Fitted, convert, fit, iter_renders, render_capture
-    from ._capture import Capture, load_capture
-    from ._convert import omats1_from_omats2, omats2_from_omats1
-    from ._diagnostics import Diagnostic, InputError
-    from ._fit import FitOptions, FitResult, fit_capture, fit_targets
+    from .fitting.api import Fitted, convert, fit, iter_renders, render_capture
+    from .capture.capture_file import Capture, load_capture
+    from .mat.omats1 import omats1_from_omats2, omats2_from_omats1
+    from .common.diagnostics import Diagnostic, InputError
+    from .fitting.common_fit import FitOptions, FitResult, fit_capture, fit_targets
     from .export import export_gltf, export_mtlx
-    from ._material import PARAMETERS, Mapping, Material, TextureMap, Transform
-    from ._matfile import (
+    from .mat.material import PARAMETERS, Mapping, Material, TextureMap, Transform
+    from .mat.matfile import (
         MaterialLibrary,
         ParseResult,
         format_inline,

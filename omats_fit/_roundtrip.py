@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ._color import linear_to_srgb
-from ._material import Material
-from ._matfile import write_material
-from ._verdict import PRECISION
+from .common.color import linear_to_srgb
+from .mat.material import Material
+from .mat.matfile import write_material
+from .fitting.verdict import PRECISION
 
 #: The standard rigs (``configs/rigs``), by name.
 RIGS_DIR = Path(__file__).resolve().parent.parent / "configs" / "rigs"
@@ -167,8 +167,8 @@ def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 5
     (``omats-fit render`` at ``spp``, path-traced unless ``renderer`` says
     ``deferred``). ``scale`` multiplies the photos (an exposure the capture
     does not know, with ``exposure = "fit"``)."""
-    from ._photos import read_photo, write_image
-    from .cli import main
+    from .capture.photos import read_photo, write_image
+    from .cli.run import main
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -206,7 +206,7 @@ def _write_8bit(path: Path, linear: np.ndarray, quality: int | None = None) -> N
 
 def derive_variant(exr_capture: Path, directory: Path, variant: str, *, seed: int = 0) -> Path:
     """A copy of ``exr_capture`` whose photos are ``variant`` (:data:`VARIANTS`)."""
-    from ._photos import read_photo
+    from .capture.photos import read_photo
 
     if variant not in VARIANTS:
         raise ValueError(f"derive_variant(): unknown variant {variant!r}")
@@ -246,7 +246,7 @@ def write_captures(directory: Path, values: dict, rig: str | Path, variants=("ex
 def clipped_fraction(capture: Path) -> float:
     """The fraction of the photos' channels on the sample (non-black pixels)
     at the 8-bit clip level; 0 for float photos."""
-    from ._photos import read_photo
+    from .capture.photos import read_photo
 
     n, clipped = 0, 0
     for photo in photo_files(capture):
@@ -356,7 +356,7 @@ def parameter_error(truth: dict, values: dict, names=None) -> float:
 
 def srgb_values(linear: dict) -> dict:
     """Values with linear colours (the fit's working values) in .mat units."""
-    from ._scene_material import COLOR_NAMES
+    from .render.scene_material import COLOR_NAMES
 
     return {k: (tuple(float(c) for c in linear_to_srgb(np.clip(np.asarray(v, float), 0.0, 1.0))) if k in COLOR_NAMES else v)
             for k, v in linear.items()}
@@ -438,8 +438,8 @@ def _strict_json(text: str) -> list[str]:
 
 
 def _linear(values: dict) -> dict:
-    from ._color import srgb_to_linear
-    from ._scene_material import COLOR_NAMES
+    from .common.color import srgb_to_linear
+    from .render.scene_material import COLOR_NAMES
 
     return {k: (tuple(float(c) for c in srgb_to_linear(np.asarray(v, float))) if k in COLOR_NAMES else float(v)) for k, v in values.items()}
 
@@ -447,12 +447,12 @@ def _linear(values: dict) -> dict:
 def jacobian_finite(capture_dir: Path, values: dict, resolution: int) -> bool:
     """Whether the deferred renderer's image and Jacobian (every Common
     parameter in ``values``, .mat units) are finite for the capture's photos."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import omats2_bsdf
+    from .forward.deferred import DeferredRenderer
+    from .forward.render import omats2_bsdf
 
-    from ._capture import load_capture
-    from ._fit import FIT_NAMES
-    from ._targets import photo_targets
+    from .capture.capture_file import load_capture
+    from .fitting.common_fit import FIT_NAMES
+    from .capture.targets import photo_targets
 
     capture = load_capture(capture_dir)
     targets = photo_targets(capture, resolution=resolution)
@@ -465,18 +465,18 @@ def jacobian_finite(capture_dir: Path, values: dict, resolution: int) -> bool:
 
 
 def losses(capture_dir: Path, values: list[dict], resolution: int, gains=None) -> list[float]:
-    """The fit's loss (``omats_fit._objective``, deferred shading at the
+    """The fit's loss (``omats_fit.fitting.objective``, deferred shading at the
     fitting resolution) of each of ``values`` (.mat units), with its exposure
     gain (1 where not given): is the truth a better explanation of the photos
     than the fit's answer (the search missed it), or not (the photos cannot
     tell them apart)?"""
-    from forward.deferred import DeferredRenderer
-    from forward.render import omats2_bsdf
+    from .forward.deferred import DeferredRenderer
+    from .forward.render import omats2_bsdf
 
-    from ._capture import load_capture
-    from ._fit import FIT_NAMES
-    from ._objective import Objective, Packing, loss_of
-    from ._targets import photo_targets
+    from .capture.capture_file import load_capture
+    from .fitting.common_fit import FIT_NAMES
+    from .fitting.objective import Objective, Packing, loss_of
+    from .capture.targets import photo_targets
 
     capture = load_capture(capture_dir)
     targets = photo_targets(capture, resolution=resolution)
@@ -558,9 +558,9 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
     import io
     import json
 
-    from forward.deferred import DEFAULT_SUBPIXELS
+    from .forward.deferred import DEFAULT_SUBPIXELS
 
-    from .cli import main
+    from .cli.run import main
 
     directory = Path(directory)
     with contextlib.redirect_stderr(io.StringIO()):

@@ -4,7 +4,7 @@ import pytest
 @pytest.fixture(scope="session")
 def variant():
     """The Mitsuba variant all forward-model tests run under (CPU, LLVM)."""
-    import forward
+    from omats_fit import forward
 
     return forward.use_variant("llvm_ad_rgb")
 

@@ -45,7 +45,7 @@ def test_fit_infers_an_illuminant_and_says_the_capture_may_be_wrong(tmp_path, va
 
 
 def test_render_capture_draws_what_the_render_command_writes(tmp_path, variant):
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.photos import read_photo
 
     truth = EXAMPLES / "red_lacquer" / "truth.mat"
     out = tmp_path / "front.exr"

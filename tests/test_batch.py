@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from omats_fit import read_material
-from omats_fit._batch import EXIT_AFTER_ENV, complete_output, convert_batch, gather_inputs
+from omats_fit.conversion.batch import EXIT_AFTER_ENV, complete_output, convert_batch, gather_inputs
 from omats_fit.cli import main
 
 #: Already OMATS2 (metallic and roughness given): the batch copies it, so the

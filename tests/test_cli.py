@@ -63,7 +63,7 @@ def _render_capture(tmp_path):
 def test_render_draws_texture_maps(tmp_path, variant):
     from PIL import Image
 
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.photos import read_photo
 
     capture = _render_capture(tmp_path)
     half = np.zeros((8, 8, 3), np.uint8)
@@ -220,7 +220,7 @@ def test_a_program_run_skips_teardown_but_not_what_shut_down_must_do(tmp_path):
 
 
 def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
-    from omats_fit.cli import _with_command
+    from omats_fit.cli.run import _with_command
 
     assert _with_command(["--quiet", "photos", "--out", "x.mat"]) == ["fit", "--quiet", "photos", "--out", "x.mat"]
     assert _with_command(["--out", "x.mat", "photos"]) == ["fit", "--out", "x.mat", "photos"]
@@ -232,7 +232,7 @@ def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
 
 
 def test_render_with_deferred_shading_matches_the_path_tracer(tmp_path, variant):
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.photos import read_photo
 
     (tmp_path / "capture.toml").write_text((Path("examples/red_lacquer/capture.toml")).read_text())
     truth = "examples/red_lacquer/truth.mat"
@@ -248,7 +248,7 @@ def test_render_with_deferred_shading_matches_the_path_tracer(tmp_path, variant)
 KEPT = """
 import ctypes, sys
 import numpy as np
-from omats_fit.cli import keep_freed_memory
+from omats_fit.cli.run import keep_freed_memory
 
 class MallInfo2(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in

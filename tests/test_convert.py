@@ -6,8 +6,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from omats_fit import Material, omats1_from_omats2, omats2_from_omats1
-from omats_fit._color import linear_to_srgb, srgb_to_linear
-from omats_fit._convert import roughness_from_shininess, shininess_from_roughness
+from omats_fit.common.color import linear_to_srgb, srgb_to_linear
+from omats_fit.mat.omats1 import roughness_from_shininess, shininess_from_roughness
 
 
 def test_srgb_transfer_round_trip_and_anchor_values():
@@ -82,7 +82,7 @@ def test_export_fills_only_missing_keys():
 def test_environment_map_is_reproducible_from_its_script():
     import OpenImageIO as oiio
 
-    from omats_fit._constants import CONVERT_RIG
+    from omats_fit.common.constants import CONVERT_RIG
     from omats_fit.data.make_envmap import envmap
 
     committed = oiio.ImageBuf(str(CONVERT_RIG.parent / "studio_env.exr")).get_pixels(oiio.FLOAT)
@@ -92,7 +92,7 @@ def test_environment_map_is_reproducible_from_its_script():
 
 
 def test_rig_shows_environment_and_highlight_closeups(variant):
-    from omats_fit._refit import load_rig
+    from omats_fit.conversion.refit import load_rig
 
     rig = load_rig()
     assert rig.names == ("front", "side", "key_closeup", "top_closeup", "front_mirror", "side_mirror")
@@ -108,7 +108,7 @@ def test_rig_shows_environment_and_highlight_closeups(variant):
 def test_panel_room_has_hard_edges_and_is_reproducible():
     import OpenImageIO as oiio
 
-    from omats_fit._constants import CONVERT_RIG
+    from omats_fit.common.constants import CONVERT_RIG
     from omats_fit.data.make_envmap import panels_envmap
 
     committed = oiio.ImageBuf(str(CONVERT_RIG.parent / "panels_env.exr")).get_pixels(oiio.FLOAT)
@@ -127,7 +127,7 @@ def test_panel_room_has_hard_edges_and_is_reproducible():
 ])
 def test_mirror_term_and_lacquer_rule(text, mirror, lacquer):
     from omats_fit import parse_material
-    from omats_fit._refit import diffuse_rules_out_metal, mirror_term
+    from omats_fit.conversion.refit import diffuse_rules_out_metal, mirror_term
 
     m = parse_material(text).material
     assert mirror_term(m) == pytest.approx(mirror, abs=0.005)  # linear, as the omats1 plugin weighs its mirror
@@ -135,7 +135,7 @@ def test_mirror_term_and_lacquer_rule(text, mirror, lacquer):
 
 
 def test_close_metal_and_dielectric_are_both_reported():
-    from omats_fit._refit import _kinds_compared
+    from omats_fit.conversion.refit import _kinds_compared
 
     candidates = {"refit from search metal": {"metallic": 1.0, "base_color": (0.2,) * 3, "roughness": 0.2},
                   "refit from search dielectric": {"metallic": 0.0, "base_color": (0.05,) * 3, "roughness": 0.25}}
@@ -147,7 +147,7 @@ def test_close_metal_and_dielectric_are_both_reported():
 
 @pytest.fixture(scope="module")
 def rig(variant):
-    from omats_fit._refit import load_rig
+    from omats_fit.conversion.refit import load_rig
 
     return load_rig()
 
@@ -155,9 +155,9 @@ def rig(variant):
 def test_omats1_reference_matches_the_path_traced_plugin(rig):
     # The reference adds OMATS1's mirror lobe (which deferred shading cannot
     # show) by hand: it must agree with Mitsuba path tracing the omats1 plugin.
-    from forward.render import ViewRenderer, omats1_bsdf
+    from omats_fit.forward.render import ViewRenderer, omats1_bsdf
 
-    from omats_fit._refit import omats1_renders
+    from omats_fit.conversion.refit import omats1_renders
 
     values = {"dif": (0.05, 0.1, 0.2), "spe": (0.6, 0.5, 0.3), "shi": 40.0, "reflection": 0.8, "tra": 0.0}
     mine = omats1_renders(values, rig)
@@ -175,9 +175,9 @@ def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
     # roughness 0.5, is further from the truth than one anchored at its own values.
     import dataclasses
 
-    from forward.render import ViewRenderer, omats2_bsdf
+    from omats_fit.forward.render import ViewRenderer, omats2_bsdf
 
-    from omats_fit._refit import Rig, RigRenderer
+    from omats_fit.conversion.refit import Rig, RigRenderer
 
     view = rig.views[0]  # the front view under its environment alone
     view = dataclasses.replace(view, lights=tuple(light for light in view.lights if light.type == "envmap"))
@@ -201,7 +201,7 @@ def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
 
 
 def _convert(text: str, **kw):
-    from omats_fit._refit import convert_material
+    from omats_fit.conversion.refit import convert_material
 
     from omats_fit import parse_material
 
@@ -220,7 +220,7 @@ def test_chrome_converts_to_a_metal_better_than_the_formula(variant):
 
 
 def test_the_analytic_answer_is_kept_when_the_refit_is_worse(variant, monkeypatch):
-    import omats_fit._refit as refit
+    import omats_fit.conversion.refit as refit
 
     # A refit that goes wrong (here: every local solve returns a black mirror).
     def wrong(rig, targets, values, free, **kw):
@@ -236,7 +236,7 @@ def test_the_analytic_answer_is_kept_when_the_refit_is_worse(variant, monkeypatc
 def test_a_time_limit_that_leaves_no_local_solve_says_so(variant):
     """``--time-limit 0`` once wrote the grid search's point as "rendered as
     OMATS1 and refitted"."""
-    from omats_fit._fit import FitOptions
+    from omats_fit.fitting.common_fit import FitOptions
 
     c = _convert("dif 0.5 0.5 0.5\nspe 0.5 0.5 0.5\nshi 64\nreflection 0\n", options=FitOptions(time_limit=0.0))
     assert set(c.errors) == {"analytic", "search"}  # no local solve ran
@@ -254,7 +254,7 @@ def test_strong_specular_on_a_dielectric_gets_the_closest_answer_and_a_note(vari
 
 
 def test_export_keys_are_fitted_to_the_omats2_renders(variant, monkeypatch):
-    import omats_fit._refit as refit
+    import omats_fit.conversion.refit as refit
 
     monkeypatch.setattr(refit, "SHININESS_LEVELS", (4.0, 32.0, 256.0))
     monkeypatch.setattr(refit, "REFLECTION_LEVELS", (0.0, 0.5, 1.0))
@@ -283,8 +283,8 @@ def test_a_glossy_material_stays_glossy(variant):
     an OMATS2 dielectric's about 4 %, and the refit's best image error comes at
     roughness 0.6, a satin. The written roughness stays within 0.1 of the
     Phong width's (0.25), and the report gives both errors."""
-    from omats_fit._convert import roughness_from_shininess
-    from omats_fit._refit import GLOSSY_BAND
+    from omats_fit.mat.omats1 import roughness_from_shininess
+    from omats_fit.conversion.refit import GLOSSY_BAND
 
     c = _convert("dif 0.5 0.5 0.5\nspe 0.5 0.5 0.5\nshi 128\nreflection 0\n")
     glossy = roughness_from_shininess(128)

@@ -29,13 +29,13 @@ EXACT = ("point", "spot", "directional")
 
 
 def _lights(kind):
-    from forward.rig import Light
+    from omats_fit.forward.rig import Light
 
     return tuple(Light(**light) for light in LIGHTS[kind])
 
 
 def _sample(shape):
-    from forward.rig import Sample
+    from omats_fit.forward.rig import Sample
 
     return {
         "sphere": Sample("sphere", radius=1.0),
@@ -46,15 +46,15 @@ def _sample(shape):
 
 
 def _camera(kind="perspective", size=32):
-    from forward.rig import Camera
+    from omats_fit.forward.rig import Camera
 
     return Camera(type=kind, position=(0.0, -4.0, 1.2), fov=34.0, half_width=1.3, width=size, height=size)
 
 
 def _pair(sample, view, bsdf, spp=1024, **kw):
     """Deferred and path-traced images of one view."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import ViewRenderer
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import ViewRenderer
 
     deferred = DeferredRenderer(sample, [view], bsdf, **{"subpixels": 4, **kw})
     path = ViewRenderer(sample, [view], bsdf)
@@ -88,7 +88,7 @@ def _compare(deferred, image, reference, block_tol, sum_tol=3e-3):
 
 @pytest.mark.parametrize("lights", ["point", "spot", "directional", "area", "constant"])
 def test_matches_path_tracer_under_each_light(variant, lights):
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.render import View, omats2_bsdf
 
     view = View(_camera(), _lights(lights))
     deferred, image, reference = _pair(_sample("sphere"), view, omats2_bsdf(VALUES), n_light_samples=16 * 256)
@@ -98,7 +98,7 @@ def test_matches_path_tracer_under_each_light(variant, lights):
 @pytest.mark.parametrize("shape", ["cube", "cylinder", "plane"])
 @pytest.mark.parametrize("camera", ["perspective", "orthographic"])
 def test_matches_path_tracer_on_each_shape(variant, shape, camera):
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.render import View, omats2_bsdf
 
     view = View(_camera(camera), _lights("point"))
     # The cube's top face is seen at a grazing angle, a strip a few pixels
@@ -108,8 +108,8 @@ def test_matches_path_tracer_on_each_shape(variant, shape, camera):
 
 def test_matches_path_tracer_on_a_mesh_with_shadows(variant, tmp_path):
     """An OBJ box under a light from the side: faces that face away are black."""
-    from forward.render import View, omats2_bsdf
-    from forward.rig import Sample
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.forward.rig import Sample
 
     corners = [(x, y, z) for x in (-0.7, 0.7) for y in (-0.7, 0.7) for z in (-0.7, 0.7)]
     faces = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
@@ -124,8 +124,8 @@ def test_highlights_smaller_than_a_pixel_are_supersampled(variant):
     pixel. Shaded at 2 x 2 positions they alias (measured 3 % to 5 % off in
     the highlight pixels' sums); the highlight pixels' 16 x 16 positions
     bring them within the reference's noise."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, ViewRenderer, omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, ViewRenderer, omats2_bsdf
 
     values = {**VALUES, "metallic": 0.0, "roughness": 0.6, "clearcoat": 1.0, "clearcoat_roughness": 0.1, "sheen": 0.0}
     view, bsdf = View(_camera(size=32), _lights("point")), omats2_bsdf(values)
@@ -146,9 +146,9 @@ def test_lobes_narrower_than_the_highlight_positions_look_alike(variant):
     """GGX alpha is floored at the spacing of the highlight positions: below
     it every roughness renders alike (no aliasing, and a zero derivative the
     fit reads as 'unconstrained'); above it roughness still matters."""
-    from forward.deferred import DeferredRenderer
-    from forward.omats2_bsdf import ALPHA_MIN
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.omats2_bsdf import ALPHA_MIN
+    from omats_fit.forward.render import View, omats2_bsdf
 
     metal = {"base_color": (0.9, 0.8, 0.6), "metallic": 1.0, "roughness": 0.3}
     renderer = DeferredRenderer(_sample("sphere"), [View(_camera(size=32), _lights("point"))], omats2_bsdf(metal))
@@ -167,7 +167,7 @@ def test_lobes_narrower_than_the_highlight_positions_look_alike(variant):
 
 
 def test_omats1_matches_path_tracer(variant):
-    from forward.render import View, omats1_bsdf
+    from omats_fit.forward.render import View, omats1_bsdf
 
     bsdf = omats1_bsdf({"dif": (0.5, 0.3, 0.2), "spe": (0.4, 0.4, 0.4), "shi": 30.0, "reflection": 0.0, "tra": 0.0})
     view = View(_camera(), _lights("point"))
@@ -177,8 +177,8 @@ def test_omats1_matches_path_tracer(variant):
 def test_texture_map_matches_path_tracer(variant, tmp_path):
     """A roughness map (an omats_map texture) is read through the hit's uv.
     A smooth ramp: sharp texture edges would alias like face edges."""
-    from forward.render import View, omats2_bsdf
-    from omats_fit._photos import write_image
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.capture.photos import write_image
 
     ramp = np.broadcast_to(np.linspace(0.1, 0.9, 16)[None, :, None], (16, 16, 3))
     write_image(tmp_path / "r.png", ramp, encoding="linear")
@@ -190,8 +190,8 @@ def test_texture_map_matches_path_tracer(variant, tmp_path):
 
 @pytest.fixture(scope="module")
 def renderer(variant):
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
 
     views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"), crop=(2, 3, 18, 16))]
     return DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES), n_light_samples=16)
@@ -202,7 +202,7 @@ NAMES = ["base_color", "metallic", "roughness", "clearcoat", "clearcoat_roughnes
 
 @pytest.mark.parametrize("where", ["interior", "low", "high"])
 def test_jacobian_matches_central_differences(renderer, where):
-    from forward.render import COLOR_PARAMETERS
+    from omats_fit.forward.render import COLOR_PARAMETERS
 
     # Near a bound, colour channels differ: max3(sheen_color) has no
     # derivative where two channels tie.
@@ -238,7 +238,7 @@ def test_jacobian_matches_central_differences(renderer, where):
 
 def test_bounds_are_finite(renderer):
     """Roughness 0, every weight at 0 and at 1, black and white colours."""
-    from forward.render import COLOR_PARAMETERS
+    from omats_fit.forward.render import COLOR_PARAMETERS
 
     for edge in (0.0, 1.0):
         renderer.set({n: (edge,) * 3 if n in COLOR_PARAMETERS else edge for n in NAMES})
@@ -264,8 +264,8 @@ def test_deterministic(renderer):
 def test_views_of_one_camera_share_a_gbuffer_and_render_as_alone(variant):
     """A light stage: one camera, a light per photo. Shaded together (one
     G-buffer, one kernel), each view renders as it does on its own."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
 
     lights = [_lights("point")[:1], _lights("directional"), _lights("spot")]
     views = [View(_camera(size=24), l) for l in lights]
@@ -279,8 +279,8 @@ def test_views_of_one_camera_share_a_gbuffer_and_render_as_alone(variant):
 
 
 def test_masked_pixels_alone_match_the_whole_images(variant):
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
 
     views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("directional"))]
     rng = np.random.default_rng(3)
@@ -302,8 +302,8 @@ def test_the_frozen_jacobian_replays_with_the_values_set_since(variant):
     parameters, to float32 rounding (one kernel for all passes rounds a few
     lanes differently from one kernel each), and the same bits every time;
     another set of parameters is recorded apart."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
 
     views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"))]
     masks = [np.random.default_rng(4).random((24, 24)) < 0.4 for _ in views]
@@ -329,8 +329,8 @@ def test_the_frozen_jacobian_replays_with_the_values_set_since(variant):
 
 
 def test_the_mixture_floors_alpha_as_the_plugin_does(variant):
-    import forward.deferred as deferred
-    from forward import omats2_bsdf
+    import omats_fit.forward.deferred as deferred
+    from omats_fit.forward import omats2_bsdf
 
     assert deferred.ALPHA_MIN == omats2_bsdf.ALPHA_MIN
 
@@ -341,8 +341,8 @@ def test_points_shaded_together_render_as_one_at_a_time(variant, monkeypatch):
     parameters and the renderer's own values untouched."""
     import drjit as dr
 
-    import forward.deferred as deferred
-    from forward.render import View, omats2_bsdf
+    import omats_fit.forward.deferred as deferred
+    from omats_fit.forward.render import View, omats2_bsdf
 
     views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"))]
     masks = [np.random.default_rng(5).random((24, 24)) < 0.5 for _ in views]
@@ -373,9 +373,9 @@ def test_the_base_colours_affine_pass_matches_renders_at_black_and_white(variant
     values untouched."""
     import drjit as dr
 
-    import forward.deferred as deferred
-    from forward.render import View, omats2_bsdf
-    from omats_fit._photos import write_image
+    import omats_fit.forward.deferred as deferred
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.capture.photos import write_image
 
     views = [View(_camera(size=24), _lights("point")), View(_camera(size=24), _lights("area"))]
     masks = [np.random.default_rng(6).random((24, 24)) < 0.5 for _ in views]
@@ -411,9 +411,9 @@ def test_the_base_colours_affine_pass_matches_renders_at_black_and_white(variant
 
 def test_a_light_that_reaches_no_visible_hit_renders_black(variant):
     """A light behind the sample, in a view of its own: no lanes, no crash."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
-    from forward.rig import Light
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.forward.rig import Light
 
     behind = (Light("point", position=(0.0, 5.0, 0.0), intensity=(5.0,) * 3),)
     views = [View(_camera(size=16), behind), View(_camera(size=16), _lights("point"))]
@@ -430,9 +430,9 @@ def test_views_with_nothing_to_shade_render_their_background(variant, case):
     nothing crashes; under a constant light the background is its radiance."""
     import dataclasses
 
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
-    from forward.rig import Light
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.forward.rig import Light
 
     camera, lights = _camera(size=16), _lights("point")
     if case == "camera looks away":

@@ -21,7 +21,7 @@ import pygltflib
 import pytest
 
 from omats_fit import export_gltf, export_mtlx, read_material
-from omats_fit._color import luminance, srgb_to_linear
+from omats_fit.common.color import luminance, srgb_to_linear
 
 ROOT = Path(__file__).resolve().parents[1]
 MATERIALS = ROOT / "examples" / "materials"
@@ -253,7 +253,7 @@ def test_texture_transform_matches_the_baked_coordinates(exported, name):
 def test_baked_coordinates_are_the_renderers(exported, variant):
     """At the vertices, the glTF coordinates of a plane mapping are the
     renderer's (forward.textures) with v turned into glTF's downward t."""
-    from forward.textures import plane_axes, uv_transform
+    from omats_fit.forward.textures import plane_axes, uv_transform
 
     gltf, blob, _ = exported["every_key"]
     m = read_material(MATERIALS / "every_key.mat")

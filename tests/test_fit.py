@@ -52,7 +52,7 @@ def make_capture(directory: Path, truth: str, *, size: int = 64, photo_extra: st
     args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", str(directory / "front.exr")]
     assert main(args + ["--spp", "512"]) == 0
     if scale != 1.0:  # an unknown camera gain
-        from omats_fit._photos import read_photo, write_image
+        from omats_fit.capture.photos import read_photo, write_image
 
         write_image(directory / "front.exr", read_photo(directory / "front.exr").rgb * scale)
     return directory
@@ -277,7 +277,7 @@ def test_convert_refits_an_omats1_material(tmp_path, variant):
     assert m.metallic < 0.2 and m.roughness > 0.8
     # Compared linear: the F0 = 0.04 reflection takes a little from every
     # channel's diffuse, which the sRGB curve magnifies in the dark blue.
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
     assert srgb_to_linear(np.array(m.base_color)) == pytest.approx(srgb_to_linear(np.array([0.6, 0.3, 0.2])), abs=0.02)
     assert entry["loss"] <= entry["analytic_loss"] * 1.05  # at least as good as the analytic baseline
@@ -307,7 +307,7 @@ def test_illuminant_is_recognised_and_fitted(tmp_path, variant):
 def test_common_fit_needs_a_light(tmp_path, capsys, variant):
     text = RIG.format(size=32, photo_extra="").split("[[light]]")[0] + '[[photo]]\nfile = "front.exr"\n'
     (tmp_path / "capture.toml").write_text(text)
-    from omats_fit._photos import write_image
+    from omats_fit.capture.photos import write_image
 
     write_image(tmp_path / "front.exr", np.full((32, 32, 3), 0.5, np.float32))
     assert main([str(tmp_path), "--out", str(tmp_path / "o.mat"), "--type", "common", "--quiet"]) == 1
@@ -344,7 +344,7 @@ def test_a_time_limit_of_zero_says_the_result_is_unrefined(lacquer, tmp_path):
 
 def test_black_sample_is_an_input_error(tmp_path, capsys, variant):
     (tmp_path / "capture.toml").write_text(RIG.format(size=32, photo_extra=""))
-    from omats_fit._photos import write_image
+    from omats_fit.capture.photos import write_image
 
     image = np.zeros((32, 32, 3), np.float32)
     image[0, 0] = 1.0  # a corner of background light, the sample itself black
@@ -376,7 +376,7 @@ def test_a_held_lobe_weight_is_written(tmp_path, variant):
 def test_a_held_sheen_is_written(tmp_path, variant):
     """--fit base_color,sheen_roughness holds the sheen's weight and colour:
     both are written (they once were not), at the values the fit rendered."""
-    from omats_fit._fit import LOBE_START
+    from omats_fit.fitting.common_fit import LOBE_START
 
     capture = make_capture(tmp_path / "c", "dif 0.3 0.1 0.4\nmetallic 0\nroughness 0.5\nsheen 0.5\nsheen_color 1 1 1\nsheen_roughness 0.3\n", size=32)
     report, mat = fit(capture, tmp_path, "--fit", "base_color,sheen_roughness")
@@ -388,8 +388,8 @@ def test_a_held_sheen_is_written(tmp_path, variant):
 
 
 def test_the_renderer_follows_the_sample(variant):
-    from forward.rig import Sample
-    from omats_fit._fit import FitOptions, choose_renderer
+    from omats_fit.forward.rig import Sample
+    from omats_fit.fitting.common_fit import FitOptions, choose_renderer
 
     assert choose_renderer(Sample(), FitOptions())[0] == "deferred"
     assert choose_renderer(Sample(shape="mesh", interreflection=True), FitOptions())[0] == "path"
@@ -398,7 +398,7 @@ def test_the_renderer_follows_the_sample(variant):
 
 def test_traded_parameters_are_found():
     """Columns that are (nearly) proportional: the photos fix their combination."""
-    from omats_fit._verdict import traded_pairs
+    from omats_fit.fitting.verdict import traded_pairs
 
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=200), rng.normal(size=200)
@@ -412,7 +412,7 @@ def test_a_parameter_known_less_well_than_stated_is_unconstrained():
     """``constrained`` promises the stated accuracy: a clearcoat of sigma 0.045
     (95 % interval +-0.09, the round trips' one silent miss) is not that,
     though a standard error under 0.1 once passed; a colour's worst channel decides."""
-    from omats_fit._verdict import PRECISION, parameter_status
+    from omats_fit.fitting.verdict import PRECISION, parameter_status
 
     assert PRECISION["clearcoat"] == 0.05
     assert parameter_status("clearcoat", 0.79, 0.045, set()) == "unconstrained"
@@ -440,10 +440,10 @@ def test_the_written_material_renders_as_the_fit_did(tmp_path, variant):
     solved with is missing from the file, from the search to the sRGB
     colours. (A coat the search left out once stayed in the solve, unwritten:
     test_search.py holds that case; this one checks the whole path.)"""
-    from omats_fit._capture import load_capture
-    from omats_fit._fit import fit_capture
-    from omats_fit._matfile import write_material
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.fitting.common_fit import fit_capture
+    from omats_fit.mat.matfile import write_material
+    from omats_fit.capture.photos import read_photo
     from omats_fit._roundtrip import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}
@@ -471,8 +471,8 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     at a finer quadrature (for 48 photos of 176 px such a build alone took
     1 s, past a 2 s limit). When the limit leaves less time than it is
     foreseen to take, the fit reports on what it used instead, and says so."""
-    from omats_fit import _fit
-    from omats_fit._capture import load_capture
+    from omats_fit.fitting import common_fit as _fit
+    from omats_fit.capture.capture_file import load_capture
     from omats_fit._roundtrip import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.3}
@@ -503,10 +503,10 @@ def test_the_illuminant_test_reads_the_albedo(tmp_path, variant, scale, emissive
     than any reflector can be, it emits. The test shades with deferred
     shading, so this also holds it to the path tracer's brightness. At 96 px
     it compares the search's subset of the pixels (3,000 of about 4,000)."""
-    from omats_fit._budget import SEARCH_PIXELS
-    from omats_fit._capture import load_capture
-    from omats_fit._illuminant import looks_emissive
-    from omats_fit._targets import photo_targets
+    from omats_fit.fitting.budget import SEARCH_PIXELS
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.fitting.illuminant_fit import looks_emissive
+    from omats_fit.capture.targets import photo_targets
 
     capture = make_capture(tmp_path / "c", "type common\ndif 1 1 1\nmetallic 0\nroughness 1\n", scale=scale, size=size)
     assert (sum(int((t.weight > 0).sum()) for t in photo_targets(load_capture(capture))) > SEARCH_PIXELS) == (size == 96)
@@ -520,7 +520,7 @@ def test_the_silhouette_is_eroded_as_scikit_image_erodes_it():
     disk(1) is the reference."""
     from skimage.morphology import disk, erosion
 
-    from omats_fit._targets import eroded
+    from omats_fit.capture.targets import eroded
 
     rng = np.random.default_rng(0)
     for k in range(100):
@@ -539,9 +539,10 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     conversion must run with one BLAS thread."""
     import threadpoolctl
 
-    from omats_fit import _fit, _refit, _solve
-    from omats_fit._capture import load_capture
-    from omats_fit._matfile import parse_material
+    from omats_fit.fitting import common_fit as _fit, solve as _solve
+    from omats_fit.conversion import refit as _refit
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.mat.matfile import parse_material
 
     seen, real = [], _solve.solve
 
@@ -565,7 +566,7 @@ def test_the_lobe_test_is_confirmed_on_the_solves_pixels_only_near_its_threshold
     """select_lobes decides on the search's pixels, and only an increase
     within CONFIRM of LOBE_GAIN is measured again on the solve's, whose
     answer then decides; a lobe that goes is solved on with the solve's pixels."""
-    from omats_fit import _fit
+    from omats_fit.fitting import common_fit as _fit
 
     screen, run = (_fit._Run(None, [], _fit.FitOptions(), None) for _ in range(2))
     measured, solved = [], []

@@ -17,9 +17,9 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from omats_fit import InputError
-from omats_fit._capture import load_capture
-from omats_fit._photos import write_image
-from omats_fit._targets import photo_targets
+from omats_fit.capture.capture_file import load_capture
+from omats_fit.capture.photos import write_image
+from omats_fit.capture.targets import photo_targets
 
 FUZZ = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -235,7 +235,7 @@ def test_mesh_bytes_are_accepted_or_refused_cleanly(variant, suffix, head, body)
 
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as patch:
         directory = Path(tmp)
-        patch.setattr("omats_fit.cli._fit", fit)
+        patch.setattr("omats_fit.cli.run._fit", fit)
         (directory / "p.png").write_bytes(_png(np.full((16, 16, 3), 128, np.uint8)))
         (directory / f"m{suffix}").write_bytes(head + body)
         rig = {**BASE, "sample": {"shape": "mesh", "file": f"m{suffix}"}, "camera": {**BASE["camera"], "width": 16, "height": 16}}
@@ -252,7 +252,7 @@ def test_mesh_bytes_are_accepted_or_refused_cleanly(variant, suffix, head, body)
 
 # -- .mat lines built to make a parser backtrack (issue 24) -------------------
 
-from omats_fit._matfile import parse_material  # noqa: E402
+from omats_fit.mat.matfile import parse_material  # noqa: E402
 
 _KEYS = st.sampled_from(["roughness", "dif", "prj", "sndabsorb 1", "sndabsorb 1 1", "tex image png", "vendor", "9", "Roughness"])
 _UNITS = st.sampled_from(["9", "0", ".", "9.", ".9", "e", "9e", "e9", "-", "+9", "a", " 9", "::", "'", ";", "\t9"])

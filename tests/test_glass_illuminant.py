@@ -5,12 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from forward.materials import (
-    MIN_REFRACTIVE_INDEX,
-    glass_bsdf,
-    illuminant_bsdf,
-    illuminant_emitter,
-)
+from omats_fit.forward.materials import MIN_REFRACTIVE_INDEX, glass_bsdf, illuminant_bsdf, illuminant_emitter
 
 
 def _types(fragment):

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from omats_fit import load_material, parse_material
-from omats_fit._diagnostics import clip
-from omats_fit._matfile import MAX_MAT_BYTES
+from omats_fit.common.diagnostics import clip
+from omats_fit.mat.matfile import MAX_MAT_BYTES
 from omats_fit.cli import main
 
 
@@ -84,8 +84,8 @@ import stat  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402
 
-from omats_fit._io import atomic_write_text  # noqa: E402
-from omats_fit._outputs import OutputError, OutputPlan, Staging, UsageError  # noqa: E402
+from omats_fit.common.io import atomic_write_text  # noqa: E402
+from omats_fit.common.outputs import OutputError, OutputPlan, Staging, UsageError  # noqa: E402
 
 
 def _read_fifo_in_background(fifo: Path) -> dict:
@@ -117,7 +117,7 @@ def test_an_output_fifo_is_written_into_and_stays_a_fifo(tmp_path):
 def test_a_character_device_output_is_written_into_not_replaced(tmp_path, monkeypatch):
     """As for /dev/null, without touching it: a FIFO stands in, and the check
     is told it is a character device."""
-    import omats_fit._io as io_module
+    import omats_fit.common.io as io_module
 
     fifo = _fifo(tmp_path / "null.mat")
     monkeypatch.setattr(io_module, "_special_kind", lambda mode: "a character device" if stat.S_ISFIFO(mode) else None)
@@ -152,7 +152,7 @@ def test_a_read_only_report_is_refused_not_replaced(tmp_path):
 
 # -- the command line's arguments ---------------------------------------------
 
-from omats_fit import cli  # noqa: E402
+from omats_fit.cli import run as cli  # noqa: E402
 
 
 @pytest.mark.parametrize("text", ["1e10", "1e308", "inf", "Infinity"])
@@ -180,7 +180,7 @@ def test_a_resolution_the_fit_cannot_use_is_refused_by_the_parser(value, capsys,
 
 
 def test_the_smallest_resolution_is_what_the_fit_needs():
-    from omats_fit._targets import MIN_FIT_SIDE
+    from omats_fit.capture.targets import MIN_FIT_SIDE
 
     assert cli.MIN_RESOLUTION == MIN_FIT_SIDE
 
@@ -193,8 +193,8 @@ import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from omats_fit import InputError  # noqa: E402
-from omats_fit._capture import load_capture  # noqa: E402
-from omats_fit._photos import alpha_note, read_photo  # noqa: E402
+from omats_fit.capture.capture_file import load_capture  # noqa: E402
+from omats_fit.capture.photos import alpha_note, read_photo  # noqa: E402
 
 SPHERE_RIG = """
 [sample]
@@ -226,7 +226,7 @@ def _rgba_capture(tmp_path: Path, size: int = 32) -> Path:
 
 
 def test_a_png_alpha_channel_is_a_mask_intersected_with_the_silhouette(tmp_path, variant):
-    from omats_fit._targets import photo_targets
+    from omats_fit.capture.targets import photo_targets
 
     capture = load_capture(_rgba_capture(tmp_path))
     photo = read_photo(capture.photos[0].file)
@@ -239,7 +239,7 @@ def test_a_png_alpha_channel_is_a_mask_intersected_with_the_silhouette(tmp_path,
 
 
 def test_an_image_whose_header_declares_too_many_pixels_is_refused_before_decoding(tmp_path, monkeypatch):
-    import omats_fit._photos as photos
+    import omats_fit.capture.photos as photos
 
     path = tmp_path / "huge.png"
     Image.fromarray(np.full((4, 4, 3), 100, np.uint8)).save(path)
@@ -315,7 +315,7 @@ def test_a_capture_toml_that_is_a_fifo_is_not_waited_on(tmp_path):
 
 
 def test_report_numbers_are_rounded_times_to_the_millisecond():
-    from omats_fit._report import rounded
+    from omats_fit.report.report import rounded
 
     data = rounded({"roughness": 0.7197818390586871, "time_s": 0.5973428140000578, "trace": [{"t_s": 1.23456789, "loss": 1.234567891e-7}],
                     "steps": 12, "ok": True, "base_color": (0.1234567891, np.float32(0.5), 1e-300)})
@@ -349,7 +349,7 @@ def _cube_obj(path: Path, inward: bool) -> Path:
 def test_a_closed_mesh_wound_inward_is_detected(tmp_path, variant, inward):
     import mitsuba as mi
 
-    from forward.scene import inward_facing
+    from omats_fit.forward.scene import inward_facing
 
     mesh = mi.load_dict({"type": "obj", "filename": str(_cube_obj(tmp_path / "cube.obj", inward))})
     assert inward_facing(mesh) == inward

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from omats_fit._images import find_image, image_problem, unsafe_name_problem
+from omats_fit.mat.images import find_image, image_problem, unsafe_name_problem
 from omats_fit.cli import main
 
 OAK = "dif 0.6 0.45 0.3\nspe 0.3 0.3 0.3\nshi 32\ntex image jpg ::ofml::demo::oak\nauto xyz\nscale 2 2 0\n"
@@ -86,8 +86,8 @@ def test_check_refuses_a_name_that_leaves_the_folder(tmp_path, capsys):
 
 
 def test_render_resolver_finds_qualified_images_and_names_missing_ones(tmp_path):
-    from omats_fit._diagnostics import InputError
-    from omats_fit._scene_material import image_resolver
+    from omats_fit.common.diagnostics import InputError
+    from omats_fit.render.scene_material import image_resolver
 
     mat = _write(tmp_path, "oak.mat", OAK)
     oak = _image(tmp_path / "lib" / "ofml" / "demo" / "oak.jpg")
@@ -99,8 +99,8 @@ def test_render_resolver_finds_qualified_images_and_names_missing_ones(tmp_path)
 
 def test_convert_renders_with_the_base_colour_image_where_found(tmp_path, variant):
     from omats_fit import parse_material
-    from omats_fit._refit import _base_color_image
-    from omats_fit._scene_material import image_resolver
+    from omats_fit.conversion.refit import _base_color_image
+    from omats_fit.render.scene_material import image_resolver
 
     mat = _write(tmp_path, "oak.mat", OAK)
     m = parse_material(OAK).material

@@ -10,8 +10,8 @@ import pytest
 from PIL import Image
 
 from omats_fit import InputError
-from omats_fit._capture import load_capture
-from omats_fit._photos import read_photo, resample, write_image
+from omats_fit.capture.capture_file import load_capture
+from omats_fit.capture.photos import read_photo, resample, write_image
 
 RIG = """
 [sample]
@@ -224,7 +224,7 @@ def test_not_an_image(tmp_path):
 
 
 def test_resample_keeps_mean_and_drops_partial_weight():
-    from omats_fit._photos import PhotoImage
+    from omats_fit.capture.photos import PhotoImage
 
     rgb = np.random.default_rng(0).random((64, 64, 3)).astype(np.float32)
     weight = np.ones((64, 64), np.float32)
@@ -448,7 +448,7 @@ def test_a_camera_beside_a_sample_above_its_image_is_refused_once_the_size_is_kn
 
 
 def test_a_tiny_photo_or_resolution_says_so(tmp_path, variant):
-    from omats_fit._targets import photo_targets
+    from omats_fit.capture.targets import photo_targets
 
     Image.fromarray(np.full((1, 1, 3), 128, np.uint8)).save(tmp_path / "p.png")
     capture = load_capture(_capture(tmp_path, photo="p.png"))
@@ -461,7 +461,7 @@ def test_a_tiny_photo_or_resolution_says_so(tmp_path, variant):
 
 
 def test_an_all_zero_mask_says_it_excludes_every_pixel(tmp_path, variant):
-    from omats_fit._targets import photo_targets
+    from omats_fit.capture.targets import photo_targets
 
     Image.fromarray(np.full((32, 32, 3), 128, np.uint8)).save(tmp_path / "p.png")
     Image.fromarray(np.zeros((32, 32), np.uint8)).save(tmp_path / "m.png")
@@ -497,7 +497,7 @@ def test_float_photos_have_no_clip_level_or_floor(tmp_path):
 
 
 def test_resample_marks_a_channel_clipped_if_any_source_pixel_was():
-    from omats_fit._photos import PhotoImage
+    from omats_fit.capture.photos import PhotoImage
 
     rgb = np.full((8, 8, 3), 0.5, np.float32)
     clipped = np.zeros((8, 8, 3), bool)
@@ -519,8 +519,8 @@ def _sphere_photo(tmp_path, rgb8, extra=""):
 
 
 def test_targets_keep_clipped_pixels_weighted_and_marked(tmp_path, variant):
-    from omats_fit._color import srgb_to_linear
-    from omats_fit._targets import photo_targets
+    from omats_fit.common.color import srgb_to_linear
+    from omats_fit.capture.targets import photo_targets
 
     data = np.full((64, 64, 3), 100, np.uint8)
     data[28:36, 28:36] = (255, 255, 200)  # a highlight blown out in red and green, on the sample
@@ -535,8 +535,8 @@ def test_targets_keep_clipped_pixels_weighted_and_marked(tmp_path, variant):
 
 
 def test_target_noise_from_quantisation_and_sensor(tmp_path, variant):
-    from omats_fit._color import srgb_to_linear
-    from omats_fit._targets import photo_targets
+    from omats_fit.common.color import srgb_to_linear
+    from omats_fit.capture.targets import photo_targets
 
     # A clean 8-bit photo: the noise is the rounding error, a step / sqrt(12), in linear units at its level.
     level = 128
@@ -557,7 +557,7 @@ def test_target_noise_from_quantisation_and_sensor(tmp_path, variant):
 
 
 def test_a_sample_black_in_the_photo_is_still_refused(tmp_path, variant):
-    from omats_fit._targets import photo_targets
+    from omats_fit.capture.targets import photo_targets
 
     data = np.zeros((64, 64, 3), np.uint8)
     data[:2] = 255  # only the top rows, clipped, off the sample
@@ -566,17 +566,17 @@ def test_a_sample_black_in_the_photo_is_still_refused(tmp_path, variant):
 
 
 def test_targets_built_elsewhere_need_not_name_the_new_fields():
-    from forward.render import View
-    from forward.rig import Camera
-    from omats_fit._targets import Target
+    from omats_fit.forward.render import View
+    from omats_fit.forward.rig import Camera
+    from omats_fit.capture.targets import Target
 
     target = Target("t", View(Camera(), (), (0, 0, 2, 2)), np.zeros((2, 2, 3), np.float32), np.ones((2, 2), np.float32))
     assert (target.clipped, target.floor, target.noise) == (None, 0.0, 0.0)
 
 
 def test_interreflection_is_a_boolean_of_the_sample(tmp_path):
-    from omats_fit._capture import load_capture
-    from omats_fit._diagnostics import InputError
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.common.diagnostics import InputError
 
     rig = "[sample]\nshape = \"sphere\"\ninterreflection = {}\n[camera]\nposition = [0.0, -4.0, 0.0]\nwidth = 16\nheight = 16\n"
     (tmp_path / "capture.toml").write_text(rig.format("true"))

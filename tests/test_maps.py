@@ -1,4 +1,4 @@
-"""Base colour maps of a flat swatch (omats_fit._maps, ._texels): round trips
+"""Base colour maps of a flat swatch (omats_fit.maps.fit_maps, ._texels): round trips
 through ``omats-fit render`` and ``omats-fit --maps``."""
 
 from __future__ import annotations
@@ -34,11 +34,11 @@ height = 64
 def _swatch(folder: Path, texture: np.ndarray, suffix: str) -> Path:
     """A capture of four photos under one point light each, rendered from a
     material with ``texture`` (sRGB, 0-1) as its base colour map."""
-    import forward
+    from omats_fit import forward
 
     forward.use_variant()
-    from omats_fit._capture import load_capture
-    from omats_fit._texels import plane_mapping
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.maps.texels import plane_mapping
 
     folder.mkdir()
     photos = "".join(f'\n[[photo]]\nfile = "light_{i}.{suffix}"\n[[photo.light]]\ntype = "point"\nposition = [{x}, {y}, 0.3]\n'
@@ -63,7 +63,7 @@ def _fit(folder: Path, out: Path) -> dict:
 
 
 def _linear(srgb):
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
     return srgb_to_linear(np.asarray(srgb, float))
 
@@ -102,7 +102,7 @@ def test_written_material_is_valid_and_renders_the_photos(textured, tmp_path):
     assert "tex image png swatch_base_color" in text and "prjy" in text
     assert main(["check", str(mat)]) == 0
     assert main(["render", str(mat), "--capture", str(folder), "--out", f"{tmp_path}/", "--renderer", "deferred", "--spp", "4"]) == 0
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.photos import read_photo
 
     for i in range(4):
         photo = read_photo(folder / f"light_{i}.exr").rgb
@@ -135,7 +135,7 @@ def test_maps_need_a_plane(tmp_path, capsys):
 def test_tileable_map_has_no_seam():
     """A ramp jumps from 1 to 0 across the wrap; made tileable, it steps
     across the wrap no more than between neighbours inside."""
-    from omats_fit._texels import make_tileable
+    from omats_fit.maps.texels import make_tileable
 
     n = 32
     ramp = np.add.outer(np.arange(n), np.arange(n)) / (2.0 * n)
@@ -155,7 +155,7 @@ def _box_problem(n: int, noise: float, share: float, spread: float, seed: int = 
     view, under lights of other strength: ``(photos, truth)``."""
     import scipy.sparse as sparse
 
-    from omats_fit._texels import PhotoRows
+    from omats_fit.maps.texels import PhotoRows
 
     rng = np.random.default_rng(seed)
     truth = 0.3 + 0.2 * rng.random((n * n, 3))
@@ -179,7 +179,7 @@ def _box_problem(n: int, noise: float, share: float, spread: float, seed: int = 
 def test_texel_solve_is_the_least_squares_map():
     """Photos that share a view are summed before the normal equations:
     the map is still the weighted least squares of all their pixels."""
-    from omats_fit._texels import solve_texels
+    from omats_fit.maps.texels import solve_texels
 
     photos, truth = _box_problem(6, 1e-3, 0.85, 0.1)
     solution = solve_texels(photos, 6, np.array([0.4, 0.4, 0.4]))
@@ -195,7 +195,7 @@ def test_texel_solve_damps_what_footprints_barely_see():
     """Footprints straddling two texels nearly equally leave the texel-scale
     alternation nearly unseen: the ridge (1e-3) damps the noise it would
     amplify (the map's error 4.8 times the pixels' noise; 19 with a ridge of 1e-6)."""
-    from omats_fit import _texels
+    from omats_fit.maps import texels as _texels
 
     noise = 0.01
     photos, truth = _box_problem(16, noise, 0.5, 0.05)
@@ -207,7 +207,7 @@ def test_texel_solve_damps_what_footprints_barely_see():
 def test_fill_continues_a_smooth_map_across_its_wrap(monkeypatch):
     """The unseen texels, a disc and a band across the map's edge (it
     repeats), are filled from the seen ones, directly and at half resolution."""
-    from omats_fit import _texels
+    from omats_fit.maps import texels as _texels
 
     n = 64
     u, v = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
@@ -225,7 +225,7 @@ def test_fill_continues_a_smooth_map_across_its_wrap(monkeypatch):
 def test_alternations_stop_when_the_refit_moves_nothing():
     from types import SimpleNamespace
 
-    from omats_fit._maps import moved
+    from omats_fit.maps.fit_maps import moved
 
     before = SimpleNamespace(values={"base_color": [0.6, 0.5, 0.4], "roughness": 0.45}, uncertainty={})
     after = lambda values, sigma: SimpleNamespace(values=values, uncertainty=sigma)  # noqa: E731
@@ -237,7 +237,7 @@ def test_alternations_stop_when_the_refit_moves_nothing():
 
 
 def test_an_open_map_makes_the_verdict_underdetermined():
-    from omats_fit._maps import with_map_verdicts
+    from omats_fit.maps.fit_maps import with_map_verdicts
 
     def entry(sigma, filled=0.0):
         return {"written": True, "sigma": {"median": sigma}, "coverage": {"filled": filled}}

@@ -28,8 +28,8 @@ from omats_fit import (
     read_material,
     write_material,
 )
-from omats_fit._material import AUTO_VARIANTS, MAP_ROLES, PARAMETERS
-from omats_fit._matfile import SHOWN_PER_KIND, _fmt, find_texture
+from omats_fit.mat.material import AUTO_VARIANTS, MAP_ROLES, PARAMETERS
+from omats_fit.mat.matfile import SHOWN_PER_KIND, _fmt, find_texture
 
 EXAMPLES = Path(__file__).parent.parent / "examples" / "materials"
 
@@ -615,7 +615,7 @@ def test_missing_texture_is_a_warning_at_its_key(tmp_path):
 
 
 def test_render_resolver_reports_a_missing_texture_at_its_key(tmp_path):
-    from omats_fit._scene_material import image_resolver
+    from omats_fit.render.scene_material import image_resolver
 
     (tmp_path / "m.mat").write_text("dif 1 1 1\n\nopacity image png jpg alpha\n")
     with pytest.raises(InputError) as exc:

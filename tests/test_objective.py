@@ -1,4 +1,4 @@
-"""The fit's objective (omats_fit/_objective.py): its Jacobian in the
+"""The fit's objective (omats_fit/fitting/objective.py): its Jacobian in the
 solver's parameters against central differences of its residuals."""
 
 import numpy as np
@@ -9,11 +9,11 @@ def _objective(fit_gain: bool, censored: bool):
     """Two photos of a sphere under point lights, rendered by deferred shading
     at the truth; the objective over base colour, roughness and clearcoat
     (and the exposure gain of the first photo, with ``fit_gain``)."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
-    from forward.rig import Camera, Light, Sample
-    from omats_fit._objective import Objective, Packing
-    from omats_fit._targets import Target, silhouette_weight
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.forward.rig import Camera, Light, Sample
+    from omats_fit.fitting.objective import Objective, Packing
+    from omats_fit.capture.targets import Target, silhouette_weight
 
     sample = Sample("sphere", radius=1.0)
     camera = Camera(type="perspective", position=(0.0, -4.0, 0.6), fov=34.0, width=20, height=20)

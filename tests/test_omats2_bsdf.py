@@ -162,7 +162,7 @@ def test_sheen_albedo_table_matches_the_lobe(variant, sheen_roughness):
     tabulated albedo E(cos_i) that scales the base."""
     import mitsuba as mi
 
-    from forward import _sheen_table
+    from omats_fit.forward import _sheen_table
 
     bsdf = _bsdf(metallic=1.0, sheen=1.0, sheen_roughness=sheen_roughness)
     n = 1000
@@ -180,7 +180,7 @@ def test_sheen_albedo_table_matches_the_lobe(variant, sheen_roughness):
 
 def test_sheen_table_quadrature(variant):
     """The half-vector quadrature agrees with a brute-force grid over wi."""
-    from forward import _sheen_table as st
+    from omats_fit.forward import _sheen_table as st
 
     n = 2000
     mu_i, phi = np.meshgrid((np.arange(n) + 0.5) / n, (np.arange(n) + 0.5) / n * np.pi, indexing="ij")
@@ -287,7 +287,7 @@ def test_sheen_lobe_and_albedo_scaling(variant):
     with E read from the table at its nodes."""
     import mitsuba as mi
 
-    from forward import _sheen_table as st
+    from omats_fit.forward import _sheen_table as st
 
     table = st.albedo_table()
     n_mu, n_rho = st.TABLE_SHAPE
@@ -694,6 +694,6 @@ def test_corners_are_finite_in_values_and_gradients(variant, integrator, image_a
 def test_shipped_sheen_albedo_table_is_current():
     """forward/sheen_albedo.npy is compute_albedo_table()'s output: regenerate
     it with np.save(TABLE_FILE, compute_albedo_table()) after changing the lobe."""
-    from forward import _sheen_table as st
+    from omats_fit.forward import _sheen_table as st
 
     np.testing.assert_allclose(np.load(st.TABLE_FILE), st.compute_albedo_table(), rtol=1e-6, atol=1e-7)

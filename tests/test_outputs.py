@@ -42,7 +42,7 @@ TRUTH = "dif 0.6 0.3 0.2\nmetallic 0\nroughness 0.4\n"
 
 def make_capture(tmp_path: Path, *photos: str, size: int = 32, extra: str = "") -> Path:
     """A capture directory listing ``photos`` (placeholder images, grey)."""
-    from omats_fit._photos import write_image
+    from omats_fit.capture.photos import write_image
 
     capture = tmp_path / "cap"
     capture.mkdir()
@@ -63,7 +63,7 @@ def no_fit(monkeypatch):
     def fit(*args):
         raise AssertionError("the fit started before the outputs were checked")
 
-    monkeypatch.setattr("omats_fit.cli._fit", fit, raising=False)
+    monkeypatch.setattr("omats_fit.cli.run._fit", fit, raising=False)
 
 
 def files_in(folder: Path) -> list[str]:
@@ -111,7 +111,7 @@ def test_report_pictures_may_not_replace_out(tmp_path, capsys, no_fit):
 
 
 def test_report_picture_names_never_collide():
-    from omats_fit._report import report_paths
+    from omats_fit.report.report import report_paths
 
     loss, pictures = report_paths(Path("o/r.json"), ["front", "back"])
     assert loss == Path("o/r_loss.png") and pictures == [Path("o/r_front.png"), Path("o/r_back.png")]
@@ -122,13 +122,13 @@ def test_report_picture_names_never_collide():
 
 
 def test_photos_of_one_name_in_two_folders_get_two_comparisons(tmp_path, no_fit):
-    from omats_fit._capture import load_capture
-    from omats_fit.cli import _capture_file, _fit_outputs
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.cli.run import _capture_file, _fit_outputs
 
     capture = make_capture(tmp_path, "a/front.exr", "b/front.exr")
     args = SimpleNamespace(out=str(tmp_path / "o.mat"), report=str(tmp_path / "r.json"))
     _fit_outputs(args, load_capture(capture), _capture_file(str(capture)))  # no collision
-    from omats_fit._report import report_paths
+    from omats_fit.report.report import report_paths
 
     assert report_paths(tmp_path / "r.json", ["front", "front"])[1] == [tmp_path / "r_1_front.png", tmp_path / "r_2_front.png"]
 
@@ -153,7 +153,7 @@ def test_out_under_a_file_says_the_parent_is_a_file(tmp_path, capsys, no_fit):
 
 
 def test_an_unwritable_report_is_found_before_the_fit(tmp_path, capsys, monkeypatch, no_fit):
-    import omats_fit._outputs as outputs
+    import omats_fit.common.outputs as outputs
 
     capture = make_capture(tmp_path, "front.exr")
     (tmp_path / "locked").mkdir()
@@ -184,7 +184,7 @@ def test_a_folder_that_takes_no_files_is_found_before_the_fit(tmp_path, capsys, 
 
 
 def test_a_failed_write_names_the_users_path_and_leaves_nothing(tmp_path):
-    from omats_fit._outputs import OutputError, Staging
+    from omats_fit.common.outputs import OutputError, Staging
 
     final = tmp_path / "new" / "x.mat"
 
@@ -199,7 +199,7 @@ def test_a_failed_write_names_the_users_path_and_leaves_nothing(tmp_path):
 
 
 def test_staged_files_appear_together_or_not_at_all(tmp_path):
-    from omats_fit._outputs import Staging
+    from omats_fit.common.outputs import Staging
 
     old = tmp_path / "a.txt"
     old.write_text("old")
@@ -219,7 +219,7 @@ def test_convert_checks_its_outputs_first(tmp_path, capsys, monkeypatch):
     def convert(*args):
         raise AssertionError("the conversion started before the outputs were checked")
 
-    monkeypatch.setattr("omats_fit.cli._convert_one", convert)
+    monkeypatch.setattr("omats_fit.cli.run._convert_one", convert)
     old = tmp_path / "a.mat"
     old.write_text("dif 1 1 1\n")
     (tmp_path / "afile").write_text("")
@@ -235,7 +235,7 @@ def test_convert_checks_its_outputs_first(tmp_path, capsys, monkeypatch):
 
 
 def test_render_keeps_each_photos_name_and_type(tmp_path, variant):
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.photos import read_photo
 
     capture = make_capture(tmp_path, "a.jpg", "sub/b.png", "c.exr", "d.hdr")
     (tmp_path / "truth.mat").write_text(TRUTH)
@@ -249,7 +249,7 @@ def test_render_keeps_each_photos_name_and_type(tmp_path, variant):
 
 
 def test_render_may_not_replace_its_texture_or_environment_map(tmp_path, capsys, variant):
-    from omats_fit._photos import write_image
+    from omats_fit.capture.photos import write_image
 
     capture = make_capture(tmp_path, "front.exr", extra='[[light]]\ntype = "envmap"\nfile = "studio.exr"\n')
     write_image(capture / "studio.exr", np.full((8, 16, 3), 0.5, np.float32))
@@ -297,7 +297,7 @@ def test_an_interrupted_render_writes_nothing(tmp_path, capsys, monkeypatch, var
             raise error
         return np.full((32, 32, 3), 0.5, np.float32)
 
-    monkeypatch.setattr("omats_fit.cli._render_shot", render)
+    monkeypatch.setattr("omats_fit.cli.run._render_shot", render)
     out = tmp_path / "renders"
     assert main(["render", str(tmp_path / "truth.mat"), "--capture", str(capture), "--out", f"{out}/"]) == 130
     assert capsys.readouterr().err.strip() == "omats-fit: interrupted"
@@ -307,7 +307,7 @@ def test_an_interrupted_render_writes_nothing(tmp_path, capsys, monkeypatch, var
 def test_a_swallowed_interrupt_still_stops_the_fit(tmp_path, capsys, monkeypatch, variant):
     # Python drops a KeyboardInterrupt raised inside a gc callback or __del__
     # (it prints "Exception ignored"): the run must stop all the same.
-    from omats_fit.cli import _INTERRUPTS
+    from omats_fit.cli.run import _INTERRUPTS
 
     capture = make_capture(tmp_path, "front.exr")
 
@@ -315,7 +315,7 @@ def test_a_swallowed_interrupt_still_stops_the_fit(tmp_path, capsys, monkeypatch
         _INTERRUPTS.hit = True  # the handler ran; its exception was lost
         return _fake_fit()
 
-    monkeypatch.setattr("omats_fit.cli._fit", fit)
+    monkeypatch.setattr("omats_fit.cli.run._fit", fit)
     assert main([str(capture), "--out", str(tmp_path / "o.mat")]) == 130
     assert capsys.readouterr().err.strip() == "omats-fit: interrupted"
     assert not (tmp_path / "o.mat").exists()
@@ -372,7 +372,7 @@ def test_ctrl_c_during_a_fit(tmp_path):
     shutil.copytree(LACQUER, capture)
     out = tmp_path / "out"
     args = [str(capture), "--out", str(out / "a.mat"), "--report", str(out / "a.json"), "--quiet"]
-    status, err = run_paused("_fit", "fit_targets", args, signal.SIGINT)
+    status, err = run_paused("fitting.common_fit", "fit_targets", args, signal.SIGINT)
     assert status == 130, err
     assert err.strip() == "omats-fit: interrupted"
     assert not out.exists()
@@ -385,7 +385,7 @@ def test_sigterm_while_writing_removes_the_staged_files(tmp_path):
     out.mkdir()
     args = [str(capture), "--out", str(out / "a.mat"), "--report", str(out / "a.json"), "--quiet"]
     # Paused in the report's writing: a.mat is already staged in out/.a.mat.XXXX.partial/.
-    status, err = run_paused("_report", "write_report", args, signal.SIGTERM)
+    status, err = run_paused("report.report", "write_report", args, signal.SIGTERM)
     assert status == 143, err
     assert err.strip() == "omats-fit: terminated"
     assert list(out.iterdir()) == []  # no .partial folder left
@@ -394,7 +394,7 @@ def test_sigterm_while_writing_removes_the_staged_files(tmp_path):
 def test_ctrl_c_waits_for_the_libraries_start_up():
     # A KeyboardInterrupt inside JAX's or Dr.Jit's import aborts the process
     # (std::terminate in nanobind): held, it is raised once they are loaded.
-    from omats_fit.cli import _Interrupts
+    from omats_fit.cli.run import _Interrupts
 
     interrupts, reached = _Interrupts(), []
     with interrupts:
@@ -412,7 +412,7 @@ def test_a_library_error_outside_the_scene_is_not_called_a_scene_error(tmp_path,
     def fit(*args):
         raise RuntimeError("jit_malloc(): out of memory!\n  (allocating 64 GiB)")
 
-    monkeypatch.setattr("omats_fit.cli._fit", fit)
+    monkeypatch.setattr("omats_fit.cli.run._fit", fit)
     assert main([str(capture), "--out", str(tmp_path / "o.mat")]) == 1
     err = capsys.readouterr().err
     assert err.strip() == "omats-fit: error: the fit failed: (allocating 64 GiB)" and "scene" not in err
@@ -472,7 +472,7 @@ def test_a_fit_the_time_limit_ends_during_the_compile_exits_cleanly(tmp_path):
 
 
 def _fake_fit(verdict=None):
-    from omats_fit._material import Material
+    from omats_fit.mat.material import Material
 
     result = SimpleNamespace(
         values={"base_color": [0.71822, 0.0629, 0.05345], "metallic": 0.0, "roughness": 0.44266},
@@ -487,7 +487,7 @@ def _fake_fit(verdict=None):
 
 def test_poor_fit_exits_3_with_files_written(tmp_path, capsys, monkeypatch, variant):
     verdict = {"status": "poor_fit", "relative_rms": 0.21, "notes": ["the highlights are sharper than any roughness gives"]}
-    monkeypatch.setattr("omats_fit.cli._fit", lambda *args: _fake_fit(verdict))
+    monkeypatch.setattr("omats_fit.cli.run._fit", lambda *args: _fake_fit(verdict))
     capture = make_capture(tmp_path, "front.exr")
     out, report = tmp_path / "o.mat", tmp_path / "r.json"
     assert main([str(capture), "--out", str(out), "--report", str(report)]) == 3
@@ -505,9 +505,9 @@ def test_poor_fit_exits_3_with_files_written(tmp_path, capsys, monkeypatch, vari
 
 
 def test_report_says_how_colours_and_roughness_are_encoded(tmp_path, monkeypatch, variant):
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
-    monkeypatch.setattr("omats_fit.cli._fit", lambda *args: _fake_fit({"status": "ok", "relative_rms": 0.01, "notes": []}))
+    monkeypatch.setattr("omats_fit.cli.run._fit", lambda *args: _fake_fit({"status": "ok", "relative_rms": 0.01, "notes": []}))
     capture = make_capture(tmp_path, "front.exr")
     report = tmp_path / "r.json"
     assert main([str(capture), "--out", str(tmp_path / "o.mat"), "--report", str(report), "--quiet"]) == 0
@@ -544,7 +544,7 @@ def test_a_real_fit_prints_a_short_summary(tmp_path, capsys, variant):
 def test_comparison_is_large_enough_to_read(tmp_path):
     from PIL import Image
 
-    from omats_fit._report import draw, picture, residual_map
+    from omats_fit.report.report import draw, picture, residual_map
 
     rng = np.random.default_rng(1)
     photo = rng.uniform(0.1, 0.6, (40, 48, 3)).astype(np.float32)
@@ -564,7 +564,7 @@ def test_comparisons_of_many_photos_each_show_their_own(tmp_path):
     show its own photo (and photos of another size get their own figure)."""
     from PIL import Image
 
-    from omats_fit._report import draw, picture
+    from omats_fit.report.report import draw, picture
 
     rng = np.random.default_rng(2)
     targets = [SimpleNamespace(name=f"p{i}", view=None, image=rng.uniform(0.1, 0.6, shape).astype(np.float32),
@@ -578,7 +578,7 @@ def test_comparisons_of_many_photos_each_show_their_own(tmp_path):
 
 
 def test_loss_plot_marks_each_phase(tmp_path):
-    from omats_fit._report import _phase_runs, plot_trace
+    from omats_fit.report.report import _phase_runs, plot_trace
 
     trace = [
         {"time_s": 0.1, "step": 0, "loss": 0.1, "phase": "start"},
@@ -593,7 +593,7 @@ def test_loss_plot_marks_each_phase(tmp_path):
 
 
 def _pictures(tmp_path, n):
-    from omats_fit._report import picture
+    from omats_fit.report.report import picture
 
     rng = np.random.default_rng(3)
     jobs = []
@@ -611,7 +611,7 @@ def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
     over the cores) and from this one."""
     from PIL import Image
 
-    from omats_fit._report import PictureHelper, draw
+    from omats_fit.report.report import PictureHelper, draw
 
     (tmp_path / "here").mkdir()
     (tmp_path / "there").mkdir()
@@ -633,7 +633,7 @@ def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
 def test_with_a_helper_this_process_draws_nothing(tmp_path, monkeypatch):
     """All pictures go to the helper (it spreads them over the cores): this
     process neither draws nor imports matplotlib for them."""
-    from omats_fit import _report
+    from omats_fit.report import report as _report
 
     drawn_here = []
     monkeypatch.setattr(_report, "_draw", lambda jobs: drawn_here.extend(jobs))
@@ -648,7 +648,7 @@ def test_with_a_helper_this_process_draws_nothing(tmp_path, monkeypatch):
 @pytest.mark.skipif(not hasattr(os, "getpriority"), reason="POSIX priorities")
 def test_the_picture_helper_runs_at_the_lowest_priority(tmp_path):
     """It imports matplotlib while the fit runs, on what the fit leaves idle."""
-    from omats_fit._report import PictureHelper
+    from omats_fit.report.report import PictureHelper
 
     helper = PictureHelper()
     try:
@@ -662,7 +662,7 @@ def test_the_picture_helper_runs_at_the_lowest_priority(tmp_path):
 
 
 def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
-    from omats_fit._report import PictureHelper, draw
+    from omats_fit.report.report import PictureHelper, draw
 
     helper = PictureHelper()
     helper._process.kill()
@@ -673,7 +673,7 @@ def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
 
 
 def test_a_picture_helper_that_cannot_write_says_why(tmp_path):
-    from omats_fit._report import PictureHelper, draw
+    from omats_fit.report.report import PictureHelper, draw
 
     jobs = _pictures(tmp_path / "gone", 1)  # a folder that does not exist
     helper = PictureHelper()
@@ -685,7 +685,7 @@ def test_a_picture_helper_that_cannot_write_says_why(tmp_path):
 
 
 def test_report_module_does_not_import_matplotlib():
-    code = "import sys, omats_fit._report\nprint('matplotlib' in sys.modules)"
+    code = "import sys, omats_fit.report.report\nprint('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
 
 
@@ -696,7 +696,7 @@ def test_convert_rig_is_package_data():
     from importlib.resources import files
 
     import omats_fit
-    from omats_fit._constants import CONVERT_RIG
+    from omats_fit.common.constants import CONVERT_RIG
 
     assert files("omats_fit").joinpath("data/convert_rig.toml").is_file()
     assert CONVERT_RIG.is_file() and Path(omats_fit.__file__).parent in CONVERT_RIG.parents
@@ -718,7 +718,7 @@ def test_with_a_helper_a_few_pictures_leave_matplotlib_out_of_the_command(tmp_pa
         import sys
         from pathlib import Path
         import numpy as np
-        from omats_fit._report import PictureHelper, draw
+        from omats_fit.report.report import PictureHelper, draw
         trace = [{{"time_s": 0.1, "step": 1, "loss": 0.5, "phase": "solve"}}]
         helper = PictureHelper()
         draw([("loss", Path({str(tmp_path / "loss.png")!r}), trace)], helper)
@@ -736,7 +736,7 @@ def test_a_script_without_a_main_guard_runs_once_beside_its_helper(tmp_path):
     script.write_text(textwrap.dedent(f"""
         from pathlib import Path
         print("run", flush=True)
-        from omats_fit._report import PictureHelper, draw
+        from omats_fit.report.report import PictureHelper, draw
         helper = PictureHelper()
         draw([("loss", Path({str(tmp_path / "loss.png")!r}), [{{"time_s": 0.1, "step": 1, "loss": 0.5}}])], helper)
         helper.close()

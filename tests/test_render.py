@@ -20,8 +20,8 @@ SPP, SEED = 4, 11
 
 
 def _renderer(values=VALUES):
-    from forward.render import View, ViewRenderer, omats2_bsdf
-    from forward.rig import Camera, Light, Sample
+    from omats_fit.forward.render import View, ViewRenderer, omats2_bsdf
+    from omats_fit.forward.rig import Camera, Light, Sample
 
     lights = (
         Light("point", position=(3.0, -4.0, 2.5), intensity=(30.0,) * 3),
@@ -114,8 +114,8 @@ def test_jacobian_matches_central_differences(variant):
 def test_directional_light_falls_back_to_tracing_and_stays_exact(variant):
     # dr.freeze cannot record this scene (a directional light under an
     # orthographic camera): the one-pass Jacobian is then traced every call.
-    from forward.render import View, ViewRenderer, omats2_bsdf
-    from forward.rig import Camera, Light, Sample
+    from omats_fit.forward.render import View, ViewRenderer, omats2_bsdf
+    from omats_fit.forward.rig import Camera, Light, Sample
 
     camera = Camera(type="orthographic", position=(0.0, 0.0, 5.0), up=(0.0, 1.0, 0.0), half_width=1.1, width=20, height=20)
     light = Light("directional", direction=(-0.5, -0.3, -0.8), irradiance=(2.0,) * 3)
@@ -124,6 +124,6 @@ def test_directional_light_falls_back_to_tracing_and_stays_exact(variant):
     plain = r.jacobian_passes(names, spp=SPP, seed=SEED)
     _assert_same(r.jacobian(names, spp=SPP, seed=SEED), plain)
     _assert_same(r.jacobian(names, spp=SPP, seed=SEED), plain)
-    from forward._prb_tangents import view_jacobian
+    from omats_fit.forward._prb_tangents import view_jacobian
 
     assert r._frozen_jacobian[0] is view_jacobian  # the fallback was taken

@@ -104,7 +104,7 @@ def test_capture_writer_makes_every_variant(tmp_path, variant):
         assert (directory / "truth.mat").is_file()
     assert rt.clipped_fraction(caps["exr"]) == 0.0
     assert rt.clipped_fraction(caps["png"]) > 0.0  # a polished metal's highlights clip in 8 bits
-    from omats_fit._photos import read_photo
+    from omats_fit.capture.photos import read_photo
 
     png, noisy = read_photo(caps["png"] / "front.png").rgb, read_photo(caps["noisy"] / "front.png").rgb
     assert np.any(png != noisy)

@@ -8,8 +8,8 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from forward.rig import Camera, Light, Sample
-from forward.scene import coverage, scene_dict
+from omats_fit.forward.rig import Camera, Light, Sample
+from omats_fit.forward.scene import coverage, scene_dict
 
 WHITE = {"bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}}
 

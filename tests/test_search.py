@@ -1,4 +1,4 @@
-"""The grid search (omats_fit/_search.py) on photos shaded by the fit's own
+"""The grid search (omats_fit/fitting/search.py) on photos shaded by the fit's own
 model: a material on the grid must come back as the best point, exactly."""
 
 import numpy as np
@@ -8,11 +8,11 @@ import pytest
 def _objective(truth: dict, size: int = 32):
     """An objective whose one photo is the deferred render of ``truth``, under
     three point lights (the fit's start values for everything else)."""
-    from forward.deferred import DeferredRenderer
-    from forward.render import View, omats2_bsdf
-    from forward.rig import Camera, Light, Sample
-    from omats_fit._fit import FitOptions, _Run, plan
-    from omats_fit._targets import Target, silhouette_weight
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.forward.rig import Camera, Light, Sample
+    from omats_fit.fitting.common_fit import FitOptions, _Run, plan
+    from omats_fit.capture.targets import Target, silhouette_weight
 
     sample = Sample("sphere", radius=1.0)
     camera = Camera(type="perspective", position=(0.0, -4.0, 0.6), fov=34.0, width=size, height=size)
@@ -42,8 +42,8 @@ def _objective(truth: dict, size: int = 32):
     {"base_color": (0.3, 0.5, 0.55), "metallic": 1.0, "roughness": 0.4, "clearcoat": 0.0, "sheen": 0.15, "sheen_roughness": 0.5},
 ])
 def test_a_material_on_the_grid_is_the_best_point(variant, truth):
-    from omats_fit._fit import FIT_NAMES
-    from omats_fit._search import grid_search
+    from omats_fit.fitting.common_fit import FIT_NAMES
+    from omats_fit.fitting.search import grid_search
 
     objective, start = _objective(truth)
     best = grid_search(objective, start, list(FIT_NAMES), ["clearcoat", "sheen"])[0]
@@ -55,7 +55,7 @@ def test_a_material_on_the_grid_is_the_best_point(variant, truth):
 
 def test_held_parameters_keep_their_values(variant):
     """``--fit`` without the coat weight: the grid varies the coat's roughness only."""
-    from omats_fit._search import grid_search
+    from omats_fit.fitting.search import grid_search
 
     truth = {"base_color": (0.2, 0.05, 0.02), "metallic": 0.0, "roughness": 0.4, "clearcoat": 0.5, "clearcoat_roughness": 0.2, "sheen": 0.0}
     objective, start = _objective(truth)
@@ -69,8 +69,8 @@ def test_held_parameters_keep_their_values(variant):
 def test_solves_start_above_the_alpha_floor_and_inside_the_bounds():
     """Below the renderer's GGX alpha floor a roughness has no derivative, and
     on a bound the interval transform is flat: a solve started there stays."""
-    from omats_fit._fit import START_MARGIN, starts
-    from omats_fit._search import Candidate
+    from omats_fit.fitting.common_fit import START_MARGIN, starts
+    from omats_fit.fitting.search import Candidate
 
     grid_point = Candidate({"base_color": (0.2, 0.1, 0.1), "metallic": 0.0, "roughness": 1.0,
                             "clearcoat": 1.0, "clearcoat_roughness": 0.03}, 1.0, 1e-3)
@@ -86,8 +86,8 @@ def test_the_solve_starts_without_a_lobe_the_search_leaves_out(monkeypatch):
     report's material then rendered 30 % darker than the fit's renders)."""
     from types import SimpleNamespace
 
-    from omats_fit import _fit
-    from omats_fit._search import Candidate
+    from omats_fit.fitting import common_fit as _fit
+    from omats_fit.fitting.search import Candidate
 
     base = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.1, "clearcoat": 0.0, "clearcoat_roughness": 0.0,
             "sheen": 0.0, "sheen_color": (1.0, 1.0, 1.0), "sheen_roughness": 0.5}
@@ -109,8 +109,8 @@ def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant
     """project_points solves every point's base colour at once: each must be
     the weighted least-squares colour of that point alone (clipped to [0, 1]),
     and its loss the objective's own loss of the render at that colour."""
-    from omats_fit._objective import loss_of
-    from omats_fit._search import _projection_weights, project_points
+    from omats_fit.fitting.objective import loss_of
+    from omats_fit.fitting.search import _projection_weights, project_points
 
     objective, start = _objective({"base_color": (0.6, 0.3, 0.1), "metallic": 0.0, "roughness": 0.3, "clearcoat": 0.0, "sheen": 0.0})
     points = [{**start, "clearcoat": 0.0, "sheen": 0.0, "metallic": m, "roughness": r} for m, r in ((0.0, 0.3), (1.0, 0.5), (0.5, 0.85), (0.0, 0.02))]
@@ -131,7 +131,7 @@ def test_the_gain_projection_is_each_points_least_squares(case):
     """_base_and_gains solves every point's 4 x 4 normal equations at once:
     each answer must be that point's least-squares ``Y ~ g (A b + B)`` (in
     ``u = g b`` and ``g``), as lstsq gives it on the point's own rows."""
-    from omats_fit._search import MIN_GAIN, _base_and_gains
+    from omats_fit.fitting.search import MIN_GAIN, _base_and_gains
 
     rng = np.random.default_rng(7)
     points, pixels = 5, 300

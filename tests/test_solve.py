@@ -1,4 +1,4 @@
-"""Tests for the renderer-agnostic least-squares layer (`omats_fit._solve`).
+"""Tests for the renderer-agnostic least-squares layer (`omats_fit.fitting.solve`).
 
 The "renderer" here is a NumPy black box with call counters, so the tests can
 check how often the solver layer renders, not only what it returns.
@@ -10,7 +10,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from omats_fit import _solve, _steps
+from omats_fit.fitting import solve as _solve, steps as _steps
 
 SOLVERS = list(_solve.SOLVER_NAMES)
 # BFGS only sees the loss and its gradient, so it converges far more slowly and
@@ -592,7 +592,7 @@ def test_a_solve_loads_lapack_without_the_rest_of_scipy_linalg(tmp_path):
     script = """
 import sys
 import numpy as np
-from omats_fit import _solve
+from omats_fit.fitting import solve as _solve
 rows = np.vstack([np.eye(3), np.ones((1, 3))])
 truth = np.array([1.0, 2.0, 3.0])
 result = _solve.solve(lambda t: (rows @ (t - truth), rows), np.zeros(3), max_steps=20, reduce=True)

@@ -31,9 +31,9 @@ QUADRANT_CODES = {"tl": (255, 255, 255), "tr": (64, 64, 64), "bl": (255, 0, 0), 
 @pytest.fixture(scope="module")
 def tx(variant):
     """``forward.textures``, its plugin registered for the test variant."""
-    import forward.textures
+    import omats_fit.forward.textures
 
-    return importlib.reload(forward.textures)
+    return importlib.reload(omats_fit.forward.textures)
 
 
 # ---- helpers ----
@@ -655,8 +655,8 @@ def test_texture_properties_of_a_material(tx, tmp_path):
     base colour map gives opacity; the result loads and renders."""
     import mitsuba as mi
 
-    from omats_fit._material import Mapping, Material, TextureMap, Transform
-    from omats_fit._scene_material import texture_properties
+    from omats_fit.mat.material import Mapping, Material, TextureMap, Transform
+    from omats_fit.render.scene_material import texture_properties
 
     rgba = np.full((4, 4, 4), 200, dtype=np.uint8)
     _write(tmp_path / "wood.png", rgba)

@@ -9,9 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from omats_fit._objective import PhotoTerms
-from omats_fit._targets import Target
-from omats_fit._verdict import ADVICE, EXPOSURE_ADVICE, verdict
+from omats_fit.fitting.objective import PhotoTerms
+from omats_fit.capture.targets import Target
+from omats_fit.fitting.verdict import ADVICE, EXPOSURE_ADVICE, verdict
 from omats_fit.cli import main
 
 from test_fit import make_capture
@@ -149,7 +149,7 @@ def test_a_base_colour_at_its_upper_bound_is_not_a_measurement():
     """Photos brighter than a white base colour makes them (Mitsuba's Disney
     diffuse is 10 % brighter than OMATS2's; or the exposure is off): the fit
     ends at base colour 1, which is the model's limit, not the sample's colour."""
-    from omats_fit._verdict import AT_LIMIT
+    from omats_fit.fitting.verdict import AT_LIMIT
 
     photo = _photo()
     values = {"base_color": [1.0, 0.9, 0.8], "roughness": 0.4}

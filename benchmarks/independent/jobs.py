@@ -60,7 +60,7 @@ def effective_truth(t: Truth, renderer: str) -> Truth:
 
 
 def _linear(c) -> list[float]:
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
     return [float(v) for v in srgb_to_linear(np.asarray(c, float))]
 

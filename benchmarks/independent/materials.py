@@ -29,7 +29,7 @@ class Truth:
     group: str = ""
 
     def linear_base_color(self) -> np.ndarray:
-        from omats_fit._color import srgb_to_linear
+        from omats_fit.common.color import srgb_to_linear
 
         return np.asarray(srgb_to_linear(np.asarray(self.base_color, float)))
 
@@ -110,7 +110,7 @@ def select(names: str | None) -> list[Truth]:
 
 def as_material(t: Truth):
     """The truth as omats-fit's ``Material`` (what ``write_material`` writes)."""
-    from omats_fit._material import Material
+    from omats_fit.mat.material import Material
 
     values = {k: getattr(t, k) for k in ("base_color", "roughness", "metallic", "clearcoat", "clearcoat_roughness",
                                           "sheen", "sheen_color", "sheen_roughness")}

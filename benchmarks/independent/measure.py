@@ -32,9 +32,9 @@ def omats_render(material: Path, capture: Path, out: Path, spp: int = 1024, rend
 
 
 def targets(capture: Path):
-    import forward
-    from omats_fit._capture import load_capture
-    from omats_fit._targets import photo_targets
+    from omats_fit import forward
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.capture.targets import photo_targets
 
     forward.use_variant()
     return photo_targets(load_capture(capture))
@@ -59,8 +59,8 @@ def block_rms(image: np.ndarray, reference: np.ndarray, target) -> float:
 
 def relative_rms(capture: Path, images: list[np.ndarray]) -> float:
     """``verdict.relative_rms`` of full-frame ``images`` (one per photo) against the capture's photos."""
-    from omats_fit._objective import PhotoTerms
-    from omats_fit._verdict import residual_summary
+    from omats_fit.fitting.objective import PhotoTerms
+    from omats_fit.fitting.verdict import residual_summary
 
     ts = targets(capture)
     return residual_summary([PhotoTerms(t) for t in ts], [_crop(i, t).astype(np.float64) for i, t in zip(images, ts)])["relative_rms"]

@@ -38,7 +38,7 @@ def write_png(linear: np.ndarray, path: Path) -> None:
     """Clipped 8-bit sRGB, as a camera's JPEG-free PNG would be."""
     import OpenImageIO as oiio
 
-    from omats_fit._color import linear_to_srgb
+    from omats_fit.common.color import linear_to_srgb
 
     encoded = np.round(np.clip(linear_to_srgb(np.clip(linear, 0.0, 1.0)), 0.0, 1.0) * 255).astype(np.uint8)
     out = oiio.ImageOutput.create(str(path))

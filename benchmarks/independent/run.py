@@ -74,7 +74,7 @@ def floor_image(case: Path, reuse: bool = False) -> np.ndarray:
 
 
 def _linear(c):
-    from omats_fit._color import srgb_to_linear
+    from omats_fit.common.color import srgb_to_linear
 
     return np.asarray(srgb_to_linear(np.asarray(c, float)))
 

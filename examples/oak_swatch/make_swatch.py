@@ -75,11 +75,11 @@ def truth_material(mapping) -> str:
 
 
 def main() -> None:
-    import forward
+    from omats_fit import forward
 
     forward.use_variant()
-    from omats_fit._capture import load_capture
-    from omats_fit._texels import plane_mapping
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.maps.texels import plane_mapping
 
     Image.fromarray(np.round(oak() * 255).astype(np.uint8), "RGB").save(HERE / "truth_base_color.png", optimize=True)
     photos = "".join(

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .._color import linear_to_srgb
-from .._diagnostics import Diagnostic, InputError
-from .._material import MAP_ROLES, Material
-from .._matfile import find_texture, missing_texture_message
+from ..common.color import linear_to_srgb
+from ..common.diagnostics import Diagnostic, InputError
+from ..mat.material import MAP_ROLES, Material
+from ..mat.matfile import find_texture, missing_texture_message
 from ._pbr import TextureUse
 
 MIME_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
@@ -26,7 +26,7 @@ MIME_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}
 def find_images(m: Material, image_dir: Path | None, library=(), *, source: str = "<material>") -> dict[str, Path]:
     """The image file of each of ``m``'s maps (the first file name, the one
     a render loads), found as every command finds images
-    (:func:`omats_fit._matfile.find_texture`: beside the material in
+    (:func:`omats_fit.mat.matfile.find_texture`: beside the material in
     ``image_dir``, the current folder if None; a qualified name under the
     ``library`` roots). A missing image is an :class:`InputError` naming
     ``source``."""
@@ -49,10 +49,10 @@ def find_images(m: Material, image_dir: Path | None, library=(), *, source: str 
 
 def _textures():
     """``forward.textures``, once a Mitsuba variant is set."""
-    import forward
+    from .. import forward
 
     forward.use_variant()
-    from forward import textures
+    from ..forward import textures
 
     return textures
 

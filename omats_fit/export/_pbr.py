@@ -14,14 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .._color import luminance, srgb_to_linear
-from .._material import MAP_ROLES_BY_NAME, Mapping, Material, Transform
-from .._scene_material import linear_values, material_type
+from ..common.color import luminance, srgb_to_linear
+from ..mat.material import MAP_ROLES_BY_NAME, Mapping, Material, Transform
+from ..render.scene_material import linear_values, material_type
 
 RGB = tuple[float, float, float]
 
 #: The mapping the renderer uses when a material names none
-#: (``omats_fit._scene_material.texture_properties``): block mapping ``auto xyx``.
+#: (``omats_fit.render.scene_material.texture_properties``): block mapping ``auto xyx``.
 DEFAULT_MAPPING = Mapping("auto", variant="xyx")
 #: glTF's default (and OMATS2's Common) dielectric: ior 1.5, F0 = 0.04.
 GLTF_DEFAULT_IOR = 1.5
@@ -149,7 +149,7 @@ def pbr_material(m: Material, images: dict[str, Path]) -> PbrMaterial:
     metallic = 1.0 if m.metallic_map is not None else v["metallic"]
     roughness = 1.0 if m.roughness_map is not None else v["roughness"]
     if kind == "glass":
-        from forward.materials import MIN_REFRACTIVE_INDEX  # the renderer's floor
+        from ..forward.materials import MIN_REFRACTIVE_INDEX  # the renderer's floor
 
         return PbrMaterial(kind, base_color, 1.0, False, metallic=0.0, roughness=roughness,
                            ior=max(m.value("refractive_index"), MIN_REFRACTIVE_INDEX),

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._material import Mapping
+from ..mat.material import Mapping
 
 #: Rings (pole to pole) and segments (around y) of the exported sphere.
 RINGS, SEGMENTS = 32, 64

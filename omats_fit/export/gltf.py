@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pygltflib as gl
 
-from .._material import Transform
+from ..mat.material import Transform
 from ._images import texture_image
 from ._pbr import PbrMaterial, TextureUse
 from ._sphere import Mesh, tangents, uv_sphere
@@ -160,7 +160,7 @@ def build_gltf(pbr: PbrMaterial, path: Path, *, radius: float = DEFAULT_RADIUS, 
 
 
 def _own_uv():
-    from .._material import Mapping
+    from ..mat.material import Mapping
 
     return Mapping("import")
 

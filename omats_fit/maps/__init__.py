@@ -1,0 +1,1 @@
+"""Texture maps of a flat swatch: a base colour (and roughness) value per texel."""
