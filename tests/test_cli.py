@@ -220,7 +220,7 @@ def test_a_program_run_skips_teardown_but_not_what_shut_down_must_do(tmp_path):
 
 
 def test_shorthand_takes_options_before_the_directory(tmp_path, capsys):
-    from omats_fit.cli.run import _with_command
+    from omats_fit.cli.parser import _with_command
 
     assert _with_command(["--quiet", "photos", "--out", "x.mat"]) == ["fit", "--quiet", "photos", "--out", "x.mat"]
     assert _with_command(["--out", "x.mat", "photos"]) == ["fit", "--out", "x.mat", "photos"]

@@ -235,7 +235,7 @@ def test_mesh_bytes_are_accepted_or_refused_cleanly(variant, suffix, head, body)
 
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as patch:
         directory = Path(tmp)
-        patch.setattr("omats_fit.cli.run._fit", fit)
+        patch.setattr("omats_fit.cli.fit._fit", fit)
         (directory / "p.png").write_bytes(_png(np.full((16, 16, 3), 128, np.uint8)))
         (directory / f"m{suffix}").write_bytes(head + body)
         rig = {**BASE, "sample": {"shape": "mesh", "file": f"m{suffix}"}, "camera": {**BASE["camera"], "width": 16, "height": 16}}

@@ -152,7 +152,7 @@ def test_a_read_only_report_is_refused_not_replaced(tmp_path):
 
 # -- the command line's arguments ---------------------------------------------
 
-from omats_fit.cli import run as cli  # noqa: E402
+from omats_fit.cli import parser as cli  # noqa: E402
 
 
 @pytest.mark.parametrize("text", ["1e10", "1e308", "inf", "Infinity"])

@@ -63,7 +63,7 @@ def no_fit(monkeypatch):
     def fit(*args):
         raise AssertionError("the fit started before the outputs were checked")
 
-    monkeypatch.setattr("omats_fit.cli.run._fit", fit, raising=False)
+    monkeypatch.setattr("omats_fit.cli.fit._fit", fit, raising=False)
 
 
 def files_in(folder: Path) -> list[str]:
@@ -123,7 +123,8 @@ def test_report_picture_names_never_collide():
 
 def test_photos_of_one_name_in_two_folders_get_two_comparisons(tmp_path, no_fit):
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.cli.run import _capture_file, _fit_outputs
+    from omats_fit.cli.fit import _fit_outputs
+    from omats_fit.cli.inputs import _capture_file
 
     capture = make_capture(tmp_path, "a/front.exr", "b/front.exr")
     args = SimpleNamespace(out=str(tmp_path / "o.mat"), report=str(tmp_path / "r.json"))
@@ -219,7 +220,7 @@ def test_convert_checks_its_outputs_first(tmp_path, capsys, monkeypatch):
     def convert(*args):
         raise AssertionError("the conversion started before the outputs were checked")
 
-    monkeypatch.setattr("omats_fit.cli.run._convert_one", convert)
+    monkeypatch.setattr("omats_fit.cli.convert._convert_one", convert)
     old = tmp_path / "a.mat"
     old.write_text("dif 1 1 1\n")
     (tmp_path / "afile").write_text("")
@@ -297,7 +298,7 @@ def test_an_interrupted_render_writes_nothing(tmp_path, capsys, monkeypatch, var
             raise error
         return np.full((32, 32, 3), 0.5, np.float32)
 
-    monkeypatch.setattr("omats_fit.cli.run._render_shot", render)
+    monkeypatch.setattr("omats_fit.cli.render._render_shot", render)
     out = tmp_path / "renders"
     assert main(["render", str(tmp_path / "truth.mat"), "--capture", str(capture), "--out", f"{out}/"]) == 130
     assert capsys.readouterr().err.strip() == "omats-fit: interrupted"
@@ -307,7 +308,7 @@ def test_an_interrupted_render_writes_nothing(tmp_path, capsys, monkeypatch, var
 def test_a_swallowed_interrupt_still_stops_the_fit(tmp_path, capsys, monkeypatch, variant):
     # Python drops a KeyboardInterrupt raised inside a gc callback or __del__
     # (it prints "Exception ignored"): the run must stop all the same.
-    from omats_fit.cli.run import _INTERRUPTS
+    from omats_fit.cli.interrupts import _INTERRUPTS
 
     capture = make_capture(tmp_path, "front.exr")
 
@@ -315,7 +316,7 @@ def test_a_swallowed_interrupt_still_stops_the_fit(tmp_path, capsys, monkeypatch
         _INTERRUPTS.hit = True  # the handler ran; its exception was lost
         return _fake_fit()
 
-    monkeypatch.setattr("omats_fit.cli.run._fit", fit)
+    monkeypatch.setattr("omats_fit.cli.fit._fit", fit)
     assert main([str(capture), "--out", str(tmp_path / "o.mat")]) == 130
     assert capsys.readouterr().err.strip() == "omats-fit: interrupted"
     assert not (tmp_path / "o.mat").exists()
@@ -394,7 +395,7 @@ def test_sigterm_while_writing_removes_the_staged_files(tmp_path):
 def test_ctrl_c_waits_for_the_libraries_start_up():
     # A KeyboardInterrupt inside JAX's or Dr.Jit's import aborts the process
     # (std::terminate in nanobind): held, it is raised once they are loaded.
-    from omats_fit.cli.run import _Interrupts
+    from omats_fit.cli.interrupts import _Interrupts
 
     interrupts, reached = _Interrupts(), []
     with interrupts:
@@ -412,7 +413,7 @@ def test_a_library_error_outside_the_scene_is_not_called_a_scene_error(tmp_path,
     def fit(*args):
         raise RuntimeError("jit_malloc(): out of memory!\n  (allocating 64 GiB)")
 
-    monkeypatch.setattr("omats_fit.cli.run._fit", fit)
+    monkeypatch.setattr("omats_fit.cli.fit._fit", fit)
     assert main([str(capture), "--out", str(tmp_path / "o.mat")]) == 1
     err = capsys.readouterr().err
     assert err.strip() == "omats-fit: error: the fit failed: (allocating 64 GiB)" and "scene" not in err
@@ -487,7 +488,7 @@ def _fake_fit(verdict=None):
 
 def test_poor_fit_exits_3_with_files_written(tmp_path, capsys, monkeypatch, variant):
     verdict = {"status": "poor_fit", "relative_rms": 0.21, "notes": ["the highlights are sharper than any roughness gives"]}
-    monkeypatch.setattr("omats_fit.cli.run._fit", lambda *args: _fake_fit(verdict))
+    monkeypatch.setattr("omats_fit.cli.fit._fit", lambda *args: _fake_fit(verdict))
     capture = make_capture(tmp_path, "front.exr")
     out, report = tmp_path / "o.mat", tmp_path / "r.json"
     assert main([str(capture), "--out", str(out), "--report", str(report)]) == 3
@@ -507,7 +508,7 @@ def test_poor_fit_exits_3_with_files_written(tmp_path, capsys, monkeypatch, vari
 def test_report_says_how_colours_and_roughness_are_encoded(tmp_path, monkeypatch, variant):
     from omats_fit.common.color import srgb_to_linear
 
-    monkeypatch.setattr("omats_fit.cli.run._fit", lambda *args: _fake_fit({"status": "ok", "relative_rms": 0.01, "notes": []}))
+    monkeypatch.setattr("omats_fit.cli.fit._fit", lambda *args: _fake_fit({"status": "ok", "relative_rms": 0.01, "notes": []}))
     capture = make_capture(tmp_path, "front.exr")
     report = tmp_path / "r.json"
     assert main([str(capture), "--out", str(tmp_path / "o.mat"), "--report", str(report), "--quiet"]) == 0
