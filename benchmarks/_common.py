@@ -116,7 +116,7 @@ def non_finite_paths(obj, path: str = "") -> list[str]:
 class Trajectory:
     """Records the fit's current estimate over wall time, without changing it.
 
-    Inside :meth:`attach`, ``omats_fit.fitting.common_fit``'s calls of ``grid_search``,
+    Inside :meth:`attach`, ``omats_fit.fitting.phases``'s calls of ``grid_search``,
     ``solve`` and ``adam_solve`` are wrapped (the originals run unchanged):
     after the search, and after every solver step, the point the solver holds
     (its lowest loss so far, and the parameters of that loss) is recorded with
@@ -149,7 +149,7 @@ class Trajectory:
     def attach(self):
         import mitsuba as mi
 
-        import omats_fit.fitting.common_fit as F
+        import omats_fit.fitting.phases as F
 
         real_grid, real_solve, real_adam = F.grid_search, F.solve, F.adam_solve
         real_optimizer = mi.ad.Adam

@@ -25,7 +25,8 @@ sys.path.insert(0, str(ROOT))
 
 from omats_fit import forward  # noqa: E402
 from omats_fit.capture.capture_file import load_capture  # noqa: E402
-from omats_fit.fitting.common_fit import FIT_NAMES, FitOptions, fit_capture  # noqa: E402
+from omats_fit.fitting.types import FIT_NAMES, FitOptions  # noqa: E402
+from omats_fit.fitting.common_fit import fit_capture
 from omats_fit.mat.matfile import read_material  # noqa: E402
 
 

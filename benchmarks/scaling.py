@@ -61,7 +61,7 @@ def _count(names) -> int:
 
 def _set_truth(names) -> dict:
     """The truth for a parameter set: free values from PARAMETER_TRUTH, the rest where the fit holds them."""
-    from omats_fit.fitting.common_fit import HELD, LOBE_START
+    from omats_fit.fitting.types import HELD, LOBE_START
 
     truth = {"base_color": (1.0, 1.0, 1.0), "metallic": HELD["metallic"], "roughness": HELD["roughness"]}
     for name in ("base_color", "metallic", "roughness"):

@@ -52,7 +52,8 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .capture.capture_file import Capture, load_capture
     from .mat.omats1 import omats1_from_omats2, omats2_from_omats1
     from .common.diagnostics import Diagnostic, InputError
-    from .fitting.common_fit import FitOptions, FitResult, fit_capture, fit_targets
+    from .fitting.types import FitOptions, FitResult
+    from .fitting.common_fit import fit_capture, fit_targets
     from .export import export_gltf, export_mtlx
     from .mat.material import PARAMETERS, Mapping, Material, TextureMap, Transform
     from .mat.matfile import (

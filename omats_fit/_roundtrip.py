@@ -451,7 +451,7 @@ def jacobian_finite(capture_dir: Path, values: dict, resolution: int) -> bool:
     from .forward.render import omats2_bsdf
 
     from .capture.capture_file import load_capture
-    from .fitting.common_fit import FIT_NAMES
+    from .fitting.types import FIT_NAMES
     from .capture.targets import photo_targets
 
     capture = load_capture(capture_dir)
@@ -474,7 +474,7 @@ def losses(capture_dir: Path, values: list[dict], resolution: int, gains=None) -
     from .forward.render import omats2_bsdf
 
     from .capture.capture_file import load_capture
-    from .fitting.common_fit import FIT_NAMES
+    from .fitting.types import FIT_NAMES
     from .fitting.objective import Objective, Packing, loss_of
     from .capture.targets import photo_targets
 

@@ -236,7 +236,7 @@ def test_the_analytic_answer_is_kept_when_the_refit_is_worse(variant, monkeypatc
 def test_a_time_limit_that_leaves_no_local_solve_says_so(variant):
     """``--time-limit 0`` once wrote the grid search's point as "rendered as
     OMATS1 and refitted"."""
-    from omats_fit.fitting.common_fit import FitOptions
+    from omats_fit.fitting.types import FitOptions
 
     c = _convert("dif 0.5 0.5 0.5\nspe 0.5 0.5 0.5\nshi 64\nreflection 0\n", options=FitOptions(time_limit=0.0))
     assert set(c.errors) == {"analytic", "search"}  # no local solve ran

@@ -376,7 +376,7 @@ def test_a_held_lobe_weight_is_written(tmp_path, variant):
 def test_a_held_sheen_is_written(tmp_path, variant):
     """--fit base_color,sheen_roughness holds the sheen's weight and colour:
     both are written (they once were not), at the values the fit rendered."""
-    from omats_fit.fitting.common_fit import LOBE_START
+    from omats_fit.fitting.types import LOBE_START
 
     capture = make_capture(tmp_path / "c", "dif 0.3 0.1 0.4\nmetallic 0\nroughness 0.5\nsheen 0.5\nsheen_color 1 1 1\nsheen_roughness 0.3\n", size=32)
     report, mat = fit(capture, tmp_path, "--fit", "base_color,sheen_roughness")
@@ -389,7 +389,8 @@ def test_a_held_sheen_is_written(tmp_path, variant):
 
 def test_the_renderer_follows_the_sample(variant):
     from omats_fit.forward.rig import Sample
-    from omats_fit.fitting.common_fit import FitOptions, choose_renderer
+    from omats_fit.fitting.types import FitOptions
+    from omats_fit.render.renderer import choose_renderer
 
     assert choose_renderer(Sample(), FitOptions())[0] == "deferred"
     assert choose_renderer(Sample(shape="mesh", interreflection=True), FitOptions())[0] == "path"
@@ -471,8 +472,10 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     at a finer quadrature (for 48 photos of 176 px such a build alone took
     1 s, past a 2 s limit). When the limit leaves less time than it is
     foreseen to take, the fit reports on what it used instead, and says so."""
-    from omats_fit.fitting import common_fit as _fit
     from omats_fit.capture.capture_file import load_capture
+    from omats_fit.fitting import common_fit as _fit
+    from omats_fit.fitting.state import _Run
+    from omats_fit.fitting.types import FitOptions
     from omats_fit._roundtrip import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.3}
@@ -484,9 +487,9 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
         return original(*args, **kwargs)
 
     monkeypatch.setattr(_fit, "make_renderer", counted)
-    monkeypatch.setattr(_fit._Run, "build_estimate", lambda self, targets, subpixels, samples: 1e6)
+    monkeypatch.setattr(_Run, "build_estimate", lambda self, targets, subpixels, samples: 1e6)
     monkeypatch.setattr(_fit, "SOLVE_PIXELS", solve_pixels)
-    result, targets = _fit.fit_capture(capture, _fit.FitOptions(time_limit=600.0), resolution=48)
+    result, targets = _fit.fit_capture(capture, FitOptions(time_limit=600.0), resolution=48)
     notes = result.verdict["notes"]
     assert any(n.startswith(note) for n in notes), notes
     # The pictures and the verdict compare the pixels the fit used, no others.
@@ -539,7 +542,9 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     conversion must run with one BLAS thread."""
     import threadpoolctl
 
-    from omats_fit.fitting import common_fit as _fit, solve as _solve
+    from omats_fit.fitting import phases, solve as _solve
+    from omats_fit.fitting.common_fit import fit_capture
+    from omats_fit.fitting.types import FitOptions
     from omats_fit.conversion import refit as _refit
     from omats_fit.capture.capture_file import load_capture
     from omats_fit.mat.matfile import parse_material
@@ -550,9 +555,9 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
         seen.append({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(_fit, "solve", spying)
+    monkeypatch.setattr(phases, "solve", spying)
     monkeypatch.setattr(_solve, "solve", spying)  # refine imports it when it runs
-    _fit.fit_capture(load_capture(lacquer[0]), _fit.FitOptions(fit=("base_color", "roughness")))
+    fit_capture(load_capture(lacquer[0]), FitOptions(fit=("base_color", "roughness")))
     fits = len(seen)
     _refit.convert_material(parse_material("dif 0.5 0.4 0.3\nspe 0.2 0.2 0.2\nshi 20\n").material)
     assert fits and len(seen) > fits and all(s == {1} for s in seen)
@@ -566,26 +571,30 @@ def test_the_lobe_test_is_confirmed_on_the_solves_pixels_only_near_its_threshold
     """select_lobes decides on the search's pixels, and only an increase
     within CONFIRM of LOBE_GAIN is measured again on the solve's, whose
     answer then decides; a lobe that goes is solved on with the solve's pixels."""
-    from omats_fit.fitting import common_fit as _fit
+    from dataclasses import replace
 
-    screen, run = (_fit._Run(None, [], _fit.FitOptions(), None) for _ in range(2))
+    from omats_fit.fitting import phases
+    from omats_fit.fitting.state import Solution, _Run
+    from omats_fit.fitting.types import FitOptions
+
+    screen, run = (_Run(None, [], FitOptions(), None) for _ in range(2))
     measured, solved = [], []
 
     def increase_without(where, solution, loss, lobe, rest, phase):
         measured.append(where)
-        without = _fit.replace(solution, values={**solution.values, lobe: 0.0}, free=rest)
+        without = replace(solution, values={**solution.values, lobe: 0.0}, free=rest)
         return (screened if where is screen else confirmed), without
 
     def solve_from(where, phase, values, gain, free, max_steps, offset=None):
         solved.append(where)
-        return _fit.Solution(values, gain, tuple(free), 1.0)
+        return Solution(values, gain, tuple(free), 1.0)
 
-    monkeypatch.setattr(_fit, "_increase_without", increase_without)
-    monkeypatch.setattr(_fit, "solve_from", solve_from)
-    monkeypatch.setattr(_fit._Run, "loss_at", lambda self, solution: 1.0)
-    solution = _fit.Solution({"clearcoat": 0.5, "clearcoat_roughness": 0.1, "roughness": 0.3}, 1.0,
+    monkeypatch.setattr(phases, "_increase_without", increase_without)
+    monkeypatch.setattr(phases, "solve_from", solve_from)
+    monkeypatch.setattr(_Run, "loss_at", lambda self, solution: 1.0)
+    solution = Solution({"clearcoat": 0.5, "clearcoat_roughness": 0.1, "roughness": 0.3}, 1.0,
                              ("roughness", "clearcoat", "clearcoat_roughness"), 1.0, 5, "converged")
-    answer, left_out = _fit.select_lobes(run, solution, ["clearcoat"], screen)
+    answer, left_out = phases.select_lobes(run, solution, ["clearcoat"], screen)
     assert measured == ([screen] if confirmed is None else [screen, run])
     assert ("clearcoat" in answer.free) is kept and ("clearcoat" not in left_out) is kept
     assert solved == ([] if kept else [run])

@@ -11,7 +11,9 @@ def _objective(truth: dict, size: int = 32):
     from omats_fit.forward.deferred import DeferredRenderer
     from omats_fit.forward.render import View, omats2_bsdf
     from omats_fit.forward.rig import Camera, Light, Sample
-    from omats_fit.fitting.common_fit import FitOptions, _Run, plan
+    from omats_fit.fitting.types import FitOptions
+    from omats_fit.fitting.state import _Run
+    from omats_fit.fitting.phases import plan
     from omats_fit.capture.targets import Target, silhouette_weight
 
     sample = Sample("sphere", radius=1.0)
@@ -42,7 +44,7 @@ def _objective(truth: dict, size: int = 32):
     {"base_color": (0.3, 0.5, 0.55), "metallic": 1.0, "roughness": 0.4, "clearcoat": 0.0, "sheen": 0.15, "sheen_roughness": 0.5},
 ])
 def test_a_material_on_the_grid_is_the_best_point(variant, truth):
-    from omats_fit.fitting.common_fit import FIT_NAMES
+    from omats_fit.fitting.types import FIT_NAMES
     from omats_fit.fitting.search import grid_search
 
     objective, start = _objective(truth)
@@ -69,7 +71,7 @@ def test_held_parameters_keep_their_values(variant):
 def test_solves_start_above_the_alpha_floor_and_inside_the_bounds():
     """Below the renderer's GGX alpha floor a roughness has no derivative, and
     on a bound the interval transform is flat: a solve started there stays."""
-    from omats_fit.fitting.common_fit import START_MARGIN, starts
+    from omats_fit.fitting.phases import START_MARGIN, starts
     from omats_fit.fitting.search import Candidate
 
     grid_point = Candidate({"base_color": (0.2, 0.1, 0.1), "metallic": 0.0, "roughness": 1.0,
@@ -86,23 +88,24 @@ def test_the_solve_starts_without_a_lobe_the_search_leaves_out(monkeypatch):
     report's material then rendered 30 % darker than the fit's renders)."""
     from types import SimpleNamespace
 
-    from omats_fit.fitting import common_fit as _fit
+    from omats_fit.fitting import phases
     from omats_fit.fitting.search import Candidate
+    from omats_fit.fitting.types import FitOptions
 
     base = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.1, "clearcoat": 0.0, "clearcoat_roughness": 0.0,
             "sheen": 0.0, "sheen_color": (1.0, 1.0, 1.0), "sheen_roughness": 0.5}
     coated = Candidate({**base, "roughness": 0.9, "clearcoat": 1.0, "clearcoat_roughness": 0.1}, 1.0, 0.995 * 2e-3)
     sheened = Candidate({**base, "sheen": 1.0, "sheen_roughness": 0.3}, 1.0, 0.999 * 2e-3)
     plain = Candidate(base, 1.0, 2e-3)
-    monkeypatch.setattr(_fit, "grid_search", lambda *args, **kwargs: [coated, sheened, plain])
-    run = SimpleNamespace(objective=lambda free, values: None, options=_fit.FitOptions(), out_of_time=lambda: False,
+    monkeypatch.setattr(phases, "grid_search", lambda *args, **kwargs: [coated, sheened, plain])
+    run = SimpleNamespace(objective=lambda free, values: None, options=FitOptions(), out_of_time=lambda: False,
                           record=lambda *args: None)
-    free, lobes, start, _ = _fit.plan(_fit.FitOptions())
-    candidates, entering, left_out = _fit.search(run, start, free, lobes)
+    free, lobes, start, _ = phases.plan(FitOptions())
+    candidates, entering, left_out = phases.search(run, start, free, lobes)
     assert entering == []
     assert {"clearcoat", "sheen"} <= set(left_out)
     assert candidates == [plain]
-    assert _fit.starts(candidates, entering, free)[0].values["clearcoat"] == 0.0
+    assert phases.starts(candidates, entering, free)[0].values["clearcoat"] == 0.0
 
 
 def test_the_projection_is_the_weighted_optimum_with_the_objectives_loss(variant):

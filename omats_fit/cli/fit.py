@@ -69,7 +69,7 @@ def _fit_maps(args: argparse.Namespace, capture, kind: str, result, targets, out
 
 
 def _fit_options(args: argparse.Namespace):
-    from ..fitting.common_fit import FitOptions
+    from ..fitting.types import FitOptions
 
     return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
 
@@ -161,7 +161,7 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
     if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read
-        from ..fitting.common_fit import start_compiling_for
+        from ..fitting.compile import start_compiling_for
 
         start_compiling_for(capture, _fit_options(args))
     _load_scenes(capture)

@@ -98,7 +98,7 @@ def _map_size(text: str) -> int:
 
 def _fit_names(text: str) -> tuple[str, ...]:
     with _INTERRUPTS.held():
-        from ..fitting.common_fit import FIT_NAMES
+        from ..fitting.types import FIT_NAMES
 
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     unknown = [n for n in names if n not in FIT_NAMES]

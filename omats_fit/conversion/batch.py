@@ -182,7 +182,7 @@ def _convert(job: Job) -> tuple[dict, str, list[str]]:
         entry.update(method="analytic", written="analytic", notes=[f"a {material_type(m)} material: only Common materials are refitted"])
         converted = omats2_from_omats1(m)
     else:
-        from ..fitting.common_fit import FitOptions
+        from ..fitting.types import FitOptions
 
         conversion = convert_material(m, FitOptions(time_limit=job.time_limit), rig=Path(job.rig), resolve_image=image_resolver(source, job.library))
         entry.update(conversion.evidence())

@@ -331,7 +331,7 @@ def omats2_values(m: Material, names: Sequence[str] | None = None) -> dict:
 
 
 def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
-    from ..fitting.common_fit import FIT_NAMES
+    from ..fitting.types import FIT_NAMES
     from ..fitting.objective import Objective, Packing
 
     names = [n for n in FIT_NAMES if n in values]
@@ -457,7 +457,8 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     """A local solve (Levenberg-Marquardt) of ``free`` (and the auto-exposed
     views' gain) on every view from ``values``, the environment quadrature
     drawn at ``values``. Returns ``(values, loss, steps)``."""
-    from ..fitting.common_fit import RELATIVE_OFFSET, SOLVER_ATOL, SOLVER_RTOL, STALL
+    from ..fitting.phases import RELATIVE_OFFSET, STALL
+    from ..fitting.state import SOLVER_ATOL, SOLVER_RTOL
     from ..fitting.solve import one_blas_thread, solve
 
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)

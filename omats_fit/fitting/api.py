@@ -76,7 +76,9 @@ def fit(capture, options=None, *, type: str | None = None, resolution: int = DEF
     """
     from ..capture.capture_file import Capture, load_capture
     from ..mat.omats1 import omats1_from_omats2
-    from .common_fit import FitOptions, fit_targets, start_compiling_for
+    from .types import FitOptions
+    from .common_fit import fit_targets
+    from .compile import start_compiling_for
     from .illuminant_fit import EMITTING_ALBEDO, apparent_albedo, fit_illuminant
     from ..capture.targets import photo_targets
 

@@ -28,7 +28,8 @@ from ..forward.scene import scene_dict
 
 from .budget import search_pixels, subsample
 from ..common.color import linear_to_srgb
-from .common_fit import FIT_NAMES, FitOptions, FitResult, choose_renderer, make_renderer
+from .types import FIT_NAMES, FitOptions, FitResult
+from ..render.renderer import choose_renderer, make_renderer
 from .objective import Objective, Packing, loss_of
 from ..mat.material import Material
 from ..render.scene_material import scene_material

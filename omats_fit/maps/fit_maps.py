@@ -302,7 +302,7 @@ class _Rows:
         return [g * s[0] for g, s in zip(gains, slope)], [g * z[0] for g, z in zip(gains, zero)]
 
     def _renderer(self, values: dict):
-        from ..fitting.common_fit import make_renderer
+        from ..render.renderer import make_renderer
 
         key = tuple(sorted(values))  # a refit may add or drop a lobe: the BSDF has other parameters
         if key not in self.renderers:

@@ -25,7 +25,7 @@ from ..common.color import linear_to_srgb, srgb_to_linear
 from ..common.io import atomic_write, atomic_write_text
 
 if TYPE_CHECKING:
-    from ..fitting.common_fit import FitResult
+    from ..fitting.types import FitResult
     from ..capture.targets import Target
 
 #: Colours in reports are sRGB-encoded, as in a .mat file (spec 2.2).
@@ -353,13 +353,13 @@ def residual_map(target: Target, render: np.ndarray) -> np.ndarray:
     """Each pixel's share of the loss (height, width), NaN outside the mask:
     the squared residual of the fit's objective averaged over the channels,
     so that its mean over the photo's pixels is the photo's loss."""
-    from ..fitting import common_fit as _fit
+    from ..fitting.objective import Objective, Packing, loss_of
 
     mask = target.weight > 0
-    residuals = _fit.Objective(None, [target], _fit.Packing([], False), {}, 0, 0).residual_parts([render], 1.0)[0]
+    residuals = Objective(None, [target], Packing([], False), {}, 0, 0).residual_parts([render], 1.0)[0]
     squares = np.square(residuals)
     # The fit's loss convention (0.5 * sum(r**2) for optimistix), per pixel.
-    loss = getattr(_fit, "loss_of", lambda r: float(r @ r))(residuals)
+    loss = loss_of(residuals)
     per_pixel = squares.reshape(-1, 3).sum(axis=1) * mask.sum() * (loss / max(float(squares.sum()), 1e-300))
     heat = np.full(mask.shape, np.nan)
     heat[mask] = per_pixel
