@@ -34,10 +34,10 @@ _LAZY = {
     "Capture": ".capture.capture_file",
     "load_capture": ".capture.capture_file",
     "Fitted": ".fitting.api",
-    "convert": ".fitting.api",
+    "convert": ".conversion.api",
     "fit": ".fitting.api",
-    "iter_renders": ".fitting.api",
-    "render_capture": ".fitting.api",
+    "iter_renders": ".render.api",
+    "render_capture": ".render.api",
     "FitOptions": ".fitting.common_fit",
     "FitResult": ".fitting.common_fit",
     "fit_capture": ".fitting.common_fit",
@@ -48,7 +48,9 @@ _LAZY = {
 __all__ = ["__version__", *_LAZY]
 
 if TYPE_CHECKING:  # what the names are, for type checkers and editors
-    from .fitting.api import Fitted, convert, fit, iter_renders, render_capture
+    from .conversion.api import convert
+    from .fitting.api import Fitted, fit
+    from .render.api import iter_renders, render_capture
     from .capture.capture_file import Capture, load_capture
     from .mat.omats1 import omats1_from_omats2, omats2_from_omats1
     from .common.diagnostics import Diagnostic, InputError
