@@ -12,7 +12,7 @@ contact sheet ``benchmarks/convert_contact_sheet.png`` (per material: the
 OMATS1 render | the analytic derivation | the refit, each in the rig's four
 views, the auto-exposed close-ups at the gain they are compared at;
 ``--sheet`` redraws it from the saved results). The image error is the fit's loss against the OMATS1 renders
-(:func:`omats_fit.conversion.refit.image_error`).
+(:func:`omats_fit.conversion.search.image_error`).
 """
 
 from __future__ import annotations
@@ -100,7 +100,9 @@ def run_corpus(names: list[str] | None = None, export: bool = True) -> None:
 
     TABLE = _corpus_module().CORPUS
     from omats_fit import read_material
-    from omats_fit.conversion.refit import convert_material, load_rig, mirror_term, omats1_from_omats2_fitted
+    from omats_fit.conversion.refit import convert_material, mirror_term
+    from omats_fit.conversion.rig import load_rig
+    from omats_fit.conversion.to_omats1 import omats1_from_omats2_fitted
     from omats_fit.render.scene_material import image_resolver
 
     forward.use_variant()
@@ -154,14 +156,8 @@ def redraw_sheet() -> None:
 
     from omats_fit import Material, read_material
     from omats_fit.mat.omats1 import omats2_from_omats1
-    from omats_fit.conversion.refit import (
-        load_rig,
-        omats1_renders,
-        omats1_values,
-        omats2_renders,
-        omats2_values,
-        targets_of,
-    )
+    from omats_fit.conversion.rig import load_rig, omats1_renders, omats1_values, omats2_values, targets_of
+    from omats_fit.conversion.search import omats2_renders
 
     forward.use_variant()
     rig = load_rig()
@@ -370,19 +366,19 @@ def write_markdown() -> None:
                   "grey `spe` 0.5, `shi` 128), an OMATS2 dielectric's about F0 = 4 %, so no OMATS2 dielectric makes a highlight "
                   "that faint at that width. The freest image match spreads it until it blends into the diffuse (0.45–0.9, "
                   "nearly independent of `shi`): a glossy material made satin. `convert` therefore keeps a glossy material's "
-                  "roughness within 0.1 of the analytic one (`_refit._keep_gloss`), solving again at the band's edge, and "
+                  "roughness within 0.1 of the analytic one (`conversion.refit._keep_gloss`), solving again at the band's edge, and "
                   f"reports the freer refit's error beside it. That happened for {len(kept)} materials; their written image error "
                   + (f"is {min(r['refit_error'] / freer[r['name']] for r in kept):.1f}–{max(r['refit_error'] / freer[r['name']] for r in kept):.1f}x "
                      f"the freer refit's, and {min(r['analytic_error'] / r['refit_error'] for r in kept):.1f}–"
                      f"{max(r['analytic_error'] / r['refit_error'] for r in kept):.0f}x below the analytic one's." if kept else "."),
                   "* **Chrome is metal.** A mirror term of 0.5 or more is more mirror than any OMATS2 dielectric shows "
-                  "(F0 4 %, a coat's 4 % besides), so such materials convert as metals (`_refit.METAL_MIRROR`) and are "
+                  "(F0 4 %, a coat's 4 % besides), so such materials convert as metals (`conversion.refit.METAL_MIRROR`) and are "
                   "measured against the metal derivation (base colour = `spe`). Below that the refit decides, in a rig "
                   "with two views of the sphere in a room of hard-edged window panels and no point light "
                   "(`front_mirror`, `side_mirror`): a mirror shows the panels' edges, a diffuse grey only their mean, "
                   "so a dark mirror is no longer matched by a black lacquer whose base colour imitates its reflection "
                   "(before: black_chrome was written as a dielectric, m 0 r 0.24). A visible diffuse colour of another "
-                  "hue than `spe` (a red lacquer under a grey mirror) rules the metal out (`_refit.diffuse_rules_out_metal`): "
+                  "hue than `spe` (a red lacquer under a grey mirror) rules the metal out (`conversion.refit.diffuse_rules_out_metal`): "
                   "in the mirror views a red metal matches OMATS1's 40 % grey mirror better than a dielectric's 4 % can, "
                   "but a metal has no diffuse and reflects in its own colour.",
                   "* **Export.** For every written OMATS2 material the fitted OMATS1 keys render closer to it than "

@@ -92,7 +92,7 @@ def test_environment_map_is_reproducible_from_its_script():
 
 
 def test_rig_shows_environment_and_highlight_closeups(variant):
-    from omats_fit.conversion.refit import load_rig
+    from omats_fit.conversion.rig import load_rig
 
     rig = load_rig()
     assert rig.names == ("front", "side", "key_closeup", "top_closeup", "front_mirror", "side_mirror")
@@ -147,7 +147,7 @@ def test_close_metal_and_dielectric_are_both_reported():
 
 @pytest.fixture(scope="module")
 def rig(variant):
-    from omats_fit.conversion.refit import load_rig
+    from omats_fit.conversion.rig import load_rig
 
     return load_rig()
 
@@ -157,7 +157,7 @@ def test_omats1_reference_matches_the_path_traced_plugin(rig):
     # show) by hand: it must agree with Mitsuba path tracing the omats1 plugin.
     from omats_fit.forward.render import ViewRenderer, omats1_bsdf
 
-    from omats_fit.conversion.refit import omats1_renders
+    from omats_fit.conversion.rig import omats1_renders
 
     values = {"dif": (0.05, 0.1, 0.2), "spe": (0.6, 0.5, 0.3), "shi": 40.0, "reflection": 0.8, "tra": 0.0}
     mine = omats1_renders(values, rig)
@@ -177,7 +177,7 @@ def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
 
     from omats_fit.forward.render import ViewRenderer, omats2_bsdf
 
-    from omats_fit.conversion.refit import Rig, RigRenderer
+    from omats_fit.conversion.rig import Rig, RigRenderer
 
     view = rig.views[0]  # the front view under its environment alone
     view = dataclasses.replace(view, lights=tuple(light for light in view.lights if light.type == "envmap"))
@@ -254,26 +254,26 @@ def test_strong_specular_on_a_dielectric_gets_the_closest_answer_and_a_note(vari
 
 
 def test_export_keys_are_fitted_to_the_omats2_renders(variant, monkeypatch):
-    import omats_fit.conversion.refit as refit
+    import omats_fit.conversion.to_omats1 as to_omats1
 
-    monkeypatch.setattr(refit, "SHININESS_LEVELS", (4.0, 32.0, 256.0))
-    monkeypatch.setattr(refit, "REFLECTION_LEVELS", (0.0, 0.5, 1.0))
+    monkeypatch.setattr(to_omats1, "SHININESS_LEVELS", (4.0, 32.0, 256.0))
+    monkeypatch.setattr(to_omats1, "REFLECTION_LEVELS", (0.0, 0.5, 1.0))
     # A glossy dark-blue dielectric: the analytic keys (spe = F0 = 0.04,
     # a very high shi) give a faint, tiny Phong highlight; the fit finds the
     # brighter, wider one of the OMATS2 renders.
     m = Material(base_color=(0.1, 0.15, 0.4), metallic=0.0, roughness=0.2)
-    e = refit.omats1_from_omats2_fitted(m)
+    e = to_omats1.omats1_from_omats2_fitted(m)
     assert e.method == "fitted" and e.fitted_error < e.analytic_error
     r, g, b = e.fitted["specular_color"]
     assert r == g == b and r > 0.3  # a dielectric's specular colour is grey
     assert e.material.specular_color == e.fitted["specular_color"] and e.material.base_color == m.base_color
     # A metal's specular colour is its base colour's.
-    gold = refit.omats1_from_omats2_fitted(Material(base_color=(1.0, 0.8, 0.35), metallic=1.0, roughness=0.15))
+    gold = to_omats1.omats1_from_omats2_fitted(Material(base_color=(1.0, 0.8, 0.35), metallic=1.0, roughness=0.15))
     spe = np.array(gold.fitted["specular_color"])
     if spe.max() > 0:
         np.testing.assert_allclose(srgb_to_linear(spe) / srgb_to_linear(spe).max(), srgb_to_linear(np.array([1.0, 0.8, 0.35])), atol=1e-6)
     # Keys the material has are kept.
-    kept = refit.omats1_from_omats2_fitted(m.replace(shininess=7.0))
+    kept = to_omats1.omats1_from_omats2_fitted(m.replace(shininess=7.0))
     assert kept.material.shininess == 7.0
 
 

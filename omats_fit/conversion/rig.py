@@ -1,0 +1,213 @@
+"""The conversion rig (``data/convert_rig.toml``) and its renderers: OMATS1 renders as the
+reference, OMATS2 renders anchored at a candidate (see :mod:`.refit`, "The environment and
+deferred shading"), and the targets made of them."""
+
+from __future__ import annotations
+import dataclasses
+import functools
+from collections.abc import Sequence
+from pathlib import Path
+import numpy as np
+from ..common.color import srgb_to_linear
+from ..common.constants import CONVERT_RIG
+from ..mat.material import Material
+
+
+#: Directions per hit in environment views: the OMATS1 reference, the image
+#: error's evaluation, and the local solve.
+REFERENCE_LIGHT_SAMPLES = 128
+
+EVAL_LIGHT_SAMPLES = 64
+
+SOLVE_LIGHT_SAMPLES = 24
+
+#: Samples per pixel of the (material-independent) mirror image.
+MIRROR_SPP = 256
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity: cached per process
+class Rig:
+    """The conversion rig, ready to render: the sample, one view per photo,
+    each view's silhouette weight (cropped to the view's window), and which
+    views have an environment (a light that is not a point, spot or
+    directional one)."""
+
+    path: Path
+    sample: object
+    views: tuple
+    names: tuple[str, ...]
+    weights: tuple[np.ndarray, ...]
+    environment: tuple[bool, ...]
+    #: Views exposed automatically (``exposure = "fit"``): one unknown gain
+    #: shared by them, solved for every candidate.
+    fit_gain: tuple[bool, ...] = ()
+
+
+@functools.lru_cache(maxsize=4)
+def load_rig(path: Path = CONVERT_RIG) -> Rig:
+    """The rig of ``path`` (cached per process). Needs a Mitsuba variant."""
+    from ..forward.render import View
+
+    from ..capture.capture_file import load_capture
+    from ..capture.targets import crop_box, silhouette_weight
+
+    capture = load_capture(Path(path), photos_must_exist=False)
+    views, names, weights, environment, gains = [], [], [], [], []
+    for photo in capture.photos:
+        weight = silhouette_weight(capture.sample, photo.camera)
+        crop = crop_box(weight)
+        x, y, w, h = crop
+        views.append(View(photo.camera, photo.lights, crop))
+        names.append(photo.file.stem)
+        weights.append(weight[y : y + h, x : x + w])
+        environment.append(any(light.type not in ("point", "spot", "directional") for light in photo.lights))
+        gains.append(photo.exposure == "fit")
+    return Rig(Path(path), capture.sample, tuple(views), tuple(names), tuple(weights), tuple(environment), tuple(gains))
+
+
+@functools.lru_cache(maxsize=4)
+def mirror_images(rig: Rig) -> tuple[np.ndarray, ...]:
+    """Per view, what a perfect mirror sphere adds to the image: the
+    environment seen in the mirror direction, times each pixel's coverage
+    (0 in views without an environment)."""
+    from ..forward.render import ViewRenderer
+
+    out = []
+    for view, env in zip(rig.views, rig.environment):
+        x, y, w, h = view.crop
+        if not env:
+            out.append(np.zeros((h, w, 3)))
+            continue
+        mirror = ViewRenderer(rig.sample, [view], {"type": "conductor", "material": "none"}).render(spp=MIRROR_SPP, seed=11)[0]
+        black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+        background = ViewRenderer(rig.sample, [view], black).render(spp=MIRROR_SPP, seed=11)[0]
+        out.append(np.maximum(mirror - background, 0.0))
+    return tuple(out)
+
+
+def omats1_values(m: Material, *, opaque: bool = False) -> dict:
+    """The ``omats1`` plugin's parameters of ``m`` (spec defaults filled in,
+    colours linear); ``opaque``: with ``tra`` 0."""
+    return {
+        "dif": tuple(srgb_to_linear(np.array(m.value("base_color"))).tolist()),
+        "spe": tuple(srgb_to_linear(np.array(m.value("specular_color"))).tolist()),
+        "shi": float(m.value("shininess")),
+        "reflection": float(m.value("specular_factor")),
+        "tra": 0.0 if opaque else float(m.value("transparency")),
+    }
+
+
+class RigRenderer:
+    """A deferred renderer of every view of a rig with one material, with the
+    interface of :class:`forward.render.ViewRenderer` (``set``, ``render``,
+    ``jacobian``) and one more method, :meth:`anchor`.
+
+    Two deferred renderers: the point-lit views, exact for any values and
+    built once, and the environment views, whose quadrature is drawn at the
+    values of the last :meth:`anchor` call (see the module docstring) by
+    building them anew. A renderer lives for the process
+    (:func:`rig_renderer`). Every silhouette pixel is shaded, one ray each.
+    """
+
+    def __init__(self, rig: Rig, plugin: str, values: dict, *, n_light_samples: int, subpixels: int = 1):
+        self.rig, self.plugin = rig, plugin
+        self.n_light_samples, self.subpixels = n_light_samples, subpixels
+        self.values = dict(values)
+        self.groups = [[i for i, env in enumerate(rig.environment) if not env], [i for i, env in enumerate(rig.environment) if env]]
+        self.parts = [self._build(group) for group in self.groups]
+
+    def _build(self, group: list[int]):
+        from ..forward.deferred import DeferredRenderer
+        from ..forward.render import plugin_dict
+
+        if not group:
+            return None
+        return DeferredRenderer(
+            self.rig.sample, [self.rig.views[i] for i in group], plugin_dict(self.plugin, self.values),
+            n_light_samples=self.n_light_samples, subpixels=self.subpixels,
+            pixel_masks=[self.rig.weights[i] > 0 for i in group],
+        )
+
+    def anchor(self, values: dict) -> None:
+        """Set ``values`` and draw the environment views' quadrature at them."""
+        self.set(values)
+        self.parts[1] = self._build(self.groups[1])
+
+    def set(self, values: dict) -> None:
+        self.values.update(values)
+        for part in self.parts:
+            if part is not None:
+                part.set(values)
+
+    def _merge(self, per_part: list[list]) -> list:
+        out = [None] * len(self.rig.views)
+        for group, items in zip(self.groups, per_part):
+            for i, item in zip(group, items):
+                out[i] = item
+        return out
+
+    def render(self, *, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
+        return self._merge([part.render() if part is not None else [] for part in self.parts])
+
+    def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
+        images, jacobians, columns = [], [], None
+        for part in self.parts:
+            if part is None:
+                images.append([]), jacobians.append([])
+                continue
+            i, j, columns = part.jacobian(names)
+            images.append(i), jacobians.append(j)
+        return self._merge(images), self._merge(jacobians), columns
+
+
+_RENDERERS: dict = {}
+
+
+def rig_renderer(rig: Rig, plugin: str, values: dict, *, n_light_samples: int, subpixels: int = 1) -> RigRenderer:
+    """The process's renderer of ``rig`` for ``plugin`` (``omats1`` or
+    ``omats2``) with the parameters of ``values``, anchored at ``values``."""
+    key = (id(rig), plugin, frozenset(values), n_light_samples, subpixels)
+    renderer = _RENDERERS.get(key)
+    if renderer is None:
+        renderer = _RENDERERS[key] = RigRenderer(rig, plugin, values, n_light_samples=n_light_samples, subpixels=subpixels)
+    else:
+        renderer.anchor(values)
+    return renderer
+
+
+def omats1_renders(values: dict, rig: Rig, *, n_light_samples: int = REFERENCE_LIGHT_SAMPLES) -> list[np.ndarray]:
+    """Every view of the ``omats1`` plugin with ``values``: its diffuse and
+    Phong lobes by deferred shading (quadrature drawn at ``values``), plus its
+    mirror lobe (:func:`mirror_images`)."""
+    smooth = {**values, "reflection": 0.0}  # the mirror is added below; no quadrature sample is spent on it
+    images = rig_renderer(rig, "omats1", smooth, n_light_samples=n_light_samples).render()
+    weight = np.asarray(values["spe"], float) * values["reflection"] * (1.0 - values.get("tra", 0.0))
+    return [image + mirror * weight for image, mirror in zip(images, mirror_images(rig))]
+
+
+def targets_of(images: Sequence[np.ndarray], rig: Rig) -> list:
+    """The fit's targets: each view's image with its silhouette weight."""
+    from ..capture.targets import Target
+
+    gains = rig.fit_gain or (False,) * len(rig.views)
+    return [
+        Target(name, view, np.asarray(image), weight, fit_gain=gain)
+        for name, view, image, weight, gain in zip(rig.names, rig.views, images, rig.weights, gains)
+    ]
+
+
+def reference_targets(m: Material, rig: Path = CONVERT_RIG) -> tuple[object, list]:
+    """The rig's sample and, per view, the (opaque) OMATS1 render of ``m`` as a target."""
+    r = load_rig(Path(rig))
+    return r.sample, targets_of(omats1_renders(omats1_values(m, opaque=True), r), r)
+
+
+def omats2_values(m: Material, names: Sequence[str] | None = None) -> dict:
+    """``m``'s OMATS2 Common values for the renderer (linear colours): the
+    core parameters and the lobes it uses."""
+    from ..render.scene_material import LOBES, linear_values, used_lobes
+
+    names = names or [n for lobe in used_lobes(m) for n in LOBES[lobe]]
+    return linear_values(m, names)
+
+

@@ -1,0 +1,173 @@
+"""The refit's search and solve: roughness levels with the base colour and exposure solved in
+closed form, then local Levenberg-Marquardt solves, and the image error that compares candidates."""
+
+from __future__ import annotations
+from collections.abc import Sequence
+import numpy as np
+from .rig import EVAL_LIGHT_SAMPLES, Rig, SOLVE_LIGHT_SAMPLES, rig_renderer
+
+
+#: Roughness levels of the global search (the environment's quadrature is
+#: drawn anew at each: the fit's own 12 levels cost too much here).
+ROUGHNESS_LEVELS = (0.03, 0.08, 0.15, 0.25, 0.4, 0.6, 0.85)
+
+#: Metallic levels of the global search: the physically plausible materials.
+SEARCH_METALLIC = (0.0, 1.0)
+
+#: Base colour levels per channel of the search's projection, and golden
+#: section steps after it.
+BASE_LEVELS, GOLDEN_STEPS = 24, 12
+
+#: Auto-exposed views: their gain is searched within exp(+-GAIN_RANGE), and
+#: alternated with the base colour this many times in the search.
+GAIN_RANGE, GAIN_ROUNDS = 5.0, 3
+
+#: Solver steps per local solve.
+REFINE_STEPS = 12
+
+
+def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
+    from ..fitting.types import FIT_NAMES
+    from ..fitting.objective import Objective, Packing
+
+    names = [n for n in FIT_NAMES if n in values]
+    packing = Packing(names, any(t.fit_gain for t in targets))
+    return Objective(renderer, targets, packing, {k: v for k, v in values.items() if k not in names}, free=list(free) or None)
+
+
+def _golden(f, lo: float, hi: float, steps: int = GOLDEN_STEPS) -> float:
+    """The minimiser of a unimodal ``f`` on ``[lo, hi]`` by golden sections."""
+    for _ in range(steps):
+        m1, m2 = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
+        lo, hi = (lo, m2) if f(m1) <= f(m2) else (m1, hi)
+    return 0.5 * (lo + hi)
+
+
+def best_gain(objective, images) -> tuple[float, float]:
+    """``(gain, loss)``: the exposure gain of the auto-exposed views that
+    minimises the loss of ``images``, and that loss (1 and the plain loss
+    when no view is auto-exposed)."""
+    from ..fitting.objective import loss_of
+
+    def loss(gain: float) -> float:
+        return loss_of(np.concatenate(objective.residual_parts(images, gain)))
+
+    if not any(t.fit_gain for t in objective.targets):
+        return 1.0, loss(1.0)
+    parts = [(p, img) for p, img in zip(objective.terms, images) if p.target.fit_gain]
+
+    def gained(log_gain: float) -> float:
+        return sum(0.5 * float(np.sum(p.residual_and_slope(img, np.exp(log_gain))[0] ** 2)) for p, img in parts)
+
+    grid = np.linspace(-GAIN_RANGE, GAIN_RANGE, 17)
+    k = int(np.argmin([gained(x) for x in grid]))
+    log_gain = _golden(gained, grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)], 2 * GOLDEN_STEPS)
+    return float(np.exp(log_gain)), loss(float(np.exp(log_gain)))
+
+
+def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
+    """The image error of OMATS2 ``values``: the fit's loss against
+    ``targets``, every view and pixel, the environment views anchored at
+    ``values`` with :data:`EVAL_LIGHT_SAMPLES` directions."""
+    renderer = rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES)
+    renderer.set(values)
+    return best_gain(_objective(renderer, targets, values), renderer.render())[1]
+
+
+def project_base(objective, values: dict):
+    """The base colour minimising the exact loss for the other parameters in
+    ``values``, and that loss, as an :class:`omats_fit.fitting.search.Candidate`.
+
+    The render is affine in the base colour, channel by channel (``A b + B``;
+    two renders give ``A`` and ``B``), so each channel's loss is a function
+    of one number, minimised here on a grid of :data:`BASE_LEVELS` levels and
+    refined by golden sections. (A least-squares projection linearised at the
+    photo, as the fit's search uses, is pulled to black where the model's
+    highlight peaks far above the photo's: OMATS1's Phong highlight is dimmer
+    at its peak than any GGX lobe of the same width.)
+    """
+    from ..fitting.objective import loss_of
+    from ..fitting.search import Candidate
+
+    renderer = objective.renderer
+    renderer.set({**values, "base_color": (0.0, 0.0, 0.0)})
+    offset = renderer.render()
+    renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
+    slope = [one - zero for one, zero in zip(renderer.render(), offset)]
+    A = [a[p.mask] for p, a in zip(objective.terms, slope)]
+    B = [b[p.mask] for p, b in zip(objective.terms, offset)]
+
+    gained = [p.target.fit_gain for p in objective.terms]
+
+    def channel_loss(c: int, levels: np.ndarray, gain: float) -> np.ndarray:
+        total = np.zeros(len(levels))
+        for p, a, b, g in zip(objective.terms, A, B, gained):
+            x = np.maximum(a[:, c, None] * levels[None, :] + b[:, c, None], 0.0) * (gain if g else 1.0)
+            d = (np.log1p(x / p.tau[c]) - p.goal[:, c, None]) * p.scale[:, 0, None]
+            total += 0.5 * np.sum(d * d, axis=0)
+        return total
+
+    # Base colour per channel for the gain, then the gain for the base colour.
+    base, gain = np.zeros(3), 1.0
+    grid = np.concatenate([[0.0], np.geomspace(1e-3, 1.0, BASE_LEVELS - 1)])
+    for _ in range(GAIN_ROUNDS if any(gained) else 1):
+        for c in range(3):
+            k = int(np.argmin(channel_loss(c, grid, gain)))
+            base[c] = _golden(lambda v: float(channel_loss(c, np.array([v]), gain)[0]), grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)])
+        if any(gained):
+            gain, _ = best_gain(objective, [a * base + b for a, b in zip(slope, offset)])
+    images = [a * base + b for a, b in zip(slope, offset)]
+    result = {**values, "base_color": tuple(float(v) for v in base)}
+    renderer.set(result)
+    return Candidate(result, gain, loss_of(np.concatenate(objective.residual_parts(images, gain))))
+
+
+def search(rig: Rig, targets: Sequence, start: dict, metallic_levels: Sequence[float] = SEARCH_METALLIC) -> list:
+    """The global search: every level of :data:`ROUGHNESS_LEVELS` for a
+    dielectric (metallic 0) and a metal (metallic 1), the base colour solved
+    for (:func:`project_base`), the environment quadrature drawn at each
+    roughness. Candidates, best first."""
+    found = []
+    for roughness in ROUGHNESS_LEVELS:
+        values = {**start, "metallic": 1.0, "roughness": roughness}
+        renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
+        objective = _objective(renderer, targets, values)
+        for metallic in metallic_levels:
+            found.append(project_base(objective, {**values, "metallic": metallic}))
+    return sorted(found, key=lambda c: c.loss)
+
+
+def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, max_steps: int = REFINE_STEPS, time_limit: float | None = None, progress=None) -> tuple[dict, float, int]:
+    """A local solve (Levenberg-Marquardt) of ``free`` (and the auto-exposed
+    views' gain) on every view from ``values``, the environment quadrature
+    drawn at ``values``. Returns ``(values, loss, steps)``."""
+    from ..fitting.phases import RELATIVE_OFFSET, STALL
+    from ..fitting.state import SOLVER_ATOL, SOLVER_RTOL
+    from ..fitting.solve import one_blas_thread, solve
+
+    renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
+    objective = _objective(renderer, targets, values, free)
+    renderer.set(values)
+    gain, _ = best_gain(objective, renderer.render())
+    callback = None if progress is None else (lambda step, loss, theta: progress("refine", step, loss))
+    with one_blas_thread():
+        result = solve(
+            objective.jacobian, objective.packing.pack(values, gain), solver="lm", rtol=SOLVER_RTOL,
+            atol=SOLVER_ATOL, max_steps=max_steps, time_limit=time_limit, callback=callback, x_scale="jac", stall=STALL,
+            reduce=True, offset=RELATIVE_OFFSET,  # reduced: the same steps; one small compiled step serves every rig and material
+        )
+    fitted, _ = objective.packing.unpack(result.theta)
+    fitted = {k: v for k, v in fitted.items() if k in objective.free}  # held ones keep their exact values
+    return {**values, **fitted}, result.loss, result.steps
+
+
+def omats2_renders(rig: Rig, values: dict, targets: Sequence | None = None) -> list[np.ndarray]:
+    """Every view of OMATS2 ``values``, rendered as :func:`image_error` does;
+    with ``targets``, the auto-exposed views at their best gain, as compared."""
+    renderer = rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES)
+    renderer.set(values)
+    images = renderer.render()
+    if targets is None:
+        return images
+    gain, _ = best_gain(_objective(renderer, targets, values), images)
+    return [img * gain if t.fit_gain else img for img, t in zip(images, targets)]
