@@ -24,13 +24,13 @@ _LAZY = {
     "Transform": ".mat.material",
     "MaterialLibrary": ".mat.matfile",
     "ParseResult": ".mat.matfile",
-    "format_inline": ".mat.matfile",
-    "format_material": ".mat.matfile",
+    "format_inline": ".mat.writer",
+    "format_material": ".mat.writer",
     "load_material": ".mat.matfile",
     "parse_inline": ".mat.matfile",
     "parse_material": ".mat.matfile",
     "read_material": ".mat.matfile",
-    "write_material": ".mat.matfile",
+    "write_material": ".mat.writer",
     "Capture": ".capture.capture_file",
     "load_capture": ".capture.capture_file",
     "Fitted": ".fitting.api",
@@ -61,14 +61,12 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .mat.matfile import (
         MaterialLibrary,
         ParseResult,
-        format_inline,
-        format_material,
         load_material,
         parse_inline,
         parse_material,
         read_material,
-        write_material,
     )
+    from .mat.writer import format_inline, format_material, write_material
 
 
 def main() -> int:

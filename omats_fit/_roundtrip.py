@@ -35,7 +35,7 @@ import numpy as np
 
 from .common.color import linear_to_srgb
 from .mat.material import Material
-from .mat.matfile import write_material
+from .mat.writer import write_material
 from .fitting.verdict import PRECISION
 
 #: The standard rigs (``configs/rigs``), by name.

@@ -443,7 +443,7 @@ def test_the_written_material_renders_as_the_fit_did(tmp_path, variant):
     test_search.py holds that case; this one checks the whole path.)"""
     from omats_fit.capture.capture_file import load_capture
     from omats_fit.fitting.common_fit import fit_capture
-    from omats_fit.mat.matfile import write_material
+    from omats_fit.mat.writer import write_material
     from omats_fit.capture.photos import read_photo
     from omats_fit._roundtrip import write_captures
 

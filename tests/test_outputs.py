@@ -545,7 +545,7 @@ def test_a_real_fit_prints_a_short_summary(tmp_path, capsys, variant):
 def test_comparison_is_large_enough_to_read(tmp_path):
     from PIL import Image
 
-    from omats_fit.report.report import draw, picture, residual_map
+    from omats_fit.report.pictures import draw, picture, residual_map
 
     rng = np.random.default_rng(1)
     photo = rng.uniform(0.1, 0.6, (40, 48, 3)).astype(np.float32)
@@ -565,7 +565,7 @@ def test_comparisons_of_many_photos_each_show_their_own(tmp_path):
     show its own photo (and photos of another size get their own figure)."""
     from PIL import Image
 
-    from omats_fit.report.report import draw, picture
+    from omats_fit.report.pictures import draw, picture
 
     rng = np.random.default_rng(2)
     targets = [SimpleNamespace(name=f"p{i}", view=None, image=rng.uniform(0.1, 0.6, shape).astype(np.float32),
@@ -579,7 +579,7 @@ def test_comparisons_of_many_photos_each_show_their_own(tmp_path):
 
 
 def test_loss_plot_marks_each_phase(tmp_path):
-    from omats_fit.report.report import _phase_runs, plot_trace
+    from omats_fit.report.pictures import _phase_runs, plot_trace
 
     trace = [
         {"time_s": 0.1, "step": 0, "loss": 0.1, "phase": "start"},
@@ -594,7 +594,7 @@ def test_loss_plot_marks_each_phase(tmp_path):
 
 
 def _pictures(tmp_path, n):
-    from omats_fit.report.report import picture
+    from omats_fit.report.pictures import picture
 
     rng = np.random.default_rng(3)
     jobs = []
@@ -612,7 +612,7 @@ def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
     over the cores) and from this one."""
     from PIL import Image
 
-    from omats_fit.report.report import PictureHelper, draw
+    from omats_fit.report.pictures import PictureHelper, draw
 
     (tmp_path / "here").mkdir()
     (tmp_path / "there").mkdir()
@@ -634,7 +634,7 @@ def test_a_picture_helper_draws_what_this_process_draws(tmp_path, n):
 def test_with_a_helper_this_process_draws_nothing(tmp_path, monkeypatch):
     """All pictures go to the helper (it spreads them over the cores): this
     process neither draws nor imports matplotlib for them."""
-    from omats_fit.report import report as _report
+    from omats_fit.report import pictures as _report
 
     drawn_here = []
     monkeypatch.setattr(_report, "_draw", lambda jobs: drawn_here.extend(jobs))
@@ -649,7 +649,7 @@ def test_with_a_helper_this_process_draws_nothing(tmp_path, monkeypatch):
 @pytest.mark.skipif(not hasattr(os, "getpriority"), reason="POSIX priorities")
 def test_the_picture_helper_runs_at_the_lowest_priority(tmp_path):
     """It imports matplotlib while the fit runs, on what the fit leaves idle."""
-    from omats_fit.report.report import PictureHelper
+    from omats_fit.report.pictures import PictureHelper
 
     helper = PictureHelper()
     try:
@@ -663,7 +663,7 @@ def test_the_picture_helper_runs_at_the_lowest_priority(tmp_path):
 
 
 def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
-    from omats_fit.report.report import PictureHelper, draw
+    from omats_fit.report.pictures import PictureHelper, draw
 
     helper = PictureHelper()
     helper._process.kill()
@@ -674,7 +674,7 @@ def test_a_dead_picture_helper_leaves_the_drawing_here(tmp_path):
 
 
 def test_a_picture_helper_that_cannot_write_says_why(tmp_path):
-    from omats_fit.report.report import PictureHelper, draw
+    from omats_fit.report.pictures import PictureHelper, draw
 
     jobs = _pictures(tmp_path / "gone", 1)  # a folder that does not exist
     helper = PictureHelper()
@@ -719,7 +719,7 @@ def test_with_a_helper_a_few_pictures_leave_matplotlib_out_of_the_command(tmp_pa
         import sys
         from pathlib import Path
         import numpy as np
-        from omats_fit.report.report import PictureHelper, draw
+        from omats_fit.report.pictures import PictureHelper, draw
         trace = [{{"time_s": 0.1, "step": 1, "loss": 0.5, "phase": "solve"}}]
         helper = PictureHelper()
         draw([("loss", Path({str(tmp_path / "loss.png")!r}), trace)], helper)
@@ -737,7 +737,7 @@ def test_a_script_without_a_main_guard_runs_once_beside_its_helper(tmp_path):
     script.write_text(textwrap.dedent(f"""
         from pathlib import Path
         print("run", flush=True)
-        from omats_fit.report.report import PictureHelper, draw
+        from omats_fit.report.pictures import PictureHelper, draw
         helper = PictureHelper()
         draw([("loss", Path({str(tmp_path / "loss.png")!r}), [{{"time_s": 0.1, "step": 1, "loss": 0.5}}])], helper)
         helper.close()

@@ -80,14 +80,15 @@ def _write_fit(out: Path, report: Path | None, material, result, targets, helper
     into place together; ``helper`` (a ``_report.PictureHelper``) draws the
     report's pictures; ``files``, ``(path, write(path))`` pairs, are written
     with them (the maps)."""
-    from ..mat.matfile import write_material
+    from ..mat.writer import write_material
     from ..report.report import write_report
 
     with Staging() as staging:
         written = [staging.write(out, lambda path: write_material(path, material))]
         if gltf:  # the material as the .mat file holds it (values rounded as written)
             from ..export import gltf_files
-            from ..mat.matfile import format_material, parse_material
+            from ..mat.writer import format_material
+            from ..mat.matfile import parse_material
 
             as_written = parse_material(format_material(material)).material
             for path, data in gltf_files(as_written, gltf).items():
@@ -131,7 +132,7 @@ def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from ..report.report import PictureHelper
+    from ..report.pictures import PictureHelper
 
     # Started first, it has imported matplotlib when the fit ends.
     helper = PictureHelper.start() if args.report else None

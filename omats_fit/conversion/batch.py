@@ -168,7 +168,8 @@ def convert_job(job: Job) -> dict:
 
 def _convert(job: Job) -> tuple[dict, str, list[str]]:
     from ..mat.omats1 import omats2_from_omats1
-    from ..mat.matfile import find_texture, format_material, read_material
+    from ..mat.matfile import find_texture, read_material
+    from ..mat.writer import format_material
     from .refit import convert_material
     from ..render.scene_material import image_resolver, material_type
 
