@@ -390,7 +390,7 @@ def test_a_held_sheen_is_written(tmp_path, variant):
 def test_the_renderer_follows_the_sample(variant):
     from omats_fit.forward.rig import Sample
     from omats_fit.fitting.types import FitOptions
-    from omats_fit.render.renderer import choose_renderer
+    from omats_fit.fitting.phases import choose_renderer
 
     assert choose_renderer(Sample(), FitOptions())[0] == "deferred"
     assert choose_renderer(Sample(shape="mesh", interreflection=True), FitOptions())[0] == "path"

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..forward.rig import CAMERA_TYPES, LIGHT_TYPES, SHAPES, Camera, Light, Sample
-
 from ..common.diagnostics import Diagnostic, InputError, clip
 from ..common.io import read_regular_file, special_kind
+from ..forward.rig import CAMERA_TYPES, LIGHT_TYPES, SHAPES, Camera, Light, Sample
 from .photos import MAX_PIXELS
 
 CAPTURE_FILE = "capture.toml"

@@ -9,12 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..common.diagnostics import Diagnostic, InputError
 from ..forward.render import View
 from ..forward.rig import Camera, Sample
 from ..forward.scene import coverage
-
 from .capture_file import Capture, Photo
-from ..common.diagnostics import Diagnostic, InputError
 from .photos import check_aspect, noise_sd, read_photo, resample
 
 #: Longest image side the fit renders at, by default.

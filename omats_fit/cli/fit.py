@@ -87,8 +87,8 @@ def _write_fit(out: Path, report: Path | None, material, result, targets, helper
         written = [staging.write(out, lambda path: write_material(path, material))]
         if gltf:  # the material as the .mat file holds it (values rounded as written)
             from ..export import gltf_files
-            from ..mat.writer import format_material
             from ..mat.matfile import parse_material
+            from ..mat.writer import format_material
 
             as_written = parse_material(format_material(material)).material
             for path, data in gltf_files(as_written, gltf).items():

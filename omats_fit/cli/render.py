@@ -123,8 +123,8 @@ def _write_render(path: Path, image, encoding: str | None) -> None:
 def _cmd_render(args: argparse.Namespace) -> int:
     """``omats-fit render``: :func:`omats_fit.iter_renders`, each image staged."""
     from ..capture.capture_file import load_capture
-    from ..render.api import RendererError, iter_renders
     from ..mat.matfile import read_material
+    from ..render.api import RendererError, iter_renders
 
     material = read_material(args.material, library=args.library)
     capture = load_capture(args.capture, photos_must_exist=False)

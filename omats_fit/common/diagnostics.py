@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-
 #: The most characters of a user's value that a message quotes: a 30 MB value
 #: or a 1 MB key is cut to this (with "..." and its full length).
 QUOTED_LIMIT = 80

@@ -14,7 +14,7 @@ def convert(materials, out_dir, *, workers: int | None = None, cluster: str | No
     there already is skipped). Returns the batch's result
     (:class:`omats_fit.conversion.batch.BatchResult`: ``summary``, ``entries``,
     ``failed``); bad files are listed there, not raised."""
-    from ..conversion.batch import convert_batch
+    from .batch import convert_batch
 
     if isinstance(materials, (str, Path)):
         materials = [materials]

@@ -3,15 +3,17 @@ reference, OMATS2 renders anchored at a candidate (see :mod:`.refit`, "The envir
 deferred shading"), and the targets made of them."""
 
 from __future__ import annotations
+
 import dataclasses
 import functools
 from collections.abc import Sequence
 from pathlib import Path
+
 import numpy as np
+
 from ..common.color import srgb_to_linear
 from ..common.constants import CONVERT_RIG
 from ..mat.material import Material
-
 
 #: Directions per hit in environment views: the OMATS1 reference, the image
 #: error's evaluation, and the local solve.
@@ -46,10 +48,9 @@ class Rig:
 @functools.lru_cache(maxsize=4)
 def load_rig(path: Path = CONVERT_RIG) -> Rig:
     """The rig of ``path`` (cached per process). Needs a Mitsuba variant."""
-    from ..forward.render import View
-
     from ..capture.capture_file import load_capture
     from ..capture.targets import crop_box, silhouette_weight
+    from ..forward.render import View
 
     capture = load_capture(Path(path), photos_must_exist=False)
     views, names, weights, environment, gains = [], [], [], [], []

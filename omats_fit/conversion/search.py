@@ -2,10 +2,12 @@
 closed form, then local Levenberg-Marquardt solves, and the image error that compares candidates."""
 
 from __future__ import annotations
-from collections.abc import Sequence
-import numpy as np
-from .rig import EVAL_LIGHT_SAMPLES, Rig, SOLVE_LIGHT_SAMPLES, rig_renderer
 
+from collections.abc import Sequence
+
+import numpy as np
+
+from .rig import EVAL_LIGHT_SAMPLES, SOLVE_LIGHT_SAMPLES, Rig, rig_renderer
 
 #: Roughness levels of the global search (the environment's quadrature is
 #: drawn anew at each: the fit's own 12 levels cost too much here).
@@ -27,8 +29,8 @@ REFINE_STEPS = 12
 
 
 def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
-    from ..fitting.types import FIT_NAMES
     from ..fitting.objective import Objective, Packing
+    from ..fitting.types import FIT_NAMES
 
     names = [n for n in FIT_NAMES if n in values]
     packing = Packing(names, any(t.fit_gain for t in targets))
@@ -142,8 +144,8 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     views' gain) on every view from ``values``, the environment quadrature
     drawn at ``values``. Returns ``(values, loss, steps)``."""
     from ..fitting.phases import RELATIVE_OFFSET, STALL
-    from ..fitting.state import SOLVER_ATOL, SOLVER_RTOL
     from ..fitting.solve import one_blas_thread, solve
+    from ..fitting.state import SOLVER_ATOL, SOLVER_RTOL
 
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
     objective = _objective(renderer, targets, values, free)

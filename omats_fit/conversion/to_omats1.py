@@ -2,16 +2,27 @@
 material, fitted to its renders in the conversion rig (:mod:`.refit`, "Export")."""
 
 from __future__ import annotations
+
 import dataclasses
 from pathlib import Path
+
 import numpy as np
+
 from ..common.color import linear_to_srgb, srgb_to_linear
 from ..common.constants import CONVERT_RIG
-from ..mat.omats1 import omats1_from_omats2
 from ..mat.material import Material
-from .rig import EVAL_LIGHT_SAMPLES, Rig, load_rig, mirror_images, omats1_renders, omats1_values, omats2_values, targets_of
+from ..mat.omats1 import omats1_from_omats2
+from .rig import (
+    EVAL_LIGHT_SAMPLES,
+    Rig,
+    load_rig,
+    mirror_images,
+    omats1_renders,
+    omats1_values,
+    omats2_values,
+    targets_of,
+)
 from .search import _objective, best_gain, omats2_renders
-
 
 #: Shininess and reflection levels of the export fit.
 SHININESS_LEVELS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 1024.0)

@@ -12,10 +12,10 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from ..mat.material import Material
 from ..common.diagnostics import InputError
-from ..mat.matfile import load_material, read_material
 from ..common.outputs import Staging
+from ..mat.material import Material
+from ..mat.matfile import load_material, read_material
 
 GLTF_SUFFIXES = (".gltf", ".glb")
 MTLX_SUFFIXES = (".mtlx",)

@@ -15,9 +15,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-
-from ..common.diagnostics import Diagnostic, InputError
 from ..capture.targets import DEFAULT_RESOLUTION, Target
+from ..common.diagnostics import Diagnostic, InputError
 from ..render.api import _use_variant
 
 
@@ -64,12 +63,12 @@ def fit(capture, options=None, *, type: str | None = None, resolution: int = DEF
         Called with ``(phase, step, loss)`` after every solver step.
     """
     from ..capture.capture_file import Capture, load_capture
+    from ..capture.targets import photo_targets
     from ..mat.omats1 import omats1_from_omats2
-    from .types import FitOptions
     from .common_fit import fit_targets
     from .compile import start_compiling_for
     from .illuminant_fit import EMITTING_ALBEDO, apparent_albedo, fit_illuminant
-    from ..capture.targets import photo_targets
+    from .types import FitOptions
 
     _use_variant()
     capture = capture if isinstance(capture, Capture) else load_capture(capture)

@@ -15,9 +15,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..forward.deferred import DELTA_LIGHTS
-
 from ..capture.targets import Target
+from ..forward.deferred import DELTA_LIGHTS
 
 #: Pixels the grid search compares: enough to rank the basins (the round
 #: trips' error tables came out the same at 3,000 as at 6,000, which took

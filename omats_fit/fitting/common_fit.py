@@ -35,20 +35,30 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 
-
-from ..forward.deferred import DEFAULT_LIGHT_SAMPLES
-
-from .budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, quadrature_lights, search_pixels, subsample
-from ..render.scene_material import LOBES
-from .solve import one_blas_thread
 from ..capture.targets import DEFAULT_RESOLUTION, Target, photo_targets
-from .compile import parameter_count, start_compiling, start_compiling_for
-from .state import Solution, _Log, _Run, _pixels
-from .phases import CHECK_LIGHT_SAMPLES, finish, hold_undetermined_metallic, plan, refine_held_kind, resolve_ambiguity, search, select_lobes, snap_metallic, solve_from, solve_other_kind, starts
-from .types import FitOptions, FitResult
-from ..render.renderer import choose_renderer
+from ..forward.deferred import DEFAULT_LIGHT_SAMPLES
 from ..render.renderer import make_renderer
-
+from ..render.scene_material import LOBES
+from .budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, quadrature_lights, search_pixels, subsample
+from .compile import parameter_count, start_compiling, start_compiling_for
+from .phases import (
+    CHECK_LIGHT_SAMPLES,
+    choose_renderer,
+    finish,
+    hold_undetermined_metallic,
+    plan,
+    refine_held_kind,
+    resolve_ambiguity,
+    search,
+    select_lobes,
+    snap_metallic,
+    solve_from,
+    solve_other_kind,
+    starts,
+)
+from .solve import one_blas_thread
+from .state import Solution, _Log, _pixels, _Run
+from .types import FitOptions, FitResult
 
 # ---- Phases --------------------------------------------------------------
 

@@ -2,10 +2,12 @@
 one compile per (solver, parameter count) in a process."""
 
 from __future__ import annotations
+
 import threading
+
 from .objective import Packing
-from .solve import blas_libraries, warm_up
 from .phases import plan
+from .solve import blas_libraries, warm_up
 from .state import SOLVER_ATOL, SOLVER_RTOL
 from .types import FIT_NAMES, FitOptions
 

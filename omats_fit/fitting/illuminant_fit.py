@@ -23,17 +23,17 @@ import time
 import mitsuba as mi
 import numpy as np
 
+from ..capture.targets import Target
+from ..common.color import linear_to_srgb
 from ..forward.materials import LUMINOUS_EFFICACY, RGB_TO_Y
 from ..forward.scene import scene_dict
-
-from .budget import search_pixels, subsample
-from ..common.color import linear_to_srgb
-from .types import FIT_NAMES, FitOptions, FitResult
-from ..render.renderer import choose_renderer, make_renderer
-from .objective import Objective, Packing, loss_of
 from ..mat.material import Material
+from ..render.renderer import make_renderer
 from ..render.scene_material import scene_material
-from ..capture.targets import Target
+from .budget import search_pixels, subsample
+from .objective import Objective, Packing, loss_of
+from .phases import choose_renderer
+from .types import FIT_NAMES, FitOptions, FitResult
 from .verdict import verdict
 
 #: A white, rough, uncoated dielectric: its render is about the irradiance / pi.

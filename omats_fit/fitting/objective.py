@@ -20,9 +20,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..capture.targets import Target
 from ..render.scene_material import COLOR_NAMES
 from .solve import exp_positive, exp_positive_derivative, log_positive, logit, sigmoid, sigmoid_derivative
-from ..capture.targets import Target
 
 #: Values are packed this far inside [0, 1]: a start exactly on a bound would
 #: sit where the interval transform clips and has no derivative.

@@ -2,21 +2,23 @@
 state: plan, search, solve, lobe selection, ambiguities, metallic snapping, and the finish."""
 
 from __future__ import annotations
+
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+
 import numpy as np
-from .adam import ADAM_STEPS, adam_solve
+
 from ..common.color import linear_to_srgb
 from ..mat.material import PARAMETERS_BY_NAME, Material
-from .objective import loss_of
 from ..render.scene_material import COLOR_NAMES, LOBES
+from .adam import ADAM_STEPS, adam_solve
+from .objective import loss_of
 from .search import Candidate, grid_search
 from .solve import solve
-from .verdict import AT_BOUND, verdict
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
-from .types import FIT_NAMES, FitOptions, FitResult, HELD, LOBE_START
+from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
 from .uncertainty import _below_resolution, _uncertainties
-
+from .verdict import AT_BOUND, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
 #: by this fraction of the loss.
@@ -81,6 +83,15 @@ def plan(options: FitOptions) -> tuple[list[str], list[str], dict, dict]:
     if options.fit is not None:
         left_out = {n: f"not in --fit (held at {HELD[n]})" for n in LOBES["core"] if n not in free}
     return free, lobes, start, left_out
+
+
+def choose_renderer(sample, options: FitOptions) -> tuple[str, str]:
+    """``(renderer, why)``."""
+    if options.renderer in ("deferred", "path"):
+        return options.renderer, "chosen on the command line"
+    if getattr(sample, "interreflection", False):
+        return "path", "the capture says the sample reflects light onto itself (interreflection = true)"
+    return "deferred", "the sample receives light from the rig only (no interreflection): shaded directly, deterministic"
 
 
 def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[list[Candidate], list[str], dict]:
@@ -379,5 +390,3 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
     note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
             "but semi-metals")
     return replace(held, free=solution.free), note
-
-

@@ -2,18 +2,19 @@
 solver's tolerances, and the log of losses the report plots."""
 
 from __future__ import annotations
+
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+
 import numpy as np
+
+from ..capture.targets import Target
 from ..forward.deferred import DeferredRenderer
 from .budget import quadrature_lights
 from .objective import Objective, Packing, loss_of
 from .steps import is_ready
-from ..capture.targets import Target
 from .types import FIT_NAMES, FitOptions
-
-
 
 #: Solver tolerances (optimistix's rtol, atol). Deferred shading is
 #: deterministic, so these can be tight.

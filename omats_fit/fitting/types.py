@@ -2,13 +2,14 @@
 Common fit can free."""
 
 from __future__ import annotations
+
 from dataclasses import dataclass, field
+
 import numpy as np
+
+from ..capture.targets import Target
 from ..mat.material import Material
 from ..render.scene_material import LOBES
-from ..capture.targets import Target
-
-
 
 #: Every parameter the Common fit can free, in packing order.
 FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]

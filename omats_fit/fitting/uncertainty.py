@@ -2,14 +2,16 @@
 the model's own error and the photos' noise floor."""
 
 from __future__ import annotations
+
 import numpy as np
-from .budget import quadrature_lights
+
 from ..common.color import linear_to_srgb
-from .objective import Objective
 from ..render.scene_material import COLOR_NAMES
+from .budget import quadrature_lights
+from .objective import Objective
 from .solve import sandwich_uncertainty
-from .verdict import traded_pairs
 from .state import Solution, _Run
+from .verdict import traded_pairs
 
 
 def _uncertainties(

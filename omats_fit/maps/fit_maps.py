@@ -104,8 +104,8 @@ def fit_maps(capture, result, targets, options, map_options: MapOptions = MapOpt
 
 
 def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: str, progress) -> MapResult:
-    from ..fitting.common_fit import fit_targets
     from ..capture.targets import photo_targets
+    from ..fitting.common_fit import fit_targets
     from .texels import plane_mapping
 
     check_sample(capture)

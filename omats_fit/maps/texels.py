@@ -24,7 +24,6 @@ import scipy.sparse as sparse
 from scipy.sparse.linalg import cg
 
 from ..forward.scene import SAMPLE_ID, sample_shapes, scene_dict
-
 from ..mat.material import Mapping, Transform
 
 #: Subpixels per pixel side of a footprint: the deferred renderer's own 2 x 2,

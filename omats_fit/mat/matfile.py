@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..common.diagnostics import Diagnostic, InputError, clip
-from .images import find_image, image_problem, missing_image_message
 from ..common.io import read_regular_file
+from .images import find_image, image_problem, missing_image_message
 from .material import (
     AUTO_VARIANTS,
     FILE_TYPES,

@@ -51,11 +51,10 @@ def iter_renders(material, capture, *, renderer: str = "path", spp: int = 64, se
 
     import mitsuba as mi
 
-    from ..forward.scene import scene_dict
-
     from ..capture.capture_file import Capture, load_capture
+    from ..forward.scene import scene_dict
     from ..mat.matfile import read_material
-    from ..render.scene_material import image_resolver, material_type, path_depth, scene_material
+    from .scene_material import image_resolver, material_type, path_depth, scene_material
 
     _use_variant()
     mat_file = None

@@ -1,5 +1,5 @@
-"""The renderer a fit uses: deferred shading (direct light, deterministic) unless the sample
-reflects light onto itself, then Mitsuba's path tracer."""
+"""The renderer of a fit's views: deferred shading (direct light, deterministic), or Mitsuba's
+path tracer where the sample reflects light onto itself."""
 
 from __future__ import annotations
 
@@ -11,16 +11,6 @@ from ..forward.render import ViewRenderer, omats2_bsdf
 
 if TYPE_CHECKING:
     from ..capture.targets import Target
-    from ..fitting.types import FitOptions
-
-
-def choose_renderer(sample, options: FitOptions) -> tuple[str, str]:
-    """``(renderer, why)``."""
-    if options.renderer in ("deferred", "path"):
-        return options.renderer, "chosen on the command line"
-    if getattr(sample, "interreflection", False):
-        return "path", "the capture says the sample reflects light onto itself (interreflection = true)"
-    return "deferred", "the sample receives light from the rig only (no interreflection): shaded directly, deterministic"
 
 
 def make_renderer(kind: str, sample, targets: Sequence[Target], values: dict, subpixels: int = 2,

@@ -13,15 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..forward.materials import glass_bsdf, illuminant_bsdf, illuminant_emitter
-from ..forward.render import omats2_bsdf
-
 from ..common.color import srgb_to_linear
 from ..common.diagnostics import Diagnostic, InputError
-from ..mat.omats1 import omats2_from_omats1
-from ..mat.material import MAP_ROLES_BY_NAME, Mapping, Material
+from ..forward.materials import glass_bsdf, illuminant_bsdf, illuminant_emitter
+from ..forward.render import omats2_bsdf
 from ..mat.images import unsafe_name_problem
+from ..mat.material import MAP_ROLES_BY_NAME, Mapping, Material
 from ..mat.matfile import find_texture, load_material, missing_texture_message
+from ..mat.omats1 import omats2_from_omats1
 
 #: OMATS2 Common parameters by lobe; the ``core`` lobe is always present.
 LOBES: dict[str, tuple[str, ...]] = {

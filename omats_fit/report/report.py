@@ -20,8 +20,8 @@ from ..common.io import atomic_write_text
 from .pictures import draw, picture
 
 if TYPE_CHECKING:
-    from ..fitting.types import FitResult
     from ..capture.targets import Target
+    from ..fitting.types import FitResult
 
 #: Colours in reports are sRGB-encoded, as in a .mat file (spec 2.2).
 COLOR_ENCODING = "srgb"
