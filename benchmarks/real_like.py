@@ -13,8 +13,10 @@ omats-fit at 32 spp:
   as on real photographs of a non-uniform object.
 
 Each set is fitted with the default command (lobes chosen, no ``--fit``) in
-fresh processes, interleaved; the table gives the medians of the report's
-``steps`` and ``time_s``, the verdict, and the command's wall time. Writes
+fresh processes, interleaved, by this checkout and, with ``--baseline
+COMMIT``, by that commit's code (a temporary git worktree) on the same
+photos; the table gives the medians of the report's ``steps`` and
+``time_s``, the verdict, and the command's wall time. Writes
 ``benchmarks/results_real_like.md``.
 """
 
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -52,10 +55,12 @@ def make_set(directory: Path, truth: str, textures: tuple[str, ...] = ()) -> Pat
     return directory
 
 
-def fit_once(capture: Path, out: Path) -> dict:
+def fit_once(capture: Path, out: Path, source: Path = ROOT) -> dict:
+    """One fit in a fresh process, by the code in ``source``."""
     t0 = time.perf_counter()
+    env = {**os.environ, "PYTHONPATH": str(source)}
     subprocess.run([sys.executable, "-m", "omats_fit", str(capture), "--out", str(out / "fit.mat"), "--report",
-                    str(out / "fit.json"), "--quiet"], cwd=ROOT, capture_output=True)
+                    str(out / "fit.json"), "--quiet"], cwd=source, env=env, capture_output=True)
     wall = time.perf_counter() - t0
     report = json.loads((out / "fit.json").read_text())
     phases: dict[str, int] = {}
@@ -69,40 +74,52 @@ def fit_once(capture: Path, out: Path) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=1, help="fits of each set (default: 1)")
+    parser.add_argument("--repeats", type=int, default=1, help="fits of each set by each code (default: 1)")
+    parser.add_argument("--baseline", help="also fit with this commit's code (e.g. the session's start)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        sets = {
-            "synthetic (uniform lacquer)": make_set(tmp / "synthetic", dvp.PS_TRUTH),
-            "real-like (painted wood, textured)": make_set(
-                tmp / "real", (ROOT / "examples" / "materials" / "painted_wood.mat").read_text(), TEXTURES),
-        }
-        runs: dict[str, list[dict]] = {name: [] for name in sets}
-        for i in range(args.repeats):
-            for name, capture in sets.items():  # interleaved
-                out = tmp / f"out_{i}_{len(runs[name])}_{capture.name}"
-                out.mkdir()
-                runs[name].append(fit_once(capture, out))
+        codes = {"this checkout": ROOT}
+        if args.baseline:
+            codes[args.baseline] = tmp / "baseline"
+            subprocess.run(["git", "worktree", "add", "--detach", str(codes[args.baseline]), args.baseline], cwd=ROOT,
+                           check=True, capture_output=True)
+        try:
+            sets = {
+                "synthetic (uniform lacquer)": make_set(tmp / "synthetic", dvp.PS_TRUTH),
+                "real-like (painted wood, textured)": make_set(
+                    tmp / "real", (ROOT / "examples" / "materials" / "painted_wood.mat").read_text(), TEXTURES),
+            }
+            runs = {(code, name): [] for code in codes for name in sets}
+            for i in range(args.repeats):
+                for (code, name), rs in runs.items():  # interleaved
+                    out = tmp / f"out_{len(os.listdir(tmp))}"
+                    out.mkdir()
+                    rs.append(fit_once(sets[name], out, codes[code]))
+        finally:
+            if args.baseline:
+                subprocess.run(["git", "worktree", "remove", "--force", str(codes[args.baseline])], cwd=ROOT, capture_output=True)
     lines = [
         "# Real-like photos against synthetic ones",
         "",
-        f"`python -m benchmarks.real_like --repeats {args.repeats}`; medians of {args.repeats} fresh processes per set, "
-        "interleaved. 48 photos of 176 px, one directional light each, unknown exposure gain.",
+        f"`python -m benchmarks.real_like --repeats {args.repeats}" + (f" --baseline {args.baseline}" if args.baseline else "")
+        + f"`; medians of {args.repeats} fresh process(es) per set and code, interleaved. 48 photos of 176 px, one "
+        "directional light each, unknown exposure gain.",
         "",
-        "| set | solver steps | fit s | command s | verdict | relative RMS |",
-        "|---|---|---|---|---|---|",
+        "| code | set | solver steps | fit s | command s | verdict | relative RMS |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for name, rs in runs.items():
+    for (code, name), rs in runs.items():
         med = lambda key: statistics.median(r[key] for r in rs)  # noqa: E731
-        lines.append(f"| {name} | {med('steps'):.0f} | {med('time_s'):.2f} | {med('wall_s'):.1f} | "
+        lines.append(f"| {code} | {name} | {med('steps'):.0f} | {med('time_s'):.2f} | {med('wall_s'):.1f} | "
                      f"{', '.join(sorted({r['status'] for r in rs}))} | {med('relative_rms'):.3f} |")
-    lines += ["", "Steps by phase (first run of each set):", ""]
-    for name, rs in runs.items():
-        lines.append(f"* {name}: " + ", ".join(f"{phase} {n}" for phase, n in rs[0]["phases"].items()))
-    ratio = statistics.median(r["steps"] for r in runs["real-like (painted wood, textured)"]) / max(
-        statistics.median(r["steps"] for r in runs["synthetic (uniform lacquer)"]), 1)
-    lines += ["", f"Real-like / synthetic steps: **{ratio:.1f}x** (issue 20's target: at most 2x)."]
+    lines += ["", "Steps by phase (first run of each):", ""]
+    for (code, name), rs in runs.items():
+        lines.append(f"* {code}, {name}: " + ", ".join(f"{phase} {n}" for phase, n in rs[0]["phases"].items()))
+    lines.append("")
+    for code in codes:
+        steps = [statistics.median(r["steps"] for r in runs[(code, name)]) for name in sets]
+        lines.append(f"{code}: real-like / synthetic steps **{steps[1] / max(steps[0], 1):.1f}x** (issue 20's target: at most 2x).")
     RESULTS.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -537,6 +537,8 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     """OpenBLAS's idle threads spin after each call and took the cores from
     the Dr.Jit kernels between solver steps: every solve of a fit and of a
     conversion must run with one BLAS thread."""
+    import threading
+
     import threadpoolctl
 
     from omats_fit import _fit, _refit, _solve
@@ -546,7 +548,10 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     seen, real = [], _solve.solve
 
     def spying(*args, **kwargs):
-        seen.append({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
+        # Not the compile thread's warm-up solve (a linear toy, before the fit;
+        # run only where this process has not loaded the step yet).
+        if threading.current_thread().name != "omats-fit compile":
+            seen.append({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
         return real(*args, **kwargs)
 
     monkeypatch.setattr(_fit, "solve", spying)
