@@ -313,7 +313,9 @@ def write_markdown() -> None:
             f"{n} OMATS1 materials (`examples/omats1_corpus/`), converted on {m['cores']} shared cores "
             f"(1-min load {m['load_1min']}, commit {m['commit']}) in {corpus['time_s'] / 60:.1f} min; "
             f"one conversion took {np.median([r['time_s'] for r in rows]):.1f} s (median, "
-            f"{min(r['time_s'] for r in rows):.1f}–{max(r['time_s'] for r in rows):.1f} s).", "",
+            f"{min(r['time_s'] for r in rows):.1f}–{max(r['time_s'] for r in rows):.1f} s)."
+            + (f" Rerun with `--only` at commit {corpus['rerun']['commit']} (load {corpus['rerun']['load_1min']}), their rows "
+               f"replacing the full run's: {', '.join(corpus['rerun']['names'])}." if corpus.get("rerun") else ""), "",
             "| target | result |", "|---|---|",
             f"| refit's image error lower than the analytic one's on ≥ 90 % | **{len(better)}/{n} ({100 * len(better) / n:.0f} %)** |",
             f"| written answer never worse than analytic by > 5 % | {n - len(worse5)}/{n} (the keep-the-better rule) |",
@@ -378,9 +380,16 @@ def write_markdown() -> None:
                   "hue than `spe` (a red lacquer under a grey mirror) rules the metal out (`_refit.diffuse_rules_out_metal`): "
                   "in the mirror views a red metal matches OMATS1's 40 % grey mirror better than a dielectric's 4 % can, "
                   "but a metal has no diffuse and reflects in its own colour.",
-                  "* **Export.** For every written OMATS2 material the fitted OMATS1 keys render closer to it than "
-                  "`omats1_from_omats2`'s (spe = F0 is far too faint for a Phong highlight; reflection = 1 - roughness "
-                  "is too strong for rough ones), so the fitted keys are the ones a `convert`/`fit` report would name.",
+                  "* **Before and after (issue 21).** At 785c845 (45 materials, a rig of four views without the mirror "
+                  "views): refit better than analytic on 44/45, glossy 29/29, chrome-like 2/3 (black_chrome written as a "
+                  "dielectric), 5.0 s per conversion (median, load 1.88). The image errors of the two rigs are not "
+                  "comparable (six views instead of four, two of them of the panel room); the times of this run were "
+                  "taken on a machine at a load of about 10 on 2 cores, and are not comparable either.",
+                  ("* **Export.** For every written OMATS2 material the fitted OMATS1 keys render closer to it than "
+                   "`omats1_from_omats2`'s (spe = F0 is far too faint for a Phong highlight; reflection = 1 - roughness "
+                   "is too strong for rough ones), so the fitted keys are the ones a `convert`/`fit` report would name."
+                   if exports else "* **Export.** Not run this time (`--no-export`: on the loaded machine it took as long as "
+                   "the import); its code is unchanged, but it is fitted in the rig with the mirror views now."),
                   ""]
     if throughput:
         m = throughput["machine"]
