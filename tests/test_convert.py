@@ -303,10 +303,12 @@ def test_chrome_is_metal_and_a_red_lacquer_stays_dielectric(variant):
     chrome was written as a dielectric before the mirror views); a red
     lacquer under a strong grey mirror stays a dielectric."""
     chrome = _convert("dif 0.5 0.5 0.5\nspe 0.95 0.95 0.95\nshi 128\nreflection 0.9\n")
-    assert chrome.material.metallic == 1.0 and set(chrome.errors) == {"analytic", "refit from search metal", "refit from analytic"}
+    assert chrome.material.metallic == 1.0 and not any("dielectric" in name for name in chrome.errors)  # only metals tried
+    assert chrome.analytic.metallic == 1.0 and "analytic, formula's metallic 0.97" in chrome.errors
     assert any("converts as a metal" in n for n in chrome.notes)
     dark = _convert("dif 0.02 0.02 0.02\nspe 0.5 0.5 0.52\nshi 128\nreflection 1\n")
     assert dark.material.metallic == 1.0 and dark.errors["refit from search metal"] < dark.errors["refit from search dielectric"]
     lacquer = _convert("dif 0.55 0.05 0.05\nspe 0.7 0.7 0.7\nshi 128\nreflection 0.9\n")
-    assert lacquer.material.metallic == 0.0 and lacquer.material.base_color[0] > 3 * lacquer.material.base_color[1]
+    # Red stays red (sRGB 0.75 0.36 0.36: the base colour takes up part of the grey mirror no dielectric shows).
+    assert lacquer.material.metallic == 0.0 and lacquer.material.base_color[0] > 2 * lacquer.material.base_color[1]
     assert any("no metal shows" in n for n in lacquer.notes)
