@@ -339,11 +339,26 @@ def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
     return Objective(renderer, targets, packing, {k: v for k, v in values.items() if k not in names}, free=list(free) or None)
 
 
+#: The golden ratio's inverse: a golden section's kept inner point is the
+#: next interval's other inner point, so each step evaluates ``f`` once.
+_GOLDEN = (5.0**0.5 - 1.0) / 2.0
+
+
 def _golden(f, lo: float, hi: float, steps: int = GOLDEN_STEPS) -> float:
-    """The minimiser of a unimodal ``f`` on ``[lo, hi]`` by golden sections."""
-    for _ in range(steps):
-        m1, m2 = hi - 0.618 * (hi - lo), lo + 0.618 * (hi - lo)
-        lo, hi = (lo, m2) if f(m1) <= f(m2) else (m1, hi)
+    """The minimiser of a unimodal ``f`` on ``[lo, hi]`` by ``steps`` golden
+    sections (the interval shrinks by 0.618 each), ``steps + 1`` evaluations."""
+    m1, m2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
+    f1, f2 = f(m1), f(m2)
+    for _ in range(steps - 1):
+        if f1 <= f2:  # the minimum is in [lo, m2]: m1 is its upper inner point
+            hi, m2, f2 = m2, m1, f1
+            m1 = hi - _GOLDEN * (hi - lo)
+            f1 = f(m1)
+        else:  # in [m1, hi]: m2 is its lower inner point
+            lo, m1, f1 = m1, m2, f2
+            m2 = lo + _GOLDEN * (hi - lo)
+            f2 = f(m2)
+    lo, hi = (lo, m2) if f1 <= f2 else (m1, hi)
     return 0.5 * (lo + hi)
 
 

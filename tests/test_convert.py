@@ -312,3 +312,18 @@ def test_chrome_is_metal_and_a_red_lacquer_stays_dielectric(variant):
     # Red stays red (sRGB 0.75 0.36 0.36: the base colour takes up part of the grey mirror no dielectric shows).
     assert lacquer.material.metallic == 0.0 and lacquer.material.base_color[0] > 2 * lacquer.material.base_color[1]
     assert any("no metal shows" in n for n in lacquer.notes)
+
+
+def test_golden_section_evaluates_once_per_step():
+    from omats_fit._refit import _golden
+
+    calls = []
+
+    def f(x):
+        calls.append(x)
+        return (x - 0.3) ** 2
+
+    x = _golden(f, 0.0, 1.0, steps=24)
+    assert abs(x - 0.3) < 1e-4 and len(calls) == 25  # before: 48 evaluations for the same interval
+    assert abs(_golden(lambda v: abs(v - 0.9), 0.0, 1.0, steps=30) - 0.9) < 1e-5
+    assert _golden(lambda v: v, 0.2, 0.7, steps=30) == pytest.approx(0.2, abs=1e-5)  # a minimum on the bound
