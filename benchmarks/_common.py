@@ -209,7 +209,7 @@ def _value(v):
 def error_curve(points: list[dict], truth: dict, final_t: float, final_values: dict) -> list[tuple[float, float, float]]:
     """``[(t, parameter error, loss)]`` of the lowest-loss estimate over time,
     then the fit's final answer at ``final_t`` (.mat units: sRGB colours)."""
-    from omats_fit._roundtrip import parameter_error, srgb_values
+    from .roundtrip_harness import parameter_error, srgb_values
 
     best, curve = None, []
     for p in sorted(points, key=lambda p: p["t"]):
@@ -264,7 +264,7 @@ def capture_for(name: str, values: dict, rig: str, variants=("exr",), *, size: i
                 photo_extra: str = "", scale: float = 1.0) -> dict[str, Path]:
     """Captures of ``values`` in ``rig`` under ``out/benchmarks/NAME``, rendered
     once and reused while the truth, rig and settings are unchanged."""
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
 
     directory = WORK / name
     stamp = json.dumps({"values": values, "rig": rig, "rig_text": rt.rig_text(rig), "size": size, "spp": spp, "seed": seed,

@@ -34,7 +34,7 @@ def main() -> int:
     from forward.deferred import DeferredRenderer
     from forward.render import omats2_bsdf
 
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
     from omats_fit._capture import load_capture
     from omats_fit._objective import Objective, Packing, loss_of
     from omats_fit._targets import photo_targets

@@ -57,7 +57,7 @@ def document(sections: dict, plots_dir, quick: bool = False) -> str:
         "Regenerate with `.venv/bin/python -m benchmarks` (all sections, about an hour on this 2-core shared machine; "
         "`--sections solvers,scaling,stiff,roundtrip` for some, `--quick` for a smoke run written to `out/`, "
         "`--report-only` to rewrite this file and the plots from `benchmarks/results/*.json`). The code is in `benchmarks/`; "
-        "captures come from `omats_fit/_roundtrip.py` and the rigs in `configs/rigs/`. The machine is shared and noisy: "
+        "captures come from `benchmarks/roundtrip_harness.py` and the rigs in `configs/rigs/`. The machine is shared and noisy: "
         "every comparison below was measured side by side in one run (solvers interleaved round by round), and the numbers "
         "are medians. The forward model's own timings are in `benchmarks/results_forward.md` and "
         "`benchmarks/results_jacobian.md` (`bench_forward.py`, `bench_jacobian.py`).",

@@ -21,7 +21,7 @@ def settings(quick: bool) -> dict:
 
 def fit_one(capture_dir, truth: dict, resolution: int) -> dict:
     import omats_fit
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
 
     capture = omats_fit.load_capture(capture_dir)
     t0 = time.perf_counter()
@@ -57,7 +57,7 @@ def fit_one(capture_dir, truth: dict, resolution: int) -> dict:
 
 
 def run(quick: bool = False, log=print) -> dict:
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
 
     s = settings(quick)
     out = {"machine": C.machine(), "settings": s, "fits": []}
@@ -129,7 +129,7 @@ def markdown(data: dict, plots: list) -> str:
     lines = [
         "## 4. Seeded random round trips (issue 8)",
         "",
-        f"Measured {m['date']}. Materials `omats_fit._roundtrip.random_material(seed)` for seeds 0-{s['materials'] - 1} (the whole "
+        f"Measured {m['date']}. Materials `benchmarks.roundtrip_harness.random_material(seed)` for seeds 0-{s['materials'] - 1} (the whole "
         "Common box: 55 % dielectric, 35 % metal, 10 % between; sRGB brightness 0.03-0.95; roughness 0.02-1; a coat in 30 %, "
         "sheen in 30 % of dielectrics and 10 % of the rest), path-traced at "
         f"{s['spp']} spp into the rigs {', '.join(f'`configs/rigs/{r}.toml` ({px} px)' for r, px in s['rigs'].items())}, "
@@ -208,7 +208,7 @@ def plot(data: dict, directory) -> list:
             if pts:
                 a, b = zip(*pts)
                 ax.scatter(a, [max(e, 1e-4) for e in b], marker=mk, color=col, s=18, label=kind)
-        from omats_fit._roundtrip import TOLERANCES
+        from .roundtrip_harness import TOLERANCES
 
         ax.axhline(TOLERANCES[name], color="k", lw=0.6, ls=":")
         ax.set(yscale="log", xlabel=f"truth {name}" + (" (largest channel, sRGB)" if name == "base_color" else ""),

@@ -10,7 +10,7 @@ from . import _common as C
 SOLVERS = ("lm", "dogleg", "gn", "bfgs", "adam")
 THRESHOLDS = (0.05, 0.01, 0.002)
 
-#: (name, kind of omats_fit._roundtrip.random_material, seed, rig)
+#: (name, kind of roundtrip_harness.random_material, seed, rig)
 CAPTURES = (
     ("lacquer", "lacquer", 1, "three_points"),
     ("rough metal", "rough_metal", 1, "three_points"),
@@ -87,7 +87,7 @@ def summarise(runs: list[dict]) -> dict:
 
 def run(quick: bool = False, log=print) -> dict:
     import omats_fit
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
 
     s = settings(quick)
     out = {"machine": C.machine(), "settings": s, "captures": {}}
@@ -179,7 +179,7 @@ def markdown(data: dict, plots: list) -> str:
         "## 1. Error against wall time, per solver",
         "",
         f"Measured {m['date']} on {m['cores']} shared cores (load {m['load_1min']}), `{m['variant']}`, commit `{m['commit']}`. "
-        f"Captures: {s['size']} px photos path-traced at {s['spp']} spp from `omats_fit._roundtrip.random_material(seed, kind)` "
+        f"Captures: {s['size']} px photos path-traced at {s['spp']} spp from `benchmarks.roundtrip_harness.random_material(seed, kind)` "
         f"(EXR), fitted at {s['resolution']} px with `fit_capture(capture, FitOptions(solver=...))` and everything else default "
         f"(deferred shading). Rounds interleave the solvers; medians of {s['repeats']} repeats (Adam: {s['adam_repeats']}, "
         f"time limit {s['adam_limit']:.0f} s). Times are wall time from the call of `fit_capture` (photos read, renderer built, "

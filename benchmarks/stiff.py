@@ -18,7 +18,7 @@ def _slug(name: str) -> str:
 def run(quick: bool = False, log=print) -> dict:
     import shutil
 
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
 
     s = settings(quick)
     out = {"machine": C.machine(), "settings": s, "cases": []}
@@ -69,7 +69,7 @@ def markdown(data: dict, plots: list) -> str:
         "exit 0). *Loss truth / fit*: the fit's own loss at the truth over its loss at the answer (deferred shading): "
         "below 0.8 the search missed a better answer; near 1 or above, the photos cannot tell the two apart.",
         "",
-        "The cases are `omats_fit._roundtrip.STIFF_CASES`; `tests/test_roundtrip.py` runs each as a test.",
+        "The cases are `benchmarks.roundtrip_harness.STIFF_CASES`; `tests/test_roundtrip.py` runs each as a test.",
         "",
         "| case | truth | result | verdict (exit) | parameters | misses | loss truth / fit | finite | outcome |",
         "|---|---|---|---|---|---|---:|---|---|",

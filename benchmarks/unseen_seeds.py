@@ -3,7 +3,7 @@
     .venv/bin/python -m benchmarks.unseen_seeds [--seeds 10-29] [--budgets 3000,6000]
 
 The round trips of BENCHMARKS.md (section 4) use seeds 0-9, which earlier
-changes were checked on. This fits ``omats_fit._roundtrip.random_material(seed)``
+changes were checked on. This fits ``benchmarks.roundtrip_harness.random_material(seed)``
 for other seeds, path-traced at 512 spp into ``three_points`` (96 px) and
 ``multiview`` (64 px), EXR and PNG, once per search budget
 (``omats_fit._budget.SEARCH_PIXELS``, with ``SEARCH_LANES`` three times it),
@@ -45,7 +45,7 @@ def main(argv=None) -> int:
 
     forward.use_variant()
     from omats_fit import _budget
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
 
     budgets = [int(b) for b in args.budgets.split(",")]
     kept = (_budget.SEARCH_PIXELS, _budget.SEARCH_LANES)

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 _LAZY = {
+    "configure": "._config",
     "omats1_from_omats2": "._convert",
     "omats2_from_omats1": "._convert",
     "Diagnostic": "._diagnostics",
@@ -41,6 +42,7 @@ __all__ = ["__version__", *_LAZY]
 
 if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from ._capture import load_capture
+    from ._config import configure
     from ._convert import omats1_from_omats2, omats2_from_omats1
     from ._diagnostics import Diagnostic, InputError
     from ._fit import FitOptions, FitResult, fit_capture, fit_targets

@@ -47,7 +47,8 @@ from ._material import PARAMETERS_BY_NAME, Material
 from ._objective import MARGIN, Objective, Packing, loss_of
 from ._scene_material import COLOR_NAMES, LOBES
 from ._search import Candidate, grid_search
-from ._solve import blas_libraries, one_blas_thread, sandwich_uncertainty, solve, warm_up
+from ._config import blas_libraries, one_blas_thread
+from ._solve import sandwich_uncertainty, solve, warm_up
 from ._steps import is_ready
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
 from ._verdict import traded_pairs, verdict

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._scene_material import COLOR_NAMES
-from ._solve import exp_positive, exp_positive_derivative, log_positive, logit, sigmoid, sigmoid_derivative
+from ._transforms import exp_positive, exp_positive_derivative, log_positive, logit, sigmoid, sigmoid_derivative
 from ._targets import Target
 
 #: Values are packed this far inside [0, 1]: a start exactly on a bound would

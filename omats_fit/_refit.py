@@ -434,7 +434,8 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     views' gain) on every view from ``values``, the environment quadrature
     drawn at ``values``. Returns ``(values, loss, steps)``."""
     from ._fit import RELATIVE_OFFSET, SOLVER_ATOL, SOLVER_RTOL, STALL
-    from ._solve import one_blas_thread, solve
+    from ._config import one_blas_thread
+    from ._solve import solve
 
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
     objective = _objective(renderer, targets, values, free)

@@ -17,113 +17,27 @@ processes (it keeps nothing that holds a host callback), and which
 :mod:`omats_fit._steps` exports and stores, so that a later process neither
 traces it nor imports optimistix. Losses are
 ``0.5 * sum(r**2)`` throughout, as in optimistix. The module also holds the
-cluster-robust uncertainty estimate and the transforms between bounded
-physical parameters and ``theta``.
+cluster-robust uncertainty estimate; the transforms between bounded physical
+parameters and ``theta`` are in :mod:`omats_fit._transforms`.
 
-Importing this module turns on JAX's float64 mode (``jax_enable_x64``): the
-residuals of a converged fit are small differences of pixel values, and the
-tolerances of the solvers are meaningless in float32.
+A solve runs JAX in float64: it applies :func:`omats_fit._config.apply_jax_settings`
+first (importing this module changes no setting).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import functools
-import importlib
-import importlib.util
-import os
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-import threadpoolctl
 
+from ._config import apply_jax_settings
 from ._constants import SOLVER_NAMES
 from ._steps import is_ready, steps_for
 
-jax.config.update("jax_enable_x64", True)
-
-
-def _use_compilation_cache() -> None:
-    """Keep XLA's compiled solver steps on disk between runs (0.3 s of a
-    process's first solve; ``_steps`` stores the traced steps beside them): in
-    ``$JAX_COMPILATION_CACHE_DIR`` if set, else the user's cache folder;
-    nothing if that cannot be made."""
-    # Every step, however fast it compiled (JAX keeps only those over 1 s).
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return  # JAX reads it itself
-    folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "omats-fit" / "jax"
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-
-
-_use_compilation_cache()
-
-
-def _load_lapack_alone() -> None:
-    """Import ``scipy.linalg.cython_blas`` and ``cython_lapack`` without
-    ``scipy.linalg``'s ``__init__``. jaxlib's CPU kernels take their BLAS and
-    LAPACK functions from those two modules at a process's first solve;
-    imported the usual way, they run all of scipy.linalg first (0.22 s of a
-    2.5 s command, holding the GIL that the search beside it needs), and
-    nothing else in a fit uses scipy.linalg. A bare module with the
-    package's path stands in for the package while they load, and is then
-    removed, so that a later ``import scipy.linalg`` imports the real one.
-    Where anything fails, jaxlib imports them as usual."""
-    if "scipy.linalg" in sys.modules:
-        return
-    try:
-        sys.modules["scipy.linalg"] = importlib.util.module_from_spec(importlib.util.find_spec("scipy.linalg"))
-        try:
-            for name in ("cython_blas", "cython_lapack"):
-                importlib.import_module(f"scipy.linalg.{name}")
-        finally:
-            del sys.modules["scipy.linalg"]
-    except Exception:  # noqa: BLE001 - only a start-up shortcut
-        pass
-
-
-_load_lapack_alone()
-
-
-@functools.cache
-def blas_libraries() -> threadpoolctl.ThreadpoolController:
-    """The BLAS libraries loaded (NumPy's OpenBLAS, SciPy's), found once (12 ms)."""
-    return threadpoolctl.ThreadpoolController()
-
-
-@contextlib.contextmanager
-def one_blas_thread():
-    """Within it (or a function it decorates), BLAS runs in one thread. A
-    fit's BLAS work is small (a QR of 30,000 x 9 per step: faster in one
-    thread than in two), and OpenBLAS's idle threads spin for a while after
-    each call: on two cores they took the cores from the Dr.Jit kernels that
-    follow, and the lacquer's 8 solver steps took 0.24 s instead of 0.11 s
-    (the fit 0.70 s instead of 0.50 s: ``OPENBLAS_NUM_THREADS=1``, 3 runs each,
-    *ad hoc*)."""
-    with blas_libraries().limit(limits=1, user_api="blas"):
-        yield
-
-
 JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
-
-#: Relative margin of the interval transforms: the logistic curve's values
-#: ``INTERVAL_MARGIN`` and ``1 - INTERVAL_MARGIN`` are stretched onto the bounds,
-#: so that a bound is reached at a finite ``theta`` where the slope is still about
-#: 1% of the range per unit of ``theta`` (25% at the centre). A smaller margin
-#: makes that slope smaller, and Levenberg-Marquardt then crawls towards an
-#: answer on a bound; a larger one brings the flat, clipped zone beyond the
-#: bounds (``|theta| > 4.6`` here) within reach of ordinary steps.
-INTERVAL_MARGIN = 1e-2
 
 
 def _loss(r: np.ndarray) -> float:
@@ -325,6 +239,7 @@ def solve(
     SolveResult
         The best point evaluated, the per-step trace and the call counts.
     """
+    apply_jax_settings()  # float64 and the compilation cache, for a library caller that did not configure()
     theta0 = np.asarray(theta0, dtype=np.float64)
     if theta0.ndim != 1 or not np.all(np.isfinite(theta0)):
         raise ValueError(
@@ -532,120 +447,3 @@ def sandwich_uncertainty(jacobian: np.ndarray, residuals: np.ndarray, clusters: 
     sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
     null = np.sum(vt[~kept] ** 2, axis=0) > 1e-12
     return np.where(null, np.inf, sigma)
-
-
-def _xp(*arrays):
-    """JAX for JAX inputs (arrays and tracers), NumPy otherwise."""
-    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
-
-
-def _expit(xp, theta):
-    # The tanh form neither overflows nor warns for large |theta|.
-    return 0.5 * (1.0 + xp.tanh(0.5 * theta))
-
-
-def logit(x, lo=0.0, hi=1.0, margin=INTERVAL_MARGIN):
-    """Map values in ``[lo, hi]`` to unconstrained ``theta`` (inverse of sigmoid).
-
-    The logistic curve is stretched so that its values ``m`` and ``1 - m``
-    (``m = margin``) fall exactly on ``lo`` and ``hi``:
-    ``theta = log(s / (1 - s))`` with ``s = m + (1 - 2m) (x - lo) / (hi - lo)``.
-    The bounds therefore map to finite values, ``theta = -/+ 4.595`` for the
-    default margin, and :func:`sigmoid` reaches them at a finite ``theta`` with
-    a nonzero slope, so a fit whose answer lies on a bound (a metallic of 0)
-    converges there instead of running ``theta`` off to infinity, as it does
-    with a plain logistic. Values outside ``[lo, hi]`` are clipped first.
-
-    Parameters
-    ----------
-    x : array_like
-        Physical values (NumPy or JAX; the result is of the same kind).
-    lo, hi : float or array_like, optional
-        The bounds, broadcast against ``x``. (Default: 0, 1)
-    margin : float, optional
-        ``m`` above; use the same value in :func:`sigmoid` and
-        :func:`sigmoid_derivative`. (Default: ``INTERVAL_MARGIN``, 0.01)
-
-    Returns
-    -------
-    array
-        ``theta``, finite everywhere.
-    """
-    xp = _xp(x, lo, hi)
-    u = xp.clip((x - lo) / (hi - lo), 0.0, 1.0)
-    s = margin + (1.0 - 2.0 * margin) * u
-    return xp.log(s) - xp.log1p(-s)
-
-
-def sigmoid(theta, lo=0.0, hi=1.0, margin=INTERVAL_MARGIN):
-    """Map unconstrained ``theta`` into ``[lo, hi]`` (inverse of :func:`logit`).
-
-    ``x = lo + (hi - lo) * clip((expit(theta) - m) / (1 - 2m), 0, 1)`` with
-    ``m = margin``. Beyond ``logit``'s image of the bounds the value stays on
-    the bound, so the renderer never sees a value outside the range; there the
-    derivative is zero, and a parameter that a solver throws that far stays on
-    the bound.
-
-    Parameters
-    ----------
-    theta : array_like
-        Unconstrained values (NumPy or JAX).
-    lo, hi : float or array_like, optional
-        The bounds, broadcast against ``theta``. (Default: 0, 1)
-    margin : float, optional
-        As in :func:`logit`. (Default: ``INTERVAL_MARGIN``, 0.01)
-
-    Returns
-    -------
-    array
-        Physical values in ``[lo, hi]``.
-    """
-    xp = _xp(theta, lo, hi)
-    u = (_expit(xp, theta) - margin) / (1.0 - 2.0 * margin)
-    return lo + (hi - lo) * xp.clip(u, 0.0, 1.0)
-
-
-def sigmoid_derivative(theta, lo=0.0, hi=1.0, margin=INTERVAL_MARGIN):
-    """The derivative of :func:`sigmoid` with respect to ``theta``.
-
-    Zero where :func:`sigmoid` is clipped to a bound.
-    """
-    xp = _xp(theta, lo, hi)
-    e = _expit(xp, theta)
-    inside = (e >= margin) & (e <= 1.0 - margin)
-    slope = (hi - lo) * e * (1.0 - e) / (1.0 - 2.0 * margin)
-    return xp.where(inside, slope, 0.0)
-
-
-def log_positive(x, lo=0.0, floor=1e-12):
-    """Map values above ``lo`` to unconstrained ``theta = log(x - lo)``.
-
-    Parameters
-    ----------
-    x : array_like
-        Physical values (NumPy or JAX), e.g. a luminance or ``IOR - 1``.
-    lo : float or array_like, optional
-        The lower bound. (Default: 0)
-    floor : float, optional
-        ``x - lo`` is raised to at least ``floor`` so that ``x = lo`` maps to a
-        finite ``theta`` (``log(1e-12) = -27.6``); :func:`exp_positive` returns
-        ``lo + floor`` there. (Default: 1e-12)
-
-    Returns
-    -------
-    array
-        ``theta``, finite everywhere.
-    """
-    xp = _xp(x, lo)
-    return xp.log(xp.maximum(x - lo, floor))
-
-
-def exp_positive(theta, lo=0.0):
-    """Map unconstrained ``theta`` to ``lo + exp(theta)`` (inverse of log_positive)."""
-    xp = _xp(theta, lo)
-    return lo + xp.exp(theta)
-
-
-def exp_positive_derivative(theta):
-    """The derivative of :func:`exp_positive` with respect to ``theta``."""
-    return _xp(theta).exp(theta)

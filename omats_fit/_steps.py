@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import export
 
+from ._config import apply_jax_settings
 from ._constants import SOLVER_NAMES
 from ._io import atomic_write
 
@@ -102,6 +103,7 @@ _IN_PROCESS: dict[tuple, Steps] = {}
 def steps_for(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int) -> Steps:
     """The steps of ``solver`` for ``n_params`` parameters and ``n_residuals``
     residuals: from this process, else from the disk, else built (and stored)."""
+    apply_jax_settings()  # steps are float64, and stored in the compilation cache's folder
     key = (solver, rtol, atol, n_params, n_residuals)
     if key not in _IN_PROCESS:
         _IN_PROCESS[key] = _load(*key) or _build(*key)
@@ -218,7 +220,7 @@ def _path(solver: str, rtol: float, atol: float, n_params: int, n_residuals: int
 
 
 def _folder() -> str | None:
-    """JAX's compilation cache folder (``_solve`` sets it), where steps go too."""
+    """JAX's compilation cache folder (``_config`` sets it), where steps go too."""
     return jax.config.jax_compilation_cache_dir
 
 

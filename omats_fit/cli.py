@@ -24,6 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from . import __version__
+from ._config import configure
 from ._constants import DEFAULT_RESOLUTION, SOLVER_NAMES
 from ._diagnostics import Diagnostic, InputError
 from ._outputs import OutputError, OutputPlan, Staging, UsageError, names_a_folder, writable_folder
@@ -753,41 +754,17 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default: the program's arguments) and
-    return its exit code. Run as a program (``argv`` None), it keeps the
-    memory it frees (:func:`keep_freed_memory`) and ends without the
-    interpreter's shut-down (:func:`_end_program`)."""
+    return its exit code. Run as a program (``argv`` None), it applies the
+    program's process settings (:func:`omats_fit._config.configure`: glibc
+    keeps the memory it frees; JAX's settings wait for the first solve, so
+    that ``--help``, ``check`` and ``render`` never import JAX) and ends
+    without the interpreter's shut-down (:func:`_end_program`)."""
     if argv is None:
-        keep_freed_memory()
+        configure(defer_jax=True, keep_freed_memory=True)
     status = _main(sys.argv[1:] if argv is None else list(argv))
     if argv is None:
         _end_program(status)
     return status
-
-
-#: glibc's mallopt parameters (malloc.h).
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-
-
-def keep_freed_memory() -> bool:
-    """Let this process reuse the memory it frees (glibc; elsewhere nothing
-    changes). By default glibc gives large freed blocks back to the system
-    (those it mapped for themselves, and the heap's free top past a
-    threshold), and the next ones come as fresh pages that the kernel must
-    fault in and zero: the grid search's NumPy temporaries (a
-    few MB each, a dozen per batch of points) spent half their time there
-    (60 -> 34 ms for 256 points, *ad hoc*). Blocks up to 32 MB (glibc's
-    largest) now come from the heap, which keeps up to 1 GB free. A
-    process setting, so the program's: a library that imports omats_fit
-    keeps its own. True where set."""
-    if not sys.platform.startswith("linux"):
-        return False
-    import ctypes
-
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # a C library without mallopt
-        return False
-    return bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
 
 
 def _end_program(status: int) -> None:

@@ -248,7 +248,7 @@ def test_render_with_deferred_shading_matches_the_path_tracer(tmp_path, variant)
 KEPT = """
 import ctypes, sys
 import numpy as np
-from omats_fit.cli import keep_freed_memory
+from omats_fit._config import keep_freed_memory
 
 class MallInfo2(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in

@@ -444,7 +444,7 @@ def test_the_written_material_renders_as_the_fit_did(tmp_path, variant):
     from omats_fit._fit import fit_capture
     from omats_fit._matfile import write_material
     from omats_fit._photos import read_photo
-    from omats_fit._roundtrip import write_captures
+    from benchmarks.roundtrip_harness import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}
     capture = write_captures(tmp_path / "c", truth, "envmap", ("exr",), spp=64, size=48)["exr"]
@@ -473,7 +473,7 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     foreseen to take, the fit reports on what it used instead, and says so."""
     from omats_fit import _fit
     from omats_fit._capture import load_capture
-    from omats_fit._roundtrip import write_captures
+    from benchmarks.roundtrip_harness import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.3}
     capture = load_capture(write_captures(tmp_path / "c", truth, "envmap", ("exr",), spp=64, size=48)["exr"])

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omats_fit import _roundtrip as rt
+from benchmarks import roundtrip_harness as rt
 
 #: Small photos and few samples: the tests check the logic and the verdicts,
 #: the benchmark the accuracy at full size.

@@ -10,12 +10,19 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from omats_fit import _solve, _steps
+from omats_fit import _config, _solve, _steps, _transforms
 
 SOLVERS = list(_solve.SOLVER_NAMES)
 # BFGS only sees the loss and its gradient, so it converges far more slowly and
 # its answer is the least precise of the four.
 TOLERANCE = {"lm": 1e-6, "gn": 1e-6, "dogleg": 1e-6, "bfgs": 1e-4}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def float64():
+    """The tests' own JAX (optimistix's loop, autodiff) in float64, as a solve
+    would set it: importing the package no longer does."""
+    _config.configure()
 
 
 class BlackBox:
@@ -100,22 +107,22 @@ START_FIVE = np.array([0.5, 0.5, 1.75, 1.0, 0.0])
 def to_physical(theta):
     theta = np.asarray(theta)
     p = np.empty(5)
-    p[INTERVAL] = _solve.sigmoid(theta[INTERVAL], LO, HI)
-    p[3] = _solve.exp_positive(theta[3])
+    p[INTERVAL] = _transforms.sigmoid(theta[INTERVAL], LO, HI)
+    p[3] = _transforms.exp_positive(theta[3])
     return p
 
 
 def to_theta(p):
     theta = np.empty(5)
-    theta[INTERVAL] = _solve.logit(p[INTERVAL], LO, HI)
-    theta[3] = _solve.log_positive(p[3])
+    theta[INTERVAL] = _transforms.logit(p[INTERVAL], LO, HI)
+    theta[3] = _transforms.log_positive(p[3])
     return theta
 
 
 def physical_derivative(theta):
     d = np.empty(5)
-    d[INTERVAL] = _solve.sigmoid_derivative(theta[INTERVAL], LO, HI)
-    d[3] = _solve.exp_positive_derivative(theta[3])
+    d[INTERVAL] = _transforms.sigmoid_derivative(theta[INTERVAL], LO, HI)
+    d[3] = _transforms.exp_positive_derivative(theta[3])
     return d
 
 
@@ -389,18 +396,18 @@ def test_uncertainty_needs_two_clusters():
 @pytest.mark.parametrize("lo, hi", [(0.0, 1.0), (0.5, 3.0), (-1.0, 1.0)])
 def test_interval_transform_round_trips_and_is_finite_on_the_bounds(lo, hi):
     x = np.concatenate([[lo, hi], np.linspace(lo, hi, 101)])
-    theta = _solve.logit(x, lo, hi)
+    theta = _transforms.logit(x, lo, hi)
     assert np.all(np.isfinite(theta))
-    np.testing.assert_allclose(_solve.sigmoid(theta, lo, hi), x, atol=1e-14 * (hi - lo))
-    assert _solve.sigmoid(theta[0], lo, hi) == pytest.approx(lo, abs=1e-15)
-    assert _solve.sigmoid(theta[1], lo, hi) == pytest.approx(hi, abs=1e-15)
+    np.testing.assert_allclose(_transforms.sigmoid(theta, lo, hi), x, atol=1e-14 * (hi - lo))
+    assert _transforms.sigmoid(theta[0], lo, hi) == pytest.approx(lo, abs=1e-15)
+    assert _transforms.sigmoid(theta[1], lo, hi) == pytest.approx(hi, abs=1e-15)
 
 
 def test_sigmoid_never_leaves_its_interval():
     theta = np.array([-1e6, -50.0, -5.0, 0.0, 5.0, 50.0, 1e6])
     with np.errstate(all="raise"):
-        x = _solve.sigmoid(theta, 0.5, 3.0)
-        d = _solve.sigmoid_derivative(theta, 0.5, 3.0)
+        x = _transforms.sigmoid(theta, 0.5, 3.0)
+        d = _transforms.sigmoid_derivative(theta, 0.5, 3.0)
     assert np.all((x >= 0.5) & (x <= 3.0))
     assert np.all(np.isfinite(d)) and np.all(d >= 0.0)
     np.testing.assert_array_equal(x[[0, 1, -2, -1]], [0.5, 0.5, 3.0, 3.0])
@@ -409,30 +416,30 @@ def test_sigmoid_never_leaves_its_interval():
 
 def test_transform_derivatives_match_jax_autodiff():
     theta = jnp.linspace(-4.0, 4.0, 9)
-    d_sigmoid = jax.vmap(jax.grad(lambda t: _solve.sigmoid(t, 0.5, 3.0)))(theta)
+    d_sigmoid = jax.vmap(jax.grad(lambda t: _transforms.sigmoid(t, 0.5, 3.0)))(theta)
     np.testing.assert_allclose(
-        _solve.sigmoid_derivative(np.asarray(theta), 0.5, 3.0), d_sigmoid, rtol=1e-12
+        _transforms.sigmoid_derivative(np.asarray(theta), 0.5, 3.0), d_sigmoid, rtol=1e-12
     )
-    d_exp = jax.vmap(jax.grad(lambda t: _solve.exp_positive(t, 1.0)))(theta)
+    d_exp = jax.vmap(jax.grad(lambda t: _transforms.exp_positive(t, 1.0)))(theta)
     np.testing.assert_allclose(
-        _solve.exp_positive_derivative(np.asarray(theta)), d_exp, rtol=1e-14
+        _transforms.exp_positive_derivative(np.asarray(theta)), d_exp, rtol=1e-14
     )
 
 
 def test_transforms_keep_the_array_kind():
-    assert isinstance(_solve.sigmoid(np.zeros(3)), np.ndarray)
-    assert isinstance(_solve.sigmoid(jnp.zeros(3)), jax.Array)
-    assert isinstance(_solve.logit(jnp.zeros(3)), jax.Array)
-    assert isinstance(_solve.log_positive(np.ones(3)), np.ndarray)
+    assert isinstance(_transforms.sigmoid(np.zeros(3)), np.ndarray)
+    assert isinstance(_transforms.sigmoid(jnp.zeros(3)), jax.Array)
+    assert isinstance(_transforms.logit(jnp.zeros(3)), jax.Array)
+    assert isinstance(_transforms.log_positive(np.ones(3)), np.ndarray)
 
 
 def test_positive_transform_round_trips_and_is_finite_at_its_bound():
     x = np.array([1.0, 1.0 + 1e-9, 1.5, 3.0, 1e6])
-    theta = _solve.log_positive(x, lo=1.0)
+    theta = _transforms.log_positive(x, lo=1.0)
     assert np.all(np.isfinite(theta))
     # x = lo comes back as lo + floor.
     np.testing.assert_allclose(
-        _solve.exp_positive(theta, lo=1.0), x, rtol=1e-14, atol=1e-12
+        _transforms.exp_positive(theta, lo=1.0), x, rtol=1e-14, atol=1e-12
     )
 
 
@@ -582,7 +589,7 @@ def test_a_failed_step_says_what_optimistix_says():
 
 def test_a_solve_loads_lapack_without_the_rest_of_scipy_linalg(tmp_path):
     """jaxlib's CPU kernels need only scipy.linalg's BLAS and LAPACK bindings;
-    _solve loads them alone (scipy.linalg itself costs 0.22 s of a command).
+    a solve loads them alone (_config; scipy.linalg itself costs 0.22 s of a command).
     In a fresh process, a solve must work without scipy.linalg imported, and
     scipy.linalg must import whole afterwards, bindings included."""
     import subprocess
@@ -617,7 +624,7 @@ def _blas_threads() -> list[int]:
 
 def test_one_blas_thread_limits_blas_within_and_restores_it_after():
     before = _blas_threads()
-    with _solve.one_blas_thread():
+    with _config.one_blas_thread():
         inside = _blas_threads()
     assert inside and set(inside) == {1}
     assert _blas_threads() == before

@@ -1,7 +1,11 @@
 """Seeded random round trips: draw a material, photograph it, fit it, score it.
 
 The proof of issue 8 and the captures of the benchmark suite (``python -m
-benchmarks``) come from here; ``tests/test_roundtrip.py`` runs a few.
+benchmarks``) come from here; ``tests/test_roundtrip.py`` runs a few. Test and
+benchmark machinery, not part of the package: it reads the rigs of
+``configs/rigs`` in the repository, and calls the package as a user would
+(its public API where that has the function; the command line where it has
+not yet, each such call marked).
 
 * :func:`random_material` draws a Common material from the whole box of the
   spec (metals and dielectrics, dark to bright, roughness 0.02 to 1, with and
@@ -26,17 +30,17 @@ from __future__ import annotations
 
 import colorsys
 import dataclasses
-import math
 import shutil
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from ._color import linear_to_srgb
-from ._material import Material
-from ._matfile import write_material
-from ._verdict import PRECISION
+from omats_fit import Material, load_capture, write_material
+from omats_fit._color import linear_to_srgb, srgb_to_linear
+from omats_fit._photos import read_photo, write_image
+from omats_fit._scene_material import COLOR_NAMES
+from omats_fit._verdict import PRECISION
 
 #: The standard rigs (``configs/rigs``), by name.
 RIGS_DIR = Path(__file__).resolve().parent.parent / "configs" / "rigs"
@@ -167,8 +171,7 @@ def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 5
     (``omats-fit render`` at ``spp``, path-traced unless ``renderer`` says
     ``deferred``). ``scale`` multiplies the photos (an exposure the capture
     does not know, with ``exposure = "fit"``)."""
-    from ._photos import read_photo, write_image
-    from .cli import main
+    from omats_fit.cli import main
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -178,7 +181,7 @@ def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 5
     write_truth(directory / "truth.mat", values, material_type)
     args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", f"{directory}/", "--spp", str(spp), "--seed", str(seed),
             "--renderer", renderer]
-    if main(args) != 0:
+    if main(args) != 0:  # the command line: no library function renders a capture yet
         raise RuntimeError(f"render_truth(): omats-fit render failed for {directory}")
     if scale != 1.0:
         for photo in photo_files(directory):
@@ -206,8 +209,6 @@ def _write_8bit(path: Path, linear: np.ndarray, quality: int | None = None) -> N
 
 def derive_variant(exr_capture: Path, directory: Path, variant: str, *, seed: int = 0) -> Path:
     """A copy of ``exr_capture`` whose photos are ``variant`` (:data:`VARIANTS`)."""
-    from ._photos import read_photo
-
     if variant not in VARIANTS:
         raise ValueError(f"derive_variant(): unknown variant {variant!r}")
     exr_capture, directory = Path(exr_capture), Path(directory)
@@ -246,8 +247,6 @@ def write_captures(directory: Path, values: dict, rig: str | Path, variants=("ex
 def clipped_fraction(capture: Path) -> float:
     """The fraction of the photos' channels on the sample (non-black pixels)
     at the 8-bit clip level; 0 for float photos."""
-    from ._photos import read_photo
-
     n, clipped = 0, 0
     for photo in photo_files(capture):
         p = read_photo(photo, allow_black=True)
@@ -356,8 +355,6 @@ def parameter_error(truth: dict, values: dict, names=None) -> float:
 
 def srgb_values(linear: dict) -> dict:
     """Values with linear colours (the fit's working values) in .mat units."""
-    from ._scene_material import COLOR_NAMES
-
     return {k: (tuple(float(c) for c in linear_to_srgb(np.clip(np.asarray(v, float), 0.0, 1.0))) if k in COLOR_NAMES else v)
             for k, v in linear.items()}
 
@@ -438,9 +435,6 @@ def _strict_json(text: str) -> list[str]:
 
 
 def _linear(values: dict) -> dict:
-    from ._color import srgb_to_linear
-    from ._scene_material import COLOR_NAMES
-
     return {k: (tuple(float(c) for c in srgb_to_linear(np.asarray(v, float))) if k in COLOR_NAMES else float(v)) for k, v in values.items()}
 
 
@@ -450,9 +444,8 @@ def jacobian_finite(capture_dir: Path, values: dict, resolution: int) -> bool:
     from forward.deferred import DeferredRenderer
     from forward.render import omats2_bsdf
 
-    from ._capture import load_capture
-    from ._fit import FIT_NAMES
-    from ._targets import photo_targets
+    from omats_fit._fit import FIT_NAMES
+    from omats_fit._targets import photo_targets
 
     capture = load_capture(capture_dir)
     targets = photo_targets(capture, resolution=resolution)
@@ -473,10 +466,9 @@ def losses(capture_dir: Path, values: list[dict], resolution: int, gains=None) -
     from forward.deferred import DeferredRenderer
     from forward.render import omats2_bsdf
 
-    from ._capture import load_capture
-    from ._fit import FIT_NAMES
-    from ._objective import Objective, Packing, loss_of
-    from ._targets import photo_targets
+    from omats_fit._fit import FIT_NAMES
+    from omats_fit._objective import Objective, Packing, loss_of
+    from omats_fit._targets import photo_targets
 
     capture = load_capture(capture_dir)
     targets = photo_targets(capture, resolution=resolution)
@@ -560,7 +552,7 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
 
     from forward.deferred import DEFAULT_SUBPIXELS
 
-    from .cli import main
+    from omats_fit.cli import main
 
     directory = Path(directory)
     with contextlib.redirect_stderr(io.StringIO()):
@@ -580,7 +572,7 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
     stderr = io.StringIO()
     try:
         with contextlib.redirect_stderr(stderr):
-            code = main(args)
+            code = main(args)  # the command line: it alone chooses the type and writes the report, for now
     except BaseException as exc:  # noqa: BLE001 - a crash is a finding
         return CaseResult(case, None, {}, [], [], False, "crash", f"{type(exc).__name__}: {exc}")
     if not report_path.is_file():
