@@ -34,7 +34,9 @@ MODULES = [
     # A fit imports it only for photos it resizes.
     ("skimage.transform (with a first resize)", "import numpy", "import skimage.transform; skimage.transform.resize_local_mean(numpy.zeros((4, 4)), (2, 2))"),
     ("matplotlib (Agg)", "import numpy", "import matplotlib; matplotlib.use('Agg'); import matplotlib.pyplot"),
-    ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report"),
+    # With the process settings a fit applies (JAX's float64 and cache, the
+    # LAPACK bindings: omats_fit._config), which importing no longer does.
+    ("everything a fit imports", "", "import forward, omats_fit._photos; forward.use_variant(); import omats_fit._fit, omats_fit._report; omats_fit.configure()"),
     ("the command line alone (--help, check)", "", "import omats_fit.cli"),
 ]
 #: A process's first solve, after its imports (code run before the timer,
@@ -42,9 +44,10 @@ MODULES = [
 #: problem, as a fit's first. With empty caches it traces the step (importing
 #: optimistix) and XLA compiles it; with an earlier run's it loads both.
 FIRST_SOLVE = (
-    # The LAPACK bindings that JAX's CPU kernels load at the first solve are
-    # counted, as in a fit (without the rest of scipy.linalg: _solve).
-    "import numpy as np\nfrom omats_fit import _solve\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
+    # configure() runs before the timer: the row "everything a fit imports"
+    # counts it, and with it the LAPACK bindings that JAX's CPU kernels load
+    # at the first solve (without the rest of scipy.linalg: omats_fit._config).
+    "import numpy as np\nimport omats_fit\nfrom omats_fit import _solve\nomats_fit.configure()\nrows = np.vstack([np.eye(7), np.ones((1, 7))])",
     "_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(7), max_steps=1, reduce=True)",
 )
 FIRST_SOLVES = ("first solve, caches empty (its step traced and compiled)", "first solve, with an earlier run's caches")
