@@ -120,7 +120,9 @@ def _load_lapack_bindings() -> None:
     scipy.linalg. They are loaded from their files under their own names, so
     a later ``import scipy.linalg`` imports the real package and finds them;
     ``sys.modules["scipy.linalg"]`` is never touched (another thread may be
-    importing it). Where anything fails, jaxlib imports them as usual."""
+    importing it). Where anything fails, jaxlib imports them as usual. They
+    bring SciPy's own OpenBLAS: :func:`blas_libraries`, if it looked before,
+    looks again (else :func:`one_blas_thread` would leave that one alone)."""
     if "scipy.linalg" in sys.modules:
         return
     try:
@@ -141,6 +143,9 @@ def _load_lapack_bindings() -> None:
                     raise
     except Exception:  # noqa: BLE001 - only a start-up shortcut
         pass
+    if blas_libraries.cache_info().currsize:
+        blas_libraries.cache_clear()
+        blas_libraries()
 
 
 # ---- BLAS ----

@@ -616,6 +616,34 @@ print("OK")
     assert done.returncode == 0 and done.stdout.strip().endswith("OK"), done.stderr[-2000:]
 
 
+def test_one_blas_thread_also_limits_the_blas_the_first_solve_loads(tmp_path):
+    """The first solve loads SciPy's LAPACK bindings, and with them SciPy's
+    own OpenBLAS; the fit looks for the BLAS libraries before that (in its
+    compiling thread). The libraries are found again then, so that the fit's
+    one BLAS thread holds for SciPy's OpenBLAS too."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = """
+import numpy as np
+import threadpoolctl
+from omats_fit import _config, _solve
+_config.blas_libraries()  # as the compiling thread does, before the first solve
+rows = np.vstack([np.eye(3), np.ones((1, 3))])
+_solve.solve(lambda t: (rows @ t - 1.0, rows), np.zeros(3), max_steps=2, reduce=True)
+blas = lambda: [(i["filepath"], i["num_threads"]) for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+assert len(blas()) >= 2 and max(n for _, n in blas()) > 1, blas()  # NumPy's and SciPy's, threaded
+with _config.one_blas_thread():
+    assert all(n == 1 for _, n in blas()), blas()
+print("OK")
+"""
+    root = Path(__file__).resolve().parent.parent
+    env = {**__import__("os").environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path), "OPENBLAS_NUM_THREADS": "2"}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=root, env=env, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip().endswith("OK"), done.stderr[-2000:]
+
+
 def _blas_threads() -> list[int]:
     import threadpoolctl
 
