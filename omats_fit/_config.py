@@ -118,34 +118,26 @@ def _load_lapack_bindings() -> None:
     scipy.linalg first (a tenth of a second or more, holding the GIL that the
     search beside the compiling thread needs), and nothing else in a fit uses
     scipy.linalg. They are loaded from their files under their own names, so
-    a later ``import scipy.linalg`` imports the real package and finds them;
-    ``sys.modules["scipy.linalg"]`` is never touched (another thread may be
-    importing it). Where anything fails, jaxlib imports them as usual. They
-    bring SciPy's own OpenBLAS: :func:`blas_libraries`, if it looked before,
-    looks again (else :func:`one_blas_thread` would leave that one alone)."""
+    that a later ``import scipy.linalg`` imports the real package and finds
+    them; ``sys.modules["scipy.linalg"]`` is never touched. Each is loaded
+    under the import system's own lock for its name, so that a thread
+    importing scipy.linalg meanwhile waits for it, or it for that thread.
+    Where anything fails, jaxlib imports them as usual."""
     if "scipy.linalg" in sys.modules:
         return
     try:
+        bootstrap = importlib._bootstrap  # the locks and loading that ``import`` itself uses
         package = importlib.util.find_spec("scipy.linalg")  # imports scipy, not scipy.linalg
         finder = importlib.machinery.FileFinder(
             package.submodule_search_locations[0],
             (importlib.machinery.ExtensionFileLoader, importlib.machinery.EXTENSION_SUFFIXES),
         )
         for name in ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack"):  # lapack's needs blas's
-            if name not in sys.modules:
-                spec = finder.find_spec(name)
-                module = importlib.util.module_from_spec(spec)
-                sys.modules[name] = module
-                try:
-                    spec.loader.exec_module(module)
-                except BaseException:
-                    del sys.modules[name]
-                    raise
+            with bootstrap._ModuleLockManager(name):
+                if name not in sys.modules:
+                    bootstrap._load_unlocked(finder.find_spec(name))
     except Exception:  # noqa: BLE001 - only a start-up shortcut
         pass
-    if blas_libraries.cache_info().currsize:
-        blas_libraries.cache_clear()
-        blas_libraries()
 
 
 # ---- BLAS ----
@@ -153,10 +145,14 @@ def _load_lapack_bindings() -> None:
 
 @functools.cache
 def blas_libraries():
-    """The BLAS libraries loaded (NumPy's OpenBLAS, SciPy's), found once (a
-    ``threadpoolctl.ThreadpoolController``; the search takes milliseconds)."""
+    """The BLAS libraries a solve uses, found once (a
+    ``threadpoolctl.ThreadpoolController``; the search takes milliseconds):
+    NumPy's OpenBLAS, and SciPy's, which jaxlib's kernels call. Its LAPACK
+    bindings, which bring it, are loaded first if they are not yet: found
+    before it, the limit of :func:`one_blas_thread` would leave it alone."""
     import threadpoolctl
 
+    _load_lapack_bindings()
     return threadpoolctl.ThreadpoolController()
 
 

@@ -618,9 +618,8 @@ print("OK")
 
 def test_one_blas_thread_also_limits_the_blas_the_first_solve_loads(tmp_path):
     """The first solve loads SciPy's LAPACK bindings, and with them SciPy's
-    own OpenBLAS; the fit looks for the BLAS libraries before that (in its
-    compiling thread). The libraries are found again then, so that the fit's
-    one BLAS thread holds for SciPy's OpenBLAS too."""
+    own OpenBLAS; a fit looks for the BLAS libraries before that (in its
+    compiling thread). Its one BLAS thread must hold for SciPy's OpenBLAS too."""
     import subprocess
     import sys
     from pathlib import Path
