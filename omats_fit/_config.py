@@ -43,7 +43,8 @@ _jax_applied = False
 
 def configure(*, defer_jax: bool = False, single_thread_blas: bool = True, keep_freed_memory: bool = False) -> None:
     """Apply the process settings omats-fit relies on (see the module's
-    docstring). Calling it again changes only what its arguments change.
+    docstring). It may be called again: JAX's settings are applied once, the
+    BLAS policy is the last call's.
 
     Parameters
     ----------
