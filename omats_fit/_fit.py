@@ -20,7 +20,9 @@ A fit is a short pipeline of named phases over explicit state:
    rules it out (:data:`OTHER_KIND_RATIO`); when the two fit within
    :data:`AMBIGUOUS_GAIN` of each other, the dielectric is the answer (the
    commoner material, and the one old applications render right) and the
-   metal is reported in ``ambiguous_with``.
+   metal is reported in ``ambiguous_with``. A metallic between 0 and 1 is
+   written as 0 or 1 unless the photos need the value between
+   (:func:`snap_metallic`).
 6. **verdict** (:mod:`._verdict`): the residual against the photos' noise
    floor, and what each parameter's uncertainty (a cluster-robust sandwich,
    see :func:`_uncertainty`) says.
@@ -51,7 +53,7 @@ from ._config import blas_libraries, one_blas_thread
 from ._solve import sandwich_uncertainty, solve, warm_up
 from ._steps import is_ready
 from ._targets import DEFAULT_RESOLUTION, Target, photo_targets
-from ._verdict import traded_pairs, verdict
+from ._verdict import AT_BOUND, traded_pairs, verdict
 
 #: Every parameter the Common fit can free, in packing order.
 FIT_NAMES = LOBES["core"] + LOBES["clearcoat"] + LOBES["sheen"]
@@ -330,9 +332,19 @@ def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha
     return chosen
 
 
+def deciding(threshold: float, below: bool = True) -> Callable[[float, float], bool]:
+    """When a solve that only decides which side of ``threshold`` its loss
+    ends on may stop: once it is below (with ``below``: further steps only
+    lower it), or above by more than twice the decrease a Gauss-Newton step
+    still promises. On real photos, whose residual no model explains, such
+    solves crawled on for their whole step budget (11 of 15 steps)."""
+    return lambda loss, predicted: (below and loss < threshold) or loss - 2.0 * predicted > threshold
+
+
 def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[str], max_steps: int,
-               offset: float = RELATIVE_OFFSET) -> Solution:
-    """A local solve of ``free`` from ``values``, to a relative offset of ``offset``."""
+               offset: float = RELATIVE_OFFSET, decided: Callable[[float, float], bool] | None = None) -> Solution:
+    """A local solve of ``free`` from ``values``, to a relative offset of
+    ``offset``, or until ``decided`` (see :func:`deciding`)."""
     objective = run.objective(free, values)
     theta0 = objective.packing.pack(values, gain)
     t_start = run.elapsed()
@@ -349,7 +361,7 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
         result = solve(
             objective.jacobian, theta0, solver=run.options.solver, rtol=SOLVER_RTOL,
             atol=SOLVER_ATOL, max_steps=max_steps, time_limit=run.remaining(), callback=callback, x_scale="jac",
-            stall=STALL, reduce=True, offset=offset,
+            stall=STALL, reduce=True, offset=offset, decided=decided,
         )
         theta = result.theta
     for entry in result.trace:
@@ -367,7 +379,10 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     untested) and the lobes ``best`` kept."""
     dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
     free = tuple(n for n in best.free if n != "metallic")
-    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET)
+    # Stopped early only when clearly worse: below the threshold, which kind is better matters.
+    decided = deciding((1.0 + AMBIGUOUS_GAIN) * best.loss, below=False)
+    other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET,
+                       decided)
     return replace(other, free=best.free)
 
 
@@ -404,7 +419,8 @@ def _increase_without(run: _Run, solution: Solution, loss: float, lobe: str, res
     """The loss without ``lobe`` (weight 0, the ``rest`` refitted) on
     ``run``'s pixels, relative to ``loss``, ``solution``'s there; and that refit."""
     trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
-    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET)
+    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET,
+                         deciding((1.0 + LOBE_GAIN) * loss))
     return (without.loss - loss) / max(loss, 1e-300), without
 
 
@@ -424,6 +440,53 @@ def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tupl
         f"(losses {metal.loss:.3g} and {dielectric.loss:.3g}): the dielectric is written"
     )
     return dielectric, [alternative], [note]
+
+
+def refine_held_kind(run: _Run, held: Solution, max_steps: int) -> Solution:
+    """The other kind, which won with metallic held at its level, solved to
+    the fit's precision: with metallic free, if that fits better by
+    :data:`AMBIGUOUS_GAIN` (a semi-metal; the solve stops as soon as it cannot),
+    else held."""
+    threshold = (1.0 - AMBIGUOUS_GAIN) * held.loss
+    freed = solve_from(run, "solve (other kind, metallic free)", held.values, held.gain, held.free, max_steps,
+                       decided=deciding(threshold, below=False))
+    if freed.loss < threshold or run.out_of_time():
+        return freed
+    rest = tuple(n for n in held.free if n != "metallic")
+    return replace(solve_from(run, "solve (metallic held)", held.values, held.gain, rest, max_steps), free=held.free)
+
+
+def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_steps: int) -> tuple[Solution, list[str]]:
+    """Metallic 0 or 1 in place of a value between, unless the photos need it.
+
+    Spec 2.4: "for most materials, this value should be 0.0 or 1.0"; values
+    between stand for semi-metals and contaminated metals. A free metallic
+    that ends between (a black rubber, whose faint reflection a half-metal
+    explains about as well as a dielectric does) is compared with the fit
+    held at the nearer level (``held``: solutions already solved at a level,
+    the other kind's; else it is solved), which is written when it fits
+    within :data:`AMBIGUOUS_GAIN` of the value between."""
+    m = solution.values.get("metallic", 0.0)
+    if "metallic" not in solution.free:
+        return solution, []
+    if not AT_BOUND < m < 1.0 - AT_BOUND:  # within rounding of a level: that level, exactly
+        return replace(solution, values={**solution.values, "metallic": float(round(m))}), []
+    level = float(round(m))
+    rest = tuple(n for n in solution.free if n != "metallic")
+    trial = next((h for h in held if h.values.get("metallic") == level), None)
+    if trial is None:
+        if run.out_of_time():
+            return solution, []
+        trial = solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain,
+                           rest, run.options.elimination_steps, DECISION_OFFSET, deciding((1.0 + AMBIGUOUS_GAIN) * solution.loss))
+    if trial.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
+        return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a contaminated "
+                          f"metal: held at {level:.0f}, the loss is {trial.loss / solution.loss - 1:.1%} higher)"]
+    if not run.out_of_time():  # the decision's precision is coarse: on to the fit's
+        trial = solve_from(run, "solve (metallic held)", trial.values, trial.gain, rest, max_steps)
+    note = (f"metallic {m:.2f} fits no better than {level:.0f} (losses {solution.loss:.3g} and {trial.loss:.3g}): "
+            f"{level:.0f} is written, as spec 2.4 asks of all but semi-metals")
+    return replace(trial, free=solution.free), [note]
 
 
 def _srgb(color) -> list[float]:
@@ -525,7 +588,16 @@ def _uncertainties(
         objective.renderer.set(solution.values)
         brighter = objective.pixel_residuals([x * (1.0 + MODEL_ACCURACY) for x in objective.pixels()], solution.gain) - r
         bias, *_ = np.linalg.lstsq(physical_J, brighter, rcond=None)
-        sigma = np.sqrt(sigma**2 + shift**2 + bias**2)
+        # Model error: renderers that agree on every parameter still differ
+        # in how the light spreads between a sample's highlights and its body
+        # (a diffuse model's falloff, a multiple-scattering term): a render
+        # whose brighter pixels are brighter, and darker ones darker, by
+        # MODEL_SHAPE_ERROR RMS. A parameter that such a difference moves
+        # beyond its stated accuracy is not fixed by the photos of a real
+        # sample (under point lights, a rough dielectric's roughness).
+        shaped = [x * (1.0 + MODEL_SHAPE_ERROR * _brightness_rank(x)) for x in objective.pixels()]
+        shape, *_ = np.linalg.lstsq(physical_J, objective.pixel_residuals(shaped, solution.gain) - r, rcond=None)
+        sigma = np.sqrt(sigma**2 + shift**2 + bias**2 + shape**2)
     if every_pixel is not run and any(quadrature_lights(t) for t in objective.targets):
         # Likewise the quadrature of area and environment lights: the check's
         # renders use four times the directions (half the error), so their
@@ -571,8 +643,22 @@ def _below_resolution(solution: Solution, alpha_floor: float) -> list[str]:
 #: Relative accuracy of deferred shading's renders (channel sums against the
 #: path tracer, tests/test_deferred.py).
 MODEL_ACCURACY = 3e-3
+#: RMS of the model error in the spread of light between highlight and body
+#: that the uncertainties allow for (see :func:`_uncertainties`): the
+#: difference of independent renderers drawing the same parameters
+#: (benchmarks/independent/README.md's validation: Cycles against omats-fit,
+#: 1.2 % for a white diffuse and 1.3 % for a rough steel under point lights).
+MODEL_SHAPE_ERROR = 0.01
 #: Side of the pixel blocks whose residuals are taken as correlated.
 CLUSTER_BLOCK = 8
+
+
+def _brightness_rank(pixels: np.ndarray) -> np.ndarray:
+    """Each pixel's brightness rank among ``pixels`` (n, 3), centred and
+    scaled to unit RMS (uniform on [-sqrt 3, sqrt 3]), as a column."""
+    order = np.argsort(np.argsort(pixels.sum(axis=1)))
+    u = (order + 0.5) / max(len(order), 1) - 0.5
+    return (u * np.sqrt(12.0))[:, None]
 
 
 def _uncertainty(objective: Objective, jacobian: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -695,8 +781,9 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if len(points) > 1 and not run.out_of_time():
         other = solve_other_kind(run, points[1], best, entering, options.max_steps)
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
-    if chosen is other and not run.out_of_time():  # it won with metallic held: free it too
-        chosen = solve_from(run, "solve (other kind, metallic free)", chosen.values, chosen.gain, chosen.free, options.max_steps)
+    if chosen is other and not run.out_of_time():
+        chosen = refine_held_kind(run, other, options.max_steps)
+    chosen, snapped = snap_metallic(run, chosen, [other] if other is not None else [], options.max_steps)
     # The final loss, the verdict and the report: every pixel, and under area
     # or environment lights a finer quadrature, whose own error (about 5 %
     # RMS per pixel at the solve's 128 directions) would pass for misfit.
@@ -721,9 +808,32 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if late and chosen.reason != "not solved":  # unsolved, it has no uncertainties at all
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
-    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, notes, resampled)
+    result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, *snapped], resampled)
+    held = hold_undetermined_metallic(run, chosen, result, options.max_steps)
+    if held is not None:  # it replaces what snap_metallic said
+        chosen, note = held
+        result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, note], resampled)
     result.renderer, result.renderer_reason = kind, why
     return result
+
+
+def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, max_steps: int) -> tuple[Solution, str] | None:
+    """A metallic between 0 and 1 that the photos do not fix (its
+    uncertainty, model error included, beyond omats-fit's stated accuracy)
+    is no evidence of a semi-metal: the fit held at the nearer level, and
+    the note that says so; None where metallic is at a level or fixed."""
+    m = solution.values.get("metallic", 0.0)
+    status = result.verdict.get("parameters", {}).get("metallic")
+    if status not in ("unconstrained", "ambiguous") or not AT_BOUND < m < 1.0 - AT_BOUND or run.out_of_time():
+        return None
+    level = float(round(m))
+    rest = tuple(n for n in solution.free if n != "metallic")
+    held = solve_from(run, "solve (metallic held)", {**solution.values, "metallic": level}, solution.gain, rest, max_steps)
+    sigma = result.uncertainty.get("metallic")
+    given = f" (+-{sigma:.2f})" if isinstance(sigma, float) else ""
+    note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
+            "but semi-metals")
+    return replace(held, free=solution.free), note
 
 
 def _pixels(targets: Sequence[Target]) -> int:

@@ -29,12 +29,19 @@ from ._constants import DEFAULT_RESOLUTION, SOLVER_NAMES
 from ._diagnostics import Diagnostic, InputError
 from ._outputs import OutputError, OutputPlan, Staging, UsageError, names_a_folder, writable_folder
 
-COMMANDS = ("fit", "render", "convert", "check")
+COMMANDS = ("fit", "render", "convert", "check", "export")
 EXIT_INPUT, EXIT_USAGE, EXIT_POOR_FIT, EXIT_INTERRUPTED = 1, 2, 3, 130
+#: Ended by SIGTERM: 128 + 15, as a shell reports a process killed by it.
+EXIT_TERMINATED = 143
 #: Largest image rendered (pixels): 4096 x 4096. More costs tens of GB.
 MAX_RENDER_PIXELS = 4096 * 4096
 #: Largest fitting resolution (longest side, pixels).
 MAX_RESOLUTION = 4096
+#: Smallest: the fit needs 8 px on a photo's shorter side (``_targets.MIN_FIT_SIDE``).
+MIN_RESOLUTION = 8
+#: A --time-limit above this (seconds, about 4 months) or inf means no limit:
+#: more overflows the clocks that threads wait on (1e10 raised OverflowError).
+NO_TIME_LIMIT_ABOVE = 1e7
 #: Mitsuba's sampler seed is an unsigned 32-bit integer.
 MAX_SEED = 2**32 - 1
 #: Image types `render --out` writes.
@@ -63,21 +70,53 @@ def _positive_int(text: str) -> int:
 
 
 def _resolution(text: str) -> int:
-    return _integer(text, 1, MAX_RESOLUTION, f"a number of pixels from 1 to {MAX_RESOLUTION}")
+    return _integer(text, MIN_RESOLUTION, MAX_RESOLUTION, f"a number of pixels from {MIN_RESOLUTION} to {MAX_RESOLUTION}")
 
 
 def _seed(text: str) -> int:
     return _integer(text, 0, MAX_SEED, f"an integer from 0 to {MAX_SEED} (2^32 - 1)")
 
 
-def _seconds(text: str) -> float:
+def _seconds(text: str) -> float | None:
+    """A time limit in seconds; None (no limit) for inf or more than
+    :data:`NO_TIME_LIMIT_ABOVE`."""
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}")
-    return value
+    if not value >= 0:  # nan too
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0 (or inf for no limit), got {_clip(text)!r}")
+    return None if value > NO_TIME_LIMIT_ABOVE else value
+
+
+def _clip(text: str) -> str:
+    from ._diagnostics import clip
+
+    return clip(text)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line, ``omats-fit: error: ...`` and where to look,
+    not argparse's usage block first."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _map_names(text: str) -> tuple[str, ...]:
+    from ._maps import MAP_NAMES  # numpy only: --help stays quick
+
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in MAP_NAMES]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or repr(text)}: maps that can be fitted: {', '.join(MAP_NAMES)}")
+    if "roughness" in names and "base_color" not in names:
+        raise argparse.ArgumentTypeError("a roughness map is fitted with the base colour map held: --maps base_color,roughness")
+    return names
+
+
+def _map_size(text: str) -> int:
+    return _integer(text, 8, 2048, "a map size")
 
 
 def _fit_names(text: str) -> tuple[str, ...]:
@@ -117,27 +156,35 @@ class _Interrupts:
 
     def __init__(self):
         self.hit = False
+        self.signum = signal.SIGINT
         self.installed = False
+        self.terminate = False
         self.holding = False
 
     def __enter__(self) -> _Interrupts:
-        self.hit = False
-        self.installed = (
-            threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        )
+        self.hit, self.signum = False, signal.SIGINT
+        main = threading.current_thread() is threading.main_thread()
+        self.installed = main and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        # SIGTERM (kill, a batch system) ends the run as Ctrl-C does, so that
+        # its staged files are removed too: by default it killed the process
+        # and left the .NAME.XXXX.partial/ folders behind.
+        self.terminate = main and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
         if self.installed:
             signal.signal(signal.SIGINT, self._handler)
             self.unraisable, sys.unraisablehook = sys.unraisablehook, self._unraisable
+        if self.terminate:
+            signal.signal(signal.SIGTERM, self._handler)
         return self
 
     def __exit__(self, *exc) -> None:
         if self.installed:
             signal.signal(signal.SIGINT, signal.default_int_handler)
             sys.unraisablehook = self.unraisable
+        if self.terminate:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     def _handler(self, signum, frame):
-        self.hit = True
+        self.hit, self.signum = True, signum
         if not self.holding:
             raise KeyboardInterrupt
 
@@ -240,6 +287,16 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 
     plan = OutputPlan(_capture_inputs(capture, toml))
     out = plan.file(args.out, "--out")
+    if args.gltf:
+        _plan_gltf(plan, args.gltf)
+    if getattr(args, "maps", None):
+        from ._maps import map_files
+
+        images, pictures = map_files(out, Path(args.report) if args.report else None, args.maps)
+        for image in images:
+            plan.output(image, f"a map of --out ({image.name})")
+        for picture in pictures:
+            plan.output(picture, f"a map picture of --report ({picture.name})")
     if not args.report:
         return out, None
     report = plan.file(args.report, "--report")
@@ -253,12 +310,27 @@ def _fit_outputs(args: argparse.Namespace, capture, toml: Path) -> tuple[Path, P
 # ---------------------------------------------------------------- check
 
 
+def _check_stdin(args: argparse.Namespace):
+    """``check -``: the material on standard input (texture images are
+    looked for in the current folder and under --library), at most as much as a file."""
+    from ._matfile import MAX_MAT_BYTES, parse_material_bytes
+
+    data = sys.stdin.buffer.read(MAX_MAT_BYTES + 1)
+    if len(data) > MAX_MAT_BYTES:
+        return None
+    return parse_material_bytes(data, Path("<stdin>"), library=args.library, strict_images=args.strict)
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
-    from ._matfile import load_material
+    from ._matfile import MAX_MAT_BYTES, load_material
 
     status = 0
     for path in args.files:
-        result = load_material(path)
+        result = load_material(path, library=args.library, strict_images=args.strict) if path != "-" else _check_stdin(args)
+        if result is None:
+            print(f"<stdin>: error: more than {MAX_MAT_BYTES} bytes; a .mat file is at most that", file=sys.stderr)
+            status = 1
+            continue
         for diagnostic in sorted(result.diagnostics, key=lambda d: (d.line, d.col)):
             print(diagnostic)  # errors and warnings on one stream, in file order
         if not result.ok:
@@ -310,32 +382,48 @@ def _load_scenes(capture) -> None:
     camera = dataclasses.replace(capture.camera, width=4, height=4)
     for lights in dict.fromkeys(p.lights for p in capture.photos) or [capture.lights]:
         with _stage("cannot build the scene", capture.sample, lights):
-            mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+            scene = mi.load_dict(scene_dict(capture.sample, camera, lights, {"bsdf": {"type": "diffuse"}}))
+    _check_mesh(capture, scene)
+
+
+def _check_mesh(capture, scene) -> None:
+    """Refuse a closed mesh whose triangles face inward: it rendered black
+    (exit 0), and a fit said the sample covers no pixel."""
+    from forward.scene import inward_facing
+
+    if capture.sample.shape != "mesh":
+        return
+    if any(inward_facing(shape) for shape in scene.shapes() if shape.is_mesh()):
+        message = ("[sample]: the mesh's triangles face inward (its signed volume is negative), so its normals point "
+                   "away from the cameras: reverse the triangles' vertex order (or flip the normals in the modeller)")
+        raise InputError(Diagnostic("error", message, str(capture.sample.file)))
 
 
 def _fit(args: argparse.Namespace, capture):
-    """Returns ``(type, result, targets, material to write)``."""
-    from ._convert import omats1_from_omats2
-    from ._fit import fit_targets, start_compiling_for
-    from ._illuminant import fit_illuminant, looks_emissive
-    from ._targets import photo_targets
+    """Returns ``(type, result, targets, material to write)``: :func:`omats_fit.fit`."""
+    from ._api import fit
 
-    targets = photo_targets(capture, resolution=args.resolution)
-    _INTERRUPTS.check()
-    options = _fit_options(args)
-    kind = args.type or ("illuminant" if looks_emissive(capture.sample, targets) else "common")
-    _INTERRUPTS.check()
-    if kind == "illuminant":
-        result = fit_illuminant(capture.sample, targets, options)
-        return kind, result, targets, result.material
-    if not any(t.view.lights for t in targets):
-        raise InputError(Diagnostic("error", "the capture has no light, so a Common material shows nothing: add a [[light]]", str(capture.path / "capture.toml")))
-    # The solver's step, compiling since the engine loaded: waited for, so that
-    # its threads do not share the cores with the fit (its clock starts after).
-    start_compiling_for(capture, options).join()
     with _Progress(args.quiet) as progress:
-        result = fit_targets(capture.sample, targets, options, progress)
-    return kind, result, targets, omats1_from_omats2(result.material)
+        fitted = fit(capture, _fit_options(args), type=args.type, resolution=args.resolution, progress=progress)
+    return fitted.kind, fitted.result, fitted.targets, fitted.material
+
+
+def _fit_maps(args: argparse.Namespace, capture, kind: str, result, targets, out: Path, report: Path | None):
+    """``(material, result, files, report entries)`` of ``--maps``: the
+    uniform fit refitted with the maps held, and the maps' files."""
+    from ._maps import MapOptions, fit_maps, write_png
+
+    if kind != "common":
+        raise UsageError(f"--maps fits the maps of a Common material; these photos are of an {kind}")
+    with _Progress(args.quiet) as progress:
+        maps = fit_maps(capture, result, targets, _fit_options(args), MapOptions(args.maps, args.map_size, args.tileable),
+                        out.stem, progress)
+    files = [(out.with_name(f"{out.stem}{suffix}.png"), lambda path, codes=codes: write_png(path, codes))
+             for suffix, codes in maps.images.items()]
+    if report is not None:
+        files += [(report.with_name(f"{report.stem}{suffix}.png"), lambda path, codes=codes: write_png(path, codes))
+                  for suffix, codes in maps.pictures.items()]
+    return maps.material, maps.result, files, {"maps": maps.report}
 
 
 def _fit_options(args: argparse.Namespace):
@@ -344,14 +432,25 @@ def _fit_options(args: argparse.Namespace):
     return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
 
 
-def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, **extra) -> list[Path]:
-    """The .mat file and the report, moved into place together; ``helper``
-    (a ``_report.PictureHelper``) draws the report's pictures."""
+def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, gltf=None, files=(),
+               **extra) -> list[Path]:
+    """The .mat file, the report (and with ``gltf``, the glTF export), moved
+    into place together; ``helper`` (a ``_report.PictureHelper``) draws the
+    report's pictures; ``files``, ``(path, write(path))`` pairs, are written
+    with them (the maps)."""
     from ._matfile import write_material
     from ._report import write_report
 
     with Staging() as staging:
         written = [staging.write(out, lambda path: write_material(path, material))]
+        if gltf:  # the material as the .mat file holds it (values rounded as written)
+            from ._matfile import format_material, parse_material
+            from .export import gltf_files
+
+            as_written = parse_material(format_material(material)).material
+            for path, data in gltf_files(as_written, gltf).items():
+                staging.write(path, lambda staged, data=data: staged.write_bytes(data))
+        written += [staging.write(path, write) for path, write in files]
         if report is not None:
             try:
                 written += write_report(report, result, targets, staged=staging.path, helper=helper, **extra)
@@ -382,6 +481,8 @@ def _summary(kind: str, result, targets, written: list[Path]) -> list[str]:
         rms = verdict.get("relative_rms")
         lines.append(f"verdict: {verdict.get('status')}" + (f" (relative RMS {rms:.3g})" if isinstance(rms, (int, float)) else ""))
         lines += [f"  {note}" for note in verdict.get("notes", [])]
+        if verdict.get("status") == "underdetermined":
+            lines += [f"  {name} is not fixed by these photos: {fix}" for name, fix in verdict.get("undetermined", {}).items()]
     wrote = str(written[0]) + (f", report {written[1]} (+ {_count(len(written) - 2, 'image')})" if len(written) > 1 else "")
     lines.append(f"{_count(len(targets), 'photo')} in {result.time_s:.1f} s; wrote {wrote}")
     return lines
@@ -399,10 +500,22 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             helper.close()
 
 
+def _photo_notes(capture) -> dict:
+    """The report's ``notes`` on how photos were read (an alpha channel used as a mask)."""
+    from ._photos import alpha_note
+
+    notes = [n for n in (alpha_note(p.file) for p in capture.photos) if n]
+    return {"notes": notes} if notes else {}
+
+
 def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ._capture import load_capture
 
     capture = load_capture(args.photos)
+    if args.maps:
+        from ._maps import check_sample
+
+        check_sample(capture)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
     if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read
@@ -413,7 +526,13 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     _INTERRUPTS.check()
     with _stage("the fit failed"):
         kind, result, targets, material = _fit(args, capture)
-    written = _write_fit(out, report, material, result, targets, helper, capture=str(capture.path), material_type=kind)
+    files, extra = [], _photo_notes(capture)
+    if args.maps:
+        with _stage("the map fit failed"):
+            material, result, files, maps_entry = _fit_maps(args, capture, kind, result, targets, out, report)
+        extra.update(maps_entry)
+    written = _write_fit(out, report, material, result, targets, helper, gltf=args.gltf, files=files,
+                         capture=str(capture.path), material_type=kind, **extra)
     if not args.quiet:
         print("\n".join(_summary(kind, result, targets, written)))
     if (getattr(result, "verdict", None) or {}).get("status") == "poor_fit":
@@ -437,17 +556,29 @@ def _photo_size(photo) -> tuple[int, int] | None:
     return None
 
 
-def _shot_size(photo, camera, toml: Path) -> tuple[int, int]:
-    """A render's size: the camera's, else its photo's; refuses one too large."""
+def _shot_size(photo, camera, toml: Path, index: int = 0) -> tuple[int, int]:
+    """A render's size: the camera's, else its photo's; refuses one too large,
+    at the line of its ``[[photo]]`` (``index``, from 1) or of ``[camera]``."""
     size = _photo_size(photo) if photo is not None else (camera.width, camera.height)
+    line = _table_line(toml, f"[[photo]] #{index}" if photo is not None else "[camera]")
     if not size or not all(size):
-        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml)))
+        raise InputError(Diagnostic("error", "the camera needs width and height (no photo file to take them from)", str(toml), line))
     w, h = size
     if w * h > MAX_RENDER_PIXELS:
         what = f"the render of {photo.file.name}" if photo is not None else "the render"
         message = f"{what} would be {w} x {h} = {w * h} pixels; at most {MAX_RENDER_PIXELS} (4096 x 4096) can be rendered"
-        raise InputError(Diagnostic("error", message, str(toml)))
+        raise InputError(Diagnostic("error", message, str(toml), line))
     return w, h
+
+
+def _table_line(toml: Path, where: str) -> int:
+    """The line of the table ``where`` names in ``toml`` (1 if not found)."""
+    from ._capture import _Checker
+
+    try:
+        return _Checker(toml, toml.read_text(encoding="utf-8-sig")).locate_table(where) or 1
+    except (OSError, ValueError):
+        return 1
 
 
 def _render_name(photo, capture) -> Path:
@@ -461,10 +592,10 @@ def _render_name(photo, capture) -> Path:
         return Path(photo.file.name)
 
 
-def _texture_files(material, mat_file: Path) -> list[Path]:
+def _texture_files(material, mat_file: Path, library=()) -> list[Path]:
     from ._matfile import find_texture
 
-    found = (find_texture(mat_file.parent, name, m.file_types) for m in material.maps().values() for name in m.file_names)
+    found = (find_texture(mat_file.parent, name, m.file_types, library) for m in material.maps().values() for name in m.file_names)
     return [f for f in found if f is not None]
 
 
@@ -474,7 +605,7 @@ def _render_outputs(args: argparse.Namespace, capture, material, shots) -> list[
     the capture may not."""
     plan = OutputPlan(_capture_inputs(capture, _capture_file(args.capture), photos=False))
     plan.add_input(Path(args.material), "the material")
-    for texture in _texture_files(material, Path(args.material)):
+    for texture in _texture_files(material, Path(args.material), args.library):
         plan.add_input(texture, f"the texture {texture.name}")
     folder = Path(args.out)
     if not (names_a_folder(args.out) or folder.is_dir()):
@@ -515,58 +646,30 @@ def _write_render(path: Path, image, encoding: str | None) -> None:
         write_image(path, image, encoding=encoding)
 
 
-def _render_shot(args: argparse.Namespace, capture, material, camera, lights):
-    import mitsuba as mi
-    import numpy as np
-
-    from forward.scene import scene_dict
-
-    from ._scene_material import image_resolver, path_depth, scene_material
-
-    with _stage("cannot build the scene", capture.sample, lights):
-        shading = scene_material(material, resolve_image=image_resolver(Path(args.material)), center=capture.sample.center)
-        if args.renderer == "deferred":
-            return _render_deferred(args, capture, material, shading, camera, lights)
-        scene = mi.load_dict(scene_dict(capture.sample, camera, lights, shading, spp=args.spp, max_depth=path_depth(material)))
-    with _stage("rendering failed"):
-        return np.array(mi.render(scene, spp=args.spp, seed=args.seed), dtype=np.float32)
-
-
-def _render_deferred(args: argparse.Namespace, capture, material, shading, camera, lights):
-    """What the fit draws: deferred shading, sqrt(spp) x sqrt(spp) rays per pixel."""
-    import numpy as np
-
-    from forward.deferred import DeferredRenderer
-    from forward.render import View
-
-    from ._scene_material import material_type
-
-    if material_type(material) != "common" or "emitter" in shading:
-        raise UsageError(f"--renderer deferred draws Common materials only; {args.material} is {material_type(material)}: use --renderer path")
-    subpixels = max(1, round(args.spp**0.5))
-    renderer = DeferredRenderer(capture.sample, [View(camera, tuple(lights))], shading["bsdf"], subpixels=subpixels, seed=args.seed)
-    return renderer.render()[0].astype(np.float32)
-
-
 def _cmd_render(args: argparse.Namespace) -> int:
-    import dataclasses
-
+    """``omats-fit render``: :func:`omats_fit.iter_renders`, each image staged."""
+    from ._api import RendererError, iter_renders
     from ._capture import load_capture
     from ._matfile import read_material
 
-    material = read_material(args.material)
+    material = read_material(args.material, library=args.library)
     capture = load_capture(args.capture, photos_must_exist=False)
     shots = [(p.file.name, p.camera, p.lights, p) for p in capture.photos] or [("render", capture.camera, capture.lights, None)]
     outputs = _render_outputs(args, capture, material, shots)
     toml = _capture_file(args.capture)
     _load_engine(solver=False)
-    sizes = [_shot_size(photo, camera, toml) for _, camera, _, photo in shots]  # every photo read before any is replaced
+    _load_scenes(capture)  # a broken or inward-facing mesh is named before rendering
+    sizes = [_shot_size(photo, camera, toml, i) for i, (_, camera, _, photo) in enumerate(shots, start=1)]  # every photo read before any is replaced
+    renders = iter_renders(args.material, capture, renderer=args.renderer, spp=args.spp, seed=args.seed,
+                           library=args.library, sizes=sizes)
     with Staging() as staging:
-        for (_, camera, lights, photo), (w, h), target in zip(shots, sizes, outputs):
+        for (_, _, lights, photo), target in zip(shots, outputs):
             _INTERRUPTS.check()
-            image = _render_shot(args, capture, material, dataclasses.replace(camera, width=w, height=h), lights)
-            if photo is not None and photo.exposure != "fit":
-                image /= 2.0 ** float(photo.exposure)  # the photo's values times 2^EV are radiance
+            with _stage("rendering failed", capture.sample, lights):
+                try:
+                    image = next(renders)
+                except RendererError as exc:
+                    raise UsageError(f"--renderer deferred: {exc}") from None
             encoding = photo.encoding if photo is not None else None
             staging.write(target, lambda path: _write_render(path, image, encoding))
         _INTERRUPTS.check()
@@ -597,6 +700,9 @@ def _convert_outputs(args: argparse.Namespace, files: list[Path]) -> tuple[Path,
     plan = OutputPlan((f, f"the input {f.name}") for f in files)
     for f in files:
         plan.output(out_dir / f.name, f"the conversion of {f}")
+        if args.gltf:
+            plan.output((out_dir / f.name).with_suffix(".gltf"), f"the glTF export of {f}")
+            plan.output((out_dir / f.name).with_suffix(".bin"), f"the glTF buffer of {f}")
     return out_dir, plan.file(args.report, "--report") if args.report else None
 
 
@@ -616,15 +722,37 @@ def _convert_batch(args: argparse.Namespace, out_dir: Path, report: Path | None)
             errors = entry.get("image_error")
             detail = f" (image error {errors['written']:.3g}, analytic {errors['analytic']:.3g})" if errors else ""
             print(f"{entry['file']} -> {entry['out']}: {entry.get('written', entry['method'])}{detail}")
+        if args.gltf and entry["status"] in ("converted", "skipped"):
+            gltf_failures.extend(_convert_gltf(entry))
+
+    gltf_failures: list[str] = []
 
     result = convert_batch(
         args.materials, out_dir, workers=args.workers, cluster=args.cluster, report=report,
-        time_limit=args.time_limit, progress=not args.quiet, on_entry=show,
+        time_limit=args.time_limit, progress=not args.quiet, on_entry=show, library=args.library,
     )
     if not args.quiet:
         s = result.summary
         print(f"{s['converted']} converted, {s['skipped']} skipped (already done), {s['failed']} failed; {result.engine}, {result.time_s:.0f} s", file=sys.stderr)
-    return 1 if result.failed else 0
+    return 1 if result.failed or gltf_failures else 0
+
+
+def _convert_gltf(entry: dict) -> list[str]:
+    """Write a converted material's glTF beside it (``--gltf``), its images
+    found beside the input; a skipped one's only if missing. The failure, if
+    any, is one line on stderr."""
+    from .export import export_gltf
+
+    gltf = Path(entry["out"]).with_suffix(".gltf")
+    if entry["status"] == "skipped" and gltf.is_file():
+        return []
+    try:
+        export_gltf(entry["out"], gltf, image_dir=Path(entry["file"]).parent)
+    except (InputError, OutputError, OSError) as exc:
+        line = str(exc).splitlines()[0]
+        print(line if line.startswith(str(entry["out"])) else f"{gltf}: error: {line}", file=sys.stderr)
+        return [line]
+    return []
 
 
 #: The name the tests patch to see that nothing converts before the outputs are checked.
@@ -635,6 +763,61 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     files = _mat_inputs(args.materials)
     out_dir, report = _convert_outputs(args, files)  # checked before anything converts
     return _convert_one(args, out_dir, report)
+
+
+# ---------------------------------------------------------------- export
+
+
+def _export_files(mat_file: Path, gltf: str | None, mtlx: str | None, library=()) -> dict[Path, bytes]:
+    """The files of a glTF and/or MaterialX export (omats_fit.export), none written."""
+    from .export import gltf_files, mtlx_files
+
+    files: dict[Path, bytes] = {}
+    if gltf:
+        files.update(gltf_files(mat_file, gltf, library=library))
+    if mtlx:
+        files.update(mtlx_files(mat_file, mtlx, library=library))
+    return files
+
+
+def _check_export_outputs(plan: OutputPlan, files: dict[Path, bytes], given: dict[Path, str]) -> None:
+    for path in files:
+        plan.output(path, given.get(Path(path), f"the exported file {Path(path).name}"))
+
+
+def _export_suffix(option: str, text: str | None, suffixes: tuple[str, ...]) -> None:
+    if text is not None and Path(text).suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {text}: the file must end in {' or '.join(suffixes)}")
+
+
+def _plan_gltf(plan: OutputPlan, text: str) -> None:
+    """Check ``--gltf`` and the buffer a ``.gltf`` has beside it (a fitted material has no images)."""
+    from .export import GLTF_SUFFIXES
+
+    _export_suffix("--gltf", text, GLTF_SUFFIXES)
+    path = plan.file(text, "--gltf")
+    if path.suffix.lower() == ".gltf":
+        plan.output(path.with_suffix(".bin"), f"the buffer of --gltf {text} ({path.with_suffix('.bin').name})")
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from ._matfile import read_material
+    from .export import GLTF_SUFFIXES, MTLX_SUFFIXES, write_files
+
+    if not (args.gltf or args.mtlx):
+        raise UsageError("give --gltf OUT.gltf|OUT.glb, --mtlx OUT.mtlx, or both")
+    _export_suffix("--gltf", args.gltf, GLTF_SUFFIXES)
+    _export_suffix("--mtlx", args.mtlx, MTLX_SUFFIXES)
+    mat_file = Path(args.material)
+    plan = OutputPlan([(mat_file, "the material")])
+    given = {plan.file(text, option): f"{option} {text}" for option, text in (("--gltf", args.gltf), ("--mtlx", args.mtlx)) if text}
+    material = read_material(mat_file, textures=False)  # images: beside it or in --library
+    files = _export_files(mat_file, args.gltf, args.mtlx, args.library)
+    plan = OutputPlan([(mat_file, "the material"), *((p, f"the image {p.name}") for p in _texture_files(material, mat_file))])
+    _check_export_outputs(plan, files, given)
+    for path in write_files(files):
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
 
 
 # ---------------------------------------------------------------- parser
@@ -648,13 +831,17 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--type", choices=("common", "illuminant"), help="the material type (default: from the photos)")
     fit.add_argument("--fit", type=_fit_names, metavar="NAMES", help="comma-separated parameters to fit (default: decide)")
     fit.add_argument("--solver", choices=(*SOLVER_NAMES, "adam"), default="lm", help="least-squares solver, or the adam baseline (default: lm)")
-    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop fitting after S seconds (the final check may add about 1 s; start-up, about 3 s, comes before), keeping the best so far")
+    fit.add_argument("--time-limit", type=_seconds, metavar="S", help="stop fitting after S seconds (the final check may add about 1 s; start-up, about 3 s, comes before), keeping the best so far; inf: no limit")
     fit.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION, metavar="PX",
-                     help=f"longest image side fitted, at most {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
+                     help=f"longest image side fitted, {MIN_RESOLUTION} to {MAX_RESOLUTION} (default: {DEFAULT_RESOLUTION})")
     fit.add_argument("--renderer", choices=("auto", "deferred", "path"), default="auto",
                      help="auto (default): deferred shading, or the path tracer where [sample] says interreflection = true")
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    fit.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="also write the fitted material on a sphere as glTF 2.0")
+    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps of a flat swatch (base_color, or base_color,roughness), written beside --out")
+    fit.add_argument("--map-size", type=_map_size, metavar="PX", help="texels per map side (default: what the photos resolve, at most 2048)")
+    fit.add_argument("--tileable", action="store_true", help="make the maps repeat without seams (--maps)")
 
 
 def _add_render_arguments(render: argparse.ArgumentParser) -> None:
@@ -666,13 +853,21 @@ def _add_render_arguments(render: argparse.ArgumentParser) -> None:
                              "named and typed like the photo's file, so DIR/ may be the capture itself")
     render.add_argument("--spp", type=_positive_int, default=64, metavar="N", help="samples per pixel (default: 64)")
     render.add_argument("--seed", type=_seed, default=0, metavar="N", help=f"sampler seed, 0 to {MAX_SEED} (default: 0)")
+    _add_library_argument(render)
     render.add_argument("--renderer", choices=("path", "deferred"), default="path",
                         help="path: the path tracer (default); deferred: deferred shading, as the fit draws "
                              "(Common materials; sqrt(spp) x sqrt(spp) rays per pixel)")
 
 
+def _add_library_argument(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--library", action="append", type=Path, default=[], metavar="DIR",
+        help="a library root (repeatable): qualified image names ::a::b::NAME are DIR/a/b/NAME.TYPE (docs/images.md)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="omats-fit",
         description="Fit OMATS2 materials to photos of a known sample, render and check OFML materials.",
         epilog="'omats-fit PHOTOS_DIR --out OUT.mat' is short for 'omats-fit fit PHOTOS_DIR --out OUT.mat'. "
@@ -698,11 +893,22 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--workers", type=_positive_int, metavar="N", help="parallel worker processes (default: the number of cores)")
     convert.add_argument("--cluster", metavar="ray://HOST:PORT", help="one Ray task per material on this cluster (default: $RAY_ADDRESS if set)")
     convert.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    convert.add_argument("--gltf", action="store_true", help="also write each converted material as NEW/NAME.gltf (+ .bin, images) beside its .mat")
+    _add_library_argument(convert)
     convert.set_defaults(run=_cmd_convert, parser=convert)
 
     check = sub.add_parser("check", help="validate .mat files; exit 1 if any is invalid")
-    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check")
+    check.add_argument("files", nargs="+", metavar="FILE.mat", help="the files to check ('-': standard input; './-' for a file named -)")
+    check.add_argument("--strict", action="store_true", help="an image that is not found is an error, not a warning")
+    _add_library_argument(check)
     check.set_defaults(run=_cmd_check, parser=check)
+
+    export = sub.add_parser("export", help="write a material as glTF 2.0 (on a sphere) and/or MaterialX")
+    export.add_argument("material", metavar="MATERIAL.mat", help="the material (its images beside it, or in --library)")
+    export.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="glTF 2.0: OUT.gltf with OUT.bin and images beside it, or one OUT.glb")
+    export.add_argument("--mtlx", metavar="OUT.mtlx", help="a MaterialX document (gltf_pbr), its images copied beside it")
+    _add_library_argument(export)
+    export.set_defaults(run=_cmd_export, parser=export)
     return parser
 
 
@@ -710,7 +916,7 @@ def _with_command(argv: list[str]) -> list[str]:
     """``argv`` with ``fit`` in front when its first positional argument is
     not a command: the main job needs none, and its options may come first
     (``omats-fit --quiet photos --out x.mat``)."""
-    probe = argparse.ArgumentParser(add_help=False)
+    probe = _Parser(add_help=False)
     _add_fit_arguments(probe)
     takes_value = {s for a in probe._actions if a.nargs != 0 for s in a.option_strings}
     i = 0
@@ -729,8 +935,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         return args.run(args)
     except UsageError as exc:
-        args.parser.print_usage(sys.stderr)
-        print(f"{args.parser.prog}: error: {exc}", file=sys.stderr)
+        print(f"{args.parser.prog}: error: {exc} (see '{args.parser.prog} --help')", file=sys.stderr)
         return EXIT_USAGE
     except InputError as exc:
         for diagnostic in exc.diagnostics:
@@ -775,7 +980,19 @@ def _end_program(status: int) -> None:
     streams are flushed; every file was closed by then. An interrupted run
     ends at once: a library stopped half-way through a call (Dr.Jit, XLA) can
     crash in its teardown, and in a thread's."""
-    if status != EXIT_INTERRUPTED:
+    # Past this point the files are in place and the status is decided: a
+    # Ctrl-C or SIGTERM now ends the process at once with that status. With
+    # Python's default handler, a KeyboardInterrupt inside an atexit handler
+    # was printed as ignored (exit 0), and one in a thread's join was a traceback.
+    def end_now(signum, frame):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(signum) in (signal.default_int_handler, signal.SIG_DFL):
+            signal.signal(signum, end_now)
+    if status not in (EXIT_INTERRUPTED, EXIT_TERMINATED):
         for thread in threading.enumerate():
             if thread is not threading.main_thread() and not thread.daemon:
                 thread.join()
@@ -796,6 +1013,9 @@ def _main(argv: list[str]) -> int:
             raise
     except KeyboardInterrupt:
         pass
+    if _INTERRUPTS.hit and _INTERRUPTS.signum == signal.SIGTERM:
+        print("omats-fit: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     print("omats-fit: interrupted", file=sys.stderr)
     return EXIT_INTERRUPTED
 
