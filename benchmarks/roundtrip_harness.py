@@ -3,9 +3,9 @@
 The proof of issue 8 and the captures of the benchmark suite (``python -m
 benchmarks``) come from here; ``tests/test_roundtrip.py`` runs a few. Test and
 benchmark machinery, not part of the package: it reads the rigs of
-``configs/rigs`` in the repository, and calls the package as a user would
-(its public API where that has the function; the command line where it has
-not yet, each such call marked).
+``configs/rigs`` in the repository, and calls the package as a user would:
+its public API, but :func:`run_case`, which runs the program end to end
+(``cli.main``) and judges its report and exit code.
 
 * :func:`random_material` draws a Common material from the whole box of the
   spec (metals and dielectrics, dark to bright, roughness 0.02 to 1, with and
@@ -13,7 +13,7 @@ not yet, each such call marked).
   a seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
   perceptual roughness.
 * :func:`write_captures` renders that truth with the project's path tracer
-  (``omats-fit render``) at high spp into a rig (``configs/rigs/*.toml``) and
+  (:func:`omats_fit.render_capture`) at high spp into a rig (``configs/rigs/*.toml``) and
   writes the photos as linear EXR, as 8-bit sRGB PNG (highlights clipped at
   1.0), as JPEG quality 85 and as 8-bit PNG with sensor noise: one capture
   directory each.
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from omats_fit import Material, load_capture, write_material
+from omats_fit import Material, load_capture, render_capture, write_material
 from omats_fit._color import linear_to_srgb, srgb_to_linear
 from omats_fit._photos import read_photo, write_image
 from omats_fit._scene_material import COLOR_NAMES
@@ -168,24 +168,19 @@ def _aux_files(rig: str | Path) -> list[Path]:
 def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 512, size: int | None = None, seed: int = 0,
                  photo_extra: str = "", material_type: str = "common", scale: float = 1.0, renderer: str = "path") -> Path:
     """A capture directory whose EXR photos are renders of ``values``
-    (``omats-fit render`` at ``spp``, path-traced unless ``renderer`` says
-    ``deferred``). ``scale`` multiplies the photos (an exposure the capture
-    does not know, with ``exposure = "fit"``)."""
-    from omats_fit.cli import main
-
+    (:func:`omats_fit.render_capture` at ``spp``, path-traced unless
+    ``renderer`` says ``deferred``). ``scale`` multiplies the photos (an
+    exposure the capture does not know, with ``exposure = "fit"``)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "capture.toml").write_text(rig_text(rig, suffix=".exr", size=size, photo_extra=photo_extra))
     for aux in _aux_files(rig):
         shutil.copyfile(aux, directory / aux.name)
     write_truth(directory / "truth.mat", values, material_type)
-    args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", f"{directory}/", "--spp", str(spp), "--seed", str(seed),
-            "--renderer", renderer]
-    if main(args) != 0:  # the command line: no library function renders a capture yet
-        raise RuntimeError(f"render_truth(): omats-fit render failed for {directory}")
-    if scale != 1.0:
-        for photo in photo_files(directory):
-            write_image(photo, read_photo(photo).rgb * np.float32(scale))
+    capture = load_capture(directory, photos_must_exist=False)
+    images = render_capture(directory / "truth.mat", capture, renderer=renderer, spp=spp, seed=seed)
+    for photo, image in zip(capture.photos, images):
+        write_image(photo.file, image * np.float32(scale))
     return directory
 
 
@@ -543,7 +538,7 @@ LUMINANCE_RTOL = 0.01
 
 def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, resolution: int | None = None) -> CaseResult:
     """Photograph ``case.truth`` in its rig, fit it with the command line
-    (``omats-fit DIR --report``), and judge the report: no NaN or Inf in it
+    (``omats-fit DIR --report``: the program end to end), and judge the report: no NaN or Inf in it
     or in the Jacobian at the fitted values and at the truth, and either within
     tolerance or explicit about the miss."""
     import contextlib
@@ -572,7 +567,7 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
     stderr = io.StringIO()
     try:
         with contextlib.redirect_stderr(stderr):
-            code = main(args)  # the command line: it alone chooses the type and writes the report, for now
+            code = main(args)  # the command line itself: its report file and exit code are what is judged
     except BaseException as exc:  # noqa: BLE001 - a crash is a finding
         return CaseResult(case, None, {}, [], [], False, "crash", f"{type(exc).__name__}: {exc}")
     if not report_path.is_file():
