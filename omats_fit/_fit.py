@@ -783,7 +783,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
     if chosen is other and not run.out_of_time():
         chosen = refine_held_kind(run, other, options.max_steps)
-    chosen, snapped = snap_metallic(run, chosen, [other] if other is not None else [], options.max_steps)
+    at_levels = [other] if other is not None else []  # solved with metallic held at 0 or 1
+    chosen, snapped = snap_metallic(run, chosen, at_levels, options.max_steps)
     # The final loss, the verdict and the report: every pixel, and under area
     # or environment lights a finer quadrature, whose own error (about 5 %
     # RMS per pixel at the solve's 128 directions) would pass for misfit.
@@ -809,26 +810,33 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, *snapped], resampled)
-    held = hold_undetermined_metallic(run, chosen, result, options.max_steps)
-    if held is not None:  # it replaces what snap_metallic said
-        chosen, note = held
-        result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, note], resampled)
+    held = hold_undetermined_metallic(run, chosen, result, at_levels, options.max_steps)
+    if held is not None:  # it replaces what snap_metallic said, if it explains the photos as well
+        at_level, note = held
+        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled)
+        if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
+            result = result_at_level
     result.renderer, result.renderer_reason = kind, why
     return result
 
 
-def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, max_steps: int) -> tuple[Solution, str] | None:
+def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, known: Sequence[Solution],
+                               max_steps: int) -> tuple[Solution, str] | None:
     """A metallic between 0 and 1 that the photos do not fix (its
     uncertainty, model error included, beyond omats-fit's stated accuracy)
-    is no evidence of a semi-metal: the fit held at the nearer level, and
-    the note that says so; None where metallic is at a level or fixed."""
+    is no evidence of a semi-metal: the fit held at the nearer level (from
+    ``known``'s solution at that level where there is one, the other kind's),
+    and the note that says so; None where metallic is at a level or fixed.
+    The caller keeps it only where it explains the photos too."""
     m = solution.values.get("metallic", 0.0)
     status = result.verdict.get("parameters", {}).get("metallic")
     if status not in ("unconstrained", "ambiguous") or not AT_BOUND < m < 1.0 - AT_BOUND or run.out_of_time():
         return None
     level = float(round(m))
     rest = tuple(n for n in solution.free if n != "metallic")
-    held = solve_from(run, "solve (metallic held)", {**solution.values, "metallic": level}, solution.gain, rest, max_steps)
+    start = next((k for k in known if k.values.get("metallic") == level), None)
+    start = start or replace(solution, values={**solution.values, "metallic": level})
+    held = solve_from(run, "solve (metallic held)", start.values, start.gain, rest, max_steps)
     sigma = result.uncertainty.get("metallic")
     given = f" (+-{sigma:.2f})" if isinstance(sigma, float) else ""
     note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
