@@ -38,6 +38,7 @@ bit-identical images.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -71,6 +72,22 @@ ALPHA_MIN = 1e-4
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
+#: An environment map's texels brighter than this many times its mean
+#: radiance (a sun, a strobe, a softbox) are split off as lights of their own
+#: (one per connected region), each given a fixed share of every hit's
+#: directions; the rest of the map keeps the quadrature. Under a sky with a
+#: 0.5-degree sun 6e4 times as bright, the importance-sampled map sent a
+#: random number of each hit's directions to the sun, and 4 x 4 blocks of a
+#: rough metal came out 2.5 % off the path tracer.
+BRIGHT_RATIO = 100.0
+#: At most this many bright regions become lights (the most powerful); the
+#: others stay in the map.
+MAX_BRIGHT_REGIONS = 4
+#: The R2 sequence's steps (powers of the inverse plastic number): shifted by
+#: a random offset per hit, its first n points are a stratified set of n.
+R2_STEP = (0.7548776662466927, 0.5698402909980532)
+#: Its 1D counterpart (the inverse golden ratio).
+GOLDEN = 0.6180339887498949
 #: Lights that need no quadrature: one sample gives their exact contribution.
 DELTA_LIGHTS = ("point", "spot", "directional")
 #: Highlight pixels get this many times the subpixels per side. A clear coat
@@ -94,6 +111,7 @@ class _GBuffer:
     hit_pixel: mi.UInt32
     hit_weight: mi.Spectrum
     hit_pixel_np: np.ndarray  # hit_pixel in NumPy
+    hit_subpixel_np: np.ndarray  # per hit, which of its pixel's k x k positions it is
     coverage: np.ndarray  # per pixel of the window: the fraction of its subpixels on the sample
 
 
@@ -197,7 +215,8 @@ class DeferredRenderer(ViewRenderer):
                 unions[key] = np.asarray(mask, bool) | unions.get(key, False)
         gbuffers = {key: self._gbuffer(scenes[key], self.subpixels, mask=union) for key, union in unions.items()}
         keys = [(view.camera, view.crop) for view in self.views]
-        looks = [self._look(scene, gbuffers[key], mask) for scene, key, mask in zip(self.scenes, keys, masks)]
+        splits = [_environment_split(view.lights) for view in self.views]
+        looks = [self._look(scene, gbuffers[key], mask, split) for scene, key, mask, split in zip(self.scenes, keys, masks, splits)]
         # Their highlight pixels too share one G-buffer, at the finer positions.
         fine = {}
         for key, look in zip(keys, looks):
@@ -205,8 +224,8 @@ class DeferredRenderer(ViewRenderer):
         fine = {key: self._gbuffer(scenes[key], self.highlight_subpixels, pixels=np.flatnonzero(union)) if union.any() else None
                 for key, union in fine.items()}
         self.lanes = [
-            self._prepare(scene, gbuffers[key], fine[key], look, seed + 7919 * i)
-            for i, (scene, key, look) in enumerate(zip(self.scenes, keys, looks))
+            self._prepare(scene, gbuffers[key], fine[key], look, seed + 7919 * i, split)
+            for i, (scene, key, look, split) in enumerate(zip(self.scenes, keys, looks, splits))
         ]
         # All views are shaded together, in one kernel per pass, by the first
         # scene's BSDF (the plugins read only the geometry of a hit, never its
@@ -279,10 +298,11 @@ class DeferredRenderer(ViewRenderer):
             dr.eval(on_sample, hits, hit_pixel, hit_weight)
             n_pixels = shape[0] * shape[1]
             hit_pixel_np = np.array(hit_pixel, np.int64)
+            hit_subpixel_np = np.array(idx, np.int64) % k**2  # rays are pixel-major
             coverage = np.bincount(hit_pixel_np, minlength=n_pixels)[:n_pixels] / k**2
-        return _GBuffer(ray, weight, pixel, on_sample, shape, hits, hit_pixel, hit_weight, hit_pixel_np, coverage)
+        return _GBuffer(ray, weight, pixel, on_sample, shape, hits, hit_pixel, hit_weight, hit_pixel_np, hit_subpixel_np, coverage)
 
-    def _look(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None) -> "_Look":
+    def _look(self, scene: mi.Scene, g: _GBuffer, mask: np.ndarray | None, split: "_Split | None") -> "_Look":
         """What one view sees of its G-buffer: the background, the coverage,
         the pixels it shades, and which of them are highlight pixels."""
         with dr.suspend_grad():
@@ -299,29 +319,33 @@ class DeferredRenderer(ViewRenderer):
             shaded = np.ones(n_pixels, bool) if mask is None else np.ravel(mask).astype(bool)
             highlights, steps = np.zeros(n_pixels, bool), np.zeros(0)
             if self.highlight_subpixels > self.subpixels:
-                highlights, steps = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6))
+                highlights, steps = _highlight_pixels(scene, g, shaded & (covered > 1.0 - 1e-6), split)
             spacing = float(np.median(steps)) / self.highlight_subpixels if steps.size else 0.0
         return _Look(background, covered, shaded, highlights, spacing)
 
-    def _prepare(self, scene: mi.Scene, g: _GBuffer, fine: _GBuffer | None, look: "_Look", seed: int) -> _Lanes:
+    def _prepare(self, scene: mi.Scene, g: _GBuffer, fine: _GBuffer | None, look: "_Look", seed: int, split: "_Split | None") -> _Lanes:
         """One view's fixed light samples on the hits of its G-buffer in the
         pixels it shades, and on the finer hits of its highlight pixels."""
         with dr.suspend_grad():
-            parts = [self._light_samples(scene, g, look.shaded & ~look.highlights, seed, self.subpixels**2)]
+            parts = [self._light_samples(scene, g, look.shaded & ~look.highlights, seed, self.subpixels**2, split)]
             if look.highlights.any():
-                parts.append(self._light_samples(scene, fine, look.highlights, seed + 1, self.highlight_subpixels**2))
+                parts.append(self._light_samples(scene, fine, look.highlights, seed + 1, self.highlight_subpixels**2, split))
         return _Lanes(
             parts=parts, n_pixels=look.shaded.size, shape=g.shape, background=look.background.reshape(*g.shape, 3),
             coverage=look.covered.reshape(g.shape), highlights=look.highlights.reshape(g.shape), spacing=look.spacing,
         )
 
-    def _light_samples(self, scene: mi.Scene, g: _GBuffer, keep: np.ndarray, seed: int, k2: int) -> _Part:
+    def _light_samples(self, scene: mi.Scene, g: _GBuffer, keep: np.ndarray, seed: int, k2: int, split: "_Split | None") -> _Part:
         """Every light's fixed samples on the hits of ``g`` whose pixel is in
-        ``keep`` (flat bool), each subpixel ``1 / k2`` of its pixel."""
+        ``keep`` (flat bool), each subpixel ``1 / k2`` of its pixel; ``split``:
+        the bright regions of the view's environment map, if any."""
         per_hit = max(2, round(self.n_light_samples / k2 / 2) * 2)
         chosen = np.flatnonzero(keep[g.hit_pixel_np]).astype(np.uint32)
         hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen)) if chosen.size < g.hit_pixel_np.size else g.hits
-        parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j, per_hit) for j, emitter in enumerate(scene.emitters())]
+        strata = _Strata(mi.UInt32(g.hit_pixel_np[chosen].astype(np.uint32)), mi.UInt32(g.hit_subpixel_np[chosen].astype(np.uint32)),
+                         k2, g.shape[0] * g.shape[1])
+        parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j, per_hit, split, strata)
+                 for j, emitter in enumerate(scene.emitters())]
         parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
         if parts:
             hit = mi.UInt32(chosen[np.concatenate([np.array(p[0], np.uint32) for p in parts])])  # into g.hits
@@ -333,50 +357,64 @@ class DeferredRenderer(ViewRenderer):
         dr.eval(hit, wo, factor, lane_pixel)
         return _Part(g.hits, hit, wo, factor, lane_pixel)
 
-    def _light_lanes(self, scene: mi.Scene, hits: mi.SurfaceInteraction3f, emitter: mi.Emitter, seed: int, per_hit: int):
+    def _light_lanes(self, scene: mi.Scene, hits: mi.SurfaceInteraction3f, emitter: mi.Emitter, seed: int, per_hit: int,
+                     split: "_Split | None", strata: "_Strata"):
         """``(hit, wo_local, factor)`` of one light's fixed samples for every
         hit (``per_hit`` of them where the light needs a quadrature)."""
         n_hits = dr.width(hits)
         if n_hits == 0:
             return None
         if emitter.is_environment() or not _is_delta(emitter):
-            return self._quadrature_lanes(scene, hits, emitter, seed, per_hit)
+            return self._quadrature_lanes(scene, hits, emitter, seed, per_hit, split if emitter.is_environment() else None, strata)
         hit = dr.arange(mi.UInt32, n_hits)
         ds, radiance = emitter.sample_direction(hits, mi.Point2f(0.5), True)  # L / pdf, exact for delta lights
         visible = ~scene.ray_test(hits.spawn_ray_to(ds.p))
         factor = dr.select(visible & (ds.pdf > 0), radiance, 0.0)
         return _keep(hit, hits.to_local(ds.d), factor)
 
-    def _quadrature_lanes(self, scene, hits, emitter, seed: int, per_hit: int):
-        n_hits, half = dr.width(hits), per_hit // 2
-        hit = dr.arange(mi.UInt32, n_hits * half) // half
-        si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
+    def _quadrature_lanes(self, scene, hits, emitter, seed: int, per_hit: int, split: "_Split | None", strata: "_Strata"):
+        """``(hit, wo_local, factor)`` of an area, constant or envmap light's
+        ``per_hit`` fixed directions per hit: half from the mixture
+        (:func:`_mixture_sample`), half from the light's own sampling, which
+        for an environment map with bright regions (``split``) is shared
+        alike by the map's rest and each region. Each light's samples are
+        weighted by the balance heuristic against the mixture's; a pixel's
+        samples of each technique, over all its subpixels' hits, are a
+        stratified set (a lattice shifted at random per pixel)."""
+        sources = [emitter] if split is None else [split.rest, *(r.emitter for r in split.regions)]
+        n_mix = per_hit // 2
+        n_each = max(1, (per_hit - n_mix) // len(sources))
+        environment = emitter.is_environment()
+        ctx = mi.BSDFContext()
         sampler = mi.load_dict({"type": "independent"})
-        sampler.seed(seed, dr.width(hit))
+        sampler.seed(seed, strata.n_pixels)
+        shifts = [sampler.next_2d() for _ in range(len(sources) + 1)]  # per pixel: one lattice shift per technique
+        choice_shift = sampler.next_1d()
 
-        # Emitter samples, and the mixture's density for them.
-        ds, radiance = emitter.sample_direction(si, sampler.next_2d(), True)
-        wo_e = si.to_local(ds.d)
-        L_e = radiance * ds.pdf
-        visible = ~scene.ray_test(si.spawn_ray_to(ds.p))
-        bsdf, ctx = si.bsdf(), mi.BSDFContext()
-        q_e = half * ds.pdf + half * _mixture_pdf(bsdf, ctx, si, wo_e)
-        f_e = dr.select(visible & (ds.pdf > 0) & (q_e > 0), L_e / q_e, 0.0)
+        parts = []
+        for source, shift in zip(sources, shifts):
+            hit, j = _lanes_per_hit(dr.width(hits), n_each)
+            si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
+            ds, radiance = source.sample_direction(si, strata.point(shift, hit, j, n_each), True)
+            wo = si.to_local(ds.d)
+            # (An environment's split-off parts know no scene: test the ray towards infinity.)
+            visible = ~scene.ray_test(si.spawn_ray(ds.d) if environment else si.spawn_ray_to(ds.p))
+            q = n_each * ds.pdf + n_mix * _mixture_pdf(si.bsdf(), ctx, si, wo)
+            parts.append((hit, wo, dr.select(visible & (ds.pdf > 0) & (q > 0), radiance * ds.pdf / q, 0.0)))
 
-        # Mixture samples, and the emitter's density for them.
-        wo_b, pdf_b = _mixture_sample(bsdf, ctx, si, sampler)
-        ray = si.spawn_ray(si.to_world(wo_b))
-        seen = scene.ray_intersect(ray)
+        # Mixture samples: what each of the light's sources sends along them.
+        hit, j = _lanes_per_hit(dr.width(hits), n_mix)
+        si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
+        wo, pdf = _mixture_sample(si.bsdf(), ctx, si, strata.choice(choice_shift, hit, j, n_mix), strata.point(shifts[-1], hit, j, n_mix))
+        seen = scene.ray_intersect(si.spawn_ray(si.to_world(wo)))
         sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
-        L_b = dr.select(sees_light, emitter.eval(seen, sees_light), 0.0)
-        ds_b = mi.DirectionSample3f(scene, si=seen, ref=si)
-        q_b = half * emitter.pdf_direction(si, ds_b, sees_light) + half * pdf_b
-        f_b = dr.select(sees_light & (pdf_b > 0) & (q_b > 0), L_b / q_b, 0.0)
-
-        hit = _concat([hit, hit])
-        wo = _concat([wo_e, wo_b])
-        factor = _concat([f_e, f_b])
-        return _keep(hit, wo, factor)
+        ds = mi.DirectionSample3f(scene, si=seen, ref=si)
+        factor = mi.Color3f(0.0)
+        for source in sources:
+            q = n_each * source.pdf_direction(si, ds, sees_light) + n_mix * pdf
+            factor += dr.select(sees_light & (pdf > 0) & (q > 0), source.eval(seen, sees_light) / q, 0.0)
+        parts.append((hit, wo, factor))
+        return _keep(*(_concat([p[i] for p in parts]) for i in range(3)))
 
     # ---- Evaluation ----
 
@@ -656,12 +694,13 @@ def _by_pixel(lanes: _Merged) -> _Merged:
     return out
 
 
-def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray, split: "_Split | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """Flat bool: the ``candidates`` pixels in or next to one where a light's
     mirror reflection falls, i.e. where the angle between the shading normal
     and the half vector (towards the light's centre) comes within 1.5 times
     its change to a neighbour of 0; and that change (radians) in each such pixel.
-    Environment lights have no such spot and are left out."""
+    An environment map has such spots only where a bright region was split
+    off it (``split``): towards each region's centre."""
     height, width = g.shape
     n_pixels = height * width
     flagged, steps = np.zeros(n_pixels, bool), []
@@ -671,11 +710,14 @@ def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray) -> t
     hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen.astype(np.uint32)))
     pixel = g.hit_pixel_np[chosen]
     count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
+    towards = []  # per light with a spot: the direction of its centre, per hit
     for emitter in scene.emitters():
         if emitter.is_environment():
-            continue
-        ds, _ = emitter.sample_direction(hits, mi.Point2f(0.5), True)
-        half = dr.normalize(hits.to_local(ds.d) + hits.wi)
+            towards += [mi.Vector3f(*region.centre) for region in (split.regions if split else ())]
+        else:
+            towards.append(emitter.sample_direction(hits, mi.Point2f(0.5), True)[0].d)
+    for direction in towards:
+        half = dr.normalize(hits.to_local(direction) + hits.wi)
         angle = np.arccos(np.clip(np.array(half.z, np.float64), -1.0, 1.0))
         mean = np.where(candidates, np.bincount(pixel, angle, n_pixels) / count, np.nan).reshape(height, width)
         step = _steepest_step(mean)
@@ -699,6 +741,72 @@ def _steepest_step(image: np.ndarray) -> np.ndarray:
     return step
 
 
+@dataclass(frozen=True)
+class _Region:
+    """A bright region of an environment map, split off as a light: an
+    ``envmap`` emitter of its texels alone (zero elsewhere), and the world
+    direction of its centre (for :func:`_highlight_pixels`)."""
+
+    emitter: mi.Emitter
+    centre: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class _Split:
+    """An environment map as its bright regions and the rest: ``rest`` is
+    the map with the regions' texels at zero. Mitsuba's envmap interpolates
+    its texels bilinearly, so the parts' radiances sum to the map's exactly."""
+
+    rest: mi.Emitter
+    regions: tuple[_Region, ...]
+
+
+def _environment_split(lights) -> _Split | None:
+    """The bright regions of the environment map among ``lights`` (a view's
+    rig lights; a scene has one at most), or None where there is none."""
+    maps = [light for light in lights if light.type == "envmap"]
+    return _split_map(maps[0]) if maps else None
+
+
+@functools.lru_cache(maxsize=4)
+def _split_map(light) -> _Split | None:
+    """:class:`_Split` of one ``envmap`` rig light (kept: a fit builds several
+    renderers of the same lights). Bright texels (:data:`BRIGHT_RATIO`) are
+    grouped into 8-connected regions; the :data:`MAX_BRIGHT_REGIONS` of most
+    power become lights."""
+    from scipy import ndimage
+
+    from .scene import light_dict
+
+    spec = light_dict(light)
+    params = mi.traverse(mi.load_dict(spec))
+    texels = np.array(params["data"])[:, 1:-1, :3]  # Mitsuba pads a column each side for the wrap
+    height, width = texels.shape[:2]
+    luminance = texels @ np.array([0.2126, 0.7152, 0.0722])
+    solid_angle = np.sin((np.arange(height) + 0.5) / height * np.pi)[:, None]  # per texel, up to a constant
+    mean = (luminance * solid_angle).sum() / (solid_angle.sum() * width)
+    labels, n = ndimage.label(luminance > BRIGHT_RATIO * mean, structure=np.ones((3, 3)))
+    if n == 0:
+        return None
+    power = ndimage.sum_labels(luminance * solid_angle, labels, index=np.arange(1, n + 1))
+    kept = 1 + np.argsort(power)[::-1][:MAX_BRIGHT_REGIONS]
+
+    def envmap(data: np.ndarray) -> mi.Emitter:
+        return mi.load_dict({**{k: v for k, v in spec.items() if k != "filename"}, "bitmap": mi.Bitmap(data.astype(np.float32))})
+
+    regions = []
+    for label in kept:
+        inside = (labels == label)[..., None]
+        emitter = envmap(np.where(inside, texels, 0.0))
+        # Its centre: the mean of directions drawn in proportion to its power.
+        u = (np.stack(np.meshgrid(np.arange(16), np.arange(16)), -1).reshape(-1, 2) + 0.5) / 16
+        ds, _ = emitter.sample_direction(dr.zeros(mi.Interaction3f, len(u)), mi.Point2f(u.T.astype(np.float32)), True)
+        centre = np.array(ds.d).mean(axis=1)
+        regions.append(_Region(emitter, tuple(float(c) for c in centre / np.linalg.norm(centre))))
+    rest = envmap(np.where(np.isin(labels, kept)[..., None], 0.0, texels))
+    return _Split(rest, tuple(regions))
+
+
 def _is_delta(emitter: mi.Emitter) -> bool:
     flags = emitter.flags()
     return bool(flags & (mi.EmitterFlags.DeltaPosition | mi.EmitterFlags.DeltaDirection))
@@ -710,14 +818,16 @@ def _ggx(roughness: float) -> mi.MicrofacetDistribution:
     return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, ALPHA_MIN), True)
 
 
-def _mixture_sample(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, sampler) -> tuple[mi.Vector3f, mi.Float]:
+def _mixture_sample(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, choice: mi.Float,
+                    u: mi.Point2f) -> tuple[mi.Vector3f, mi.Float]:
     """A direction (local frame) from the mixture of the BSDF at its values
-    now (half) and GGX reflections at :data:`MIXTURE_ROUGHNESS` (a half
-    shared alike), and the mixture's density there."""
-    use_bsdf = sampler.next_1d() < 0.5
-    bs, _ = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(), True)
-    u, n = sampler.next_2d(), len(MIXTURE_ROUGHNESS)
-    pick = mi.UInt32(dr.minimum(sampler.next_1d() * n, n - 1))
+    now (``choice`` below 1/2, which then also picks the BSDF's lobe) and GGX
+    reflections at :data:`MIXTURE_ROUGHNESS` (the other half, shared alike),
+    drawn with ``u``; and the mixture's density there."""
+    use_bsdf = choice < 0.5
+    bs, _ = bsdf.sample(ctx, si, dr.minimum(2.0 * choice, 0.99999994), u, True)
+    n = len(MIXTURE_ROUGHNESS)
+    pick = mi.UInt32(dr.clip((choice - 0.5) * 2 * n, 0, n - 1))
     wo = mi.Vector3f(0.0, 0.0, 1.0)
     for i, roughness in enumerate(MIXTURE_ROUGHNESS):
         m, _ = _ggx(roughness).sample(si.wi, u)
@@ -735,6 +845,41 @@ def _mixture_pdf(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f
         ggx += _ggx(roughness).pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-12))
     ggx = dr.select((wi.z > 0) & (wo.z > 0), ggx / len(MIXTURE_ROUGHNESS), 0.0)
     return 0.5 * bsdf.pdf(ctx, si, wo) + 0.5 * ggx
+
+
+def _lanes_per_hit(n_hits: int, n: int) -> tuple[mi.UInt32, mi.UInt32]:
+    """``n`` lanes per hit, hit-major: each lane's hit, and its rank among the hit's."""
+    lane = dr.arange(mi.UInt32, n_hits * n)
+    hit = lane // n
+    return hit, lane - hit * n
+
+
+@dataclass(frozen=True)
+class _Strata:
+    """Where a set of hits lie in their pixels (``pixel``, ``subpixel`` of
+    ``per_pixel``; ``n_pixels`` in the window), to spread each pixel's
+    samples: sample ``j`` of a hit is number ``subpixel * n + j`` of its
+    pixel's sequence. Points ``j`` of the R2 sequence (and of the golden
+    ratio's in 1D) shifted by a random ``shift`` per pixel, mod 1: any run of
+    them covers the unit square like a stratified set, and each is uniform
+    on its own, so the quadrature stays unbiased (a Cranley-Patterson
+    rotation of a lattice)."""
+
+    pixel: mi.UInt32
+    subpixel: mi.UInt32
+    per_pixel: int
+    n_pixels: int
+
+    def _index(self, hit: mi.UInt32, j: mi.UInt32, n: int) -> mi.Float:
+        return mi.Float(dr.gather(mi.UInt32, self.subpixel, hit) * n + j + 1)
+
+    def point(self, shift: mi.Point2f, hit: mi.UInt32, j: mi.UInt32, n: int) -> mi.Point2f:
+        point = dr.gather(mi.Point2f, shift, dr.gather(mi.UInt32, self.pixel, hit)) + self._index(hit, j, n) * mi.Point2f(*R2_STEP)
+        return point - dr.floor(point)
+
+    def choice(self, shift: mi.Float, hit: mi.UInt32, j: mi.UInt32, n: int) -> mi.Float:
+        value = dr.gather(mi.Float, shift, dr.gather(mi.UInt32, self.pixel, hit)) + self._index(hit, j, n) * GOLDEN
+        return value - dr.floor(value)
 
 
 def _keep(hit, wo, factor):
