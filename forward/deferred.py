@@ -223,6 +223,13 @@ class DeferredRenderer(ViewRenderer):
             fine[key] = fine.get(key, False) | look.highlights
         fine = {key: self._gbuffer(scenes[key], self.highlight_subpixels, pixels=np.flatnonzero(union)) if union.any() else None
                 for key, union in fine.items()}
+        bsdfs = [next(s.bsdf() for s in scene.shapes() if not s.is_emitter()) for scene in self.scenes]
+        #: GGX alpha's floor: the spacing of the highlight positions, in
+        #: radians of half vector (the widest of the views), where the BSDF has one.
+        self.alpha_floor = max([look.spacing for look in looks] + [getattr(bsdfs[0], "alpha_min", 0.0)])
+        for bsdf in bsdfs:  # before the light samples: the BSDF's own directions follow the floor too
+            if hasattr(bsdf, "alpha_min"):  # opaque: a literal would compile new kernels for each floor
+                bsdf.alpha_min = dr.opaque(mi.Float, self.alpha_floor)
         self.lanes = [
             self._prepare(scene, gbuffers[key], fine[key], look, seed + 7919 * i, split)
             for i, (scene, key, look, split) in enumerate(zip(self.scenes, keys, looks, splits))
@@ -231,12 +238,7 @@ class DeferredRenderer(ViewRenderer):
         # scene's BSDF (the plugins read only the geometry of a hit, never its
         # shape, so any view's hits will do).
         self._all = _merge(self.lanes)
-        self._bsdf = next(s.bsdf() for s in self.scenes[0].shapes() if not s.is_emitter())
-        #: GGX alpha's floor: the spacing of the highlight positions, in
-        #: radians of half vector (the widest of the views), where the BSDF has one.
-        self.alpha_floor = max([lanes.spacing for lanes in self.lanes] + [getattr(self._bsdf, "alpha_min", 0.0)])
-        if hasattr(self._bsdf, "alpha_min"):  # opaque: a literal would compile new kernels for each floor
-            self._bsdf.alpha_min = dr.opaque(mi.Float, self.alpha_floor)
+        self._bsdf = bsdfs[0]
         #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
         self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
         self._compact = self._compact_index() if self.pixel_masks is not None else None
@@ -399,13 +401,13 @@ class DeferredRenderer(ViewRenderer):
             wo = si.to_local(ds.d)
             # (An environment's split-off parts know no scene: test the ray towards infinity.)
             visible = ~scene.ray_test(si.spawn_ray(ds.d) if environment else si.spawn_ray_to(ds.p))
-            q = n_each * ds.pdf + n_mix * _mixture_pdf(si.bsdf(), ctx, si, wo)
+            q = n_each * ds.pdf + n_mix * _mixture_pdf(si.bsdf(), ctx, si, wo, self.alpha_floor)
             parts.append((hit, wo, dr.select(visible & (ds.pdf > 0) & (q > 0), radiance * ds.pdf / q, 0.0)))
 
         # Mixture samples: what each of the light's sources sends along them.
         hit, j = _lanes_per_hit(dr.width(hits), n_mix)
         si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
-        wo, pdf = _mixture_sample(si.bsdf(), ctx, si, strata.choice(choice_shift, hit, j, n_mix), strata.point(shifts[-1], hit, j, n_mix))
+        wo, pdf = _mixture_sample(si.bsdf(), ctx, si, strata.choice(choice_shift, hit, j, n_mix), strata.point(shifts[-1], hit, j, n_mix), self.alpha_floor)
         seen = scene.ray_intersect(si.spawn_ray(si.to_world(wo)))
         sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
         ds = mi.DirectionSample3f(scene, si=seen, ref=si)
@@ -812,14 +814,14 @@ def _is_delta(emitter: mi.Emitter) -> bool:
     return bool(flags & (mi.EmitterFlags.DeltaPosition | mi.EmitterFlags.DeltaDirection))
 
 
-def _ggx(roughness: float) -> mi.MicrofacetDistribution:
+def _ggx(roughness: float, alpha_floor: float) -> mi.MicrofacetDistribution:
     """GGX at a perceptual roughness, alpha floored as ``omats2`` floors it
-    (``omats2_bsdf.ALPHA_MIN``; that module needs a variant to import)."""
-    return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, ALPHA_MIN), True)
+    (at least ``omats2_bsdf.ALPHA_MIN``; that module needs a variant to import)."""
+    return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, ALPHA_MIN, alpha_floor), True)
 
 
 def _mixture_sample(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, choice: mi.Float,
-                    u: mi.Point2f) -> tuple[mi.Vector3f, mi.Float]:
+                    u: mi.Point2f, alpha_floor: float) -> tuple[mi.Vector3f, mi.Float]:
     """A direction (local frame) from the mixture of the BSDF at its values
     now (``choice`` below 1/2, which then also picks the BSDF's lobe) and GGX
     reflections at :data:`MIXTURE_ROUGHNESS` (the other half, shared alike),
@@ -830,19 +832,19 @@ def _mixture_sample(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteractio
     pick = mi.UInt32(dr.clip((choice - 0.5) * 2 * n, 0, n - 1))
     wo = mi.Vector3f(0.0, 0.0, 1.0)
     for i, roughness in enumerate(MIXTURE_ROUGHNESS):
-        m, _ = _ggx(roughness).sample(si.wi, u)
+        m, _ = _ggx(roughness, alpha_floor).sample(si.wi, u)
         wo = dr.select(pick == i, mi.reflect(si.wi, m), wo)
     wo = dr.select(use_bsdf, bs.wo, wo)
-    return wo, _mixture_pdf(bsdf, ctx, si, wo)
+    return wo, _mixture_pdf(bsdf, ctx, si, wo, alpha_floor)
 
 
-def _mixture_pdf(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, wo: mi.Vector3f) -> mi.Float:
+def _mixture_pdf(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f, wo: mi.Vector3f, alpha_floor: float) -> mi.Float:
     """The density of :func:`_mixture_sample` at ``wo`` (solid angle, local frame)."""
     wi = si.wi
     h = dr.normalize(wi + wo)
     ggx = mi.Float(0.0)
     for roughness in MIXTURE_ROUGHNESS:
-        ggx += _ggx(roughness).pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-12))
+        ggx += _ggx(roughness, alpha_floor).pdf(wi, h) / (4.0 * dr.maximum(dr.dot(wo, h), 1e-12))
     ggx = dr.select((wi.z > 0) & (wo.z > 0), ggx / len(MIXTURE_ROUGHNESS), 0.0)
     return 0.5 * bsdf.pdf(ctx, si, wo) + 0.5 * ggx
 
