@@ -456,3 +456,91 @@ def test_views_with_nothing_to_shade_render_their_background(variant, case):
             [zero], [slope] = renderer.render_pixels_affine_at([VALUES, {**VALUES, "roughness": 0.2}], "base_color")
             np.testing.assert_array_equal(zero, np.broadcast_to(pixels, zero.shape))
             assert np.all(slope == 0.0)
+
+
+#: Turns Mitsuba's y-up environment map z-up, as the rigs do (configs/rigs/envmap.toml).
+Z_UP = ((0.0, 0.0, 1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+def _sky_with_sun(path, width=256, height=128, sun=(0.45, -0.62, 0.64), diameter=2.0, radiance=3e3):
+    """A sky (radiance 0.5 to 1, a dim ground) with a sun of ``diameter``
+    degrees holding about half the irradiance, as configs/rigs/make_sky_sun.py
+    makes it (smaller and coarser: a few texels of sun)."""
+    import OpenImageIO as oiio
+
+    from forward.rig import Light
+
+    phi, theta = np.meshgrid(2 * np.pi * (np.arange(width) + 0.5) / width, np.pi * (np.arange(height) + 0.5) / height)
+    local = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], axis=-1)
+    world = local[..., [2, 0, 1]]
+    up = world[..., 2:3]
+    image = np.where(up > 0, 0.9 + (np.array([0.35, 0.5, 0.8]) - 0.9) * np.clip(up, 0, 1) ** 0.5, 0.12)
+    angle = np.degrees(np.arccos(np.clip(world @ (np.array(sun) / np.linalg.norm(sun)), -1, 1)))
+    image = np.where((angle < diameter / 2)[..., None], radiance, image).astype(np.float32)
+    output = oiio.ImageOutput.create(str(path))
+    output.open(str(path), oiio.ImageSpec(width, height, 3, oiio.FLOAT))
+    output.write_image(image)
+    output.close()
+    return (Light("envmap", file=path, scale=1.0, to_world=Z_UP),)
+
+
+def test_an_environment_maps_bright_regions_split_off_exactly(variant, tmp_path):
+    """The sun becomes a light of its own and the rest of the map another:
+    their radiances sum to the map's in every direction (bilinear
+    interpolation is linear), and the sun's centre is where it was drawn."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from forward.deferred import _environment_split
+    from forward.scene import light_dict
+
+    lights = _sky_with_sun(tmp_path / "sky.exr")
+    split = _environment_split(lights)
+    assert split is not None and len(split.regions) == 1
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(3, 20000))
+    d /= np.linalg.norm(d, axis=0)
+    sun = np.array([0.45, -0.62, 0.64]) / np.linalg.norm([0.45, -0.62, 0.64])
+    d[:, :2000] = (sun[:, None] + 0.02 * d[:, :2000]) / np.linalg.norm(sun[:, None] + 0.02 * d[:, :2000], axis=0)  # near the sun
+    si = dr.zeros(mi.SurfaceInteraction3f, d.shape[1])
+    si.wi = -mi.Vector3f(d.astype(np.float32))
+    whole = np.array(mi.load_dict(light_dict(lights[0])).eval(si))
+    parts = np.array(split.rest.eval(si)) + sum(np.array(r.emitter.eval(si)) for r in split.regions)
+    np.testing.assert_allclose(parts, whole, rtol=1e-5, atol=1e-5)
+    assert whole.max() > 1e3  # the sun was seen
+    assert np.degrees(np.arccos(np.dot(split.regions[0].centre, sun))) < 1.0  # within a texel (1.4 degrees)
+    assert _environment_split(_lights("area")) is None
+
+
+@pytest.mark.parametrize("values", [
+    {"base_color": (0.9, 0.6, 0.3), "metallic": 1.0, "roughness": 0.35},
+    {"base_color": (0.8, 0.8, 0.8), "metallic": 0.0, "roughness": 0.15},
+], ids=["rough metal", "glossy white"])
+def test_matches_path_tracer_under_a_small_bright_sun(variant, tmp_path, values):
+    """A sky with a sun of 3,000 times its radiance (issue 20): with 128
+    directions per pixel, as the fit shades, 4 x 4 blocks within 1.5 % RMS of
+    the path tracer. When the importance-sampled map sent each hit a random
+    number of directions towards the sun, they were 2.5 % to 3.5 % off."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, ViewRenderer, omats2_bsdf
+
+    lights = _sky_with_sun(tmp_path / "sky.exr")
+    camera = _camera(size=32)
+    view, bsdf = View(camera, lights), omats2_bsdf({**VALUES, "clearcoat": 0.0, "sheen": 0.0, **values})
+    deferred = DeferredRenderer(_sample("sphere"), [view], bsdf)
+    path = ViewRenderer(_sample("sphere"), [view], bsdf)
+    reference = np.mean([path.render(spp=1024, seed=s)[0] for s in range(4)], axis=0)
+    inside = _blocks(deferred.lanes[0].coverage[..., None] > 0.999)[..., 0] > 0.999
+    a, b = _blocks(deferred.render()[0])[inside], _blocks(reference)[inside]
+    error = np.sqrt(np.mean(((a - b) / b) ** 2))
+    assert error < 1.5e-2, error
+
+
+def test_environment_light_samples_are_deterministic(variant, tmp_path):
+    """Two renderers built alike, under a split environment map, shade alike to the bit."""
+    from forward.deferred import DeferredRenderer
+    from forward.render import View, omats2_bsdf
+
+    view = View(_camera(size=16), _sky_with_sun(tmp_path / "sky.exr"))
+    images = [DeferredRenderer(_sample("sphere"), [view], omats2_bsdf(VALUES)).render()[0] for _ in range(2)]
+    np.testing.assert_array_equal(*images)
