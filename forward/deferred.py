@@ -72,17 +72,20 @@ ALPHA_MIN = 1e-4
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
-#: An environment map's texels brighter than this many times its mean
+#: An environment map's texels brighter than this many times its median
 #: radiance (a sun, a strobe, a softbox) are split off as lights of their own
 #: (one per connected region), each given a fixed share of every hit's
 #: directions; the rest of the map keeps the quadrature. Under a sky with a
 #: 0.5-degree sun 6e4 times as bright, the importance-sampled map sent a
 #: random number of each hit's directions to the sun, and 4 x 4 blocks of a
 #: rough metal came out 2.5 % off the path tracer.
-BRIGHT_RATIO = 100.0
+BRIGHT_RATIO = 30.0
 #: At most this many bright regions become lights (the most powerful); the
 #: others stay in the map.
 MAX_BRIGHT_REGIONS = 4
+#: A bright region wider than this (radians) has no highlight pixels: a
+#: mirror would show its edges in too many pixels to shade them all finely.
+MAX_SPOT_RADIUS = np.radians(20.0)
 #: The R2 sequence's steps (powers of the inverse plastic number): shifted by
 #: a random offset per hit, its first n points are a stratified set of n.
 R2_STEP = (0.7548776662466927, 0.5698402909980532)
@@ -702,7 +705,8 @@ def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray, spli
     and the half vector (towards the light's centre) comes within 1.5 times
     its change to a neighbour of 0; and that change (radians) in each such pixel.
     An environment map has such spots only where a bright region was split
-    off it (``split``): towards each region's centre."""
+    off it (``split``): towards each region's centre, and as wide as the
+    region (a mirror shows a softbox's edges)."""
     height, width = g.shape
     n_pixels = height * width
     flagged, steps = np.zeros(n_pixels, bool), []
@@ -712,19 +716,20 @@ def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray, spli
     hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen.astype(np.uint32)))
     pixel = g.hit_pixel_np[chosen]
     count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
-    towards = []  # per light with a spot: the direction of its centre, per hit
+    towards = []  # per light with a spot: the direction of its centre (per hit), and the half vector's angle across it
     for emitter in scene.emitters():
         if emitter.is_environment():
-            towards += [mi.Vector3f(*region.centre) for region in (split.regions if split else ())]
+            towards += [(mi.Vector3f(*region.centre), region.radius / 2) for region in (split.regions if split else ())
+                        if region.radius <= MAX_SPOT_RADIUS]
         else:
-            towards.append(emitter.sample_direction(hits, mi.Point2f(0.5), True)[0].d)
-    for direction in towards:
+            towards.append((emitter.sample_direction(hits, mi.Point2f(0.5), True)[0].d, 0.0))
+    for direction, spread in towards:
         half = dr.normalize(hits.to_local(direction) + hits.wi)
         angle = np.arccos(np.clip(np.array(half.z, np.float64), -1.0, 1.0))
         mean = np.where(candidates, np.bincount(pixel, angle, n_pixels) / count, np.nan).reshape(height, width)
         step = _steepest_step(mean)
         with np.errstate(invalid="ignore"):
-            near = mean <= 1.5 * step
+            near = mean <= 1.5 * step + spread
         flagged |= near.ravel()
         steps.append(step[near])
     return flagged & candidates, np.concatenate(steps) if steps else np.zeros(0)
@@ -746,11 +751,13 @@ def _steepest_step(image: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class _Region:
     """A bright region of an environment map, split off as a light: an
-    ``envmap`` emitter of its texels alone (zero elsewhere), and the world
-    direction of its centre (for :func:`_highlight_pixels`)."""
+    ``envmap`` emitter of its texels alone (zero elsewhere), the world
+    direction of its centre and its angular radius (radians; for
+    :func:`_highlight_pixels`)."""
 
     emitter: mi.Emitter
     centre: tuple[float, float, float]
+    radius: float
 
 
 @dataclass(frozen=True)
@@ -786,8 +793,7 @@ def _split_map(light) -> _Split | None:
     height, width = texels.shape[:2]
     luminance = texels @ np.array([0.2126, 0.7152, 0.0722])
     solid_angle = np.sin((np.arange(height) + 0.5) / height * np.pi)[:, None]  # per texel, up to a constant
-    mean = (luminance * solid_angle).sum() / (solid_angle.sum() * width)
-    labels, n = ndimage.label(luminance > BRIGHT_RATIO * mean, structure=np.ones((3, 3)))
+    labels, n = ndimage.label(luminance > BRIGHT_RATIO * np.median(luminance), structure=np.ones((3, 3)))
     if n == 0:
         return None
     power = ndimage.sum_labels(luminance * solid_angle, labels, index=np.arange(1, n + 1))
@@ -803,8 +809,11 @@ def _split_map(light) -> _Split | None:
         # Its centre: the mean of directions drawn in proportion to its power.
         u = (np.stack(np.meshgrid(np.arange(16), np.arange(16)), -1).reshape(-1, 2) + 0.5) / 16
         ds, _ = emitter.sample_direction(dr.zeros(mi.Interaction3f, len(u)), mi.Point2f(u.T.astype(np.float32)), True)
-        centre = np.array(ds.d).mean(axis=1)
-        regions.append(_Region(emitter, tuple(float(c) for c in centre / np.linalg.norm(centre))))
+        directions = np.array(ds.d)
+        centre = directions.mean(axis=1)
+        centre /= np.linalg.norm(centre)
+        radius = float(np.arccos(np.clip(centre @ directions, -1.0, 1.0)).max())
+        regions.append(_Region(emitter, tuple(float(c) for c in centre), radius))
     rest = envmap(np.where(np.isin(labels, kept)[..., None], 0.0, texels))
     return _Split(rest, tuple(regions))
 
