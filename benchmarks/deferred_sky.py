@@ -137,18 +137,19 @@ def deferred_table(args, sources: dict[str, Path], tmp: Path) -> list[str]:
         subprocess.run([PYTHON, "-c", code.replace("from benchmarks.deferred_sky", "from deferred_sky_emit")],
                        cwd=tmp, env=env, check=True)
         renders[label] = out
-    header = ["rig", "material", "path vs itself"] + [f"{label}, {s}" for label in sources for s in SETTINGS]
-    lines = ["| " + " | ".join(header) + " |", "|---|---|" + "---:|" * (len(header) - 2)]
+    header = ["rig", "path spp", "material", "path vs itself"] + [f"{label}, {s}" for label in sources for s in SETTINGS]
+    lines = ["| " + " | ".join(header) + " |", "|---|---:|---|" + "---:|" * (len(header) - 3)]
     for rig in args.rigs:
         for material in args.materials:
-            ref, again = (reference(rig, material, args.size, args.spp, seed) for seed in (0, 1))
+            spp = args.rig_spp.get(rig, args.spp)
+            ref, again = (reference(rig, material, args.size, spp, seed) for seed in (0, 1))
             coverage = np.load(renders[next(iter(sources))] / f"{rig}_coverage.npy")
             cells = [f"{100 * block_error(again, ref, coverage):.2f} %"]
             for label in sources:
                 for k in SETTINGS.values():
                     image = np.load(renders[label] / f"{rig}_{_slug(material)}_{k}.npy")
                     cells.append(f"{100 * block_error(image, ref, coverage):.2f} %")
-            lines.append(f"| {rig} | {material} | " + " | ".join(cells) + " |")
+            lines.append(f"| {rig} | {spp} | {material} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
     return lines
 
@@ -196,12 +197,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default="main", help="the commit to compare with ('' for none)")
     parser.add_argument("--spp", type=int, default=4096, help="the path tracer's samples per pixel")
+    parser.add_argument("--rig-spp", default="", help="spp of some rigs' path tracing instead, e.g. envmap=1024,area=1024")
     parser.add_argument("--size", type=int, default=128, help="image width and height (px)")
     parser.add_argument("--rigs", default=",".join(RIGS))
     parser.add_argument("--materials", default=None, help="comma-separated slugs of MATERIALS' names (default: all)")
     parser.add_argument("--fits", default=",".join(FITS), help="photos to fit ('' for none)")
     args = parser.parse_args(argv)
     args.rigs = [r for r in args.rigs.split(",") if r]
+    args.rig_spp = {rig: int(n) for rig, n in (item.split("=") for item in args.rig_spp.split(",") if item)}
     slugs = {_slug(m): m for m in MATERIALS}
     args.materials = list(MATERIALS) if args.materials is None else [slugs[s] for s in args.materials.split(",")]
     args.fits = [f for f in args.fits.split(",") if f]
@@ -227,10 +230,11 @@ def main(argv=None) -> int:
     lines = [
         "# Deferred shading under environment and area lights",
         "",
-        f"`.venv/bin/python -m benchmarks.deferred_sky --baseline {args.baseline or repr('')} --spp {args.spp} --size {args.size}` "
+        f"`.venv/bin/python -m benchmarks.deferred_sky --baseline {args.baseline or repr('')} --spp {args.spp} --size {args.size}"
+        + (f" --rig-spp {','.join(f'{r}={n}' for r, n in args.rig_spp.items())}" if args.rig_spp else "") + "` "
         f"at `{commit}`.",
         "Error: the RMS, over the 4 x 4 pixel blocks wholly on the sphere, of each block's relative error per channel",
-        f"against the path tracer at {args.spp} spp (seed 0; 'path vs itself': seed 1). Deferred shading as the fit's",
+        "against the path tracer at `path spp` (seed 0; 'path vs itself': seed 1). Deferred shading as the fit's",
         "solve shades (2 x 2 subpixels) and as `render --renderer deferred` draws by default (8 x 8). Rigs:",
         "`configs/rigs/sky_sun.toml` (a 0.5-degree sun of 6e4 times the sky), `configs/rigs/envmap.toml` (the studio),",
         "and `area`: envmap.toml's camera under one 1 m square area light.",
