@@ -80,6 +80,13 @@ BATCH_LANES = 2_000_000
 #: random number of each hit's directions to the sun, and 4 x 4 blocks of a
 #: rough metal came out 2.5 % off the path tracer.
 BRIGHT_RATIO = 30.0
+#: The bright regions' share of an environment map's own directions (the
+#: other half of each hit's are the mixture's): a region's light falls on a
+#: smooth lobe almost exactly from a few directions, and the mixture serves
+#: sharp ones; the smooth rest of the map needs more. (Under the sky with a
+#: sun, at 128 directions per pixel, a very rough metal's 4 x 4 blocks came
+#: 1.19 % RMS off the path tracer with a half, 0.94 % with a quarter.)
+REGION_SHARE = 0.25
 #: At most this many bright regions become lights (the most powerful); the
 #: others stay in the map.
 MAX_BRIGHT_REGIONS = 4
@@ -380,15 +387,18 @@ class DeferredRenderer(ViewRenderer):
     def _quadrature_lanes(self, scene, hits, emitter, seed: int, per_hit: int, split: "_Split | None", strata: "_Strata"):
         """``(hit, wo_local, factor)`` of an area, constant or envmap light's
         ``per_hit`` fixed directions per hit: half from the mixture
-        (:func:`_mixture_sample`), half from the light's own sampling, which
-        for an environment map with bright regions (``split``) is shared
-        alike by the map's rest and each region. Each light's samples are
+        (:func:`_mixture_sample`), half from the light's own sampling, of
+        which, for an environment map with bright regions (``split``), the
+        regions share :data:`REGION_SHARE` and the map's rest has the others. Each light's samples are
         weighted by the balance heuristic against the mixture's; a pixel's
         samples of each technique, over all its subpixels' hits, are a
         stratified set (a lattice shifted at random per pixel)."""
         sources = [emitter] if split is None else [split.rest, *(r.emitter for r in split.regions)]
         n_mix = per_hit // 2
-        n_each = max(1, (per_hit - n_mix) // len(sources))
+        counts = [per_hit - n_mix]  # the light's own directions per hit, per source
+        if split is not None:
+            per_region = max(1, round(REGION_SHARE * counts[0] / len(split.regions)))
+            counts = [max(1, counts[0] - per_region * len(split.regions))] + [per_region] * len(split.regions)
         environment = emitter.is_environment()
         ctx = mi.BSDFContext()
         sampler = mi.load_dict({"type": "independent"})
@@ -397,7 +407,7 @@ class DeferredRenderer(ViewRenderer):
         choice_shift = sampler.next_1d()
 
         parts = []
-        for source, shift in zip(sources, shifts):
+        for source, shift, n_each in zip(sources, shifts, counts):
             hit, j = _lanes_per_hit(dr.width(hits), n_each)
             si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
             ds, radiance = source.sample_direction(si, strata.point(shift, hit, j, n_each), True)
@@ -415,7 +425,7 @@ class DeferredRenderer(ViewRenderer):
         sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
         ds = mi.DirectionSample3f(scene, si=seen, ref=si)
         factor = mi.Color3f(0.0)
-        for source in sources:
+        for source, n_each in zip(sources, counts):
             q = n_each * source.pdf_direction(si, ds, sees_light) + n_mix * pdf
             factor += dr.select(sees_light & (pdf > 0) & (q > 0), source.eval(seen, sees_light) / q, 0.0)
         parts.append((hit, wo, factor))
