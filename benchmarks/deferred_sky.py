@@ -127,6 +127,10 @@ def block_error(image: np.ndarray, reference: np.ndarray, coverage: np.ndarray, 
 def deferred_table(args, sources: dict[str, Path], tmp: Path) -> list[str]:
     """Per rig and material: the path tracer against itself, and each
     deferred render (per source and setting) against the path tracer."""
+    for rig in args.rigs:  # the path tracer's renders first (the long part): then the deferred ones are of the code at the end
+        for material in args.materials:
+            for seed in (0, 1):
+                reference(rig, material, args.size, args.rig_spp.get(rig, args.spp), seed)
     renders = {}
     for label, source in sources.items():
         out = tmp / _slug(label)

@@ -56,8 +56,11 @@ DEFAULT_SUBPIXELS = 2
 #: Directions per pixel for each area, constant or envmap light (half from
 #: the emitter, half from the mixture below), shared among its subpixels' hits: the
 #: subpixels resolve the box filter, and the quadrature's error depends on the
-#: directions per pixel, so more subpixels need not cost more lanes.
-DEFAULT_LIGHT_SAMPLES = 128
+#: directions per pixel, so more subpixels need not cost more lanes. (Under
+#: the sky with a sun, at 128 px, 4 x 4 blocks of polished, rough and very
+#: rough metals came 0.9 % to 1.4 % RMS off the path tracer at 128, 0.6 % to
+#: 0.7 % at 256, 0.4 % to 0.5 % at 512; benchmarks/results_deferred_sky.md.)
+DEFAULT_LIGHT_SAMPLES = 256
 #: The BSDF half of an area or environment light's directions is half from
 #: the BSDF at its values when the renderer is built and half from GGX
 #: reflections at these perceptual roughnesses, picked alike: the first
