@@ -24,7 +24,18 @@ bounced once: every pixel is the mean over its subpixels of
    by the balance heuristic (``1 / (N_e p_e + N_b p_b)``): a quadrature that
    stays unbiased for any material values, samples any roughness's lobe
    well, and uses the same directions at every solver step (common random
-   numbers).
+   numbers). Each pixel's directions of each kind are a stratified set (a
+   lattice shifted at random per pixel), not independent draws.
+   An environment map's bright regions (a sun, a strobe, a softbox:
+   texels :data:`BRIGHT_RATIO` times its median) are split off as lights of
+   their own, each with a fixed number of the light's directions, and the
+   rest of the map keeps the others. Drawn from the whole map, the number of
+   a hit's directions that found a 0.5-degree sun holding half the light was
+   random, and so was each pixel's brightness (2 % to 6 % in 4 x 4 blocks
+   against the path tracer); a region's own directions sample its disc, not
+   its centre, so a lobe narrower than the sun still sees all of it, and the
+   mixture's BSDF directions carry such a lobe where the two overlap. Their
+   mirror reflections get highlight pixels, as point lights do.
    Visibility comes from one ``ray_test`` (or ray cast, for BSDF directions)
    per sample.
 3. **Per evaluation**: the BSDF plugin's own ``eval`` (``omats2``, ``omats1``,
