@@ -517,10 +517,11 @@ def test_an_environment_maps_bright_regions_split_off_exactly(variant, tmp_path)
     {"base_color": (0.8, 0.8, 0.8), "metallic": 0.0, "roughness": 0.15},
 ], ids=["rough metal", "glossy white"])
 def test_matches_path_tracer_under_a_small_bright_sun(variant, tmp_path, values):
-    """A sky with a sun of 3,000 times its radiance (issue 20): with 128
-    directions per pixel, as the fit shades, 4 x 4 blocks within 1.5 % RMS of
-    the path tracer. When the importance-sampled map sent each hit a random
-    number of directions towards the sun, they were 2.5 % to 3.5 % off."""
+    """A sky with a sun of 3,000 times its radiance (issue 20): at the fit's
+    2 x 2 subpixels and default directions, 4 x 4 blocks within 1.5 % RMS of
+    the path tracer (measured 0.66 % and 0.48 %; the reference's own noise
+    0.58 % and 0.44 %). When the importance-sampled map sent each hit a
+    random number of directions towards the sun, they were 3.0 % and 2.7 % off."""
     from forward.deferred import DeferredRenderer
     from forward.render import View, ViewRenderer, omats2_bsdf
 
