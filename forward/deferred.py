@@ -92,7 +92,7 @@ BATCH_LANES = 2_000_000
 #: directions; the rest of the map keeps the quadrature. Under a sky with a
 #: 0.5-degree sun 6e4 times as bright, the importance-sampled map sent a
 #: random number of each hit's directions to the sun, and 4 x 4 blocks of a
-#: rough metal came out 2.5 % off the path tracer.
+#: rough metal came out about 3 % off the path tracer.
 BRIGHT_RATIO = 30.0
 #: The bright regions' share of an environment map's own directions (the
 #: other half of each hit's are the mixture's): a region's light falls on a
@@ -108,7 +108,7 @@ MAX_BRIGHT_REGIONS = 4
 #: mirror would show its edges in too many pixels to shade them all finely.
 MAX_SPOT_RADIUS = np.radians(20.0)
 #: The R2 sequence's steps (powers of the inverse plastic number): shifted by
-#: a random offset per hit, its first n points are a stratified set of n.
+#: a random offset, any run of n of its points is spread like a stratified set.
 R2_STEP = (0.7548776662466927, 0.5698402909980532)
 #: Its 1D counterpart (the inverse golden ratio).
 GOLDEN = 0.6180339887498949
@@ -403,16 +403,19 @@ class DeferredRenderer(ViewRenderer):
         ``per_hit`` fixed directions per hit: half from the mixture
         (:func:`_mixture_sample`), half from the light's own sampling, of
         which, for an environment map with bright regions (``split``), the
-        regions share :data:`REGION_SHARE` and the map's rest has the others. Each light's samples are
-        weighted by the balance heuristic against the mixture's; a pixel's
+        regions share :data:`REGION_SHARE` and the map's rest has the others.
+        Each light's samples are weighted by the balance heuristic against the mixture's; a pixel's
         samples of each technique, over all its subpixels' hits, are a
         stratified set (a lattice shifted at random per pixel)."""
-        sources = [emitter] if split is None else [split.rest, *(r.emitter for r in split.regions)]
         n_mix = per_hit // 2
-        counts = [per_hit - n_mix]  # the light's own directions per hit, per source
+        sources, counts = [emitter], [per_hit - n_mix]  # the light's own directions per hit, per source
         if split is not None:
-            per_region = max(1, round(REGION_SHARE * counts[0] / len(split.regions)))
-            counts = [max(1, counts[0] - per_region * len(split.regions))] + [per_region] * len(split.regions)
+            regions = [r.emitter for r in split.regions]
+            share = REGION_SHARE if split.rest is not None else 1.0
+            per_region = max(1, round(share * counts[0] / len(regions)))
+            sources, counts = regions, [per_region] * len(regions)
+            if split.rest is not None:
+                sources, counts = [split.rest, *sources], [max(1, per_hit - n_mix - per_region * len(regions)), *counts]
         environment = emitter.is_environment()
         ctx = mi.BSDFContext()
         sampler = mi.load_dict({"type": "independent"})
@@ -434,7 +437,8 @@ class DeferredRenderer(ViewRenderer):
         # Mixture samples: what each of the light's sources sends along them.
         hit, j = _lanes_per_hit(dr.width(hits), n_mix)
         si = dr.gather(mi.SurfaceInteraction3f, hits, hit)
-        wo, pdf = _mixture_sample(si.bsdf(), ctx, si, strata.choice(choice_shift, hit, j, n_mix), strata.point(shifts[-1], hit, j, n_mix), self.alpha_floor)
+        choice, u = strata.choice(choice_shift, hit, j, n_mix), strata.point(shifts[-1], hit, j, n_mix)
+        wo, pdf = _mixture_sample(si.bsdf(), ctx, si, choice, u, self.alpha_floor)
         seen = scene.ray_intersect(si.spawn_ray(si.to_world(wo)))
         sees_light = seen.emitter(scene) == mi.EmitterPtr(emitter)
         ds = mi.DirectionSample3f(scene, si=seen, ref=si)
@@ -787,10 +791,11 @@ class _Region:
 @dataclass(frozen=True)
 class _Split:
     """An environment map as its bright regions and the rest: ``rest`` is
-    the map with the regions' texels at zero. Mitsuba's envmap interpolates
-    its texels bilinearly, so the parts' radiances sum to the map's exactly."""
+    the map with the regions' texels at zero (None where nothing is left).
+    Mitsuba's envmap interpolates its texels bilinearly, so the parts'
+    radiances sum to the map's exactly."""
 
-    rest: mi.Emitter
+    rest: mi.Emitter | None
     regions: tuple[_Region, ...]
 
 
@@ -838,8 +843,8 @@ def _split_map(light) -> _Split | None:
         centre /= np.linalg.norm(centre)
         radius = float(np.arccos(np.clip(centre @ directions, -1.0, 1.0)).max())
         regions.append(_Region(emitter, tuple(float(c) for c in centre), radius))
-    rest = envmap(np.where(np.isin(labels, kept)[..., None], 0.0, texels))
-    return _Split(rest, tuple(regions))
+    rest = np.where(np.isin(labels, kept)[..., None], 0.0, texels)
+    return _Split(envmap(rest) if rest.any() else None, tuple(regions))
 
 
 def _is_delta(emitter: mi.Emitter) -> bool:
