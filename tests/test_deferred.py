@@ -538,10 +538,13 @@ def test_matches_path_tracer_under_a_small_bright_sun(variant, tmp_path, values)
 
 
 def test_environment_light_samples_are_deterministic(variant, tmp_path):
-    """Two renderers built alike, under a split environment map, shade alike to the bit."""
+    """Two renderers built alike, under a split environment map, shade alike
+    to the bit; the sun's mirror reflection gets highlight pixels, as a point
+    light's does."""
     from forward.deferred import DeferredRenderer
     from forward.render import View, omats2_bsdf
 
     view = View(_camera(size=16), _sky_with_sun(tmp_path / "sky.exr"))
-    images = [DeferredRenderer(_sample("sphere"), [view], omats2_bsdf(VALUES)).render()[0] for _ in range(2)]
-    np.testing.assert_array_equal(*images)
+    renderers = [DeferredRenderer(_sample("sphere"), [view], omats2_bsdf(VALUES)) for _ in range(2)]
+    np.testing.assert_array_equal(*(r.render()[0] for r in renderers))
+    assert 1 <= renderers[0].lanes[0].highlights.sum() <= 16
