@@ -89,18 +89,11 @@ BATCH_LANES = 2_000_000
 #: An environment map's texels brighter than this many times its median
 #: radiance (a sun, a strobe, a softbox) are split off as lights of their own
 #: (one per connected region), each given a fixed share of every hit's
-#: directions; the rest of the map keeps the quadrature. Under a sky with a
+#: directions (its share of the power); the rest of the map keeps the others. Under a sky with a
 #: 0.5-degree sun 6e4 times as bright, the importance-sampled map sent a
 #: random number of each hit's directions to the sun, and 4 x 4 blocks of a
 #: rough metal came out about 3 % off the path tracer.
 BRIGHT_RATIO = 30.0
-#: The bright regions' share of an environment map's own directions (the
-#: other half of each hit's are the mixture's): a region's light falls on a
-#: smooth lobe almost exactly from a few directions, and the mixture serves
-#: sharp ones; the smooth rest of the map needs more. (Under the sky with a
-#: sun, at 128 directions per pixel, a very rough metal's 4 x 4 blocks came
-#: 1.19 % RMS off the path tracer with a half, 0.94 % with a quarter.)
-REGION_SHARE = 0.25
 #: At most this many bright regions become lights (the most powerful); the
 #: others stay in the map.
 MAX_BRIGHT_REGIONS = 4
@@ -401,21 +394,20 @@ class DeferredRenderer(ViewRenderer):
     def _quadrature_lanes(self, scene, hits, emitter, seed: int, per_hit: int, split: "_Split | None", strata: "_Strata"):
         """``(hit, wo_local, factor)`` of an area, constant or envmap light's
         ``per_hit`` fixed directions per hit: half from the mixture
-        (:func:`_mixture_sample`), half from the light's own sampling, of
-        which, for an environment map with bright regions (``split``), the
-        regions share :data:`REGION_SHARE` and the map's rest has the others.
+        (:func:`_mixture_sample`), half from the light's own sampling, which
+        for an environment map with bright regions (``split``) its regions
+        and its rest share in proportion to their power.
         Each light's samples are weighted by the balance heuristic against the mixture's; a pixel's
         samples of each technique, over all its subpixels' hits, are a
         stratified set (a lattice shifted at random per pixel)."""
         n_mix = per_hit // 2
         sources, counts = [emitter], [per_hit - n_mix]  # the light's own directions per hit, per source
-        if split is not None:
-            regions = [r.emitter for r in split.regions]
-            share = REGION_SHARE if split.rest is not None else 1.0
-            per_region = max(1, round(share * counts[0] / len(regions)))
-            sources, counts = regions, [per_region] * len(regions)
+        if split is not None:  # in proportion to power, at least one each
+            own = counts[0]
+            sources = [r.emitter for r in split.regions]
+            counts = [max(1, round(own * r.share)) for r in split.regions]
             if split.rest is not None:
-                sources, counts = [split.rest, *sources], [max(1, per_hit - n_mix - per_region * len(regions)), *counts]
+                sources, counts = [split.rest, *sources], [max(1, own - sum(counts)), *counts]
         environment = emitter.is_environment()
         ctx = mi.BSDFContext()
         sampler = mi.load_dict({"type": "independent"})
@@ -781,11 +773,17 @@ class _Region:
     """A bright region of an environment map, split off as a light: an
     ``envmap`` emitter of its texels alone (zero elsewhere), the world
     direction of its centre and its angular radius (radians; for
-    :func:`_highlight_pixels`)."""
+    :func:`_highlight_pixels`), and its share of the map's power: the share
+    of the light's own directions it gets. (An equal share for each region
+    and the rest left the studio's three softboxes, three quarters of its
+    power, 2.7 % to 3.1 % RMS off the path tracer in 4 x 4 blocks at 128
+    directions per pixel; in proportion to power 1.1 % to 1.2 %, the path
+    tracer's own noise 0.9 %.)"""
 
     emitter: mi.Emitter
     centre: tuple[float, float, float]
     radius: float
+    share: float
 
 
 @dataclass(frozen=True)
@@ -826,6 +824,7 @@ def _split_map(light) -> _Split | None:
     if n == 0:
         return None
     power = ndimage.sum_labels(luminance * solid_angle, labels, index=np.arange(1, n + 1))
+    total = float((luminance * solid_angle).sum())
     kept = 1 + np.argsort(power)[::-1][:MAX_BRIGHT_REGIONS]
 
     def envmap(data: np.ndarray) -> mi.Emitter:
@@ -842,7 +841,7 @@ def _split_map(light) -> _Split | None:
         centre = directions.mean(axis=1)
         centre /= np.linalg.norm(centre)
         radius = float(np.arccos(np.clip(centre @ directions, -1.0, 1.0)).max())
-        regions.append(_Region(emitter, tuple(float(c) for c in centre), radius))
+        regions.append(_Region(emitter, tuple(float(c) for c in centre), radius, float(power[label - 1] / total)))
     rest = np.where(np.isin(labels, kept)[..., None], 0.0, texels)
     return _Split(envmap(rest) if rest.any() else None, tuple(regions))
 
