@@ -34,7 +34,7 @@ def main() -> int:
     from omats_fit.forward.deferred import DeferredRenderer
     from omats_fit.forward.render import omats2_bsdf
 
-    from omats_fit import _roundtrip as rt
+    from . import roundtrip_harness as rt
     from omats_fit.capture.capture_file import load_capture
     from omats_fit.fitting.objective import Objective, Packing, loss_of
     from omats_fit.capture.targets import photo_targets

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 _LAZY = {
+    "configure": ".common.config",
     "omats1_from_omats2": ".mat.omats1",
     "omats2_from_omats1": ".mat.omats1",
     "Diagnostic": ".common.diagnostics",
@@ -52,6 +53,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .fitting.api import Fitted, fit
     from .render.api import iter_renders, render_capture
     from .capture.capture_file import Capture, load_capture
+    from .common.config import configure
     from .mat.omats1 import omats1_from_omats2, omats2_from_omats1
     from .common.diagnostics import Diagnostic, InputError
     from .fitting.types import FitOptions, FitResult

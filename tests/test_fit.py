@@ -445,7 +445,7 @@ def test_the_written_material_renders_as_the_fit_did(tmp_path, variant):
     from omats_fit.fitting.common_fit import fit_capture
     from omats_fit.mat.writer import write_material
     from omats_fit.capture.photos import read_photo
-    from omats_fit._roundtrip import write_captures
+    from benchmarks.roundtrip_harness import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.0}
     capture = write_captures(tmp_path / "c", truth, "envmap", ("exr",), spp=64, size=48)["exr"]
@@ -476,7 +476,7 @@ def test_a_time_limit_too_short_for_the_every_pixel_check_says_what_was_checked(
     from omats_fit.fitting import common_fit as _fit
     from omats_fit.fitting.state import _Run
     from omats_fit.fitting.types import FitOptions
-    from omats_fit._roundtrip import write_captures
+    from benchmarks.roundtrip_harness import write_captures
 
     truth = {"base_color": (0.6, 0.3, 0.2), "metallic": 0.0, "roughness": 0.3}
     capture = load_capture(write_captures(tmp_path / "c", truth, "envmap", ("exr",), spp=64, size=48)["exr"])
@@ -540,6 +540,8 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     """OpenBLAS's idle threads spin after each call and took the cores from
     the Dr.Jit kernels between solver steps: every solve of a fit and of a
     conversion must run with one BLAS thread."""
+    import threading
+
     import threadpoolctl
 
     from omats_fit.fitting import phases, solve as _solve
@@ -552,7 +554,10 @@ def test_fits_and_conversions_solve_with_one_blas_thread(lacquer, monkeypatch):
     seen, real = [], _solve.solve
 
     def spying(*args, **kwargs):
-        seen.append({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
+        # Not the compile thread's warm-up solve (a linear toy, before the fit;
+        # run only where this process has not loaded the step yet).
+        if threading.current_thread().name != "omats-fit compile":
+            seen.append({i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"})
         return real(*args, **kwargs)
 
     monkeypatch.setattr(phases, "solve", spying)

@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from ..capture.targets import DEFAULT_RESOLUTION, Target, photo_targets
+from ..common.config import one_blas_thread
 from ..forward.deferred import DEFAULT_LIGHT_SAMPLES
 from ..render.renderer import make_renderer
 from ..render.scene_material import LOBES
@@ -56,7 +57,6 @@ from .phases import (
     solve_other_kind,
     starts,
 )
-from .solve import one_blas_thread
 from .state import Solution, _Log, _pixels, _Run
 from .types import FitOptions, FitResult
 
@@ -113,7 +113,8 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     chosen, ambiguous_with, notes = resolve_ambiguity(run, best, other)
     if chosen is other and not run.out_of_time():
         chosen = refine_held_kind(run, other, options.max_steps)
-    chosen, snapped = snap_metallic(run, chosen, [other] if other is not None else [], options.max_steps)
+    at_levels = [other] if other is not None else []  # solved with metallic held at 0 or 1
+    chosen, snapped = snap_metallic(run, chosen, at_levels, options.max_steps)
     # The final loss, the verdict and the report: every pixel, and under area
     # or environment lights a finer quadrature, whose own error (about 5 %
     # RMS per pixel at the solve's 128 directions) would pass for misfit.
@@ -139,10 +140,12 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, *snapped], resampled)
-    held = hold_undetermined_metallic(run, chosen, result, options.max_steps)
-    if held is not None:  # it replaces what snap_metallic said
-        chosen, note = held
-        result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, note], resampled)
+    held = hold_undetermined_metallic(run, chosen, result, at_levels, options.max_steps)
+    if held is not None:  # it replaces what snap_metallic said, if it explains the photos as well
+        at_level, note = held
+        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled)
+        if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
+            result = result_at_level
     result.renderer, result.renderer_reason = kind, why
     return result
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import threading
 
+from ..common.config import blas_libraries
 from .objective import Packing
 from .phases import plan
-from .solve import blas_libraries, warm_up
+from .solve import warm_up
 from .state import SOLVER_ATOL, SOLVER_RTOL
 from .types import FIT_NAMES, FitOptions
 

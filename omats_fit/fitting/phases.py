@@ -373,18 +373,23 @@ def finish(
     )
 
 
-def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, max_steps: int) -> tuple[Solution, str] | None:
+def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, known: Sequence[Solution],
+                               max_steps: int) -> tuple[Solution, str] | None:
     """A metallic between 0 and 1 that the photos do not fix (its
     uncertainty, model error included, beyond omats-fit's stated accuracy)
-    is no evidence of a semi-metal: the fit held at the nearer level, and
-    the note that says so; None where metallic is at a level or fixed."""
+    is no evidence of a semi-metal: the fit held at the nearer level (from
+    ``known``'s solution at that level where there is one, the other kind's),
+    and the note that says so; None where metallic is at a level or fixed.
+    The caller keeps it only where it explains the photos too."""
     m = solution.values.get("metallic", 0.0)
     status = result.verdict.get("parameters", {}).get("metallic")
     if status not in ("unconstrained", "ambiguous") or not AT_BOUND < m < 1.0 - AT_BOUND or run.out_of_time():
         return None
     level = float(round(m))
     rest = tuple(n for n in solution.free if n != "metallic")
-    held = solve_from(run, "solve (metallic held)", {**solution.values, "metallic": level}, solution.gain, rest, max_steps)
+    start = next((k for k in known if k.values.get("metallic") == level), None)
+    start = start or replace(solution, values={**solution.values, "metallic": level})
+    held = solve_from(run, "solve (metallic held)", start.values, start.gain, rest, max_steps)
     sigma = result.uncertainty.get("metallic")
     given = f" (+-{sigma:.2f})" if isinstance(sigma, float) else ""
     note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "

@@ -97,7 +97,7 @@ def fit_maps(capture, result, targets, options, map_options: MapOptions = MapOpt
     """Fit the maps of ``capture`` (a plane) from the uniform fit ``result``
     of ``targets`` (the photos at the fit's resolution); ``name`` is the
     ``.mat`` file's stem, which the maps' file names extend."""
-    from ..fitting.solve import one_blas_thread
+    from ..common.config import one_blas_thread
 
     with one_blas_thread():  # OpenBLAS's spinning threads took the cores: the oak's maps 101 s, not 11
         return _fit_maps(capture, result, targets, options, map_options, name, progress)

@@ -1,7 +1,11 @@
 """Seeded random round trips: draw a material, photograph it, fit it, score it.
 
 The proof of issue 8 and the captures of the benchmark suite (``python -m
-benchmarks``) come from here; ``tests/test_roundtrip.py`` runs a few.
+benchmarks``) come from here; ``tests/test_roundtrip.py`` runs a few. Test and
+benchmark machinery, not part of the package: it reads the rigs of
+``configs/rigs`` in the repository, and calls the package as a user would:
+its public API, but :func:`run_case`, which runs the program end to end
+(``cli.main``) and judges its report and exit code.
 
 * :func:`random_material` draws a Common material from the whole box of the
   spec (metals and dielectrics, dark to bright, roughness 0.02 to 1, with and
@@ -9,7 +13,7 @@ benchmarks``) come from here; ``tests/test_roundtrip.py`` runs a few.
   a seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
   perceptual roughness.
 * :func:`write_captures` renders that truth with the project's path tracer
-  (``omats-fit render``) at high spp into a rig (``configs/rigs/*.toml``) and
+  (:func:`omats_fit.render_capture`) at high spp into a rig (``configs/rigs/*.toml``) and
   writes the photos as linear EXR, as 8-bit sRGB PNG (highlights clipped at
   1.0), as JPEG quality 85 and as 8-bit PNG with sensor noise: one capture
   directory each.
@@ -26,17 +30,17 @@ from __future__ import annotations
 
 import colorsys
 import dataclasses
-import math
 import shutil
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from .common.color import linear_to_srgb
-from .mat.material import Material
-from .mat.writer import write_material
-from .fitting.verdict import PRECISION
+from omats_fit import Material, load_capture, render_capture, write_material
+from omats_fit.common.color import linear_to_srgb, srgb_to_linear
+from omats_fit.capture.photos import read_photo, write_image
+from omats_fit.render.scene_material import COLOR_NAMES
+from omats_fit.fitting.verdict import PRECISION
 
 #: The standard rigs (``configs/rigs``), by name.
 RIGS_DIR = Path(__file__).resolve().parent.parent / "configs" / "rigs"
@@ -164,25 +168,19 @@ def _aux_files(rig: str | Path) -> list[Path]:
 def render_truth(directory: Path, values: dict, rig: str | Path, *, spp: int = 512, size: int | None = None, seed: int = 0,
                  photo_extra: str = "", material_type: str = "common", scale: float = 1.0, renderer: str = "path") -> Path:
     """A capture directory whose EXR photos are renders of ``values``
-    (``omats-fit render`` at ``spp``, path-traced unless ``renderer`` says
-    ``deferred``). ``scale`` multiplies the photos (an exposure the capture
-    does not know, with ``exposure = "fit"``)."""
-    from .capture.photos import read_photo, write_image
-    from .cli.run import main
-
+    (:func:`omats_fit.render_capture` at ``spp``, path-traced unless
+    ``renderer`` says ``deferred``). ``scale`` multiplies the photos (an
+    exposure the capture does not know, with ``exposure = "fit"``)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "capture.toml").write_text(rig_text(rig, suffix=".exr", size=size, photo_extra=photo_extra))
     for aux in _aux_files(rig):
         shutil.copyfile(aux, directory / aux.name)
     write_truth(directory / "truth.mat", values, material_type)
-    args = ["render", str(directory / "truth.mat"), "--capture", str(directory), "--out", f"{directory}/", "--spp", str(spp), "--seed", str(seed),
-            "--renderer", renderer]
-    if main(args) != 0:
-        raise RuntimeError(f"render_truth(): omats-fit render failed for {directory}")
-    if scale != 1.0:
-        for photo in photo_files(directory):
-            write_image(photo, read_photo(photo).rgb * np.float32(scale))
+    capture = load_capture(directory, photos_must_exist=False)
+    images = render_capture(directory / "truth.mat", capture, renderer=renderer, spp=spp, seed=seed)
+    for photo, image in zip(capture.photos, images):
+        write_image(photo.file, image * np.float32(scale))
     return directory
 
 
@@ -206,8 +204,6 @@ def _write_8bit(path: Path, linear: np.ndarray, quality: int | None = None) -> N
 
 def derive_variant(exr_capture: Path, directory: Path, variant: str, *, seed: int = 0) -> Path:
     """A copy of ``exr_capture`` whose photos are ``variant`` (:data:`VARIANTS`)."""
-    from .capture.photos import read_photo
-
     if variant not in VARIANTS:
         raise ValueError(f"derive_variant(): unknown variant {variant!r}")
     exr_capture, directory = Path(exr_capture), Path(directory)
@@ -246,8 +242,6 @@ def write_captures(directory: Path, values: dict, rig: str | Path, variants=("ex
 def clipped_fraction(capture: Path) -> float:
     """The fraction of the photos' channels on the sample (non-black pixels)
     at the 8-bit clip level; 0 for float photos."""
-    from .capture.photos import read_photo
-
     n, clipped = 0, 0
     for photo in photo_files(capture):
         p = read_photo(photo, allow_black=True)
@@ -356,8 +350,6 @@ def parameter_error(truth: dict, values: dict, names=None) -> float:
 
 def srgb_values(linear: dict) -> dict:
     """Values with linear colours (the fit's working values) in .mat units."""
-    from .render.scene_material import COLOR_NAMES
-
     return {k: (tuple(float(c) for c in linear_to_srgb(np.clip(np.asarray(v, float), 0.0, 1.0))) if k in COLOR_NAMES else v)
             for k, v in linear.items()}
 
@@ -438,21 +430,17 @@ def _strict_json(text: str) -> list[str]:
 
 
 def _linear(values: dict) -> dict:
-    from .common.color import srgb_to_linear
-    from .render.scene_material import COLOR_NAMES
-
     return {k: (tuple(float(c) for c in srgb_to_linear(np.asarray(v, float))) if k in COLOR_NAMES else float(v)) for k, v in values.items()}
 
 
 def jacobian_finite(capture_dir: Path, values: dict, resolution: int) -> bool:
     """Whether the deferred renderer's image and Jacobian (every Common
     parameter in ``values``, .mat units) are finite for the capture's photos."""
-    from .forward.deferred import DeferredRenderer
-    from .forward.render import omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import omats2_bsdf
 
-    from .capture.capture_file import load_capture
-    from .fitting.types import FIT_NAMES
-    from .capture.targets import photo_targets
+    from omats_fit.fitting.types import FIT_NAMES
+    from omats_fit.capture.targets import photo_targets
 
     capture = load_capture(capture_dir)
     targets = photo_targets(capture, resolution=resolution)
@@ -470,13 +458,12 @@ def losses(capture_dir: Path, values: list[dict], resolution: int, gains=None) -
     gain (1 where not given): is the truth a better explanation of the photos
     than the fit's answer (the search missed it), or not (the photos cannot
     tell them apart)?"""
-    from .forward.deferred import DeferredRenderer
-    from .forward.render import omats2_bsdf
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import omats2_bsdf
 
-    from .capture.capture_file import load_capture
-    from .fitting.types import FIT_NAMES
-    from .fitting.objective import Objective, Packing, loss_of
-    from .capture.targets import photo_targets
+    from omats_fit.fitting.types import FIT_NAMES
+    from omats_fit.fitting.objective import Objective, Packing, loss_of
+    from omats_fit.capture.targets import photo_targets
 
     capture = load_capture(capture_dir)
     targets = photo_targets(capture, resolution=resolution)
@@ -551,16 +538,16 @@ LUMINANCE_RTOL = 0.01
 
 def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, resolution: int | None = None) -> CaseResult:
     """Photograph ``case.truth`` in its rig, fit it with the command line
-    (``omats-fit DIR --report``), and judge the report: no NaN or Inf in it
+    (``omats-fit DIR --report``: the program end to end), and judge the report: no NaN or Inf in it
     or in the Jacobian at the fitted values and at the truth, and either within
     tolerance or explicit about the miss."""
     import contextlib
     import io
     import json
 
-    from .forward.deferred import DEFAULT_SUBPIXELS
+    from omats_fit.forward.deferred import DEFAULT_SUBPIXELS
 
-    from .cli.run import main
+    from omats_fit.cli import main
 
     directory = Path(directory)
     with contextlib.redirect_stderr(io.StringIO()):
@@ -580,7 +567,7 @@ def run_case(case: Case, directory: Path, *, size: int = 64, spp: int = 512, res
     stderr = io.StringIO()
     try:
         with contextlib.redirect_stderr(stderr):
-            code = main(args)
+            code = main(args)  # the command line itself: its report file and exit code are what is judged
     except BaseException as exc:  # noqa: BLE001 - a crash is a finding
         return CaseResult(case, None, {}, [], [], False, "crash", f"{type(exc).__name__}: {exc}")
     if not report_path.is_file():
