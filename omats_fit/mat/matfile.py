@@ -1,4 +1,4 @@
-"""Reading and writing OFML material definitions (spec section 4).
+"""Reading OFML material definitions (spec section 4); :mod:`.writer` writes them.
 
 Two forms carry the same parameters: a material definition file (``.mat``, one
 parameter per line) and an inline declaration (parameters separated by ``;``),
