@@ -532,7 +532,8 @@ def finish(
     material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
     notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
-    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined)
+    result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined,
+                             left_out)
     return FitResult(
         material=material,
         fitted=free,

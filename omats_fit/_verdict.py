@@ -238,13 +238,20 @@ def parameter_status(name: str, value, sigma, ambiguous: set[str]) -> str:
     return "constrained"
 
 
+#: Where a coat left out would have shown: in highlights the photos clip.
+CLIPPED_COAT = ("the photos' highlights, where a coat shows, are clipped, and a render without a coat reaches the "
+                "clip as well: add a photo with less exposure, or linear (EXR) photos")
+
+
 def verdict(
     terms, images, values: dict, uncertainty: dict, fitted: list[str], ambiguous_with: list[dict], notes: list[str],
-    traded: list[tuple[str, str, float]] = (), unrefined: bool = False,
+    traded: list[tuple[str, str, float]] = (), unrefined: bool = False, left_out: dict | None = None,
 ) -> dict:
     """The report's ``verdict`` (see the module docstring). ``unrefined``: no
     local solve ran (the time limit), so nothing says the values are the best
-    the photos allow: a ``poor_fit`` whatever the residual."""
+    the photos allow: a ``poor_fit`` whatever the residual. ``left_out``: the
+    lobes the fit left out (a coat left out of photos whose highlights clip
+    is not shown absent: the clipped pixels cannot tell)."""
     summary = residual_summary(terms, images)
     floor = noise_floor(terms)
     notes = list(notes)
@@ -260,6 +267,8 @@ def verdict(
     for name in AT_LIMIT:
         if parameters.get(name) == "at_bound" and np.max(values[name]) > 1.0 - AT_BOUND:
             undetermined[name] = AT_LIMIT[name]
+    if "clearcoat" in (left_out or {}) and summary["clipped_pixels"] >= CLIP_MISS_MIN:
+        undetermined["clearcoat"] = CLIPPED_COAT
     if summary["informative"] < MIN_INFORMATIVE:
         notes.append(
             f"only {summary['informative']:.0%} of the pixels are neither clipped nor black: "

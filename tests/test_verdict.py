@@ -159,3 +159,20 @@ def test_a_base_colour_at_its_upper_bound_is_not_a_measurement():
     assert v["status"] == "underdetermined" and v["undetermined"] == {"base_color": AT_LIMIT["base_color"]}
     values["base_color"] = [0.95, 0.9, 0.8]  # below the bound: a measurement
     assert verdict([_terms(photo)], [photo * 1.002], values, uncertainty, ["base_color", "roughness"], [], [])["status"] == "ok"
+
+
+def test_a_coat_left_out_of_photos_with_clipped_highlights_is_not_shown_absent():
+    """Issue 20: a coat on a bright metal adds a few percent to highlights an
+    8-bit photo clips; the fit leaves it out and reached every clipped pixel
+    without it, so the photos do not say there is no coat."""
+    from omats_fit._verdict import CLIPPED_COAT
+
+    photo = np.minimum(_photo(), 1.0)
+    render = photo.copy()
+    render[:4, :4] = 2.0  # reaches the clip
+    left_out = {"clearcoat": "no improvement worth its parameters", "clearcoat_roughness": "..."}
+    v = verdict([_terms(photo, clip=1.0)], [render], {"roughness": 0.4, "metallic": 0.0}, CONSTRAINED,
+                ["roughness", "metallic"], [], [], left_out=left_out)
+    assert v["status"] == "underdetermined" and v["undetermined"] == {"clearcoat": CLIPPED_COAT}
+    unclipped = _verdict(_terms(_photo()), _photo() * 1.002)  # linear photos: a coat left out is absent
+    assert unclipped["status"] == "ok"
