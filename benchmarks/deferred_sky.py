@@ -115,14 +115,15 @@ def emit_deferred(out: Path, rigs, materials, size: int) -> None:
 
 def block_error(image: np.ndarray, reference: np.ndarray, coverage: np.ndarray, n: int = 4) -> float:
     """RMS over the n x n blocks wholly on the sample, and lit (above 1 % of
-    the brightest block), of their relative error (every channel)."""
+    the median block: an area light leaves some black), of their relative
+    error (every channel)."""
     def blocks(a):
         h, w = a.shape[:2]
         return a[: h // n * n, : w // n * n].reshape(h // n, n, w // n, n, -1).mean(axis=(1, 3))
 
     inside = blocks(coverage[..., None] > 0.999)[..., 0] > 0.999
     a, b = blocks(image)[inside], blocks(reference)[inside]
-    lit = b > 0.01 * b.max(axis=0)
+    lit = b > 0.01 * np.median(b, axis=0)
     return float(np.sqrt(np.mean(((a[lit] - b[lit]) / b[lit]) ** 2)))
 
 
@@ -239,7 +240,7 @@ def main(argv=None) -> int:
         f"`.venv/bin/python -m benchmarks.deferred_sky --baseline {args.baseline or repr('')} --spp {args.spp} --size {args.size}"
         + (f" --rig-spp {','.join(f'{r}={n}' for r, n in args.rig_spp.items())}" if args.rig_spp else "") + "` "
         f"at `{commit}`.",
-        "Error: the RMS, over the 4 x 4 pixel blocks wholly on the sphere and lit (above 1 % of the brightest), of each block's relative error per channel",
+        "Error: the RMS, over the 4 x 4 pixel blocks wholly on the sphere and lit (above 1 % of the median), of each block's relative error per channel",
         "against the path tracer at `path spp` (seed 0; 'path vs itself': seed 1). Deferred shading as the fit's",
         "solve shades (2 x 2 subpixels) and as `render --renderer deferred` draws by default (8 x 8). Rigs:",
         "`configs/rigs/sky_sun.toml` (a 0.5-degree sun of 6e4 times the sky), `configs/rigs/envmap.toml` (the studio),",
