@@ -127,7 +127,7 @@ def test_photos_of_one_name_in_two_folders_get_two_comparisons(tmp_path, no_fit)
     from omats_fit.cli.inputs import _capture_file
 
     capture = make_capture(tmp_path, "a/front.exr", "b/front.exr")
-    args = SimpleNamespace(out=str(tmp_path / "o.mat"), report=str(tmp_path / "r.json"))
+    args = SimpleNamespace(out=str(tmp_path / "o.mat"), report=str(tmp_path / "r.json"), gltf=None, maps=None)
     _fit_outputs(args, load_capture(capture), _capture_file(str(capture)))  # no collision
     from omats_fit.report.report import report_paths
 
@@ -290,15 +290,12 @@ def test_render_refuses_a_huge_image_before_rendering(tmp_path, capsys, variant)
 def test_an_interrupted_render_writes_nothing(tmp_path, capsys, monkeypatch, variant, error):
     capture = make_capture(tmp_path, "a.exr", "b.exr")
     (tmp_path / "truth.mat").write_text(TRUTH)
-    calls = []
 
-    def render(*args):
-        calls.append(1)
-        if len(calls) == 2:
-            raise error
-        return np.full((32, 32, 3), 0.5, np.float32)
+    def renders(*args, **kwargs):  # the first photo's render, then the interrupt
+        yield np.full((32, 32, 3), 0.5, np.float32)
+        raise error
 
-    monkeypatch.setattr("omats_fit.cli.render._render_shot", render)
+    monkeypatch.setattr("omats_fit.render.api.iter_renders", renders)
     out = tmp_path / "renders"
     assert main(["render", str(tmp_path / "truth.mat"), "--capture", str(capture), "--out", f"{out}/"]) == 130
     assert capsys.readouterr().err.strip() == "omats-fit: interrupted"
