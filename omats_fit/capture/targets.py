@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..common.constants import DEFAULT_RESOLUTION  # the longest image side the fit renders at, by default
 from ..common.diagnostics import Diagnostic, InputError
 from ..forward.render import View
 from ..forward.rig import Camera, Sample
@@ -16,8 +17,6 @@ from ..forward.scene import coverage
 from .capture_file import Capture, Photo
 from .photos import check_aspect, noise_sd, read_photo, resample
 
-#: Longest image side the fit renders at, by default.
-DEFAULT_RESOLUTION = 128
 #: The shortest image side the fit accepts: the silhouette is eroded by a
 #: pixel and cropped with a margin of one, so a smaller image leaves the sample
 #: a handful of pixels at best, too few to tell shading from highlight.
