@@ -18,21 +18,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from make_envmap import world_directions  # the same map layout as the studio's (run from this folder)
 
 WIDTH, HEIGHT = 2048, 1024
 #: World direction towards the sun (z up; the camera looks along +y).
 SUN_DIRECTION = (0.45, -0.62, 0.64)
 SUN_DIAMETER_DEG = 0.5
 SUN_RADIANCE = (5.2e4, 5.0e4, 4.6e4)
-
-
-def world_directions(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
-    """Per texel centre, the world direction it shows (see make_envmap.py)."""
-    u = (np.arange(width) + 0.5) / width
-    v = (np.arange(height) + 0.5) / height
-    phi, theta = np.meshgrid(2 * np.pi * u, np.pi * v)
-    local = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], axis=-1)
-    return np.stack([local[..., 2], local[..., 0], local[..., 1]], axis=-1)
 
 
 def sky_with_sun(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:

@@ -37,7 +37,7 @@ def report_paths(report: Path, photo_names: list[str]) -> tuple[Path, list[Path]
     return report.with_name(f"{report.stem}_loss.png"), [report.with_name(f"{report.stem}_{n}.png") for n in names]
 
 
-def linear_values(values: dict) -> dict:
+def linear_report_values(values: dict) -> dict:
     """The material with linear colours and the GGX alphas, for renderers that
     take those (Mitsuba's plugins, glTF's linear colour factors)."""
     from ..render.scene_material import COLOR_NAMES
@@ -80,7 +80,7 @@ def report_dict(result: FitResult, **extra) -> dict:
         "material": result.values,
         "color_encoding": COLOR_ENCODING,
         "roughness_encoding": ROUGHNESS_ENCODING,
-        "linear": linear_values(result.values),
+        "linear": linear_report_values(result.values),
         "fitted": result.fitted,
         "left_out": result.left_out,
         "uncertainty": result.uncertainty,
