@@ -226,5 +226,8 @@ def test_ctrl_c_during_a_batch_with_two_workers_ends_promptly_keeping_what_is_do
     err = process.communicate(timeout=60)[1]
     assert process.returncode == 130, err
     assert time.monotonic() - sent < 5, "took more than a few seconds"  # 13 s before (waited for the workers)
-    assert err.strip().splitlines()[-1] == "omats-fit: interrupted" and "Traceback" not in err
+    # multiprocessing's resource tracker (a process of its own, interrupted too) may warn of the killed
+    # workers' semaphores after the program's last line: a known wart, not the program's message.
+    ours = [line for line in err.strip().splitlines() if "resource_tracker" not in line and "warnings.warn(" not in line]
+    assert ours[-1] == "omats-fit: interrupted" and "Traceback" not in err
     assert complete_output(out / "m0.mat")
