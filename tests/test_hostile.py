@@ -195,24 +195,9 @@ from PIL import Image  # noqa: E402
 from omats_fit import InputError  # noqa: E402
 from omats_fit.capture.capture_file import load_capture  # noqa: E402
 from omats_fit.capture.photos import alpha_note, read_photo  # noqa: E402
+from test_inputs import RIG  # noqa: E402
 
-SPHERE_RIG = """
-[sample]
-shape = "sphere"
-radius = 1.0
-
-[camera]
-position = [0.0, -4.0, 0.0]
-fov = 30.0
-
-[[light]]
-type = "point"
-position = [3.0, -3.0, 3.0]
-intensity = [20.0, 20.0, 20.0]
-
-[[photo]]
-file = "front.png"
-"""
+SPHERE_RIG = RIG + '\n[[photo]]\nfile = "front.png"\n'  # test_inputs' rig, one photo
 
 
 def _rgba_capture(tmp_path: Path, size: int = 32) -> Path:
