@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 import numpy as np
 from PIL import Image
@@ -42,16 +43,45 @@ def _laminate(n):
     return np.clip(0.55 + 0.25 * np.sin(2 * np.pi * (2 * u + 0.2 * np.sin(2 * np.pi * 3 * v)))[..., None] * [1, 0.9, 0.8], 0, 1)
 
 
-#: name, texture, photo px, map px, photo type, truth keys, maps fitted
+#: Mirror points on the swatch: a 3 x 3 grid of lights 0.3 m up (the four of
+#: LIGHTS put theirs 0.175 m from the centre, off the 0.2 m swatch).
+GRID_LIGHTS = [(x, y, 0.3) for x in (-0.14, 0.0, 0.14) for y in (-0.14, 0.0, 0.14)]
+RIGS = HERE.parent / "configs" / "rigs"
+#: Mitsuba's y-up environment map turned z-up, as configs/rigs/envmap.toml does.
+ENV_TO_WORLD = [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+class Case(NamedTuple):
+    """A benchmark case: its truth (texture, uniform keys), photos and what is fitted."""
+
+    name: str
+    make: Callable[[int], np.ndarray]  # the base colour map (sRGB, 0-1) at a side
+    photo_px: int
+    map_px: int
+    suffix: str  # exr | png
+    keys: dict  # the truth's uniform values; roughness_map: the laminate's stripes
+    maps: str
+    lights: tuple = tuple(LIGHTS)  # one photo per point light...
+    intensity: float = 0.4
+    environment: str | None = None  # ... or one photo under this map of configs/rigs/
+
+
 CASES = [
-    ("wood, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color"),
-    ("wood, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color"),
-    ("woven fabric with sheen, EXR", _fabric, 192, 128, "exr", {"roughness": 0.8, "sheen": 0.6, "sheen_roughness": 0.5}, "base_color"),
-    ("laminate with a roughness pattern, PNG", _laminate, 192, 128, "png", {"roughness": 0.3, "roughness_map": True},
-     "base_color,roughness"),
-    ("laminate with a roughness pattern, EXR", _laminate, 192, 128, "exr", {"roughness": 0.3, "roughness_map": True},
-     "base_color,roughness"),
-    ("wood, 512 px photos, EXR (speed)", lambda n: oak(n), 512, 512, "exr", {"roughness": 0.45}, "base_color"),
+    Case("wood, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color"),
+    Case("wood, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color"),
+    Case("woven fabric with sheen, EXR", _fabric, 192, 128, "exr", {"roughness": 0.8, "sheen": 0.6, "sheen_roughness": 0.5},
+         "base_color"),
+    Case("laminate with a roughness pattern, PNG", _laminate, 192, 128, "png", {"roughness": 0.3, "roughness_map": True},
+         "base_color,roughness"),
+    Case("laminate with a roughness pattern, EXR", _laminate, 192, 128, "exr", {"roughness": 0.3, "roughness_map": True},
+         "base_color,roughness"),
+    Case("wood, 512 px photos, EXR (speed)", lambda n: oak(n), 512, 512, "exr", {"roughness": 0.45}, "base_color"),
+    Case("laminate, 9 lights with mirror points on it, EXR", _laminate, 192, 128, "exr",
+         {"roughness": 0.3, "roughness_map": True}, "base_color,roughness", tuple(GRID_LIGHTS), 0.2),
+    Case("wood, studio environment, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color",
+         environment="studio.exr"),
+    Case("wood, studio environment, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color",
+         environment="studio.exr"),
 ]
 SPEED_CASE = CASES[5]
 
@@ -82,14 +112,22 @@ def _laminate_roughness(n: int) -> np.ndarray:
     return 0.25 + 0.3 * (np.sin(2 * np.pi * 4 * u) > 0)
 
 
-def make_photos(case, folder: Path) -> None:
+def _photos_toml(case: Case, folder: Path) -> str:
+    """The ``[[photo]]`` tables: one per point light, or one under the environment (copied beside the photos)."""
+    if case.environment:
+        (folder / case.environment).write_bytes((RIGS / case.environment).read_bytes())
+        return (f'\n[[photo]]\nfile = "light_0.{case.suffix}"\n[[photo.light]]\ntype = "envmap"\nfile = "{case.environment}"\n'
+                f"scale = 1.0\nto_world = {ENV_TO_WORLD}\n")
+    return "".join(f'\n[[photo]]\nfile = "light_{i}.{case.suffix}"\n[[photo.light]]\ntype = "point"\nposition = {list(p)}\n'
+                   f"intensity = [{case.intensity}, {case.intensity}, {case.intensity}]\n" for i, p in enumerate(case.lights))
+
+
+def make_photos(case: Case, folder: Path) -> None:
     """The case's capture.toml, truth.mat and path-traced photos in ``folder``."""
-    name, make, photo_px, map_px, suffix, keys, _ = case
     folder.mkdir(parents=True)
-    photos = "".join(f'\n[[photo]]\nfile = "light_{i}.{suffix}"\n[[photo.light]]\ntype = "point"\nposition = {list(p)}\n'
-                     "intensity = [0.4, 0.4, 0.4]\n" for i, p in enumerate(LIGHTS))
-    (folder / "capture.toml").write_text(CAPTURE.format(photo=photo_px, photos=photos).replace("[0.0, -0.06, 0.34]", "[0.0, -0.02, 0.3]"))
-    _truth(folder, make(map_px), keys)
+    capture = CAPTURE.format(photo=case.photo_px, photos=_photos_toml(case, folder))
+    (folder / "capture.toml").write_text(capture.replace("[0.0, -0.06, 0.34]", "[0.0, -0.02, 0.3]"))
+    _truth(folder, case.make(case.map_px), case.keys)
     subprocess.run([*CLI, "render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--spp", "64"],
                    check=True, capture_output=True)
 
@@ -122,7 +160,7 @@ def _psnr(error: np.ndarray) -> float:
 def run_case(case, work: Path) -> dict:
     from omats_fit.common.color import srgb_to_linear
 
-    name, make, photo_px, map_px, suffix, keys, maps = case
+    name, make, map_px, keys, maps = case.name, case.make, case.map_px, case.keys, case.maps
     folder, out = work / "photos", work / "fit"
     make_photos(case, folder)
     report, wall, cpu, status = fit(folder, out, maps, map_px)
@@ -193,7 +231,7 @@ def speed(against: str, repeats: int) -> list[str]:
     the same photos: markdown lines."""
     from omats_fit.common.color import srgb_to_linear
 
-    name, make, photo_px, map_px, suffix, keys, maps = SPEED_CASE
+    name, make, map_px, maps = SPEED_CASE.name, SPEED_CASE.make, SPEED_CASE.map_px, SPEED_CASE.maps
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

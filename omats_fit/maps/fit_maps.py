@@ -131,11 +131,11 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
     result = fit_rows.with_map(result, targets, solution.colour)
     rough = None
     if "roughness" in map_options.maps:
-        solution, photos, rough = _fit_roughness(full_rows, result, solution, photos)
+        solution, photos, rough, ambiguous = _fit_roughness(full_rows, result, solution, photos)
     maps = _finish(result, solution, photos, mapping, n, dataclasses.replace(map_options, alternations=rounds), name,
                    time.perf_counter() - started)
     if rough is not None:
-        _add_roughness(maps, rough, mapping, n, map_options, name)
+        _add_roughness(maps, rough, ambiguous.reshape(n, n), mapping, n, map_options, name)
     maps.result = dataclasses.replace(maps.result, verdict=with_map_verdicts(maps.result.verdict, maps.report))
     maps.report["cpu_s"] = time.process_time() - started_cpu  # core-seconds: on a shared machine, time_s counts waits
     return maps
@@ -144,33 +144,38 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
 def _fit_roughness(rows: "_Rows", result, solution, photos):
     """The roughness map with the base colour map held, then the base colour
     map at each pixel's roughness, :data:`ROUGHNESS_ROUNDS` times:
-    ``(TexelSolution, PhotoRows, RoughnessSolution)``."""
+    ``(TexelSolution, PhotoRows, RoughnessSolution, ambiguous)``, ``ambiguous``
+    the texels whose roughness branch the photos leave open (held at the
+    uniform value, the prior's)."""
     from .texels import search_roughness, solve_roughness, solve_texels
 
     table = rows.roughness_rows(result, photos)
     uniform = float(_linear(result.material)["roughness"])
     prior = np.asarray(_linear(result.material)["base_color"])
-    start = search_roughness(table, uniform)
+    roughness = np.full(table[0].W.shape[1], uniform)
     for _ in range(ROUGHNESS_ROUNDS):
-        for t, p in zip(table, photos):
-            t.weight = p.weight
-        rough = solve_roughness(table, solution.colour, uniform, start)
-        start = rough.roughness
+        rows._weigh_robustly(table, roughness, solution.colour)
+        start = search_roughness(table, uniform)
+        rough = solve_roughness(table, solution.colour, uniform, start.roughness, held=start.ambiguous)
+        roughness = rough.roughness
         photos = [dataclasses.replace(p, A=A.astype(np.float64), B=B.astype(np.float64))
-                  for p, t in zip(photos, table) for A, B, _, _ in [t.at(t.W @ rough.roughness)]]
+                  for p, t in zip(photos, table) for A, B, _, _ in [t.at(t.W @ roughness)]]
         rows._weigh_by_residual(photos, solution.colour)
         solution = solve_texels(photos, rows.n, prior, solution.colour)
-    return solution, photos, rough
+    return solution, photos, rough, start.ambiguous
 
 
-def _add_roughness(maps: MapResult, rough, mapping, n: int, map_options: MapOptions, name: str) -> None:
-    """The roughness map's image, sigma picture, report entry and key."""
+def _add_roughness(maps: MapResult, rough, ambiguous: np.ndarray, mapping, n: int, map_options: MapOptions, name: str) -> None:
+    """The roughness map's image, sigma picture, report entry and key;
+    ``ambiguous`` (n, n), the texels held at the prior's value."""
     from .texels import ROUGHNESS_PRIOR_SD, fill_unseen, make_tileable
 
     seen = maps.seen
     values = rough.roughness.reshape(n, n)
-    # The posterior's standard deviation: the prior's where no highlight shows a texel.
+    # The posterior's standard deviation: the prior's where no highlight shows a texel, or where the photos
+    # fit a smoother and a rougher value alike.
     sigma = np.sqrt(1.0 / (rough.information + 1.0 / ROUGHNESS_PRIOR_SD**2)).reshape(n, n)
+    sigma[ambiguous] = ROUGHNESS_PRIOR_SD
     uniform = float(maps.result.values.get("roughness", np.mean(values)))
     variation = _variation_in_sigmas(values[..., None], sigma[..., None], seen, uniform)
     written = bool(seen.any()) and variation > NOISE_SIGMAS
@@ -199,6 +204,7 @@ def _add_roughness(maps: MapResult, rough, mapping, n: int, map_options: MapOpti
                   "units": "perceptual roughness; the prior's where no highlight shows a texel",
                   "prior": ROUGHNESS_PRIOR_SD, "picture_full_scale": SIGMA_FULL_SCALE["roughness"]},
         "fixed": float(fixed.sum() / max(seen.sum(), 1)),
+        "prior_filled": float((seen & ambiguous).sum() / max(seen.sum(), 1)),
         "variation_sigmas": variation,
         "coverage": maps.report["base_color"]["coverage"],
         "cg_iterations": rough.iterations,
@@ -354,6 +360,20 @@ class _Rows:
             start = previous[0].colour
         self._weigh_by_residual(photos, start)
         return solve_texels(photos, self.n, prior, start), photos
+
+    def _weigh_robustly(self, table, roughness: np.ndarray, colour: np.ndarray) -> None:
+        """Each photo's roughness rows weigh ``1 / s^2``, ``s`` the larger of
+        its noise and the robust spread (1.4826 MAD) of what the maps at
+        ``roughness`` leave of it: an RMS would count the texels the map has
+        wrong (the very pattern it is being fitted to explain: the uniform
+        roughness left 0.09 RMS of the 9-light laminate, its truth 0.004,
+        the MAD 0.0005), weighing the photos 50x down, so that the prior, not
+        the photos, chose between a texel's smoother and rougher branches."""
+        for t, target in zip(table, self.targets):
+            A, B, _, _ = t.at(t.W @ roughness)
+            residual = (t.I - B - A * (t.W @ colour))[t.usable]
+            spread = 1.4826 * float(np.median(np.abs(residual))) if residual.size else 0.0
+            t.weight = 1.0 / max(target.noise, spread, 1e-12) ** 2
 
     def _weigh_by_residual(self, photos, colour: np.ndarray) -> None:
         from .texels import residual_sd

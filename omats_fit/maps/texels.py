@@ -408,15 +408,20 @@ class RoughnessSolution:
     iterations: int
 
 
-def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: float, start: np.ndarray | None = None) -> RoughnessSolution:
+def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: float, start: np.ndarray | None = None,
+                    held: np.ndarray | None = None) -> RoughnessSolution:
     """Every texel's perceptual roughness, the base colour map ``colour``
     (texels, 3) held: Gauss-Newton on the pixels' residuals, a pixel seeing
     its footprint's roughness ``W r`` (the texels' bilinear mix), the render's
     slope from its values at :data:`ROUGHNESS_GRID`; regularised toward
-    ``uniform`` by :data:`ROUGHNESS_PRIOR_SD`."""
+    ``uniform`` by :data:`ROUGHNESS_PRIOR_SD`. ``held`` (texels,): texels kept
+    at ``uniform`` (those whose branch the photos leave open)."""
     texels = photos[0].W.shape[1]
     r = np.full(texels, float(uniform)) if start is None else start.copy()
-    prior = 1.0 / ROUGHNESS_PRIOR_SD**2
+    prior = np.full(texels, 1.0 / ROUGHNESS_PRIOR_SD**2)
+    if held is not None:
+        r[held] = uniform
+        prior[held] = 1e12  # far above any texel's information: the step leaves it where it is
     colour_at = {id(p.W): p.W @ colour for p in photos}
     iterations, information = 0, np.zeros(texels)
     for _ in range(ROUGHNESS_STEPS):
@@ -435,7 +440,7 @@ def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: fl
             rhs = rhs + W.T @ moment
         normal = normal.tocsr()
         information = normal.diagonal()
-        system = (normal + sparse.identity(texels, format="csr") * prior).tocsr()
+        system = (normal + sparse.diags(prior)).tocsr()
         b = rhs + prior * (uniform - r)
         inverse = 1.0 / (information + prior)
         count = [0]
@@ -448,14 +453,35 @@ def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: fl
     return RoughnessSolution(r, information, iterations)
 
 
-def search_roughness(photos: list[RoughnessRows], uniform: float) -> np.ndarray:
+#: A texel's roughness is ambiguous when a grid value this many steps or more
+#: from its best one (another branch: a highlight's tail is dim both for a much
+#: smoother and a much rougher texel) fits within :data:`AMBIGUOUS_COST` of it.
+BRANCH_STEPS = 3
+#: ... within this much of the cost (a chi-square: the photos' weights are
+#: their noise's): 4, a 2-sigma difference.
+AMBIGUOUS_COST = 4.0
+
+
+@dataclass
+class RoughnessStart:
+    """:func:`search_roughness`'s answer: per texel the start (texels,) and
+    whether the photos leave its branch open (``ambiguous``)."""
+
+    roughness: np.ndarray
+    ambiguous: np.ndarray
+
+
+def search_roughness(photos: list[RoughnessRows], uniform: float) -> RoughnessStart:
     """A start for :func:`solve_roughness`: per texel the roughness of
     :data:`ROUGHNESS_GRID` whose render, with the texel's base colour solved
     in closed form at it (every pixel that touches the texel taken to see
     it alone), fits best, the prior's term added; refined by a parabola
     through its neighbours (in log roughness). A highlight's tail is dim
     both for a much smoother and a much rougher texel: Gauss-Newton from
-    the uniform value would take the branch nearer to it."""
+    the uniform value would take the branch nearer to it. A texel whose best
+    value on another branch (:data:`BRANCH_STEPS` away) fits within
+    :data:`AMBIGUOUS_COST` of its best, the photos alone (no prior), is
+    ``ambiguous``: the prior, not the photos, would choose."""
     texels = photos[0].W.shape[1]
     grid = np.asarray(ROUGHNESS_GRID)
     cost = np.zeros((grid.size, texels))
@@ -469,7 +495,8 @@ def search_roughness(photos: list[RoughnessRows], uniform: float) -> np.ndarray:
         for p in photos:
             residual = np.where(p.usable, p.I - p.B[k] - p.A[k] * (p.W @ colour), 0.0)
             cost[k] += p.W.T @ (p.weight * np.sum(residual**2, axis=1))
-        cost[k] += (grid[k] - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2
+    ambiguous = _other_branch_fits(cost)
+    cost += ((grid - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2)[:, None]
     best = np.argmin(cost, axis=0)
     inner = np.clip(best, 1, grid.size - 2)
     t = np.log(grid)
@@ -478,4 +505,13 @@ def search_roughness(photos: list[RoughnessRows], uniform: float) -> np.ndarray:
     shift = np.where(curvature > 0, 0.5 * (c0 - c2) / np.where(curvature > 0, curvature, 1.0), 0.0)
     shift = np.where(best == inner, np.clip(shift, -1.0, 1.0), 0.0)
     step = t[inner + 1] - t[inner]
-    return np.exp(t[best] + shift * step)
+    return RoughnessStart(np.exp(t[best] + shift * step), ambiguous)
+
+
+def _other_branch_fits(cost: np.ndarray) -> np.ndarray:
+    """Per texel (columns of ``cost``, grid x texels), whether a grid value
+    :data:`BRANCH_STEPS` or more from the best fits within :data:`AMBIGUOUS_COST`."""
+    best = np.argmin(cost, axis=0)
+    steps = np.abs(np.arange(cost.shape[0])[:, None] - best[None, :])
+    other = np.where(steps >= BRANCH_STEPS, cost, np.inf).min(axis=0)
+    return other - cost.min(axis=0) < AMBIGUOUS_COST
