@@ -269,7 +269,10 @@ def test_a_roughness_map_from_one_light_is_underdetermined(tmp_path):
     verdict = report["verdict"]
     assert verdict["status"] == "underdetermined"
     assert verdict["maps"]["roughness"]["status"] == "underdetermined" and "roughness_map" in verdict["undetermined"]
-    assert report["maps"]["roughness"]["fixed"] < 0.5
+    # (report["maps"]["roughness"]["fixed"], the per-texel information, is high in these noise-free deferred
+    # renders: the colour channels' split tells a texel's diffuse from its highlight's tail; the map's verdict
+    # does not count on it, MIN_ROUGHNESS_PHOTOS.)
+    assert report["maps"]["roughness"]["photos"] == 1
     assert (out / "s_roughness_sigma.png").exists()
 
 
@@ -277,3 +280,59 @@ def test_a_roughness_map_needs_the_base_colour_map(capsys):
     with pytest.raises(SystemExit) as exit_:
         main(["photos", "--out", "x.mat", "--maps", "roughness"])
     assert exit_.value.code == 2 and "--maps base_color,roughness" in capsys.readouterr().err
+
+
+def _laminate_swatch(folder: Path) -> Path:
+    """A laminate whose roughness alternates in stripes (0.25 / 0.55, 8 texels
+    wide) under nine point lights whose mirror points fall on the swatch."""
+    from omats_fit import forward
+
+    forward.use_variant()
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.maps.texels import plane_mapping
+
+    folder.mkdir()
+    lights = [(x, y) for x in (-0.14, 0.0, 0.14) for y in (-0.14, 0.0, 0.14)]
+    photos = "".join(f'\n[[photo]]\nfile = "light_{i}.exr"\n[[photo.light]]\ntype = "point"\nposition = [{x}, {y}, 0.3]\n'
+                     "intensity = [0.2, 0.2, 0.2]\n" for i, (x, y) in enumerate(lights))
+    (folder / "capture.toml").write_text(CAPTURE + photos)
+    t = plane_mapping(load_capture(folder, photos_must_exist=False).sample)
+    u = np.arange(MAP) / MAP
+    stripes = np.tile(0.25 + 0.3 * (np.sin(2 * np.pi * 2 * u + 0.1) > 0), (MAP, 1))
+    Image.fromarray(np.round(255 * stripes).astype(np.uint8), "L").save(folder / "truth_rough.png")
+    colour = np.tile((0.5 + 0.1 * np.sin(2 * np.pi * 3 * u))[None, :, None] * [1.0, 0.9, 0.8], (MAP, 1, 1))
+    Image.fromarray(np.round(colour * 255).astype(np.uint8), "RGB").save(folder / "truth_color.png")
+    (folder / "truth.mat").write_text(
+        f"type common\ndif 0.6 0.5 0.4\nmetallic 0\nroughness 0.4\ntex image png truth_color\nroughness image png truth_rough\n"
+        f"{t.method}\noffset {t.transform.offset[0]} {t.transform.offset[1]} 0\nscale {t.transform.scale[0]} {t.transform.scale[1]} 0\n")
+    assert main(["render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--renderer", "deferred", "--spp", "4"]) == 0
+    return folder
+
+
+@pytest.mark.slow
+def test_a_roughness_map_that_explains_the_highlights_is_not_a_poor_fit(tmp_path, monkeypatch):
+    """The verdict is of the material with every map: a laminate's stripes of
+    roughness, fitted with a roughness map under lights that cover it, are
+    explained; judged with the uniform roughness (the verdict of the fit the
+    maps were taken out of) the same fit is poor."""
+    from omats_fit.maps import fit_maps as _fit_maps
+
+    folder = _laminate_swatch(tmp_path / "photos")
+    reports = {}
+    for label in ("maps", "uniform"):
+        if label == "uniform":  # the verdict of the uniform render, as before the fix
+            monkeypatch.setattr(_fit_maps, "verdict_with_maps", lambda result, targets, renders: result.verdict)
+        out = tmp_path / label
+        out.mkdir()
+        status = main([str(folder), "--out", str(out / "s.mat"), "--report", str(out / "s.json"), "--maps",
+                       "base_color,roughness", "--map-size", str(MAP), "--quiet"])
+        reports[label] = (status, json.loads((out / "s.json").read_text()))
+    status, report = reports["maps"]
+    print({k: (s, r["verdict"]["status"], r["verdict"]["relative_rms"], r["verdict"]["worst"]) for k, (s, r) in reports.items()})
+    assert status == 0 and report["verdict"]["status"] != "poor_fit", report["verdict"]
+    assert report["verdict"]["maps"]["roughness"]["status"] == "constrained"
+    fitted = np.asarray(Image.open(tmp_path / "maps" / "s_roughness.png"), float) / 255
+    truth = np.asarray(Image.open(folder / "truth_rough.png"), float) / 255
+    seen = np.asarray(Image.open(tmp_path / "maps" / "s_coverage.png")) == 255
+    assert np.median(np.abs(fitted - truth)[seen]) < 0.03
+    assert reports["uniform"][0] == 3 and reports["uniform"][1]["verdict"]["status"] == "poor_fit"

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -128,10 +129,11 @@ def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: 
         if not moved(previous, result):
             break  # the map solved at the previous values is the map at these, within their uncertainty
         solution, photos = full_rows.solve(result, (solution, photos))
-    result = fit_rows.with_map(result, targets, solution.colour)
     rough = None
     if "roughness" in map_options.maps:
         solution, photos, rough, ambiguous = _fit_roughness(full_rows, result, solution, photos)
+    # The verdict and the comparison pictures: the photos themselves against the material with every map.
+    result = fit_rows.with_map(result, targets, solution.colour, None if rough is None else rough.roughness)
     maps = _finish(result, solution, photos, mapping, n, dataclasses.replace(map_options, alternations=rounds), name,
                    time.perf_counter() - started)
     if rough is not None:
@@ -205,6 +207,7 @@ def _add_roughness(maps: MapResult, rough, ambiguous: np.ndarray, mapping, n: in
                   "prior": ROUGHNESS_PRIOR_SD, "picture_full_scale": SIGMA_FULL_SCALE["roughness"]},
         "fixed": float(fixed.sum() / max(seen.sum(), 1)),
         "prior_filled": float((seen & ambiguous).sum() / max(seen.sum(), 1)),
+        "photos": len(maps.result.checked) if maps.result.checked else None,
         "variation_sigmas": variation,
         "coverage": maps.report["base_color"]["coverage"],
         "cg_iterations": rough.iterations,
@@ -229,6 +232,12 @@ def moved(before, after) -> bool:
     return False
 
 
+#: A roughness map needs this many photos (lights or views): in one, a texel's
+#: roughness trades against its colour (a brighter diffuse looks like a
+#: broader highlight's tail), and only the split between the colour channels,
+#: which model error and white balance blur, tells them apart (a synthetic
+#: photo without either came out "constrained").
+MIN_ROUGHNESS_PHOTOS = 2
 #: What photo would fix a map the photos leave open.
 MAP_ADVICE = {
     "base_color": "add photos under other lights or from closer, so that every texel is seen in several unclipped pixels",
@@ -247,6 +256,8 @@ def map_verdict(name: str, entry: dict) -> dict:
 
     median = entry["sigma"]["median"]
     fixed = median is not None and 2 * median <= PRECISION[name]
+    if name == "roughness" and (entry.get("photos") or MIN_ROUGHNESS_PHOTOS) < MIN_ROUGHNESS_PHOTOS:
+        fixed = False  # in one photo a texel's roughness trades against its colour
     out = {"status": "constrained" if fixed else "underdetermined", "sigma_median": median,
            "filled": entry["coverage"]["filled"], "written": entry["written"]}
     if "fixed" in entry:
@@ -368,12 +379,15 @@ class _Rows:
         wrong (the very pattern it is being fitted to explain: the uniform
         roughness left 0.09 RMS of the 9-light laminate, its truth 0.004,
         the MAD 0.0005), weighing the photos 50x down, so that the prior, not
-        the photos, chose between a texel's smoother and rougher branches."""
+        the photos, chose between a texel's smoother and rougher branches.
+        The texels' uncertainty keeps the RMS (``model_weight``)."""
         for t, target in zip(table, self.targets):
             A, B, _, _ = t.at(t.W @ roughness)
             residual = (t.I - B - A * (t.W @ colour))[t.usable]
             spread = 1.4826 * float(np.median(np.abs(residual))) if residual.size else 0.0
+            rms = float(np.sqrt(np.mean(residual**2))) if residual.size else 0.0
             t.weight = 1.0 / max(target.noise, spread, 1e-12) ** 2
+            t.model_weight = 1.0 / max(target.noise, rms, 1e-12) ** 2  # the uncertainty counts the model's error
 
     def _weigh_by_residual(self, photos, colour: np.ndarray) -> None:
         from .texels import residual_sd
@@ -381,11 +395,22 @@ class _Rows:
         for p, t in zip(photos, self.targets):
             p.weight = 1.0 / max(t.noise, residual_sd(p, colour), 1e-12) ** 2
 
-    def map_term(self, result, colour: np.ndarray) -> list[np.ndarray]:
-        """Per photo, what the map adds to each pixel over the uniform base colour."""
-        slopes, _ = self.affine(result)
+    def map_term(self, result, colour: np.ndarray, roughness: np.ndarray | None = None) -> list[np.ndarray]:
+        """Per photo, what the maps add to each pixel over the uniform
+        material: the base colour map's ``A (W c - c_uniform)``, and with a
+        roughness map ``B(W r) + A(W r) W c - (B + A c_uniform)``, the
+        render's affine parts at each pixel's roughness interpolated between
+        :data:`._texels.ROUGHNESS_GRID`'s values, as the map was fitted."""
+        slopes, zeros = self.affine(result)
         uniform = np.asarray(_linear(result.material)["base_color"])
-        return [A * (W @ colour - uniform) for A, W in zip(slopes, self.footprints)]
+        if roughness is None:
+            return [A * (W @ colour - uniform) for A, W in zip(slopes, self.footprints)]
+        grid = self.roughness_rows(result, [SimpleNamespace(W=W, I=None, usable=None, weight=1.0) for W in self.footprints])
+        terms = []
+        for rows, A, B in zip(grid, slopes, zeros):
+            A_r, B_r, _, _ = rows.at(rows.W @ roughness)
+            terms.append(B_r + A_r * (rows.W @ colour) - (B + A * uniform))
+        return terms
 
     def flattened(self, result, colour: np.ndarray) -> list:
         """The photos less what the map adds: what a uniform material of the
@@ -397,15 +422,44 @@ class _Rows:
             out.append(dataclasses.replace(t, image=np.maximum(image, 0.0)))
         return out
 
-    def with_map(self, result, targets, colour: np.ndarray):
-        """``result`` with its renders and checked pixels those of the
-        material with the map, against the photos themselves."""
+    def with_map(self, result, targets, colour: np.ndarray, roughness: np.ndarray | None = None):
+        """``result`` with its renders, checked pixels and verdict those of
+        the material with the maps (``roughness``: a roughness map too),
+        against the photos themselves (:func:`verdict_with_maps`)."""
         if len(result.renders) != len(self.targets) or any(r.shape[:2] != t.weight.shape for r, t in zip(result.renders, self.targets)):
             return result  # the time limit left the check on a subset: keep the flattened comparison
         renders = [r.copy() for r in result.renders]
-        for r, t, term in zip(renders, self.targets, self.map_term(result, colour)):
+        for r, t, term in zip(renders, self.targets, self.map_term(result, colour, roughness)):
             r[t.weight > 0] += term
-        return dataclasses.replace(result, renders=renders, checked=list(targets))
+        return dataclasses.replace(result, renders=renders, checked=list(targets),
+                                   verdict=verdict_with_maps(result, list(targets), renders))
+
+
+def verdict_with_maps(result, targets, renders) -> dict:
+    """``result``'s verdict with its residual part (relative RMS, worst
+    region, ``poor_fit``) judged on ``renders`` (the material with its maps)
+    against ``targets`` (the photos), not on the uniform render of the photos
+    the maps were taken out of (``result.checked``): a roughness map that
+    explains the highlights is judged by them. The parameters' part is kept."""
+    from ..fitting.objective import PhotoTerms
+    from ..fitting.verdict import MIN_INFORMATIVE, noise_floor, residual_summary, unexplained
+
+    verdict = dict(result.verdict)
+    before = [PhotoTerms(t) for t in result.checked]
+    stale = set(unexplained(residual_summary(before, result.renders), noise_floor(before)))
+    terms = [PhotoTerms(t) for t in targets]
+    summary, floor = residual_summary(terms, renders), noise_floor(terms)
+    why = unexplained(summary, floor)
+    unrefined = result.reason == "time limit" and all(v is None for v in result.uncertainty.values())
+    if why or unrefined:
+        status = "poor_fit"
+    elif verdict.get("undetermined") or summary["informative"] < MIN_INFORMATIVE:
+        status = "underdetermined"
+    else:
+        status = "ok"
+    verdict.update(status=status, relative_rms=summary["relative_rms"], noise_floor=floor, worst=summary["worst"],
+                   notes=[n for n in verdict.get("notes", []) if n not in stale] + why)
+    return verdict
 
 
 def _linear(material) -> dict:

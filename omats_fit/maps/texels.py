@@ -365,7 +365,15 @@ ROUGHNESS_PRIOR_SD = 0.15
 #: Gauss-Newton steps of the roughness map, and the largest change of a
 #: texel in one step (the interpolated render's slope is piecewise).
 ROUGHNESS_STEPS = 8
+#: Ridge toward the start, relative to the median texel's information (as
+#: :data:`RIDGE` for the base colour): it damps the texel-scale modes bilinear
+#: footprints barely see, which Gauss-Newton on the nonlinear highlight otherwise
+#: excites (a checkerboard next to the highlights' centres). 9-light laminate, 128 px
+#: map: 0 gave 23.1 dB (4.4 % of texels off by over 0.1), 0.1 23.6 dB, 1 24.1 dB (3.1 %).
+ROUGHNESS_RIDGE = 1.0
 ROUGHNESS_MAX_STEP = 0.15
+
+
 
 
 @dataclass
@@ -381,6 +389,9 @@ class RoughnessRows:
     I: np.ndarray
     usable: np.ndarray
     weight: float
+    #: The weight the texels' uncertainty counts (what the maps leave of the
+    #: photo, model error included); None: ``weight``.
+    model_weight: float | None = None
 
     def at(self, roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(A, B, dA, dB)`` (pixels, 3) at each pixel's roughness (pixels,):
@@ -423,11 +434,12 @@ def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: fl
         r[held] = uniform
         prior[held] = 1e12  # far above any texel's information: the step leaves it where it is
     colour_at = {id(p.W): p.W @ colour for p in photos}
+    anchor = r.copy()  # the start (the search's per-texel values), which the ridge draws toward
     iterations, information = 0, np.zeros(texels)
     for _ in range(ROUGHNESS_STEPS):
-        normal, rhs = 0, 0
+        normal, rhs, information = 0, 0, np.zeros(texels)
         for W, members in _views(photos):
-            weight, moment = np.zeros(W.shape[0]), np.zeros(W.shape[0])
+            weight, moment, counted = np.zeros(W.shape[0]), np.zeros(W.shape[0]), np.zeros(W.shape[0])
             rp = W @ r
             for p in members:
                 A, B, dA, dB = p.at(rp)
@@ -436,13 +448,17 @@ def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: fl
                 residual = np.where(p.usable, p.I - B - A * c, 0.0)
                 weight += p.weight * np.sum(slope * slope, axis=1)
                 moment += p.weight * np.sum(slope * residual, axis=1)
+                counted += (p.weight if p.model_weight is None else p.model_weight) * np.sum(slope * slope, axis=1)
             normal = normal + W.T @ W.multiply(weight[:, None]).tocsr()
             rhs = rhs + W.T @ moment
+            information = information + W.multiply(W).T @ counted
         normal = normal.tocsr()
-        information = normal.diagonal()
-        system = (normal + sparse.diags(prior)).tocsr()
-        b = rhs + prior * (uniform - r)
-        inverse = 1.0 / (information + prior)
+        decisive = normal.diagonal()
+        seen = decisive[decisive > 0]
+        ridge = ROUGHNESS_RIDGE * (float(np.median(seen)) if seen.size else 0.0)
+        system = (normal + sparse.diags(prior + ridge)).tocsr()
+        b = rhs + prior * (uniform - r) + ridge * (anchor - r)
+        inverse = 1.0 / (decisive + prior + ridge)
         count = [0]
         step, _ = cg(system, b, x0=b * inverse, rtol=CG_RTOL, maxiter=2000, M=sparse.diags(inverse),
                      callback=lambda _: count.__setitem__(0, count[0] + 1))
