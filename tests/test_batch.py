@@ -13,14 +13,17 @@ import numpy as np
 import pytest
 
 from omats_fit import read_material
-from omats_fit.conversion.batch import EXIT_AFTER_ENV, complete_output, convert_batch, gather_inputs
 from omats_fit.cli import main
+from omats_fit.conversion.batch import convert_batch
+from omats_fit.conversion.catalogue import complete_output, gather_inputs
 
 #: Already OMATS2 (metallic and roughness given): the batch copies it, so the
 #: tests of the batch machinery need no fit.
 OMATS2 = "dif 0.5 0.4 0.3\nmetallic 0\nroughness 0.4\nspe 0.2 0.2 0.2\n"
 OMATS1 = "dif 0.6 0.3 0.2\nspe 0.5 0.5 0.5\nshi 24\nreflection 0.5\n"
 REPO = Path(__file__).resolve().parents[1]
+#: Runs ``omats-fit convert`` and stops once it has written N materials (for a kill from outside).
+CONVERT_UNTIL = Path(__file__).resolve().with_name("convert_until.py")
 
 
 def _inputs(folder: Path, n: int, text: str = OMATS2) -> list[Path]:
@@ -87,21 +90,38 @@ def test_bad_files_are_reported_one_line_each_and_the_rest_go_on(tmp_path, capsy
     assert data["summary"]["converted"] == 3 and data["summary"]["failed"] == len(bad)
 
 
-def _run_cli(args, env_extra=None):
-    env = {**os.environ, **(env_extra or {})}
-    # Its own session: the hook's kill reaches no process of the tests.
+def _run_cli(args):
     return subprocess.run(
-        [sys.executable, "-m", "omats_fit", "convert", *args], cwd=REPO, env=env, capture_output=True, text=True,
-        timeout=900, start_new_session=True,
+        [sys.executable, "-m", "omats_fit", "convert", *args], cwd=REPO, capture_output=True, text=True, timeout=900
     )
+
+
+def _kill_once_written(args, outputs: list[Path], n: int, log: Path) -> int:
+    """Run ``convert args`` in a process group of its own, stopping once it
+    has written ``n`` materials (:data:`CONVERT_UNTIL`), and kill the whole
+    group (the batch and its workers) with SIGKILL as soon as ``n`` of
+    ``outputs`` are complete; returns its exit status."""
+    with log.open("w") as stderr:
+        process = subprocess.Popen([sys.executable, str(CONVERT_UNTIL), str(n), "convert", *args], cwd=REPO,
+                                   stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 900
+        while sum(complete_output(p) for p in outputs) < n:
+            assert process.poll() is None, f"ended before it was killed: {log.read_text()}"
+            assert time.monotonic() < deadline, "no outputs in 15 minutes"
+            time.sleep(0.05)
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait(timeout=60)
+    return process.returncode
 
 
 def _check_resume(tmp_path, text, workers, kill_after):
     src, out, report = tmp_path / "old", tmp_path / "new", tmp_path / "report.json"
     inputs = _inputs(src, 6, text)
     args = [str(src), "--out-dir", str(out), "--workers", str(workers), "--report", str(report), "--quiet"]
-    killed = _run_cli(args, {EXIT_AFTER_ENV: str(kill_after)})
-    assert killed.returncode == 137, killed.stderr
+    killed = _kill_once_written(args, [out / p.name for p in inputs], kill_after, tmp_path / "killed.log")
+    assert killed == -signal.SIGKILL, (tmp_path / "killed.log").read_text()
     done = sorted(out.iterdir())
     assert len(done) == kill_after and all(complete_output(p) for p in done)  # no half files, no temporaries
     before = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in done}
@@ -226,8 +246,53 @@ def test_ctrl_c_during_a_batch_with_two_workers_ends_promptly_keeping_what_is_do
     err = process.communicate(timeout=60)[1]
     assert process.returncode == 130, err
     assert time.monotonic() - sent < 5, "took more than a few seconds"  # 13 s before (waited for the workers)
-    # multiprocessing's resource tracker (a process of its own, interrupted too) may warn of the killed
-    # workers' semaphores after the program's last line: a known wart, not the program's message.
-    ours = [line for line in err.strip().splitlines() if "resource_tracker" not in line and "warnings.warn(" not in line]
-    assert ours[-1] == "omats-fit: interrupted" and "Traceback" not in err
+    # Nothing after the program's last line: multiprocessing's resource tracker warned of "leaked
+    # semaphore objects" when the pool's manager thread outlived the program (stop_pool).
+    assert err.strip().splitlines()[-1] == "omats-fit: interrupted" and "Traceback" not in err
+    assert "leaked" not in err and "resource_tracker" not in err, err
     assert complete_output(out / "m0.mat")
+
+
+def test_a_pool_stopped_mid_batch_leaves_no_semaphore_to_the_resource_tracker(tmp_path, monkeypatch):
+    """The pool's queues unlink their named semaphores (and tell the resource
+    tracker) only when they are freed, which its manager thread delays: a
+    pool stopped by Ctrl-C is done with them when ``stop_pool`` returns, so
+    a program ending at once (``os._exit``) leaves the tracker nothing to
+    warn of."""
+    from multiprocessing import resource_tracker
+
+    from omats_fit.conversion.catalogue import Job
+    from omats_fit.conversion.workers import process_pool
+
+    held, register, unregister = set(), resource_tracker.register, resource_tracker.unregister
+
+    def registering(name, rtype):
+        held.add(name)
+        register(name, rtype)
+
+    def unregistering(name, rtype):
+        held.discard(name)
+        unregister(name, rtype)
+
+    monkeypatch.setattr(resource_tracker, "register", registering)
+    monkeypatch.setattr(resource_tracker, "unregister", unregistering)
+    # The race made sure to be lost: the manager thread lets go of the queues
+    # after it has joined the workers, which took longer than the program's
+    # end in about one Ctrl-C out of two (private, but in every CPython since 3.9).
+    from concurrent.futures.process import _ExecutorManagerThread
+
+    join = _ExecutorManagerThread.join_executor_internals
+
+    def slow_join(thread):
+        time.sleep(0.5)
+        join(thread)
+
+    monkeypatch.setattr(_ExecutorManagerThread, "join_executor_internals", slow_join)
+    [copied] = _inputs(tmp_path / "omats2", 1)
+    refitted = _inputs(tmp_path / "omats1", 2, OMATS1)  # seconds each: under way when the pool stops
+    jobs = [Job(str(p), str(tmp_path / "new" / f"{i}.mat")) for i, p in enumerate([copied, *refitted])]
+    stream = process_pool(jobs, workers=2)
+    next(stream)  # the copy is back, the refits under way
+    assert held, "the pool's queues hold no named semaphores: this test sees nothing"
+    stream.close()  # as the batch's loop ends on Ctrl-C
+    assert held == set()

@@ -13,7 +13,7 @@ from ..common.outputs import OutputError, OutputPlan, writable_folder
 def _mat_inputs(paths: list[str]) -> list[Path]:
     """The .mat files (suffix in any case) named or in the named folders; a
     name that is neither is reported by the batch, which goes on."""
-    from ..conversion.batch import gather_inputs
+    from ..conversion.catalogue import gather_inputs
 
     return gather_inputs(paths)[0]
 
