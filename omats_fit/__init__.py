@@ -24,7 +24,7 @@ _LAZY = {
     "TextureMap": ".mat.material",
     "Transform": ".mat.material",
     "MaterialLibrary": ".mat.matfile",
-    "ParseResult": ".mat.matfile",
+    "ParseResult": ".mat.statements",
     "format_inline": ".mat.writer",
     "format_material": ".mat.writer",
     "load_material": ".mat.matfile",
@@ -60,14 +60,8 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .fitting.common_fit import fit_capture, fit_targets
     from .export import export_gltf, export_mtlx
     from .mat.material import PARAMETERS, Mapping, Material, TextureMap, Transform
-    from .mat.matfile import (
-        MaterialLibrary,
-        ParseResult,
-        load_material,
-        parse_inline,
-        parse_material,
-        read_material,
-    )
+    from .mat.matfile import MaterialLibrary, load_material, parse_inline, parse_material, read_material
+    from .mat.statements import ParseResult
     from .mat.writer import format_inline, format_material, write_material
 
 

@@ -29,7 +29,8 @@ from omats_fit import (
     write_material,
 )
 from omats_fit.mat.material import AUTO_VARIANTS, MAP_ROLES, PARAMETERS
-from omats_fit.mat.matfile import SHOWN_PER_KIND, find_texture
+from omats_fit.mat.matfile import find_texture
+from omats_fit.mat.statements import SHOWN_PER_KIND
 from omats_fit.mat.writer import _fmt
 
 EXAMPLES = Path(__file__).parent.parent / "examples" / "materials"

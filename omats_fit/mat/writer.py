@@ -12,7 +12,8 @@ from .material import (
     PARAMETERS,
     Material,
 )
-from .matfile import _GROUP_FIELD, _TRANSFORM_PREFIXES, parse_material
+from .keys import GROUP_FIELD, TRANSFORM_PREFIXES
+from .matfile import parse_material
 
 
 def _fmt(x: float, *, nonzero: bool = False) -> str:
@@ -64,8 +65,8 @@ def material_lines(m: Material) -> list[str]:
             lines.append(f"auto {m.mapping.variant}")
         else:
             lines.append(m.mapping.method)
-    for prefix, group in _TRANSFORM_PREFIXES.items():
-        t = getattr(m, _GROUP_FIELD[group])
+    for prefix, group in TRANSFORM_PREFIXES.items():
+        t = getattr(m, GROUP_FIELD[group])
         if t.rotate is not None:
             lines.append(f"{prefix}rotate 0 0 {_fmt(t.rotate)}")
         if t.offset is not None:
