@@ -47,10 +47,10 @@ def _shot_size(photo, camera, toml: Path, index: int = 0) -> tuple[int, int]:
 
 def _table_line(toml: Path, where: str) -> int:
     """The line of the table ``where`` names in ``toml`` (1 if not found)."""
-    from ..capture.capture_file import _Checker
+    from ..capture.toml_checker import TableChecker
 
     try:
-        return _Checker(toml, toml.read_text(encoding="utf-8-sig")).locate_table(where) or 1
+        return TableChecker(toml, toml.read_text(encoding="utf-8-sig")).locate_table(where) or 1
     except (OSError, ValueError):
         return 1
 
