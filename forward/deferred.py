@@ -58,6 +58,7 @@ import mitsuba as mi
 import numpy as np
 
 from ._prb_tangents import FREEZE_WARN_AFTER, Tangents
+from .constants import ALPHA_MIN
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
 
@@ -81,8 +82,6 @@ DEFAULT_LIGHT_SAMPLES = 256
 #: the truth's loss 7.5x lower. From a fixed mixture alone, a coated rough
 #: metal's search, at 32 directions per pixel, fell into a dielectric.)
 MIXTURE_ROUGHNESS = (0.0, 0.1, 0.25)
-#: GGX alpha's floor in ``omats2`` (``forward.omats2_bsdf.ALPHA_MIN``).
-ALPHA_MIN = 1e-4
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
@@ -853,7 +852,7 @@ def _is_delta(emitter: mi.Emitter) -> bool:
 
 def _ggx(roughness: float, alpha_floor: float) -> mi.MicrofacetDistribution:
     """GGX at a perceptual roughness, alpha floored as ``omats2`` floors it
-    (at least ``omats2_bsdf.ALPHA_MIN``; that module needs a variant to import)."""
+    (at least ``constants.ALPHA_MIN``, the floor of the ``omats2`` plugin too)."""
     return mi.MicrofacetDistribution(mi.MicrofacetType.GGX, max(roughness**2, ALPHA_MIN, alpha_floor), True)
 
 

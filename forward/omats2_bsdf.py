@@ -12,14 +12,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import _sheen_table
-
-#: Smallest GGX ``alpha = roughness**2``; roughness 0 would make D a delta.
-#: It is also the floor of ``mi.MicrofacetDistribution``, used for sampling.
-ALPHA_MIN = 1e-4
-
-#: Normal-incidence Fresnel reflectance of the base dielectric and of the
-#: coat: IOR 1.5, the glTF default.
-F0_DIELECTRIC = 0.04
+from .constants import ALPHA_MIN, F0_DIELECTRIC
 
 # Cosines are clamped to this in the formulas. Masked-out lanes are replaced
 # by the normal beforehand, so every lane stays finite and cannot turn a zero

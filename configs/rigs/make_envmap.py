@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from omats_fit.data.make_envmap import world_directions, write_exr  # the layout of every rig's map
+
 WIDTH, HEIGHT = 64, 32
 #: (world direction towards the light, angular radius in degrees, radiance RGB)
 LIGHTS = (
@@ -22,19 +24,6 @@ LIGHTS = (
     ((-0.9, -0.35, 0.25), 14.0, (3.0, 3.3, 3.8)),     # fill strip
     ((0.1, 0.75, 0.65), 10.0, (8.0, 8.0, 8.0)),       # rim
 )
-
-
-def world_directions(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
-    """Per texel centre, the world direction it shows (height, width, 3).
-
-    Mitsuba's envmap maps a local direction v to ``u = atan2(v.x, -v.z) / 2 pi``
-    and ``v = acos(v.y) / pi``; the rig's ``to_world`` sends local (x, y, z) to
-    world (z, x, y), so local +y is world +z (up)."""
-    u = (np.arange(width) + 0.5) / width
-    v = (np.arange(height) + 0.5) / height
-    phi, theta = np.meshgrid(2 * np.pi * u, np.pi * v)
-    local = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], axis=-1)
-    return np.stack([local[..., 2], local[..., 0], local[..., 1]], axis=-1)
 
 
 def studio(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
@@ -51,17 +40,7 @@ def studio(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
 
 
 def main() -> None:
-    import OpenImageIO as oiio
-
-    out = Path(__file__).with_name("studio.exr")
-    image = studio()
-    spec = oiio.ImageSpec(image.shape[1], image.shape[0], 3, oiio.HALF)
-    spec.attribute("compression", "zip")
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), spec)
-    o.write_image(image)
-    o.close()
-    print(f"wrote {out} ({image.shape[1]} x {image.shape[0]}, max {image.max():.1f})")
+    write_exr(Path(__file__).with_name("studio.exr"), studio(), half=True)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Write ``sky_sun.exr``: a clear sky with a sun, for the ``sky_sun.toml`` rig
 (equirectangular, linear RGB, laid out as Mitsuba's ``envmap`` and turned z-up
-by the rig's ``to_world``, as ``make_envmap.py``'s studio).
+by the rig's ``to_world``, as every rig's map: ``omats_fit/data/make_envmap.py``).
 
     .venv/bin/python configs/rigs/make_sky_sun.py
 
@@ -18,7 +18,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from make_envmap import world_directions  # the same map layout as the studio's (run from this folder)
+
+from omats_fit.data.make_envmap import world_directions, write_exr  # the layout of every rig's map
 
 WIDTH, HEIGHT = 2048, 1024
 #: World direction towards the sun (z up; the camera looks along +y).
@@ -41,18 +42,9 @@ def sky_with_sun(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
 
 
 def main() -> None:
-    import OpenImageIO as oiio
-
-    out = Path(__file__).with_name("sky_sun.exr")
     image = sky_with_sun()
-    spec = oiio.ImageSpec(image.shape[1], image.shape[0], 3, oiio.FLOAT)  # half floats stop at 65504
-    spec.attribute("compression", "zip")
-    o = oiio.ImageOutput.create(str(out))
-    o.open(str(out), spec)
-    o.write_image(image)
-    o.close()
-    sun_texels = int((image[..., 0] > 1e3).sum())
-    print(f"wrote {out} ({image.shape[1]} x {image.shape[0]}, max {image.max():.3g}, sun texels {sun_texels})")
+    write_exr(Path(__file__).with_name("sky_sun.exr"), image)  # not half floats: they stop at 65504
+    print(f"sun texels {int((image[..., 0] > 1e3).sum())}")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ metal from a dielectric whose base colour imitates the reflection's mean
 sub-pixel in the rig's 48-pixel views.
 
 Run ``python omats_fit/data/make_envmap.py`` to regenerate both; the output
-is deterministic.
+is deterministic. The rigs of ``configs/rigs`` make theirs with this module's
+:func:`world_directions` and :func:`write_exr`.
 """
 
 from __future__ import annotations
@@ -48,6 +49,12 @@ def local_directions(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
     v = (np.arange(height) + 0.5) / height
     phi, theta = np.meshgrid(u * 2 * np.pi, v * np.pi)
     return np.stack([np.sin(phi) * np.sin(theta), np.cos(theta), -np.cos(phi) * np.sin(theta)], axis=-1)
+
+
+def world_directions(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
+    """Unit world directions (height, width, 3) of the pixel centres of a map
+    that a rig turns with :data:`TO_WORLD` (local +Y to world +Z, up)."""
+    return local_directions(width, height) @ TO_WORLD.T
 
 
 def radiance(d: np.ndarray) -> np.ndarray:
@@ -98,27 +105,27 @@ def panels_radiance(d: np.ndarray) -> np.ndarray:
 
 def envmap(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
     """The studio as a float32 (height, width, 3) image."""
-    world = local_directions(width, height) @ TO_WORLD.T
-    return radiance(world).astype(np.float32)
+    return radiance(world_directions(width, height)).astype(np.float32)
 
 
 def panels_envmap(width: int = PANELS_WIDTH, height: int = PANELS_HEIGHT) -> np.ndarray:
     """The panel room as a float32 (height, width, 3) image."""
-    world = local_directions(width, height) @ TO_WORLD.T
-    return panels_radiance(world).astype(np.float32)
+    return panels_radiance(world_directions(width, height)).astype(np.float32)
 
 
-def write_exr(out: Path, image: np.ndarray) -> None:
+def write_exr(out: Path, image: np.ndarray, *, half: bool = False) -> None:
+    """Write ``image`` as a zip-compressed OpenEXR file, of 32-bit floats or,
+    with ``half``, 16-bit ones (which stop at 65504)."""
     import OpenImageIO as oiio
 
-    spec = oiio.ImageSpec(image.shape[1], image.shape[0], 3, oiio.FLOAT)
+    spec = oiio.ImageSpec(image.shape[1], image.shape[0], 3, oiio.HALF if half else oiio.FLOAT)
     spec.attribute("compression", "zip")
     writer = oiio.ImageOutput.create(str(out))
     if writer is None or not writer.open(str(out), spec):
         raise SystemExit(f"cannot write {out}: {oiio.geterror()}")
     writer.write_image(image)
     writer.close()
-    print(f"wrote {out} ({image.shape[1]} x {image.shape[0]})")
+    print(f"wrote {out} ({image.shape[1]} x {image.shape[0]}, max {image.max():.3g})")
 
 
 def main(here: Path = Path(__file__).parent) -> None:
