@@ -337,6 +337,18 @@ def _line_of(tmp_path, marker):
     return max(i for i, text in enumerate(lines, 1) if marker in text)
 
 
+def _refusal(tmp_path, rig_change, extra):
+    """The one diagnostic of the capture of one photo in :data:`RIG` with
+    ``rig_change`` (old, new) and ``extra`` lines in its [[photo]]."""
+    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
+    rig = RIG.replace(*rig_change) if rig_change else RIG
+    (tmp_path / "capture.toml").write_text(rig + f'\n[[photo]]\nfile = "front.exr"\n{extra}')
+    with pytest.raises(InputError) as exc:
+        load_capture(tmp_path)
+    [d] = exc.value.diagnostics
+    return d
+
+
 @pytest.mark.parametrize(
     "rig_change, extra, message, marker",
     [
@@ -352,12 +364,7 @@ def _line_of(tmp_path, marker):
     ],
 )
 def test_out_of_range_values_name_the_file_and_line(tmp_path, rig_change, extra, message, marker):
-    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
-    rig = RIG.replace(*rig_change) if rig_change else RIG
-    (tmp_path / "capture.toml").write_text(rig + f'\n[[photo]]\nfile = "front.exr"\n{extra}')
-    with pytest.raises(InputError) as exc:
-        load_capture(tmp_path)
-    [d] = exc.value.diagnostics
+    d = _refusal(tmp_path, rig_change, extra)
     assert message in d.message
     assert d.source == str(tmp_path / "capture.toml") and d.line == _line_of(tmp_path, marker)
 
@@ -404,12 +411,7 @@ def test_spot_light_beam_defaults_within_its_cutoff(tmp_path):
     ],
 )
 def test_cameras_and_lights_must_be_outside_and_see_the_sample(tmp_path, rig_change, extra, message, marker):
-    _exr(tmp_path / "front.exr", np.ones((8, 8, 3)))
-    rig = RIG.replace(*rig_change) if rig_change else RIG
-    (tmp_path / "capture.toml").write_text(rig + f'\n[[photo]]\nfile = "front.exr"\n{extra}')
-    with pytest.raises(InputError) as exc:
-        load_capture(tmp_path)
-    [d] = exc.value.diagnostics
+    d = _refusal(tmp_path, rig_change, extra)
     assert message in d.message
     assert d.line == _line_of(tmp_path, marker)
 
