@@ -5,18 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-# A parameter point away from every bound, with both optional lobes.
-INTERIOR = {
-    "base_color": (0.7, 0.4, 0.2),
-    "metallic": 0.3,
-    "roughness": 0.35,
-    "clearcoat": 0.6,
-    "clearcoat_roughness": 0.25,
-    "sheen": 0.7,
-    "sheen_color": (0.9, 0.6, 0.5),
-    "sheen_roughness": 0.45,
-}
-COLORS = ("base_color", "sheen_color")
+from bsdf_points import COLORS, INTERIOR
 
 
 def _plugin_dict(params):

@@ -6,23 +6,13 @@ import importlib
 import numpy as np
 import pytest
 
+from bsdf_points import COLORS, INTERIOR
+
 AXIS = {"x": 0, "y": 1, "z": 2}
 #: Block sides in the order of an auto variant's letters (front, right, top),
 #: as the axis each faces (OFML: z front, x right, y up), with the other axis
 #: of its plane; written out here rather than taken from the module.
 SIDE_PLANES = ((2, "xy"), (0, "yz"), (1, "xz"))
-#: A material with every lobe, away from every bound.
-INTERIOR = {
-    "base_color": (0.7, 0.4, 0.2),
-    "metallic": 0.3,
-    "roughness": 0.35,
-    "clearcoat": 0.6,
-    "clearcoat_roughness": 0.25,
-    "sheen": 0.7,
-    "sheen_color": (0.9, 0.6, 0.5),
-    "sheen_roughness": 0.45,
-}
-COLORS = ("base_color", "sheen_color")
 #: Linear RGB of the quadrants of the test image: top-left, top-right,
 #: bottom-left, bottom-right; all distinct, so any flip or swap shows.
 QUADRANT_CODES = {"tl": (255, 255, 255), "tr": (64, 64, 64), "bl": (255, 0, 0), "br": (0, 0, 255)}
