@@ -200,6 +200,38 @@ def test_environment_quadrature_is_drawn_at_the_values_rendered(rig):
     assert anchored < 0.03 and stale > 2 * anchored
 
 
+def test_nearby_candidates_share_one_environment_quadrature(rig):
+    # The quadrature is drawn at sampling_values(): candidates whose lobes
+    # are alike (roughness 0.05 and 0.052) reuse one drawn renderer, and a
+    # candidate between grid points is still rendered within 3 % of the
+    # path tracer; another lobe width draws another one.
+    import dataclasses
+
+    from omats_fit.forward.render import ViewRenderer, omats2_bsdf
+
+    from omats_fit.conversion.rig import Rig, RigRenderer, sampling_values
+
+    view = rig.views[0]
+    view = dataclasses.replace(view, lights=tuple(light for light in view.lights if light.type == "envmap"))
+    env_only = Rig(rig.path, rig.sample, (view,), ("front",), rig.weights[:1], (True,))
+    metal = {"base_color": (0.9, 0.8, 0.7), "metallic": 1.0, "roughness": 0.052}
+    near = sampling_values("omats2", metal)
+    assert near == sampling_values("omats2", {**metal, "roughness": 0.05, "base_color": (0.2, 0.3, 0.4)})
+    assert near["roughness"] != metal["roughness"] and abs(near["roughness"] / metal["roughness"] - 1) < 0.06
+    assert sampling_values("omats2", {**metal, "roughness": 0.1})["roughness"] != near["roughness"]
+    renderer = RigRenderer(env_only, "omats2", metal, n_light_samples=64)
+    first = renderer.parts[1]
+    renderer.anchor({**metal, "roughness": 0.05})
+    assert renderer.parts[1] is first
+    renderer.anchor(metal)
+    truth = ViewRenderer(rig.sample, [view], omats2_bsdf(metal)).render(spp=512, seed=1)[0]
+    inside = rig.weights[0] > 0
+    error = float(np.sqrt(np.mean((np.log1p(renderer.render()[0][inside]) - np.log1p(truth[inside])) ** 2)))
+    assert error < 0.03
+    renderer.anchor({**metal, "roughness": 0.3})
+    assert renderer.parts[1] is not first
+
+
 def _convert(text: str, **kw):
     from omats_fit.conversion.refit import convert_material
 

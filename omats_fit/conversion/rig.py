@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -115,7 +116,8 @@ class RigRenderer:
         self.n_light_samples, self.subpixels = n_light_samples, subpixels
         self.values = dict(values)
         self.groups = [[i for i, env in enumerate(rig.environment) if not env], [i for i, env in enumerate(rig.environment) if env]]
-        self.parts = [self._build(group) for group in self.groups]
+        self.parts = [self._build(self.groups[0]), None]
+        self.anchor(values)
 
     def _build(self, group: list[int]):
         from ..forward.deferred import DeferredRenderer
@@ -130,9 +132,13 @@ class RigRenderer:
         )
 
     def anchor(self, values: dict) -> None:
-        """Set ``values`` and draw the environment views' quadrature at them."""
-        self.set(values)
-        self.parts[1] = self._build(self.groups[1])
+        """Set ``values`` and shade the environment views with a quadrature
+        drawn near them: at :func:`sampling_values` of them, and drawn once
+        per process for each such point (:func:`_environment_renderer`)."""
+        self.values.update(values)
+        if self.groups[1]:
+            self.parts[1] = _environment_renderer(self, sampling_values(self.plugin, self.values))
+        self.set(self.values)
 
     def set(self, values: dict) -> None:
         self.values.update(values)
@@ -159,6 +165,82 @@ class RigRenderer:
             i, j, columns = part.jacobian(names)
             images.append(i), jacobians.append(j)
         return self._merge(images), self._merge(jacobians), columns
+
+
+#: Where the environment views' quadrature is drawn (:func:`sampling_values`):
+#: roughness on a grid ROUGHNESS_RATIO apart (GGX alpha 1.2x), from
+#: MIN_ROUGHNESS; metallic in quarters; a dielectric's mean base colour on
+#: BASE_MEANS; OMATS1's shininess SHININESS_RATIO apart, and its diffuse share of
+#: the sampled lobes on DIFFUSE_SHARES.
+ROUGHNESS_RATIO, MIN_ROUGHNESS = 1.1, 0.02
+BASE_MEANS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
+SHININESS_RATIO = 1.25
+DIFFUSE_SHARES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.98, 1.0)
+#: Environment renderers kept per process (each a few MB of lanes).
+ENVIRONMENT_RENDERERS = 96
+
+
+def _nearest(levels, value: float) -> float:
+    return float(min(levels, key=lambda level: abs(level - value)))
+
+
+def _on_ratio_grid(value: float, ratio: float, lowest: float) -> float:
+    """``value`` rounded to the nearest of ``lowest * ratio**k`` (in log)."""
+    k = round(np.log(max(value, lowest) / lowest) / np.log(ratio))
+    return float(lowest * ratio**k)
+
+
+def sampling_values(plugin: str, values: dict) -> dict:
+    """The values an environment view's quadrature is drawn at for a
+    material of ``values``: near them, on a coarse grid of what the plugin's
+    sampling depends on (its lobe widths and its lobes' shares), so that
+    candidates and materials near each other share one quadrature, drawn
+    once per process. Any such point gives an unbiased quadrature (the
+    balance heuristic weighs the directions by the densities they were
+    drawn from); a near one samples the candidate's lobe as well as its own.
+    Values the sampling does not read (a metal's base colour) are fixed."""
+    out = dict(values)
+    if plugin == "omats2":
+        metallic = round(4.0 * float(values.get("metallic", 0.0))) / 4.0
+        out["metallic"] = metallic
+        if "roughness" in values:
+            out["roughness"] = min(_on_ratio_grid(float(values["roughness"]), ROUGHNESS_RATIO, MIN_ROUGHNESS), 1.0)
+        if "base_color" in values:
+            mean = 0.5 if metallic == 1.0 else _nearest(BASE_MEANS, float(np.mean(values["base_color"])))
+            out["base_color"] = (mean,) * 3
+    elif plugin == "omats1":
+        # Its smooth lobes are sampled by shininess and by their shares,
+        # mean(dif) : mean(spe) * 2 / (shi + 2) (the mirror is added apart).
+        shi = _on_ratio_grid(float(values["shi"]), SHININESS_RATIO, 1.0)
+        diffuse = float(np.mean(values["dif"]))
+        highlight = float(np.mean(values["spe"])) * 2.0 / (float(values["shi"]) + 2.0)
+        share = _nearest(DIFFUSE_SHARES, diffuse / (diffuse + highlight) if diffuse + highlight > 0 else 0.5)
+        level = 2.0 / (shi + 2.0)
+        out.update(shi=shi, dif=(share * level,) * 3, spe=(1.0 - share,) * 3)
+    return {k: (tuple(round(float(c), 6) for c in v) if isinstance(v, (tuple, list)) else round(float(v), 6)) for k, v in out.items()}
+
+
+_ENVIRONMENT: OrderedDict = OrderedDict()
+
+
+def _environment_renderer(renderer: "RigRenderer", at: dict):
+    """The environment views' deferred renderer of ``renderer``'s rig and
+    plugin with its quadrature drawn at ``at``: built once per process and
+    point, least recently used ones dropped past :data:`ENVIRONMENT_RENDERERS`."""
+    key = (id(renderer.rig), renderer.plugin, renderer.n_light_samples, renderer.subpixels, tuple(sorted(at.items())))
+    part = _ENVIRONMENT.get(key)
+    if part is None:
+        saved = renderer.values
+        renderer.values = at
+        try:
+            part = renderer._build(renderer.groups[1])
+        finally:
+            renderer.values = saved
+        _ENVIRONMENT[key] = part
+        while len(_ENVIRONMENT) > ENVIRONMENT_RENDERERS:
+            _ENVIRONMENT.popitem(last=False)
+    _ENVIRONMENT.move_to_end(key)
+    return part
 
 
 _RENDERERS: dict = {}
