@@ -45,11 +45,16 @@ bounced once: every pixel is the mean over its subpixels of
 The Jacobian is Dr.Jit forward mode, one pass per tangent, over the same few
 kernels. Nothing here is random after construction, so the same values give
 bit-identical images.
+
+This module is the renderer (steps 1 and 2, and the mixture half of the
+quadrature); the jobs it calls are apart: an environment map's bright regions
+(:mod:`.envmap_regions`), the quadrature's lanes and stratified points
+(:mod:`.quadrature`), and the shading kernel with its per-pixel sums
+(:mod:`.lane_sums`).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -57,7 +62,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ._prb_tangents import FREEZE_WARN_AFTER, Tangents
+from ._prb_tangents import FREEZE_WARN_AFTER
+# The split-off jobs; their names stay importable from here.
+from .envmap_regions import BRIGHT_RATIO, MAX_BRIGHT_REGIONS, MAX_SPOT_RADIUS, _environment_split, _Region, _Split, _split_map  # noqa: F401
+from .lane_sums import (_bincount, _by_pixel, _concat, _merge, _Merged, _numpy, _pixel_sum, _scalar,  # noqa: F401
+                        _Segments, _shading_passes, _sum_lanes)
+from .quadrature import DELTA_LIGHTS, GOLDEN, R2_STEP, _is_delta, _keep, _lanes_per_hit, _Strata  # noqa: F401
 from .render import View, ViewRenderer, _columns, _stack_columns
 from .rig import Sample
 
@@ -86,27 +96,6 @@ ALPHA_MIN = 1e-4
 #: Lanes shaded in one kernel when many points are shaded at once
 #: (:meth:`DeferredRenderer.render_pixels_at`): about 100 MB of lanes.
 BATCH_LANES = 2_000_000
-#: An environment map's texels brighter than this many times its median
-#: radiance (a sun, a strobe, a softbox) are split off as lights of their own
-#: (one per connected region), each given a fixed share of every hit's
-#: directions (its share of the power); the rest of the map keeps the others. Under a sky with a
-#: 0.5-degree sun 6e4 times as bright, the importance-sampled map sent a
-#: random number of each hit's directions to the sun, and 4 x 4 blocks of a
-#: rough metal came out about 3 % off the path tracer.
-BRIGHT_RATIO = 30.0
-#: At most this many bright regions become lights (the most powerful); the
-#: others stay in the map.
-MAX_BRIGHT_REGIONS = 4
-#: A bright region wider than this (radians) has no highlight pixels: a
-#: mirror would show its edges in too many pixels to shade them all finely.
-MAX_SPOT_RADIUS = np.radians(20.0)
-#: The R2 sequence's steps (powers of the inverse plastic number): shifted by
-#: a random offset, any run of n of its points is spread like a stratified set.
-R2_STEP = (0.7548776662466927, 0.5698402909980532)
-#: Its 1D counterpart (the inverse golden ratio).
-GOLDEN = 0.6180339887498949
-#: Lights that need no quadrature: one sample gives their exact contribution.
-DELTA_LIGHTS = ("point", "spot", "directional")
 #: Highlight pixels get this many times the subpixels per side. A clear coat
 #: or a polished metal has a highlight smaller than a pixel, and k x k fixed
 #: positions either miss it or hit its peak: on a coat of roughness 0.054 at
@@ -645,80 +634,6 @@ class DeferredRenderer(ViewRenderer):
             params.update()
 
 
-def _shading_passes(bsdf: mi.BSDF, si: mi.SurfaceInteraction3f, hit: mi.UInt32, wo: mi.Vector3f, factor: mi.Color3f,
-                    sources: tuple) -> list[mi.Color3f]:
-    """Per lane, ``bsdf``'s value times ``factor``, and its derivative along
-    each ``(key, tangent)`` of ``sources`` (forward mode, one tangent seeded
-    at a time), in one kernel. :class:`DeferredRenderer` freezes it
-    (``dr.freeze``): later calls replay the recorded kernel with the BSDF's
-    current values instead of tracing the BSDF's Python again for every pass
-    (about 5 of a Jacobian's 18 ms on the lacquer)."""
-    tangents = Tangents.of(mi.traverse(bsdf), sources)
-    ctx = mi.BSDFContext()
-    with dr.suspend_grad():
-        si = dr.gather(mi.SurfaceInteraction3f, si, hit)
-        outputs = [bsdf.eval(ctx, si, wo) * factor]
-    tangents.enable()
-    try:
-        for k in range(tangents.n):
-            tangents.seed(k)
-            shaded = bsdf.eval(ctx, si, wo) * factor
-            dr.forward_to(shaded)
-            outputs.append(dr.grad(shaded))
-    finally:
-        tangents.disable()
-    dr.eval(*outputs)
-    return outputs
-
-
-@dataclass
-class _Merged:
-    """Every view's lanes as one set: hit and pixel indices offset per view."""
-
-    si: mi.SurfaceInteraction3f
-    hit: mi.UInt32
-    wo: mi.Vector3f
-    factor: mi.Color3f
-    pixel: mi.UInt32
-    n_pixels: int
-
-
-def _merge(views: list[_Lanes]) -> _Merged:
-    parts = [(part, offset) for v, offset in zip(views, np.cumsum([0] + [v.n_pixels for v in views])) for part in v.parts]
-    if len(parts) == 1:
-        p = parts[0][0]
-        return _by_pixel(_Merged(p.si, p.hit, p.wo, p.factor, p.pixel, views[0].n_pixels))
-    unique, offsets, start = [], {}, 0
-    for part, _ in parts:
-        if id(part.si) not in offsets:
-            offsets[id(part.si)] = start
-            unique.append(part.si)
-            start += dr.width(part.si)
-    merged = _Merged(
-        si=_concat(unique),
-        hit=mi.UInt32(np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts]).astype(np.uint32)),
-        wo=_concat([p.wo for p, _ in parts]),
-        factor=_concat([p.factor for p, _ in parts]),
-        pixel=mi.UInt32(np.concatenate([np.array(p.pixel, np.uint32) + int(o) for p, o in parts]).astype(np.uint32)),
-        n_pixels=int(sum(v.n_pixels for v in views)),
-    )
-    dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)
-    return _by_pixel(merged)
-
-
-def _by_pixel(lanes: _Merged) -> _Merged:
-    """``lanes`` reordered by pixel, each pixel's in their order before: a
-    pixel's lanes are then contiguous, for :func:`_sum_lanes`."""
-    order = np.argsort(np.asarray(lanes.pixel), kind="stable").astype(np.uint32)
-    if np.array_equal(order, np.arange(order.size)):
-        return lanes
-    order = mi.UInt32(order)
-    out = _Merged(lanes.si, dr.gather(mi.UInt32, lanes.hit, order), dr.gather(mi.Vector3f, lanes.wo, order),
-                  dr.gather(mi.Color3f, lanes.factor, order), dr.gather(mi.UInt32, lanes.pixel, order), lanes.n_pixels)
-    dr.eval(out.hit, out.wo, out.factor, out.pixel)
-    return out
-
-
 def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray, split: "_Split | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """Flat bool: the ``candidates`` pixels in or next to one where a light's
     mirror reflection falls, i.e. where the angle between the shading normal
@@ -768,89 +683,6 @@ def _steepest_step(image: np.ndarray) -> np.ndarray:
     return step
 
 
-@dataclass(frozen=True)
-class _Region:
-    """A bright region of an environment map, split off as a light: an
-    ``envmap`` emitter of its texels alone (zero elsewhere), the world
-    direction of its centre and its angular radius (radians; for
-    :func:`_highlight_pixels`), and its share of the map's power: the share
-    of the light's own directions it gets. (An equal share for each region
-    and the rest left the studio's three softboxes, three quarters of its
-    power, 2.7 % to 3.1 % RMS off the path tracer in 4 x 4 blocks at 128
-    directions per pixel; in proportion to power 1.1 % to 1.2 %, the path
-    tracer's own noise 0.9 %.)"""
-
-    emitter: mi.Emitter
-    centre: tuple[float, float, float]
-    radius: float
-    share: float
-
-
-@dataclass(frozen=True)
-class _Split:
-    """An environment map as its bright regions and the rest: ``rest`` is
-    the map with the regions' texels at zero (None where nothing is left).
-    Mitsuba's envmap interpolates its texels bilinearly, so the parts'
-    radiances sum to the map's exactly."""
-
-    rest: mi.Emitter | None
-    regions: tuple[_Region, ...]
-
-
-def _environment_split(lights) -> _Split | None:
-    """The bright regions of the environment map among ``lights`` (a view's
-    rig lights; a scene has one at most), or None where there is none."""
-    maps = [light for light in lights if light.type == "envmap"]
-    return _split_map(maps[0]) if maps else None
-
-
-@functools.lru_cache(maxsize=4)
-def _split_map(light) -> _Split | None:
-    """:class:`_Split` of one ``envmap`` rig light (kept: a fit builds several
-    renderers of the same lights). Bright texels (:data:`BRIGHT_RATIO`) are
-    grouped into 8-connected regions; the :data:`MAX_BRIGHT_REGIONS` of most
-    power become lights."""
-    from scipy import ndimage
-
-    from .scene import light_dict
-
-    spec = light_dict(light)
-    params = mi.traverse(mi.load_dict(spec))
-    texels = np.array(params["data"])[:, 1:-1, :3]  # Mitsuba pads a column each side for the wrap
-    height, width = texels.shape[:2]
-    luminance = texels @ np.array([0.2126, 0.7152, 0.0722])
-    solid_angle = np.sin((np.arange(height) + 0.5) / height * np.pi)[:, None]  # per texel, up to a constant
-    labels, n = ndimage.label(luminance > BRIGHT_RATIO * np.median(luminance), structure=np.ones((3, 3)))
-    if n == 0:
-        return None
-    power = ndimage.sum_labels(luminance * solid_angle, labels, index=np.arange(1, n + 1))
-    total = float((luminance * solid_angle).sum())
-    kept = 1 + np.argsort(power)[::-1][:MAX_BRIGHT_REGIONS]
-
-    def envmap(data: np.ndarray) -> mi.Emitter:
-        return mi.load_dict({**{k: v for k, v in spec.items() if k != "filename"}, "bitmap": mi.Bitmap(data.astype(np.float32))})
-
-    regions = []
-    for label in kept:
-        inside = (labels == label)[..., None]
-        emitter = envmap(np.where(inside, texels, 0.0))
-        # Its centre: the mean of directions drawn in proportion to its power.
-        u = (np.stack(np.meshgrid(np.arange(16), np.arange(16)), -1).reshape(-1, 2) + 0.5) / 16
-        ds, _ = emitter.sample_direction(dr.zeros(mi.Interaction3f, len(u)), mi.Point2f(u.T.astype(np.float32)), True)
-        directions = np.array(ds.d)
-        centre = directions.mean(axis=1)
-        centre /= np.linalg.norm(centre)
-        radius = float(np.arccos(np.clip(centre @ directions, -1.0, 1.0)).max())
-        regions.append(_Region(emitter, tuple(float(c) for c in centre), radius, float(power[label - 1] / total)))
-    rest = np.where(np.isin(labels, kept)[..., None], 0.0, texels)
-    return _Split(envmap(rest) if rest.any() else None, tuple(regions))
-
-
-def _is_delta(emitter: mi.Emitter) -> bool:
-    flags = emitter.flags()
-    return bool(flags & (mi.EmitterFlags.DeltaPosition | mi.EmitterFlags.DeltaDirection))
-
-
 def _ggx(roughness: float, alpha_floor: float) -> mi.MicrofacetDistribution:
     """GGX at a perceptual roughness, alpha floored as ``omats2`` floors it
     (at least ``omats2_bsdf.ALPHA_MIN``; that module needs a variant to import)."""
@@ -886,128 +718,3 @@ def _mixture_pdf(bsdf: mi.BSDF, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f
     return 0.5 * bsdf.pdf(ctx, si, wo) + 0.5 * ggx
 
 
-def _lanes_per_hit(n_hits: int, n: int) -> tuple[mi.UInt32, mi.UInt32]:
-    """``n`` lanes per hit, hit-major: each lane's hit, and its rank among the hit's."""
-    lane = dr.arange(mi.UInt32, n_hits * n)
-    hit = lane // n
-    return hit, lane - hit * n
-
-
-@dataclass(frozen=True)
-class _Strata:
-    """Where a set of hits lie in their pixels (``pixel``, ``subpixel`` of
-    ``per_pixel``; ``n_pixels`` in the window), to spread each pixel's
-    samples: sample ``j`` of a hit is number ``subpixel * n + j`` of its
-    pixel's sequence. Points ``j`` of the R2 sequence (and of the golden
-    ratio's in 1D) shifted by a random ``shift`` per pixel, mod 1: any run of
-    them covers the unit square like a stratified set, and each is uniform
-    on its own, so the quadrature stays unbiased (a Cranley-Patterson
-    rotation of a lattice)."""
-
-    pixel: mi.UInt32
-    subpixel: mi.UInt32
-    per_pixel: int
-    n_pixels: int
-
-    def _index(self, hit: mi.UInt32, j: mi.UInt32, n: int) -> mi.Float:
-        return mi.Float(dr.gather(mi.UInt32, self.subpixel, hit) * n + j + 1)
-
-    def point(self, shift: mi.Point2f, hit: mi.UInt32, j: mi.UInt32, n: int) -> mi.Point2f:
-        point = dr.gather(mi.Point2f, shift, dr.gather(mi.UInt32, self.pixel, hit)) + self._index(hit, j, n) * mi.Point2f(*R2_STEP)
-        return point - dr.floor(point)
-
-    def choice(self, shift: mi.Float, hit: mi.UInt32, j: mi.UInt32, n: int) -> mi.Float:
-        value = dr.gather(mi.Float, shift, dr.gather(mi.UInt32, self.pixel, hit)) + self._index(hit, j, n) * GOLDEN
-        return value - dr.floor(value)
-
-
-def _keep(hit, wo, factor):
-    """The lanes whose factor is not zero (shadowed or unlit ones add nothing)."""
-    keep = dr.compress(dr.any(factor != 0.0))
-    return dr.gather(mi.UInt32, hit, keep), dr.gather(mi.Vector3f, wo, keep), dr.gather(mi.Color3f, factor, keep)
-
-
-def _concat(arrays: list):
-    """Dr.Jit arrays, or structs (``SurfaceInteraction3f``), joined along
-    their lanes, in one kernel: each lane gathers from the array it falls in.
-    The offsets are opaque, so any sizes share the kernel (``dr.concat``
-    bakes each into a kernel of its own)."""
-    if len(arrays) == 1:
-        return arrays[0]
-    cls, sizes = type(arrays[0]), [dr.width(a) for a in arrays]
-    dr.eval(*arrays)  # together, in one kernel: each would otherwise recompute what they share
-    lane = dr.arange(mi.UInt32, sum(sizes))
-    out, start = dr.zeros(cls, sum(sizes)), 0
-    for array, size in zip(arrays, sizes):
-        if size:  # (Dr.Jit gathers from no lanes only with an error)
-            begin, end = dr.opaque(mi.UInt32, start), dr.opaque(mi.UInt32, start + size)
-            inside = (lane >= begin) & (lane < end)
-            out = dr.select(inside, dr.gather(cls, array, lane - begin, inside), out)
-        start += size
-    return out
-
-
-def _pixel_sum(value: mi.Color3f, pixel: mi.UInt32, n_pixels: int) -> np.ndarray:
-    """Per-lane colours summed per pixel, (n_pixels, 3), deterministically."""
-    return _bincount(np.asarray(pixel), _numpy(value), n_pixels)
-
-
-@dataclass(frozen=True)
-class _Segments:
-    """Where each of ``n`` pixels' lanes lie among lanes ordered by pixel
-    (:func:`_by_pixel`): from ``starts``, ``counts`` of them."""
-
-    starts: mi.UInt32
-    counts: mi.UInt32
-    n: int
-
-    @classmethod
-    def of(cls, index: np.ndarray, n: int) -> "_Segments":
-        """From each lane's pixel ``index`` in ``range(n)``, contiguous per pixel."""
-        pixels, starts, counts = np.unique(index, return_index=True, return_counts=True)
-        if pixels.size and (pixels[0] < 0 or np.any(np.diff(starts) != counts[:-1])):
-            raise ValueError("_Segments.of(): lanes outside the pixels, or not in pixel order")
-        first, count = np.zeros(n, np.uint32), np.zeros(n, np.uint32)
-        first[pixels], count[pixels] = starts, counts
-        return cls(mi.UInt32(first), mi.UInt32(count), n)
-
-
-def _sum_lanes(segments: _Segments, per_lane: Sequence[mi.Color3f], rows: int = 1) -> list[np.ndarray]:
-    """Each of ``per_lane`` (``rows`` copies of the lanes, one after another)
-    summed into its pixels, (rows, pixels, 3) in float64. One Dr.Jit
-    kernel, each pixel's lanes added in lane order by one thread:
-    deterministic, as Dr.Jit's atomic scatters are not, and the lanes never
-    travel to NumPy (a fifth of the time of a sparse product there)."""
-    if dr.width(per_lane[0]) == 0:  # no lanes (Dr.Jit gathers from none)
-        return [np.zeros((rows, segments.n, 3)) for _ in per_lane]
-    dr.eval(*per_lane)  # one kernel for all of them, before the sums read them
-    n, n_lanes = segments.n, dr.width(per_lane[0]) // rows
-    # Opaque sizes: one kernel for any number of pixels, lanes and rows.
-    out, pixels = dr.arange(mi.UInt32, rows * n), dr.opaque(mi.UInt32, n)
-    row = out // pixels
-    pixel = out - row * pixels
-    lane = row * dr.opaque(mi.UInt32, n_lanes) + dr.gather(mi.UInt32, segments.starts, pixel)
-    end = lane + dr.gather(mi.UInt32, segments.counts, pixel)
-
-    def add(lane, *totals):
-        return (lane + 1, *(t + mi.Color3d(dr.gather(mi.Color3f, v, lane)) for t, v in zip(totals, per_lane)))
-
-    _, *totals = dr.while_loop((lane, *[mi.Color3d(0.0) for _ in per_lane]), lambda lane, *_: lane < end, add)
-    flat = [dr.ravel(t, order="F") for t in totals]  # (pixel, channel) order
-    dr.eval(*flat)
-    return [f.numpy().reshape(rows, n, 3) for f in flat]
-
-
-def _bincount(index: np.ndarray, value: np.ndarray, n: int) -> np.ndarray:
-    return np.stack([np.bincount(index, value[:, c], minlength=n) for c in range(3)], axis=1)
-
-
-def _scalar(value) -> float | tuple:
-    """A width-1 BSDF parameter (``mi.Float`` or ``mi.Color3f``) in Python."""
-    array = np.array(value, np.float64).ravel()
-    return float(array[0]) if array.size == 1 else tuple(float(v) for v in array)
-
-
-def _numpy(color: mi.Color3f) -> np.ndarray:
-    """A Dr.Jit colour array as float64 (n, 3)."""
-    return np.array(color, dtype=np.float64).T
