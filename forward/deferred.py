@@ -236,21 +236,45 @@ class DeferredRenderer(ViewRenderer):
         for bsdf in bsdfs:  # before the light samples: the BSDF's own directions follow the floor too
             if hasattr(bsdf, "alpha_min"):  # opaque: a literal would compile new kernels for each floor
                 bsdf.alpha_min = dr.opaque(mi.Float, self.alpha_floor)
-        self.lanes = [
-            self._prepare(scene, gbuffers[key], fine[key], look, seed + 7919 * i, split)
-            for i, (scene, key, look, split) in enumerate(zip(self.scenes, keys, looks, splits))
-        ]
+        self._bsdf = bsdfs[0]
+        #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
+        self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
+        # What the quadrature is drawn on, kept for redraw(): it depends only on the views.
+        self._geometry = [(scene, gbuffers[key], fine[key], look, seed + 7919 * i, split)
+                          for i, (scene, key, look, split) in enumerate(zip(self.scenes, keys, looks, splits))]
+        self._draw()
+        # This renderer's BSDF only: Python state of the plugin that Dr.Jit
+        # does not see (which lobes it has) cannot differ between replays.
+        self._frozen_passes = dr.freeze(_shading_passes, warn_after=FREEZE_WARN_AFTER)
+
+    def _draw(self) -> None:
+        """The fixed light samples of every view, at the BSDFs' values now."""
+        self.lanes = [self._prepare(*geometry) for geometry in self._geometry]
         # All views are shaded together, in one kernel per pass, by the first
         # scene's BSDF (the plugins read only the geometry of a hit, never its
         # shape, so any view's hits will do).
         self._all = _merge(self.lanes)
-        self._bsdf = bsdfs[0]
-        #: Per view, the pixels shaded (None: all); see :meth:`render_pixels`.
-        self.pixel_masks = None if pixel_masks is None else [np.asarray(m, bool) for m in masks]
         self._compact = self._compact_index() if self.pixel_masks is not None else None
-        # This renderer's BSDF only: Python state of the plugin that Dr.Jit
-        # does not see (which lobes it has) cannot differ between replays.
-        self._frozen_passes = dr.freeze(_shading_passes, warn_after=FREEZE_WARN_AFTER)
+
+    def redraw(self, values: dict) -> None:
+        """Draw the quadrature anew with every view's BSDF at ``values``, as
+        a renderer built with them would (the same directions from the same
+        seeds): the camera rays, hits, backgrounds and highlight pixels are
+        kept, and so are the scenes, so no kernel is compiled again (a new
+        renderer's new BSDF objects compiled about ten kernels, seconds)."""
+        for params in self.params:
+            self._set_in(params, values)
+        self._draw()
+
+    @property
+    def quadrature(self) -> tuple:
+        """The drawn light samples, to hand back to :meth:`use_quadrature`
+        (a renderer that switches between several drawn ones)."""
+        return self.lanes, self._all, self._compact
+
+    def use_quadrature(self, quadrature: tuple) -> None:
+        """Shade with light samples this renderer drew before (:attr:`quadrature`)."""
+        self.lanes, self._all, self._compact = quadrature
 
     def set(self, values: dict) -> None:
         """Set material parameters (linear colours) in the scene whose BSDF

@@ -548,3 +548,27 @@ def test_environment_light_samples_are_deterministic(variant, tmp_path):
     renderers = [DeferredRenderer(_sample("sphere"), [view], omats2_bsdf(VALUES)) for _ in range(2)]
     np.testing.assert_array_equal(*(r.render()[0] for r in renderers))
     assert 1 <= renderers[0].lanes[0].highlights.sum() <= 16
+
+
+def test_a_redrawn_quadrature_is_the_one_a_new_renderer_draws(variant):
+    """redraw() (the conversion's anchors): the light samples drawn anew at
+    other values on the same scenes give the images of a renderer built at
+    those values; a quadrature drawn before can be switched back to."""
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
+
+    views = [View(_camera(size=24), _lights("area"))]
+    masks = [np.ones((24, 24), bool)]
+    glossy = {**VALUES, "roughness": 0.08, "metallic": 1.0}
+    renderer = DeferredRenderer(_sample("sphere"), views, omats2_bsdf(VALUES), n_light_samples=32, pixel_masks=masks)
+    before = renderer.quadrature
+    shown_before = renderer.render_pixels()
+    renderer.redraw(glossy)
+    fresh = DeferredRenderer(_sample("sphere"), views, omats2_bsdf(glossy), n_light_samples=32, pixel_masks=masks)
+    for values in (glossy, VALUES):
+        renderer.set(values), fresh.set(values)
+        for a, b in zip(renderer.render_pixels(), fresh.render_pixels()):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+    assert not np.allclose(renderer.render_pixels()[0], shown_before[0], rtol=1e-3)  # another quadrature
+    renderer.use_quadrature(before)
+    np.testing.assert_array_equal(renderer.render_pixels()[0], shown_before[0])

@@ -104,11 +104,13 @@ class RigRenderer:
     interface of :class:`forward.render.ViewRenderer` (``set``, ``render``,
     ``jacobian``) and one more method, :meth:`anchor`.
 
-    Two deferred renderers: the point-lit views, exact for any values and
-    built once, and the environment views, whose quadrature is drawn at the
-    values of the last :meth:`anchor` call (see the module docstring) by
-    building them anew. A renderer lives for the process
-    (:func:`rig_renderer`). Every silhouette pixel is shaded, one ray each.
+    Two deferred renderers, both built once: the point-lit views, exact for
+    any values, and the environment views, whose quadrature is drawn near the
+    values of the last :meth:`anchor` call (see the module docstring) on the
+    same scenes (:meth:`forward.deferred.DeferredRenderer.redraw`: a new
+    renderer compiled its kernels anew, most of a conversion's time). A
+    renderer lives for the process (:func:`rig_renderer`). Every silhouette
+    pixel is shaded, one ray each.
     """
 
     def __init__(self, rig: Rig, plugin: str, values: dict, *, n_light_samples: int, subpixels: int = 1):
@@ -116,28 +118,46 @@ class RigRenderer:
         self.n_light_samples, self.subpixels = n_light_samples, subpixels
         self.values = dict(values)
         self.groups = [[i for i, env in enumerate(rig.environment) if not env], [i for i, env in enumerate(rig.environment) if env]]
-        self.parts = [self._build(self.groups[0]), None]
-        self.anchor(values)
+        at = sampling_values(plugin, self.values)
+        self.parts = [self._build(self.groups[0], self.values), self._build(self.groups[1], at)]
+        #: The environment views' quadratures drawn so far, by the
+        #: sampling_values() they were drawn at, least recently used first.
+        self._drawn = OrderedDict()
+        if self.parts[1] is not None:
+            self._drawn[_key(at)] = self.parts[1].quadrature
+        self.set(self.values)
 
-    def _build(self, group: list[int]):
+    def _build(self, group: list[int], values: dict):
         from ..forward.deferred import DeferredRenderer
         from ..forward.render import plugin_dict
 
         if not group:
             return None
         return DeferredRenderer(
-            self.rig.sample, [self.rig.views[i] for i in group], plugin_dict(self.plugin, self.values),
+            self.rig.sample, [self.rig.views[i] for i in group], plugin_dict(self.plugin, values),
             n_light_samples=self.n_light_samples, subpixels=self.subpixels,
             pixel_masks=[self.rig.weights[i] > 0 for i in group],
         )
 
     def anchor(self, values: dict) -> None:
         """Set ``values`` and shade the environment views with a quadrature
-        drawn near them: at :func:`sampling_values` of them, and drawn once
-        per process for each such point (:func:`_environment_renderer`)."""
+        drawn near them: at :func:`sampling_values` of them, drawn once per
+        renderer for each such point and kept (the last
+        :data:`ENVIRONMENT_QUADRATURES`), so that nearby candidates and
+        materials share one."""
         self.values.update(values)
-        if self.groups[1]:
-            self.parts[1] = _environment_renderer(self, sampling_values(self.plugin, self.values))
+        part = self.parts[1]
+        if part is not None:
+            at = sampling_values(self.plugin, self.values)
+            key = _key(at)
+            if key in self._drawn:
+                part.use_quadrature(self._drawn[key])
+                self._drawn.move_to_end(key)
+            else:
+                part.redraw(at)
+                self._drawn[key] = part.quadrature
+                while len(self._drawn) > ENVIRONMENT_QUADRATURES:
+                    self._drawn.popitem(last=False)
         self.set(self.values)
 
     def set(self, values: dict) -> None:
@@ -176,8 +196,8 @@ ROUGHNESS_RATIO, MIN_ROUGHNESS = 1.1, 0.02
 BASE_MEANS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
 SHININESS_RATIO = 1.25
 DIFFUSE_SHARES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.98, 1.0)
-#: Environment renderers kept per process (each a few MB of lanes).
-ENVIRONMENT_RENDERERS = 96
+#: Environment quadratures kept per renderer (each a few MB of lanes).
+ENVIRONMENT_QUADRATURES = 96
 
 
 def _nearest(levels, value: float) -> float:
@@ -220,27 +240,8 @@ def sampling_values(plugin: str, values: dict) -> dict:
     return {k: (tuple(round(float(c), 6) for c in v) if isinstance(v, (tuple, list)) else round(float(v), 6)) for k, v in out.items()}
 
 
-_ENVIRONMENT: OrderedDict = OrderedDict()
-
-
-def _environment_renderer(renderer: "RigRenderer", at: dict):
-    """The environment views' deferred renderer of ``renderer``'s rig and
-    plugin with its quadrature drawn at ``at``: built once per process and
-    point, least recently used ones dropped past :data:`ENVIRONMENT_RENDERERS`."""
-    key = (id(renderer.rig), renderer.plugin, renderer.n_light_samples, renderer.subpixels, tuple(sorted(at.items())))
-    part = _ENVIRONMENT.get(key)
-    if part is None:
-        saved = renderer.values
-        renderer.values = at
-        try:
-            part = renderer._build(renderer.groups[1])
-        finally:
-            renderer.values = saved
-        _ENVIRONMENT[key] = part
-        while len(_ENVIRONMENT) > ENVIRONMENT_RENDERERS:
-            _ENVIRONMENT.popitem(last=False)
-    _ENVIRONMENT.move_to_end(key)
-    return part
+def _key(values: dict) -> tuple:
+    return tuple(sorted(values.items()))
 
 
 _RENDERERS: dict = {}
