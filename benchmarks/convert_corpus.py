@@ -2,6 +2,7 @@
 
     python -m benchmarks.convert_corpus                 # corpus table + contact sheet
     python -m benchmarks.convert_corpus --throughput 12 # materials/min: 1, 2 workers, local Ray
+    python -m benchmarks.convert_corpus --throughput 12 --baseline 24d3c9c   # each engine: 24d3c9c's code, then this
     python -m benchmarks.convert_corpus --resume 100    # a batch killed half-way, restarted
     python -m benchmarks.convert_corpus --resume 1000 --resume-dir out/resume_1000   # repeatable: goes on where it was
     python -m benchmarks.convert_corpus --report        # rewrite results_convert.md only
@@ -197,34 +198,61 @@ def _contact_sheet(sheet) -> None:
 # ---- Throughput and resumability -------------------------------------------------
 
 
-def _cli(args: list[str], **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "omats_fit", "convert", *args], cwd=ROOT, **kw)
+def _cli(args: list[str], root: Path = ROOT, **kw) -> subprocess.Popen:
+    """``omats-fit convert`` of the code in ``root`` (a checkout: this one, or a baseline's)."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    return subprocess.Popen([sys.executable, "-m", "omats_fit", "convert", *args], cwd=root, env=env, **kw)
+
+
+def _checkout(commit: str, where: Path) -> Path:
+    """A detached worktree of ``commit`` at ``where``, importable on its own:
+    ``omats_fit/forward`` links to its ``forward/`` (the editable install maps
+    that package to the main checkout's)."""
+    subprocess.run(["git", "worktree", "add", "--detach", str(where), commit], cwd=ROOT, check=True, capture_output=True)
+    (where / "omats_fit" / "forward").symlink_to("../forward")
+    return where
 
 
 ENGINES = {"1 worker": ["--workers", "1"], "2 workers": ["--workers", "2"], "local Ray (2 CPUs)": ["--cluster", "local"]}
 
 
-def run_throughput(n: int, engines: list[str] | None = None) -> None:
+def run_throughput(n: int, engines: list[str] | None = None, baseline: str | None = None) -> None:
     """``n`` random materials through each engine; each run's result is
-    merged into ``convert_throughput.json`` as it finishes."""
+    merged into ``convert_throughput.json`` as it finishes. With
+    ``baseline`` (a commit), each engine runs that commit's code right
+    before this checkout's, on the same materials, so that both see the
+    same load."""
     write_random = _corpus_module().write_random
     saved = _load("throughput") or {"runs": []}
     results = [r for r in saved["runs"] if engines and r["engine"] not in engines]
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "in"
         write_random(n, src, seed=1)
-        for label, extra in ENGINES.items():
-            if engines and label not in engines:
-                continue
-            out, report = Path(tmp) / label.replace(" ", "_"), Path(tmp) / f"{label.replace(' ', '_')}.json"
-            t0 = time.perf_counter()
-            code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra]).wait()
-            wall = time.perf_counter() - t0
-            summary = json.loads(report.read_text())["summary"]
-            results.append({"engine": label, "materials": n, "exit": code, "wall_s": wall, "converted": summary["converted"],
-                            "failed": summary["failed"], "per_minute": summary["converted"] / wall * 60.0, "load_1min": round(os.getloadavg()[0], 2)})
-            print(results[-1], flush=True)
-            _save("throughput", {"machine": _machine(), "runs": sorted(results, key=lambda r: list(ENGINES).index(r["engine"]))})
+        codes = {_machine()["commit"]: ROOT}
+        if baseline:
+            codes = {baseline: _checkout(baseline, Path(tmp) / "baseline"), **codes}
+        try:
+            for label, extra in ENGINES.items():
+                if engines and label not in engines:
+                    continue
+                for commit, root in codes.items():
+                    tag = f"{label.replace(' ', '_')}_{commit}"
+                    out, report = Path(tmp) / tag, Path(tmp) / f"{tag}.json"
+                    load_before = round(os.getloadavg()[0], 2)
+                    t0 = time.perf_counter()
+                    code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra], root).wait()
+                    wall = time.perf_counter() - t0
+                    summary = json.loads(report.read_text())["summary"]
+                    results.append({"engine": label, "commit": commit, "materials": n, "exit": code, "wall_s": wall,
+                                    "converted": summary["converted"], "failed": summary["failed"],
+                                    "per_minute": summary["converted"] / wall * 60.0, "load_1min_before": load_before,
+                                    "load_1min": round(os.getloadavg()[0], 2)})
+                    print(results[-1], flush=True)
+                    _save("throughput", {"machine": _machine(), "baseline": baseline,
+                                         "runs": sorted(results, key=lambda r: list(ENGINES).index(r["engine"]))})
+        finally:
+            if baseline:
+                subprocess.run(["git", "worktree", "remove", "--force", str(codes[baseline])], cwd=ROOT, capture_output=True)
 
 
 def run_resume(n: int, workers: int = 2, directory: Path | None = None) -> None:
@@ -279,8 +307,76 @@ def run_resume(n: int, workers: int = 2, directory: Path | None = None) -> None:
 # ---- The results file ----------------------------------------------------------------
 
 
+def run_ray_check(n: int) -> None:
+    """A local Ray cluster (``ray start --head --num-cpus 2``) against
+    ``--workers 2``: the same ``n`` random materials through both (the
+    written files compared byte for byte), then a Ray batch in which one
+    worker is killed (SIGKILL) while it converts, which Ray retries. The
+    cluster is stopped at the end. Saved as ``convert_ray.json``."""
+    import filecmp
+
+    ray = str(Path(sys.executable).with_name("ray"))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # the cluster's workers import this checkout
+    result = {"machine": _machine(), "materials": n}
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "in"
+        _corpus_module().write_random(n, src, seed=2)
+        subprocess.run([ray, "start", "--head", "--num-cpus", "2", "--include-dashboard", "false"], env=env, check=True, capture_output=True)
+        try:
+            runs = {"workers": ["--workers", "2"], "ray": ["--cluster", "ray://127.0.0.1:10001"]}
+            for name, extra in runs.items():
+                t0 = time.perf_counter()
+                result[f"{name}_exit"] = _cli([str(src), "--out-dir", str(Path(tmp) / name), "--quiet", *extra]).wait()
+                result[f"{name}_s"] = time.perf_counter() - t0
+            names = sorted(f.name for f in (Path(tmp) / "workers").glob("*.mat"))
+            result["outputs"] = {k: len(list((Path(tmp) / k).glob("*.mat"))) for k in runs}
+            result["identical"] = names == sorted(f.name for f in (Path(tmp) / "ray").glob("*.mat")) and all(
+                filecmp.cmp(Path(tmp) / "workers" / f, Path(tmp) / "ray" / f, shallow=False) for f in names)
+            # A worker killed mid-batch: the first Ray worker seen converting.
+            out = Path(tmp) / "killed"
+            batch = _cli([str(src), "--out-dir", str(out), "--quiet", "--cluster", "ray://127.0.0.1:10001",
+                          "--report", str(Path(tmp) / "killed.json")])
+            killed = None
+            deadline = time.time() + 300
+            while killed is None and batch.poll() is None and time.time() < deadline:
+                time.sleep(0.5)
+                found = subprocess.run(["pgrep", "-f", "ray::convert_job"], capture_output=True, text=True).stdout.split()
+                if found:
+                    killed = int(found[0])
+                    os.kill(killed, signal.SIGKILL)
+            result["killed_pid"] = killed
+            result["killed_exit"] = batch.wait()
+            summary = json.loads((Path(tmp) / "killed.json").read_text())["summary"]
+            result["killed_summary"] = {k: summary.get(k) for k in ("converted", "failed", "skipped")}
+            result["killed_outputs"] = len(list(out.glob("*.mat")))
+            result["killed_identical"] = all(filecmp.cmp(Path(tmp) / "workers" / f, out / f, shallow=False) for f in names if (out / f).exists())
+        finally:
+            subprocess.run([ray, "stop", "--force"], env=env, capture_output=True)
+    print(result, flush=True)
+    _save("ray", result)
+
+
 def _fmt(x, digits=3) -> str:
     return "—" if x is None else f"{x:.{digits}g}" if isinstance(x, float) else str(x)
+
+
+def _throughput_lines(throughput: dict) -> list[str]:
+    """The throughput section: per engine, the baseline's run (``--baseline``)
+    beside this checkout's, each with the load it started and ended at."""
+    m, baseline = throughput["machine"], throughput.get("baseline")
+    lines = ["## Throughput", "", f"Random OMATS1 materials (`make_corpus.write_random`), `omats-fit convert` end to end "
+             f"(process start-up, Mitsuba JIT, every worker's first kernels included), {m['cores']} shared cores, commit {m['commit']}"
+             + (f", each engine run with the baseline commit {baseline}'s code right before this one's, on the same files "
+                f"(`--throughput N --baseline {baseline}`)." if baseline else "."), "",
+             "| engine | commit | materials | wall time | materials / minute | 1-min load before → after |", "|---|---|---|---|---|---|"]
+    for r in throughput["runs"]:
+        load = f"{r['load_1min_before']} → {r['load_1min']}" if "load_1min_before" in r else str(r["load_1min"])
+        lines.append(f"| {r['engine']} | {r.get('commit', m['commit'])} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | "
+                     f"**{r['per_minute']:.1f}** | {load} |")
+    lines += ["", "The load is the 1-minute load average of the machine's 2 cores, which other sessions share: "
+              "the runs' own workers add 1 or 2 to it. Every worker pays Mitsuba's start-up and its first kernels once, "
+              "so short batches understate what a long one reaches.", ""]
+    return lines
 
 
 def write_markdown() -> None:
@@ -395,17 +491,20 @@ def write_markdown() -> None:
                    "the import); its code is unchanged, but it is fitted in the rig with the mirror views now."),
                   ""]
     if throughput:
-        m = throughput["machine"]
-        lines += ["## Throughput", "", f"Random OMATS1 materials (`make_corpus.write_random`), `omats-fit convert` end to end "
-                  f"(process start-up, Mitsuba JIT, every worker's first kernels included), {m['cores']} shared cores, commit {m['commit']}.", "",
-                  "| engine | materials | wall time | materials / minute | 1-min load after |", "|---|---|---|---|---|"]
-        for r in throughput["runs"]:
-            lines.append(f"| {r['engine']} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | **{r['per_minute']:.1f}** | {r['load_1min']} |")
-        loads = [r["load_1min"] for r in throughput["runs"]]
-        lines += ["", f"The engines ran one after the other (1-min load {min(loads)}–{max(loads)} after each, on "
-                  f"{m['cores']} cores: the load is the run's own workers). Every worker pays Mitsuba's start-up and its "
-                  "first kernels once, so short batches understate what a long one reaches (the 1,000-file batch's "
-                  "restart, below, converted 10.6 a minute with 2 workers).", ""]
+        lines += _throughput_lines(throughput)
+    ray = _load("ray")
+    if ray:
+        m = ray["machine"]
+        lines += ["## A local Ray cluster", "",
+                  f"`python -m benchmarks.convert_corpus --ray-check {ray['materials']}` (commit {m['commit']}, 1-min load {m['load_1min']}): "
+                  f"`ray start --head --num-cpus 2`, then the same {ray['materials']} random materials with `--workers 2` "
+                  f"(exit {ray['workers_exit']}, {ray['workers_s']:.0f} s) and `--cluster ray://127.0.0.1:10001` (exit {ray['ray_exit']}, "
+                  f"{ray['ray_s']:.0f} s): outputs {ray['outputs']['workers']} and {ray['outputs']['ray']}, "
+                  f"{'byte for byte identical' if ray['identical'] else 'NOT identical'}. A third batch through the cluster, one of "
+                  f"whose Ray workers was killed (SIGKILL, pid {ray['killed_pid']}) while it converted: exit {ray['killed_exit']}, "
+                  f"{ray['killed_summary']['converted']} converted, {ray['killed_summary']['failed']} failed, {ray['killed_outputs']} outputs, "
+                  f"{'identical to --workers 2' if ray['killed_identical'] else 'NOT identical to --workers 2'} (Ray ran the killed task again). "
+                  "`ray stop` at the end.", ""]
     for path in resumes:
         r = json.loads(path.read_text())
         lines += [f"## A batch of {r['materials']} killed half-way and restarted", "",
@@ -427,6 +526,8 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description="OMATS1 -> OMATS2 conversion benchmark")
     parser.add_argument("--throughput", type=int, metavar="N", help="materials per engine for the throughput runs")
     parser.add_argument("--engines", nargs="*", choices=list(ENGINES), help="throughput: only these engines")
+    parser.add_argument("--baseline", metavar="COMMIT", help="throughput: run COMMIT's code before this checkout's, engine by engine")
+    parser.add_argument("--ray-check", type=int, metavar="N", help="N materials: a local Ray cluster against --workers 2, and a killed Ray worker")
     parser.add_argument("--resume", type=int, metavar="N", help="a batch of N killed half-way and restarted")
     parser.add_argument("--resume-dir", type=Path, metavar="DIR", help="--resume: keep the batch here, and go on with it if it is there")
     parser.add_argument("--report", action="store_true", help="only rewrite results_convert.md")
@@ -435,12 +536,14 @@ def main(argv=None) -> None:
     parser.add_argument("--no-export", action="store_true", help="corpus: skip the OMATS2 -> OMATS1 export fit (about as long as the import)")
     args = parser.parse_args(argv)
     if args.throughput:
-        run_throughput(args.throughput, args.engines)
+        run_throughput(args.throughput, args.engines, args.baseline)
     if args.resume:
         run_resume(args.resume, directory=args.resume_dir)
+    if args.ray_check:
+        run_ray_check(args.ray_check)
     if args.sheet:
         redraw_sheet()
-    if not (args.throughput or args.resume or args.report or args.sheet):
+    if not (args.throughput or args.resume or args.report or args.sheet or args.ray_check):
         run_corpus(args.only, export=not args.no_export)
     write_markdown()
 
