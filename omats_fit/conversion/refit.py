@@ -83,7 +83,8 @@ import numpy as np
 
 from ..common.color import linear_to_srgb, srgb_to_linear
 from ..common.constants import CONVERT_RIG  # omats_fit/data/convert_rig.toml, package data
-from ..mat.omats1 import DIELECTRIC_F0, omats2_from_omats1
+from ..forward.constants import F0_DIELECTRIC
+from ..mat.omats1 import omats2_from_omats1
 from ..mat.material import Material
 from .rig import Rig, load_rig, omats1_renders, omats1_values, omats2_values, targets_of
 from .search import image_error, omats2_renders, refine, search
@@ -197,11 +198,11 @@ def _unmatched_notes(m: Material, written: dict) -> list[str]:
     # where one exceeds F0, OMATS2's dielectric shows less of it.
     level = float(spe.max())
     shares = {"highlights": level * 2.0 / (m.value("shininess") + 2.0), "reflection": level * m.value("specular_factor")}
-    weaker = " and ".join(part for part, share in shares.items() if share > DIELECTRIC_F0)
+    weaker = " and ".join(part for part, share in shares.items() if share > F0_DIELECTRIC)
     consequence = f"its {weaker} are weaker in OMATS2" if weaker else "its highlight's level and colour are not matched"
     return [
         f"OMATS1's specular colour (up to {level:.2f} linear) is stronger than a dielectric reflects "
-        f"(F0 = {DIELECTRIC_F0}; OMATS2 has no specular level): {consequence}; the closest dielectric is written"
+        f"(F0 = {F0_DIELECTRIC}; OMATS2 has no specular level): {consequence}; the closest dielectric is written"
     ]
 
 
@@ -243,7 +244,7 @@ def _keep_gloss(rig: Rig, targets: Sequence, candidates: dict, errors: dict, glo
         f"roughness kept within {GLOSSY_BAND} of OMATS1's highlight width ({glossy:.2f}): {inside[kept]['roughness']:.2f} "
         f"({kept}, image error {errors[kept]:.4g}) rather than {spread:.2f} ({freest}, {errors[freest]:.4g}), which "
         "matches OMATS1's faint highlight by spreading it; an OMATS2 highlight carries at least a dielectric's "
-        f"F0 = {DIELECTRIC_F0} of the light, so its glossy twin's highlight is brighter"
+        f"F0 = {F0_DIELECTRIC} of the light, so its glossy twin's highlight is brighter"
     ]
 
 
@@ -357,7 +358,7 @@ def convert_material(m: Material, options=None, progress: Callable | None = None
     # the dielectric where its diffuse has a colour no metal shows. The
     # analytic answer measured is then the derivation of that kind.
     kinds = {"dielectric": 0.0}
-    if float(srgb_to_linear(np.array(m.value("specular_color"))).max()) >= DIELECTRIC_F0:
+    if float(srgb_to_linear(np.array(m.value("specular_color"))).max()) >= F0_DIELECTRIC:
         kinds["metal"] = 1.0
     mirror = mirror_term(m)
     forced_metal = mirror >= METAL_MIRROR and m.metallic is None

@@ -50,9 +50,9 @@ import math
 import numpy as np
 
 from ..common.color import linear_to_srgb, srgb_to_linear
+from ..forward.constants import F0_DIELECTRIC
 from .material import Material
 
-DIELECTRIC_F0 = 0.04
 #: Shininess written for roughness 0 (the exponent diverges there).
 MAX_SHININESS = 10000.0
 
@@ -75,11 +75,11 @@ def _perceived_brightness(c) -> float:
 
 def solve_metallic(diffuse: float, specular: float, one_minus_specular_strength: float) -> float:
     """Metallic from the brightness of diffuse and specular colours (Babylon.js)."""
-    if specular < DIELECTRIC_F0:
+    if specular < F0_DIELECTRIC:
         return 0.0
-    a = DIELECTRIC_F0
-    b = diffuse * one_minus_specular_strength / (1.0 - DIELECTRIC_F0) + specular - 2.0 * DIELECTRIC_F0
-    c = DIELECTRIC_F0 - specular
+    a = F0_DIELECTRIC
+    b = diffuse * one_minus_specular_strength / (1.0 - F0_DIELECTRIC) + specular - 2.0 * F0_DIELECTRIC
+    c = F0_DIELECTRIC - specular
     discriminant = max(b * b - 4.0 * a * c, 0.0)
     return float(np.clip((-b + math.sqrt(discriminant)) / (2.0 * a), 0.0, 1.0))
 
@@ -113,8 +113,8 @@ def omats2_from_omats1(m: Material) -> Material:
     if metallic == 0.0:  # a dielectric's base colour is its diffuse colour
         return m.replace(metallic=metallic, roughness=roughness)
     eps = 1e-6
-    from_diffuse = diffuse * (1.0 - strength) / (1.0 - DIELECTRIC_F0) / max(1.0 - metallic, eps)
-    from_specular = (specular - DIELECTRIC_F0 * (1.0 - metallic)) / max(metallic, eps)
+    from_diffuse = diffuse * (1.0 - strength) / (1.0 - F0_DIELECTRIC) / max(1.0 - metallic, eps)
+    from_specular = (specular - F0_DIELECTRIC * (1.0 - metallic)) / max(metallic, eps)
     base = from_diffuse + (from_specular - from_diffuse) * metallic**2
     base_color = _rgb(linear_to_srgb(np.clip(base, 0.0, 1.0)))
     return m.replace(metallic=metallic, roughness=roughness, base_color=base_color)
@@ -126,7 +126,7 @@ def omats1_from_omats2(m: Material) -> Material:
     metallic = m.value("metallic") if m.metallic is not None else 0.0
     roughness = m.roughness if m.roughness is not None else 0.5
     base = srgb_to_linear(np.array(m.value("base_color")))
-    f0 = DIELECTRIC_F0 + (base - DIELECTRIC_F0) * metallic
+    f0 = F0_DIELECTRIC + (base - F0_DIELECTRIC) * metallic
     changes = {}
     if m.specular_color is None:
         changes["specular_color"] = _rgb(linear_to_srgb(f0))
