@@ -1,8 +1,10 @@
 """Maps of flat swatches: round trips through ``omats-fit render`` (the path
 tracer) and ``omats-fit --maps base_color[,roughness]``.
 
-``python -m benchmarks.maps`` writes ``benchmarks/results_maps.md`` and
-``benchmarks/plots/maps_oak.png`` (photo | fitted render | map | uncertainty).
+``python -m benchmarks.maps`` writes the cases' table of
+``benchmarks/results_maps.md`` (``--cases 6,7`` updates those rows only) and
+per case ``benchmarks/plots/maps_CASE.png`` (photo | fitted render | maps |
+their uncertainty; ``maps_oak.png`` for the first).
 Per case: the maps' PSNR (linear base colour, perceptual roughness, on texels
 seen unclipped), the uniform parameters' errors, the verdict, and the
 command's time (wall; start-up included) with the report's map time
@@ -64,24 +66,29 @@ class Case(NamedTuple):
     lights: tuple = tuple(LIGHTS)  # one photo per point light...
     intensity: float = 0.4
     environment: str | None = None  # ... or one photo under this map of configs/rigs/
+    #: The path tracer's samples per pixel: a point light's direct light is exact at 64, an environment's
+    #: is not (64 spp left 8 % RMS noise per pixel under the studio map, 1024 about 2 %, a camera's order).
+    spp: int = 64
+    slug: str = ""  # the picture's name, plots/maps_SLUG.png
 
 
 CASES = [
-    Case("wood, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color"),
-    Case("wood, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color"),
+    Case("wood, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color", slug="oak"),
+    Case("wood, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color", slug="oak_png"),
     Case("woven fabric with sheen, EXR", _fabric, 192, 128, "exr", {"roughness": 0.8, "sheen": 0.6, "sheen_roughness": 0.5},
-         "base_color"),
+         "base_color", slug="fabric"),
     Case("laminate with a roughness pattern, PNG", _laminate, 192, 128, "png", {"roughness": 0.3, "roughness_map": True},
-         "base_color,roughness"),
+         "base_color,roughness", slug="laminate_png"),
     Case("laminate with a roughness pattern, EXR", _laminate, 192, 128, "exr", {"roughness": 0.3, "roughness_map": True},
-         "base_color,roughness"),
-    Case("wood, 512 px photos, EXR (speed)", lambda n: oak(n), 512, 512, "exr", {"roughness": 0.45}, "base_color"),
+         "base_color,roughness", slug="laminate"),
+    Case("wood, 512 px photos, EXR (speed)", lambda n: oak(n), 512, 512, "exr", {"roughness": 0.45}, "base_color",
+         slug="oak_512"),
     Case("laminate, 9 lights with mirror points on it, EXR", _laminate, 192, 128, "exr",
-         {"roughness": 0.3, "roughness_map": True}, "base_color,roughness", tuple(GRID_LIGHTS), 0.2),
+         {"roughness": 0.3, "roughness_map": True}, "base_color,roughness", tuple(GRID_LIGHTS), 0.2, slug="laminate_9"),
     Case("wood, studio environment, EXR", lambda n: oak(n), 192, 128, "exr", {"roughness": 0.45}, "base_color",
-         environment="studio.exr"),
+         environment="studio.exr", spp=1024, slug="oak_studio"),
     Case("wood, studio environment, PNG", lambda n: oak(n), 192, 128, "png", {"roughness": 0.45}, "base_color",
-         environment="studio.exr"),
+         environment="studio.exr", spp=1024, slug="oak_studio_png"),
 ]
 SPEED_CASE = CASES[5]
 
@@ -128,7 +135,7 @@ def make_photos(case: Case, folder: Path) -> None:
     capture = CAPTURE.format(photo=case.photo_px, photos=_photos_toml(case, folder))
     (folder / "capture.toml").write_text(capture.replace("[0.0, -0.06, 0.34]", "[0.0, -0.02, 0.3]"))
     _truth(folder, case.make(case.map_px), case.keys)
-    subprocess.run([*CLI, "render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--spp", "64"],
+    subprocess.run([*CLI, "render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--spp", str(case.spp)],
                    check=True, capture_output=True)
 
 
@@ -187,25 +194,30 @@ def run_case(case, work: Path) -> dict:
 
 
 def picture(row: dict, path: Path) -> None:
-    """photo | fitted render (the report's comparison's middle) | map | uncertainty."""
+    """photo | fitted render (the report's comparison's middle) | base colour map | its uncertainty, and with a
+    roughness map, the map | its uncertainty; the first photo's."""
     folder, out = row["files"]
-    photo = Image.open(next(folder.glob("light_0.*"))).convert("RGB") if (folder / "light_0.png").exists() else None
-    if photo is None:
-        from omats_fit.common.color import linear_to_srgb
+    if (folder / "light_0.png").exists():
+        photo = Image.open(folder / "light_0.png").convert("RGB")
+    else:
         from omats_fit.capture.photos import read_photo
+        from omats_fit.common.color import linear_to_srgb
 
         rgb = read_photo(folder / "light_0.exr").rgb
         photo = Image.fromarray(np.round(linear_to_srgb(np.clip(rgb, 0, 1)) * 255).astype(np.uint8))
     comparison = Image.open(out / "swatch_light_0.png").convert("RGB")
-    panels = [photo, comparison, Image.open(out / "swatch_base_color.png").convert("RGB"),
-              Image.open(out / "swatch_base_color_sigma.png").convert("RGB")]
+    third = comparison.width // 3  # the report's picture is photo | fit | residual
+    panels = [photo, comparison.crop((third, 0, 2 * third, comparison.height))]
+    for name in ("swatch_base_color.png", "swatch_base_color_sigma.png", "swatch_roughness.png", "swatch_roughness_sigma.png"):
+        if (out / name).exists():
+            panels.append(Image.open(out / name).convert("RGB"))
     h = 256
     panels = [p.resize((round(p.width * h / p.height), h)) for p in panels]
-    sheet = Image.new("RGB", (sum(p.width for p in panels), h), "white")
+    sheet = Image.new("RGB", (sum(p.width for p in panels) + 4 * (len(panels) - 1), h), "white")
     x = 0
     for p in panels:
         sheet.paste(p, (x, 0))
-        x += p.width
+        x += p.width + 4
     sheet.save(path)
 
 
@@ -263,16 +275,40 @@ def speed(against: str, repeats: int) -> list[str]:
 
 
 SPEED_MARK = "## Speed"
+#: The cases' table lies between these lines of results_maps.md; a partial rerun replaces its rows only.
+TABLE_START, TABLE_END = "<!-- cases table: python -m benchmarks.maps -->", "<!-- end of cases table -->"
+
+
+def merge_rows(old: list[str], new: list[str]) -> list[str]:
+    """The table ``old`` (markdown lines, header first) with the rows of
+    ``new`` put in place of those of the same case (first column), in
+    :data:`CASES`' order; rows of other cases kept."""
+    def case(line: str) -> str:
+        return line.split("|")[1].strip()
+
+    header = new[:2]
+    rows = {case(line): line for line in old[2:] if line.startswith("|")}
+    rows.update({case(line): line for line in new[2:]})
+    order = [c.name for c in CASES]
+    return header + sorted(rows.values(), key=lambda line: order.index(case(line)) if case(line) in order else len(order))
 
 
 def _write(results: list[str] | None = None, speed_lines: list[str] | None = None) -> None:
-    """results_maps.md: the cases' section and the speed section, each kept when not rerun."""
+    """results_maps.md: the cases' table (its rerun rows) and the speed section; the rest of the file kept."""
     path = HERE / "results_maps.md"
     text = path.read_text() if path.exists() else ""
-    cases, _, rest = text.partition(SPEED_MARK)
-    cases = "\n".join(results) + "\n\n" if results else cases
-    rest = "\n".join(["", ""] + speed_lines) + "\n" if speed_lines else rest
-    path.write_text(cases.rstrip("\n") + "\n\n" + SPEED_MARK + rest)
+    if results:
+        if TABLE_START in text:
+            before, _, rest = text.partition(TABLE_START)
+            table, _, after = rest.partition(TABLE_END)
+            lines = merge_rows([line for line in table.strip().splitlines()], results)
+        else:
+            before, lines, after = "", results, "\n\n" + text
+        text = before + TABLE_START + "\n" + "\n".join(lines) + "\n" + TABLE_END + after
+    if speed_lines:
+        cases, _, _ = text.partition(SPEED_MARK)
+        text = cases.rstrip("\n") + "\n\n" + SPEED_MARK + "\n\n" + "\n".join(speed_lines) + "\n"
+    path.write_text(text)
 
 
 def main() -> None:
@@ -281,6 +317,7 @@ def main() -> None:
     parser.add_argument("--against", default="30bfbed", help="the revision to compare with (default: the first slice of maps)")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--cases", help="comma-separated indices into CASES (default: all)")
+    parser.add_argument("--work", type=Path, help="keep each case's photos and fit in WORK/INDEX (default: a temporary folder)")
     args = parser.parse_args()
     if args.speed:
         _write(speed_lines=speed(args.against, args.repeats))
@@ -289,18 +326,11 @@ def main() -> None:
     chosen = [int(i) for i in args.cases.split(",")] if args.cases else range(len(CASES))
     with tempfile.TemporaryDirectory() as tmp:
         for i in chosen:
-            row = run_case(CASES[i], Path(tmp) / str(i))
+            row = run_case(CASES[i], (args.work or Path(tmp)) / str(i))
             print({k: v for k, v in row.items() if k != "files"}, flush=True)
-            if i == 0:
-                picture(row, HERE / "plots" / "maps_oak.png")
+            picture(row, HERE / "plots" / f"maps_{CASES[i].slug}.png")
             rows.append(row)
-    _write(results=[
-        "# Maps of flat swatches", "", "`python -m benchmarks.maps` (2 cores, shared machine). Photos path-traced "
-        "(`omats-fit render`, 64 spp) from a truth `.mat` whose maps have the fitted maps' size; four photos, one point "
-        "light each (examples/oak_swatch's rig); fitted with `--maps MAPS --map-size N`. PSNR: linear base colour, "
-        "perceptual roughness, on texels seen unclipped. `maps s`: the map stage's wall time (after the uniform fit, its "
-        "refits included), in brackets its CPU time (core-seconds: the machine is shared, so wall time counts waits); "
-        "`wall s`: the whole command, start-up included.", "", *_table(rows)])
+            _write(results=_table(rows))  # each case as it ends: a run stopped for time keeps what it measured
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ through ``omats-fit render`` and ``omats-fit --maps``."""
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -336,3 +337,52 @@ def test_a_roughness_map_that_explains_the_highlights_is_not_a_poor_fit(tmp_path
     seen = np.asarray(Image.open(tmp_path / "maps" / "s_coverage.png")) == 255
     assert np.median(np.abs(fitted - truth)[seen]) < 0.03
     assert reports["uniform"][0] == 3 and reports["uniform"][1]["verdict"]["status"] == "poor_fit"
+
+
+def _quadrature_noise(folder: Path, light_samples: int, monkeypatch) -> float:
+    """The pixel-to-pixel noise of the map stage's slope ``A`` (its RMS less
+    a 3 x 3 box mean's, relative to its mean): on a uniform plane under a
+    distant environment ``A`` is smooth, so what varies from one pixel to the
+    next is the quadrature's error, which goes straight into the map."""
+    from scipy.ndimage import uniform_filter
+
+    from omats_fit import load_capture
+    from omats_fit.capture.targets import photo_targets
+    from omats_fit.mat.matfile import parse_material
+    from omats_fit.maps import fit_maps as _fit_maps
+    from omats_fit.maps.texels import plane_mapping
+
+    monkeypatch.setattr(_fit_maps, "MAP_LIGHT_SAMPLES", light_samples)
+    capture = load_capture(folder)
+    targets = photo_targets(capture, resolution=4096)
+    rows = _fit_maps._Rows(capture.sample, targets, plane_mapping(capture.sample), MAP)
+    result = SimpleNamespace(material=parse_material((folder / "truth.mat").read_text()).material, gain=None)
+    (A,), _ = rows.affine(result)
+    mask = targets[0].weight > 0
+    image = np.zeros(mask.shape)
+    image[mask] = A[:, 1]
+    inner = uniform_filter(mask.astype(float), 5) > 0.999  # pixels whose 3 x 3 neighbours are all on the swatch
+    detail = image - uniform_filter(image, 3)
+    return float(np.sqrt(np.mean(detail[inner] ** 2)) / np.mean(image[inner]))
+
+
+def test_the_map_stage_averages_an_environment_s_quadrature_noise(tmp_path, monkeypatch):
+    """Under an environment the map stage shades each pixel with
+    MAP_LIGHT_SAMPLES directions, not the uniform fit's 256: a texel sees a
+    few pixels, so their quadrature noise is the map's (wood under the studio
+    map: 35.9 dB with 256, 40.4 dB with 1024)."""
+    from omats_fit.maps.fit_maps import MAP_LIGHT_SAMPLES
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    studio = Path(__file__).resolve().parents[1] / "configs" / "rigs" / "studio.exr"
+    (folder / "studio.exr").write_bytes(studio.read_bytes())
+    (folder / "capture.toml").write_text(
+        CAPTURE + '\n[[photo]]\nfile = "light_0.exr"\n[[photo.light]]\ntype = "envmap"\nfile = "studio.exr"\n'
+        "to_world = [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]\n")
+    (folder / "truth.mat").write_text("type common\ndif 0.6 0.5 0.4\nmetallic 0\nroughness 0.45\n")
+    assert main(["render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--renderer", "deferred",
+                 "--spp", "4"]) == 0
+    fine, coarse = (_quadrature_noise(folder, n, monkeypatch) for n in (MAP_LIGHT_SAMPLES, 256))
+    print("quadrature noise", fine, coarse)
+    assert fine < 0.6 * coarse, (fine, coarse)  # the noise falls as one over the square root of the directions

@@ -50,6 +50,13 @@ SIGMA_FULL_SCALE = {"base_color": 0.05, "roughness": 0.15}
 #: Rounds of (roughness map with the base colour map held, base colour map at
 #: each pixel's roughness).
 ROUGHNESS_ROUNDS = 2
+#: Directions per pixel for area and environment lights in the map stage's
+#: renders (the uniform fit's 256, :data:`forward.deferred.DEFAULT_LIGHT_SAMPLES`,
+#: average their quadrature's noise over the whole swatch; a texel sees only its
+#: own few pixels, so that noise, in ``A`` and ``B`` pixel by pixel, goes into
+#: the map). Wood under the studio map, 2048-spp photos, truth roughness: 256
+#: gave 35.9 dB, 1024 40.4 dB; point lights are exact and cost nothing more.
+MAP_LIGHT_SAMPLES = 1024
 
 
 @dataclass(frozen=True)
@@ -323,7 +330,7 @@ class _Rows:
 
         key = tuple(sorted(values))  # a refit may add or drop a lobe: the BSDF has other parameters
         if key not in self.renderers:
-            self.renderers[key] = make_renderer("deferred", self.sample, self.targets, values)
+            self.renderers[key] = make_renderer("deferred", self.sample, self.targets, values, light_samples=MAP_LIGHT_SAMPLES)
         return self.renderers[key]
 
     def _gains(self, result) -> list[float]:
