@@ -98,7 +98,7 @@ def _truth(folder: Path, texture: np.ndarray, keys: dict) -> None:
 
     forward.use_variant()
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps.mapping import plane_mapping
 
     mapping = plane_mapping(load_capture(folder, photos_must_exist=False).sample)
     t = mapping.transform

@@ -1,4 +1,4 @@
-"""Base colour maps of a flat swatch (omats_fit.maps.fit_maps, ._texels): round trips
+"""Base colour maps of a flat swatch (omats_fit.maps): round trips
 through ``omats-fit render`` and ``omats-fit --maps``."""
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def _swatch(folder: Path, texture: np.ndarray, suffix: str) -> Path:
 
     forward.use_variant()
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps.mapping import plane_mapping
 
     folder.mkdir()
     photos = "".join(f'\n[[photo]]\nfile = "light_{i}.{suffix}"\n[[photo.light]]\ntype = "point"\nposition = [{x}, {y}, 0.3]\n'
@@ -136,7 +136,7 @@ def test_maps_need_a_plane(tmp_path, capsys):
 def test_tileable_map_has_no_seam():
     """A ramp jumps from 1 to 0 across the wrap; made tileable, it steps
     across the wrap no more than between neighbours inside."""
-    from omats_fit.maps.texels import make_tileable
+    from omats_fit.maps.fill import make_tileable
 
     n = 32
     ramp = np.add.outer(np.arange(n), np.arange(n)) / (2.0 * n)
@@ -208,17 +208,17 @@ def test_texel_solve_damps_what_footprints_barely_see():
 def test_fill_continues_a_smooth_map_across_its_wrap(monkeypatch):
     """The unseen texels, a disc and a band across the map's edge (it
     repeats), are filled from the seen ones, directly and at half resolution."""
-    from omats_fit.maps import texels as _texels
+    from omats_fit.maps import fill as _fill
 
     n = 64
     u, v = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
     image = 0.5 + 0.4 * np.stack([np.sin(2 * np.pi * u), np.cos(2 * np.pi * v), np.sin(2 * np.pi * (u + v))], axis=-1)
     holes = ((u - 0.5) ** 2 + (v - 0.5) ** 2 < 0.04) | (u > 0.93) | (u < 0.03)
-    direct = _texels.fill_unseen(image, holes)
+    direct = _fill.fill_unseen(image, holes)
     assert np.array_equal(direct[~holes], image[~holes])
     assert np.abs(direct - image)[holes].max() < 0.03  # measured 0.017
-    monkeypatch.setattr(_texels, "MAX_FILLED_DIRECTLY", 100)
-    coarse = _texels.fill_unseen(image, holes)
+    monkeypatch.setattr(_fill, "MAX_FILLED_DIRECTLY", 100)
+    coarse = _fill.fill_unseen(image, holes)
     assert np.array_equal(coarse[~holes], image[~holes])
     assert np.abs(coarse - image)[holes].max() < 0.12  # measured 0.089
 
@@ -238,7 +238,7 @@ def test_alternations_stop_when_the_refit_moves_nothing():
 
 
 def test_an_open_map_makes_the_verdict_underdetermined():
-    from omats_fit.maps.fit_maps import with_map_verdicts
+    from omats_fit.maps.verdict import with_map_verdicts
 
     def entry(sigma, filled=0.0):
         return {"written": True, "sigma": {"median": sigma}, "coverage": {"filled": filled}}
@@ -290,7 +290,7 @@ def _laminate_swatch(folder: Path) -> Path:
 
     forward.use_variant()
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps.mapping import plane_mapping
 
     folder.mkdir()
     lights = [(x, y) for x in (-0.14, 0.0, 0.14) for y in (-0.14, 0.0, 0.14)]
@@ -316,13 +316,13 @@ def test_a_roughness_map_that_explains_the_highlights_is_not_a_poor_fit(tmp_path
     roughness, fitted with a roughness map under lights that cover it, are
     explained; judged with the uniform roughness (the verdict of the fit the
     maps were taken out of) the same fit is poor."""
-    from omats_fit.maps import fit_maps as _fit_maps
+    from omats_fit.maps import rows as map_rows
 
     folder = _laminate_swatch(tmp_path / "photos")
     reports = {}
     for label in ("maps", "uniform"):
         if label == "uniform":  # the verdict of the uniform render, as before the fix
-            monkeypatch.setattr(_fit_maps, "verdict_with_maps", lambda result, targets, renders: result.verdict)
+            monkeypatch.setattr(map_rows, "verdict_with_maps", lambda result, targets, renders: result.verdict)
         out = tmp_path / label
         out.mkdir()
         status = main([str(folder), "--out", str(out / "s.mat"), "--report", str(out / "s.json"), "--maps",
@@ -349,13 +349,13 @@ def _quadrature_noise(folder: Path, light_samples: int, monkeypatch) -> float:
     from omats_fit import load_capture
     from omats_fit.capture.targets import photo_targets
     from omats_fit.mat.matfile import parse_material
-    from omats_fit.maps import fit_maps as _fit_maps
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps import rows as map_rows
+    from omats_fit.maps.mapping import plane_mapping
 
-    monkeypatch.setattr(_fit_maps, "MAP_LIGHT_SAMPLES", light_samples)
+    monkeypatch.setattr(map_rows, "MAP_LIGHT_SAMPLES", light_samples)
     capture = load_capture(folder)
     targets = photo_targets(capture, resolution=4096)
-    rows = _fit_maps._Rows(capture.sample, targets, plane_mapping(capture.sample), MAP)
+    rows = map_rows.Rows(capture.sample, targets, plane_mapping(capture.sample), MAP)
     result = SimpleNamespace(material=parse_material((folder / "truth.mat").read_text()).material, gain=None)
     (A,), _ = rows.affine(result)
     mask = targets[0].weight > 0
@@ -371,7 +371,7 @@ def test_the_map_stage_averages_an_environment_s_quadrature_noise(tmp_path, monk
     MAP_LIGHT_SAMPLES directions, not the uniform fit's 256: a texel sees a
     few pixels, so their quadrature noise is the map's (wood under the studio
     map: 35.9 dB with 256, 40.4 dB with 1024)."""
-    from omats_fit.maps.fit_maps import MAP_LIGHT_SAMPLES
+    from omats_fit.maps.rows import MAP_LIGHT_SAMPLES
 
     folder = tmp_path / "photos"
     folder.mkdir()

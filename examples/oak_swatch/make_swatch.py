@@ -79,7 +79,7 @@ def main() -> None:
 
     forward.use_variant()
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps.mapping import plane_mapping
 
     Image.fromarray(np.round(oak() * 255).astype(np.uint8), "RGB").save(HERE / "truth_base_color.png", optimize=True)
     photos = "".join(

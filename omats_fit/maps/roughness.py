@@ -1,0 +1,192 @@
+"""The roughness map of a flat swatch, the base colour map held: each
+pixel's render at :data:`ROUGHNESS_GRID`'s values (interpolated in log
+roughness between them), a per-texel grid search for a start, then
+Gauss-Newton over the footprints (a pixel sees ``W r``), drawn toward the
+uniform roughness by a prior that decides the texels no highlight shows."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sparse
+from scipy.sparse.linalg import cg
+
+from .texels import CG_RTOL, views
+
+#: Perceptual roughness values at which a roughness map's pixels are shaded
+#: (a pixel's render between them interpolated in log roughness, where a
+#: highlight's shape changes about evenly).
+ROUGHNESS_GRID = tuple(float(v) for v in np.geomspace(0.05, 1.0, 12))
+#: A texel's roughness is drawn toward the uniform value as by a prior of this
+#: standard deviation (perceptual): it decides the texels no highlight shows.
+ROUGHNESS_PRIOR_SD = 0.15
+#: Gauss-Newton steps of the roughness map, and the largest change of a
+#: texel in one step (the interpolated render's slope is piecewise).
+ROUGHNESS_STEPS = 8
+#: Ridge toward the start, relative to the median texel's information (as
+#: :data:`RIDGE` for the base colour): it damps the texel-scale modes bilinear
+#: footprints barely see, which Gauss-Newton on the nonlinear highlight otherwise
+#: excites (a checkerboard next to the highlights' centres). 9-light laminate, 128 px
+#: map: 0 gave 23.1 dB (4.4 % of texels off by over 0.1), 0.1 23.6 dB, 1 24.1 dB (3.1 %).
+ROUGHNESS_RIDGE = 1.0
+ROUGHNESS_MAX_STEP = 0.15
+
+
+
+
+@dataclass
+class RoughnessRows:
+    """One photo's rows of the roughness map: its footprints ``W``, per
+    roughness of :data:`ROUGHNESS_GRID` the render's affine parts in the base
+    colour ``A``, ``B`` (grid, pixels, 3; float32), the photo ``I``, ``usable``
+    and its pixels' ``weight``."""
+
+    W: sparse.csr_matrix
+    A: np.ndarray
+    B: np.ndarray
+    I: np.ndarray
+    usable: np.ndarray
+    weight: float
+    #: The weight the texels' uncertainty counts (what the maps leave of the
+    #: photo, model error included); None: ``weight``.
+    model_weight: float | None = None
+
+    def at(self, roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, dA, dB)`` (pixels, 3) at each pixel's roughness (pixels,):
+        interpolated between the grid's values, and their slopes."""
+        grid = np.log(ROUGHNESS_GRID)
+        t = np.log(np.clip(roughness, ROUGHNESS_GRID[0], ROUGHNESS_GRID[-1]))
+        k = np.clip(np.searchsorted(grid, t) - 1, 0, len(grid) - 2)
+        step = grid[k + 1] - grid[k]
+        f = ((t - grid[k]) / step)[:, None]
+        pixels = np.arange(roughness.size)
+        a0, a1 = self.A[k, pixels], self.A[k + 1, pixels]
+        b0, b1 = self.B[k, pixels], self.B[k + 1, pixels]
+        per_unit = (1.0 / (np.exp(t) * step))[:, None]  # d t / d roughness over the segment's width
+        return a0 + f * (a1 - a0), b0 + f * (b1 - b0), (a1 - a0) * per_unit, (b1 - b0) * per_unit
+
+
+@dataclass
+class RoughnessSolution:
+    """The roughness map (texels,), per texel the photos' information on it
+    (``sum w f'^2 W^2``, the inverse of its variance when neighbours are held;
+    the prior left out), and the CG iterations."""
+
+    roughness: np.ndarray
+    information: np.ndarray
+    iterations: int
+
+
+def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: float, start: np.ndarray | None = None,
+                    held: np.ndarray | None = None) -> RoughnessSolution:
+    """Every texel's perceptual roughness, the base colour map ``colour``
+    (texels, 3) held: Gauss-Newton on the pixels' residuals, a pixel seeing
+    its footprint's roughness ``W r`` (the texels' bilinear mix), the render's
+    slope from its values at :data:`ROUGHNESS_GRID`; regularised toward
+    ``uniform`` by :data:`ROUGHNESS_PRIOR_SD`. ``held`` (texels,): texels kept
+    at ``uniform`` (those whose branch the photos leave open)."""
+    texels = photos[0].W.shape[1]
+    r = np.full(texels, float(uniform)) if start is None else start.copy()
+    prior = np.full(texels, 1.0 / ROUGHNESS_PRIOR_SD**2)
+    if held is not None:
+        r[held] = uniform
+        prior[held] = 1e12  # far above any texel's information: the step leaves it where it is
+    colour_at = {id(p.W): p.W @ colour for p in photos}
+    anchor = r.copy()  # the start (the search's per-texel values), which the ridge draws toward
+    iterations, information = 0, np.zeros(texels)
+    for _ in range(ROUGHNESS_STEPS):
+        normal, rhs, information = 0, 0, np.zeros(texels)
+        for W, members in views(photos):
+            weight, moment, counted = np.zeros(W.shape[0]), np.zeros(W.shape[0]), np.zeros(W.shape[0])
+            rp = W @ r
+            for p in members:
+                A, B, dA, dB = p.at(rp)
+                c = colour_at[id(W)]
+                slope = np.where(p.usable, dB + dA * c, 0.0)
+                residual = np.where(p.usable, p.I - B - A * c, 0.0)
+                weight += p.weight * np.sum(slope * slope, axis=1)
+                moment += p.weight * np.sum(slope * residual, axis=1)
+                counted += (p.weight if p.model_weight is None else p.model_weight) * np.sum(slope * slope, axis=1)
+            normal = normal + W.T @ W.multiply(weight[:, None]).tocsr()
+            rhs = rhs + W.T @ moment
+            information = information + W.multiply(W).T @ counted
+        normal = normal.tocsr()
+        decisive = normal.diagonal()
+        seen = decisive[decisive > 0]
+        ridge = ROUGHNESS_RIDGE * (float(np.median(seen)) if seen.size else 0.0)
+        system = (normal + sparse.diags(prior + ridge)).tocsr()
+        b = rhs + prior * (uniform - r) + ridge * (anchor - r)
+        inverse = 1.0 / (decisive + prior + ridge)
+        count = [0]
+        step, _ = cg(system, b, x0=b * inverse, rtol=CG_RTOL, maxiter=2000, M=sparse.diags(inverse),
+                     callback=lambda _: count.__setitem__(0, count[0] + 1))
+        iterations += count[0]
+        r = np.clip(r + np.clip(step, -ROUGHNESS_MAX_STEP, ROUGHNESS_MAX_STEP), ROUGHNESS_GRID[0], ROUGHNESS_GRID[-1])
+        if np.max(np.abs(step)) < 1e-3:
+            break
+    return RoughnessSolution(r, information, iterations)
+
+
+#: A texel's roughness is ambiguous when a grid value this many steps or more
+#: from its best one (another branch: a highlight's tail is dim both for a much
+#: smoother and a much rougher texel) fits within :data:`AMBIGUOUS_COST` of it.
+BRANCH_STEPS = 3
+#: ... within this much of the cost (a chi-square: the photos' weights are
+#: their noise's): 4, a 2-sigma difference.
+AMBIGUOUS_COST = 4.0
+
+
+@dataclass
+class RoughnessStart:
+    """:func:`search_roughness`'s answer: per texel the start (texels,) and
+    whether the photos leave its branch open (``ambiguous``)."""
+
+    roughness: np.ndarray
+    ambiguous: np.ndarray
+
+
+def search_roughness(photos: list[RoughnessRows], uniform: float) -> RoughnessStart:
+    """A start for :func:`solve_roughness`: per texel the roughness of
+    :data:`ROUGHNESS_GRID` whose render, with the texel's base colour solved
+    in closed form at it (every pixel that touches the texel taken to see
+    it alone), fits best, the prior's term added; refined by a parabola
+    through its neighbours (in log roughness). A highlight's tail is dim
+    both for a much smoother and a much rougher texel: Gauss-Newton from
+    the uniform value would take the branch nearer to it. A texel whose best
+    value on another branch (:data:`BRANCH_STEPS` away) fits within
+    :data:`AMBIGUOUS_COST` of its best, the photos alone (no prior), is
+    ``ambiguous``: the prior, not the photos, would choose."""
+    texels = photos[0].W.shape[1]
+    grid = np.asarray(ROUGHNESS_GRID)
+    cost = np.zeros((grid.size, texels))
+    for k in range(grid.size):
+        upper, lower = np.zeros((texels, 3)), np.zeros((texels, 3))
+        for p in photos:
+            a = np.where(p.usable, p.A[k], 0.0)
+            upper += p.W.T @ (p.weight * a * (p.I - p.B[k]))
+            lower += p.W.T @ (p.weight * a * a)
+        colour = np.clip(upper / np.maximum(lower, 1e-30), 0.0, 1.0)
+        for p in photos:
+            residual = np.where(p.usable, p.I - p.B[k] - p.A[k] * (p.W @ colour), 0.0)
+            cost[k] += p.W.T @ (p.weight * np.sum(residual**2, axis=1))
+    ambiguous = _other_branch_fits(cost)
+    cost += ((grid - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2)[:, None]
+    best = np.argmin(cost, axis=0)
+    inner = np.clip(best, 1, grid.size - 2)
+    t = np.log(grid)
+    c0, c1, c2 = (cost[inner + d, np.arange(texels)] for d in (-1, 0, 1))
+    curvature = c0 - 2 * c1 + c2
+    shift = np.where(curvature > 0, 0.5 * (c0 - c2) / np.where(curvature > 0, curvature, 1.0), 0.0)
+    shift = np.where(best == inner, np.clip(shift, -1.0, 1.0), 0.0)
+    step = t[inner + 1] - t[inner]
+    return RoughnessStart(np.exp(t[best] + shift * step), ambiguous)
+
+
+def _other_branch_fits(cost: np.ndarray) -> np.ndarray:
+    """Per texel (columns of ``cost``, grid x texels), whether a grid value
+    :data:`BRANCH_STEPS` or more from the best fits within :data:`AMBIGUOUS_COST`."""
+    best = np.argmin(cost, axis=0)
+    steps = np.abs(np.arange(cost.shape[0])[:, None] - best[None, :])
+    other = np.where(steps >= BRANCH_STEPS, cost, np.inf).min(axis=0)
+    return other - cost.min(axis=0) < AMBIGUOUS_COST
