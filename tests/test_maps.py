@@ -386,3 +386,28 @@ def test_the_map_stage_averages_an_environment_s_quadrature_noise(tmp_path, monk
     fine, coarse = (_quadrature_noise(folder, n, monkeypatch) for n in (MAP_LIGHT_SAMPLES, 256))
     print("quadrature noise", fine, coarse)
     assert fine < 0.6 * coarse, (fine, coarse)  # the noise falls as one over the square root of the directions
+
+
+def test_a_pixel_across_a_roughness_edge_sees_the_mean_of_both_highlights():
+    """A pixel whose subpixels fall on a smooth and on a rough texel shows the
+    mean of a sharp and a broad highlight, not the highlight of the mean
+    roughness (which the footprint's mean alone would give)."""
+    import scipy.sparse as sparse
+
+    from omats_fit.maps.roughness import ROUGHNESS_GRID, RoughnessRows
+
+    grid = np.asarray(ROUGHNESS_GRID)
+    highlight = np.exp(-((grid / 0.1) ** 2))  # a pixel's highlight at each grid roughness: bright only when smooth
+    B = np.repeat(highlight[:, None, None], 3, axis=2) * np.ones((1, 1, 3))
+    A = np.full_like(B, 0.5)
+    texels = np.array([grid[1], grid[-1]])  # one smooth texel, one rough
+    halves = [sparse.csr_matrix(np.array([[1.0, 0.0]])), sparse.csr_matrix(np.array([[1.0, 0.0]])),
+              sparse.csr_matrix(np.array([[0.0, 1.0]])), sparse.csr_matrix(np.array([[0.0, 1.0]]))]
+    W = (sum(halves) / 4).tocsr()
+    rows = RoughnessRows(W, A, B, np.zeros((1, 3)), np.ones((1, 3), bool), 1.0, subpixels=tuple(halves))
+    _, mixed, _, _ = rows.effective(texels)
+    _, mean_roughness, _, _ = rows.at(W @ texels)
+    expected = 0.5 * (highlight[1] + highlight[-1])
+    assert np.allclose(mixed, expected), (mixed, expected)
+    assert not np.allclose(mean_roughness, expected, rtol=0.2)  # the footprint's mean roughness: a dimmer highlight
+    assert np.array_equal(RoughnessRows(W, A, B, None, None, 1.0).effective(texels)[1], mean_roughness)

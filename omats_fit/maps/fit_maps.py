@@ -144,7 +144,7 @@ def _fit_roughness(rows: "Rows", result, solution, photos):
         rough = solve_roughness(table, solution.colour, uniform, start.roughness, held=start.ambiguous)
         roughness = rough.roughness
         photos = [dataclasses.replace(p, A=A.astype(np.float64), B=B.astype(np.float64))
-                  for p, t in zip(photos, table) for A, B, _, _ in [t.at(t.W @ roughness)]]
+                  for p, t in zip(photos, table) for A, B, _, _ in [t.effective(roughness)]]
         rows._weigh_by_residual(photos, solution.colour)
         solution = solve_texels(photos, rows.n, prior, solution.colour)
     return solution, photos, rough, start.ambiguous

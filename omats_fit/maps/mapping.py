@@ -75,8 +75,9 @@ def plane_mapping(sample) -> PlaneMapping:
 def subpixel_points(sample, view, mask: np.ndarray, k: int = FOOTPRINT_SUBPIXELS) -> tuple[np.ndarray, np.ndarray]:
     """Where rays through k x k stratified positions of each masked pixel of
     ``view``'s window hit the sample (as the deferred renderer places them):
-    ``(row, points)``, the index of the pixel among the masked ones (in
-    ``np.nonzero`` order) and the hit (n, 3), for the rays that hit."""
+    ``(row, sub, points)``, the index of the pixel among the masked ones (in
+    ``np.nonzero`` order), of the subpixel in it, and the hit (n, 3), for
+    the rays that hit."""
     import mitsuba as mi
 
     scene = mi.load_dict(scene_dict(sample, view.camera, (), {"bsdf": {"type": "diffuse"}}, crop=view.crop))
@@ -91,7 +92,7 @@ def subpixel_points(sample, view, mask: np.ndarray, k: int = FOOTPRINT_SUBPIXELS
     si = scene.ray_intersect(ray)
     hit = np.array(si.is_valid(), bool)
     points = np.array(si.p, np.float64).T
-    return slot[hit], points[hit]
+    return slot[hit], sub[hit], points[hit]
 
 
 def bilinear_weights(uv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -112,13 +113,20 @@ def bilinear_weights(uv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(texels, axis=1), np.stack(weights, axis=1)
 
 
-def footprint_matrix(sample, view, mask: np.ndarray, mapping: PlaneMapping, n: int) -> sparse.csr_matrix:
-    """``W``: per masked pixel (rows, ``np.nonzero`` order), its footprint in
-    an n x n map (columns, flat texels): the mean of its subpixel hits'
-    bilinear weights."""
+def footprints(sample, view, mask: np.ndarray, mapping: PlaneMapping, n: int) -> tuple[sparse.csr_matrix, tuple]:
+    """``(W, subpixels)``: per masked pixel (rows, ``np.nonzero`` order),
+    its footprint in an n x n map (columns, flat texels), the mean of its
+    subpixel hits' bilinear weights; and per subpixel position its own
+    bilinear weights (a row of zeros where its ray missed), whose mean is ``W``."""
     k = FOOTPRINT_SUBPIXELS
-    row, points = subpixel_points(sample, view, mask, k)
+    row, sub, points = subpixel_points(sample, view, mask, k)
     texels, weights = bilinear_weights(mapping.uv(points), n)
-    rows = np.repeat(row, 4)
-    matrix = sparse.coo_matrix((weights.ravel() / k**2, (rows, texels.ravel())), shape=(int(np.count_nonzero(mask)), n * n))
-    return matrix.tocsr()  # duplicates summed
+    shape = (int(np.count_nonzero(mask)), n * n)
+    subpixels = tuple(sparse.coo_matrix((weights[sub == s].ravel(), (np.repeat(row[sub == s], 4), texels[sub == s].ravel())),
+                                        shape=shape).tocsr() for s in range(k * k))
+    return (sum(subpixels) / k**2).tocsr(), subpixels
+
+
+def footprint_matrix(sample, view, mask: np.ndarray, mapping: PlaneMapping, n: int) -> sparse.csr_matrix:
+    """``W`` of :func:`footprints`."""
+    return footprints(sample, view, mask, mapping, n)[0]

@@ -6,7 +6,7 @@ uniform roughness by a prior that decides the texels no highlight shows."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sparse
@@ -51,6 +51,28 @@ class RoughnessRows:
     #: The weight the texels' uncertainty counts (what the maps leave of the
     #: photo, model error included); None: ``weight``.
     model_weight: float | None = None
+    #: Per subpixel position its bilinear weights (:func:`.mapping.footprints`);
+    #: empty: a pixel sees its footprint's mean roughness.
+    subpixels: tuple = ()
+    _hits: list | None = field(default=None, repr=False)
+
+    def effective(self, roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, dA, dB)`` (pixels, 3) of a roughness map (texels,): the
+        mean over a pixel's subpixel hits of the render's parts at each one's
+        roughness, and their slopes in it. Across a stripe's edge the photo
+        shows the mean of a sharp and a broad highlight, not the highlight of
+        the mean roughness (9-light laminate: the texels next to edges, 12 %
+        of them, held the map at 24.0 dB, 26.6 dB without them)."""
+        if not self.subpixels:
+            return self.at(self.W @ roughness)
+        if self._hits is None:  # per subpixel position, the pixels whose ray there hit the sample
+            self._hits = [np.asarray(S.sum(axis=1)).ravel()[:, None] > 0.5 for S in self.subpixels]
+        total, count = [0.0] * 4, sum(h.astype(float) for h in self._hits)
+        for S, hit in zip(self.subpixels, self._hits):
+            for i, part in enumerate(self.at(S @ roughness)):
+                total[i] = total[i] + np.where(hit, part, 0.0)
+        fallback = self.at(self.W @ roughness)  # pixels no subpixel ray of which hit (none are masked in)
+        return tuple(np.where(count > 0, t / np.maximum(count, 1.0), f) for t, f in zip(total, fallback))
 
     def at(self, roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(A, B, dA, dB)`` (pixels, 3) at each pixel's roughness (pixels,):
@@ -99,9 +121,8 @@ def solve_roughness(photos: list[RoughnessRows], colour: np.ndarray, uniform: fl
         normal, rhs, information = 0, 0, np.zeros(texels)
         for W, members in views(photos):
             weight, moment, counted = np.zeros(W.shape[0]), np.zeros(W.shape[0]), np.zeros(W.shape[0])
-            rp = W @ r
             for p in members:
-                A, B, dA, dB = p.at(rp)
+                A, B, dA, dB = p.effective(r)
                 c = colour_at[id(W)]
                 slope = np.where(p.usable, dB + dA * c, 0.0)
                 residual = np.where(p.usable, p.I - B - A * c, 0.0)

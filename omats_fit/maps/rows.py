@@ -27,7 +27,7 @@ class Rows:
     photo's footprints, and a renderer of its pixels for the render's affine parts."""
 
     def __init__(self, sample, targets, mapping, n: int):
-        from .mapping import footprint_matrix
+        from .mapping import footprints
 
         self.sample, self.targets, self.n = sample, list(targets), n
         # One matrix per camera and mask (photos under other lights share it, and a solve sums them first).
@@ -36,9 +36,10 @@ class Rows:
             mask = t.weight > 0
             key = (t.view.camera, t.view.crop, mask.shape, mask.tobytes())
             if key not in shared:
-                shared[key] = footprint_matrix(sample, t.view, mask, mapping, n)
-        self.footprints = [shared[(t.view.camera, t.view.crop, (t.weight > 0).shape, (t.weight > 0).tobytes())]
-                           for t in self.targets]
+                shared[key] = footprints(sample, t.view, mask, mapping, n)
+        keys = [(t.view.camera, t.view.crop, (t.weight > 0).shape, (t.weight > 0).tobytes()) for t in self.targets]
+        self.footprints = [shared[key][0] for key in keys]
+        self.subpixels = [shared[key][1] for key in keys]
         self.renderers = {}
 
     def affine(self, result) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -73,8 +74,8 @@ class Rows:
             for k, g in enumerate(self._gains(result)):
                 zeros[k].append((g * zero[k]).astype(np.float32))
                 slopes[k].append((g * slope[k]).astype(np.float32))
-        return [RoughnessRows(p.W, np.concatenate(a), np.concatenate(b), p.I, p.usable, p.weight)
-                for p, a, b in zip(photos, slopes, zeros)]
+        return [RoughnessRows(p.W, np.concatenate(a), np.concatenate(b), p.I, p.usable, p.weight, subpixels=s)
+                for p, a, b, s in zip(photos, slopes, zeros, self.subpixels)]
 
     def solve(self, result, previous=None):
         """The map at the uniform fit's values: ``(TexelSolution, PhotoRows)``.
@@ -112,7 +113,7 @@ class Rows:
         the photos, chose between a texel's smoother and rougher branches.
         The texels' uncertainty keeps the RMS (``model_weight``)."""
         for t, target in zip(table, self.targets):
-            A, B, _, _ = t.at(t.W @ roughness)
+            A, B, _, _ = t.effective(roughness)
             residual = (t.I - B - A * (t.W @ colour))[t.usable]
             spread = 1.4826 * float(np.median(np.abs(residual))) if residual.size else 0.0
             rms = float(np.sqrt(np.mean(residual**2))) if residual.size else 0.0
@@ -138,7 +139,7 @@ class Rows:
         grid = self.roughness_rows(result, [SimpleNamespace(W=W, I=None, usable=None, weight=1.0) for W in self.footprints])
         terms = []
         for rows, A, B in zip(grid, slopes, zeros):
-            A_r, B_r, _, _ = rows.at(rows.W @ roughness)
+            A_r, B_r, _, _ = rows.effective(roughness)
             terms.append(B_r + A_r * (rows.W @ colour) - (B + A * uniform))
         return terms
 
