@@ -71,8 +71,11 @@ class RoughnessRows:
         for S, hit in zip(self.subpixels, self._hits):
             for i, part in enumerate(self.at(S @ roughness)):
                 total[i] = total[i] + np.where(hit, part, 0.0)
-        fallback = self.at(self.W @ roughness)  # pixels no subpixel ray of which hit (none are masked in)
-        return tuple(np.where(count > 0, t / np.maximum(count, 1.0), f) for t, f in zip(total, fallback))
+        mixed = tuple(t / np.maximum(count, 1.0) for t in total)
+        if np.all(count > 0):
+            return mixed
+        fallback = self.at(self.W @ roughness)  # pixels none of whose subpixel rays hit
+        return tuple(np.where(count > 0, m, f) for m, f in zip(mixed, fallback))
 
     def at(self, roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(A, B, dA, dB)`` (pixels, 3) at each pixel's roughness (pixels,):
