@@ -194,20 +194,10 @@ def run_case(case, work: Path) -> dict:
 
 
 def picture(row: dict, path: Path) -> None:
-    """photo | fitted render (the report's comparison's middle) | base colour map | its uncertainty, and with a
-    roughness map, the map | its uncertainty; the first photo's."""
-    folder, out = row["files"]
-    if (folder / "light_0.png").exists():
-        photo = Image.open(folder / "light_0.png").convert("RGB")
-    else:
-        from omats_fit.capture.photos import read_photo
-        from omats_fit.common.color import linear_to_srgb
-
-        rgb = read_photo(folder / "light_0.exr").rgb
-        photo = Image.fromarray(np.round(linear_to_srgb(np.clip(rgb, 0, 1)) * 255).astype(np.uint8))
-    comparison = Image.open(out / "swatch_light_0.png").convert("RGB")
-    third = comparison.width // 3  # the report's picture is photo | fit | residual
-    panels = [photo, comparison.crop((third, 0, 2 * third, comparison.height))]
+    """The report's picture of the first photo (photo | fitted render with the maps | residual), then the base
+    colour map | its uncertainty and, with a roughness map, the map | its uncertainty."""
+    _, out = row["files"]
+    panels = [Image.open(out / "swatch_light_0.png").convert("RGB")]
     for name in ("swatch_base_color.png", "swatch_base_color_sigma.png", "swatch_roughness.png", "swatch_roughness_sigma.png"):
         if (out / name).exists():
             panels.append(Image.open(out / name).convert("RGB"))
