@@ -31,6 +31,10 @@ ROUGHNESS_STEPS = 8
 #: map: 0 gave 23.1 dB (4.4 % of texels off by over 0.1), 0.1 23.6 dB, 1 24.1 dB (3.1 %).
 ROUGHNESS_RIDGE = 1.0
 ROUGHNESS_MAX_STEP = 0.15
+#: A pixel whose subpixels' roughness values span more than this is shaded per
+#: subpixel (:meth:`RoughnessRows.effective`); others at their mean, which
+#: differs from the subpixels' mean render by second order in the span.
+MIXED_SPREAD = 0.01
 
 
 
@@ -66,26 +70,37 @@ class RoughnessRows:
         if not self.subpixels:
             return self.at(self.W @ roughness)
         if self._hits is None:  # per subpixel position, the pixels whose ray there hit the sample
-            self._hits = [np.asarray(S.sum(axis=1)).ravel()[:, None] > 0.5 for S in self.subpixels]
-        total, count = [0.0] * 4, sum(h.astype(float) for h in self._hits)
-        for S, hit in zip(self.subpixels, self._hits):
-            for i, part in enumerate(self.at(S @ roughness)):
-                total[i] = total[i] + np.where(hit, part, 0.0)
-        mixed = tuple(t / np.maximum(count, 1.0) for t in total)
-        if np.all(count > 0):
-            return mixed
-        fallback = self.at(self.W @ roughness)  # pixels none of whose subpixel rays hit
-        return tuple(np.where(count > 0, m, f) for m, f in zip(mixed, fallback))
+            self._hits = [np.asarray(S.sum(axis=1)).ravel() > 0.5 for S in self.subpixels]
+        at_mean = self.at(self.W @ roughness)
+        values = [S @ roughness for S in self.subpixels]
+        high = np.max([np.where(h, v, -np.inf) for v, h in zip(values, self._hits)], axis=0)
+        low = np.min([np.where(h, v, np.inf) for v, h in zip(values, self._hits)], axis=0)
+        # Where a pixel's subpixels see about one roughness the two agree to second order: only pixels
+        # across an edge (or a steep slope) are shaded per subpixel.
+        mixed = np.flatnonzero(high - low > MIXED_SPREAD)
+        if mixed.size == 0:
+            return at_mean
+        total, count = [0.0] * 4, 0.0
+        for v, hit in zip(values, self._hits):
+            h = hit[mixed][:, None]
+            for i, part in enumerate(self.at(v[mixed], mixed)):
+                total[i] = total[i] + np.where(h, part, 0.0)
+            count = count + h
+        out = [a.copy() for a in at_mean]
+        for o, t in zip(out, total):
+            o[mixed] = t / np.maximum(count, 1.0)
+        return tuple(out)
 
-    def at(self, roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def at(self, roughness: np.ndarray, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(A, B, dA, dB)`` (pixels, 3) at each pixel's roughness (pixels,):
-        interpolated between the grid's values, and their slopes."""
+        interpolated between the grid's values, and their slopes; ``pixels``,
+        which pixels ``roughness`` gives (default: all)."""
         grid = np.log(ROUGHNESS_GRID)
         t = np.log(np.clip(roughness, ROUGHNESS_GRID[0], ROUGHNESS_GRID[-1]))
         k = np.clip(np.searchsorted(grid, t) - 1, 0, len(grid) - 2)
         step = grid[k + 1] - grid[k]
         f = ((t - grid[k]) / step)[:, None]
-        pixels = np.arange(roughness.size)
+        pixels = np.arange(roughness.size) if pixels is None else pixels
         a0, a1 = self.A[k, pixels], self.A[k + 1, pixels]
         b0, b1 = self.B[k, pixels], self.B[k + 1, pixels]
         per_unit = (1.0 / (np.exp(t) * step))[:, None]  # d t / d roughness over the segment's width
