@@ -411,3 +411,11 @@ def test_a_pixel_across_a_roughness_edge_sees_the_mean_of_both_highlights():
     assert np.allclose(mixed, expected), (mixed, expected)
     assert not np.allclose(mean_roughness, expected, rtol=0.2)  # the footprint's mean roughness: a dimmer highlight
     assert np.array_equal(RoughnessRows(W, A, B, None, None, 1.0).effective(texels)[1], mean_roughness)
+
+
+def test_the_summary_names_the_report_not_a_map(textured, tmp_path, capsys):
+    folder = textured[0]
+    assert main([str(folder), "--out", str(tmp_path / "s.mat"), "--report", str(tmp_path / "r.json"), "--maps", "base_color",
+                 "--map-size", str(MAP)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f"report {tmp_path / 'r.json'} (+ " in last, last  # the map's PNG came second, and was named as the report

@@ -93,12 +93,12 @@ def _write_fit(out: Path, report: Path | None, material, result, targets, helper
             as_written = parse_material(format_material(material)).material
             for path, data in gltf_files(as_written, gltf).items():
                 staging.write(path, lambda staged, data=data: staged.write_bytes(data))
-        written += [staging.write(path, write) for path, write in files]
-        if report is not None:
+        if report is not None:  # second: the summary names it
             try:
                 written += write_report(report, result, targets, staged=staging.path, helper=helper, **extra)
             except OSError as exc:
                 raise OutputError(report, f"cannot write the report: {exc.strerror or exc}") from None
+        written += [staging.write(path, write) for path, write in files]
         _INTERRUPTS.check()
         staging.commit()
     return written
