@@ -419,3 +419,27 @@ def test_the_summary_names_the_report_not_a_map(textured, tmp_path, capsys):
                  "--map-size", str(MAP)]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert f"report {tmp_path / 'r.json'} (+ " in last, last  # the map's PNG came second, and was named as the report
+
+
+def test_a_texel_in_the_wrong_basin_jumps_to_the_value_its_neighbours_leave():
+    """A texel that Gauss-Newton left at 0.25 in a stripe of 0.55 (its start
+    from a search that took its pixels to see it alone) jumps to the grid
+    value nearest the truth, its neighbours held; the others stay."""
+    import scipy.sparse as sparse
+
+    from omats_fit.maps.roughness import ROUGHNESS_GRID, RoughnessRows, jump_roughness
+
+    grid = np.asarray(ROUGHNESS_GRID)
+    n = 4
+    W = sparse.identity(n * n, format="csr")
+    shading = np.exp(-((np.log(grid) - np.log(0.55)) ** 2))  # each pixel's highlight against its roughness
+    B = np.repeat(shading[:, None, None], n * n, axis=1) * np.ones((1, 1, 3))
+    A = np.zeros_like(B)
+    truth = np.full(n * n, grid[np.argmin(np.abs(grid - 0.55))])
+    observed = np.repeat(np.interp(np.log(truth), np.log(grid), shading)[:, None], 3, axis=1)
+    rows = RoughnessRows(W, A, B, observed, np.ones((n * n, 3), bool), 1e6, subpixels=(W, W, W, W))
+    start = truth.copy()
+    start[5] = 0.25
+    jumped = jump_roughness([rows], np.zeros((n * n, 3)), start, uniform=0.4)
+    assert jumped[5] == truth[5], jumped[5]
+    assert np.array_equal(np.delete(jumped, 5), np.delete(truth, 5))

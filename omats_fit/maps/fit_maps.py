@@ -130,7 +130,7 @@ def _fit_roughness(rows: "Rows", result, solution, photos):
     ``(TexelSolution, PhotoRows, RoughnessSolution, ambiguous)``, ``ambiguous``
     the texels whose roughness branch the photos leave open (held at the
     uniform value, the prior's)."""
-    from .roughness import search_roughness, solve_roughness
+    from .roughness import jump_roughness, search_roughness, solve_roughness
     from .rows import linear_values_of
     from .texels import solve_texels
 
@@ -142,6 +142,10 @@ def _fit_roughness(rows: "Rows", result, solution, photos):
         rows._weigh_robustly(table, roughness, solution.colour)
         start = search_roughness(table, uniform)
         rough = solve_roughness(table, solution.colour, uniform, start.roughness, held=start.ambiguous)
+        # Texels that a better value, their neighbours held, shows to be in the wrong basin: solved again from there.
+        jumped = jump_roughness(table, solution.colour, rough.roughness, uniform, held=start.ambiguous)
+        if np.any(jumped != rough.roughness):
+            rough = solve_roughness(table, solution.colour, uniform, jumped, held=start.ambiguous)
         roughness = rough.roughness
         photos = [dataclasses.replace(p, A=A.astype(np.float64), B=B.astype(np.float64))
                   for p, t in zip(photos, table) for A, B, _, _ in [t.effective(roughness)]]

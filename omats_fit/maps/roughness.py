@@ -229,3 +229,76 @@ def _other_branch_fits(cost: np.ndarray) -> np.ndarray:
     steps = np.abs(np.arange(cost.shape[0])[:, None] - best[None, :])
     other = np.where(steps >= BRANCH_STEPS, cost, np.inf).min(axis=0)
     return other - cost.min(axis=0) < AMBIGUOUS_COST
+
+
+#: A texel jumps to another grid value (:func:`jump_roughness`) when that
+#: lowers its cost, neighbours held, by more than this (a chi-square in the
+#: photos' robust weights, which model error inflates: 9-light laminate, 4 made
+#: texels away from edges jump, 30.8 -> 23.7 dB there; 100 left them, and the
+#: edge texels went 18.7 -> 22.0 dB).
+JUMP_COST = 100.0
+#: Only texels whose present value differs from a neighbour's by more than
+#: this are tried (the edges; in a smooth region the search's start was right).
+JUMP_SPREAD = 0.05
+
+
+def _neighbour_spread(roughness: np.ndarray) -> np.ndarray:
+    """Per texel of a square map (flat), the largest difference from its four neighbours (the map repeats)."""
+    n = int(round(np.sqrt(roughness.size)))
+    r = roughness.reshape(n, n)
+    spread = np.zeros_like(r)
+    for axis in (0, 1):
+        for shift in (1, -1):
+            spread = np.maximum(spread, np.abs(r - np.roll(r, shift, axis=axis)))
+    return spread.ravel()
+
+
+def jump_roughness(photos: list[RoughnessRows], colour: np.ndarray, roughness: np.ndarray, uniform: float,
+                   held: np.ndarray | None = None) -> np.ndarray:
+    """``roughness`` with each texel moved to the value of
+    :data:`ROUGHNESS_GRID` that fits best *with its neighbours held at
+    their values in* ``roughness`` (each pixel's subpixels seeing the
+    texel's new value through their own bilinear weights), where that beats
+    its present value by more than :data:`JUMP_COST`. The grid search takes
+    every pixel that touches a texel to see it alone: next to a stripe's
+    edge its pixels see both stripes, and it starts the texel between them,
+    in a basin Gauss-Newton does not leave (9-light laminate: edge texels at
+    18.7 dB; started from the truth, 40.9 dB). Tried: the texels that differ
+    from a neighbour by over :data:`JUMP_SPREAD`; ``held`` texels stay."""
+    texels = roughness.size
+    grid = np.asarray(ROUGHNESS_GRID)
+    tried = _neighbour_spread(roughness) > JUMP_SPREAD
+    if held is not None:
+        tried &= ~held
+    if not tried.any():
+        return roughness
+    candidates = [None, *grid]  # None: the present value
+    cost = np.zeros((len(candidates), texels))
+    shared = {}
+    for p in photos:
+        if id(p.W) not in shared:  # photos from one view share their footprints
+            pairs = p.W.tocoo()
+            keep = tried[pairs.col]
+            pixel, texel = pairs.row[keep], pairs.col[keep]
+            subpixels = p.subpixels or (p.W,)
+            shared[id(p.W)] = (pixel, texel, pairs.data[keep], (p.W @ colour)[pixel],
+                               [np.asarray(S[pixel, texel]).ravel() for S in subpixels] if p.subpixels else [np.ones(pixel.size)],
+                               [(S @ roughness)[pixel] for S in subpixels],
+                               [(np.asarray(S.sum(axis=1)).ravel()[pixel] > 0.5)[:, None] for S in subpixels])
+        pixel, texel, footprint, colour_at, shares, values, hits = shared[id(p.W)]
+        usable, observed = p.usable[pixel], p.I[pixel]
+        count = np.maximum(sum(h.astype(float) for h in hits), 1.0)
+        for i, value in enumerate(candidates):
+            change = 0.0 if value is None else value - roughness[texel]
+            total_A, total_B = 0.0, 0.0
+            for share, v, hit in zip(shares, values, hits):
+                A, B, _, _ = p.at(v + share * change, pixel)
+                total_A, total_B = total_A + A * hit, total_B + B * hit
+            residual = np.where(usable, observed - (total_B + total_A * colour_at) / count, 0.0)
+            cost[i] += np.bincount(texel, weights=p.weight * footprint * np.sum(residual**2, axis=1), minlength=texels)
+    present = np.clip(roughness, grid[0], grid[-1])
+    cost[0] += (present - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2
+    cost[1:] += ((grid - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2)[:, None]
+    best = 1 + np.argmin(cost[1:], axis=0)
+    jump = tried & (cost[best, np.arange(texels)] < cost[0] - JUMP_COST)
+    return np.where(jump, grid[best - 1], roughness)
