@@ -44,6 +44,12 @@ MAX_MAP_SIZE = 2048
 #: Rounds of (roughness map with the base colour map held, base colour map at
 #: each pixel's roughness).
 ROUGHNESS_ROUNDS = 2
+#: Only texels the photos fix to this standard deviation (perceptual) may jump
+#: to another basin (:func:`.roughness.jump_roughness`): where no highlight
+#: shows a texel the photos cannot say which basin is right (four lights with
+#: mirror points off the laminate: roughness map 15.5 dB without jumps, 12.4 with every texel
+#: tried, 13.2 with sd 0.05, 13.7 with 0.015; the 9-light laminate 26.6 dB with 0.015).
+JUMP_SIGMA = 0.015
 
 
 @dataclass(frozen=True)
@@ -143,7 +149,8 @@ def _fit_roughness(rows: "Rows", result, solution, photos):
         start = search_roughness(table, uniform)
         rough = solve_roughness(table, solution.colour, uniform, start.roughness, held=start.ambiguous)
         # Texels that a better value, their neighbours held, shows to be in the wrong basin: solved again from there.
-        jumped = jump_roughness(table, solution.colour, rough.roughness, uniform, held=start.ambiguous)
+        jumped = jump_roughness(table, solution.colour, rough.roughness, uniform,
+                                held=start.ambiguous | (rough.information < 1.0 / JUMP_SIGMA**2))
         if np.any(jumped != rough.roughness):
             rough = solve_roughness(table, solution.colour, uniform, jumped, held=start.ambiguous)
         roughness = rough.roughness

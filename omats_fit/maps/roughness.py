@@ -242,15 +242,16 @@ JUMP_COST = 100.0
 JUMP_SPREAD = 0.05
 
 
-def _neighbour_spread(roughness: np.ndarray) -> np.ndarray:
-    """Per texel of a square map (flat), the largest difference from its four neighbours (the map repeats)."""
+def _neighbour_range(roughness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per texel of a square map (flat), the least and the largest value of
+    it and its four neighbours (the map repeats)."""
     n = int(round(np.sqrt(roughness.size)))
     r = roughness.reshape(n, n)
-    spread = np.zeros_like(r)
+    low, high = r.copy(), r.copy()
     for axis in (0, 1):
         for shift in (1, -1):
-            spread = np.maximum(spread, np.abs(r - np.roll(r, shift, axis=axis)))
-    return spread.ravel()
+            low, high = np.minimum(low, np.roll(r, shift, axis=axis)), np.maximum(high, np.roll(r, shift, axis=axis))
+    return low.ravel(), high.ravel()
 
 
 def jump_roughness(photos: list[RoughnessRows], colour: np.ndarray, roughness: np.ndarray, uniform: float,
@@ -264,10 +265,12 @@ def jump_roughness(photos: list[RoughnessRows], colour: np.ndarray, roughness: n
     edge its pixels see both stripes, and it starts the texel between them,
     in a basin Gauss-Newton does not leave (9-light laminate: edge texels at
     18.7 dB; started from the truth, 40.9 dB). Tried: the texels that differ
-    from a neighbour by over :data:`JUMP_SPREAD`; ``held`` texels stay."""
+    from a neighbour by over :data:`JUMP_SPREAD`, to values within a grid
+    step of theirs and their neighbours'; ``held`` texels stay."""
     texels = roughness.size
     grid = np.asarray(ROUGHNESS_GRID)
-    tried = _neighbour_spread(roughness) > JUMP_SPREAD
+    low, high = _neighbour_range(roughness)
+    tried = high - low > JUMP_SPREAD
     if held is not None:
         tried &= ~held
     if not tried.any():
@@ -299,6 +302,12 @@ def jump_roughness(photos: list[RoughnessRows], colour: np.ndarray, roughness: n
     present = np.clip(roughness, grid[0], grid[-1])
     cost[0] += (present - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2
     cost[1:] += ((grid - uniform) ** 2 / ROUGHNESS_PRIOR_SD**2)[:, None]
+    # A jump stays within the values around it (a grid step beyond them): at an edge the texel belongs to one of
+    # the stripes; a jump beyond them would be to another branch the photos do not tell apart (four lights with
+    # mirror points off the laminate: roughness map 15.5 -> 12.4 dB without this bound).
+    step = grid[1] / grid[0]
+    outside = (grid[:, None] < low[None, :] / step) | (grid[:, None] > high[None, :] * step)
+    cost[1:][outside] = np.inf
     best = 1 + np.argmin(cost[1:], axis=0)
     jump = tried & (cost[best, np.arange(texels)] < cost[0] - JUMP_COST)
     return np.where(jump, grid[best - 1], roughness)
