@@ -1,9 +1,10 @@
-"""Base colour maps of a flat swatch (omats_fit.maps.fit_maps, ._texels): round trips
+"""Base colour maps of a flat swatch (omats_fit.maps): round trips
 through ``omats-fit render`` and ``omats-fit --maps``."""
 
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ def _swatch(folder: Path, texture: np.ndarray, suffix: str) -> Path:
 
     forward.use_variant()
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps.mapping import plane_mapping
 
     folder.mkdir()
     photos = "".join(f'\n[[photo]]\nfile = "light_{i}.{suffix}"\n[[photo.light]]\ntype = "point"\nposition = [{x}, {y}, 0.3]\n'
@@ -135,7 +136,7 @@ def test_maps_need_a_plane(tmp_path, capsys):
 def test_tileable_map_has_no_seam():
     """A ramp jumps from 1 to 0 across the wrap; made tileable, it steps
     across the wrap no more than between neighbours inside."""
-    from omats_fit.maps.texels import make_tileable
+    from omats_fit.maps.fill import make_tileable
 
     n = 32
     ramp = np.add.outer(np.arange(n), np.arange(n)) / (2.0 * n)
@@ -207,17 +208,17 @@ def test_texel_solve_damps_what_footprints_barely_see():
 def test_fill_continues_a_smooth_map_across_its_wrap(monkeypatch):
     """The unseen texels, a disc and a band across the map's edge (it
     repeats), are filled from the seen ones, directly and at half resolution."""
-    from omats_fit.maps import texels as _texels
+    from omats_fit.maps import fill as _fill
 
     n = 64
     u, v = np.meshgrid(np.arange(n) / n, np.arange(n) / n)
     image = 0.5 + 0.4 * np.stack([np.sin(2 * np.pi * u), np.cos(2 * np.pi * v), np.sin(2 * np.pi * (u + v))], axis=-1)
     holes = ((u - 0.5) ** 2 + (v - 0.5) ** 2 < 0.04) | (u > 0.93) | (u < 0.03)
-    direct = _texels.fill_unseen(image, holes)
+    direct = _fill.fill_unseen(image, holes)
     assert np.array_equal(direct[~holes], image[~holes])
     assert np.abs(direct - image)[holes].max() < 0.03  # measured 0.017
-    monkeypatch.setattr(_texels, "MAX_FILLED_DIRECTLY", 100)
-    coarse = _texels.fill_unseen(image, holes)
+    monkeypatch.setattr(_fill, "MAX_FILLED_DIRECTLY", 100)
+    coarse = _fill.fill_unseen(image, holes)
     assert np.array_equal(coarse[~holes], image[~holes])
     assert np.abs(coarse - image)[holes].max() < 0.12  # measured 0.089
 
@@ -237,7 +238,7 @@ def test_alternations_stop_when_the_refit_moves_nothing():
 
 
 def test_an_open_map_makes_the_verdict_underdetermined():
-    from omats_fit.maps.fit_maps import with_map_verdicts
+    from omats_fit.maps.verdict import with_map_verdicts
 
     def entry(sigma, filled=0.0):
         return {"written": True, "sigma": {"median": sigma}, "coverage": {"filled": filled}}
@@ -289,7 +290,7 @@ def _laminate_swatch(folder: Path) -> Path:
 
     forward.use_variant()
     from omats_fit.capture.capture_file import load_capture
-    from omats_fit.maps.texels import plane_mapping
+    from omats_fit.maps.mapping import plane_mapping
 
     folder.mkdir()
     lights = [(x, y) for x in (-0.14, 0.0, 0.14) for y in (-0.14, 0.0, 0.14)]
@@ -315,13 +316,13 @@ def test_a_roughness_map_that_explains_the_highlights_is_not_a_poor_fit(tmp_path
     roughness, fitted with a roughness map under lights that cover it, are
     explained; judged with the uniform roughness (the verdict of the fit the
     maps were taken out of) the same fit is poor."""
-    from omats_fit.maps import fit_maps as _fit_maps
+    from omats_fit.maps import rows as map_rows
 
     folder = _laminate_swatch(tmp_path / "photos")
     reports = {}
     for label in ("maps", "uniform"):
         if label == "uniform":  # the verdict of the uniform render, as before the fix
-            monkeypatch.setattr(_fit_maps, "verdict_with_maps", lambda result, targets, renders: result.verdict)
+            monkeypatch.setattr(map_rows, "verdict_with_maps", lambda result, targets, renders: result.verdict)
         out = tmp_path / label
         out.mkdir()
         status = main([str(folder), "--out", str(out / "s.mat"), "--report", str(out / "s.json"), "--maps",
@@ -336,3 +337,109 @@ def test_a_roughness_map_that_explains_the_highlights_is_not_a_poor_fit(tmp_path
     seen = np.asarray(Image.open(tmp_path / "maps" / "s_coverage.png")) == 255
     assert np.median(np.abs(fitted - truth)[seen]) < 0.03
     assert reports["uniform"][0] == 3 and reports["uniform"][1]["verdict"]["status"] == "poor_fit"
+
+
+def _quadrature_noise(folder: Path, light_samples: int, monkeypatch) -> float:
+    """The pixel-to-pixel noise of the map stage's slope ``A`` (its RMS less
+    a 3 x 3 box mean's, relative to its mean): on a uniform plane under a
+    distant environment ``A`` is smooth, so what varies from one pixel to the
+    next is the quadrature's error, which goes straight into the map."""
+    from scipy.ndimage import uniform_filter
+
+    from omats_fit import load_capture
+    from omats_fit.capture.targets import photo_targets
+    from omats_fit.mat.matfile import parse_material
+    from omats_fit.maps import rows as map_rows
+    from omats_fit.maps.mapping import plane_mapping
+
+    monkeypatch.setattr(map_rows, "MAP_LIGHT_SAMPLES", light_samples)
+    capture = load_capture(folder)
+    targets = photo_targets(capture, resolution=4096)
+    rows = map_rows.Rows(capture.sample, targets, plane_mapping(capture.sample), MAP)
+    result = SimpleNamespace(material=parse_material((folder / "truth.mat").read_text()).material, gain=None)
+    (A,), _ = rows.affine(result)
+    mask = targets[0].weight > 0
+    image = np.zeros(mask.shape)
+    image[mask] = A[:, 1]
+    inner = uniform_filter(mask.astype(float), 5) > 0.999  # pixels whose 3 x 3 neighbours are all on the swatch
+    detail = image - uniform_filter(image, 3)
+    return float(np.sqrt(np.mean(detail[inner] ** 2)) / np.mean(image[inner]))
+
+
+def test_the_map_stage_averages_an_environment_s_quadrature_noise(tmp_path, monkeypatch):
+    """Under an environment the map stage shades each pixel with
+    MAP_LIGHT_SAMPLES directions, not the uniform fit's 256: a texel sees a
+    few pixels, so their quadrature noise is the map's (wood under the studio
+    map: 35.9 dB with 256, 40.4 dB with 1024)."""
+    from omats_fit.maps.rows import MAP_LIGHT_SAMPLES
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    studio = Path(__file__).resolve().parents[1] / "configs" / "rigs" / "studio.exr"
+    (folder / "studio.exr").write_bytes(studio.read_bytes())
+    (folder / "capture.toml").write_text(
+        CAPTURE + '\n[[photo]]\nfile = "light_0.exr"\n[[photo.light]]\ntype = "envmap"\nfile = "studio.exr"\n'
+        "to_world = [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]\n")
+    (folder / "truth.mat").write_text("type common\ndif 0.6 0.5 0.4\nmetallic 0\nroughness 0.45\n")
+    assert main(["render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--renderer", "deferred",
+                 "--spp", "4"]) == 0
+    fine, coarse = (_quadrature_noise(folder, n, monkeypatch) for n in (MAP_LIGHT_SAMPLES, 256))
+    print("quadrature noise", fine, coarse)
+    assert fine < 0.6 * coarse, (fine, coarse)  # the noise falls as one over the square root of the directions
+
+
+def test_a_pixel_across_a_roughness_edge_sees_the_mean_of_both_highlights():
+    """A pixel whose subpixels fall on a smooth and on a rough texel shows the
+    mean of a sharp and a broad highlight, not the highlight of the mean
+    roughness (which the footprint's mean alone would give)."""
+    import scipy.sparse as sparse
+
+    from omats_fit.maps.roughness import ROUGHNESS_GRID, RoughnessRows
+
+    grid = np.asarray(ROUGHNESS_GRID)
+    highlight = np.exp(-((grid / 0.1) ** 2))  # a pixel's highlight at each grid roughness: bright only when smooth
+    B = np.repeat(highlight[:, None, None], 3, axis=2) * np.ones((1, 1, 3))
+    A = np.full_like(B, 0.5)
+    texels = np.array([grid[1], grid[-1]])  # one smooth texel, one rough
+    halves = [sparse.csr_matrix(np.array([[1.0, 0.0]])), sparse.csr_matrix(np.array([[1.0, 0.0]])),
+              sparse.csr_matrix(np.array([[0.0, 1.0]])), sparse.csr_matrix(np.array([[0.0, 1.0]]))]
+    W = (sum(halves) / 4).tocsr()
+    rows = RoughnessRows(W, A, B, np.zeros((1, 3)), np.ones((1, 3), bool), 1.0, subpixels=tuple(halves))
+    _, mixed, _, _ = rows.effective(texels)
+    _, mean_roughness, _, _ = rows.at(W @ texels)
+    expected = 0.5 * (highlight[1] + highlight[-1])
+    assert np.allclose(mixed, expected), (mixed, expected)
+    assert not np.allclose(mean_roughness, expected, rtol=0.2)  # the footprint's mean roughness: a dimmer highlight
+    assert np.array_equal(RoughnessRows(W, A, B, None, None, 1.0).effective(texels)[1], mean_roughness)
+
+
+def test_the_summary_names_the_report_not_a_map(textured, tmp_path, capsys):
+    folder = textured[0]
+    assert main([str(folder), "--out", str(tmp_path / "s.mat"), "--report", str(tmp_path / "r.json"), "--maps", "base_color",
+                 "--map-size", str(MAP)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f"report {tmp_path / 'r.json'} (+ " in last, last  # the map's PNG came second, and was named as the report
+
+
+def test_a_texel_in_the_wrong_basin_jumps_to_the_value_its_neighbours_leave():
+    """A texel that Gauss-Newton left at 0.25 in a stripe of 0.55 (its start
+    from a search that took its pixels to see it alone) jumps to the grid
+    value nearest the truth, its neighbours held; the others stay."""
+    import scipy.sparse as sparse
+
+    from omats_fit.maps.roughness import ROUGHNESS_GRID, RoughnessRows, jump_roughness
+
+    grid = np.asarray(ROUGHNESS_GRID)
+    n = 4
+    W = sparse.identity(n * n, format="csr")
+    shading = np.exp(-((np.log(grid) - np.log(0.55)) ** 2))  # each pixel's highlight against its roughness
+    B = np.repeat(shading[:, None, None], n * n, axis=1) * np.ones((1, 1, 3))
+    A = np.zeros_like(B)
+    truth = np.full(n * n, grid[np.argmin(np.abs(grid - 0.55))])
+    observed = np.repeat(np.interp(np.log(truth), np.log(grid), shading)[:, None], 3, axis=1)
+    rows = RoughnessRows(W, A, B, observed, np.ones((n * n, 3), bool), 1e6, subpixels=(W, W, W, W))
+    start = truth.copy()
+    start[5] = 0.25
+    jumped = jump_roughness([rows], np.zeros((n * n, 3)), start, uniform=0.4)
+    assert jumped[5] == truth[5], jumped[5]
+    assert np.array_equal(np.delete(jumped, 5), np.delete(truth, 5))
