@@ -359,3 +359,21 @@ def test_golden_section_evaluates_once_per_step():
     assert abs(x - 0.3) < 1e-4 and len(calls) == 25  # before: 48 evaluations for the same interval
     assert abs(_golden(lambda v: abs(v - 0.9), 0.0, 1.0, steps=30) - 0.9) < 1e-5
     assert _golden(lambda v: v, 0.2, 0.7, steps=30) == pytest.approx(0.2, abs=1e-5)  # a minimum on the bound
+
+
+def test_golden_section_on_arrays_is_each_interval_on_its_own():
+    """The base colour's three channels are searched at once: each interval
+    gets exactly what a golden section of it alone gets, one call per step."""
+    from omats_fit.conversion.search import _golden
+
+    goals, lo, hi = np.array([0.3, 0.05, 0.9]), np.array([0.0, 0.0, 0.5]), np.array([1.0, 0.1, 1.0])
+    calls = []
+
+    def f(x):
+        calls.append(x)
+        return np.abs(x - goals) ** 1.5
+
+    together = _golden(f, lo, hi, steps=20)
+    alone = [_golden(lambda v, g=g: abs(v - g) ** 1.5, a, b, steps=20) for g, a, b in zip(goals, lo, hi)]
+    assert len(calls) == 21 and np.array_equal(together, alone)
+    assert np.allclose(together, goals, atol=1e-4)

@@ -42,22 +42,28 @@ def _objective(renderer, targets, values: dict, free: Sequence[str] = ()):
 _GOLDEN = (5.0**0.5 - 1.0) / 2.0
 
 
-def _golden(f, lo: float, hi: float, steps: int = GOLDEN_STEPS) -> float:
+def _golden(f, lo, hi, steps: int = GOLDEN_STEPS):
     """The minimiser of a unimodal ``f`` on ``[lo, hi]`` by ``steps`` golden
-    sections (the interval shrinks by 0.618 each), ``steps + 1`` evaluations."""
+    sections (the interval shrinks by 0.618 each), ``steps + 1`` evaluations.
+
+    Elementwise on arrays: ``lo`` and ``hi`` may be arrays of independent
+    intervals, and ``f`` then maps an array of points to their values, one
+    call per step for all of them (the base colour's three channels)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     m1, m2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
     f1, f2 = f(m1), f(m2)
     for _ in range(steps - 1):
-        if f1 <= f2:  # the minimum is in [lo, m2]: m1 is its upper inner point
-            hi, m2, f2 = m2, m1, f1
-            m1 = hi - _GOLDEN * (hi - lo)
-            f1 = f(m1)
-        else:  # in [m1, hi]: m2 is its lower inner point
-            lo, m1, f1 = m1, m2, f2
-            m2 = lo + _GOLDEN * (hi - lo)
-            f2 = f(m2)
-    lo, hi = (lo, m2) if f1 <= f2 else (m1, hi)
-    return 0.5 * (lo + hi)
+        # Where f1 <= f2 the minimum is in [lo, m2] and m1 is its upper inner
+        # point; elsewhere in [m1, hi] and m2 is its lower inner point.
+        left = f1 <= f2
+        lo, hi = np.where(left, lo, m1), np.where(left, m2, hi)
+        kept, kept_f = np.where(left, m1, m2), np.where(left, f1, f2)
+        new = np.where(left, hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo))
+        new_f = f(new)
+        m1, f1, m2, f2 = np.where(left, new, kept), np.where(left, new_f, kept_f), np.where(left, kept, new), np.where(left, kept_f, new_f)
+    left = f1 <= f2
+    middle = 0.5 * (np.where(left, lo, m1) + np.where(left, m2, hi))
+    return float(middle) if middle.ndim == 0 else middle
 
 
 def best_gain(objective, images) -> tuple[float, float]:
@@ -71,10 +77,11 @@ def best_gain(objective, images) -> tuple[float, float]:
 
     if not any(t.fit_gain for t in objective.targets):
         return 1.0, loss(1.0)
-    parts = [(p, img) for p, img in zip(objective.terms, images) if p.target.fit_gain]
+    # The gained views' pixels masked once; their residuals alone (no slopes).
+    parts = [(p, img[p.mask]) for p, img in zip(objective.terms, images) if p.target.fit_gain]
 
     def gained(log_gain: float) -> float:
-        return sum(0.5 * float(np.sum(p.residual_and_slope(img, np.exp(log_gain))[0] ** 2)) for p, img in parts)
+        return sum(0.5 * float(np.sum(p.pixel_residual(pixels, np.exp(log_gain)) ** 2)) for p, pixels in parts)
 
     grid = np.linspace(-GAIN_RANGE, GAIN_RANGE, 17)
     k = int(np.argmin([gained(x) for x in grid]))
@@ -116,21 +123,24 @@ def project_base(objective, values: dict):
 
     gained = [p.target.fit_gain for p in objective.terms]
 
-    def channel_loss(c: int, levels: np.ndarray, gain: float) -> np.ndarray:
-        total = np.zeros(len(levels))
+    def channel_losses(levels: np.ndarray, gain: float) -> np.ndarray:
+        """The loss of each channel ``c`` at base colour ``levels[c]``, (3, L)
+        for ``levels`` (3, L): the channels' losses are independent."""
+        total = np.zeros(levels.shape)
         for p, a, b, g in zip(objective.terms, A, B, gained):
-            x = np.maximum(a[:, c, None] * levels[None, :] + b[:, c, None], 0.0) * (gain if g else 1.0)
-            d = (np.log1p(x / p.tau[c]) - p.goal[:, c, None]) * p.scale[:, 0, None]
+            x = np.maximum(a[:, :, None] * levels[None] + b[:, :, None], 0.0) * (gain if g else 1.0)
+            d = (np.log1p(x / p.tau[:, None]) - p.goal[:, :, None]) * p.scale[:, 0, None, None]
             total += 0.5 * np.sum(d * d, axis=0)
         return total
 
-    # Base colour per channel for the gain, then the gain for the base colour.
+    # Base colour per channel for the gain, then the gain for the base colour;
+    # the three channels' grids and golden sections at once.
     base, gain = np.zeros(3), 1.0
     grid = np.concatenate([[0.0], np.geomspace(1e-3, 1.0, BASE_LEVELS - 1)])
     for _ in range(GAIN_ROUNDS if any(gained) else 1):
-        for c in range(3):
-            k = int(np.argmin(channel_loss(c, grid, gain)))
-            base[c] = _golden(lambda v: float(channel_loss(c, np.array([v]), gain)[0]), grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)])
+        k = np.argmin(channel_losses(np.tile(grid, (3, 1)), gain), axis=1)
+        lo, hi = grid[np.maximum(k - 1, 0)], grid[np.minimum(k + 1, len(grid) - 1)]
+        base = _golden(lambda v: channel_losses(v[:, None], gain)[:, 0], lo, hi)
         if any(gained):
             gain, _ = best_gain(objective, [a * base + b for a, b in zip(slope, offset)])
     images = [a * base + b for a, b in zip(slope, offset)]
