@@ -232,6 +232,23 @@ def test_nearby_candidates_share_one_environment_quadrature(rig):
     assert renderer.parts[1].quadrature[0] is not first[0]
 
 
+def test_materials_of_one_lobe_width_share_one_quadrature():
+    # Only the lobe width picks the environment's quadrature: a red
+    # dielectric and a grey metal of one roughness, or two OMATS1 materials
+    # of one shininess whatever their colours, are drawn once between them
+    # (benchmarks/convert_sampling.py: drawn so, they render as close to the
+    # path tracer as drawn at their own values).
+    from omats_fit.conversion.rig import sampling_values
+
+    dielectric = {"base_color": (0.6, 0.1, 0.1), "metallic": 0.0, "roughness": 0.3}
+    assert sampling_values("omats2", dielectric) == sampling_values("omats2", {**dielectric, "base_color": (0.9, 0.9, 0.9), "metallic": 1.0})
+    assert sampling_values("omats2", dielectric) != sampling_values("omats2", {**dielectric, "roughness": 0.4})
+    matte = {"dif": (0.6, 0.5, 0.4), "spe": (0.05, 0.05, 0.05), "shi": 40.0, "reflection": 0.0, "tra": 0.0}
+    glossy = {**matte, "dif": (0.02, 0.02, 0.02), "spe": (0.9, 0.9, 0.9)}
+    assert sampling_values("omats1", matte) == sampling_values("omats1", glossy)
+    assert sampling_values("omats1", matte) != sampling_values("omats1", {**matte, "shi": 80.0})
+
+
 def _convert(text: str, **kw):
     from omats_fit.conversion.refit import convert_material
 

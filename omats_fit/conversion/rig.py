@@ -188,20 +188,16 @@ class RigRenderer:
 
 
 #: Where the environment views' quadrature is drawn (:func:`sampling_values`):
-#: roughness on a grid ROUGHNESS_RATIO apart (GGX alpha 1.2x), from
-#: MIN_ROUGHNESS; metallic in quarters; a dielectric's mean base colour on
-#: BASE_MEANS; OMATS1's shininess SHININESS_RATIO apart, and its diffuse share of
-#: the sampled lobes on DIFFUSE_SHARES.
-ROUGHNESS_RATIO, MIN_ROUGHNESS = 1.1, 0.02
-BASE_MEANS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 1.0)
+#: OMATS2 roughness on a grid ROUGHNESS_RATIO apart (GGX alpha 1.44x), from
+#: MIN_ROUGHNESS; OMATS1's shininess SHININESS_RATIO apart. What else the
+#: plugins' sampling reads is fixed: OMATS2's BSDF directions are a metal's
+#: (its GGX lobe alone), OMATS1's diffuse share of its sampled lobes is
+#: SAMPLED_DIFFUSE_SHARE.
+ROUGHNESS_RATIO, MIN_ROUGHNESS = 1.2, 0.02
 SHININESS_RATIO = 1.25
-DIFFUSE_SHARES = (0.0, 0.02, 0.05, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.95, 0.98, 1.0)
+SAMPLED_DIFFUSE_SHARE = 0.2
 #: Environment quadratures kept per renderer (each a few MB of lanes).
 ENVIRONMENT_QUADRATURES = 96
-
-
-def _nearest(levels, value: float) -> float:
-    return float(min(levels, key=lambda level: abs(level - value)))
 
 
 def _on_ratio_grid(value: float, ratio: float, lowest: float) -> float:
@@ -212,31 +208,35 @@ def _on_ratio_grid(value: float, ratio: float, lowest: float) -> float:
 
 def sampling_values(plugin: str, values: dict) -> dict:
     """The values an environment view's quadrature is drawn at for a
-    material of ``values``: near them, on a coarse grid of what the plugin's
-    sampling depends on (its lobe widths and its lobes' shares), so that
-    candidates and materials near each other share one quadrature, drawn
-    once per process. Any such point gives an unbiased quadrature (the
-    balance heuristic weighs the directions by the densities they were
-    drawn from); a near one samples the candidate's lobe as well as its own.
-    Values the sampling does not read (a metal's base colour) are fixed."""
+    material of ``values``: near its lobe width (OMATS2's roughness,
+    OMATS1's shininess) on a coarse grid, and fixed in all else, so that
+    every material of about that lobe width shares one quadrature, drawn
+    once per process (a few dozen in all, not one per material).
+
+    Any such point gives an unbiased quadrature (the balance heuristic weighs
+    the directions by the densities they were drawn from), and the lobes'
+    shares hardly matter: half the directions are the light's own, and the
+    BSDF's half a GGX mixture (:data:`forward.deferred.MIXTURE_ROUGHNESS`)
+    besides. Against a 256-spp path trace in the rig's four environment
+    views (``python -m benchmarks.convert_sampling``), dielectrics drawn as a
+    metal came 0.0087-0.030 RMS (log) off, drawn at their own values
+    0.0087-0.034 (better in the mirror room, up to 9 % worse in the side
+    view); a metal drawn 1.1x off its roughness up to 7 % worse; OMATS1
+    materials drawn at diffuse share 0.2 0.0023-0.015, at their own
+    0.0024-0.0165."""
     out = dict(values)
     if plugin == "omats2":
-        metallic = round(4.0 * float(values.get("metallic", 0.0))) / 4.0
-        out["metallic"] = metallic
+        out["metallic"] = 1.0  # the BSDF's directions: its GGX lobe alone (a dielectric's diffuse is the light's to sample)
         if "roughness" in values:
             out["roughness"] = min(_on_ratio_grid(float(values["roughness"]), ROUGHNESS_RATIO, MIN_ROUGHNESS), 1.0)
         if "base_color" in values:
-            mean = 0.5 if metallic == 1.0 else _nearest(BASE_MEANS, float(np.mean(values["base_color"])))
-            out["base_color"] = (mean,) * 3
+            out["base_color"] = (0.5,) * 3  # a metal's base colour is not read by its sampling
     elif plugin == "omats1":
         # Its smooth lobes are sampled by shininess and by their shares,
         # mean(dif) : mean(spe) * 2 / (shi + 2) (the mirror is added apart).
         shi = _on_ratio_grid(float(values["shi"]), SHININESS_RATIO, 1.0)
-        diffuse = float(np.mean(values["dif"]))
-        highlight = float(np.mean(values["spe"])) * 2.0 / (float(values["shi"]) + 2.0)
-        share = _nearest(DIFFUSE_SHARES, diffuse / (diffuse + highlight) if diffuse + highlight > 0 else 0.5)
         level = 2.0 / (shi + 2.0)
-        out.update(shi=shi, dif=(share * level,) * 3, spe=(1.0 - share,) * 3)
+        out.update(shi=shi, dif=(SAMPLED_DIFFUSE_SHARE * level,) * 3, spe=(1.0 - SAMPLED_DIFFUSE_SHARE,) * 3)
     return {k: (tuple(round(float(c), 6) for c in v) if isinstance(v, (tuple, list)) else round(float(v), 6)) for k, v in out.items()}
 
 
