@@ -118,20 +118,33 @@ def project_base(objective, values: dict):
     offset = renderer.render()
     renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
     slope = [one - zero for one, zero in zip(renderer.render(), offset)]
-    A = [a[p.mask] for p, a in zip(objective.terms, slope)]
-    B = [b[p.mask] for p, b in zip(objective.terms, offset)]
-
-    gained = [p.target.fit_gain for p in objective.terms]
+    # Every view's masked pixels in one array, divided by their channel's
+    # tau once: the loss of base colour b is then, per channel,
+    # 0.5 * sum(scale**2 * (log(1 + max(a b + c, 0) * gain) - goal)**2),
+    # the gain applying to the auto-exposed views' rows.
+    terms = objective.terms
+    a_tau = np.concatenate([a[p.mask] / p.tau for p, a in zip(terms, slope)])
+    b_tau = np.concatenate([b[p.mask] / p.tau for p, b in zip(terms, offset)])
+    goal = np.concatenate([p.goal for p in terms])
+    weight = 0.5 * np.concatenate([p.scale**2 for p in terms])
+    gained = [p.target.fit_gain for p in terms]
+    gained_rows = np.concatenate([np.full((p.goal.shape[0], 1), g) for p, g in zip(terms, gained)])
 
     def channel_losses(levels: np.ndarray, gain: float) -> np.ndarray:
-        """The loss of each channel ``c`` at base colour ``levels[c]``, (3, L)
-        for ``levels`` (3, L): the channels' losses are independent."""
-        total = np.zeros(levels.shape)
-        for p, a, b, g in zip(objective.terms, A, B, gained):
-            x = np.maximum(a[:, :, None] * levels[None] + b[:, :, None], 0.0) * (gain if g else 1.0)
-            d = (np.log1p(x / p.tau[:, None]) - p.goal[:, :, None]) * p.scale[:, 0, None, None]
-            total += 0.5 * np.sum(d * d, axis=0)
-        return total
+        """The loss of each channel ``c`` at base colour ``levels[c]``: (3,)
+        for ``levels`` (3,), (3, L) for (3, L); the channels' losses are
+        independent. (As the objective computes residuals: log(1 + z), which
+        NumPy vectorises and log1p not.)"""
+        per_level = (...,) + (None,) * (levels.ndim - 1)  # the pixels' arrays broadcast over the L levels
+        z = a_tau[per_level] * levels + b_tau[per_level]
+        np.maximum(z, 0.0, out=z)
+        z *= np.where(gained_rows, gain, 1.0)[per_level]
+        z += 1.0
+        np.log(z, out=z)
+        z -= goal[per_level]
+        z *= z
+        z *= weight[per_level]
+        return z.sum(axis=0)
 
     # Base colour per channel for the gain, then the gain for the base colour;
     # the three channels' grids and golden sections at once.
@@ -140,7 +153,7 @@ def project_base(objective, values: dict):
     for _ in range(GAIN_ROUNDS if any(gained) else 1):
         k = np.argmin(channel_losses(np.tile(grid, (3, 1)), gain), axis=1)
         lo, hi = grid[np.maximum(k - 1, 0)], grid[np.minimum(k + 1, len(grid) - 1)]
-        base = _golden(lambda v: channel_losses(v[:, None], gain)[:, 0], lo, hi)
+        base = _golden(lambda v: channel_losses(v, gain), lo, hi)
         if any(gained):
             gain, _ = best_gain(objective, [a * base + b for a, b in zip(slope, offset)])
     images = [a * base + b for a, b in zip(slope, offset)]
