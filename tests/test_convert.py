@@ -249,6 +249,24 @@ def test_materials_of_one_lobe_width_share_one_quadrature():
     assert sampling_values("omats1", matte) != sampling_values("omats1", {**matte, "shi": 80.0})
 
 
+def test_rig_renderer_gives_the_objective_its_masked_pixels(rig):
+    # The local solves' Objective takes the masked-pixel path (the frozen
+    # shading kernel, lanes summed in Dr.Jit): the same values and Jacobian
+    # as the full images, masked.
+    from omats_fit.conversion.rig import RigRenderer, targets_of
+    from omats_fit.conversion.search import _objective
+
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    renderer = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    images, jacobians, _ = renderer.jacobian(["base_color", "roughness"])
+    pixels, pixel_jacobians = renderer.jacobian_pixels(["base_color", "roughness"])
+    for mask, image, jacobian, p, j, q in zip(renderer.pixel_masks, images, jacobians, pixels, pixel_jacobians, renderer.render_pixels()):
+        np.testing.assert_allclose(p, image[mask], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(q, image[mask], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(j, jacobian[mask], rtol=1e-4, atol=1e-6)
+    assert _objective(renderer, targets_of(images, rig), values)._compact
+
+
 def _convert(text: str, **kw):
     from omats_fit.conversion.refit import convert_material
 

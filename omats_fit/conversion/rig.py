@@ -176,6 +176,25 @@ class RigRenderer:
     def render(self, *, spp: int | None = None, seed: int | None = None) -> list[np.ndarray]:
         return self._merge([part.render() if part is not None else [] for part in self.parts])
 
+    # The silhouette's pixels alone (the fit's Objective asks for them where
+    # the masks are its targets'): the Jacobian then replays the deferred
+    # renderers' frozen shading kernel and sums the lanes in Dr.Jit, instead
+    # of tracing the BSDF once per tangent and summing the lanes in NumPy.
+
+    @property
+    def pixel_masks(self) -> list[np.ndarray]:
+        return [weight > 0 for weight in self.rig.weights]
+
+    def render_pixels(self) -> list[np.ndarray]:
+        return self._merge([part.render_pixels() if part is not None else [] for part in self.parts])
+
+    def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        values, jacobians = [], []
+        for part in self.parts:
+            v, j = part.jacobian_pixels(names) if part is not None else ([], [])
+            values.append(v), jacobians.append(j)
+        return self._merge(values), self._merge(jacobians)
+
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
         images, jacobians, columns = [], [], None
         for part in self.parts:
