@@ -46,7 +46,9 @@ def main() -> None:
                     errors.append(_error(renderer.render()[0], truth, inside))
                 print(rig.names[vi], name, roughness, f"{errors[0]:.4f} |", " ".join(f"{e:.4f}" for e in errors[1:]), flush=True)
     shares = (0.2, 0.5, 0.8)
-    print("omats1 view, shi, dif: own values | diffuse share", " ".join(map(str, shares)))
+    shi_offsets = (1.22, 1.41, 1 / 1.41)
+    print("omats1 view, shi, dif: own values | diffuse share", " ".join(map(str, shares)), "| share 0.2 at shi x",
+          " ".join(f"{f:.2f}" for f in shi_offsets))
     for vi in (i for i, env in enumerate(rig.environment) if env):
         view = rig.views[vi]
         one = Rig(rig.path, rig.sample, (view,), (rig.names[vi],), rig.weights[vi : vi + 1], (True,))
@@ -57,11 +59,15 @@ def main() -> None:
             renderer = RigRenderer(one, "omats1", m, n_light_samples=128)
             level = 2.0 / (shi + 2.0)
             errors = []
-            for at in [m] + [{**m, "dif": (s * level,) * 3, "spe": (1.0 - s,) * 3} for s in shares]:
+            at_shares = [{**m, "dif": (s * level,) * 3, "spe": (1.0 - s,) * 3} for s in shares]
+            at_shininess = [{**m, "shi": shi * f, "dif": (0.2 * 2.0 / (shi * f + 2.0),) * 3, "spe": (0.8,) * 3} for f in shi_offsets]
+            for at in [m] + at_shares + at_shininess:
                 renderer.parts[1].redraw(at)
                 renderer.set(m)
                 errors.append(_error(renderer.render()[0], truth, inside))
-            print(rig.names[vi], shi, dif[0], f"{errors[0]:.4f} |", " ".join(f"{e:.4f}" for e in errors[1:]), flush=True)
+            n = 1 + len(shares)
+            print(rig.names[vi], shi, dif[0], f"{errors[0]:.4f} |", " ".join(f"{e:.4f}" for e in errors[1:n]), "|",
+                  " ".join(f"{e:.4f}" for e in errors[n:]), flush=True)
 
 
 if __name__ == "__main__":

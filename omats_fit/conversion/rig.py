@@ -208,12 +208,13 @@ class RigRenderer:
 
 #: Where the environment views' quadrature is drawn (:func:`sampling_values`):
 #: OMATS2 roughness on a grid ROUGHNESS_RATIO apart (GGX alpha 1.44x), from
-#: MIN_ROUGHNESS; OMATS1's shininess SHININESS_RATIO apart. What else the
+#: MIN_ROUGHNESS; OMATS1's shininess SHININESS_RATIO apart (its lobe's width
+#: 1.41x, as the roughness grid's). What else the
 #: plugins' sampling reads is fixed: OMATS2's BSDF directions are a metal's
 #: (its GGX lobe alone), OMATS1's diffuse share of its sampled lobes is
 #: SAMPLED_DIFFUSE_SHARE.
 ROUGHNESS_RATIO, MIN_ROUGHNESS = 1.2, 0.02
-SHININESS_RATIO = 1.25
+SHININESS_RATIO = 2.0
 SAMPLED_DIFFUSE_SHARE = 0.2
 #: Environment quadratures kept per renderer (each a few MB of lanes).
 ENVIRONMENT_QUADRATURES = 96
@@ -241,8 +242,8 @@ def sampling_values(plugin: str, values: dict) -> dict:
     metal came 0.0087-0.030 RMS (log) off, drawn at their own values
     0.0087-0.034 (better in the mirror room, up to 9 % worse in the side
     view); a metal drawn 1.1x off its roughness up to 7 % worse; OMATS1
-    materials drawn at diffuse share 0.2 0.0023-0.015, at their own
-    0.0024-0.0165."""
+    materials drawn at diffuse share 0.2 0.0023-0.015, and also at 1.41x or
+    0.71x their shininess 0.0023-0.016, at their own values 0.0024-0.0165."""
     out = dict(values)
     if plugin == "omats2":
         out["metallic"] = 1.0  # the BSDF's directions: its GGX lobe alone (a dielectric's diffuse is the light's to sample)
