@@ -53,12 +53,13 @@ The environment and deferred shading
     misses the narrow lobe: the image is wrong by far more than the
     differences the fit must see. So the environment views are rendered by a
     renderer *anchored* at the candidate (:class:`RigRenderer`): drawn near
-    it (:func:`.rig.sampling_values`, a coarse grid of what the sampling
-    depends on) at every roughness level of the search and at the start of
-    each local solve, and the image error of every candidate is measured by
-    one anchored at that candidate with more samples. Each drawn quadrature
-    is kept for the process, so later candidates and materials near it reuse
-    it. The point-lit views are exact and need no anchor.
+    its lobe width (:func:`.rig.sampling_values`, a coarse grid of roughness
+    or shininess, all else fixed) at every roughness level of the search and
+    at the start of each local solve, and the image error of every candidate
+    is measured by one anchored at that candidate with more samples. Each
+    drawn quadrature is kept for the process, so later candidates and
+    materials of about that lobe width reuse it. The point-lit views are
+    exact and need no anchor.
 
 OMATS1's mirror lobe is a delta: deferred shading (which evaluates BSDFs)
 cannot show it, so the reference adds it: what a perfect mirror shows in each
