@@ -2,16 +2,16 @@
 
     python -m benchmarks.convert_sampling
 
-Per environment view of the conversion rig (front, front_mirror), the RMS
-log error of deferred shading against a 256-spp path trace, the quadrature
-drawn at the material's own sampling values or as
+Per environment view of the conversion rig (front, side, front_mirror,
+side_mirror), the RMS log error of deferred shading against a 256-spp path
+trace, the quadrature drawn at the material's own values or as
 :func:`omats_fit.conversion.rig.sampling_values` draws it now: OMATS2 as a
 metal of the same roughness (times an offset along the roughness grid),
-OMATS1 at fixed diffuse shares. Prints one line per case.
+OMATS1 at fixed diffuse shares and off its shininess. Prints one line per
+case (about 2 minutes on 2 loaded cores).
 """
 
 from __future__ import annotations
-
 
 import numpy as np
 
