@@ -232,6 +232,41 @@ def test_nearby_candidates_share_one_environment_quadrature(rig):
     assert renderer.parts[1].quadrature[0] is not first[0]
 
 
+def test_materials_of_one_lobe_width_share_one_quadrature():
+    # Only the lobe width picks the environment's quadrature: a red
+    # dielectric and a grey metal of one roughness, or two OMATS1 materials
+    # of one shininess whatever their colours, are drawn once between them
+    # (benchmarks/convert_sampling.py: drawn so, they render as close to the
+    # path tracer as drawn at their own values).
+    from omats_fit.conversion.rig import sampling_values
+
+    dielectric = {"base_color": (0.6, 0.1, 0.1), "metallic": 0.0, "roughness": 0.3}
+    assert sampling_values("omats2", dielectric) == sampling_values("omats2", {**dielectric, "base_color": (0.9, 0.9, 0.9), "metallic": 1.0})
+    assert sampling_values("omats2", dielectric) != sampling_values("omats2", {**dielectric, "roughness": 0.4})
+    matte = {"dif": (0.6, 0.5, 0.4), "spe": (0.05, 0.05, 0.05), "shi": 40.0, "reflection": 0.0, "tra": 0.0}
+    glossy = {**matte, "dif": (0.02, 0.02, 0.02), "spe": (0.9, 0.9, 0.9)}
+    assert sampling_values("omats1", matte) == sampling_values("omats1", glossy)
+    assert sampling_values("omats1", matte) != sampling_values("omats1", {**matte, "shi": 80.0})
+
+
+def test_rig_renderer_gives_the_objective_its_masked_pixels(rig):
+    # The local solves' Objective takes the masked-pixel path (the frozen
+    # shading kernel, lanes summed in Dr.Jit): the same values and Jacobian
+    # as the full images, masked.
+    from omats_fit.conversion.rig import RigRenderer, targets_of
+    from omats_fit.conversion.search import _objective
+
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    renderer = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    images, jacobians, _ = renderer.jacobian(["base_color", "roughness"])
+    pixels, pixel_jacobians = renderer.jacobian_pixels(["base_color", "roughness"])
+    for mask, image, jacobian, p, j, q in zip(renderer.pixel_masks, images, jacobians, pixels, pixel_jacobians, renderer.render_pixels()):
+        np.testing.assert_allclose(p, image[mask], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(q, image[mask], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(j, jacobian[mask], rtol=1e-4, atol=1e-6)
+    assert _objective(renderer, targets_of(images, rig), values)._compact
+
+
 def _convert(text: str, **kw):
     from omats_fit.conversion.refit import convert_material
 
@@ -359,3 +394,21 @@ def test_golden_section_evaluates_once_per_step():
     assert abs(x - 0.3) < 1e-4 and len(calls) == 25  # before: 48 evaluations for the same interval
     assert abs(_golden(lambda v: abs(v - 0.9), 0.0, 1.0, steps=30) - 0.9) < 1e-5
     assert _golden(lambda v: v, 0.2, 0.7, steps=30) == pytest.approx(0.2, abs=1e-5)  # a minimum on the bound
+
+
+def test_golden_section_on_arrays_is_each_interval_on_its_own():
+    """The base colour's three channels are searched at once: each interval
+    gets exactly what a golden section of it alone gets, one call per step."""
+    from omats_fit.conversion.search import _golden
+
+    goals, lo, hi = np.array([0.3, 0.05, 0.9]), np.array([0.0, 0.0, 0.5]), np.array([1.0, 0.1, 1.0])
+    calls = []
+
+    def f(x):
+        calls.append(x)
+        return np.abs(x - goals) ** 1.5
+
+    together = _golden(f, lo, hi, steps=20)
+    alone = [_golden(lambda v, g=g: abs(v - g) ** 1.5, a, b, steps=20) for g, a, b in zip(goals, lo, hi)]
+    assert len(calls) == 21 and np.array_equal(together, alone)
+    assert np.allclose(together, goals, atol=1e-4)
