@@ -284,14 +284,18 @@ class DeferredRenderer(ViewRenderer):
         film = sensor.film()
         width, height = (int(v) for v in film.crop_size())
         n = (width * height if pixels is None else len(pixels)) * k * k
+        # The window's size and k are opaque: one kernel for every film and
+        # subpixel count (as literals, each photo size compiled its own).
+        k_, k2, row = dr.opaque(mi.UInt32, k), dr.opaque(mi.UInt32, k * k), dr.opaque(mi.UInt32, width)
         idx = dr.arange(mi.UInt32, n)
-        slot = idx // (k * k)
-        pixel = slot if pixels is None else dr.gather(mi.UInt32, mi.UInt32(np.asarray(pixels, np.uint32)), slot)
-        sub = idx - slot * (k * k)
-        pos = mi.Vector2f(mi.Float(pixel % width), mi.Float(pixel // width))
-        offset = (mi.Vector2f(mi.Float(sub % k), mi.Float(sub // k)) + 0.5) / k
+        slot = idx // k2
+        pixel = slot if pixels is None else dr.gather(mi.UInt32, _jit(mi.UInt32, pixels), slot)
+        sub = idx - slot * k2
+        pos = mi.Vector2f(mi.Float(pixel % row), mi.Float(pixel // row))
+        # (Products with the reciprocals, as Dr.Jit makes of a division by a literal.)
+        offset = (mi.Vector2f(mi.Float(sub % k_), mi.Float(sub // k_)) + 0.5) * dr.opaque(mi.Float, 1.0 / k)
         # Film coordinates relative to the window, as the sensor expects them.
-        pos_adjusted = (pos + offset) / mi.ScalarVector2f(film.crop_size())
+        pos_adjusted = (pos + offset) * mi.Vector2f(dr.opaque(mi.Float, 1.0 / width), dr.opaque(mi.Float, 1.0 / height))
         ray, weight = sensor.sample_ray(
             time=0.0, sample1=0.5, sample2=pos_adjusted, sample3=mi.Vector2f(0.5), active=True
         )
@@ -308,7 +312,7 @@ class DeferredRenderer(ViewRenderer):
             if mask is not None:
                 if np.shape(mask) != shape:
                     raise ValueError(f"DeferredRenderer(): a pixel mask of shape {np.shape(mask)} for a {shape} window")
-                on_sample &= dr.gather(mi.Bool, mi.Bool(np.ravel(mask).astype(bool)), pixel)
+                on_sample &= dr.gather(mi.Bool, _jit(mi.Bool, np.ravel(mask)), pixel)
             idx = dr.compress(on_sample)
             # (Mitsuba cannot trace no rays: a view that misses the sample has no hits.)
             hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx)) if dr.width(idx) else dr.zeros(mi.SurfaceInteraction3f, 0)
@@ -360,14 +364,14 @@ class DeferredRenderer(ViewRenderer):
         the bright regions of the view's environment map, if any."""
         per_hit = max(2, round(self.n_light_samples / k2 / 2) * 2)
         chosen = np.flatnonzero(keep[g.hit_pixel_np]).astype(np.uint32)
-        hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen)) if chosen.size < g.hit_pixel_np.size else g.hits
-        strata = _Strata(mi.UInt32(g.hit_pixel_np[chosen].astype(np.uint32)), mi.UInt32(g.hit_subpixel_np[chosen].astype(np.uint32)),
+        hits = dr.gather(mi.SurfaceInteraction3f, g.hits, _jit(mi.UInt32, chosen)) if chosen.size < g.hit_pixel_np.size else g.hits
+        strata = _Strata(_jit(mi.UInt32, g.hit_pixel_np[chosen]), _jit(mi.UInt32, g.hit_subpixel_np[chosen]),
                          k2, g.shape[0] * g.shape[1])
         parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j, per_hit, split, strata)
                  for j, emitter in enumerate(scene.emitters())]
         parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
         if parts:
-            hit = mi.UInt32(chosen[np.concatenate([np.array(p[0], np.uint32) for p in parts])])  # into g.hits
+            hit = _jit(mi.UInt32, chosen[np.concatenate([np.array(p[0], np.uint32) for p in parts])])  # into g.hits
             wo = _concat([p[1] for p in parts])
             factor = _concat([p[2] for p in parts]) * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
         else:
@@ -696,10 +700,10 @@ def _merge(views: list[_Lanes]) -> _Merged:
             start += dr.width(part.si)
     merged = _Merged(
         si=_concat(unique),
-        hit=mi.UInt32(np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts]).astype(np.uint32)),
+        hit=_jit(mi.UInt32, np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts])),
         wo=_concat([p.wo for p, _ in parts]),
         factor=_concat([p.factor for p, _ in parts]),
-        pixel=mi.UInt32(np.concatenate([np.array(p.pixel, np.uint32) + int(o) for p, o in parts]).astype(np.uint32)),
+        pixel=_jit(mi.UInt32, np.concatenate([np.array(p.pixel, np.uint32) + int(o) for p, o in parts])),
         n_pixels=int(sum(v.n_pixels for v in views)),
     )
     dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)
@@ -712,7 +716,7 @@ def _by_pixel(lanes: _Merged) -> _Merged:
     order = np.argsort(np.asarray(lanes.pixel), kind="stable").astype(np.uint32)
     if np.array_equal(order, np.arange(order.size)):
         return lanes
-    order = mi.UInt32(order)
+    order = _jit(mi.UInt32, order)
     out = _Merged(lanes.si, dr.gather(mi.UInt32, lanes.hit, order), dr.gather(mi.Vector3f, lanes.wo, order),
                   dr.gather(mi.Color3f, lanes.factor, order), dr.gather(mi.UInt32, lanes.pixel, order), lanes.n_pixels)
     dr.eval(out.hit, out.wo, out.factor, out.pixel)
@@ -733,7 +737,7 @@ def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray, spli
     chosen = np.flatnonzero(candidates[g.hit_pixel_np])
     if chosen.size == 0:
         return flagged, np.zeros(0)
-    hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen.astype(np.uint32)))
+    hits = dr.gather(mi.SurfaceInteraction3f, g.hits, _jit(mi.UInt32, chosen))
     pixel = g.hit_pixel_np[chosen]
     count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
     towards = []  # per light with a spot: the direction of its centre (per hit), and the half vector's angle across it
@@ -969,7 +973,7 @@ class _Segments:
             raise ValueError("_Segments.of(): lanes outside the pixels, or not in pixel order")
         first, count = np.zeros(n, np.uint32), np.zeros(n, np.uint32)
         first[pixels], count[pixels] = starts, counts
-        return cls(mi.UInt32(first), mi.UInt32(count), n)
+        return cls(_jit(mi.UInt32, first), _jit(mi.UInt32, count), n)
 
 
 def _sum_lanes(segments: _Segments, per_lane: Sequence[mi.Color3f], rows: int = 1) -> list[np.ndarray]:
@@ -1009,5 +1013,29 @@ def _scalar(value) -> float | tuple:
 
 
 def _numpy(color: mi.Color3f) -> np.ndarray:
-    """A Dr.Jit colour array as float64 (n, 3)."""
-    return np.array(color, dtype=np.float64).T
+    """A Dr.Jit colour array as float64 (n, 3), channel by channel: converted
+    whole, Dr.Jit copies it into one buffer in a kernel with its width as a
+    literal, one kernel per lane count."""
+    dr.eval(color)
+    return np.stack([np.asarray(channel, np.float64) for channel in color], axis=1)
+
+
+#: Dr.Jit reads a NumPy array in place and compiles its loads for the
+#: alignment it finds: vector loads where the buffer is aligned, byte loads
+#: where not. NumPy's buffers fall either way from run to run, so the same
+#: kernel was compiled twice in a fit, and missed the disk cache of earlier runs.
+_ALIGNMENT = 64
+
+
+def _jit(cls, array) -> "mi.UInt32 | mi.Bool":
+    """``cls(array)`` (``mi.UInt32`` or ``mi.Bool``) from a buffer aligned to
+    :data:`_ALIGNMENT`, copied into one if it is not."""
+    dtype = np.bool_ if cls is mi.Bool else np.uint32
+    array = np.ascontiguousarray(array, dtype)
+    if array.ctypes.data % _ALIGNMENT:
+        buffer = np.empty(array.nbytes + _ALIGNMENT, np.uint8)
+        start = -buffer.ctypes.data % _ALIGNMENT
+        aligned = buffer[start : start + array.nbytes].view(dtype)
+        aligned[:] = array.ravel()
+        array = aligned.reshape(array.shape)
+    return cls(array)

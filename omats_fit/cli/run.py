@@ -59,11 +59,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line ``argv`` (default: the program's arguments) and
     return its exit code. Run as a program (``argv`` None), it applies the
     program's process settings (:func:`omats_fit.common.config.configure`: glibc
-    keeps the memory it frees; JAX's settings wait for the first solve, so
+    keeps the memory it frees; the code compiled at install time seeds empty
+    caches; JAX's settings wait for the first solve, so
     that ``--help``, ``check`` and ``render`` never import JAX) and ends
     without the interpreter's shut-down (:func:`_end_program`)."""
     if argv is None:
-        configure(defer_jax=True, keep_freed_memory=True)
+        configure(defer_jax=True, keep_freed_memory=True, seed_caches=True)
     status = _main(sys.argv[1:] if argv is None else list(argv))
     if argv is None:
         _end_program(status)

@@ -11,6 +11,9 @@ never by importing a module of the package.
   (:func:`one_blas_thread`); the caller's setting is restored after.
 * **glibc's malloc** keeps the memory it frees (:func:`keep_freed_memory`):
   only when asked, by the ``omats-fit`` program.
+* **Compiled code built at install time** (Dr.Jit's kernels, the solver's
+  steps: :mod:`omats_fit.common.caches`) is copied into the user's caches
+  where they lack it: only when asked, by the program.
 
 A library user need not call :func:`configure`: the first solve applies JAX's
 settings itself (:func:`apply_jax_settings`), and the BLAS limit is on unless
@@ -41,7 +44,8 @@ _JAX_LOCK = threading.Lock()
 _jax_applied = False
 
 
-def configure(*, defer_jax: bool = False, single_thread_blas: bool = True, keep_freed_memory: bool = False) -> None:
+def configure(*, defer_jax: bool = False, single_thread_blas: bool = True, keep_freed_memory: bool = False,
+              seed_caches: bool = False) -> None:
     """Apply the process settings omats-fit relies on (see the module's
     docstring). It may be called again: JAX's settings are applied once, the
     BLAS policy is the last call's.
@@ -59,8 +63,17 @@ def configure(*, defer_jax: bool = False, single_thread_blas: bool = True, keep_
     keep_freed_memory : bool, optional
         Raise glibc's malloc thresholds (:func:`keep_freed_memory`): a
         program's choice, not a library's. (Default: False)
+    seed_caches : bool, optional
+        Copy the compiled code built at install time into the user's caches
+        where they lack it (:func:`omats_fit.common.caches.seed_user_caches`),
+        before Dr.Jit or JAX look there: a program's choice, as it writes
+        into the user's cache folders. (Default: False)
     """
     _SETTINGS.single_thread_blas = single_thread_blas
+    if seed_caches:
+        from .caches import seed_user_caches
+
+        seed_user_caches()
     if not defer_jax:
         apply_jax_settings()
     if keep_freed_memory:
