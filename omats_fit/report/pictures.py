@@ -269,10 +269,28 @@ def residual_map(target: Target, render: np.ndarray) -> np.ndarray:
     return heat
 
 
+#: The grey of what a fit did not compare (the residual panel's "not fitted").
+NOT_FITTED = 0.5
+
+
 def _display(image: np.ndarray, scale: float, k: int) -> np.ndarray:
     """Linear RGB to sRGB for display, scaled, each pixel k x k."""
     shown = linear_to_srgb(np.clip(image * scale, 0.0, 1.0))
     return np.repeat(np.repeat(shown, k, axis=0), k, axis=1)
+
+
+def panels(picture: "Picture", scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The photo and fit panels (sRGB, one pixel each), drawn over the same
+    silhouette: the pixels the fit compared (``picture.mask``). Outside it the
+    fit is grey, as in the residual panel (deferred shading renders no other
+    pixel: it was black there, an eroded silhouette that looked like the
+    photo drawn at a larger scale), and the photo is shown half-way to that
+    grey, so that what was not compared reads as such in both."""
+    outside = ~picture.mask
+    photo, fit = _display(picture.image, scale, 1), _display(picture.render, scale, 1)
+    photo[outside] = 0.5 * (photo[outside] + NOT_FITTED)
+    fit[outside] = NOT_FITTED
+    return photo, fit
 
 
 @dataclass(frozen=True)
@@ -311,7 +329,7 @@ class _Comparison:
         self.axes = [self.fig.add_axes((x, bottom, panel / width, top - bottom)) for x in left]
         blank = np.zeros((h * self.k, w * self.k))
         self.images = [ax.imshow(np.zeros((*blank.shape, 3)), interpolation="nearest") for ax in self.axes[:2]]
-        cmap = plt.get_cmap("inferno").with_extremes(bad=(0.5, 0.5, 0.5))
+        cmap = plt.get_cmap("inferno").with_extremes(bad=(NOT_FITTED,) * 3)
         self.images.append(self.axes[2].imshow(blank, cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest"))
         colorbar_axes = self.fig.add_axes((left[2] + panel / width + gap / 2, bottom, bar, top - bottom))
         self.bar = self.fig.colorbar(self.images[2], cax=colorbar_axes)
@@ -326,8 +344,8 @@ class _Comparison:
         bright = float(np.percentile(photo[mask], 99)) if mask.any() else 1.0
         scale = 1.0 / bright if bright > 1.0 else 1.0  # HDR photos: their 99th percentile shown white
         note = f" (x{scale:.3g} for display)" if scale != 1.0 else ""
-        for ax, shown, image, title in zip(self.axes, self.images, (photo, render), ("photo" + note, "fit" + note)):
-            shown.set_data(_display(image, scale, self.k))
+        for ax, shown, image, title in zip(self.axes, self.images, panels(picture, scale), ("photo" + note, "fit" + note)):
+            shown.set_data(np.repeat(np.repeat(image, self.k, axis=0), self.k, axis=1))
             ax.set_title(title, fontsize=10, y=1.0, pad=6)  # a fixed place: see plot_trace
         top = float(np.nanpercentile(heat, 99.5)) if mask.any() else 1.0
         self.images[2].set_data(np.repeat(np.repeat(heat, self.k, axis=0), self.k, axis=1))
