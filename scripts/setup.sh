@@ -23,3 +23,9 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[test,cluster]'  # cluster: Ray, so its tests run too
+
+# The code a first fit or conversion compiles once per machine (Dr.Jit's kernels, the solver's steps),
+# compiled now into .venv/share/omats-fit/caches; the program copies it into a new user's caches
+# (omats_fit/common/caches.py). Skipped when the package and its libraries have not changed since.
+echo "setup: compiling the fit's kernels for first runs (a minute or two, once)" >&2
+.venv/bin/python -m omats_fit.common.caches --if-stale --convert examples/omats1_corpus/aluminium.mat >/dev/null

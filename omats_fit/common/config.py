@@ -113,8 +113,13 @@ def _use_compilation_cache(jax) -> None:
     caller chose (``$JAX_COMPILATION_CACHE_DIR``, which JAX reads itself, or
     JAX's own setting), else :func:`compilation_cache_folder`; nothing if that
     cannot be made. Every step is kept, however fast it compiled (by default
-    JAX keeps only those over 1 s)."""
+    JAX keeps only those over 1 s), under keys that do not depend on the
+    folder's path (so a copied cache hits)."""
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    # JAX turns on XLA's GPU autotuning cache in a subfolder of this one, and
+    # its path goes into every cache key: a cache built elsewhere (at install
+    # time: omats_fit.common.caches) or moved never hit. The CPU has no use for it.
+    jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
     if jax.config.jax_compilation_cache_dir:
         return
     folder = compilation_cache_folder()
