@@ -49,7 +49,7 @@ def adam_solve(objective, values: dict, gain: float, *, max_steps=ADAM_STEPS, ti
     if objective.packing.fit_gain:
         opt["log_gain"] = mi.Float(np.log(gain))
 
-    start, trace, best = time.perf_counter(), [], None
+    start, trace, best, previous = time.perf_counter(), [], None, 0.0
     for step in range(1, max_steps + 1):
         loss = mi.Float(0.0)
         g = dr.exp(opt["log_gain"]) if "log_gain" in opt else mi.Float(1.0)
@@ -72,9 +72,11 @@ def adam_solve(objective, values: dict, gain: float, *, max_steps=ADAM_STEPS, ti
         trace.append({"time_s": elapsed, "step": step, "loss": best[0]})
         if callback is not None:
             callback(step, best[0], None)
-        if time_limit is not None and elapsed >= time_limit:
+        # Stop in time: before a step that, as long as the last one, would end past the limit.
+        if time_limit is not None and elapsed + (elapsed - previous) > time_limit:
             reason = "time limit"
             break
+        previous = elapsed
     else:
         reason = step_cap(max_steps)
     loss, fitted, gain = best
