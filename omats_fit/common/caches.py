@@ -108,8 +108,10 @@ def _copy_missing(source: Path, target: Path) -> None:
 #: The synthetic captures the bundle is built from: a sample under point
 #: lights in one perspective photo (as the bundled example, at another size
 #: and pose), and a photometric-stereo set (orthographic, one directional
-#: light per photo). Kernels that depend on a photo's size (Mitsuba's camera
-#: and its coverage render take it as a constant) are compiled for these only.
+#: light per photo) large enough that the fit solves on a subset of its
+#: pixels and checks on all of them, in kernels of their own. Kernels that
+#: depend on a photo's size (Mitsuba's camera and its coverage render take it
+#: as a constant) are compiled for these only.
 _POINT_LIGHTS = """[sample]
 shape = "sphere"
 radius = 1.0
@@ -138,13 +140,13 @@ file = "front.exr"
 _TRUTH = "type common\ndif 0.5 0.3 0.2\nmetallic 0\nroughness 0.4\nclearcoat 0.7\nclearcoat_roughness 0.15\n"
 
 
-def _stereo_capture(n: int = 12) -> str:
+def _stereo_capture(n: int = 40) -> str:
     """A photometric-stereo capture.toml: ``n`` photos of a sphere, each under one directional light."""
     import math
 
     lines = ['[sample]\nshape = "sphere"\nradius = 1.0\n',
              '[camera]\ntype = "orthographic"\nposition = [0.0, -5.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\n'
-             'up = [0.0, 0.0, 1.0]\nhalf_width = 1.1\nwidth = 144\nheight = 144\n']
+             'up = [0.0, 0.0, 1.0]\nhalf_width = 1.1\nwidth = 160\nheight = 160\n']
     for i in range(n):
         theta, phi = 0.35 + 0.8 * i / n, 2.0 * math.pi * i / n
         d = (-math.sin(theta) * math.cos(phi), math.cos(theta), -math.sin(theta) * math.sin(phi))
