@@ -933,20 +933,22 @@ def _keep(hit, wo, factor):
 
 def _concat(arrays: list):
     """Dr.Jit arrays, or structs (``SurfaceInteraction3f``), joined along
-    their lanes, in one kernel: each lane gathers from the array it falls in.
-    The offsets are opaque, so any sizes share the kernel (``dr.concat``
-    bakes each into a kernel of its own)."""
+    their lanes: each array scattered into its place, one launch of one
+    kernel each. The offsets are opaque, so any sizes and any number of
+    arrays share the kernel (``dr.concat`` bakes each size into a kernel of
+    its own; one kernel that selected among all the arrays grew with their
+    number: 48 photos' G-buffers took a kernel of 3,000 operations, compiled
+    for that count of photos alone)."""
     if len(arrays) == 1:
         return arrays[0]
     cls, sizes = type(arrays[0]), [dr.width(a) for a in arrays]
     dr.eval(*arrays)  # together, in one kernel: each would otherwise recompute what they share
-    lane = dr.arange(mi.UInt32, sum(sizes))
     out, start = dr.zeros(cls, sum(sizes)), 0
+    dr.eval(out)
     for array, size in zip(arrays, sizes):
-        if size:  # (Dr.Jit gathers from no lanes only with an error)
-            begin, end = dr.opaque(mi.UInt32, start), dr.opaque(mi.UInt32, start + size)
-            inside = (lane >= begin) & (lane < end)
-            out = dr.select(inside, dr.gather(cls, array, lane - begin, inside), out)
+        if size:  # (Dr.Jit scatters no lanes only with an error)
+            dr.scatter(out, array, dr.arange(mi.UInt32, size) + dr.opaque(mi.UInt32, start))
+            dr.eval(out)
         start += size
     return out
 
