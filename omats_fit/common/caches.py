@@ -108,8 +108,7 @@ def _copy_missing(source: Path, target: Path) -> None:
 #: The synthetic captures the bundle is built from: a sample under point
 #: lights in one perspective photo (as the bundled example, at another size
 #: and pose), and a photometric-stereo set (orthographic, one directional
-#: light per photo) large enough that the fit solves on a subset of its
-#: pixels and checks on all of them, in kernels of their own. Kernels that
+#: light per photo, 40 of them: many views, as a light stage takes). Kernels that
 #: depend on a photo's size (Mitsuba's camera and its coverage render take it
 #: as a constant) are compiled for these only.
 _POINT_LIGHTS = """[sample]
