@@ -66,7 +66,7 @@ from ._prb_tangents import FREEZE_WARN_AFTER
 from .constants import ALPHA_MIN
 # The split-off jobs; their names stay importable from here.
 from .envmap_regions import BRIGHT_RATIO, MAX_BRIGHT_REGIONS, MAX_SPOT_RADIUS, _environment_split, _Region, _Split, _split_map  # noqa: F401
-from .lane_sums import (_bincount, _by_pixel, _concat, _merge, _Merged, _numpy, _pixel_sum, _scalar,  # noqa: F401
+from .lane_sums import (_bincount, _by_pixel, _concat, _jit, _merge, _Merged, _numpy, _pixel_sum, _scalar,  # noqa: F401
                         _Segments, _shading_passes, _sum_lanes)
 from .quadrature import DELTA_LIGHTS, GOLDEN, R2_STEP, _is_delta, _keep, _lanes_per_hit, _Strata  # noqa: F401
 from .render import View, ViewRenderer, _columns, _stack_columns
@@ -296,14 +296,18 @@ class DeferredRenderer(ViewRenderer):
         film = sensor.film()
         width, height = (int(v) for v in film.crop_size())
         n = (width * height if pixels is None else len(pixels)) * k * k
+        # The window's size and k are opaque: one kernel for every film and
+        # subpixel count (as literals, each photo size compiled its own).
+        k_, k2, row = dr.opaque(mi.UInt32, k), dr.opaque(mi.UInt32, k * k), dr.opaque(mi.UInt32, width)
         idx = dr.arange(mi.UInt32, n)
-        slot = idx // (k * k)
-        pixel = slot if pixels is None else dr.gather(mi.UInt32, mi.UInt32(np.asarray(pixels, np.uint32)), slot)
-        sub = idx - slot * (k * k)
-        pos = mi.Vector2f(mi.Float(pixel % width), mi.Float(pixel // width))
-        offset = (mi.Vector2f(mi.Float(sub % k), mi.Float(sub // k)) + 0.5) / k
+        slot = idx // k2
+        pixel = slot if pixels is None else dr.gather(mi.UInt32, _jit(mi.UInt32, pixels), slot)
+        sub = idx - slot * k2
+        pos = mi.Vector2f(mi.Float(pixel % row), mi.Float(pixel // row))
+        # (Products with the reciprocals, as Dr.Jit makes of a division by a literal.)
+        offset = (mi.Vector2f(mi.Float(sub % k_), mi.Float(sub // k_)) + 0.5) * dr.opaque(mi.Float, 1.0 / k)
         # Film coordinates relative to the window, as the sensor expects them.
-        pos_adjusted = (pos + offset) / mi.ScalarVector2f(film.crop_size())
+        pos_adjusted = (pos + offset) * mi.Vector2f(dr.opaque(mi.Float, 1.0 / width), dr.opaque(mi.Float, 1.0 / height))
         ray, weight = sensor.sample_ray(
             time=0.0, sample1=0.5, sample2=pos_adjusted, sample3=mi.Vector2f(0.5), active=True
         )
@@ -320,7 +324,7 @@ class DeferredRenderer(ViewRenderer):
             if mask is not None:
                 if np.shape(mask) != shape:
                     raise ValueError(f"DeferredRenderer(): a pixel mask of shape {np.shape(mask)} for a {shape} window")
-                on_sample &= dr.gather(mi.Bool, mi.Bool(np.ravel(mask).astype(bool)), pixel)
+                on_sample &= dr.gather(mi.Bool, _jit(mi.Bool, np.ravel(mask)), pixel)
             idx = dr.compress(on_sample)
             # (Mitsuba cannot trace no rays: a view that misses the sample has no hits.)
             hits = scene.ray_intersect(dr.gather(mi.Ray3f, ray, idx)) if dr.width(idx) else dr.zeros(mi.SurfaceInteraction3f, 0)
@@ -372,14 +376,14 @@ class DeferredRenderer(ViewRenderer):
         the bright regions of the view's environment map, if any."""
         per_hit = max(2, round(self.n_light_samples / k2 / 2) * 2)
         chosen = np.flatnonzero(keep[g.hit_pixel_np]).astype(np.uint32)
-        hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen)) if chosen.size < g.hit_pixel_np.size else g.hits
-        strata = _Strata(mi.UInt32(g.hit_pixel_np[chosen].astype(np.uint32)), mi.UInt32(g.hit_subpixel_np[chosen].astype(np.uint32)),
+        hits = dr.gather(mi.SurfaceInteraction3f, g.hits, _jit(mi.UInt32, chosen)) if chosen.size < g.hit_pixel_np.size else g.hits
+        strata = _Strata(_jit(mi.UInt32, g.hit_pixel_np[chosen]), _jit(mi.UInt32, g.hit_subpixel_np[chosen]),
                          k2, g.shape[0] * g.shape[1])
         parts = [self._light_lanes(scene, hits, emitter, seed + 104729 * j, per_hit, split, strata)
                  for j, emitter in enumerate(scene.emitters())]
         parts = [p for p in parts if p is not None and dr.width(p[0]) > 0]  # a light may reach no hit
         if parts:
-            hit = mi.UInt32(chosen[np.concatenate([np.array(p[0], np.uint32) for p in parts])])  # into g.hits
+            hit = _jit(mi.UInt32, chosen[np.concatenate([np.array(p[0], np.uint32) for p in parts])])  # into g.hits
             wo = _concat([p[1] for p in parts])
             factor = _concat([p[2] for p in parts]) * dr.gather(mi.Spectrum, g.hit_weight, hit) / k2
         else:
@@ -671,7 +675,7 @@ def _highlight_pixels(scene: mi.Scene, g: _GBuffer, candidates: np.ndarray, spli
     chosen = np.flatnonzero(candidates[g.hit_pixel_np])
     if chosen.size == 0:
         return flagged, np.zeros(0)
-    hits = dr.gather(mi.SurfaceInteraction3f, g.hits, mi.UInt32(chosen.astype(np.uint32)))
+    hits = dr.gather(mi.SurfaceInteraction3f, g.hits, _jit(mi.UInt32, chosen))
     pixel = g.hit_pixel_np[chosen]
     count = np.maximum(np.bincount(pixel, minlength=n_pixels), 1)
     towards = []  # per light with a spot: the direction of its centre (per hit), and the half vector's angle across it

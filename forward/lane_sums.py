@@ -66,10 +66,10 @@ def _merge(views: list) -> _Merged:  # of deferred._Lanes
             start += dr.width(part.si)
     merged = _Merged(
         si=_concat(unique),
-        hit=mi.UInt32(np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts]).astype(np.uint32)),
+        hit=_jit(mi.UInt32, np.concatenate([np.array(p.hit, np.uint32) + offsets[id(p.si)] for p, _ in parts])),
         wo=_concat([p.wo for p, _ in parts]),
         factor=_concat([p.factor for p, _ in parts]),
-        pixel=mi.UInt32(np.concatenate([np.array(p.pixel, np.uint32) + int(o) for p, o in parts]).astype(np.uint32)),
+        pixel=_jit(mi.UInt32, np.concatenate([np.array(p.pixel, np.uint32) + int(o) for p, o in parts])),
         n_pixels=int(sum(v.n_pixels for v in views)),
     )
     dr.eval(merged.si, merged.hit, merged.wo, merged.factor, merged.pixel)
@@ -82,7 +82,7 @@ def _by_pixel(lanes: _Merged) -> _Merged:
     order = np.argsort(np.asarray(lanes.pixel), kind="stable").astype(np.uint32)
     if np.array_equal(order, np.arange(order.size)):
         return lanes
-    order = mi.UInt32(order)
+    order = _jit(mi.UInt32, order)
     out = _Merged(lanes.si, dr.gather(mi.UInt32, lanes.hit, order), dr.gather(mi.Vector3f, lanes.wo, order),
                   dr.gather(mi.Color3f, lanes.factor, order), dr.gather(mi.UInt32, lanes.pixel, order), lanes.n_pixels)
     dr.eval(out.hit, out.wo, out.factor, out.pixel)
@@ -91,20 +91,22 @@ def _by_pixel(lanes: _Merged) -> _Merged:
 
 def _concat(arrays: list):
     """Dr.Jit arrays, or structs (``SurfaceInteraction3f``), joined along
-    their lanes, in one kernel: each lane gathers from the array it falls in.
-    The offsets are opaque, so any sizes share the kernel (``dr.concat``
-    bakes each into a kernel of its own)."""
+    their lanes: each array scattered into its place, one launch of one
+    kernel each. The offsets are opaque, so any sizes and any number of
+    arrays share the kernel (``dr.concat`` bakes each size into a kernel of
+    its own; one kernel that selected among all the arrays grew with their
+    number: 48 photos' G-buffers took a kernel of 3,000 operations, compiled
+    for that count of photos alone)."""
     if len(arrays) == 1:
         return arrays[0]
     cls, sizes = type(arrays[0]), [dr.width(a) for a in arrays]
     dr.eval(*arrays)  # together, in one kernel: each would otherwise recompute what they share
-    lane = dr.arange(mi.UInt32, sum(sizes))
     out, start = dr.zeros(cls, sum(sizes)), 0
+    dr.eval(out)
     for array, size in zip(arrays, sizes):
-        if size:  # (Dr.Jit gathers from no lanes only with an error)
-            begin, end = dr.opaque(mi.UInt32, start), dr.opaque(mi.UInt32, start + size)
-            inside = (lane >= begin) & (lane < end)
-            out = dr.select(inside, dr.gather(cls, array, lane - begin, inside), out)
+        if size:  # (Dr.Jit scatters no lanes only with an error)
+            dr.scatter(out, array, dr.arange(mi.UInt32, size) + dr.opaque(mi.UInt32, start))
+            dr.eval(out)
         start += size
     return out
 
@@ -131,7 +133,7 @@ class _Segments:
             raise ValueError("_Segments.of(): lanes outside the pixels, or not in pixel order")
         first, count = np.zeros(n, np.uint32), np.zeros(n, np.uint32)
         first[pixels], count[pixels] = starts, counts
-        return cls(mi.UInt32(first), mi.UInt32(count), n)
+        return cls(_jit(mi.UInt32, first), _jit(mi.UInt32, count), n)
 
 
 def _sum_lanes(segments: _Segments, per_lane: Sequence[mi.Color3f], rows: int = 1) -> list[np.ndarray]:
@@ -171,5 +173,29 @@ def _scalar(value) -> float | tuple:
 
 
 def _numpy(color: mi.Color3f) -> np.ndarray:
-    """A Dr.Jit colour array as float64 (n, 3)."""
-    return np.array(color, dtype=np.float64).T
+    """A Dr.Jit colour array as float64 (n, 3), channel by channel: converted
+    whole, Dr.Jit copies it into one buffer in a kernel with its width as a
+    literal, one kernel per lane count."""
+    dr.eval(color)
+    return np.stack([np.asarray(channel, np.float64) for channel in color], axis=1)
+
+
+#: Dr.Jit reads a NumPy array in place and compiles its loads for the
+#: alignment it finds: vector loads where the buffer is aligned, byte loads
+#: where not. NumPy's buffers fall either way from run to run, so the same
+#: kernel was compiled twice in a fit, and missed the disk cache of earlier runs.
+_ALIGNMENT = 64
+
+
+def _jit(cls, array) -> "mi.UInt32 | mi.Bool":
+    """``cls(array)`` (``mi.UInt32`` or ``mi.Bool``) from a buffer aligned to
+    :data:`_ALIGNMENT`, copied into one if it is not."""
+    dtype = np.bool_ if cls is mi.Bool else np.uint32
+    array = np.ascontiguousarray(array, dtype)
+    if array.ctypes.data % _ALIGNMENT:
+        buffer = np.empty(array.nbytes + _ALIGNMENT, np.uint8)
+        start = -buffer.ctypes.data % _ALIGNMENT
+        aligned = buffer[start : start + array.nbytes].view(dtype)
+        aligned[:] = array.ravel()
+        array = aligned.reshape(array.shape)
+    return cls(array)
