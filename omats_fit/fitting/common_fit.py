@@ -45,6 +45,7 @@ from .compile import parameter_count, start_compiling, start_compiling_for
 from .phases import (
     CHECK_LIGHT_SAMPLES,
     choose_renderer,
+    drop_unneeded_lobes,
     finish,
     hold_undetermined_metallic,
     plan,
@@ -105,7 +106,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     if options.fit is None:
         # Deferred shading shades only the search's pixels: its solves there cost less.
         screen = searched if kind == "deferred" and searched is not run else None
-        best, dropped = select_lobes(run, best, entering, screen)
+        best, dropped = select_lobes(run, best, entering, screen, candidates)
         left_out.update(dropped)
     other = None
     if len(points) > 1 and not run.out_of_time():
@@ -140,10 +141,17 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, *snapped], resampled)
+    unshown = {}
+    if options.fit is None:
+        chosen, result, unshown = drop_unneeded_lobes(
+            run, every_pixel, chosen, result, candidates,
+            lambda s, out, unshown: finish(run, every_pixel, s, out, ambiguous_with, [*notes, *snapped], resampled, unshown))
+        left_out = result.left_out
     held = hold_undetermined_metallic(run, chosen, result, at_levels, options.max_steps)
     if held is not None:  # it replaces what snap_metallic said, if it explains the photos as well
         at_level, note = held
-        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled)
+        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled,
+                                 unshown)
         if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
             result = result_at_level
     result.renderer, result.renderer_reason = kind, why

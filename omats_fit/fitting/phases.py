@@ -17,7 +17,7 @@ from .search import Candidate, grid_search
 from .solve import solve
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
 from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
-from .uncertainty import _below_resolution, _uncertainties
+from .uncertainty import MODEL_SHAPE_ERROR, _below_resolution, _uncertainties
 from .verdict import AT_BOUND, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
@@ -206,12 +206,15 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     return replace(other, free=best.free)
 
 
-def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run | None = None) -> tuple[Solution, dict]:
+def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run | None = None,
+                 candidates: Sequence[Candidate] = ()) -> tuple[Solution, dict]:
     """Backward elimination: each lobe in turn is removed (weight 0) and the
     rest refitted; a lobe that does not pay by :data:`LOBE_GAIN` goes.
     With ``screen`` (the search's pixels, whose solves cost a fifth), the
     test runs there first, and again on ``run``'s pixels only when it comes
-    within a factor :data:`CONFIRM` of :data:`LOBE_GAIN`."""
+    within a factor :data:`CONFIRM` of :data:`LOBE_GAIN`. ``candidates``: the
+    grid's points, whose best without the lobe may start its refit
+    (:func:`start_without`)."""
     left_out = {}
     for lobe in lobes:
         if run.out_of_time() or not set(LOBES[lobe]) & set(solution.free):
@@ -221,10 +224,11 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
         # On run's pixels the solution's loss is its own, unless it is a grid point's (of the search's pixels).
         own = solution.loss if solution.reason != "not solved" else run.loss_at(solution)
         where, loss = (run, own) if screen is None else (screen, screen.loss_at(solution))
-        increase, without = _increase_without(where, solution, loss, lobe, rest, phase)
+        trial = start_without(where, solution, lobe, candidates)
+        increase, without = _increase_without(where, trial, loss, rest, phase)
         if where is screen and 1.0 / CONFIRM < increase / LOBE_GAIN < CONFIRM and not run.out_of_time():
             where = run
-            increase, without = _increase_without(run, solution, own, lobe, rest, phase)
+            increase, without = _increase_without(run, start_without(run, solution, lobe, candidates), own, rest, phase)
         if increase < LOBE_GAIN:
             why = f"no improvement worth its parameters (fits within {max(increase, 0.0):.1%} without it)"
             left_out.update({n: why for n in LOBES[lobe]})
@@ -235,11 +239,30 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
     return solution, left_out
 
 
-def _increase_without(run: _Run, solution: Solution, loss: float, lobe: str, rest: tuple, phase: str) -> tuple[float, Solution]:
-    """The loss without ``lobe`` (weight 0, the ``rest`` refitted) on
-    ``run``'s pixels, relative to ``loss``, ``solution``'s there; and that refit."""
-    trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
-    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET,
+def start_without(run: _Run, solution: Solution, lobe: str, candidates: Sequence[Candidate] = ()) -> Solution:
+    """Where the refit without ``lobe`` starts: ``solution`` with the lobe's
+    weight at 0, or, if it renders closer to the photos on ``run``'s pixels,
+    the core (base colour, metallic, roughness, gain) of the best grid point
+    without the lobe, beside ``solution``'s other lobes. A lobe reshapes the
+    base it sits on: a sharp coat over a rough base, with the coat taken
+    away, leaves a base whose highlight is far too wide and dim, in a basin
+    the decision's short refit cannot leave (a glossy dielectric's coat
+    "paid" 7000 % that way; from the grid's base without it, 2 %)."""
+    zeroed = replace(solution, values={**solution.values, lobe: 0.0}, reason="not solved")
+    plain = [c for c in candidates if c.values.get(lobe, 0.0) == 0.0]
+    if not plain:
+        return zeroed
+    best = min(plain, key=lambda c: c.loss)
+    core = {n: best.values[n] for n in LOBES["core"] if n in best.values}
+    grid = replace(zeroed, values={**zeroed.values, **core}, gain=best.gain)
+    return min((zeroed, grid), key=lambda s: run.loss_at(s))
+
+
+def _increase_without(run: _Run, trial: Solution, loss: float, rest: tuple, phase: str) -> tuple[float, Solution]:
+    """The loss of ``trial`` (a lobe's weight at 0, from :func:`start_without`)
+    with the ``rest`` refitted on ``run``'s pixels, relative to ``loss``, the
+    loss with the lobe there; and that refit."""
+    without = solve_from(run, phase, trial.values, trial.gain, rest, run.options.elimination_steps, DECISION_OFFSET,
                          deciding((1.0 + LOBE_GAIN) * loss))
     return (without.loss - loss) / max(loss, 1e-300), without
 
@@ -315,14 +338,16 @@ def _srgb(color) -> list[float]:
 
 def finish(
     run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str],
-    resampled: _Run | None = None,
+    resampled: _Run | None = None, unshown: dict | None = None,
 ) -> FitResult:
     """Uncertainties (on the solve's pixels), the written values, the verdict
     and the final loss (on every pixel). ``resampled``: the solve's pixels
     shaded at half the subpixels (twice, where that is one), to estimate
     the model's own discretisation error.
     A fit the time limit stopped before its local solve gets no uncertainties:
-    its values are a grid point, where Gauss-Newton's say nothing."""
+    its values are a grid point, where Gauss-Newton's say nothing.
+    ``unshown``: lobes left out that the photos do not show absent
+    (:func:`drop_unneeded_lobes`), with why; the verdict names them."""
     objective = run.objective(solution.free, solution.values)
     final = every_pixel.objective(solution.free, solution.values)
     every_pixel.renderer.set(solution.values)
@@ -353,7 +378,7 @@ def finish(
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
     notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
     result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined,
-                             left_out)
+                             left_out, unshown)
     return FitResult(
         material=material,
         fitted=free,
@@ -396,3 +421,71 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
     note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
             "but semi-metals")
     return replace(held, free=solution.free), note
+
+
+def model_error_loss(run: _Run, solution: Solution) -> float:
+    """The loss a residual of :data:`MODEL_SHAPE_ERROR` RMS on every pixel
+    of ``run`` would have: what the model's own error (independent
+    renderers drawing the same material differ by about that much) leaves
+    on a material fitted right. A lobe that lowers the loss by less than
+    this explains nothing the model error could not."""
+    objective = run.objective(solution.free, solution.values)
+    weight = sum(3.0 * float(np.sum(p.scale**2)) for p in objective.terms)  # the loss of unit residuals, times 2
+    return 0.5 * MODEL_SHAPE_ERROR**2 * weight
+
+
+def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float], allowance: float) -> dict[str, str]:
+    """The lobes of ``solution`` the photos may not need, with why: the
+    weight's flag (the photos do not fix it: ``unconstrained`` or
+    ``ambiguous``), or a gain in loss (``gains``, the refit without it
+    against the fit with it) within ``allowance`` (:func:`model_error_loss`)."""
+    parameters = result.verdict.get("parameters", {})
+    why = {}
+    for lobe, gain in gains.items():
+        status = parameters.get(lobe)
+        sigma = result.uncertainty.get(lobe)
+        given = f" +-{sigma:.2f}" if isinstance(sigma, float) else ""
+        if status in ("unconstrained", "ambiguous"):
+            why[lobe] = f"the photos do not fix its weight ({lobe} {solution.values[lobe]:.2f}{given}, {status})"
+        elif gain <= allowance:
+            why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}, less than a "
+                         f"{MODEL_SHAPE_ERROR:.0%} model error explains")
+    return why
+
+
+def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
+                        refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
+    """Issue 20's rule: a lobe is written only if the photos need it beyond
+    what the model's own error explains. Each lobe the fit kept whose weight
+    the photos do not fix, or whose gain in loss is within
+    :func:`model_error_loss`, is refitted away (the rest solved to the fit's
+    precision, from :func:`start_without`); the fit without it is the answer
+    when it still explains the photos (its verdict is not ``poor_fit``, by
+    the same residual tests), with the lobe in ``left_out`` and the verdict's
+    ``undetermined`` (the photos do not show it absent either). Backward
+    elimination's :data:`LOBE_GAIN` is a fraction of the loss: on photos no
+    model explains exactly, 2 % of it buys lobes that only fit model error
+    (a glossy blue dielectric under point lights got a sharp coat of 0.76
+    over a sharper base). ``refinish(solution, left_out, unshown)``: the
+    finish of a candidate answer. Returns the answer, its result, and the
+    lobes left out with why (``unshown`` for later finishes)."""
+    allowance = model_error_loss(run, solution)
+    unshown = {}
+    for lobe in ("clearcoat", "sheen"):
+        if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
+            continue
+        rest = tuple(n for n in solution.free if n not in LOBES[lobe])
+        trial = start_without(run, solution, lobe, candidates)
+        without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest, run.options.max_steps)
+        why = unneeded_lobes(result, solution, {lobe: without.loss - solution.loss}, allowance).get(lobe)
+        if why is None:
+            continue
+        increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
+        reason = f"{why}, and the fit without it still explains the photos (its loss {max(increase, 0.0):.1%} higher)"
+        left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
+        candidate = refinish(without, left_out, {**unshown, lobe: reason})
+        if candidate.verdict["status"] == "poor_fit":
+            continue
+        unshown[lobe] = reason
+        solution, result = without, candidate
+    return solution, result, unshown

@@ -246,12 +246,16 @@ CLIPPED_COAT = ("the photos' highlights, where a coat shows, are clipped, and a 
 def verdict(
     terms, images, values: dict, uncertainty: dict, fitted: list[str], ambiguous_with: list[dict], notes: list[str],
     traded: list[tuple[str, str, float]] = (), unrefined: bool = False, left_out: dict | None = None,
+    unshown: dict | None = None,
 ) -> dict:
     """The report's ``verdict`` (see the module docstring). ``unrefined``: no
     local solve ran (the time limit), so nothing says the values are the best
     the photos allow: a ``poor_fit`` whatever the residual. ``left_out``: the
     lobes the fit left out (a coat left out of photos whose highlights clip
-    is not shown absent: the clipped pixels cannot tell)."""
+    is not shown absent: the clipped pixels cannot tell). ``unshown``: lobes
+    left out because the photos do not need them beyond the model's error
+    (``phases.drop_unneeded_lobes``), which the photos do not show absent
+    either: named in ``undetermined``."""
     summary = residual_summary(terms, images)
     floor = noise_floor(terms)
     notes = list(notes)
@@ -269,6 +273,9 @@ def verdict(
             undetermined[name] = AT_LIMIT[name]
     if "clearcoat" in (left_out or {}) and summary["clipped_pixels"] >= CLIP_MISS_MIN:
         undetermined["clearcoat"] = CLIPPED_COAT
+    for lobe, why_left_out in (unshown or {}).items():
+        undetermined[lobe] = ADVICE[lobe]
+        notes.append(f"{lobe} left out: {why_left_out}")
     if summary["informative"] < MIN_INFORMATIVE:
         notes.append(
             f"only {summary['informative']:.0%} of the pixels are neither clipped nor black: "
