@@ -585,9 +585,10 @@ def test_the_lobe_test_is_confirmed_on_the_solves_pixels_only_near_its_threshold
     screen, run = (_Run(None, [], FitOptions(), None) for _ in range(2))
     measured, solved = [], []
 
-    def increase_without(where, solution, loss, lobe, rest, phase):
+    def increase_without(where, trial, loss, rest, phase):  # trial: the start without the lobe (its weight 0)
         measured.append(where)
-        without = replace(solution, values={**solution.values, lobe: 0.0}, free=rest)
+        assert trial.values["clearcoat"] == 0.0
+        without = replace(trial, free=rest)
         return (screened if where is screen else confirmed), without
 
     def solve_from(where, phase, values, gain, free, max_steps, offset=None):

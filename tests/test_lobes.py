@@ -57,3 +57,45 @@ def test_a_glossy_dielectric_by_another_renderer_gets_no_coat(tmp_path, variant)
     assert report["left_out"]["clearcoat"].startswith("the photos do not fix its weight")
     assert report["verdict"]["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
     assert any(n.startswith("clearcoat left out: ") for n in report["verdict"]["notes"])
+
+
+def test_the_refit_without_a_lobe_starts_from_the_grids_best_base_without_it(monkeypatch):
+    """A sharp coat over a sharper base, the coat taken away, leaves a base
+    too sharp and dim; the grid's best point without a coat is a better
+    start, where it renders closer (its core, beside the solution's other lobes)."""
+    from omats_fit.fitting.phases import start_without
+    from omats_fit.fitting.search import Candidate
+    from omats_fit.fitting.state import _Run
+    from omats_fit.fitting.types import FitOptions
+
+    run = _Run(None, [], FitOptions(), None)
+    monkeypatch.setattr(_Run, "loss_at", lambda self, s: 0.5 if s.values["roughness"] == 0.1 else 2.0)
+    solution = Solution({"base_color": (0.1, 0.2, 0.7), "metallic": 0.0, "roughness": 0.036, "clearcoat": 1.0,
+                         "clearcoat_roughness": 0.08, "sheen": 0.2}, 1.0, ("roughness", "clearcoat", "sheen"), 1e-4)
+    plain = Candidate({"base_color": (0.1, 0.2, 0.68), "metallic": 0.0, "roughness": 0.1, "clearcoat": 0.0}, 1.1, 3e-4)
+    coated = Candidate({"base_color": (0.1, 0.2, 0.7), "metallic": 0.0, "roughness": 0.02, "clearcoat": 1.0}, 1.0, 2e-4)
+    start = start_without(run, solution, "clearcoat", [coated, plain])
+    assert start.values["roughness"] == 0.1 and start.values["base_color"] == (0.1, 0.2, 0.68) and start.gain == 1.1
+    assert start.values["clearcoat"] == 0.0 and start.values["sheen"] == 0.2  # the other lobe as it was
+    monkeypatch.setattr(_Run, "loss_at", lambda self, s: 2.0 if s.values["roughness"] == 0.1 else 0.5)
+    assert start_without(run, solution, "clearcoat", [coated, plain]).values["roughness"] == 0.036  # closer: kept
+
+
+def test_the_solve_also_starts_from_the_best_point_of_other_lobe_shapes():
+    """With an unknown gain a coat's weight trades against the gain, and the
+    grid's best full coat may lie in another basin than the truth's: the best
+    point of each other coat roughness of the same kind, within
+    OTHER_KIND_RATIO of the best, starts a solve too (at most OTHER_SHAPES)."""
+    from omats_fit.fitting.phases import OTHER_KIND_RATIO, OTHER_SHAPES, other_shapes
+    from omats_fit.fitting.search import Candidate
+
+    def point(loss, coat=1.0, coat_roughness=0.2, metallic=0.0):
+        return Candidate({"base_color": (0.5, 0.4, 0.3), "metallic": metallic, "roughness": 0.4, "clearcoat": coat,
+                          "clearcoat_roughness": coat_roughness}, 0.8, loss)
+
+    candidates = [point(1.0), point(1.2), point(1.5, metallic=1.0, coat_roughness=0.1), point(1.6, 0.3, 0.1),
+                  point(2.0, 1.0, 0.1), point(2.5, 1.0, 0.03), point(OTHER_KIND_RATIO + 1, 1.0, 0.5)]
+    starts = other_shapes(candidates, ["clearcoat"])
+    assert OTHER_SHAPES == 2 and [(s.loss, s.values["clearcoat_roughness"]) for s in starts] == [(1.6, 0.1), (2.5, 0.03)]
+    assert starts[0].values["clearcoat"] == pytest.approx(0.3)  # inside its bounds, as every start
+    assert other_shapes(candidates, []) == []  # no lobe entered: nothing else to start from

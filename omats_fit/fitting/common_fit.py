@@ -43,17 +43,21 @@ from ..render.scene_material import LOBES
 from .budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, quadrature_lights, search_pixels, subsample
 from .compile import parameter_count, start_compiling, start_compiling_for
 from .phases import (
+    DECISION_OFFSET,
+    RELATIVE_OFFSET,
     CHECK_LIGHT_SAMPLES,
     choose_renderer,
     drop_unneeded_lobes,
     finish,
     hold_undetermined_metallic,
+    other_shapes,
     plan,
     refine_held_kind,
     resolve_ambiguity,
     search,
     select_lobes,
     snap_metallic,
+    solve_other_shapes,
     solve_from,
     solve_other_kind,
     starts,
@@ -102,7 +106,14 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
     compiling.join(timeout=run.remaining())
     if run.can_solve(n_params):
-        best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
+        others = other_shapes(candidates, entering, getattr(run.renderer, "alpha_floor", 0.0))
+        # With other starts, each is solved until it decides which is lowest;
+        # the lowest then on to the fit's precision.
+        offset = DECISION_OFFSET if others else RELATIVE_OFFSET
+        best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps, offset)
+        if others:
+            best = solve_other_shapes(run, best, others, options.max_steps)
+            best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
         # Deferred shading shades only the search's pixels: its solves there cost less.
         screen = searched if kind == "deferred" and searched is not run else None
@@ -155,6 +166,7 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
             result = result_at_level
     result.renderer, result.renderer_reason = kind, why
+    result.steps, result.time_s = run.steps, run.elapsed()  # with the solves after the answer's finish
     return result
 
 

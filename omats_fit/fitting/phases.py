@@ -44,6 +44,10 @@ AMBIGUOUS_GAIN = 0.02
 OTHER_KIND_RATIO = 5.0
 
 
+#: Besides the best grid point, the local solve starts from the best point
+#: of at most this many other lobe shapes (:func:`other_shapes`).
+OTHER_SHAPES = 2
+
 #: Grid values of roughness and of the lobes' parameters are moved this far
 #: inside [0, 1] before the local solve: at a bound the interval transform is
 #: flat, and a solve started there stays (a coat of 0.92 started at the grid's
@@ -124,32 +128,66 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
 def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha_floor: float = 0.0) -> list[Candidate]:
     """The best candidate, and the best of the other kind (metal or
     dielectric) when metallic is free and it is within
-    :data:`OTHER_KIND_RATIO`; each with the entering lobes at their best grid
-    values, :data:`START_MARGIN` inside the bounds, and roughnesses above
-    the renderer's GGX alpha floor (below it they have no derivative, and a
-    solve started there stays: a coat of roughness 0.054 stayed at the grid's
-    0.03)."""
-    lowest = 1.05 * float(np.sqrt(alpha_floor))
-    def with_lobes(c: Candidate) -> Candidate:
-        values = dict(c.values)
-        for lobe in lobes:
-            best = next((b for b in candidates if b.values.get(lobe, 0.0) > 0.0), None)
-            if values.get(lobe, 0.0) <= 0.0 and best is not None:
-                values.update({n: best.values[n] for n in LOBES[lobe]})
-        for name in ["roughness"] + [n for lobe in lobes for n in LOBES[lobe]]:
-            inside = np.clip(values[name], START_MARGIN, 1.0 - START_MARGIN)
-            if name in ("roughness", "clearcoat_roughness"):
-                inside = np.maximum(inside, lowest)
-            values[name] = tuple(float(v) for v in inside) if np.ndim(inside) else float(inside)
-        return replace(c, values=values)
-
+    :data:`OTHER_KIND_RATIO`; each made a start by :func:`as_start`."""
     first = candidates[0]
-    chosen = [with_lobes(first)]
+    chosen = [as_start(first, candidates, lobes, alpha_floor)]
     if "metallic" in free:
         other = next((c for c in candidates if c.is_metal != first.is_metal), None)
         if other is not None and other.loss <= OTHER_KIND_RATIO * first.loss:
-            chosen.append(with_lobes(other))
+            chosen.append(as_start(other, candidates, lobes, alpha_floor))
     return chosen
+
+
+def as_start(c: Candidate, candidates: Sequence[Candidate], lobes: Sequence[str], alpha_floor: float = 0.0) -> Candidate:
+    """A grid point as a local solve's start: the entering ``lobes`` it lacks
+    at their best grid values, every value :data:`START_MARGIN` inside the
+    bounds, and roughnesses above the renderer's GGX alpha floor (below it
+    they have no derivative, and a solve started there stays: a coat of
+    roughness 0.054 stayed at the grid's 0.03)."""
+    lowest = 1.05 * float(np.sqrt(alpha_floor))
+    values = dict(c.values)
+    for lobe in lobes:
+        best = next((b for b in candidates if b.values.get(lobe, 0.0) > 0.0), None)
+        if values.get(lobe, 0.0) <= 0.0 and best is not None:
+            values.update({n: best.values[n] for n in LOBES[lobe]})
+    for name in ["roughness"] + [n for lobe in lobes for n in LOBES[lobe]]:
+        inside = np.clip(values[name], START_MARGIN, 1.0 - START_MARGIN)
+        if name in ("roughness", "clearcoat_roughness"):
+            inside = np.maximum(inside, lowest)
+        values[name] = tuple(float(v) for v in inside) if np.ndim(inside) else float(inside)
+    return replace(c, values=values)
+
+
+def _lobe_shape(c: Candidate) -> tuple:
+    """The lobe layer a grid point is on, by the lobes' roughness: the shape
+    of their highlight, which a weight or a gain cannot change."""
+    return (c.values.get("clearcoat_roughness") if c.values.get("clearcoat", 0.0) > 0 else None,
+            c.values.get("sheen_roughness") if c.values.get("sheen", 0.0) > 0 else None)
+
+
+def other_shapes(candidates: Sequence[Candidate], lobes: Sequence[str], alpha_floor: float = 0.0) -> list[Candidate]:
+    """Starts besides the best grid point: the best point of each other lobe
+    shape (:func:`_lobe_shape`) of the same kind, within
+    :data:`OTHER_KIND_RATIO` of the best, at most :data:`OTHER_SHAPES`, best
+    first. The grid's weights are coarse (a full coat or 0.3), and with an
+    unknown exposure a coat's weight trades against the gain: on a 48-photo
+    lacquer (coat 0.6 of roughness 0.1) the best point was a full coat of 0.2,
+    whose solve ended in a local minimum 25 times the truth's loss after 19
+    steps; from the best full coat of 0.1, 2.7 times worse on the grid, the
+    solve reached the truth in 9."""
+    if not lobes:
+        return []
+    first = candidates[0]
+    seen, out = {_lobe_shape(first)}, []
+    for c in candidates[1:]:
+        shape = _lobe_shape(c)
+        if c.is_metal != first.is_metal or shape in seen or c.loss > OTHER_KIND_RATIO * first.loss:
+            continue
+        seen.add(shape)
+        out.append(as_start(c, candidates, lobes, alpha_floor))
+        if len(out) == OTHER_SHAPES:
+            break
+    return out
 
 
 def deciding(threshold: float, below: bool = True) -> Callable[[float, float], bool]:
@@ -192,6 +230,21 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
     return Solution({**values, **fitted}, gain, tuple(free), result.loss, result.steps, result.reason)
 
 
+def solve_other_shapes(run: _Run, best: Solution, others: Sequence[Candidate], max_steps: int) -> Solution:
+    """``best``, or the solve from one of ``others`` (:func:`other_shapes`)
+    that ends below it: each solved until it is clearly above the lowest
+    loss so far, or to a decision's precision (the caller solves the
+    answer on to the fit's)."""
+    for start in others:
+        if run.out_of_time():
+            break
+        trial = solve_from(run, "solve (other lobe shape)", start.values, start.gain, best.free, max_steps, DECISION_OFFSET,
+                           deciding(best.loss, below=False))
+        if trial.loss < best.loss:
+            best = trial
+    return best
+
+
 def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[str], max_steps: int) -> Solution:
     """The best explanation of the other kind: from its best grid point, with
     metallic held at that point's level (left free, a solve from a dielectric
@@ -200,7 +253,7 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
     free = tuple(n for n in best.free if n != "metallic")
     # Stopped early only when clearly worse: below the threshold, which kind is better matters.
-    decided = deciding((1.0 + AMBIGUOUS_GAIN) * best.loss, below=False)
+    decided = deciding(alike_bound(run, best.loss), below=False)
     other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET,
                        decided)
     return replace(other, free=best.free)
@@ -268,13 +321,13 @@ def _increase_without(run: _Run, trial: Solution, loss: float, rest: tuple, phas
 
 
 def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tuple[Solution, list[dict], list[str]]:
-    """The metal and the dielectric: when both fit within
-    :data:`AMBIGUOUS_GAIN`, the dielectric is chosen and the metal reported."""
+    """The metal and the dielectric: when both fit alike (:func:`fit_alike`),
+    the dielectric is chosen and the metal reported."""
     if other is None:
         return best, [], []
     if other.loss < best.loss:
         best, other = other, best
-    if (other.loss - best.loss) > AMBIGUOUS_GAIN * max(best.loss, 1e-300):
+    if not fit_alike(run, best.loss, other.loss):
         return best, [], []
     dielectric, metal = (best, other) if best.values["metallic"] < other.values["metallic"] else (other, best)
     alternative = {"metallic": metal.values["metallic"], "base_color": _srgb(metal.values["base_color"])}
@@ -308,7 +361,7 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
     explains about as well as a dielectric does) is compared with the fit
     held at the nearer level (``held``: solutions already solved at a level,
     the other kind's; else it is solved), which is written when it fits
-    within :data:`AMBIGUOUS_GAIN` of the value between."""
+    alike (:func:`fit_alike`) with the value between."""
     m = solution.values.get("metallic", 0.0)
     if "metallic" not in solution.free:
         return solution, []
@@ -321,8 +374,8 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
         if run.out_of_time():
             return solution, []
         trial = solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain,
-                           rest, run.options.elimination_steps, DECISION_OFFSET, deciding((1.0 + AMBIGUOUS_GAIN) * solution.loss))
-    if trial.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
+                           rest, run.options.elimination_steps, DECISION_OFFSET, deciding(alike_bound(run, solution.loss)))
+    if trial.loss > alike_bound(run, solution.loss):
         return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a contaminated "
                           f"metal: held at {level:.0f}, the loss is {trial.loss / solution.loss - 1:.1%} higher)"]
     if not run.out_of_time():  # the decision's precision is coarse: on to the fit's
@@ -423,15 +476,33 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
     return replace(held, free=solution.free), note
 
 
-def model_error_loss(run: _Run, solution: Solution) -> float:
+def model_error_loss(run: _Run) -> float:
     """The loss a residual of :data:`MODEL_SHAPE_ERROR` RMS on every pixel
     of ``run`` would have: what the model's own error (independent
     renderers drawing the same material differ by about that much) leaves
-    on a material fitted right. A lobe that lowers the loss by less than
-    this explains nothing the model error could not."""
-    objective = run.objective(solution.free, solution.values)
-    weight = sum(3.0 * float(np.sum(p.scale**2)) for p in objective.terms)  # the loss of unit residuals, times 2
+    on a material fitted right. Two explanations whose losses differ by less
+    than this are alike, and a lobe that lowers the loss by less explains
+    nothing the model error could not."""
+    weight = 0.0  # twice the loss of unit residuals: each photo's residuals are scaled to count the same
+    for t in run.targets:
+        inside = t.weight[t.weight > 0]
+        weight += float(np.mean(inside)) if inside.size else 0.0
     return 0.5 * MODEL_SHAPE_ERROR**2 * weight
+
+
+def alike_bound(run: _Run, loss: float) -> float:
+    """The highest loss that fits alike with ``loss`` (:func:`fit_alike`)."""
+    return loss + max(AMBIGUOUS_GAIN * loss, model_error_loss(run))
+
+
+def fit_alike(run: _Run, loss: float, other: float) -> bool:
+    """Whether two losses on ``run``'s pixels fit alike: within
+    :data:`AMBIGUOUS_GAIN` of the lower, or within what the model's own error
+    explains (:func:`model_error_loss`). On photos no model explains exactly,
+    a fixed fraction of the loss is not enough: a black rubber by Cycles
+    under a studio map fitted as a metal 12 % better than as a dielectric,
+    a difference a 1 % model error leaves three times over."""
+    return abs(other - loss) <= max(AMBIGUOUS_GAIN * min(loss, other), model_error_loss(run))
 
 
 def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float], allowance: float) -> dict[str, str]:
@@ -469,14 +540,20 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     over a sharper base). ``refinish(solution, left_out, unshown)``: the
     finish of a candidate answer. Returns the answer, its result, and the
     lobes left out with why (``unshown`` for later finishes)."""
-    allowance = model_error_loss(run, solution)
+    allowance = model_error_loss(run)
     unshown = {}
     for lobe in ("clearcoat", "sheen"):
         if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
             continue
-        rest = tuple(n for n in solution.free if n not in LOBES[lobe])
-        trial = start_without(run, solution, lobe, candidates)
-        without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest, run.options.max_steps)
+        # The kind (metal or dielectric) was chosen with the lobe: without it,
+        # the same kind, or the question is another one.
+        rest = tuple(n for n in solution.free if n not in LOBES[lobe] and n != "metallic")
+        kind = {"metallic": solution.values["metallic"]} if "metallic" in solution.values else {}
+        trial = start_without(run, solution, lobe, [c for c in candidates if c.values.get("metallic") == kind.get("metallic")])
+        trial = replace(trial, values={**trial.values, **kind})
+        without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest,
+                             run.options.elimination_steps)
+        without = replace(without, free=tuple(n for n in solution.free if n not in LOBES[lobe]))
         why = unneeded_lobes(result, solution, {lobe: without.loss - solution.loss}, allowance).get(lobe)
         if why is None:
             continue
@@ -488,4 +565,6 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
             continue
         unshown[lobe] = reason
         solution, result = without, candidate
+    if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
+        run.record("final", result.final_loss)
     return solution, result, unshown
