@@ -305,7 +305,7 @@ def start_without(run: _Run, solution: Solution, lobe: str, candidates: Sequence
     plain = [c for c in candidates if c.values.get(lobe, 0.0) == 0.0]
     if not plain:
         return zeroed
-    best = min(plain, key=lambda c: c.loss)
+    best = as_start(min(plain, key=lambda c: c.loss), [], [], getattr(run.renderer, "alpha_floor", 0.0))
     core = {n: best.values[n] for n in LOBES["core"] if n in best.values}
     grid = replace(zeroed, values={**zeroed.values, **core}, gain=best.gain)
     return min((zeroed, grid), key=lambda s: run.loss_at(s))
