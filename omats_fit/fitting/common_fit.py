@@ -12,13 +12,14 @@ A fit is a short pipeline of named phases over explicit state:
    point with it beats the best without it by :data:`SCREEN_GAIN`. The
    solver's step compiles in a thread meanwhile.
 3. **solve**: an optimistix least-squares solve of every free parameter from
-   the best grid point.
+   the best grid point, and from the best points of other lobe shapes
+   (:func:`other_shapes`), the lowest solved on.
 4. **select lobes**: backward elimination; without a lobe, and the rest
    refitted, the loss must be worse by :data:`LOBE_GAIN` for the lobe to stay.
 5. **ambiguities**: the best explanation of the other kind (metal or
    dielectric, metallic held at 1 or 0) is solved too, unless the search
-   rules it out (:data:`OTHER_KIND_RATIO`); when the two fit within
-   :data:`AMBIGUOUS_GAIN` of each other, the dielectric is the answer (the
+   rules it out (:data:`OTHER_KIND_RATIO`); when the two fit alike
+   (:func:`fit_alike`), the dielectric is the answer (the
    commoner material, and the one old applications render right) and the
    metal is reported in ``ambiguous_with``. A metallic between 0 and 1 is
    written as 0 or 1 unless the photos need the value between
@@ -26,6 +27,10 @@ A fit is a short pipeline of named phases over explicit state:
 6. **verdict** (:mod:`._verdict`): the residual against the photos' noise
    floor, and what each parameter's uncertainty (a cluster-robust sandwich,
    see :func:`_uncertainty`) says.
+7. **lobes the photos do not need** (:func:`drop_unneeded_lobes`): a lobe
+   whose weight the verdict finds unfixed, or whose gain a 1 % model error
+   explains, is refitted away; without it is the answer if it still
+   explains the photos.
 
 Losses are ``0.5 * sum(r**2)`` throughout (:mod:`._objective`).
 """

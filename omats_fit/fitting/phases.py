@@ -18,7 +18,7 @@ from .solve import solve
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
 from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
 from .uncertainty import MODEL_SHAPE_ERROR, _below_resolution, _uncertainties
-from .verdict import AT_BOUND, verdict
+from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
 #: by this fraction of the loss.
@@ -524,6 +524,19 @@ def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float
     return why
 
 
+def explained_without(verdict: dict) -> bool:
+    """Whether a fit without a lobe still explains the photos: not
+    ``poor_fit``, and its worst region (a photo's highlights or body) within
+    the overall bound of the verdict's residual test, not the twice as wide
+    one of a region. A lobe shows in a few highlight pixels, whose model
+    error that wider bound allows for; taken away, it must not leave its
+    highlights explained only that loosely (Cycles' red car paint, 8-bit,
+    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without)."""
+    bound = max(POOR_FIT_NOISE_FACTOR * verdict.get("noise_floor", 0.0), POOR_FIT_RMS)
+    worst = (verdict.get("worst") or {}).get("relative_rms", 0.0)
+    return verdict["status"] != "poor_fit" and worst <= bound
+
+
 def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
                         refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
     """Issue 20's rule: a lobe is written only if the photos need it beyond
@@ -531,8 +544,8 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     the photos do not fix, or whose gain in loss is within
     :func:`model_error_loss`, is refitted away (the rest solved to the fit's
     precision, from :func:`start_without`); the fit without it is the answer
-    when it still explains the photos (its verdict is not ``poor_fit``, by
-    the same residual tests), with the lobe in ``left_out`` and the verdict's
+    when it still explains the photos (:func:`explained_without`), with the
+    lobe in ``left_out`` and the verdict's
     ``undetermined`` (the photos do not show it absent either). Backward
     elimination's :data:`LOBE_GAIN` is a fraction of the loss: on photos no
     model explains exactly, 2 % of it buys lobes that only fit model error
@@ -561,7 +574,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         reason = f"{why}, and the fit without it still explains the photos (its loss {max(increase, 0.0):.1%} higher)"
         left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
         candidate = refinish(without, left_out, {**unshown, lobe: reason})
-        if candidate.verdict["status"] == "poor_fit":
+        if not explained_without(candidate.verdict):
             continue
         unshown[lobe] = reason
         solution, result = without, candidate
