@@ -99,3 +99,19 @@ def test_the_solve_also_starts_from_the_best_point_of_other_lobe_shapes():
     assert OTHER_SHAPES == 2 and [(s.loss, s.values["clearcoat_roughness"]) for s in starts] == [(1.6, 0.1), (2.5, 0.03)]
     assert starts[0].values["clearcoat"] == pytest.approx(0.3)  # inside its bounds, as every start
     assert other_shapes(candidates, []) == []  # no lobe entered: nothing else to start from
+
+
+def test_a_fit_without_a_lobe_must_explain_its_highlights_within_the_overall_bound():
+    """poor_fit allows a region twice the overall bound (highlights carry
+    the model's largest errors); a lobe lives in those highlights, so the fit
+    without it must explain them within the overall bound."""
+    from omats_fit.fitting.phases import explained_without
+    from omats_fit.fitting.verdict import POOR_FIT_RMS
+
+    def verdict(status, worst, floor=0.003):
+        return {"status": status, "noise_floor": floor, "worst": {"relative_rms": worst}}
+
+    assert explained_without(verdict("underdetermined", 0.028))
+    assert not explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.005))  # not poor, yet a lobe's region is off
+    assert not explained_without(verdict("poor_fit", 0.02))
+    assert explained_without(verdict("ok", POOR_FIT_RMS + 0.005, floor=POOR_FIT_RMS))  # within twice a high noise floor
