@@ -111,7 +111,9 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
     compiling.join(timeout=run.remaining())
     if run.can_solve(n_params):
-        others = other_shapes(candidates, entering, getattr(run.renderer, "alpha_floor", 0.0))
+        # Only with an unknown exposure, whose gain trades against a lobe's weight
+        # (the round trips' own renders, exposure known: steps doubled, answers the same).
+        others = other_shapes(candidates, entering, getattr(run.renderer, "alpha_floor", 0.0)) if fit_gain else []
         # With other starts, each is solved until it decides which is lowest;
         # the lowest then on to the fit's precision.
         offset = DECISION_OFFSET if others else RELATIVE_OFFSET
