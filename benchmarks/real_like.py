@@ -1,6 +1,6 @@
 """Real-like photos against synthetic ones: solver steps and time (issue 20, part 5).
 
-    .venv/bin/python -m benchmarks.real_like [--repeats N]
+    .venv/bin/python -m benchmarks.real_like [--repeats N] [--baseline COMMIT] [--resolution PX]
 
 Two 48-photo photometric-stereo sets of one sphere (176 px, one directional
 light each, an unknown exposure gain, 16-bit linear PNG), path-traced by
@@ -16,7 +16,8 @@ Each set is fitted with the default command (lobes chosen, no ``--fit``) in
 fresh processes, interleaved, by this checkout and, with ``--baseline
 COMMIT``, by that commit's code (a temporary git worktree) on the same
 photos; the table gives the medians of the report's ``steps`` and
-``time_s``, the verdict, and the command's wall time. Writes
+``time_s``, the verdict, and the command's wall time. ``--resolution``: the
+fits' ``--resolution`` (default: the command's own). Writes
 ``benchmarks/results_real_like.md``.
 """
 
@@ -55,12 +56,13 @@ def make_set(directory: Path, truth: str, textures: tuple[str, ...] = ()) -> Pat
     return directory
 
 
-def fit_once(capture: Path, out: Path, source: Path = ROOT) -> dict:
+def fit_once(capture: Path, out: Path, source: Path = ROOT, resolution: int | None = None) -> dict:
     """One fit in a fresh process, by the code in ``source``."""
     t0 = time.perf_counter()
     env = {**os.environ, "PYTHONPATH": str(source)}
+    extra = ["--resolution", str(resolution)] if resolution else []
     subprocess.run([sys.executable, "-m", "omats_fit", str(capture), "--out", str(out / "fit.mat"), "--report",
-                    str(out / "fit.json"), "--quiet"], cwd=source, env=env, capture_output=True)
+                    str(out / "fit.json"), "--quiet", *extra], cwd=source, env=env, capture_output=True)
     wall = time.perf_counter() - t0
     report = json.loads((out / "fit.json").read_text())
     phases: dict[str, int] = {}
@@ -69,13 +71,15 @@ def fit_once(capture: Path, out: Path, source: Path = ROOT) -> dict:
         phases[entry["phase"]] = phases.get(entry["phase"], 0) + max(entry["step"] - previous, 0)
         previous = entry["step"]
     return {"steps": report["steps"], "time_s": report["time_s"], "wall_s": wall, "status": report["verdict"]["status"],
-            "relative_rms": report["verdict"]["relative_rms"], "phases": phases}
+            "relative_rms": report["verdict"]["relative_rms"], "phases": phases, "material": report["material"],
+            "gain": report.get("exposure_gain")}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=1, help="fits of each set by each code (default: 1)")
     parser.add_argument("--baseline", help="also fit with this commit's code (e.g. the session's start)")
+    parser.add_argument("--resolution", type=int, help="the fits' --resolution (default: the command's)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -95,7 +99,7 @@ def main(argv=None) -> int:
                 for (code, name), rs in runs.items():  # interleaved
                     out = tmp / f"out_{len(os.listdir(tmp))}"
                     out.mkdir()
-                    rs.append(fit_once(sets[name], out, codes[code]))
+                    rs.append(fit_once(sets[name], out, codes[code], args.resolution))
         finally:
             if args.baseline:
                 subprocess.run(["git", "worktree", "remove", "--force", str(codes[args.baseline])], cwd=ROOT, capture_output=True)
@@ -103,8 +107,10 @@ def main(argv=None) -> int:
         "# Real-like photos against synthetic ones",
         "",
         f"`python -m benchmarks.real_like --repeats {args.repeats}" + (f" --baseline {args.baseline}" if args.baseline else "")
-        + f"`; medians of {args.repeats} fresh process(es) per set and code, interleaved. 48 photos of 176 px, one "
-        "directional light each, unknown exposure gain.",
+        + (f" --resolution {args.resolution}" if args.resolution else "")
+        + f"`; medians of {args.repeats} fresh process(es) per set and code, interleaved. 48 photos of 176 px"
+        + (f" (fitted at {args.resolution} px)" if args.resolution else "") + ", one directional light each, unknown "
+        "exposure gain (the synthetic set's truth: base 0.6 0.45 0.3, roughness 0.35, coat 0.6 of roughness 0.1, gain 1).",
         "",
         "| code | set | solver steps | fit s | command s | verdict | relative RMS |",
         "|---|---|---|---|---|---|---|",
@@ -113,9 +119,14 @@ def main(argv=None) -> int:
         med = lambda key: statistics.median(r[key] for r in rs)  # noqa: E731
         lines.append(f"| {code} | {name} | {med('steps'):.0f} | {med('time_s'):.2f} | {med('wall_s'):.1f} | "
                      f"{', '.join(sorted({r['status'] for r in rs}))} | {med('relative_rms'):.3f} |")
-    lines += ["", "Steps by phase (first run of each):", ""]
+    lines += ["", "Steps by phase, and the answer (first run of each):", ""]
     for (code, name), rs in runs.items():
-        lines.append(f"* {code}, {name}: " + ", ".join(f"{phase} {n}" for phase, n in rs[0]["phases"].items()))
+        m = rs[0]["material"]
+        answer = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {' '.join(f'{c:.3g}' for c in v)}"
+                           for k, v in m.items() if isinstance(v, (float, list)))
+        gain = rs[0]["gain"]
+        lines.append(f"* {code}, {name}: " + ", ".join(f"{phase} {n}" for phase, n in rs[0]["phases"].items())
+                     + f"; {answer}" + (f", gain {gain:.4g}" if isinstance(gain, float) else ""))
     lines.append("")
     for code in codes:
         steps = [statistics.median(r["steps"] for r in runs[(code, name)]) for name in sets]
