@@ -302,7 +302,10 @@ def start_without(run: _Run, solution: Solution, lobe: str, candidates: Sequence
     the decision's short refit cannot leave (a glossy dielectric's coat
     "paid" 7000 % that way; from the grid's base without it, 2 %)."""
     zeroed = replace(solution, values={**solution.values, lobe: 0.0}, reason="not solved")
-    plain = [c for c in candidates if c.values.get(lobe, 0.0) == 0.0]
+    # Of the same kind: under a sky, a half metal's sharp base passed for a dark blue paint's coat on the
+    # search's pixels, and the coat went; on every pixel that fit missed by 15 %.
+    kind = solution.values.get("metallic")
+    plain = [c for c in candidates if c.values.get(lobe, 0.0) == 0.0 and c.values.get("metallic") == kind]
     if not plain:
         return zeroed
     best = as_start(min(plain, key=lambda c: c.loss), [], [], getattr(run.renderer, "alpha_floor", 0.0))
