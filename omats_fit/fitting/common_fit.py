@@ -12,13 +12,14 @@ A fit is a short pipeline of named phases over explicit state:
    point with it beats the best without it by :data:`SCREEN_GAIN`. The
    solver's step compiles in a thread meanwhile.
 3. **solve**: an optimistix least-squares solve of every free parameter from
-   the best grid point.
+   the best grid point, and from the best points of other lobe shapes
+   (:func:`other_shapes`), the lowest solved on.
 4. **select lobes**: backward elimination; without a lobe, and the rest
    refitted, the loss must be worse by :data:`LOBE_GAIN` for the lobe to stay.
 5. **ambiguities**: the best explanation of the other kind (metal or
    dielectric, metallic held at 1 or 0) is solved too, unless the search
-   rules it out (:data:`OTHER_KIND_RATIO`); when the two fit within
-   :data:`AMBIGUOUS_GAIN` of each other, the dielectric is the answer (the
+   rules it out (:data:`OTHER_KIND_RATIO`); when the two fit alike
+   (:func:`fit_alike`), the dielectric is the answer (the
    commoner material, and the one old applications render right) and the
    metal is reported in ``ambiguous_with``. A metallic between 0 and 1 is
    written as 0 or 1 unless the photos need the value between
@@ -26,6 +27,10 @@ A fit is a short pipeline of named phases over explicit state:
 6. **verdict** (:mod:`._verdict`): the residual against the photos' noise
    floor, and what each parameter's uncertainty (a cluster-robust sandwich,
    see :func:`_uncertainty`) says.
+7. **lobes the photos do not need** (:func:`drop_unneeded_lobes`): a lobe
+   whose weight the verdict finds unfixed, or whose gain a 1 % model error
+   explains, is refitted away; without it is the answer if it still
+   explains the photos.
 
 Losses are ``0.5 * sum(r**2)`` throughout (:mod:`._objective`).
 """
@@ -43,16 +48,21 @@ from ..render.scene_material import LOBES
 from .budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, quadrature_lights, search_pixels, subsample
 from .compile import parameter_count, start_compiling, start_compiling_for
 from .phases import (
+    DECISION_OFFSET,
+    RELATIVE_OFFSET,
     CHECK_LIGHT_SAMPLES,
     choose_renderer,
+    drop_unneeded_lobes,
     finish,
     hold_undetermined_metallic,
+    other_shapes,
     plan,
     refine_held_kind,
     resolve_ambiguity,
     search,
     select_lobes,
     snap_metallic,
+    solve_other_shapes,
     solve_from,
     solve_other_kind,
     starts,
@@ -101,11 +111,20 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     best = Solution(points[0].values, points[0].gain, tuple(free_all), points[0].loss)
     compiling.join(timeout=run.remaining())
     if run.can_solve(n_params):
-        best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
+        # Only with an unknown exposure, whose gain trades against a lobe's weight
+        # (the round trips' own renders, exposure known: steps doubled, answers the same).
+        others = other_shapes(candidates, entering, getattr(run.renderer, "alpha_floor", 0.0)) if fit_gain else []
+        # With other starts, each is solved until it decides which is lowest;
+        # the lowest then on to the fit's precision.
+        offset = DECISION_OFFSET if others else RELATIVE_OFFSET
+        best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps, offset)
+        if others:
+            best = solve_other_shapes(run, best, others, options.max_steps)
+            best = solve_from(run, "solve", best.values, best.gain, best.free, options.max_steps)
     if options.fit is None:
         # Deferred shading shades only the search's pixels: its solves there cost less.
         screen = searched if kind == "deferred" and searched is not run else None
-        best, dropped = select_lobes(run, best, entering, screen)
+        best, dropped = select_lobes(run, best, entering, screen, candidates)
         left_out.update(dropped)
     other = None
     if len(points) > 1 and not run.out_of_time():
@@ -140,13 +159,21 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         notes = [*notes, "the time limit ended the fit: the uncertainties leave out the shading's own error"]
     resampled = run.stage(*stage(run.targets, chosen.values, other)) if kind == "deferred" and not late else None
     result = finish(run, every_pixel, chosen, left_out, ambiguous_with, [*notes, *snapped], resampled)
+    unshown = {}
+    if options.fit is None:
+        chosen, result, unshown = drop_unneeded_lobes(
+            run, every_pixel, chosen, result, candidates,
+            lambda s, out, unshown: finish(run, every_pixel, s, out, ambiguous_with, [*notes, *snapped], resampled, unshown))
+        left_out = result.left_out
     held = hold_undetermined_metallic(run, chosen, result, at_levels, options.max_steps)
     if held is not None:  # it replaces what snap_metallic said, if it explains the photos as well
         at_level, note = held
-        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled)
+        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled,
+                                 unshown)
         if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
             result = result_at_level
     result.renderer, result.renderer_reason = kind, why
+    result.steps, result.time_s = run.steps, run.elapsed()  # with the solves after the answer's finish
     return result
 
 

@@ -17,8 +17,8 @@ from .search import Candidate, grid_search
 from .solve import solve
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
 from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
-from .uncertainty import _below_resolution, _uncertainties
-from .verdict import AT_BOUND, verdict
+from .uncertainty import MODEL_SHAPE_ERROR, _below_resolution, _uncertainties
+from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
 #: by this fraction of the loss.
@@ -43,6 +43,10 @@ AMBIGUOUS_GAIN = 0.02
 #: photos, 8.7 to 370 where only one does.)
 OTHER_KIND_RATIO = 5.0
 
+
+#: Besides the best grid point, the local solve starts from the best point
+#: of at most this many other lobe shapes (:func:`other_shapes`).
+OTHER_SHAPES = 2
 
 #: Grid values of roughness and of the lobes' parameters are moved this far
 #: inside [0, 1] before the local solve: at a bound the interval transform is
@@ -124,32 +128,66 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
 def starts(candidates: list[Candidate], lobes: list[str], free: list[str], alpha_floor: float = 0.0) -> list[Candidate]:
     """The best candidate, and the best of the other kind (metal or
     dielectric) when metallic is free and it is within
-    :data:`OTHER_KIND_RATIO`; each with the entering lobes at their best grid
-    values, :data:`START_MARGIN` inside the bounds, and roughnesses above
-    the renderer's GGX alpha floor (below it they have no derivative, and a
-    solve started there stays: a coat of roughness 0.054 stayed at the grid's
-    0.03)."""
-    lowest = 1.05 * float(np.sqrt(alpha_floor))
-    def with_lobes(c: Candidate) -> Candidate:
-        values = dict(c.values)
-        for lobe in lobes:
-            best = next((b for b in candidates if b.values.get(lobe, 0.0) > 0.0), None)
-            if values.get(lobe, 0.0) <= 0.0 and best is not None:
-                values.update({n: best.values[n] for n in LOBES[lobe]})
-        for name in ["roughness"] + [n for lobe in lobes for n in LOBES[lobe]]:
-            inside = np.clip(values[name], START_MARGIN, 1.0 - START_MARGIN)
-            if name in ("roughness", "clearcoat_roughness"):
-                inside = np.maximum(inside, lowest)
-            values[name] = tuple(float(v) for v in inside) if np.ndim(inside) else float(inside)
-        return replace(c, values=values)
-
+    :data:`OTHER_KIND_RATIO`; each made a start by :func:`as_start`."""
     first = candidates[0]
-    chosen = [with_lobes(first)]
+    chosen = [as_start(first, candidates, lobes, alpha_floor)]
     if "metallic" in free:
         other = next((c for c in candidates if c.is_metal != first.is_metal), None)
         if other is not None and other.loss <= OTHER_KIND_RATIO * first.loss:
-            chosen.append(with_lobes(other))
+            chosen.append(as_start(other, candidates, lobes, alpha_floor))
     return chosen
+
+
+def as_start(c: Candidate, candidates: Sequence[Candidate], lobes: Sequence[str], alpha_floor: float = 0.0) -> Candidate:
+    """A grid point as a local solve's start: the entering ``lobes`` it lacks
+    at their best grid values, every value :data:`START_MARGIN` inside the
+    bounds, and roughnesses above the renderer's GGX alpha floor (below it
+    they have no derivative, and a solve started there stays: a coat of
+    roughness 0.054 stayed at the grid's 0.03)."""
+    lowest = 1.05 * float(np.sqrt(alpha_floor))
+    values = dict(c.values)
+    for lobe in lobes:
+        best = next((b for b in candidates if b.values.get(lobe, 0.0) > 0.0), None)
+        if values.get(lobe, 0.0) <= 0.0 and best is not None:
+            values.update({n: best.values[n] for n in LOBES[lobe]})
+    for name in ["roughness"] + [n for lobe in lobes for n in LOBES[lobe]]:
+        inside = np.clip(values[name], START_MARGIN, 1.0 - START_MARGIN)
+        if name in ("roughness", "clearcoat_roughness"):
+            inside = np.maximum(inside, lowest)
+        values[name] = tuple(float(v) for v in inside) if np.ndim(inside) else float(inside)
+    return replace(c, values=values)
+
+
+def _lobe_shape(c: Candidate) -> tuple:
+    """The lobe layer a grid point is on, by the lobes' roughness: the shape
+    of their highlight, which a weight or a gain cannot change."""
+    return (c.values.get("clearcoat_roughness") if c.values.get("clearcoat", 0.0) > 0 else None,
+            c.values.get("sheen_roughness") if c.values.get("sheen", 0.0) > 0 else None)
+
+
+def other_shapes(candidates: Sequence[Candidate], lobes: Sequence[str], alpha_floor: float = 0.0) -> list[Candidate]:
+    """Starts besides the best grid point: the best point of each other lobe
+    shape (:func:`_lobe_shape`) of the same kind, within
+    :data:`OTHER_KIND_RATIO` of the best, at most :data:`OTHER_SHAPES`, best
+    first. The grid's weights are coarse (a full coat or 0.3), and with an
+    unknown exposure a coat's weight trades against the gain: on a 48-photo
+    lacquer (coat 0.6 of roughness 0.1) the best point was a full coat of 0.2,
+    whose solve ended in a local minimum 25 times the truth's loss after 19
+    steps; from the best full coat of 0.1, 2.7 times worse on the grid, the
+    solve reached the truth in 9."""
+    if not lobes:
+        return []
+    first = candidates[0]
+    seen, out = {_lobe_shape(first)}, []
+    for c in candidates[1:]:
+        shape = _lobe_shape(c)
+        if c.is_metal != first.is_metal or shape in seen or c.loss > OTHER_KIND_RATIO * first.loss:
+            continue
+        seen.add(shape)
+        out.append(as_start(c, candidates, lobes, alpha_floor))
+        if len(out) == OTHER_SHAPES:
+            break
+    return out
 
 
 def deciding(threshold: float, below: bool = True) -> Callable[[float, float], bool]:
@@ -192,6 +230,21 @@ def solve_from(run: _Run, phase: str, values: dict, gain: float, free: Sequence[
     return Solution({**values, **fitted}, gain, tuple(free), result.loss, result.steps, result.reason)
 
 
+def solve_other_shapes(run: _Run, best: Solution, others: Sequence[Candidate], max_steps: int) -> Solution:
+    """``best``, or the solve from one of ``others`` (:func:`other_shapes`)
+    that ends below it: each solved until it is clearly above the lowest
+    loss so far, or to a decision's precision (the caller solves the
+    answer on to the fit's)."""
+    for start in others:
+        if run.out_of_time():
+            break
+        trial = solve_from(run, "solve (other lobe shape)", start.values, start.gain, best.free, max_steps, DECISION_OFFSET,
+                           deciding(best.loss, below=False))
+        if trial.loss < best.loss:
+            best = trial
+    return best
+
+
 def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[str], max_steps: int) -> Solution:
     """The best explanation of the other kind: from its best grid point, with
     metallic held at that point's level (left free, a solve from a dielectric
@@ -200,18 +253,21 @@ def solve_other_kind(run: _Run, point: Candidate, best: Solution, lobes: list[st
     dropped = {lobe: 0.0 for lobe in lobes if not set(LOBES[lobe]) & set(best.free)}
     free = tuple(n for n in best.free if n != "metallic")
     # Stopped early only when clearly worse: below the threshold, which kind is better matters.
-    decided = deciding((1.0 + AMBIGUOUS_GAIN) * best.loss, below=False)
+    decided = deciding(alike_bound(run, best.loss), below=False)
     other = solve_from(run, "solve (other kind)", {**point.values, **dropped}, point.gain, free, max_steps, DECISION_OFFSET,
                        decided)
     return replace(other, free=best.free)
 
 
-def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run | None = None) -> tuple[Solution, dict]:
+def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run | None = None,
+                 candidates: Sequence[Candidate] = ()) -> tuple[Solution, dict]:
     """Backward elimination: each lobe in turn is removed (weight 0) and the
     rest refitted; a lobe that does not pay by :data:`LOBE_GAIN` goes.
     With ``screen`` (the search's pixels, whose solves cost a fifth), the
     test runs there first, and again on ``run``'s pixels only when it comes
-    within a factor :data:`CONFIRM` of :data:`LOBE_GAIN`."""
+    within a factor :data:`CONFIRM` of :data:`LOBE_GAIN`. ``candidates``: the
+    grid's points, whose best without the lobe may start its refit
+    (:func:`start_without`)."""
     left_out = {}
     for lobe in lobes:
         if run.out_of_time() or not set(LOBES[lobe]) & set(solution.free):
@@ -221,10 +277,11 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
         # On run's pixels the solution's loss is its own, unless it is a grid point's (of the search's pixels).
         own = solution.loss if solution.reason != "not solved" else run.loss_at(solution)
         where, loss = (run, own) if screen is None else (screen, screen.loss_at(solution))
-        increase, without = _increase_without(where, solution, loss, lobe, rest, phase)
+        trial = start_without(where, solution, lobe, candidates)
+        increase, without = _increase_without(where, trial, loss, rest, phase)
         if where is screen and 1.0 / CONFIRM < increase / LOBE_GAIN < CONFIRM and not run.out_of_time():
             where = run
-            increase, without = _increase_without(run, solution, own, lobe, rest, phase)
+            increase, without = _increase_without(run, start_without(run, solution, lobe, candidates), own, rest, phase)
         if increase < LOBE_GAIN:
             why = f"no improvement worth its parameters (fits within {max(increase, 0.0):.1%} without it)"
             left_out.update({n: why for n in LOBES[lobe]})
@@ -235,23 +292,45 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
     return solution, left_out
 
 
-def _increase_without(run: _Run, solution: Solution, loss: float, lobe: str, rest: tuple, phase: str) -> tuple[float, Solution]:
-    """The loss without ``lobe`` (weight 0, the ``rest`` refitted) on
-    ``run``'s pixels, relative to ``loss``, ``solution``'s there; and that refit."""
-    trial = {**solution.values, lobe: 0.0}  # renders as if the lobe were absent
-    without = solve_from(run, phase, trial, solution.gain, rest, run.options.elimination_steps, DECISION_OFFSET,
+def start_without(run: _Run, solution: Solution, lobe: str, candidates: Sequence[Candidate] = ()) -> Solution:
+    """Where the refit without ``lobe`` starts: ``solution`` with the lobe's
+    weight at 0, or, if it renders closer to the photos on ``run``'s pixels,
+    the core (base colour, metallic, roughness, gain) of the best grid point
+    without the lobe, beside ``solution``'s other lobes. A lobe reshapes the
+    base it sits on: a sharp coat over a rough base, with the coat taken
+    away, leaves a base whose highlight is far too wide and dim, in a basin
+    the decision's short refit cannot leave (a glossy dielectric's coat
+    "paid" 7000 % that way; from the grid's base without it, 2 %)."""
+    zeroed = replace(solution, values={**solution.values, lobe: 0.0}, reason="not solved")
+    # Of the same kind: under a sky, a half metal's sharp base passed for a dark blue paint's coat on the
+    # search's pixels, and the coat went; on every pixel that fit missed by 15 %.
+    kind = solution.values.get("metallic")
+    plain = [c for c in candidates if c.values.get(lobe, 0.0) == 0.0 and c.values.get("metallic") == kind]
+    if not plain:
+        return zeroed
+    best = as_start(min(plain, key=lambda c: c.loss), [], [], getattr(run.renderer, "alpha_floor", 0.0))
+    core = {n: best.values[n] for n in LOBES["core"] if n in best.values}
+    grid = replace(zeroed, values={**zeroed.values, **core}, gain=best.gain)
+    return min((zeroed, grid), key=lambda s: run.loss_at(s))
+
+
+def _increase_without(run: _Run, trial: Solution, loss: float, rest: tuple, phase: str) -> tuple[float, Solution]:
+    """The loss of ``trial`` (a lobe's weight at 0, from :func:`start_without`)
+    with the ``rest`` refitted on ``run``'s pixels, relative to ``loss``, the
+    loss with the lobe there; and that refit."""
+    without = solve_from(run, phase, trial.values, trial.gain, rest, run.options.elimination_steps, DECISION_OFFSET,
                          deciding((1.0 + LOBE_GAIN) * loss))
     return (without.loss - loss) / max(loss, 1e-300), without
 
 
 def resolve_ambiguity(run: _Run, best: Solution, other: Solution | None) -> tuple[Solution, list[dict], list[str]]:
-    """The metal and the dielectric: when both fit within
-    :data:`AMBIGUOUS_GAIN`, the dielectric is chosen and the metal reported."""
+    """The metal and the dielectric: when both fit alike (:func:`fit_alike`),
+    the dielectric is chosen and the metal reported."""
     if other is None:
         return best, [], []
     if other.loss < best.loss:
         best, other = other, best
-    if (other.loss - best.loss) > AMBIGUOUS_GAIN * max(best.loss, 1e-300):
+    if not fit_alike(run, best.loss, other.loss):
         return best, [], []
     dielectric, metal = (best, other) if best.values["metallic"] < other.values["metallic"] else (other, best)
     alternative = {"metallic": metal.values["metallic"], "base_color": _srgb(metal.values["base_color"])}
@@ -285,7 +364,7 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
     explains about as well as a dielectric does) is compared with the fit
     held at the nearer level (``held``: solutions already solved at a level,
     the other kind's; else it is solved), which is written when it fits
-    within :data:`AMBIGUOUS_GAIN` of the value between."""
+    alike (:func:`fit_alike`) with the value between."""
     m = solution.values.get("metallic", 0.0)
     if "metallic" not in solution.free:
         return solution, []
@@ -298,8 +377,8 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
         if run.out_of_time():
             return solution, []
         trial = solve_from(run, f"solve (metallic {level:.0f})", {**solution.values, "metallic": level}, solution.gain,
-                           rest, run.options.elimination_steps, DECISION_OFFSET, deciding((1.0 + AMBIGUOUS_GAIN) * solution.loss))
-    if trial.loss > (1.0 + AMBIGUOUS_GAIN) * solution.loss:
+                           rest, run.options.elimination_steps, DECISION_OFFSET, deciding(alike_bound(run, solution.loss)))
+    if trial.loss > alike_bound(run, solution.loss):
         return solution, [f"metallic {m:.2f}: the photos need a value between 0 and 1 (a semi-metal or a contaminated "
                           f"metal: held at {level:.0f}, the loss is {trial.loss / solution.loss - 1:.1%} higher)"]
     if not run.out_of_time():  # the decision's precision is coarse: on to the fit's
@@ -315,14 +394,16 @@ def _srgb(color) -> list[float]:
 
 def finish(
     run: _Run, every_pixel: _Run, solution: Solution, left_out: dict, ambiguous_with: list[dict], notes: list[str],
-    resampled: _Run | None = None,
+    resampled: _Run | None = None, unshown: dict | None = None,
 ) -> FitResult:
     """Uncertainties (on the solve's pixels), the written values, the verdict
     and the final loss (on every pixel). ``resampled``: the solve's pixels
     shaded at half the subpixels (twice, where that is one), to estimate
     the model's own discretisation error.
     A fit the time limit stopped before its local solve gets no uncertainties:
-    its values are a grid point, where Gauss-Newton's say nothing."""
+    its values are a grid point, where Gauss-Newton's say nothing.
+    ``unshown``: lobes left out that the photos do not show absent
+    (:func:`drop_unneeded_lobes`), with why; the verdict names them."""
     objective = run.objective(solution.free, solution.values)
     final = every_pixel.objective(solution.free, solution.values)
     every_pixel.renderer.set(solution.values)
@@ -353,7 +434,7 @@ def finish(
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
     notes = [*notes, *_below_resolution(solution, getattr(run.renderer, "alpha_floor", 0.0))]
     result_verdict = verdict(final.terms, shown, {**reported}, uncertainty, free, ambiguous_with, notes, traded, unrefined,
-                             left_out)
+                             left_out, unshown)
     return FitResult(
         material=material,
         fitted=free,
@@ -396,3 +477,110 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
     note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
             "but semi-metals")
     return replace(held, free=solution.free), note
+
+
+def model_error_loss(run: _Run) -> float:
+    """The loss a residual of :data:`MODEL_SHAPE_ERROR` RMS on every pixel
+    of ``run`` would have: what the model's own error (independent
+    renderers drawing the same material differ by about that much) leaves
+    on a material fitted right. Two explanations whose losses differ by less
+    than this are alike, and a lobe that lowers the loss by less explains
+    nothing the model error could not."""
+    weight = 0.0  # twice the loss of unit residuals: each photo's residuals are scaled to count the same
+    for t in run.targets:
+        inside = t.weight[t.weight > 0]
+        weight += float(np.mean(inside)) if inside.size else 0.0
+    return 0.5 * MODEL_SHAPE_ERROR**2 * weight
+
+
+def alike_bound(run: _Run, loss: float) -> float:
+    """The highest loss that fits alike with ``loss`` (:func:`fit_alike`)."""
+    return loss + max(AMBIGUOUS_GAIN * loss, model_error_loss(run))
+
+
+def fit_alike(run: _Run, loss: float, other: float) -> bool:
+    """Whether two losses on ``run``'s pixels fit alike: within
+    :data:`AMBIGUOUS_GAIN` of the lower, or within what the model's own error
+    explains (:func:`model_error_loss`). On photos no model explains exactly,
+    a fixed fraction of the loss is not enough: a black rubber by Cycles
+    under a studio map fitted as a metal 12 % better than as a dielectric,
+    a difference a 1 % model error leaves three times over."""
+    return abs(other - loss) <= max(AMBIGUOUS_GAIN * min(loss, other), model_error_loss(run))
+
+
+def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float], allowance: float) -> dict[str, str]:
+    """The lobes of ``solution`` the photos may not need, with why: the
+    weight's flag (the photos do not fix it: ``unconstrained`` or
+    ``ambiguous``), or a gain in loss (``gains``, the refit without it
+    against the fit with it) within ``allowance`` (:func:`model_error_loss`)."""
+    parameters = result.verdict.get("parameters", {})
+    why = {}
+    for lobe, gain in gains.items():
+        status = parameters.get(lobe)
+        sigma = result.uncertainty.get(lobe)
+        given = f" +-{sigma:.2f}" if isinstance(sigma, float) else ""
+        if status in ("unconstrained", "ambiguous"):
+            why[lobe] = f"the photos do not fix its weight ({lobe} {solution.values[lobe]:.2f}{given}, {status})"
+        elif gain <= allowance:
+            why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}, less than a "
+                         f"{MODEL_SHAPE_ERROR:.0%} model error explains")
+    return why
+
+
+def explained_without(verdict: dict) -> bool:
+    """Whether a fit without a lobe still explains the photos: not
+    ``poor_fit``, and its worst region (a photo's highlights or body) within
+    the overall bound of the verdict's residual test, not the twice as wide
+    one of a region. A lobe shows in a few highlight pixels, whose model
+    error that wider bound allows for; taken away, it must not leave its
+    highlights explained only that loosely (Cycles' red car paint, 8-bit,
+    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without)."""
+    bound = max(POOR_FIT_NOISE_FACTOR * verdict.get("noise_floor", 0.0), POOR_FIT_RMS)
+    worst = (verdict.get("worst") or {}).get("relative_rms", 0.0)
+    return verdict["status"] != "poor_fit" and worst <= bound
+
+
+def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
+                        refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
+    """Issue 20's rule: a lobe is written only if the photos need it beyond
+    what the model's own error explains. Each lobe the fit kept whose weight
+    the photos do not fix, or whose gain in loss is within
+    :func:`model_error_loss`, is refitted away (the rest solved to the fit's
+    precision, from :func:`start_without`); the fit without it is the answer
+    when it still explains the photos (:func:`explained_without`), with the
+    lobe in ``left_out`` and the verdict's
+    ``undetermined`` (the photos do not show it absent either). Backward
+    elimination's :data:`LOBE_GAIN` is a fraction of the loss: on photos no
+    model explains exactly, 2 % of it buys lobes that only fit model error
+    (a glossy blue dielectric under point lights got a sharp coat of 0.76
+    over a sharper base). ``refinish(solution, left_out, unshown)``: the
+    finish of a candidate answer. Returns the answer, its result, and the
+    lobes left out with why (``unshown`` for later finishes)."""
+    allowance = model_error_loss(run)
+    unshown = {}
+    for lobe in ("clearcoat", "sheen"):
+        if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
+            continue
+        # The kind (metal or dielectric) was chosen with the lobe: without it,
+        # the same kind, or the question is another one.
+        rest = tuple(n for n in solution.free if n not in LOBES[lobe] and n != "metallic")
+        kind = {"metallic": solution.values["metallic"]} if "metallic" in solution.values else {}
+        trial = start_without(run, solution, lobe, [c for c in candidates if c.values.get("metallic") == kind.get("metallic")])
+        trial = replace(trial, values={**trial.values, **kind})
+        without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest,
+                             run.options.elimination_steps)
+        without = replace(without, free=tuple(n for n in solution.free if n not in LOBES[lobe]))
+        why = unneeded_lobes(result, solution, {lobe: without.loss - solution.loss}, allowance).get(lobe)
+        if why is None:
+            continue
+        increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
+        reason = f"{why}, and the fit without it still explains the photos (its loss {max(increase, 0.0):.1%} higher)"
+        left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
+        candidate = refinish(without, left_out, {**unshown, lobe: reason})
+        if not explained_without(candidate.verdict):
+            continue
+        unshown[lobe] = reason
+        solution, result = without, candidate
+    if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
+        run.record("final", result.final_loss)
+    return solution, result, unshown

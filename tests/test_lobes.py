@@ -1,0 +1,117 @@
+"""Lobe selection that survives model error (issue 20): a lobe is written only
+if the photos need it beyond what the model's own error explains."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from omats_fit.cli import main
+from omats_fit.fitting.phases import unneeded_lobes
+from omats_fit.fitting.state import Solution
+from omats_fit.fitting.verdict import ADVICE
+
+DATA = Path(__file__).parent / "data"
+
+SOLUTION = Solution({"clearcoat": 0.76, "sheen": 0.4}, 1.0, ("clearcoat", "sheen"), loss=1e-4)
+
+
+def _result(parameters: dict, uncertainty: dict):
+    return SimpleNamespace(verdict={"parameters": parameters}, uncertainty=uncertainty)
+
+
+def test_a_lobe_whose_weight_the_photos_do_not_fix_may_go():
+    result = _result({"clearcoat": "unconstrained", "sheen": "constrained"}, {"clearcoat": 0.11, "sheen": 0.01})
+    why = unneeded_lobes(result, SOLUTION, {"clearcoat": 1.0, "sheen": 1.0}, allowance=1e-5)
+    assert set(why) == {"clearcoat"}  # the sheen pays far beyond the allowance, and its weight is fixed
+    assert "do not fix its weight" in why["clearcoat"] and "0.76 +-0.11" in why["clearcoat"]
+
+
+def test_a_lobe_whose_gain_a_model_error_explains_may_go_though_its_weight_is_fixed():
+    result = _result({"clearcoat": "constrained", "sheen": "ambiguous"}, {"clearcoat": 0.01, "sheen": None})
+    why = unneeded_lobes(result, SOLUTION, {"clearcoat": 0.5e-5, "sheen": 2e-5}, allowance=1e-5)
+    assert set(why) == {"clearcoat", "sheen"}
+    assert "lowers the loss by 5.0%" in why["clearcoat"] and "1% model error" in why["clearcoat"]
+    assert "ambiguous" in why["sheen"]
+    kept = unneeded_lobes(result, SOLUTION, {"clearcoat": 2e-5}, allowance=1e-5)
+    assert kept == {}  # fixed, and it pays beyond the model error: a coat the photos need
+
+
+def test_a_glossy_dielectric_by_another_renderer_gets_no_coat(tmp_path, variant):
+    """Blender Cycles' glossy blue dielectric (no coat, roughness 0.08) under
+    three point lights, 8-bit: the fit with a full sharp coat over a sharper
+    base explained it to 1.2 % RMS, without the coat to 2.8 %, both far
+    inside the model's own error; the coat was written (1.0, flagged
+    ambiguous). It is left out now, and the verdict says why."""
+    report_path = tmp_path / "fit.json"
+    code = main([str(DATA / "cycles_blue_glossy"), "--out", str(tmp_path / "fit.mat"), "--report", str(report_path),
+                 "--quiet"])
+    report = json.loads(report_path.read_text())
+    assert code == 0 and report["verdict"]["status"] == "underdetermined"
+    assert "clearcoat" not in report["material"] and "clearcoat" not in report["fitted"]
+    assert report["material"]["roughness"] == pytest.approx(0.08, abs=0.02)
+    assert report["material"]["metallic"] == 0.0
+    assert report["left_out"]["clearcoat"].startswith("the photos do not fix its weight")
+    assert report["verdict"]["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
+    assert any(n.startswith("clearcoat left out: ") for n in report["verdict"]["notes"])
+
+
+def test_the_refit_without_a_lobe_starts_from_the_grids_best_base_without_it(monkeypatch):
+    """A sharp coat over a sharper base, the coat taken away, leaves a base
+    too sharp and dim; the grid's best point without a coat is a better
+    start, where it renders closer (its core, beside the solution's other lobes)."""
+    from omats_fit.fitting.phases import start_without
+    from omats_fit.fitting.search import Candidate
+    from omats_fit.fitting.state import _Run
+    from omats_fit.fitting.types import FitOptions
+
+    run = _Run(None, [], FitOptions(), None)
+    monkeypatch.setattr(_Run, "loss_at", lambda self, s: 0.5 if s.values["roughness"] == 0.1 else 2.0)
+    solution = Solution({"base_color": (0.1, 0.2, 0.7), "metallic": 0.0, "roughness": 0.036, "clearcoat": 1.0,
+                         "clearcoat_roughness": 0.08, "sheen": 0.2}, 1.0, ("roughness", "clearcoat", "sheen"), 1e-4)
+    plain = Candidate({"base_color": (0.1, 0.2, 0.68), "metallic": 0.0, "roughness": 0.1, "clearcoat": 0.0}, 1.1, 3e-4)
+    coated = Candidate({"base_color": (0.1, 0.2, 0.7), "metallic": 0.0, "roughness": 0.02, "clearcoat": 1.0}, 1.0, 2e-4)
+    start = start_without(run, solution, "clearcoat", [coated, plain])
+    assert start.values["roughness"] == 0.1 and start.values["base_color"] == (0.1, 0.2, 0.68) and start.gain == 1.1
+    assert start.values["clearcoat"] == 0.0 and start.values["sheen"] == 0.2  # the other lobe as it was
+    monkeypatch.setattr(_Run, "loss_at", lambda self, s: 2.0 if s.values["roughness"] == 0.1 else 0.5)
+    assert start_without(run, solution, "clearcoat", [coated, plain]).values["roughness"] == 0.036  # closer: kept
+
+
+def test_the_solve_also_starts_from_the_best_point_of_other_lobe_shapes():
+    """With an unknown gain a coat's weight trades against the gain, and the
+    grid's best full coat may lie in another basin than the truth's: the best
+    point of each other coat roughness of the same kind, within
+    OTHER_KIND_RATIO of the best, starts a solve too (at most OTHER_SHAPES)."""
+    from omats_fit.fitting.phases import OTHER_KIND_RATIO, OTHER_SHAPES, other_shapes
+    from omats_fit.fitting.search import Candidate
+
+    def point(loss, coat=1.0, coat_roughness=0.2, metallic=0.0):
+        return Candidate({"base_color": (0.5, 0.4, 0.3), "metallic": metallic, "roughness": 0.4, "clearcoat": coat,
+                          "clearcoat_roughness": coat_roughness}, 0.8, loss)
+
+    candidates = [point(1.0), point(1.2), point(1.5, metallic=1.0, coat_roughness=0.1), point(1.6, 0.3, 0.1),
+                  point(2.0, 1.0, 0.1), point(2.5, 1.0, 0.03), point(OTHER_KIND_RATIO + 1, 1.0, 0.5)]
+    starts = other_shapes(candidates, ["clearcoat"])
+    assert OTHER_SHAPES == 2 and [(s.loss, s.values["clearcoat_roughness"]) for s in starts] == [(1.6, 0.1), (2.5, 0.03)]
+    assert starts[0].values["clearcoat"] == pytest.approx(0.3)  # inside its bounds, as every start
+    assert other_shapes(candidates, []) == []  # no lobe entered: nothing else to start from
+
+
+def test_a_fit_without_a_lobe_must_explain_its_highlights_within_the_overall_bound():
+    """poor_fit allows a region twice the overall bound (highlights carry
+    the model's largest errors); a lobe lives in those highlights, so the fit
+    without it must explain them within the overall bound."""
+    from omats_fit.fitting.phases import explained_without
+    from omats_fit.fitting.verdict import POOR_FIT_RMS
+
+    def verdict(status, worst, floor=0.003):
+        return {"status": status, "noise_floor": floor, "worst": {"relative_rms": worst}}
+
+    assert explained_without(verdict("underdetermined", 0.028))
+    assert not explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.005))  # not poor, yet a lobe's region is off
+    assert not explained_without(verdict("poor_fit", 0.02))
+    assert explained_without(verdict("ok", POOR_FIT_RMS + 0.005, floor=POOR_FIT_RMS))  # within twice a high noise floor
