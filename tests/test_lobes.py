@@ -115,3 +115,17 @@ def test_a_fit_without_a_lobe_must_explain_its_highlights_within_the_overall_bou
     assert not explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.005))  # not poor, yet a lobe's region is off
     assert not explained_without(verdict("poor_fit", 0.02))
     assert explained_without(verdict("ok", POOR_FIT_RMS + 0.005, floor=POOR_FIT_RMS))  # within twice a high noise floor
+
+
+def test_what_moves_beyond_its_stated_accuracy_without_a_lobe_depends_on_it():
+    from omats_fit.fitting.phases import moved_without
+
+    free = ("base_color", "metallic", "roughness")
+    with_coat = Solution({"base_color": (0.8, 0.8, 0.8), "metallic": 0.0, "roughness": 0.70, "clearcoat": 0.5}, 1.0,
+                         free + ("clearcoat",), 1e-3)
+    without = Solution({"base_color": (0.7, 0.8, 0.8), "metallic": 0.0, "roughness": 0.34}, 1.0, free, 2e-3)
+    moved = moved_without(with_coat, without, "clearcoat")
+    assert set(moved) == {"roughness"}  # colours are not compared; metallic did not move
+    assert moved["roughness"].startswith("0.7 with the clearcoat, 0.34 without it")
+    near = Solution({**without.values, "roughness": 0.68}, 1.0, free, 2e-3)
+    assert moved_without(with_coat, near, "clearcoat") == {}  # 0.02 apart: within roughness's 0.03

@@ -176,3 +176,19 @@ def test_a_coat_left_out_of_photos_with_clipped_highlights_is_not_shown_absent()
     assert v["status"] == "underdetermined" and v["undetermined"] == {"clearcoat": CLIPPED_COAT}
     unclipped = _verdict(_terms(_photo()), _photo() * 1.002)  # linear photos: a coat left out is absent
     assert unclipped["status"] == "ok"
+
+
+def test_a_parameter_whose_value_depends_on_a_lobe_left_out_is_ambiguous():
+    """A coat left out because the photos do not need it beyond model error,
+    and the roughness the fits with and without it disagree on: the roughness
+    is not fixed by the photos either (Cycles' coated white was called
+    constrained at 0.34 for a truth of 0.70)."""
+    photo = _photo()
+    unshown = {"clearcoat": "the photos do not fix its weight", "roughness": "0.7 with the clearcoat, 0.34 without it"}
+    values = {"roughness": 0.34, "metallic": 0.0}
+    v = verdict([_terms(photo)], [photo * 1.002], values, CONSTRAINED, ["roughness", "metallic"], [], [], unshown=unshown)
+    assert v["status"] == "underdetermined"
+    assert v["parameters"] == {"roughness": "ambiguous", "metallic": "at_bound"}  # metallic 0: at its bound
+    assert v["undetermined"] == {"clearcoat": ADVICE["clearcoat"], "roughness": ADVICE["roughness"]}
+    assert "clearcoat left out: the photos do not fix its weight" in v["notes"]
+    assert "roughness: 0.7 with the clearcoat, 0.34 without it" in v["notes"]

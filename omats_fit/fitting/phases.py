@@ -18,7 +18,7 @@ from .solve import solve
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
 from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
 from .uncertainty import MODEL_SHAPE_ERROR, _below_resolution, _uncertainties
-from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, verdict
+from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
 #: by this fraction of the loss.
@@ -540,6 +540,21 @@ def explained_without(verdict: dict) -> bool:
     return verdict["status"] != "poor_fit" and worst <= bound
 
 
+def moved_without(with_lobe: Solution, without: Solution, lobe: str) -> dict:
+    """The parameters whose answer depends on ``lobe`` being left out: each
+    scalar that the fits with and without it put further apart than the
+    accuracy omats-fit states (``verdict.PRECISION``), with both values. The
+    photos do not choose between the two fits, so neither value is fixed by
+    them (Cycles' coated white under three points: roughness 0.34 without the
+    coat the photos did not need, 0.70 in the truth, and was called constrained)."""
+    moved = {}
+    for name in without.free:
+        a, b = with_lobe.values.get(name), without.values.get(name)
+        if name in PRECISION and a is not None and np.ndim(a) == 0 and abs(float(a) - float(b)) > PRECISION[name]:
+            moved[name] = f"{float(a):.3g} with the {lobe}, {float(b):.3g} without it, and the photos do not choose"
+    return moved
+
+
 def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
                         refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
     """Issue 20's rule: a lobe is written only if the photos need it beyond
@@ -576,10 +591,11 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
         reason = f"{why}, and the fit without it still explains the photos (its loss {max(increase, 0.0):.1%} higher)"
         left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
-        candidate = refinish(without, left_out, {**unshown, lobe: reason})
+        open_ = {lobe: reason, **moved_without(solution, without, lobe)}
+        candidate = refinish(without, left_out, {**unshown, **open_})
         if not explained_without(candidate.verdict):
             continue
-        unshown[lobe] = reason
+        unshown.update(open_)
         solution, result = without, candidate
     if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
         run.record("final", result.final_loss)

@@ -255,7 +255,8 @@ def verdict(
     is not shown absent: the clipped pixels cannot tell). ``unshown``: lobes
     left out because the photos do not need them beyond the model's error
     (``phases.drop_unneeded_lobes``), which the photos do not show absent
-    either: named in ``undetermined``."""
+    either, and the fitted parameters whose value depends on that choice
+    (``ambiguous``): named in ``undetermined``."""
     summary = residual_summary(terms, images)
     floor = noise_floor(terms)
     notes = list(notes)
@@ -273,9 +274,13 @@ def verdict(
             undetermined[name] = AT_LIMIT[name]
     if "clearcoat" in (left_out or {}) and summary["clipped_pixels"] >= CLIP_MISS_MIN:
         undetermined["clearcoat"] = CLIPPED_COAT
-    for lobe, why_left_out in (unshown or {}).items():
-        undetermined[lobe] = ADVICE[lobe]
-        notes.append(f"{lobe} left out: {why_left_out}")
+    for name, reason in (unshown or {}).items():
+        undetermined[name] = ADVICE[name]
+        if name in parameters:  # fitted, but its value depends on the lobe left out
+            parameters[name] = "ambiguous"
+            notes.append(f"{name}: {reason}")
+        else:
+            notes.append(f"{name} left out: {reason}")
     if summary["informative"] < MIN_INFORMATIVE:
         notes.append(
             f"only {summary['informative']:.0%} of the pixels are neither clipped nor black: "
