@@ -116,7 +116,7 @@ def search(run: _Run, start: dict, free: list[str], lobes: list[str]) -> tuple[l
         if gain >= SCREEN_GAIN:
             entering.append(lobe)
         else:
-            why = f"no effect on these photos (at most {max(gain, 0.0):.1%} of the loss)"
+            why = f"no gain on these photos: explained as well without it (it lowers the loss by at most {max(gain, 0.0):.1%})"
             left_out.update({n: why for n in LOBES[lobe]})
     # The solves start from points without the lobes left out: the written
     # material has none of them (a best point under a coat that gained under
