@@ -123,9 +123,11 @@ def test_what_moves_beyond_its_stated_accuracy_without_a_lobe_depends_on_it():
     free = ("base_color", "metallic", "roughness")
     with_coat = Solution({"base_color": (0.8, 0.8, 0.8), "metallic": 0.0, "roughness": 0.70, "clearcoat": 0.5}, 1.0,
                          free + ("clearcoat",), 1e-3)
-    without = Solution({"base_color": (0.7, 0.8, 0.8), "metallic": 0.0, "roughness": 0.34}, 1.0, free, 2e-3)
+    without = Solution({"base_color": (0.79, 0.8, 0.8), "metallic": 0.0, "roughness": 0.34}, 1.0, free, 2e-3)
     moved = moved_without(with_coat, without, "clearcoat")
-    assert set(moved) == {"roughness"}  # colours are not compared; metallic did not move
+    assert set(moved) == {"roughness"}  # the colours 0.004 apart in sRGB; metallic did not move
     assert moved["roughness"].startswith("0.7 with the clearcoat, 0.34 without it")
+    darker = Solution({**without.values, "base_color": (0.7, 0.8, 0.8)}, 1.0, free, 2e-3)
+    assert set(moved_without(with_coat, darker, "clearcoat")) == {"base_color", "roughness"}  # 0.046 in sRGB
     near = Solution({**without.values, "roughness": 0.68}, 1.0, free, 2e-3)
     assert moved_without(with_coat, near, "clearcoat") == {}  # 0.02 apart: within roughness's 0.03

@@ -55,6 +55,7 @@ from .phases import (
     drop_unneeded_lobes,
     finish,
     hold_undetermined_metallic,
+    moved_between,
     other_shapes,
     plan,
     refine_held_kind,
@@ -168,8 +169,10 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
     held = hold_undetermined_metallic(run, chosen, result, at_levels, options.max_steps)
     if held is not None:  # it replaces what snap_metallic said, if it explains the photos as well
         at_level, note = held
+        level = f"with metallic held at {at_level.values['metallic']:.0f}"
+        moved = moved_between(chosen, at_level, "with metallic free", level)  # metallic among them
         result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled,
-                                 unshown)
+                                 {**unshown, **moved})
         if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
             result = result_at_level
     result.renderer, result.renderer_reason = kind, why

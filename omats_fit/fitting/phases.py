@@ -540,19 +540,33 @@ def explained_without(verdict: dict) -> bool:
     return verdict["status"] != "poor_fit" and worst <= bound
 
 
-def moved_without(with_lobe: Solution, without: Solution, lobe: str) -> dict:
-    """The parameters whose answer depends on ``lobe`` being left out: each
-    scalar that the fits with and without it put further apart than the
-    accuracy omats-fit states (``verdict.PRECISION``), with both values. The
-    photos do not choose between the two fits, so neither value is fixed by
-    them (Cycles' coated white under three points: roughness 0.34 without the
-    coat the photos did not need, 0.70 in the truth, and was called constrained)."""
+def moved_between(first: Solution, second: Solution, first_as: str, second_as: str) -> dict:
+    """The parameters whose answer depends on a choice the photos do not
+    make (a lobe kept or left out, metallic free or held at a level): each
+    scalar that the two fits put further apart than the accuracy omats-fit
+    states (``verdict.PRECISION``), with both values. Neither value is fixed
+    by the photos (Cycles' coated white under three points: roughness 0.34
+    without the coat the photos did not need, 0.70 in the truth, and was
+    called constrained; a half metal held at metallic 0: roughness 0.69 for
+    0.81)."""
     moved = {}
-    for name in without.free:
-        a, b = with_lobe.values.get(name), without.values.get(name)
-        if name in PRECISION and a is not None and np.ndim(a) == 0 and abs(float(a) - float(b)) > PRECISION[name]:
-            moved[name] = f"{float(a):.3g} with the {lobe}, {float(b):.3g} without it, and the photos do not choose"
+    for name in second.free:
+        a, b = first.values.get(name), second.values.get(name)
+        if name not in PRECISION or a is None or b is None:
+            continue
+        if np.ndim(a):  # a colour: compared as the .mat writes it, sRGB-encoded, its largest channel
+            a, b = linear_to_srgb(np.asarray(a, float)), linear_to_srgb(np.asarray(b, float))
+            if np.max(np.abs(a - b)) > PRECISION[name]:
+                shown = [" ".join(f"{v:.3g}" for v in c) for c in (a, b)]
+                moved[name] = f"{shown[0]} (sRGB) {first_as}, {shown[1]} {second_as}, and the photos do not choose"
+        elif abs(float(a) - float(b)) > PRECISION[name]:
+            moved[name] = f"{float(a):.3g} {first_as}, {float(b):.3g} {second_as}, and the photos do not choose"
     return moved
+
+
+def moved_without(with_lobe: Solution, without: Solution, lobe: str) -> dict:
+    """:func:`moved_between` a fit with ``lobe`` and the fit without it."""
+    return moved_between(with_lobe, without, f"with the {lobe}", "without it")
 
 
 def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
