@@ -155,10 +155,6 @@ def _fit_and_write(args: argparse.Namespace, helper) -> int:
     from ..capture.capture_file import load_capture
 
     capture = load_capture(args.photos)
-    if args.maps:
-        from ..maps.fit_maps import check_sample
-
-        check_sample(capture)
     out, report = _fit_outputs(args, capture, _capture_file(args.photos))
     _load_engine(solver=True)
     if args.type != "illuminant":  # a Common fit's solver step compiles while the photos are read

@@ -1,4 +1,6 @@
-"""Base colour maps of a flat swatch (``omats-fit --maps base_color``).
+"""Base colour and roughness maps (``omats-fit --maps base_color[,roughness]``),
+laid on the sample by :func:`.mapping.sample_mapping` (a swatch along its
+normal, any other sample along the first camera's view).
 
 1. The uniform material is fitted as always (:func:`._fit.fit_targets`).
 2. The photos are read again at their own resolution, and with the uniform
@@ -25,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..common.diagnostics import Diagnostic, InputError
 from .output import MapResult, add_roughness, finish_maps, srgb_codes_to_linear, write_png  # noqa: F401 (the API)
 from .verdict import with_map_verdicts
 
@@ -71,13 +72,6 @@ def map_files(out: Path, report: Path | None, maps=MAP_NAMES) -> tuple[list[Path
     return images, pictures
 
 
-def check_sample(capture) -> None:
-    """Maps are fitted on flat swatches only, for now."""
-    if capture.sample.shape != "plane":
-        raise InputError(Diagnostic("error", f'--maps needs a flat swatch ([sample] shape = "plane"); this sample is a '
-                                    f"{capture.sample.shape}", str(capture.path / "capture.toml")))
-
-
 def fit_maps(capture, result, targets, options, map_options: MapOptions = MapOptions(), name: str = "material",
              progress=None) -> MapResult:
     """Fit the maps of ``capture`` (a plane) from the uniform fit ``result``
@@ -92,14 +86,13 @@ def fit_maps(capture, result, targets, options, map_options: MapOptions = MapOpt
 def _fit_maps(capture, result, targets, options, map_options: MapOptions, name: str, progress) -> MapResult:
     from ..capture.targets import photo_targets
     from ..fitting.common_fit import fit_targets
-    from .mapping import plane_mapping
+    from .mapping import sample_mapping
     from .rows import Rows
 
-    check_sample(capture)
     started, started_cpu = time.perf_counter(), time.process_time()
     sample = capture.sample
     full = photo_targets(capture, resolution=4096)
-    mapping = plane_mapping(sample)
+    mapping = sample_mapping(capture)
     n = map_options.size or default_size(full)
     full_rows = Rows(sample, full, mapping, n)
     fit_rows = Rows(sample, targets, mapping, n)

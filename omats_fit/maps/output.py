@@ -46,7 +46,9 @@ def finish_maps(result, solution, photos, mapping, n: int, map_options, name: st
     from .texels import SEEN_WEIGHT, noise_gain, photo_sandwich_variance
 
     seen = (solution.seen >= SEEN_WEIGHT).reshape(n, n)
-    censored_only = ~seen & (solution.censored >= SEEN_WEIGHT).reshape(n, n)
+    grazing = np.zeros(n * n) if solution.grazing is None else solution.grazing
+    censored_only = ~seen & (solution.censored - grazing >= SEEN_WEIGHT).reshape(n, n)
+    grazing_only = ~seen & ~censored_only & (grazing >= SEEN_WEIGHT).reshape(n, n)
     colour = np.clip(solution.colour, 0.0, 1.0).reshape(n, n, 3)
     gain = noise_gain(photos, solution, n)
     with np.errstate(divide="ignore"):
@@ -77,7 +79,8 @@ def finish_maps(result, solution, photos, mapping, n: int, map_options, name: st
             "color_encoding": "srgb",
             "mapping": {"method": mapping.method, "vector": mapping.vector, "rotate": mapping.rotate,
                         "offset": list(mapping.transform.offset), "scale": list(mapping.transform.scale),
-                        "repeat_m": mapping.size},
+                        "repeat_m": mapping.size,
+                        "along": "the sample's normal" if mapping.axis is None else "the first camera's view"},
             "sigma": {
                 "median": float(np.median(sigma_seen)) if sigma_seen.size else None,
                 "p95": float(np.percentile(sigma_seen, 95)) if sigma_seen.size else None,
@@ -87,7 +90,7 @@ def finish_maps(result, solution, photos, mapping, n: int, map_options, name: st
             },
             "variation_sigmas": variation,
             "coverage": {"seen": float(seen.mean()), "censored_only": float(censored_only.mean()),
-                         "filled": float((~seen).mean())},
+                         "grazing_only": float(grazing_only.mean()), "filled": float((~seen).mean())},
             "tileable": map_options.tileable,
             "cg_iterations": solution.iterations,
         },
@@ -96,7 +99,7 @@ def finish_maps(result, solution, photos, mapping, n: int, map_options, name: st
         "notes": notes,
     }
     codes = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255).astype(np.uint8)  # noqa: E731
-    coverage = np.where(seen, 255, np.where(censored_only, 128, 0)).astype(np.uint8)
+    coverage = np.select([seen, censored_only, grazing_only], [255, 128, 64], 0).astype(np.uint8)
     return MapResult(
         material=material, result=result, report=report,
         images={"_base_color": codes(linear_to_srgb(image))} if written else {},

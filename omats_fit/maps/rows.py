@@ -40,6 +40,7 @@ class Rows:
         keys = [(t.view.camera, t.view.crop, (t.weight > 0).shape, (t.weight > 0).tobytes()) for t in self.targets]
         self.footprints = [shared[key][0] for key in keys]
         self.subpixels = [shared[key][1] for key in keys]
+        self.grazing = [shared[key][2] for key in keys]  # per pixel: left out of the map (mapping.GRAZING_DEGREES)
         self.renderers = {}
 
     def affine(self, result) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -88,11 +89,12 @@ class Rows:
 
         slopes, zeros = self.affine(result)
         photos = []
-        for t, W, A, B in zip(self.targets, self.footprints, slopes, zeros):
+        for t, W, A, B, grazing in zip(self.targets, self.footprints, slopes, zeros, self.grazing):
             mask = t.weight > 0
             usable = np.ones(A.shape, bool) if t.clipped is None else ~t.clipped[mask]
             usable &= ~((t.image[mask] <= 0.0) & (t.floor > 0.0))  # black in an integer photo: only a bound
-            photos.append(PhotoRows(W, A, B, t.image[mask].astype(np.float64), usable, 1.0))
+            usable &= ~grazing[:, None]
+            photos.append(PhotoRows(W, A, B, t.image[mask].astype(np.float64), usable, 1.0, grazing))
         prior = np.asarray(linear_values_of(result.material)["base_color"])
         if previous is None:
             for p, t in zip(photos, self.targets):

@@ -43,7 +43,8 @@ class PhotoRows:
     """One photo's rows of the per-texel problem: its footprints ``W``, the
     render's affine parts ``A`` and ``B`` (pixels, 3; the exposure gain
     included), the photo ``I``, ``usable`` (pixels, 3; False where clipped or
-    black: only a bound) and the weight of its pixels (1 / noise variance)."""
+    black, or seen at a grazing angle: only a bound, or no texel's) and the
+    weight of its pixels (1 / noise variance)."""
 
     W: sparse.csr_matrix
     A: np.ndarray
@@ -51,6 +52,7 @@ class PhotoRows:
     I: np.ndarray
     usable: np.ndarray
     weight: float
+    grazing: np.ndarray | None = None  # (pixels,): seen too obliquely for the map (not usable)
 
 
 @dataclass
@@ -58,13 +60,15 @@ class TexelSolution:
     """The map (texels, 3) in linear colour, per texel and channel the
     weight of its normal equation's diagonal (``sum w A^2 W^2``, the inverse
     of its variance when neighbours are held), the footprint weight of
-    usable and of censored pixels, and the CG iterations."""
+    usable and of censored pixels (those seen at a grazing angle among
+    them, ``grazing``), and the CG iterations."""
 
     colour: np.ndarray
     diagonal: np.ndarray
     seen: np.ndarray
     censored: np.ndarray
     iterations: int
+    grazing: np.ndarray | None = None
 
 
 def solve_texels(photos: list[PhotoRows], n: int, prior: np.ndarray, start: np.ndarray | None = None) -> TexelSolution:
@@ -81,7 +85,8 @@ def solve_texels(photos: list[PhotoRows], n: int, prior: np.ndarray, start: np.n
         iterations += its
     footprint = sum(np.asarray(p.W.sum(axis=0)).ravel() for p in photos) / len(photos)
     seen = sum(p.W.T @ p.usable.all(axis=1).astype(float) for p in photos) / len(photos)
-    return TexelSolution(colour, diagonal, seen, footprint - seen, iterations)
+    grazing = sum(p.W.T @ (np.zeros(p.W.shape[0]) if p.grazing is None else p.grazing.astype(float)) for p in photos) / len(photos)
+    return TexelSolution(colour, diagonal, seen, footprint - seen, iterations, grazing)
 
 
 def views(photos: list[PhotoRows]) -> list[tuple[sparse.csr_matrix, list[PhotoRows]]]:
