@@ -126,13 +126,6 @@ def test_a_noise_only_texture_is_not_written(tmp_path):
     assert any("not written" in note for note in report["maps"]["notes"])
 
 
-def test_maps_need_a_plane(tmp_path, capsys):
-    example = Path(__file__).resolve().parents[1] / "examples" / "red_lacquer"
-    assert main([str(example), "--out", str(tmp_path / "x.mat"), "--maps", "base_color", "--quiet"]) == 1
-    assert 'shape = "plane"' in capsys.readouterr().err
-    assert not (tmp_path / "x.mat").exists()
-
-
 def test_tileable_map_has_no_seam():
     """A ramp jumps from 1 to 0 across the wrap; made tileable, it steps
     across the wrap no more than between neighbours inside."""

@@ -55,6 +55,7 @@ def finish_maps(result, solution, photos, mapping, n: int, map_options, name: st
         # The larger of what the noise implies and what the photos' disagreement shows.
         variance = np.maximum(1.0 / solution.diagonal, photo_sandwich_variance(photos, solution))
     sigma = np.sqrt(gain * variance).reshape(n, n, 3)
+    sigma[~seen] = np.inf  # filled, not measured: the picture's full scale
     uniform = np.asarray(linear_values_of(result.material)["base_color"])
     variation = _variation_in_sigmas(colour, sigma, seen, uniform)
     written = bool(seen.any()) and variation > NOISE_SIGMAS
