@@ -155,15 +155,18 @@ def fit(capture: Path, out: Path, maps: bool) -> tuple[dict, float]:
 def relative_rms(mat: Path, capture: Path, work: Path) -> float:
     """``omats-fit render`` of ``mat`` in ``capture``'s rig against its
     photos, over the pixels where the photos show the sample (over 2 % of
-    their brightest): ``sqrt(sum err^2 / sum photo^2)``, all photos together."""
+    their brightest) less those at its outline (eroded by one pixel, as the
+    fit leaves them out: they mix sample and background):
+    ``sqrt(sum err^2 / sum photo^2)``, all photos together."""
     from omats_fit.capture.photos import read_photo
+    from omats_fit.capture.targets import eroded
 
     subprocess.run([*CLI, "render", str(mat), "--capture", str(capture), "--out", f"{work}/", "--spp", str(SPP)], check=True,
                    capture_output=True, cwd=ROOT)
     error = total = 0.0
     for photo in sorted(capture.glob("light_*.exr")):
         p, r = read_photo(photo).rgb, read_photo(work / photo.name).rgb
-        inside = p.sum(axis=2) > 0.02 * p.sum(axis=2).max()
+        inside = eroded(p.sum(axis=2) > 0.02 * p.sum(axis=2).max())
         error += float(np.sum((r - p)[inside] ** 2))
         total += float(np.sum(p[inside] ** 2))
     return float(np.sqrt(error / total))
