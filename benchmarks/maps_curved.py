@@ -154,19 +154,23 @@ def fit(capture: Path, out: Path, maps: bool) -> tuple[dict, float]:
 
 def relative_rms(mat: Path, capture: Path, work: Path) -> float:
     """``omats-fit render`` of ``mat`` in ``capture``'s rig against its
-    photos, over the pixels where the photos show the sample (over 2 % of
-    their brightest) less those at its outline (eroded by one pixel, as the
-    fit leaves them out: they mix sample and background):
+    photos, over the pixels the fit compares (the sample's silhouette, less
+    its outline: those pixels mix sample and background):
     ``sqrt(sum err^2 / sum photo^2)``, all photos together."""
+    from omats_fit.capture.capture_file import load_capture
     from omats_fit.capture.photos import read_photo
-    from omats_fit.capture.targets import eroded
+    from omats_fit.capture.targets import silhouette_weight
 
     subprocess.run([*CLI, "render", str(mat), "--capture", str(capture), "--out", f"{work}/", "--spp", str(SPP)], check=True,
                    capture_output=True, cwd=ROOT)
+    from omats_fit import forward
+
+    forward.use_variant()
+    rig = load_capture(capture)
     error = total = 0.0
-    for photo in sorted(capture.glob("light_*.exr")):
-        p, r = read_photo(photo).rgb, read_photo(work / photo.name).rgb
-        inside = eroded(p.sum(axis=2) > 0.02 * p.sum(axis=2).max())
+    for photo in rig.photos:
+        p, r = read_photo(photo.file).rgb, read_photo(work / photo.file.name).rgb
+        inside = silhouette_weight(rig.sample, photo.camera) > 0
         error += float(np.sum((r - p)[inside] ** 2))
         total += float(np.sum(p[inside] ** 2))
     return float(np.sqrt(error / total))
@@ -228,12 +232,20 @@ def table_line(r: dict) -> str:
             f"{r['wall_s']:.1f} |")
 
 
+def before_speed(text: str, block: str) -> str:
+    """``text`` with ``block`` put before its speed section (``benchmarks.maps
+    --speed`` rewrites everything from there on), else at its end."""
+    mark = "\n## Speed"
+    head, found, tail = text.partition(mark)
+    return head.rstrip("\n") + "\n\n" + block + ("\n" + found.lstrip("\n") + tail if found else "")
+
+
 def write_rows(lines: list[str]) -> None:
     """results_maps.md with these rows in the curved table (rows of other cases kept)."""
     path = HERE / "results_maps.md"
     text = path.read_text()
     if TABLE_START not in text:
-        text = text.rstrip("\n") + "\n\n" + TABLE_START + "\n" + "\n".join(HEADER) + "\n" + TABLE_END + "\n"
+        text = before_speed(text, "## Samples that are not flat\n\n" + TABLE_START + "\n" + "\n".join(HEADER) + "\n" + TABLE_END + "\n")
     before, _, rest = text.partition(TABLE_START)
     table, _, after = rest.partition(TABLE_END)
     rows = {line.split("|")[1].strip(): line for line in table.strip().splitlines()[2:] if line.startswith("|")}

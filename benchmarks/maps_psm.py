@@ -178,6 +178,25 @@ def held_out_rms(mat: Path, gain: float, test: Path, photos: np.ndarray, mask: n
     return float(np.sqrt(error / total)), each
 
 
+def picture(photos: np.ndarray, work: Path, path: Path, shown: int = HELD_OUT[2]) -> None:
+    """A held-out photo | the uniform fit's prediction | the map fit's |
+    the base colour map | its coverage, sRGB, 256 px high."""
+    from omats_fit.capture.photos import read_photo
+    from omats_fit.common.color import linear_to_srgb
+
+    srgb = lambda a: Image.fromarray(np.round(np.clip(linear_to_srgb(np.clip(a, 0, 1)), 0, 1) * 255).astype(np.uint8), "RGB")  # noqa: E731
+    panels = [srgb(photos[shown])] + [srgb(read_photo(work / f"render_{k}" / f"photo_{shown}.exr").rgb) for k in ("uni", "bas")]
+    panels += [Image.open(work / "base_colour_map" / name).convert("RGB") for name in ("fit_base_color.png", "fit_coverage.png")]
+    h = 256
+    panels = [q.resize((round(q.width * h / q.height), h)) for q in panels]
+    sheet = Image.new("RGB", (sum(q.width for q in panels) + 4 * (len(panels) - 1), h), "white")
+    x = 0
+    for q in panels:
+        sheet.paste(q, (x, 0))
+        x += q.width + 4
+    sheet.save(path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("psm", type=Path)
@@ -207,6 +226,7 @@ def main() -> None:
                            "verdict": report["verdict"]["status"], "wall_s": wall, "material": report["material"],
                            "maps": {k: v for k, v in report.get("maps", {}).get("base_color", {}).items() if k in ("size", "sigma", "coverage")}}
             print(label, json.dumps(rows[label], default=float), flush=True)
+        picture(photos, work, HERE / "plots" / f"maps_psm_{args.object}.png")
     ratio = rows["base colour map"]["held_out"] / rows["uniform"]["held_out"]
     print(f"ratio {ratio:.3f}")
     lines = [f"`python -m benchmarks.maps_psm PSM_DIR {args.object} --scale {args.scale}`: {args.object}, {photos.shape[2]} x "
@@ -217,7 +237,30 @@ def main() -> None:
                      f"{r['verdict']} | {r['wall_s']:.0f} |")
     lines += ["", f"Held-out ratio, map / uniform: **{ratio:.2f}** (target at most 0.6)."]
     print("\n".join(lines))
-    (HERE / f"results_maps_psm_{args.object}.md.part").write_text("\n".join(lines) + "\n")
+    write_section(args.object, lines)
+
+
+PSM_START, PSM_END = "<!-- real photos: python -m benchmarks.maps_psm -->", "<!-- end of real photos -->"
+
+
+def write_section(name: str, lines: list[str]) -> None:
+    """``lines`` as the object's part of results_maps.md's real-photos section (other objects' parts kept)."""
+    path = HERE / "results_maps.md"
+    text = path.read_text()
+    if PSM_START not in text:
+        from benchmarks.maps_curved import before_speed
+
+        text = before_speed(text, "## Real photos\n\n" + PSM_START + "\n" + PSM_END + "\n")
+    before, _, rest = text.partition(PSM_START)
+    section, _, after = rest.partition(PSM_END)
+    parts = {}
+    for part in section.strip().split("\n<!-- object: ")[0:]:
+        if part.strip():
+            key, _, body = part.removeprefix("<!-- object: ").partition(" -->\n")
+            parts[key] = body.strip("\n")
+    parts[name] = "\n".join(lines)
+    body = "\n".join(f"<!-- object: {k} -->\n{v}\n" for k, v in sorted(parts.items()))
+    path.write_text(before + PSM_START + "\n" + body + PSM_END + after)
 
 
 if __name__ == "__main__":

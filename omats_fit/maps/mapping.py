@@ -9,8 +9,8 @@ the sample as that camera sees it, drawn onto the surface by a parallel
 projection, which every OFML application can draw. Surface the projection
 meets at a grazing angle gets texels stretched over a long stretch of it
 (1 / cos of the angle), and a projection paints a sample's back with its
-front's texels: pixels whose surface faces the projection at more than
-:data:`GRAZING_DEGREES` (front or back) are left out of the map's solve."""
+front's texels: pixels whose surface turns more than :data:`GRAZING_DEGREES`
+from the projection's axis (or away from it) are left out of the map's solve."""
 
 from __future__ import annotations
 
@@ -37,8 +37,8 @@ EXTENT_MARGIN = 0.04
 
 @dataclass(frozen=True)
 class PlaneMapping:
-    """A plane mapping that lays one repeat of a map on the swatch: the
-    plane's own square (side ``size`` metres) is UV ``[0, 1]^2``."""
+    """A plane mapping that lays one repeat of a map on the sample: a square
+    of the projection plane (side ``size`` metres; a swatch's own) is UV ``[0, 1]^2``."""
 
     method: str  # prjx, prjy, prjz or prj (spec section 3.1)
     vector: tuple[float, float, float] | None  # the prj normal, OFML axes
@@ -156,13 +156,12 @@ def view_mapping(sample, camera) -> PlaneMapping:
 
 
 def extent_points(sample) -> np.ndarray:
-    """World points (n, 3) whose projection onto a line spans the sample's:
-    a sphere's centre +- its radius along the three axes and their diagonals
-    would not do, so it gives a dense sphere of them; a cylinder its end
-    circles; a mesh or cube its vertices."""
+    """World points (n, 3) whose projection onto any line spans the
+    sample's (within 0.1 %, which :data:`EXTENT_MARGIN` covers): 4096 points
+    spread over a sphere, a cylinder's end circles, a mesh's or cube's vertices."""
     c = np.asarray(sample.center, float)
     if sample.shape == "sphere":
-        # Fibonacci points: their projection on any line is within 0.1 % of the radius; the margin covers it.
+        # A Fibonacci lattice: evenly spread, so that no direction's extreme is missed by more than 0.1 %.
         k = np.arange(4096) + 0.5
         z, phi = 1 - 2 * k / k.size, np.pi * (1 + 5**0.5) * k
         r = np.sqrt(1 - z**2)
