@@ -127,13 +127,18 @@ def test_a_sphere_s_written_material_renders_its_photos(sphere, tmp_path):
     assert "tex image png fit_base_color" in mat.read_text() and "\nprj " in mat.read_text()
     assert main(["check", str(mat)]) == 0
     assert main(["render", str(mat), "--capture", str(folder), "--out", f"{tmp_path}/", "--renderer", "deferred", "--spp", "4"]) == 0
+    from omats_fit.capture.capture_file import load_capture
     from omats_fit.capture.photos import read_photo
+    from omats_fit.capture.targets import silhouette_weight
 
-    for i in range(len(RING)):
-        photo, render = read_photo(folder / f"light_{i}.exr").rgb, read_photo(tmp_path / f"light_{i}.exr").rgb
-        inside = photo.sum(axis=2) > 0.02 * photo.sum(axis=2).max()
+    capture = load_capture(folder)
+    for i, shot in enumerate(capture.photos):
+        photo, render = read_photo(shot.file).rgb, read_photo(tmp_path / f"light_{i}.exr").rgb
+        # The pixels the fit compares: the silhouette less its outline (pixels that mix sample and background).
+        inside = silhouette_weight(capture.sample, shot.camera) > 0
         relative = np.sqrt(np.mean((render - photo)[inside] ** 2)) / np.sqrt(np.mean(photo[inside] ** 2))
-        assert relative < max(2.0 * report["verdict"]["relative_rms"], 0.03), (i, relative)
+        print("REL", i, relative, report["verdict"]["relative_rms"])
+        assert relative < 1.5 * report["verdict"]["relative_rms"], (i, relative)
 
 
 FOLD = """\
@@ -187,3 +192,21 @@ def test_texels_seen_only_at_a_grazing_angle_are_filled_and_marked(tmp_path):
     assert report["maps"]["base_color"]["coverage"]["grazing_only"] == pytest.approx(grazing.mean())
     assert np.all(sigma[grazing] == 255) and np.median(sigma[coverage == 255]) < 64
     assert (coverage == 255).mean() > 0.6  # the front, seen
+
+
+def test_the_harmonic_fill_keeps_to_the_seen_values():
+    """Around a view-mapped sample most of the square is unseen: the harmonic
+    fill stays within the seen texels' range, the biharmonic one (a swatch's)
+    carries the outline's gradients past it."""
+    from omats_fit.maps.fill import fill_unseen
+
+    n = 32
+    y, x = np.mgrid[0:n, 0:n]
+    seen = (x - 16) ** 2 + (y - 16) ** 2 < 8**2  # a disc in an unseen square
+    image = np.where(seen, 0.5 + 0.3 * np.sin(2 * np.pi * x / 12), 0.0)[..., None]  # stripes across the disc
+    low, high = image[seen].min(), image[seen].max()
+    harmonic = fill_unseen(image, ~seen, order=1)
+    assert low - 1e-9 <= harmonic.min() and harmonic.max() <= high + 1e-9
+    np.testing.assert_array_equal(harmonic[seen], image[seen])
+    biharmonic = fill_unseen(image, ~seen, order=2)
+    assert biharmonic.min() < low - 0.05  # measured 0.135 against 0.2

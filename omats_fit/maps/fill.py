@@ -13,22 +13,26 @@ import scipy.sparse as sparse
 MAX_FILLED_DIRECTLY = 65536
 
 
-def fill_unseen(image: np.ndarray, unseen: np.ndarray) -> np.ndarray:
+def fill_unseen(image: np.ndarray, unseen: np.ndarray, order: int = 2) -> np.ndarray:
     """``image`` (n, n, channels) with the ``unseen`` texels inpainted from
-    the seen ones: the biharmonic fill (``Δ²x = 0`` in the holes, which
-    continues the seen texels' values and gradients smoothly), on the torus,
-    as the map repeats."""
+    the seen ones, on the torus, as the map repeats: ``order`` 2, the
+    biharmonic fill (``Δ²x = 0`` in the holes, which continues the seen
+    texels' values and gradients smoothly: a swatch's few holes); 1, the
+    harmonic fill (``Δx = 0``), which stays within the seen values (the
+    maximum principle): around a figurine, where half the square is unseen,
+    the biharmonic fill carried the outline's gradients out into colours far
+    beyond any seen texel's."""
     if not unseen.any() or unseen.all():
         return image
     if np.count_nonzero(unseen) > MAX_FILLED_DIRECTLY and all(m % 2 == 0 for m in unseen.shape):
         coarse, coarse_unseen = _halve(image, unseen)
-        return np.where(unseen[..., None], _double(fill_unseen(coarse, coarse_unseen)), image)
+        return np.where(unseen[..., None], _double(fill_unseen(coarse, coarse_unseen, order)), image)
     from scipy.sparse.linalg import splu
 
     laplacian = _periodic_laplacian(*unseen.shape)
-    biharmonic = (laplacian @ laplacian).tocsr()
+    operator = laplacian if order == 1 else (laplacian @ laplacian).tocsr()
     holes, known = np.flatnonzero(unseen), np.flatnonzero(~unseen)
-    rows = biharmonic[holes]
+    rows = operator[holes]
     flat = image.reshape(-1, image.shape[-1]).astype(np.float64)
     filled = flat.copy()
     filled[holes] = splu(rows[:, holes].tocsc()).solve(-(rows[:, known] @ flat[known]))

@@ -59,7 +59,7 @@ def finish_maps(result, solution, photos, mapping, n: int, map_options, name: st
     uniform = np.asarray(linear_values_of(result.material)["base_color"])
     variation = _variation_in_sigmas(colour, sigma, seen, uniform)
     written = bool(seen.any()) and variation > NOISE_SIGMAS
-    image = fill_unseen(colour, ~seen)
+    image = fill_unseen(colour, ~seen, fill_order(mapping))
     if map_options.tileable:
         image = make_tileable(image)
     srgb_sigma = sigma * _srgb_slope(colour)
@@ -128,7 +128,7 @@ def add_roughness(maps: MapResult, rough, ambiguous: np.ndarray, mapping, n: int
     from ..fitting.verdict import PRECISION
 
     fixed = seen & (2 * sigma <= PRECISION["roughness"])
-    image = fill_unseen(values[..., None], ~seen)[..., 0]
+    image = fill_unseen(values[..., None], ~seen, fill_order(mapping))[..., 0]
     if map_options.tileable:
         image = make_tileable(image[..., None])[..., 0]
     codes = lambda x: np.round(np.clip(x, 0.0, 1.0) * 255).astype(np.uint8)  # noqa: E731
@@ -157,6 +157,13 @@ def add_roughness(maps: MapResult, rough, ambiguous: np.ndarray, mapping, n: int
         "cg_iterations": rough.iterations,
     }
 
+
+
+def fill_order(mapping) -> int:
+    """The fill of unseen texels (:func:`.fill.fill_unseen`): biharmonic on a
+    swatch (a few holes in a seen square), harmonic on a view-mapped sample
+    (the square around its outline is unseen: a fill that keeps to the seen values)."""
+    return 2 if mapping.axis is None else 1
 
 
 def _variation_in_sigmas(colour, sigma, seen, uniform) -> float:
