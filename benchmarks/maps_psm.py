@@ -46,7 +46,9 @@ PIXEL_M = 0.001
 #: over pixels and channels, from the fitted photos) is this base colour: a fitted exposure gain trades
 #: exactly against the base colour, and the owl's fit put its red at the bound 1.0 (gain 1.43 at irradiance
 #: 1, 0.357 at 4), clipping half of the map's red texels (held out: uniform 0.336, map 0.218, ratio 0.65).
-BRIGHTEST_ALBEDO = 0.85
+#: At 0.85 the buddha (white plaster) still came out as a white metal at the bounds, over half its map's
+#: texels clipped at 1 (held out: uniform 0.225, map 0.234); 0.6 leaves the model room.
+BRIGHTEST_ALBEDO = 0.6
 SPP = 16
 
 
