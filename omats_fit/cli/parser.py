@@ -125,7 +125,7 @@ def _add_fit_arguments(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--spp", type=_positive_int, default=16, metavar="N", help="the path tracer's samples per pixel while fitting (default: 16)")
     fit.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     fit.add_argument("--gltf", metavar="OUT.gltf|OUT.glb", help="also write the fitted material on a sphere as glTF 2.0")
-    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps of a flat swatch (base_color, or base_color,roughness), written beside --out")
+    fit.add_argument("--maps", type=_map_names, metavar="NAMES", help="also fit these maps (base_color, or base_color,roughness), written beside --out; a flat swatch is mapped along its normal, any other sample along the first camera's view")
     fit.add_argument("--map-size", type=_map_size, metavar="PX", help="texels per map side (default: what the photos resolve, at most 2048)")
     fit.add_argument("--tileable", action="store_true", help="make the maps repeat without seams (--maps)")
 
