@@ -210,3 +210,32 @@ def test_the_harmonic_fill_keeps_to_the_seen_values():
     np.testing.assert_array_equal(harmonic[seen], image[seen])
     biharmonic = fill_unseen(image, ~seen, order=2)
     assert biharmonic.min() < low - 0.05  # measured 0.135 against 0.2
+
+
+@pytest.mark.parametrize("shape", ["cube", "cylinder", "mesh"])
+def test_the_view_mapping_s_square_holds_the_whole_sample(shape):
+    """Every point of the sample projects inside the map's square, none within
+    a texel of its edge at 64 texels (a bilinear lookup there would wrap to the
+    other side), and the square is no larger than the extent and its margin."""
+    from omats_fit import forward
+
+    forward.use_variant()
+    import mitsuba as mi
+
+    from omats_fit.forward.rig import Camera, Sample
+    from omats_fit.forward.scene import SAMPLE_ID, sample_shapes
+    from omats_fit.maps.mapping import EXTENT_MARGIN, view_mapping
+
+    panel = Path(__file__).parent / "data" / "curved_panel.obj"
+    sample = Sample(shape=shape, center=(0.1, 0.2, -0.05), size=0.2, radius=0.08, height=0.25, file=panel, scale=0.8)
+    camera = Camera(position=(0.5, -0.8, 0.4), target=(0.1, 0.2, -0.05), up=(0.0, 0.0, 1.0))
+    m = view_mapping(sample, camera)
+    shape_ = mi.load_dict(sample_shapes(sample, {"bsdf": {"type": "diffuse"}})[SAMPLE_ID])
+    rng = np.random.default_rng(0)
+    samples = mi.Point2f(rng.random(20000), rng.random(20000))
+    points = np.array(shape_.sample_position(0.0, samples).p, np.float64).T
+    uv = m.uv(points)
+    inner = 1.0 / 64
+    assert uv.min() > inner and uv.max() < 1 - inner, (uv.min(), uv.max())
+    spans = uv.max(axis=0) - uv.min(axis=0)
+    assert spans.max() > 1 / (1 + EXTENT_MARGIN) - 0.02  # the square is the extent, not more
