@@ -239,3 +239,56 @@ def test_the_view_mapping_s_square_holds_the_whole_sample(shape):
     assert uv.min() > inner and uv.max() < 1 - inner, (uv.min(), uv.max())
     spans = uv.max(axis=0) - uv.min(axis=0)
     assert spans.max() > 1 / (1 + EXTENT_MARGIN) - 0.02  # the square is the extent, not more
+
+
+def test_photos_from_a_second_camera_join_the_first_camera_s_map(tmp_path):
+    """A sphere seen from the front and from 60 degrees round: the side
+    photos' pixels that face the front camera within 72 degrees enter its
+    map, the rest (surface the front projection stretches, or its back,
+    which it paints with the front's texels) are left out. The written
+    material renders the front photos, and the side photos where they face
+    the front, as the fit does; the rest of the side photos it cannot."""
+    from omats_fit import forward
+
+    forward.use_variant()
+    from omats_fit.capture.capture_file import load_capture
+    from omats_fit.capture.photos import read_photo
+    from omats_fit.capture.targets import photo_targets
+    from omats_fit.maps.mapping import footprints, sample_mapping
+
+    side = "\n[photo.camera]\nposition = [0.433, -0.25, 0.0]\n"  # 0.5 m away, 60 degrees round from the front
+    rig = SPHERE.replace("position = [0.05, -0.5, 0.15]", "position = [0.0, -0.5, 0.0]")
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    photos = "".join(f'\n[[photo]]\nfile = "{view}_{i}.exr"{camera}\n[[photo.light]]\ntype = "point"\n'
+                     f"position = [{x:.4f}, {y:.4f}, {z:.4f}]\nintensity = [0.3, 0.3, 0.3]\n"
+                     for view, camera in (("front", ""), ("side", side)) for i, (x, y, z) in enumerate(RING[::2]))
+    _capture(folder, rig, [], _wood(MAP))  # the truth, in the front camera's mapping
+    (folder / "capture.toml").write_text(rig + photos)
+    assert main(["render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--renderer", "deferred",
+                 "--spp", "4"]) == 0
+    report = _fit(folder, tmp_path / "fit")
+    seen = np.asarray(Image.open(tmp_path / "fit" / "fit_coverage.png")) == 255
+    fitted = _linear(np.asarray(Image.open(tmp_path / "fit" / "fit_base_color.png"), float) / 255)
+    psnr = 10 * np.log10(1.0 / np.mean((fitted - _linear(_wood(MAP)))[seen] ** 2))
+    assert psnr > 45.0, psnr  # measured 55.0 dB
+    assert main(["render", str(tmp_path / "fit" / "fit.mat"), "--capture", str(folder), "--out", f"{tmp_path}/", "--renderer",
+                 "deferred", "--spp", "4"]) == 0
+    capture = load_capture(folder)
+    mapping = sample_mapping(capture)
+    errors = {}
+    for shot, target in zip(capture.photos, photo_targets(capture, resolution=4096)):
+        x, y, w, h = target.view.crop
+        mask = target.weight > 0
+        render = read_photo(tmp_path / shot.file.name).rgb[y : y + h, x : x + w][mask]
+        photo = target.image[mask]
+        facing = ~footprints(capture.sample, target.view, mask, mapping, MAP)[2]
+        for part, keep in (("facing", facing), ("away", ~facing)):
+            if np.any(photo[keep] > 0):
+                relative = np.sqrt(np.mean((render - photo)[keep] ** 2) / np.mean(photo[keep] ** 2))
+                key = shot.file.name.split("_")[0], part
+                errors[key] = max(errors.get(key, 0.0), relative)  # the worst photo of each camera
+    print(psnr, errors, report["verdict"]["relative_rms"])
+    # Measured: front 0.0022, side where it faces the front 0.0029, elsewhere 0.10 (the fit's own: 0.0167 overall).
+    assert errors["front", "facing"] < 0.005 and errors["side", "facing"] < 0.006, errors
+    assert errors["side", "away"] > 10 * errors["side", "facing"], errors
