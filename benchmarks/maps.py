@@ -129,12 +129,17 @@ def _photos_toml(case: Case, folder: Path) -> str:
                    f"intensity = [{case.intensity}, {case.intensity}, {case.intensity}]\n" for i, p in enumerate(case.lights))
 
 
-def make_photos(case: Case, folder: Path) -> None:
-    """The case's capture.toml, truth.mat and path-traced photos in ``folder``."""
+def write_case(case: Case, folder: Path) -> None:
+    """The case's capture.toml and truth.mat (with its maps) in a new ``folder``."""
     folder.mkdir(parents=True)
     capture = CAPTURE.format(photo=case.photo_px, photos=_photos_toml(case, folder))
     (folder / "capture.toml").write_text(capture.replace("[0.0, -0.06, 0.34]", "[0.0, -0.02, 0.3]"))
     _truth(folder, case.make(case.map_px), case.keys)
+
+
+def make_photos(case: Case, folder: Path) -> None:
+    """The case's capture.toml, truth.mat and path-traced photos in ``folder``."""
+    write_case(case, folder)
     subprocess.run([*CLI, "render", str(folder / "truth.mat"), "--capture", str(folder), "--out", f"{folder}/", "--spp", str(case.spp)],
                    check=True, capture_output=True)
 
@@ -165,12 +170,16 @@ def _psnr(error: np.ndarray) -> float:
 
 
 def run_case(case, work: Path) -> dict:
-    from omats_fit.common.color import srgb_to_linear
-
-    name, make, map_px, keys, maps = case.name, case.make, case.map_px, case.keys, case.maps
     folder, out = work / "photos", work / "fit"
     make_photos(case, folder)
-    report, wall, cpu, status = fit(folder, out, maps, map_px)
+    return score(case, folder, out, *fit(folder, out, case.maps, case.map_px))
+
+
+def score(case: Case, folder: Path, out: Path, report: dict, wall: float, cpu: float, status: int) -> dict:
+    """The table's row of a case's fit (``fit``'s result, the fit in ``out``) against its truth in ``folder``."""
+    from omats_fit.common.color import srgb_to_linear
+
+    name, make, map_px, keys = case.name, case.make, case.map_px, case.keys
     entry = report["maps"]["base_color"]
     seen = np.asarray(Image.open(out / "swatch_coverage.png")) == 255
     verdict = report["verdict"]
@@ -283,9 +292,8 @@ def merge_rows(old: list[str], new: list[str]) -> list[str]:
     return header + sorted(rows.values(), key=lambda line: order.index(case(line)) if case(line) in order else len(order))
 
 
-def _write(results: list[str] | None = None, speed_lines: list[str] | None = None) -> None:
+def _write(results: list[str] | None = None, speed_lines: list[str] | None = None, path: Path = HERE / "results_maps.md") -> None:
     """results_maps.md: the cases' table (its rerun rows) and the speed section; the rest of the file kept."""
-    path = HERE / "results_maps.md"
     text = path.read_text() if path.exists() else ""
     if results:
         if TABLE_START in text:
