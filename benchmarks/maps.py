@@ -292,8 +292,9 @@ def merge_rows(old: list[str], new: list[str]) -> list[str]:
     return header + sorted(rows.values(), key=lambda line: order.index(case(line)) if case(line) in order else len(order))
 
 
-def _write(results: list[str] | None = None, speed_lines: list[str] | None = None, path: Path = HERE / "results_maps.md") -> None:
-    """results_maps.md: the cases' table (its rerun rows) and the speed section; the rest of the file kept."""
+def _write(results: list[str] | None = None, speed_lines: list[str] | None = None, path: Path | None = None) -> None:
+    """results_maps.md (or ``path``): the cases' table (its rerun rows) and the speed section; the rest of the file kept."""
+    path = path or HERE / "results_maps.md"
     text = path.read_text() if path.exists() else ""
     if results:
         if TABLE_START in text:
