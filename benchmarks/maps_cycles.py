@@ -84,11 +84,36 @@ def camera_job(camera) -> dict:
             "fov_axis": camera.fov_axis, "width": camera.width, "height": camera.height}
 
 
-def light_job(light, folder: Path) -> dict:
+#: Mitsuba's envmap, which omats-fit draws, interpolates a W x H map with its rows at v = j / (H - 1), the first
+#: at the zenith and the last at the nadir, its columns at u = (i + 0.5) / W (fitted to its ``eval`` on a random
+#: map: exact to 1e-6); Blender's Environment Texture puts rows at the cell centres, v = (j + 0.5) / H. On the
+#: 64 x 32 studio map that moves the light by up to half a row (2.8 degrees) and leaves Cycles' uniform swatch
+#: 3.8 % darker. So Cycles gets the map resampled, this many times finer, at its own texel centres from
+#: Mitsuba's bilinear field (exact within each coarse cell).
+ENV_RESAMPLE = 8
+
+
+def environment_for_cycles(path: Path, out: Path) -> Path:
+    """``path``'s environment map as Blender must hold it to show what Mitsuba's envmap shows (see above)."""
+    texels = read_exr(path).astype(np.float64)
+    h, w = texels.shape[:2]
+    x = (np.arange(w * ENV_RESAMPLE) + 0.5) / (w * ENV_RESAMPLE) * w - 0.5  # Mitsuba's texel coordinates of Blender's centres
+    y = (np.arange(h * ENV_RESAMPLE) + 0.5) / (h * ENV_RESAMPLE) * (h - 1)
+    x0, y0 = np.floor(x).astype(int), np.minimum(np.floor(y).astype(int), h - 2)
+    fx, fy = (x - x0)[None, :, None], (y - y0)[:, None, None]
+    left, right = x0 % w, (x0 + 1) % w  # the map wraps in u
+    top, bottom = texels[y0], texels[y0 + 1]
+    fine = ((1 - fy) * ((1 - fx) * top[:, left] + fx * top[:, right]) + fy * ((1 - fx) * bottom[:, left] + fx * bottom[:, right]))
+    write_exr(fine.astype(np.float32), out)
+    return out
+
+
+def light_job(light, folder: Path, scene: Path) -> dict:
     if light.type == "point":
         return {"type": "point", "position": list(light.position), "intensity": list(light.intensity)}
     if light.type == "envmap":
-        return {"type": "envmap", "file": str((folder / light.file).resolve()), "scale": light.scale,
+        file = environment_for_cycles((folder / light.file).resolve(), scene / f"cycles_{Path(light.file).stem}.exr")
+        return {"type": "envmap", "file": str(file), "scale": light.scale,
                 "to_world": [list(row) for row in light.to_world] if light.to_world else None}
     raise ValueError(f"maps_cycles: light type {light.type!r} is not mapped to Cycles")
 
@@ -131,12 +156,16 @@ def cycles_jobs(folder: Path, scene: Path, spp: int) -> list[dict]:
     corners, uv = plane_geometry(capture.sample)
     material = principled_inputs(folder / "truth.mat", scene)
     return [{"camera": camera_job(photo.camera), "plane": {"corners": corners, "uv": uv}, "material": material,
-             "lights": [light_job(light, folder) for light in photo.lights], "spp": spp, "threads": 2,
+             "lights": [light_job(light, folder, scene) for light in photo.lights], "spp": spp, "threads": 2,
              "seed": zlib.crc32(f"{scene.name}/{photo.file.stem}".encode()) % 2**31,
              "out": str(scene / f"{photo.file.stem}.exr")} for photo in capture.photos]
 
 
 def render_cycles(jobs: list[dict]) -> None:
+    """The jobs whose EXR is not there yet, in Blender (a run stopped half-way resumes)."""
+    jobs = [j for j in jobs if not Path(j["out"]).is_file()]
+    if not jobs:
+        return
     if not BPY_PYTHON.is_file():
         raise SystemExit(f"{BPY_PYTHON}: missing; run benchmarks/independent/setup_blender.sh")
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
@@ -202,8 +231,7 @@ def render_scene(case: maps.Case, spp: int, force: bool) -> tuple[Path, list[flo
         shutil.rmtree(scene)
     if not truth.exists():
         maps.write_case(case._replace(suffix="exr"), truth)
-    if not (scene / "light_0.exr").exists():
-        render_cycles(cycles_jobs(truth, scene, spp))
+    render_cycles(cycles_jobs(truth, scene, spp))
     reference = scene / "omats_path"
     if not (reference / "light_0.exr").exists():
         omats_reference(truth, reference, OMATS_ENV_SPP if has_environment(case) else OMATS_POINT_SPP)
@@ -266,8 +294,7 @@ def check(spp: int, env_spp: int, force: bool) -> list[str]:
             mat = truth / "truth.mat"
             mat.write_text("".join(line + "\n" for line in mat.read_text().splitlines() if not line.startswith("tex ")))
         samples = env_spp if has_environment(case) else spp
-        if not (scene / "light_0.exr").exists():
-            render_cycles(cycles_jobs(truth, scene, samples))
+        render_cycles(cycles_jobs(truth, scene, samples))
         reference = scene / "omats_path"
         if not (reference / "light_0.exr").exists():
             omats_reference(truth, reference, OMATS_ENV_SPP if has_environment(case) else OMATS_POINT_SPP)
