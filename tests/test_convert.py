@@ -412,3 +412,45 @@ def test_golden_section_on_arrays_is_each_interval_on_its_own():
     alone = [_golden(lambda v, g=g: abs(v - g) ** 1.5, a, b, steps=20) for g, a, b in zip(goals, lo, hi)]
     assert len(calls) == 21 and np.array_equal(together, alone)
     assert np.allclose(together, goals, atol=1e-4)
+
+
+def test_rig_renderer_shades_the_search_points_with_their_base_colour_slope(rig):
+    # The search shades a roughness level's dielectric and metal together,
+    # with their slopes in the base colour, in one pass: the same pixels as
+    # a render at base colour 0 and at 1.
+    from omats_fit.conversion.rig import RigRenderer
+
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    renderer = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    points = [{**values, "metallic": 0.0}, {**values, "metallic": 1.0}]
+    zero, slope = renderer.render_pixels_affine_at(points, "base_color")
+    for k, point in enumerate(points):
+        renderer.set({**point, "base_color": (0.0, 0.0, 0.0)})
+        at_zero = renderer.render_pixels()
+        renderer.set({**point, "base_color": (1.0, 1.0, 1.0)})
+        at_one = renderer.render_pixels()
+        for z, s, a0, a1 in zip(zero, slope, at_zero, at_one):
+            np.testing.assert_allclose(z[k], a0, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(s[k], a1 - a0, rtol=1e-4, atol=1e-6)
+
+
+def test_the_gain_search_ranks_in_float32_and_returns_the_objectives_loss(rig):
+    # best_gain_pixels ranks gains on the auto-exposed views alone, in
+    # float32; the gain is that of a float64 search of the whole loss (to
+    # the golden sections' precision), and the loss returned is the objective's.
+    from omats_fit.conversion.rig import RigRenderer, targets_of
+    from omats_fit.conversion.search import GAIN_RANGE, _objective, best_gain_pixels
+    from omats_fit.fitting.objective import loss_of
+
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    renderer = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    targets = targets_of(renderer.render(), rig)
+    assert any(t.fit_gain for t in targets)
+    renderer.set({**values, "base_color": (0.3, 0.25, 0.2)})
+    objective = _objective(renderer, targets, values)
+    pixels = objective.pixels()
+    gain, loss = best_gain_pixels(objective, pixels)
+    log_gains = np.linspace(-GAIN_RANGE, GAIN_RANGE, 2001)
+    losses = [loss_of(objective.pixel_residuals(pixels, np.exp(s))) for s in log_gains]
+    assert np.log(gain) == pytest.approx(log_gains[int(np.argmin(losses))], abs=6e-3)
+    assert loss == loss_of(objective.pixel_residuals(pixels, gain)) and loss <= min(losses) * (1 + 1e-6)

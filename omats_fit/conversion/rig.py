@@ -188,6 +188,17 @@ class RigRenderer:
     def render_pixels(self) -> list[np.ndarray]:
         return self._merge([part.render_pixels() if part is not None else [] for part in self.parts])
 
+    def render_pixels_affine_at(self, points: Sequence[dict], name: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Per view, (points, pixels, 3): the masked pixels at each of
+        ``points`` with the colour ``name`` at 0, and their slope in it
+        (:meth:`forward.deferred.DeferredRenderer.render_pixels_affine_at`,
+        one forward-mode pass per part for all the points)."""
+        zero, slope = [], []
+        for part in self.parts:
+            z, s = part.render_pixels_affine_at(points, name) if part is not None else ([], [])
+            zero.append(z), slope.append(s)
+        return self._merge(zero), self._merge(slope)
+
     def jacobian_pixels(self, names: Sequence[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         values, jacobians = [], []
         for part in self.parts:

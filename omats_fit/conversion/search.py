@@ -68,25 +68,59 @@ def _golden(f, lo, hi, steps: int = GOLDEN_STEPS):
 
 def best_gain(objective, images) -> tuple[float, float]:
     """``(gain, loss)``: the exposure gain of the auto-exposed views that
-    minimises the loss of ``images``, and that loss (1 and the plain loss
-    when no view is auto-exposed)."""
+    minimises the loss of ``images`` (whole images), and that loss (1 and
+    the plain loss when no view is auto-exposed)."""
+    return best_gain_pixels(objective, [img[p.mask] for p, img in zip(objective.terms, images)])
+
+
+def best_gain_pixels(objective, pixels) -> tuple[float, float]:
+    """:func:`best_gain` of every view's masked pixels (``objective.pixels()``):
+    the log gain on a grid of 17 in +-:data:`GAIN_RANGE` (at once), then golden
+    sections between the best one's neighbours, on the auto-exposed views'
+    share of the loss alone (the others' does not depend on the gain),
+    ranked in float32; the loss returned is the objective's, in float64."""
     from ..fitting.objective import loss_of
 
     def loss(gain: float) -> float:
-        return loss_of(np.concatenate(objective.residual_parts(images, gain)))
+        return loss_of(objective.pixel_residuals(pixels, gain))
 
-    if not any(t.fit_gain for t in objective.targets):
+    parts = [(p, x) for p, x in zip(objective.terms, pixels) if p.target.fit_gain]
+    if not parts:
         return 1.0, loss(1.0)
-    # The gained views' pixels masked once; their residuals alone (no slopes).
-    parts = [(p, img[p.mask]) for p, img in zip(objective.terms, images) if p.target.fit_gain]
-
-    def gained(log_gain: float) -> float:
-        return sum(0.5 * float(np.sum(p.pixel_residual(pixels, np.exp(log_gain)) ** 2)) for p, pixels in parts)
-
+    gained = _gained_loss(parts)
     grid = np.linspace(-GAIN_RANGE, GAIN_RANGE, 17)
-    k = int(np.argmin([gained(x) for x in grid]))
+    k = int(np.argmin(gained(grid)))
     log_gain = _golden(gained, grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)], 2 * GOLDEN_STEPS)
     return float(np.exp(log_gain)), loss(float(np.exp(log_gain)))
+
+
+def _gained_loss(parts):
+    """The auto-exposed views' share of the loss (``parts``: their terms and
+    masked pixels) as a function of the log gain, elementwise on an array of
+    them. All their pixels in one array, divided by their channel's tau
+    once, in float32 (half the time of float64; it ranks gains, and the
+    loss that is returned is recomputed in float64). Censored terms (clipped
+    photos; the conversion's float renders have none) go through their
+    :meth:`~omats_fit.fitting.objective.PhotoTerms.pixel_residual`."""
+    if any(p.censored for p, _ in parts):
+        def censored(log_gain):
+            g = np.exp(np.asarray(log_gain, float))[..., None, None]
+            return sum(0.5 * np.sum(p.pixel_residual(x, g) ** 2, axis=(-2, -1)) for p, x in parts)
+        return censored
+    scaled = np.concatenate([np.maximum(x, 0.0) / p.tau for p, x in parts]).astype(np.float32)
+    goal = np.concatenate([p.goal for p, _ in parts]).astype(np.float32)
+    weight = np.concatenate([np.broadcast_to(0.5 * p.scale**2, p.goal.shape) for p, _ in parts]).astype(np.float32)
+
+    def loss(log_gain):
+        z = scaled * np.exp(np.asarray(log_gain, np.float32))[..., None, None]
+        z += 1.0
+        np.log(z, out=z)
+        z -= goal
+        z *= z
+        z *= weight
+        return z.sum(axis=(-2, -1), dtype=np.float64)
+
+    return loss
 
 
 def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
@@ -95,85 +129,107 @@ def image_error(rig: Rig, targets: Sequence, values: dict) -> float:
     ``values`` with :data:`EVAL_LIGHT_SAMPLES` directions."""
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=EVAL_LIGHT_SAMPLES)
     renderer.set(values)
-    return best_gain(_objective(renderer, targets, values), renderer.render())[1]
+    objective = _objective(renderer, targets, values)
+    return best_gain_pixels(objective, objective.pixels())[1]
 
 
-def project_base(objective, values: dict):
+def _channel_losses(a: np.ndarray, b: np.ndarray, goal: np.ndarray, weight: np.ndarray, levels: np.ndarray,
+                    gain: float) -> np.ndarray:
+    """Per channel ``c``, the loss of pixels ``a b + b0`` (``a``, ``b``:
+    (pixels, 3), in units of the channel's tau) at base colour ``levels[c]``,
+    all at one ``gain``: (3,) for ``levels`` (3,), (3, L) for (3, L); the
+    channels' losses are independent. (As the objective computes residuals:
+    log(1 + z), which NumPy vectorises and log1p not.)"""
+    per_level = (...,) + (None,) * (levels.ndim - 1)  # the pixels' arrays broadcast over the L levels
+    z = a[per_level] * levels.astype(a.dtype) + b[per_level]
+    np.maximum(z, 0.0, out=z)
+    if gain != 1.0:
+        z *= a.dtype.type(gain)
+    z += 1.0
+    np.log(z, out=z)
+    z -= goal[per_level]
+    z *= z
+    z *= weight[per_level]
+    return z.sum(axis=0, dtype=np.float64)
+
+
+def project_base(objective, values: dict, zero: Sequence[np.ndarray] | None = None,
+                 slope: Sequence[np.ndarray] | None = None):
     """The base colour minimising the exact loss for the other parameters in
     ``values``, and that loss, as an :class:`omats_fit.fitting.search.Candidate`.
 
-    The render is affine in the base colour, channel by channel (``A b + B``;
-    two renders give ``A`` and ``B``), so each channel's loss is a function
-    of one number, minimised here on a grid of :data:`BASE_LEVELS` levels and
-    refined by golden sections. (A least-squares projection linearised at the
-    photo, as the fit's search uses, is pulled to black where the model's
-    highlight peaks far above the photo's: OMATS1's Phong highlight is dimmer
-    at its peak than any GGX lobe of the same width.)
+    The render is affine in the base colour, channel by channel (``A b + B``:
+    ``zero`` is B, ``slope`` A, per view its masked pixels, (pixels, 3);
+    from one forward-mode pass when not given), so each channel's loss is a
+    function of one number, minimised here on a grid of :data:`BASE_LEVELS`
+    levels and refined by golden sections, alternated with the auto-exposed
+    views' gain :data:`GAIN_ROUNDS` times. (A least-squares projection
+    linearised at the photo, as the fit's search uses, is pulled to black
+    where the model's highlight peaks far above the photo's: OMATS1's Phong
+    highlight is dimmer at its peak than any GGX lobe of the same width.)
+
+    The levels are ranked in float32 (half the time; the loss returned is
+    the objective's, in float64), and the views that are not auto-exposed,
+    whose losses do not move with the gain, are ranked on the grid once.
     """
-    from ..fitting.objective import loss_of
     from ..fitting.search import Candidate
 
-    renderer = objective.renderer
-    renderer.set({**values, "base_color": (0.0, 0.0, 0.0)})
-    offset = renderer.render()
-    renderer.set({**values, "base_color": (1.0, 1.0, 1.0)})
-    slope = [one - zero for one, zero in zip(renderer.render(), offset)]
+    if zero is None or slope is None:
+        zero, slope = objective.affine_pixels_at([values], "base_color")
+        zero, slope = [z[0] for z in zero], [s[0] for s in slope]
+    terms = objective.terms
+    gained = np.concatenate([np.full(p.goal.shape[0], p.target.fit_gain) for p in terms])
     # Every view's masked pixels in one array, divided by their channel's
     # tau once: the loss of base colour b is then, per channel,
     # 0.5 * sum(scale**2 * (log(1 + max(a b + c, 0) * gain) - goal)**2),
     # the gain applying to the auto-exposed views' rows.
-    terms = objective.terms
-    a_tau = np.concatenate([a[p.mask] / p.tau for p, a in zip(terms, slope)])
-    b_tau = np.concatenate([b[p.mask] / p.tau for p, b in zip(terms, offset)])
-    goal = np.concatenate([p.goal for p in terms])
-    weight = 0.5 * np.concatenate([p.scale**2 for p in terms])
-    gained = [p.target.fit_gain for p in terms]
-    gained_rows = np.concatenate([np.full((p.goal.shape[0], 1), g) for p, g in zip(terms, gained)])
+    stacked = [np.concatenate(parts).astype(np.float32) for parts in (
+        [a / p.tau for p, a in zip(terms, slope)], [b / p.tau for p, b in zip(terms, zero)],
+        [p.goal for p in terms], [np.broadcast_to(0.5 * p.scale**2, p.goal.shape) for p in terms])]
+    fixed = [x[~gained] for x in stacked]  # rows whose loss does not depend on the gain
+    varying = [x[gained] for x in stacked]
 
     def channel_losses(levels: np.ndarray, gain: float) -> np.ndarray:
-        """The loss of each channel ``c`` at base colour ``levels[c]``: (3,)
-        for ``levels`` (3,), (3, L) for (3, L); the channels' losses are
-        independent. (As the objective computes residuals: log(1 + z), which
-        NumPy vectorises and log1p not.)"""
-        per_level = (...,) + (None,) * (levels.ndim - 1)  # the pixels' arrays broadcast over the L levels
-        z = a_tau[per_level] * levels + b_tau[per_level]
-        np.maximum(z, 0.0, out=z)
-        z *= np.where(gained_rows, gain, 1.0)[per_level]
-        z += 1.0
-        np.log(z, out=z)
-        z -= goal[per_level]
-        z *= z
-        z *= weight[per_level]
-        return z.sum(axis=0)
+        return _channel_losses(*fixed, levels, 1.0) + _channel_losses(*varying, levels, gain)
 
     # Base colour per channel for the gain, then the gain for the base colour;
     # the three channels' grids and golden sections at once.
     base, gain = np.zeros(3), 1.0
-    grid = np.concatenate([[0.0], np.geomspace(1e-3, 1.0, BASE_LEVELS - 1)])
-    for _ in range(GAIN_ROUNDS if any(gained) else 1):
-        k = np.argmin(channel_losses(np.tile(grid, (3, 1)), gain), axis=1)
-        lo, hi = grid[np.maximum(k - 1, 0)], grid[np.minimum(k + 1, len(grid) - 1)]
+    grid = np.tile(np.concatenate([[0.0], np.geomspace(1e-3, 1.0, BASE_LEVELS - 1)]), (3, 1))
+    on_grid_fixed = _channel_losses(*fixed, grid, 1.0)
+    for _ in range(GAIN_ROUNDS if gained.any() else 1):
+        k = np.argmin(on_grid_fixed + _channel_losses(*varying, grid, gain), axis=1)
+        lo, hi = grid[0, np.maximum(k - 1, 0)], grid[0, np.minimum(k + 1, grid.shape[1] - 1)]
         base = _golden(lambda v: channel_losses(v, gain), lo, hi)
-        if any(gained):
-            gain, _ = best_gain(objective, [a * base + b for a, b in zip(slope, offset)])
-    images = [a * base + b for a, b in zip(slope, offset)]
+        if gained.any():
+            gain, _ = best_gain_pixels(objective, [a * base + b for a, b in zip(slope, zero)])
+    pixels = [a * base + b for a, b in zip(slope, zero)]
     result = {**values, "base_color": tuple(float(v) for v in base)}
-    renderer.set(result)
-    return Candidate(result, gain, loss_of(np.concatenate(objective.residual_parts(images, gain))))
+    return Candidate(result, gain, loss_of_pixels(objective, pixels, gain))
+
+
+def loss_of_pixels(objective, pixels, gain: float) -> float:
+    """The objective's loss of every view's masked pixels at ``gain``."""
+    from ..fitting.objective import loss_of
+
+    return loss_of(objective.pixel_residuals(pixels, gain))
 
 
 def search(rig: Rig, targets: Sequence, start: dict, metallic_levels: Sequence[float] = SEARCH_METALLIC) -> list:
     """The global search: every level of :data:`ROUGHNESS_LEVELS` for a
     dielectric (metallic 0) and a metal (metallic 1), the base colour solved
     for (:func:`project_base`), the environment quadrature drawn at each
-    roughness. Candidates, best first."""
+    roughness; the metallic levels of one roughness shaded together, with
+    their slopes in the base colour, in one pass. Candidates, best first."""
     found = []
     for roughness in ROUGHNESS_LEVELS:
         values = {**start, "metallic": 1.0, "roughness": roughness}
         renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
         objective = _objective(renderer, targets, values)
-        for metallic in metallic_levels:
-            found.append(project_base(objective, {**values, "metallic": metallic}))
+        points = [{**values, "metallic": metallic} for metallic in metallic_levels]
+        zero, slope = objective.affine_pixels_at(points, "base_color")
+        for k, point in enumerate(points):
+            found.append(project_base(objective, point, [z[k] for z in zero], [s[k] for s in slope]))
     return sorted(found, key=lambda c: c.loss)
 
 
@@ -189,7 +245,7 @@ def refine(rig: Rig, targets: Sequence, values: dict, free: Sequence[str], *, ma
     renderer = rig_renderer(rig, "omats2", values, n_light_samples=SOLVE_LIGHT_SAMPLES)
     objective = _objective(renderer, targets, values, free)
     renderer.set(values)
-    gain, _ = best_gain(objective, renderer.render())
+    gain, _ = best_gain_pixels(objective, objective.pixels())
     callback = None if progress is None else (lambda step, loss, theta: progress("refine", step, loss))
     with one_blas_thread():
         result = solve(
