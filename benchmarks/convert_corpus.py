@@ -216,6 +216,15 @@ def _checkout(commit: str, where: Path) -> Path:
 ENGINES = {"1 worker": ["--workers", "1"], "2 workers": ["--workers", "2"], "local Ray (2 CPUs)": ["--cluster", "local"]}
 
 
+def _children_cpu() -> float:
+    """CPU seconds (user + sys) of this process's finished children: the batch
+    and its worker processes (a Ray cluster's workers are not children)."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def run_throughput(n: int, engines: list[str] | None = None, baseline: str | None = None) -> None:
     """``n`` random materials through each engine; each run's result is
     merged into ``convert_throughput.json`` as it finishes. With
@@ -239,12 +248,12 @@ def run_throughput(n: int, engines: list[str] | None = None, baseline: str | Non
                     tag = f"{label.replace(' ', '_')}_{commit}"
                     out, report = Path(tmp) / tag, Path(tmp) / f"{tag}.json"
                     load_before = round(os.getloadavg()[0], 2)
-                    t0 = time.perf_counter()
+                    t0, cpu0 = time.perf_counter(), _children_cpu()
                     code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra], root).wait()
-                    wall = time.perf_counter() - t0
+                    wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
                     summary = json.loads(report.read_text())["summary"]
                     results.append({"engine": label, "commit": commit, "materials": n, "exit": code, "wall_s": wall,
-                                    "converted": summary["converted"], "failed": summary["failed"],
+                                    "cpu_s": cpu, "converted": summary["converted"], "failed": summary["failed"],
                                     "per_minute": summary["converted"] / wall * 60.0, "load_1min_before": load_before,
                                     "load_1min": round(os.getloadavg()[0], 2)})
                     print(results[-1], flush=True)
@@ -368,13 +377,16 @@ def _throughput_lines(throughput: dict) -> list[str]:
              f"(process start-up, Mitsuba JIT, every worker's first kernels included), {m['cores']} shared cores, commit {m['commit']}"
              + (f", each engine run with the baseline commit {baseline}'s code right before this one's, on the same files "
                 f"(`--throughput N --baseline {baseline}`)." if baseline else "."), "",
-             "| engine | commit | materials | wall time | materials / minute | 1-min load before → after |", "|---|---|---|---|---|---|"]
+             "| engine | commit | materials | wall time | materials / minute | CPU s per material (user + sys) | 1-min load before → after |",
+             "|---|---|---|---|---|---|---|"]
     for r in throughput["runs"]:
         load = f"{r['load_1min_before']} → {r['load_1min']}" if "load_1min_before" in r else str(r["load_1min"])
+        cpu = f"{r['cpu_s'] / max(r['converted'], 1):.2f}" if r.get("cpu_s") and not r["engine"].startswith("local Ray") else "—"
         lines.append(f"| {r['engine']} | {r.get('commit', m['commit'])} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | "
-                     f"**{r['per_minute']:.1f}** | {load} |")
+                     f"**{r['per_minute']:.1f}** | {cpu} | {load} |")
     lines += ["", "The load is the 1-minute load average of the machine's 2 cores, which other sessions share: "
-              "the runs' own workers add 1 or 2 to it. Every worker pays Mitsuba's start-up and its first kernels once, "
+              "the runs' own workers add 1 or 2 to it; the CPU seconds (the batch's and its worker processes', start-up included; "
+              "a Ray cluster's workers are not counted) depend less on it than the wall time. Every worker pays Mitsuba's start-up and its first kernels once, "
               "so short batches understate what a long one reaches.", ""]
     return lines
 
