@@ -626,8 +626,10 @@ class DeferredRenderer(ViewRenderer):
             shaded, *derivatives = [dr.zeros(mi.Color3f, 0) for _ in range(1 + len(tangents))]
         else:
             shaded, *derivatives = self._frozen_passes(self._bsdf, lanes.si, lanes.hit, lanes.wo, lanes.factor, sources)
-        [values] = self._pixel_values(shaded)
-        grads = self._pixel_values(*derivatives, background=False)
+        # Values and derivatives summed in one kernel and one transfer; the
+        # background is the values' alone.
+        values, *grads = self._pixel_values(shaded, *derivatives, background=False)
+        values = [v + b for v, b in zip(values, self._compact[2])]
         return values, [_stack_columns(tangents, [g[v] for g in grads]) for v in range(len(self.lanes))]
 
     def jacobian(self, names: Sequence[str], *, spp: int | None = None, seed: int | None = None, grad_spp=None):
