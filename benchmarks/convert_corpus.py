@@ -391,6 +391,17 @@ def _throughput_lines(throughput: dict) -> list[str]:
     return lines
 
 
+def _quiet_lines(quiet: dict) -> list[str]:
+    """Throughput measured by hand on a quiet machine (``convert_throughput_quiet.json``:
+    no command makes it, since the machine is quiet only when nobody else runs)."""
+    lines = [f"### On a quiet machine ({quiet['when']})", "", quiet["how"], "",
+             "| code | workers | materials | wall time | materials / minute |", "|---|---|---|---|---|"]
+    for r in quiet["runs"]:
+        lines.append(f"| {r['code']} | {r['workers']} | {r['materials']}/{r['materials']} | {r['wall_s']:.1f} s | "
+                     f"**{r['materials'] / r['wall_s'] * 60:.0f}** |")
+    return lines + ["", quiet["note"], ""]
+
+
 def write_markdown() -> None:
     corpus, throughput = _load("corpus"), _load("throughput")
     resumes = sorted(RESULTS.glob("convert_resume_*.json"))
@@ -504,6 +515,9 @@ def write_markdown() -> None:
                   ""]
     if throughput:
         lines += _throughput_lines(throughput)
+    quiet = _load("throughput_quiet")
+    if quiet:
+        lines += _quiet_lines(quiet)
     ray = _load("ray")
     if ray:
         m = ray["machine"]
