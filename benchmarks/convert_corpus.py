@@ -198,9 +198,9 @@ def _contact_sheet(sheet) -> None:
 # ---- Throughput and resumability -------------------------------------------------
 
 
-def _cli(args: list[str], root: Path = ROOT, **kw) -> subprocess.Popen:
-    """``omats-fit convert`` of the code in ``root`` (a checkout: this one, or a baseline's)."""
-    env = {**os.environ, "PYTHONPATH": str(root)}
+def _cli(args: list[str], root: Path = ROOT, env: dict | None = None, **kw) -> subprocess.Popen:
+    """``omats-fit convert`` of the code in ``root`` (a checkout: this one, or a baseline's), with ``env`` besides."""
+    env = {**os.environ, **(env or {}), "PYTHONPATH": str(root)}
     return subprocess.Popen([sys.executable, "-m", "omats_fit", "convert", *args], cwd=root, env=env, **kw)
 
 
@@ -244,18 +244,24 @@ def run_throughput(n: int, engines: list[str] | None = None, baseline: str | Non
             for label, extra in ENGINES.items():
                 if engines and label not in engines:
                     continue
-                for commit, root in codes.items():
-                    tag = f"{label.replace(' ', '_')}_{commit}"
+                # This checkout twice: its quadrature cache empty (a machine's
+                # first batch), then holding what that run drew (every later one).
+                cache = Path(tmp) / f"quadratures_{label.replace(' ', '_')}"
+                runs = [(commit, root, None) for commit, root in codes.items() if root != ROOT]
+                runs += [(commit, ROOT, state) for commit, root in codes.items() if root == ROOT for state in ("empty", "filled")]
+                for commit, root, state in runs:
+                    tag = f"{label.replace(' ', '_')}_{commit}_{state}"
                     out, report = Path(tmp) / tag, Path(tmp) / f"{tag}.json"
+                    env = {"OMATS_FIT_QUADRATURE_CACHE": str(cache)} if state else {}
                     load_before = round(os.getloadavg()[0], 2)
                     t0, cpu0 = time.perf_counter(), _children_cpu()
-                    code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra], root).wait()
+                    code = _cli([str(src), "--out-dir", str(out), "--quiet", "--report", str(report), *extra], root, env=env).wait()
                     wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
                     summary = json.loads(report.read_text())["summary"]
                     results.append({"engine": label, "commit": commit, "materials": n, "exit": code, "wall_s": wall,
                                     "cpu_s": cpu, "converted": summary["converted"], "failed": summary["failed"],
                                     "per_minute": summary["converted"] / wall * 60.0, "load_1min_before": load_before,
-                                    "load_1min": round(os.getloadavg()[0], 2)})
+                                    "load_1min": round(os.getloadavg()[0], 2), "quadrature_cache": state})
                     print(results[-1], flush=True)
                     _save("throughput", {"machine": _machine(), "baseline": baseline,
                                          "runs": sorted(results, key=lambda r: list(ENGINES).index(r["engine"]))})
@@ -377,16 +383,19 @@ def _throughput_lines(throughput: dict) -> list[str]:
              f"(process start-up, Mitsuba JIT, every worker's first kernels included), {m['cores']} shared cores, commit {m['commit']}"
              + (f", each engine run with the baseline commit {baseline}'s code right before this one's, on the same files "
                 f"(`--throughput N --baseline {baseline}`)." if baseline else "."), "",
-             "| engine | commit | materials | wall time | materials / minute | CPU s per material (user + sys) | 1-min load before → after |",
-             "|---|---|---|---|---|---|---|"]
+             "| engine | commit | quadrature cache | materials | wall time | materials / minute | CPU s per material (user + sys) | 1-min load before → after |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in throughput["runs"]:
         load = f"{r['load_1min_before']} → {r['load_1min']}" if "load_1min_before" in r else str(r["load_1min"])
         cpu = f"{r['cpu_s'] / max(r['converted'], 1):.2f}" if r.get("cpu_s") and not r["engine"].startswith("local Ray") else "—"
-        lines.append(f"| {r['engine']} | {r.get('commit', m['commit'])} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | "
+        cache = {"empty": "empty", "filled": "from the run before"}.get(r.get("quadrature_cache"), "—")
+        lines.append(f"| {r['engine']} | {r.get('commit', m['commit'])} | {cache} | {r['converted']}/{r['materials']} | {r['wall_s']:.0f} s | "
                      f"**{r['per_minute']:.1f}** | {cpu} | {load} |")
     lines += ["", "The load is the 1-minute load average of the machine's 2 cores, which other sessions share: "
               "the runs' own workers add 1 or 2 to it; the CPU seconds (the batch's and its worker processes', start-up included; "
-              "a Ray cluster's workers are not counted) depend less on it than the wall time. Every worker pays Mitsuba's start-up and its first kernels once, "
+              "a Ray cluster's workers are not counted) depend less on it than the wall time. The quadrature cache: the environment "
+              "views' quadratures that earlier processes drew (`conversion/rig.py`, `$OMATS_FIT_QUADRATURE_CACHE`), empty as on a "
+              "machine's first batch, or holding what the run before drew. Every worker pays Mitsuba's start-up and its first kernels once, "
               "so short batches understate what a long one reaches.", ""]
     return lines
 

@@ -265,6 +265,30 @@ class DeferredRenderer(ViewRenderer):
             self._set_in(params, values)
         self._draw()
 
+    def quadrature_arrays(self) -> dict[str, np.ndarray]:
+        """The drawn light samples of every view (merged, in pixel order) as
+        NumPy arrays, to keep on disk: per lane its hit, direction (local
+        frame) and factor, float32 as drawn, and its pixel. The hits
+        themselves, the pixels' backgrounds and the masks depend on the views
+        alone. :meth:`use_quadrature_arrays` shades with them again."""
+        lanes = self._all
+        return {"hit": np.asarray(lanes.hit, np.uint32), "pixel": np.asarray(lanes.pixel, np.uint32),
+                "wo": np.stack([np.asarray(c, np.float32) for c in lanes.wo]),
+                "factor": np.stack([np.asarray(c, np.float32) for c in lanes.factor])}
+
+    def use_quadrature_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Shade with the light samples of :meth:`quadrature_arrays` of a
+        renderer of the same views (the same bits: the same images as the
+        renderer that drew them). The views' own lanes (:attr:`lanes`) keep
+        the draw before, of which only the hits and the pixels' layout are read."""
+        lanes = self._all
+        hit, pixel = _jit(mi.UInt32, arrays["hit"]), _jit(mi.UInt32, arrays["pixel"])
+        wo = mi.Vector3f(*[_jit(mi.Float, c) for c in arrays["wo"]])
+        factor = mi.Color3f(*[_jit(mi.Float, c) for c in arrays["factor"]])
+        dr.eval(hit, pixel, wo, factor)
+        self._all = _Merged(lanes.si, hit, wo, factor, pixel, lanes.n_pixels)
+        self._compact = self._compact_index() if self.pixel_masks is not None else None
+
     @property
     def quadrature(self) -> tuple:
         """The drawn light samples, to hand back to :meth:`use_quadrature`

@@ -187,10 +187,10 @@ def _numpy(color: mi.Color3f) -> np.ndarray:
 _ALIGNMENT = 64
 
 
-def _jit(cls, array) -> "mi.UInt32 | mi.Bool":
-    """``cls(array)`` (``mi.UInt32`` or ``mi.Bool``) from a buffer aligned to
-    :data:`_ALIGNMENT`, copied into one if it is not."""
-    dtype = np.bool_ if cls is mi.Bool else np.uint32
+def _jit(cls, array) -> "mi.UInt32 | mi.Bool | mi.Float":
+    """``cls(array)`` (``mi.UInt32``, ``mi.Bool`` or ``mi.Float``) from a buffer
+    aligned to :data:`_ALIGNMENT`, copied into one if it is not."""
+    dtype = np.bool_ if cls is mi.Bool else np.float32 if cls is mi.Float else np.uint32
     array = np.ascontiguousarray(array, dtype)
     if array.ctypes.data % _ALIGNMENT:
         buffer = np.empty(array.nbytes + _ALIGNMENT, np.uint8)

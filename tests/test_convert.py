@@ -454,3 +454,45 @@ def test_the_gain_search_ranks_in_float32_and_returns_the_objectives_loss(rig):
     losses = [loss_of(objective.pixel_residuals(pixels, np.exp(s))) for s in log_gains]
     assert np.log(gain) == pytest.approx(log_gains[int(np.argmin(losses))], abs=6e-3)
     assert loss == loss_of(objective.pixel_residuals(pixels, gain)) and loss <= min(losses) * (1 + 1e-6)
+
+
+def test_drawn_quadratures_are_read_back_from_disk_bit_for_bit(rig, tmp_path, monkeypatch):
+    # A worker reads the quadratures an earlier process drew (the cache
+    # folder, OMATS_FIT_QUADRATURE_CACHE) instead of drawing them again: the
+    # same pixels, bit for bit, and no draw.
+    from omats_fit.conversion.rig import RigRenderer
+    from omats_fit.forward.deferred import DeferredRenderer
+
+    monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", str(tmp_path))
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    first = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    first.anchor({**values, "roughness": 0.6})  # drawn, and kept on disk
+    drawn = first.render_pixels()
+    assert len(list(tmp_path.glob("*.npz"))) == 2  # the constructor's quadrature and the anchor's
+
+    def no_draw(self, values):
+        raise AssertionError("drawn again")
+
+    monkeypatch.setattr(DeferredRenderer, "redraw", no_draw)
+    later = RigRenderer(rig, "omats2", values, n_light_samples=8)  # as a new process would
+    later.anchor({**values, "roughness": 0.6})
+    for a, b in zip(drawn, later.render_pixels()):
+        assert np.array_equal(a, b)
+    values_1, jacobians_1 = first.jacobian_pixels(["roughness"])
+    values_2, jacobians_2 = later.jacobian_pixels(["roughness"])
+    assert all(np.array_equal(a, b) for a, b in zip(values_1 + jacobians_1, values_2 + jacobians_2))
+
+
+def test_the_quadrature_cache_can_be_turned_off_and_survives_a_bad_file(rig, tmp_path, monkeypatch):
+    from omats_fit.conversion.rig import RigRenderer, quadrature_cache_folder
+
+    monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", "off")
+    assert quadrature_cache_folder() is None
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    RigRenderer(rig, "omats2", values, n_light_samples=8)
+    monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", str(tmp_path))
+    RigRenderer(rig, "omats2", values, n_light_samples=8)
+    [kept] = tmp_path.glob("*.npz")
+    kept.write_bytes(b"not a quadrature")  # a file cut short, say: drawn again, and written again
+    RigRenderer(rig, "omats2", values, n_light_samples=8)
+    assert np.load(kept)["hit"].size > 0
