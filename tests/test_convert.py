@@ -222,14 +222,14 @@ def test_nearby_candidates_share_one_environment_quadrature(rig):
     renderer = RigRenderer(env_only, "omats2", metal, n_light_samples=64)
     first = renderer.parts[1].quadrature
     renderer.anchor({**metal, "roughness": 0.05})
-    assert renderer.parts[1].quadrature[0] is first[0]
+    assert renderer.parts[1].quadrature[1] is first[1]  # the lanes shaded
     renderer.anchor(metal)
     truth = ViewRenderer(rig.sample, [view], omats2_bsdf(metal)).render(spp=512, seed=1)[0]
     inside = rig.weights[0] > 0
     error = float(np.sqrt(np.mean((np.log1p(renderer.render()[0][inside]) - np.log1p(truth[inside])) ** 2)))
     assert error < 0.03
     renderer.anchor({**metal, "roughness": 0.3})
-    assert renderer.parts[1].quadrature[0] is not first[0]
+    assert renderer.parts[1].quadrature[1] is not first[1]
 
 
 def test_materials_of_one_lobe_width_share_one_quadrature():
