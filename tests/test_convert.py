@@ -222,14 +222,14 @@ def test_nearby_candidates_share_one_environment_quadrature(rig):
     renderer = RigRenderer(env_only, "omats2", metal, n_light_samples=64)
     first = renderer.parts[1].quadrature
     renderer.anchor({**metal, "roughness": 0.05})
-    assert renderer.parts[1].quadrature[0] is first[0]
+    assert renderer.parts[1].quadrature[1] is first[1]  # the lanes shaded
     renderer.anchor(metal)
     truth = ViewRenderer(rig.sample, [view], omats2_bsdf(metal)).render(spp=512, seed=1)[0]
     inside = rig.weights[0] > 0
     error = float(np.sqrt(np.mean((np.log1p(renderer.render()[0][inside]) - np.log1p(truth[inside])) ** 2)))
     assert error < 0.03
     renderer.anchor({**metal, "roughness": 0.3})
-    assert renderer.parts[1].quadrature[0] is not first[0]
+    assert renderer.parts[1].quadrature[1] is not first[1]
 
 
 def test_materials_of_one_lobe_width_share_one_quadrature():
@@ -412,3 +412,87 @@ def test_golden_section_on_arrays_is_each_interval_on_its_own():
     alone = [_golden(lambda v, g=g: abs(v - g) ** 1.5, a, b, steps=20) for g, a, b in zip(goals, lo, hi)]
     assert len(calls) == 21 and np.array_equal(together, alone)
     assert np.allclose(together, goals, atol=1e-4)
+
+
+def test_rig_renderer_shades_the_search_points_with_their_base_colour_slope(rig):
+    # The search shades a roughness level's dielectric and metal together,
+    # with their slopes in the base colour, in one pass: the same pixels as
+    # a render at base colour 0 and at 1.
+    from omats_fit.conversion.rig import RigRenderer
+
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    renderer = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    points = [{**values, "metallic": 0.0}, {**values, "metallic": 1.0}]
+    zero, slope = renderer.render_pixels_affine_at(points, "base_color")
+    for k, point in enumerate(points):
+        renderer.set({**point, "base_color": (0.0, 0.0, 0.0)})
+        at_zero = renderer.render_pixels()
+        renderer.set({**point, "base_color": (1.0, 1.0, 1.0)})
+        at_one = renderer.render_pixels()
+        for z, s, a0, a1 in zip(zero, slope, at_zero, at_one):
+            np.testing.assert_allclose(z[k], a0, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(s[k], a1 - a0, rtol=1e-4, atol=1e-6)
+
+
+def test_the_gain_search_ranks_in_float32_and_returns_the_objectives_loss(rig):
+    # best_gain_pixels ranks gains on the auto-exposed views alone, in
+    # float32; the gain is that of a float64 search of the whole loss (to
+    # the golden sections' precision), and the loss returned is the objective's.
+    from omats_fit.conversion.rig import RigRenderer, targets_of
+    from omats_fit.conversion.search import GAIN_RANGE, _objective, best_gain_pixels
+    from omats_fit.fitting.objective import loss_of
+
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    renderer = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    targets = targets_of(renderer.render(), rig)
+    assert any(t.fit_gain for t in targets)
+    renderer.set({**values, "base_color": (0.3, 0.25, 0.2)})
+    objective = _objective(renderer, targets, values)
+    pixels = objective.pixels()
+    gain, loss = best_gain_pixels(objective, pixels)
+    log_gains = np.linspace(-GAIN_RANGE, GAIN_RANGE, 2001)
+    losses = [loss_of(objective.pixel_residuals(pixels, np.exp(s))) for s in log_gains]
+    assert np.log(gain) == pytest.approx(log_gains[int(np.argmin(losses))], abs=6e-3)
+    assert loss == loss_of(objective.pixel_residuals(pixels, gain)) and loss <= min(losses) * (1 + 1e-6)
+
+
+def test_drawn_quadratures_are_read_back_from_disk_bit_for_bit(rig, tmp_path, monkeypatch):
+    # A worker reads the quadratures an earlier process drew (the cache
+    # folder, OMATS_FIT_QUADRATURE_CACHE) instead of drawing them again: the
+    # same pixels, bit for bit, and no draw.
+    from omats_fit.conversion.rig import RigRenderer
+    from omats_fit.forward.deferred import DeferredRenderer
+
+    monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", str(tmp_path))
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    first = RigRenderer(rig, "omats2", values, n_light_samples=8)
+    first.anchor({**values, "roughness": 0.6})  # drawn, and kept on disk
+    drawn = first.render_pixels()
+    assert len(list(tmp_path.glob("*.npz"))) == 2  # the constructor's quadrature and the anchor's
+
+    def no_draw(self, values):
+        raise AssertionError("drawn again")
+
+    monkeypatch.setattr(DeferredRenderer, "redraw", no_draw)
+    later = RigRenderer(rig, "omats2", values, n_light_samples=8)  # as a new process would
+    later.anchor({**values, "roughness": 0.6})
+    for a, b in zip(drawn, later.render_pixels()):
+        assert np.array_equal(a, b)
+    values_1, jacobians_1 = first.jacobian_pixels(["roughness"])
+    values_2, jacobians_2 = later.jacobian_pixels(["roughness"])
+    assert all(np.array_equal(a, b) for a, b in zip(values_1 + jacobians_1, values_2 + jacobians_2))
+
+
+def test_the_quadrature_cache_can_be_turned_off_and_survives_a_bad_file(rig, tmp_path, monkeypatch):
+    from omats_fit.conversion.rig import RigRenderer, quadrature_cache_folder
+
+    monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", "off")
+    assert quadrature_cache_folder() is None
+    values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
+    RigRenderer(rig, "omats2", values, n_light_samples=8)
+    monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", str(tmp_path))
+    RigRenderer(rig, "omats2", values, n_light_samples=8)
+    [kept] = tmp_path.glob("*.npz")
+    kept.write_bytes(b"not a quadrature")  # a file cut short, say: drawn again, and written again
+    RigRenderer(rig, "omats2", values, n_light_samples=8)
+    assert np.load(kept)["hit"].size > 0
