@@ -1,4 +1,21 @@
+import os
+
 import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def quadrature_cache(tmp_path_factory):
+    """Conversions keep their drawn quadratures on disk; a test run keeps them
+    in its own temporary folder (subprocesses inherit it), not the user's cache."""
+    folder = tmp_path_factory.mktemp("quadratures")
+    before = os.environ.get("OMATS_FIT_QUADRATURE_CACHE")
+    if before is None or before.lower() != "off":
+        os.environ["OMATS_FIT_QUADRATURE_CACHE"] = str(folder)
+    yield folder
+    if before is None:
+        os.environ.pop("OMATS_FIT_QUADRATURE_CACHE", None)
+    else:
+        os.environ["OMATS_FIT_QUADRATURE_CACHE"] = before
 
 
 @pytest.fixture(scope="session")
