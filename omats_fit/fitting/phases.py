@@ -13,12 +13,12 @@ from ..mat.material import PARAMETERS_BY_NAME, Material
 from ..render.scene_material import COLOR_NAMES, LOBES
 from .adam import ADAM_STEPS, adam_solve
 from .objective import loss_of
-from .search import Candidate, grid_search
+from .search import ROUGHNESS_LEVELS, Candidate, grid_search, project_points
 from .solve import solve
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
 from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
 from .uncertainty import MODEL_SHAPE_ERROR, _below_resolution, _uncertainties
-from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION, verdict
+from .verdict import AT_BOUND, HIGHLIGHT_SHARE, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
 #: by this fraction of the loss.
@@ -527,17 +527,33 @@ def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float
     return why
 
 
-def explained_without(verdict: dict) -> bool:
+def explained_without(verdict: dict, with_lobe: dict | None = None) -> bool:
     """Whether a fit without a lobe still explains the photos: not
     ``poor_fit``, and its worst region (a photo's highlights or body) within
     the overall bound of the verdict's residual test, not the twice as wide
     one of a region. A lobe shows in a few highlight pixels, whose model
     error that wider bound allows for; taken away, it must not leave its
     highlights explained only that loosely (Cycles' red car paint, 8-bit,
-    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without)."""
+    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without).
+    ``with_lobe``: the verdict of the fit with the lobe. Where its worst
+    region is the same and beyond that bound too, the lobe must not lower
+    the residual there by more than the model's own error would leave
+    (:data:`MODEL_SHAPE_ERROR` RMS over the photo, all of it in that
+    region: in the highlights, a tenth of the pixels, 3.2 %), added in
+    quadrature: Cycles' mid-grey gloss under a studio map, 6.5 % in its
+    highlights with a spurious full coat, 6.9 % without."""
     bound = max(POOR_FIT_NOISE_FACTOR * verdict.get("noise_floor", 0.0), POOR_FIT_RMS)
-    worst = (verdict.get("worst") or {}).get("relative_rms", 0.0)
-    return verdict["status"] != "poor_fit" and worst <= bound
+    worst = verdict.get("worst") or {}
+    rms = worst.get("relative_rms", 0.0)
+    if verdict["status"] == "poor_fit":
+        return False
+    if rms <= bound:
+        return True
+    before = (with_lobe or {}).get("worst") or {}
+    if (before.get("photo"), before.get("region")) != (worst.get("photo"), worst.get("region")):
+        return False
+    share = HIGHLIGHT_SHARE if worst.get("region") == "highlights" else 1.0 - HIGHLIGHT_SHARE
+    return rms**2 <= before.get("relative_rms", 0.0) ** 2 + MODEL_SHAPE_ERROR**2 / share
 
 
 def moved_between(first: Solution, second: Solution, first_as: str, second_as: str) -> dict:
@@ -569,6 +585,145 @@ def moved_without(with_lobe: Solution, without: Solution, lobe: str) -> dict:
     return moved_between(with_lobe, without, f"with the {lobe}", "without it")
 
 
+#: The coat weights tried over a rougher base (:func:`coat_over_rougher_base`):
+#: a full coat, and two fainter ones; the local solve sets the value.
+ALTERNATIVE_COAT_WEIGHTS = (1.0, 0.6, 0.3)
+
+
+def _projected(run: _Run, values: dict, gain: float) -> Candidate:
+    """``values`` with the base colour (and gain) that fit best for the rest,
+    in closed form (:func:`.search.project_points`)."""
+    return project_points(run.objective(["base_color"], values), [values], gain)[0]
+
+
+def coat_over_rougher_base(run: _Run, solution: Solution, max_steps: int) -> Solution | None:
+    """The second explanation of an answer without a coat: a coat at its
+    lobe's width over a rougher base, of the same kind (metallic held). A
+    coat over a rougher base (Cycles' satin lacquer: coat 0.6 of roughness
+    0.35 over 0.7) makes a highlight that one lobe in between explains about
+    as well; no grid point with a coat (its roughness on the grid's levels,
+    the base's too) gained over that lobe, and the coat was screened out,
+    the in-between roughness called constrained. Here the coat's roughness
+    is the answer's own, the base's each grid level rougher by more than
+    the stated accuracy, the weight :data:`ALTERNATIVE_COAT_WEIGHTS`; the
+    base colour and gain are projected at each point, and the best is solved
+    locally, until it decides whether it fits alike (:func:`alike_bound`).
+    None where no base is rougher, or the solve lost the coat (its weight
+    within its stated accuracy of 0: the answer itself)."""
+    width = float(solution.values["roughness"])
+    rougher = [r for r in ROUGHNESS_LEVELS if r > width + 2 * PRECISION["roughness"]]
+    if not rougher or run.out_of_time():
+        return None
+    points = [{**solution.values, "roughness": r, "clearcoat": w, "clearcoat_roughness": width}
+              for r in rougher for w in ALTERNATIVE_COAT_WEIGHTS]
+    objective = run.objective(["base_color"], solution.values)
+    best = min(project_points(objective, points, solution.gain), key=lambda c: c.loss)
+    start = as_start(best, [], ["clearcoat"], getattr(run.renderer, "alpha_floor", 0.0))
+    free = tuple(n for n in solution.free if n != "metallic") + tuple(LOBES["clearcoat"])
+    coated = solve_from(run, "solve (coat over a rougher base)", start.values, start.gain, free, max_steps,
+                        DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
+    if coated.values["clearcoat"] <= PRECISION["clearcoat"]:
+        return None
+    return replace(coated, free=tuple(solution.free) + tuple(LOBES["clearcoat"]))
+
+
+def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solution, dict]:
+    """A coat found after the kind was chosen (:func:`coat_over_rougher_base`)
+    changes which kind fits: the other kind, metallic held, from the coated
+    answer (its base colour projected anew), as :func:`resolve_ambiguity`
+    decides. Returns the answer, solved to the fit's precision, and the
+    parameters the two kinds put apart when they fit alike (for ``unshown``;
+    Cycles' coated fabric under a sky fitted as a metal with the coat, and
+    as a dielectric, the truth, 28 % higher, both inside the model's error)."""
+    level = float(round(coated.values.get("metallic", 0.0)))
+    chosen, moved = coated, {}
+    if "metallic" in coated.free and not run.out_of_time():
+        rest = tuple(n for n in coated.free if n != "metallic")
+        start = _projected(run, {**coated.values, "metallic": 1.0 - level}, coated.gain)
+        other = solve_from(run, "solve (other kind, with the coat)", start.values, start.gain, rest, max_steps,
+                           DECISION_OFFSET, deciding(alike_bound(run, coated.loss), below=False))
+        other = replace(other, free=coated.free)
+        if fit_alike(run, coated.loss, other.loss):  # the dielectric, as resolve_ambiguity writes it
+            chosen = min((coated, other), key=lambda s: s.values["metallic"])
+            rejected = other if chosen is coated else coated
+            moved = moved_between(chosen, rejected, f"as metallic {chosen.values['metallic']:.0f}",
+                                  f"as metallic {rejected.values['metallic']:.0f}")
+        elif other.loss < coated.loss:
+            chosen = other
+    if run.out_of_time():
+        return chosen, moved
+    free = chosen.free if chosen is coated else tuple(n for n in chosen.free if n != "metallic")
+    solved = solve_from(run, "solve (coat over a rougher base)", chosen.values, chosen.gain, free, run.options.max_steps)
+    return replace(solved, free=chosen.free), moved
+
+
+def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
+                            refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
+    """An answer without a coat (the screen or the lobe test left it out)
+    against :func:`coat_over_rougher_base`. Where the coat fits better
+    (beyond :func:`fit_alike`), it is the answer (:func:`kind_with_coat`);
+    where the two fit alike, the simpler answer stays, and the coat and
+    every parameter the two put further apart than its stated accuracy
+    (:func:`moved_between`) are ``ambiguous``, with both values (``unshown``,
+    for the verdict). Returns the answer, its result, and ``unshown``."""
+    if "clearcoat" not in result.left_out or "clearcoat" in solution.free or run.out_of_time():
+        return solution, result, {}
+    coated = coat_over_rougher_base(run, solution, run.options.elimination_steps)
+    if coated is None or coated.loss > alike_bound(run, solution.loss):
+        return solution, result, {}
+    coat = f"coat {coated.values['clearcoat']:.2f} of roughness {coated.values['clearcoat_roughness']:.2f}"
+    if not fit_alike(run, solution.loss, coated.loss):  # the coat explains the photos better
+        left_out = {k: v for k, v in result.left_out.items() if k not in LOBES["clearcoat"]}
+        coated, unshown = kind_with_coat(run, coated, run.options.elimination_steps)
+        return coated, refinish(coated, left_out, unshown), unshown
+    increase = (coated.loss - solution.loss) / max(solution.loss, 1e-300)
+    reason = (f"a {coat} over a base of roughness {coated.values['roughness']:.2f} fits as well as one lobe "
+              f"(its loss {increase:+.1%}): the simpler answer is written")
+    unshown = {"clearcoat": reason, **moved_between(solution, coated, "without a coat", f"under a {coat}")}
+    left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
+    return solution, refinish(solution, left_out, unshown), unshown
+
+
+def coat_as_base(run: _Run, solution: Solution) -> list[Solution]:
+    """The mirror of :func:`coat_over_rougher_base`, as starts of the refit
+    without a coat: the coat off and the base's roughness the coat's, as a
+    dielectric and as a metal where metallic is free (the base colour and
+    gain projected). A dielectric's own specular has the coat's Fresnel
+    (F0 0.04), so a coat of roughness r over a dark or rough base is nearly
+    the base's specular at r: Cycles' black gloss plastic (roughness 0.1, no
+    coat) under three points came back a 0.72 metal under a coat of 0.56,
+    roughness 0.09; the refit without the coat, from the base it had, ended
+    at 11 times the loss of this start's answer."""
+    levels = (0.0, 1.0) if "metallic" in solution.free else (solution.values.get("metallic", 0.0),)
+    starts_ = []
+    for level in levels:
+        values = {**solution.values, "clearcoat": 0.0, "roughness": solution.values["clearcoat_roughness"], "metallic": level}
+        point = as_start(_projected(run, values, solution.gain), [], [], getattr(run.renderer, "alpha_floor", 0.0))
+        starts_.append(replace(solution, values=point.values, gain=point.gain, reason="not solved"))
+    return starts_
+
+
+def other_level(run: _Run, solution: Solution, result: FitResult) -> dict:
+    """A metallic at 0 or 1 that the photos do not fix (``unconstrained``):
+    the parameters that the fit held at the other level puts further apart
+    than their stated accuracy (:func:`moved_between`), where it fits alike
+    (:func:`fit_alike`), with both values; else nothing. Neither value is
+    fixed: Cycles' grey felt under three points fitted as a metal with its
+    metallic unconstrained, and its base colour 0.58 off was called
+    constrained."""
+    m = solution.values.get("metallic")
+    status = result.verdict.get("parameters", {}).get("metallic")
+    if "metallic" not in solution.free or m not in (0.0, 1.0) or status != "unconstrained" or run.out_of_time():
+        return {}
+    start = _projected(run, {**solution.values, "metallic": 1.0 - m}, solution.gain)
+    rest = tuple(n for n in solution.free if n != "metallic")
+    held = solve_from(run, f"solve (metallic {1.0 - m:.0f})", start.values, start.gain, rest, run.options.elimination_steps,
+                      DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
+    if not fit_alike(run, solution.loss, held.loss):
+        return {}
+    return moved_between(solution, held, f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
+
+
 def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
                         refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
     """Issue 20's rule: a lobe is written only if the photos need it beyond
@@ -585,8 +740,8 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     over a sharper base). ``refinish(solution, left_out, unshown)``: the
     finish of a candidate answer. Returns the answer, its result, and the
     lobes left out with why (``unshown`` for later finishes)."""
+    solution, result, unshown = second_coat_explanation(run, solution, result, refinish)
     allowance = model_error_loss(run)
-    unshown = {}
     for lobe in ("clearcoat", "sheen"):
         if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
             continue
@@ -596,6 +751,8 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         kind = {"metallic": solution.values["metallic"]} if "metallic" in solution.values else {}
         trial = start_without(run, solution, lobe, [c for c in candidates if c.values.get("metallic") == kind.get("metallic")])
         trial = replace(trial, values={**trial.values, **kind})
+        if lobe == "clearcoat":  # or the base's own specular at the coat's width, either kind
+            trial = min([trial, *coat_as_base(run, solution)], key=run.loss_at)
         without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest,
                              run.options.elimination_steps)
         without = replace(without, free=tuple(n for n in solution.free if n not in LOBES[lobe]))
@@ -607,10 +764,14 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
         open_ = {lobe: reason, **moved_without(solution, without, lobe)}
         candidate = refinish(without, left_out, {**unshown, **open_})
-        if not explained_without(candidate.verdict):
+        if not explained_without(candidate.verdict, result.verdict):
             continue
         unshown.update(open_)
         solution, result = without, candidate
+    moved = {k: v for k, v in other_level(run, solution, result).items() if k not in unshown}
+    if moved:
+        unshown.update(moved)
+        result = refinish(solution, result.left_out, unshown)
     if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
         run.record("final", result.final_loss)
     return solution, result, unshown
