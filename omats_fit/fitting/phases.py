@@ -18,7 +18,7 @@ from .solve import solve
 from .state import SOLVER_ATOL, SOLVER_RTOL, Solution, _Run
 from .types import FIT_NAMES, HELD, LOBE_START, FitOptions, FitResult
 from .uncertainty import MODEL_SHAPE_ERROR, _below_resolution, _uncertainties
-from .verdict import AT_BOUND, HIGHLIGHT_SHARE, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION, verdict
+from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION, verdict
 
 #: A lobe enters the solve if a grid point with it beats the best without it
 #: by this fraction of the loss.
@@ -527,33 +527,17 @@ def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float
     return why
 
 
-def explained_without(verdict: dict, with_lobe: dict | None = None) -> bool:
+def explained_without(verdict: dict) -> bool:
     """Whether a fit without a lobe still explains the photos: not
     ``poor_fit``, and its worst region (a photo's highlights or body) within
     the overall bound of the verdict's residual test, not the twice as wide
     one of a region. A lobe shows in a few highlight pixels, whose model
     error that wider bound allows for; taken away, it must not leave its
     highlights explained only that loosely (Cycles' red car paint, 8-bit,
-    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without).
-    ``with_lobe``: the verdict of the fit with the lobe. Where its worst
-    region is the same and beyond that bound too, the lobe must not lower
-    the residual there by more than the model's own error would leave
-    (:data:`MODEL_SHAPE_ERROR` RMS over the photo, all of it in that
-    region: in the highlights, a tenth of the pixels, 3.2 %), added in
-    quadrature: Cycles' mid-grey gloss under a studio map, 6.5 % in its
-    highlights with a spurious full coat, 6.9 % without."""
+    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without)."""
     bound = max(POOR_FIT_NOISE_FACTOR * verdict.get("noise_floor", 0.0), POOR_FIT_RMS)
-    worst = verdict.get("worst") or {}
-    rms = worst.get("relative_rms", 0.0)
-    if verdict["status"] == "poor_fit":
-        return False
-    if rms <= bound:
-        return True
-    before = (with_lobe or {}).get("worst") or {}
-    if (before.get("photo"), before.get("region")) != (worst.get("photo"), worst.get("region")):
-        return False
-    share = HIGHLIGHT_SHARE if worst.get("region") == "highlights" else 1.0 - HIGHLIGHT_SHARE
-    return rms**2 <= before.get("relative_rms", 0.0) ** 2 + MODEL_SHAPE_ERROR**2 / share
+    worst = (verdict.get("worst") or {}).get("relative_rms", 0.0)
+    return verdict["status"] != "poor_fit" and worst <= bound
 
 
 def moved_between(first: Solution, second: Solution, first_as: str, second_as: str) -> dict:
@@ -684,23 +668,56 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
     return solution, refinish(solution, left_out, unshown), unshown
 
 
-def coat_as_base(run: _Run, solution: Solution) -> list[Solution]:
-    """The mirror of :func:`coat_over_rougher_base`, as starts of the refit
-    without a coat: the coat off and the base's roughness the coat's, as a
-    dielectric and as a metal where metallic is free (the base colour and
-    gain projected). A dielectric's own specular has the coat's Fresnel
-    (F0 0.04), so a coat of roughness r over a dark or rough base is nearly
-    the base's specular at r: Cycles' black gloss plastic (roughness 0.1, no
-    coat) under three points came back a 0.72 metal under a coat of 0.56,
-    roughness 0.09; the refit without the coat, from the base it had, ended
-    at 11 times the loss of this start's answer."""
+def coat_as_base(run: _Run, solution: Solution) -> Solution:
+    """The mirror of :func:`coat_over_rougher_base`: the coat off and the
+    base's roughness the coat's, as a dielectric and as a metal where
+    metallic is free (the base colour and gain projected); the better start
+    solved, metallic held, until it decides whether it fits alike. A
+    dielectric's own specular has the coat's Fresnel (F0 0.04), so a coat of
+    roughness r over a dark or rough base is nearly the base's specular at
+    r."""
     levels = (0.0, 1.0) if "metallic" in solution.free else (solution.values.get("metallic", 0.0),)
-    starts_ = []
-    for level in levels:
-        values = {**solution.values, "clearcoat": 0.0, "roughness": solution.values["clearcoat_roughness"], "metallic": level}
-        point = as_start(_projected(run, values, solution.gain), [], [], getattr(run.renderer, "alpha_floor", 0.0))
-        starts_.append(replace(solution, values=point.values, gain=point.gain, reason="not solved"))
-    return starts_
+    alpha_floor = getattr(run.renderer, "alpha_floor", 0.0)
+    points = [as_start(_projected(run, {**solution.values, "clearcoat": 0.0, "metallic": level,
+                                        "roughness": solution.values["clearcoat_roughness"]}, solution.gain),
+                       [], [], alpha_floor) for level in levels]
+    start = min(points, key=lambda c: run.loss_at(Solution(c.values, c.gain, solution.free, c.loss)))
+    rest = tuple(n for n in solution.free if n not in LOBES["clearcoat"] and n != "metallic")
+    plain = solve_from(run, "without clearcoat (the base's specular)", start.values, start.gain, rest,
+                       run.options.elimination_steps, DECISION_OFFSET,
+                       deciding(alike_bound(run, solution.loss), below=False))
+    return replace(plain, free=tuple(n for n in solution.free if n not in LOBES["clearcoat"]))
+
+
+def coat_or_base_specular(run: _Run, solution: Solution, result: FitResult,
+                          refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
+                          ) -> tuple[Solution, FitResult, dict]:
+    """A coat against the base's own specular at its width
+    (:func:`coat_as_base`): where they fit alike (:func:`fit_alike`), the
+    answer with fewer lobes is written, solved to the fit's precision, with
+    the coat and every parameter the two put apart ``ambiguous``
+    (``unshown``). Cycles' black gloss plastic (a dielectric of roughness
+    0.1, no coat) under three points came back a 0.72 metal under a coat of
+    0.56; the refit without the coat, from the base it had, ended at 11
+    times the loss of this one, which is the truth. Returns the answer, its
+    result, and ``unshown``."""
+    if "clearcoat" not in solution.free or solution.values.get("clearcoat", 0.0) <= 0.0 or run.out_of_time():
+        return solution, result, unshown
+    plain = coat_as_base(run, solution)
+    if not fit_alike(run, solution.loss, plain.loss) or run.out_of_time():
+        return solution, result, unshown
+    rest = tuple(n for n in plain.free if n != "metallic")
+    plain = replace(solve_from(run, "without clearcoat (the base's specular)", plain.values, plain.gain, rest,
+                               run.options.max_steps), free=plain.free)
+    increase = (plain.loss - solution.loss) / max(solution.loss, 1e-300)
+    reason = (f"the base's own specular at the coat's width fits as well (its loss {increase:+.1%}, within the "
+              "model's own error): the answer with fewer lobes is written")
+    open_ = {"clearcoat": reason, **moved_without(solution, plain, "clearcoat")}
+    left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
+    candidate = refinish(plain, left_out, {**unshown, **open_})
+    if candidate.verdict["status"] == "poor_fit" and result.verdict["status"] != "poor_fit":
+        return solution, result, unshown
+    return plain, candidate, {**unshown, **open_}
 
 
 def other_level(run: _Run, solution: Solution, result: FitResult) -> dict:
@@ -721,7 +738,7 @@ def other_level(run: _Run, solution: Solution, result: FitResult) -> dict:
                       DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
     if not fit_alike(run, solution.loss, held.loss):
         return {}
-    return moved_between(solution, held, f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
+    return moved_between(solution, replace(held, free=solution.free), f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
 
 
 def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
@@ -741,6 +758,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     finish of a candidate answer. Returns the answer, its result, and the
     lobes left out with why (``unshown`` for later finishes)."""
     solution, result, unshown = second_coat_explanation(run, solution, result, refinish)
+    solution, result, unshown = coat_or_base_specular(run, solution, result, refinish, unshown)
     allowance = model_error_loss(run)
     for lobe in ("clearcoat", "sheen"):
         if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
@@ -751,8 +769,6 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         kind = {"metallic": solution.values["metallic"]} if "metallic" in solution.values else {}
         trial = start_without(run, solution, lobe, [c for c in candidates if c.values.get("metallic") == kind.get("metallic")])
         trial = replace(trial, values={**trial.values, **kind})
-        if lobe == "clearcoat":  # or the base's own specular at the coat's width, either kind
-            trial = min([trial, *coat_as_base(run, solution)], key=run.loss_at)
         without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest,
                              run.options.elimination_steps)
         without = replace(without, free=tuple(n for n in solution.free if n not in LOBES[lobe]))
@@ -764,7 +780,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
         open_ = {lobe: reason, **moved_without(solution, without, lobe)}
         candidate = refinish(without, left_out, {**unshown, **open_})
-        if not explained_without(candidate.verdict, result.verdict):
+        if not explained_without(candidate.verdict):
             continue
         unshown.update(open_)
         solution, result = without, candidate

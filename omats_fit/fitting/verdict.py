@@ -40,8 +40,6 @@ POOR_FIT_RMS = 0.06
 #: model's largest errors (twice the overall bound), and a lobe missed in it
 #: (a coat seen in a few highlight pixels) leaves an error there far larger.
 POOR_REGION_RMS = 2 * POOR_FIT_RMS
-#: The highlights of a photo, for the region test: its brightest tenth of pixels.
-HIGHLIGHT_SHARE = 0.10
 #: The render misses a clipped pixel when it stays below this fraction of the
 #: clip level: a factor 2, far beyond any model error, where the photo says
 #: "at least this bright".
@@ -171,7 +169,7 @@ def residual_summary(terms: Sequence[PhotoTerms], images: Sequence[np.ndarray]) 
         short = p.above & (image[p.mask] < CLIP_MISS_LEVEL * photo)
         clip_misses += int(short.any(axis=1).sum())
         brightness = photo.mean(axis=1)
-        high = brightness >= np.percentile(brightness, 100 * (1 - HIGHLIGHT_SHARE))
+        high = brightness >= np.percentile(brightness, 90)
         for region, sel in (("highlights", high), ("body", ~high)):
             if sel.any():
                 rms = float(np.sqrt(np.mean(d[sel] ** 2)))

@@ -1,0 +1,87 @@
+"""Model selection on photos omats-fit did not render (issue 20): before a
+lobe is left out or written, the other explanation of the same highlight is
+tried (a coat over a rougher base for one lobe in between; the base's own
+specular at a coat's width for a coat)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from omats_fit.cli import main
+from omats_fit.fitting.phases import other_level
+from omats_fit.fitting.state import Solution
+from omats_fit.fitting.verdict import ADVICE
+
+DATA = Path(__file__).parent / "data"
+
+
+def _fit(capture: Path, tmp_path: Path) -> tuple[int, dict]:
+    report = tmp_path / "fit.json"
+    code = main([str(capture), "--out", str(tmp_path / "fit.mat"), "--report", str(report), "--quiet"])
+    return code, json.loads(report.read_text())
+
+
+def test_a_coat_over_a_rougher_base_is_not_called_one_lobe_in_between(tmp_path, variant):
+    """Cycles' satin lacquer (coat 0.6 of roughness 0.35 over a base of 0.7),
+    8-bit: no grid point with a coat gained over one lobe of roughness 0.4,
+    the coat was screened out and the verdict was ``ok`` with roughness 0.40
+    constrained. Solved locally, a coat at that lobe's width over a rougher
+    base finds the truth's coat and base; the photos (within the model's
+    error) do not choose between them, and the verdict says so."""
+    code, report = _fit(DATA / "cycles_satin_lacquer", tmp_path)
+    v = report["verdict"]
+    assert code == 0 and v["status"] == "underdetermined", v
+    assert v["parameters"]["roughness"] == "ambiguous"
+    assert v["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
+    note = next(n for n in v["notes"] if n.startswith("roughness: "))
+    base_under_coat = float(note.split()[1])  # "roughness: 0.651 with the clearcoat, 0.405 without it, ..."
+    assert base_under_coat == pytest.approx(0.7, abs=0.07), note
+
+
+def test_a_coat_that_is_the_bases_own_specular_is_not_written(tmp_path, variant):
+    """Cycles' black gloss plastic (a dielectric of roughness 0.1, no coat),
+    linear, three points: written as a 0.72 metal under a coat of 0.56 (the
+    refit without the coat started from the base it had and ended at 11
+    times the loss). From the coat off and the base at the coat's width, as
+    a dielectric, it is the truth."""
+    code, report = _fit(DATA / "cycles_black_gloss", tmp_path)
+    m = report["material"]
+    assert code == 0 and "clearcoat" not in m, m
+    assert m["metallic"] == 0.0 and m["roughness"] == pytest.approx(0.1, abs=0.02)
+    assert report["left_out"]["clearcoat"].startswith("the base's own specular at the coat's width fits as well")
+    assert report["verdict"]["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
+
+
+def test_a_metallic_at_a_level_the_photos_do_not_fix_makes_what_the_other_level_moves_ambiguous(monkeypatch):
+    """A metallic at 1, unconstrained: the fit held at 0 (here a stub) fits
+    alike and puts the base colour elsewhere, so the base colour is not
+    fixed either (Cycles' grey felt: metallic 1 unconstrained, base colour
+    0.58 off called constrained). Where the other level fits clearly worse,
+    or metallic is fixed, nothing moves."""
+    import omats_fit.fitting.phases as phases
+    from omats_fit.fitting.search import Candidate
+    from omats_fit.fitting.state import _Run
+    from omats_fit.fitting.types import FitOptions
+
+    run = _Run(None, [], FitOptions(), None)
+    free = ("base_color", "metallic", "roughness")
+    metal = Solution({"base_color": (0.7, 0.7, 0.7), "metallic": 1.0, "roughness": 1.0}, 1.0, free, 1e-3)
+    dielectric = {"base_color": (0.12, 0.12, 0.12), "metallic": 0.0, "roughness": 1.0}
+    monkeypatch.setattr(phases, "_projected", lambda run, values, gain: Candidate(values, gain, 2e-3))
+    monkeypatch.setattr(phases, "model_error_loss", lambda run: 1e-4)
+
+    def solved(loss):
+        return lambda run, phase, values, gain, free, *a, **k: Solution({**values, **dielectric}, gain, free, loss)
+
+    def result(status):
+        return type("R", (), {"verdict": {"parameters": {"metallic": status}}})()
+
+    monkeypatch.setattr(phases, "solve_from", solved(1.01e-3))
+    moved = other_level(run, metal, result("unconstrained"))
+    assert set(moved) == {"base_color", "metallic"} and "as metallic 1" in moved["base_color"]
+    assert other_level(run, metal, result("at_bound")) == {}  # fixed at its level
+    monkeypatch.setattr(phases, "solve_from", solved(1.5e-3))
+    assert other_level(run, metal, result("unconstrained")) == {}  # the other level fits clearly worse
