@@ -616,9 +616,10 @@ def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solutio
     changes which kind fits: the other kind, metallic held, from the coated
     answer (its base colour projected anew), as :func:`resolve_ambiguity`
     decides. Returns the answer, solved to the fit's precision, and the
-    parameters the two kinds put apart when they fit alike (for ``unshown``;
-    Cycles' coated fabric under a sky fitted as a metal with the coat, and
-    as a dielectric, the truth, 28 % higher, both inside the model's error)."""
+    parameters the two kinds put apart when they fit alike (for ``unshown``).
+    Cycles' coated fabric under a sky (a dielectric with a coat of 0.5 and
+    sheen) was a dielectric of roughness 0.08 without a coat; with the coat
+    found, the metal fits 20 % better than the dielectric, and is written."""
     level = float(round(coated.values.get("metallic", 0.0)))
     chosen, moved = coated, {}
     if "metallic" in coated.free and not run.out_of_time():
@@ -756,7 +757,13 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     (a glossy blue dielectric under point lights got a sharp coat of 0.76
     over a sharper base). ``refinish(solution, left_out, unshown)``: the
     finish of a candidate answer. Returns the answer, its result, and the
-    lobes left out with why (``unshown`` for later finishes)."""
+    lobes left out with why (``unshown`` for later finishes).
+
+    First, each answer meets the other explanation of its highlight: without
+    a coat, a coat over a rougher base (:func:`second_coat_explanation`);
+    with one, the base's own specular at its width
+    (:func:`coat_or_base_specular`). Last, a metallic at a level the photos
+    do not fix is compared with the other level (:func:`other_level`)."""
     solution, result, unshown = second_coat_explanation(run, solution, result, refinish)
     solution, result, unshown = coat_or_base_specular(run, solution, result, refinish, unshown)
     allowance = model_error_loss(run)
