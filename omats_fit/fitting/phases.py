@@ -647,10 +647,11 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
     """An answer without a coat (the screen or the lobe test left it out)
     against :func:`coat_over_rougher_base`. Where the coat fits better
     (beyond :func:`fit_alike`), it is the answer (:func:`kind_with_coat`);
-    where the two fit alike, the simpler answer stays, and the coat and
-    every parameter the two put further apart than its stated accuracy
-    (:func:`moved_between`) are ``ambiguous``, with both values (``unshown``,
-    for the verdict). Returns the answer, its result, and ``unshown``."""
+    where the two fit alike and put some parameter further apart than its
+    stated accuracy (:func:`moved_between`), the simpler answer stays, and
+    the coat and those parameters are ``ambiguous``, with both values
+    (``unshown``, for the verdict). Returns the answer, its result, and
+    ``unshown``."""
     if "clearcoat" not in result.left_out or "clearcoat" in solution.free or run.out_of_time():
         return solution, result, {}
     coated = coat_over_rougher_base(run, solution, run.options.elimination_steps)
@@ -661,10 +662,16 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
         left_out = {k: v for k, v in result.left_out.items() if k not in LOBES["clearcoat"]}
         coated, unshown = kind_with_coat(run, coated, run.options.elimination_steps)
         return coated, refinish(coated, left_out, unshown), unshown
+    # Alike, the question is which base: where the coated answer's base is the
+    # same within the stated accuracy (a coat at the base's own roughness, seen
+    # faintly over a bright metal), the written one is fixed all the same.
+    moved = moved_between(solution, replace(coated, free=solution.free), "without a coat", f"under a {coat}")
+    if not moved:
+        return solution, result, {}
     increase = (coated.loss - solution.loss) / max(solution.loss, 1e-300)
     reason = (f"a {coat} over a base of roughness {coated.values['roughness']:.2f} fits as well as one lobe "
               f"(its loss {increase:+.1%}): the simpler answer is written")
-    unshown = {"clearcoat": reason, **moved_between(solution, coated, "without a coat", f"under a {coat}")}
+    unshown = {"clearcoat": reason, **moved}
     left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
     return solution, refinish(solution, left_out, unshown), unshown
 
