@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import pytest
 
 from omats_fit.cli import main
-from omats_fit.fitting.phases import unneeded_lobes
+from omats_fit.fitting.lobe_choice import unneeded_lobes
 from omats_fit.fitting.state import Solution
 from omats_fit.fitting.verdict import ADVICE
 
@@ -105,7 +105,7 @@ def test_a_fit_without_a_lobe_must_explain_its_highlights_within_the_overall_bou
     """poor_fit allows a region twice the overall bound (highlights carry
     the model's largest errors); a lobe lives in those highlights, so the fit
     without it must explain them within the overall bound."""
-    from omats_fit.fitting.phases import explained_without
+    from omats_fit.fitting.lobe_choice import explained_without
     from omats_fit.fitting.verdict import POOR_FIT_RMS
 
     def verdict(status, worst, floor=0.003):
@@ -118,7 +118,7 @@ def test_a_fit_without_a_lobe_must_explain_its_highlights_within_the_overall_bou
 
 
 def test_what_moves_beyond_its_stated_accuracy_without_a_lobe_depends_on_it():
-    from omats_fit.fitting.phases import moved_without
+    from omats_fit.fitting.lobe_choice import moved_without
 
     free = ("base_color", "metallic", "roughness")
     with_coat = Solution({"base_color": (0.8, 0.8, 0.8), "metallic": 0.0, "roughness": 0.70, "clearcoat": 0.5}, 1.0,

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from omats_fit.cli import main
-from omats_fit.fitting.phases import other_level
+from omats_fit.fitting.lobe_choice import other_level
 from omats_fit.fitting.state import Solution
 from omats_fit.fitting.verdict import ADVICE
 
@@ -61,6 +61,7 @@ def test_a_metallic_at_a_level_the_photos_do_not_fix_makes_what_the_other_level_
     fixed either (Cycles' grey felt: metallic 1 unconstrained, base colour
     0.58 off called constrained). Where the other level fits clearly worse,
     or metallic is fixed, nothing moves."""
+    import omats_fit.fitting.lobe_choice as lobe_choice
     import omats_fit.fitting.phases as phases
     from omats_fit.fitting.search import Candidate
     from omats_fit.fitting.state import _Run
@@ -70,8 +71,9 @@ def test_a_metallic_at_a_level_the_photos_do_not_fix_makes_what_the_other_level_
     free = ("base_color", "metallic", "roughness")
     metal = Solution({"base_color": (0.7, 0.7, 0.7), "metallic": 1.0, "roughness": 1.0}, 1.0, free, 1e-3)
     dielectric = {"base_color": (0.12, 0.12, 0.12), "metallic": 0.0, "roughness": 1.0}
-    monkeypatch.setattr(phases, "_projected", lambda run, values, gain: Candidate(values, gain, 2e-3))
-    monkeypatch.setattr(phases, "model_error_loss", lambda run: 1e-4)
+    monkeypatch.setattr(lobe_choice, "_projected", lambda run, values, gain: Candidate(values, gain, 2e-3))
+    for module in (phases, lobe_choice):  # fit_alike reads it in phases
+        monkeypatch.setattr(module, "model_error_loss", lambda run: 1e-4)
 
     def solved(loss):
         return lambda run, phase, values, gain, free, *a, **k: Solution({**values, **dielectric}, gain, free, loss)
@@ -79,9 +81,9 @@ def test_a_metallic_at_a_level_the_photos_do_not_fix_makes_what_the_other_level_
     def result(status):
         return type("R", (), {"verdict": {"parameters": {"metallic": status}}})()
 
-    monkeypatch.setattr(phases, "solve_from", solved(1.01e-3))
+    monkeypatch.setattr(lobe_choice, "solve_from", solved(1.01e-3))
     moved = other_level(run, metal, result("unconstrained"))
     assert set(moved) == {"base_color", "metallic"} and "as metallic 1" in moved["base_color"]
     assert other_level(run, metal, result("at_bound")) == {}  # fixed at its level
-    monkeypatch.setattr(phases, "solve_from", solved(1.5e-3))
+    monkeypatch.setattr(lobe_choice, "solve_from", solved(1.5e-3))
     assert other_level(run, metal, result("unconstrained")) == {}  # the other level fits clearly worse

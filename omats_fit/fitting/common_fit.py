@@ -47,15 +47,13 @@ from ..render.renderer import make_renderer
 from ..render.scene_material import LOBES
 from .budget import SEARCH_LIGHT_SAMPLES, SOLVE_PIXELS, quadrature_lights, search_pixels, subsample
 from .compile import parameter_count, start_compiling, start_compiling_for
+from .lobe_choice import drop_unneeded_lobes, hold_undetermined_metallic, moved_between
 from .phases import (
     DECISION_OFFSET,
     RELATIVE_OFFSET,
     CHECK_LIGHT_SAMPLES,
     choose_renderer,
-    drop_unneeded_lobes,
     finish,
-    hold_undetermined_metallic,
-    moved_between,
     other_shapes,
     plan,
     refine_held_kind,

@@ -254,7 +254,7 @@ def verdict(
     lobes the fit left out (a coat left out of photos whose highlights clip
     is not shown absent: the clipped pixels cannot tell). ``unshown``: lobes
     left out because the photos do not need them beyond the model's error
-    (``phases.drop_unneeded_lobes``), which the photos do not show absent
+    (``lobe_choice.drop_unneeded_lobes``), which the photos do not show absent
     either, and the fitted parameters whose value depends on that choice
     (``ambiguous``): named in ``undetermined``."""
     summary = residual_summary(terms, images)

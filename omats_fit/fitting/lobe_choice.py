@@ -1,0 +1,353 @@
+"""Which lobes and which metallic level a Common fit writes, once it is solved:
+a lobe that only model error pays for is left out, a highlight gets its second
+explanation (a coat over a rougher base; the base's own specular at a coat's
+width), a metallic the photos do not fix is held at a level, and every
+parameter those choices move is ``ambiguous`` (``docs/method.md``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from ..common.color import linear_to_srgb
+from ..render.scene_material import LOBES
+from .phases import (
+    DECISION_OFFSET,
+    alike_bound,
+    as_start,
+    deciding,
+    fit_alike,
+    model_error_loss,
+    solve_from,
+    start_without,
+)
+from .search import ROUGHNESS_LEVELS, Candidate, project_points
+from .state import Solution, _Run
+from .types import FitResult
+from .uncertainty import MODEL_SHAPE_ERROR
+from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION
+
+
+def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, known: Sequence[Solution],
+                               max_steps: int) -> tuple[Solution, str] | None:
+    """A metallic between 0 and 1 that the photos do not fix (its
+    uncertainty, model error included, beyond omats-fit's stated accuracy)
+    is no evidence of a semi-metal: the fit held at the nearer level (from
+    ``known``'s solution at that level where there is one, the other kind's),
+    and the note that says so; None where metallic is at a level or fixed.
+    The caller keeps it only where it explains the photos too."""
+    m = solution.values.get("metallic", 0.0)
+    status = result.verdict.get("parameters", {}).get("metallic")
+    if status not in ("unconstrained", "ambiguous") or not AT_BOUND < m < 1.0 - AT_BOUND or run.out_of_time():
+        return None
+    level = float(round(m))
+    rest = tuple(n for n in solution.free if n != "metallic")
+    start = next((k for k in known if k.values.get("metallic") == level), None)
+    start = start or replace(solution, values={**solution.values, "metallic": level})
+    held = solve_from(run, "solve (metallic held)", start.values, start.gain, rest, max_steps)
+    sigma = result.uncertainty.get("metallic")
+    given = f" (+-{sigma:.2f})" if isinstance(sigma, float) else ""
+    note = (f"metallic {m:.2f} is not fixed by these photos{given}: {level:.0f} is written, as spec 2.4 asks of all "
+            "but semi-metals")
+    return replace(held, free=solution.free), note
+
+
+def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float], allowance: float) -> dict[str, str]:
+    """The lobes of ``solution`` the photos may not need, with why: the
+    weight's flag (the photos do not fix it: ``unconstrained`` or
+    ``ambiguous``), or a gain in loss (``gains``, the refit without it
+    against the fit with it) within ``allowance`` (:func:`model_error_loss`)."""
+    parameters = result.verdict.get("parameters", {})
+    why = {}
+    for lobe, gain in gains.items():
+        status = parameters.get(lobe)
+        sigma = result.uncertainty.get(lobe)
+        given = f" +-{sigma:.2f}" if isinstance(sigma, float) else ""
+        if status in ("unconstrained", "ambiguous"):
+            why[lobe] = f"the photos do not fix its weight ({lobe} {solution.values[lobe]:.2f}{given}, {status})"
+        elif gain <= allowance:
+            why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}, less than a "
+                         f"{MODEL_SHAPE_ERROR:.0%} model error explains")
+    return why
+
+
+def explained_without(verdict: dict) -> bool:
+    """Whether a fit without a lobe still explains the photos: not
+    ``poor_fit``, and its worst region (a photo's highlights or body) within
+    the overall bound of the verdict's residual test, not the twice as wide
+    one of a region. A lobe shows in a few highlight pixels, whose model
+    error that wider bound allows for; taken away, it must not leave its
+    highlights explained only that loosely (Cycles' red car paint, 8-bit,
+    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without)."""
+    bound = max(POOR_FIT_NOISE_FACTOR * verdict.get("noise_floor", 0.0), POOR_FIT_RMS)
+    worst = (verdict.get("worst") or {}).get("relative_rms", 0.0)
+    return verdict["status"] != "poor_fit" and worst <= bound
+
+
+def moved_between(first: Solution, second: Solution, first_as: str, second_as: str) -> dict:
+    """The parameters whose answer depends on a choice the photos do not
+    make (a lobe kept or left out, metallic free or held at a level): each
+    scalar that the two fits put further apart than the accuracy omats-fit
+    states (``verdict.PRECISION``), with both values. Neither value is fixed
+    by the photos (Cycles' coated white under three points: roughness 0.34
+    without the coat the photos did not need, 0.70 in the truth, and was
+    called constrained; a half metal held at metallic 0: roughness 0.69 for
+    0.81)."""
+    moved = {}
+    for name in second.free:
+        a, b = first.values.get(name), second.values.get(name)
+        if name not in PRECISION or a is None or b is None:
+            continue
+        if np.ndim(a):  # a colour: compared as the .mat writes it, sRGB-encoded, its largest channel
+            a, b = linear_to_srgb(np.asarray(a, float)), linear_to_srgb(np.asarray(b, float))
+            if np.max(np.abs(a - b)) > PRECISION[name]:
+                shown = [" ".join(f"{v:.3g}" for v in c) for c in (a, b)]
+                moved[name] = f"{shown[0]} (sRGB) {first_as}, {shown[1]} {second_as}, and the photos do not choose"
+        elif abs(float(a) - float(b)) > PRECISION[name]:
+            moved[name] = f"{float(a):.3g} {first_as}, {float(b):.3g} {second_as}, and the photos do not choose"
+    return moved
+
+
+def moved_without(with_lobe: Solution, without: Solution, lobe: str) -> dict:
+    """:func:`moved_between` a fit with ``lobe`` and the fit without it."""
+    return moved_between(with_lobe, without, f"with the {lobe}", "without it")
+
+
+#: The coat weights tried over a rougher base (:func:`coat_over_rougher_base`):
+#: a full coat, and two fainter ones; the local solve sets the value.
+ALTERNATIVE_COAT_WEIGHTS = (1.0, 0.6, 0.3)
+
+
+def _projected(run: _Run, values: dict, gain: float) -> Candidate:
+    """``values`` with the base colour (and gain) that fit best for the rest,
+    in closed form (:func:`.search.project_points`)."""
+    return project_points(run.objective(["base_color"], values), [values], gain)[0]
+
+
+def coat_over_rougher_base(run: _Run, solution: Solution, max_steps: int) -> Solution | None:
+    """The second explanation of an answer without a coat: a coat at its
+    lobe's width over a rougher base, of the same kind (metallic held). A
+    coat over a rougher base (Cycles' satin lacquer: coat 0.6 of roughness
+    0.35 over 0.7) makes a highlight that one lobe in between explains about
+    as well; no grid point with a coat (its roughness on the grid's levels,
+    the base's too) gained over that lobe, and the coat was screened out,
+    the in-between roughness called constrained. Here the coat's roughness
+    is the answer's own, the base's each grid level rougher by more than
+    the stated accuracy, the weight :data:`ALTERNATIVE_COAT_WEIGHTS`; the
+    base colour and gain are projected at each point, and the best is solved
+    locally, until it decides whether it fits alike (:func:`alike_bound`).
+    None where no base is rougher, or the solve lost the coat (its weight
+    within its stated accuracy of 0: the answer itself)."""
+    width = float(solution.values["roughness"])
+    rougher = [r for r in ROUGHNESS_LEVELS if r > width + 2 * PRECISION["roughness"]]
+    if not rougher or run.out_of_time():
+        return None
+    points = [{**solution.values, "roughness": r, "clearcoat": w, "clearcoat_roughness": width}
+              for r in rougher for w in ALTERNATIVE_COAT_WEIGHTS]
+    objective = run.objective(["base_color"], solution.values)
+    best = min(project_points(objective, points, solution.gain), key=lambda c: c.loss)
+    start = as_start(best, [], ["clearcoat"], getattr(run.renderer, "alpha_floor", 0.0))
+    free = tuple(n for n in solution.free if n != "metallic") + tuple(LOBES["clearcoat"])
+    coated = solve_from(run, "solve (coat over a rougher base)", start.values, start.gain, free, max_steps,
+                        DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
+    if coated.values["clearcoat"] <= PRECISION["clearcoat"]:
+        return None
+    return replace(coated, free=tuple(solution.free) + tuple(LOBES["clearcoat"]))
+
+
+def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solution, dict]:
+    """A coat found after the kind was chosen (:func:`coat_over_rougher_base`)
+    changes which kind fits: the other kind, metallic held, from the coated
+    answer (its base colour projected anew), as :func:`resolve_ambiguity`
+    decides. Returns the answer, solved to the fit's precision, and the
+    parameters the two kinds put apart when they fit alike (for ``unshown``).
+    Cycles' coated fabric under a sky (a dielectric with a coat of 0.5 and
+    sheen) was a dielectric of roughness 0.08 without a coat; with the coat
+    found, the metal fits 20 % better than the dielectric, and is written."""
+    level = float(round(coated.values.get("metallic", 0.0)))
+    chosen, moved = coated, {}
+    if "metallic" in coated.free and not run.out_of_time():
+        rest = tuple(n for n in coated.free if n != "metallic")
+        start = _projected(run, {**coated.values, "metallic": 1.0 - level}, coated.gain)
+        other = solve_from(run, "solve (other kind, with the coat)", start.values, start.gain, rest, max_steps,
+                           DECISION_OFFSET, deciding(alike_bound(run, coated.loss), below=False))
+        other = replace(other, free=coated.free)
+        if fit_alike(run, coated.loss, other.loss):  # the dielectric, as resolve_ambiguity writes it
+            chosen = min((coated, other), key=lambda s: s.values["metallic"])
+            rejected = other if chosen is coated else coated
+            moved = moved_between(chosen, rejected, f"as metallic {chosen.values['metallic']:.0f}",
+                                  f"as metallic {rejected.values['metallic']:.0f}")
+        elif other.loss < coated.loss:
+            chosen = other
+    if run.out_of_time():
+        return chosen, moved
+    free = chosen.free if chosen is coated else tuple(n for n in chosen.free if n != "metallic")
+    solved = solve_from(run, "solve (coat over a rougher base)", chosen.values, chosen.gain, free, run.options.max_steps)
+    return replace(solved, free=chosen.free), moved
+
+
+def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
+                            refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
+    """An answer without a coat (the screen or the lobe test left it out)
+    against :func:`coat_over_rougher_base`. Where the coat fits better
+    (beyond :func:`fit_alike`), it is the answer (:func:`kind_with_coat`);
+    where the two fit alike and put some parameter further apart than its
+    stated accuracy (:func:`moved_between`), the simpler answer stays, and
+    the coat and those parameters are ``ambiguous``, with both values
+    (``unshown``, for the verdict). Returns the answer, its result, and
+    ``unshown``."""
+    if "clearcoat" not in result.left_out or "clearcoat" in solution.free or run.out_of_time():
+        return solution, result, {}
+    coated = coat_over_rougher_base(run, solution, run.options.elimination_steps)
+    if coated is None or coated.loss > alike_bound(run, solution.loss):
+        return solution, result, {}
+    coat = f"coat {coated.values['clearcoat']:.2f} of roughness {coated.values['clearcoat_roughness']:.2f}"
+    if not fit_alike(run, solution.loss, coated.loss):  # the coat explains the photos better
+        left_out = {k: v for k, v in result.left_out.items() if k not in LOBES["clearcoat"]}
+        coated, unshown = kind_with_coat(run, coated, run.options.elimination_steps)
+        return coated, refinish(coated, left_out, unshown), unshown
+    # Alike, the question is which base: where the coated answer's base is the
+    # same within the stated accuracy (a coat at the base's own roughness, seen
+    # faintly over a bright metal), the written one is fixed all the same.
+    moved = moved_between(solution, replace(coated, free=solution.free), "without a coat", f"under a {coat}")
+    if not moved:
+        return solution, result, {}
+    increase = (coated.loss - solution.loss) / max(solution.loss, 1e-300)
+    reason = (f"a {coat} over a base of roughness {coated.values['roughness']:.2f} fits as well as one lobe "
+              f"(its loss {increase:+.1%}): the simpler answer is written")
+    unshown = {"clearcoat": reason, **moved}
+    left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
+    return solution, refinish(solution, left_out, unshown), unshown
+
+
+def coat_as_base(run: _Run, solution: Solution) -> Solution:
+    """The mirror of :func:`coat_over_rougher_base`: the coat off and the
+    base's roughness the coat's, as a dielectric and as a metal where
+    metallic is free (the base colour and gain projected); the better start
+    solved, metallic held, until it decides whether it fits alike. A
+    dielectric's own specular has the coat's Fresnel (F0 0.04), so a coat of
+    roughness r over a dark or rough base is nearly the base's specular at
+    r."""
+    levels = (0.0, 1.0) if "metallic" in solution.free else (solution.values.get("metallic", 0.0),)
+    alpha_floor = getattr(run.renderer, "alpha_floor", 0.0)
+    points = [as_start(_projected(run, {**solution.values, "clearcoat": 0.0, "metallic": level,
+                                        "roughness": solution.values["clearcoat_roughness"]}, solution.gain),
+                       [], [], alpha_floor) for level in levels]
+    start = min(points, key=lambda c: run.loss_at(Solution(c.values, c.gain, solution.free, c.loss)))
+    rest = tuple(n for n in solution.free if n not in LOBES["clearcoat"] and n != "metallic")
+    plain = solve_from(run, "without clearcoat (the base's specular)", start.values, start.gain, rest,
+                       run.options.elimination_steps, DECISION_OFFSET,
+                       deciding(alike_bound(run, solution.loss), below=False))
+    return replace(plain, free=tuple(n for n in solution.free if n not in LOBES["clearcoat"]))
+
+
+def coat_or_base_specular(run: _Run, solution: Solution, result: FitResult,
+                          refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
+                          ) -> tuple[Solution, FitResult, dict]:
+    """A coat against the base's own specular at its width
+    (:func:`coat_as_base`): where they fit alike (:func:`fit_alike`), the
+    answer with fewer lobes is written, solved to the fit's precision, with
+    the coat and every parameter the two put apart ``ambiguous``
+    (``unshown``). Cycles' black gloss plastic (a dielectric of roughness
+    0.1, no coat) under three points came back a 0.72 metal under a coat of
+    0.56; the refit without the coat, from the base it had, ended at 11
+    times the loss of this one, which is the truth. Returns the answer, its
+    result, and ``unshown``."""
+    if "clearcoat" not in solution.free or solution.values.get("clearcoat", 0.0) <= 0.0 or run.out_of_time():
+        return solution, result, unshown
+    plain = coat_as_base(run, solution)
+    if not fit_alike(run, solution.loss, plain.loss) or run.out_of_time():
+        return solution, result, unshown
+    rest = tuple(n for n in plain.free if n != "metallic")
+    plain = replace(solve_from(run, "without clearcoat (the base's specular)", plain.values, plain.gain, rest,
+                               run.options.max_steps), free=plain.free)
+    increase = (plain.loss - solution.loss) / max(solution.loss, 1e-300)
+    reason = (f"the base's own specular at the coat's width fits as well (its loss {increase:+.1%}, within the "
+              "model's own error): the answer with fewer lobes is written")
+    open_ = {"clearcoat": reason, **moved_without(solution, plain, "clearcoat")}
+    left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
+    candidate = refinish(plain, left_out, {**unshown, **open_})
+    if candidate.verdict["status"] == "poor_fit" and result.verdict["status"] != "poor_fit":
+        return solution, result, unshown
+    return plain, candidate, {**unshown, **open_}
+
+
+def other_level(run: _Run, solution: Solution, result: FitResult) -> dict:
+    """A metallic at 0 or 1 that the photos do not fix (``unconstrained``):
+    the parameters that the fit held at the other level puts further apart
+    than their stated accuracy (:func:`moved_between`), where it fits alike
+    (:func:`fit_alike`), with both values; else nothing. Neither value is
+    fixed: Cycles' grey felt under three points fitted as a metal with its
+    metallic unconstrained, and its base colour 0.58 off was called
+    constrained."""
+    m = solution.values.get("metallic")
+    status = result.verdict.get("parameters", {}).get("metallic")
+    if "metallic" not in solution.free or m not in (0.0, 1.0) or status != "unconstrained" or run.out_of_time():
+        return {}
+    start = _projected(run, {**solution.values, "metallic": 1.0 - m}, solution.gain)
+    rest = tuple(n for n in solution.free if n != "metallic")
+    held = solve_from(run, f"solve (metallic {1.0 - m:.0f})", start.values, start.gain, rest, run.options.elimination_steps,
+                      DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
+    if not fit_alike(run, solution.loss, held.loss):
+        return {}
+    return moved_between(solution, replace(held, free=solution.free), f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
+
+
+def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
+                        refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
+    """Issue 20's rule: a lobe is written only if the photos need it beyond
+    what the model's own error explains. Each lobe the fit kept whose weight
+    the photos do not fix, or whose gain in loss is within
+    :func:`model_error_loss`, is refitted away (the rest solved to the fit's
+    precision, from :func:`start_without`); the fit without it is the answer
+    when it still explains the photos (:func:`explained_without`), with the
+    lobe in ``left_out`` and the verdict's
+    ``undetermined`` (the photos do not show it absent either). Backward
+    elimination's :data:`LOBE_GAIN` is a fraction of the loss: on photos no
+    model explains exactly, 2 % of it buys lobes that only fit model error
+    (a glossy blue dielectric under point lights got a sharp coat of 0.76
+    over a sharper base). ``refinish(solution, left_out, unshown)``: the
+    finish of a candidate answer. Returns the answer, its result, and the
+    lobes left out with why (``unshown`` for later finishes).
+
+    First, each answer meets the other explanation of its highlight: without
+    a coat, a coat over a rougher base (:func:`second_coat_explanation`);
+    with one, the base's own specular at its width
+    (:func:`coat_or_base_specular`). Last, a metallic at a level the photos
+    do not fix is compared with the other level (:func:`other_level`)."""
+    solution, result, unshown = second_coat_explanation(run, solution, result, refinish)
+    solution, result, unshown = coat_or_base_specular(run, solution, result, refinish, unshown)
+    allowance = model_error_loss(run)
+    for lobe in ("clearcoat", "sheen"):
+        if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
+            continue
+        # The kind (metal or dielectric) was chosen with the lobe: without it,
+        # the same kind, or the question is another one.
+        rest = tuple(n for n in solution.free if n not in LOBES[lobe] and n != "metallic")
+        kind = {"metallic": solution.values["metallic"]} if "metallic" in solution.values else {}
+        trial = start_without(run, solution, lobe, [c for c in candidates if c.values.get("metallic") == kind.get("metallic")])
+        trial = replace(trial, values={**trial.values, **kind})
+        without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest,
+                             run.options.elimination_steps)
+        without = replace(without, free=tuple(n for n in solution.free if n not in LOBES[lobe]))
+        why = unneeded_lobes(result, solution, {lobe: without.loss - solution.loss}, allowance).get(lobe)
+        if why is None:
+            continue
+        increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
+        reason = f"{why}, and the fit without it still explains the photos (its loss {max(increase, 0.0):.1%} higher)"
+        left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
+        open_ = {lobe: reason, **moved_without(solution, without, lobe)}
+        candidate = refinish(without, left_out, {**unshown, **open_})
+        if not explained_without(candidate.verdict):
+            continue
+        unshown.update(open_)
+        solution, result = without, candidate
+    moved = {k: v for k, v in other_level(run, solution, result).items() if k not in unshown}
+    if moved:
+        unshown.update(moved)
+        result = refinish(solution, result.left_out, unshown)
+    if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
+        run.record("final", result.final_loss)
+    return solution, result, unshown
