@@ -71,7 +71,8 @@ def _fit_maps(args: argparse.Namespace, capture, kind: str, result, targets, out
 def _fit_options(args: argparse.Namespace):
     from ..fitting.types import FitOptions
 
-    return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer)
+    return FitOptions(solver=args.solver, fit=args.fit, time_limit=args.time_limit, spp=args.spp, renderer=args.renderer,
+                      roughness_map="roughness" in (args.maps or ()))
 
 
 def _write_fit(out: Path, report: Path | None, material, result, targets, helper=None, gltf=None, files=(),

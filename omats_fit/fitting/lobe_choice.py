@@ -197,8 +197,10 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
     stated accuracy (:func:`moved_between`), the simpler answer stays, and
     the coat and those parameters are ``ambiguous``, with both values
     (``unshown``, for the verdict). Returns the answer, its result, and
-    ``unshown``."""
-    if "clearcoat" not in result.left_out or "clearcoat" in solution.free or run.out_of_time():
+    ``unshown``. Not tried where a roughness map follows the fit: stripes of
+    two roughnesses show the same mix of a sharp and a broad highlight."""
+    if ("clearcoat" not in result.left_out or "clearcoat" in solution.free or run.options.roughness_map
+            or run.out_of_time()):
         return solution, result, {}
     coated = coat_over_rougher_base(run, solution, run.options.elimination_steps)
     if coated is None or coated.loss > alike_bound(run, solution.loss):

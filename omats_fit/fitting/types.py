@@ -30,7 +30,9 @@ class FitOptions:
     """How to fit. ``fit`` names the parameters to free (``None``: decide).
     ``renderer``: ``"auto"`` (deferred shading unless the sample needs
     interreflection), ``"deferred"`` or ``"path"``; ``spp`` and ``seed`` are the
-    path tracer's."""
+    path tracer's. ``roughness_map``: a roughness map follows the fit (``--maps
+    roughness``), so a highlight of mixed lobe widths is the map's to explain,
+    not a coat over a rougher base (:func:`.lobe_choice.second_coat_explanation`)."""
 
     solver: str = "lm"
     fit: tuple[str, ...] | None = None
@@ -42,6 +44,7 @@ class FitOptions:
     max_steps: int = 40
     elimination_steps: int = 15
     seed: int = 1
+    roughness_map: bool = False
 
 
 @dataclass
