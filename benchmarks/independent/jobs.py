@@ -97,6 +97,16 @@ def principled_material(t: Truth) -> dict:
     return p
 
 
+def cycles_light(light: dict) -> dict:
+    """An envmap light with the map Cycles must read to see what Mitsuba sees
+    (``envmaps.for_cycles``); other lights as they are."""
+    if light["type"] != "envmap":
+        return light
+    from .envmaps import for_cycles
+
+    return {**light, "file": str(for_cycles(Path(light["file"]), OUT / "maps"))}
+
+
 def case_dir(renderer: str, rig_name: str, material: str) -> Path:
     return OUT / renderer / rig_name / material
 
@@ -105,6 +115,7 @@ def job(renderer: str, rig_name: str, t: Truth, spp: int, seed: int) -> dict:
     j = {**rig(rig_name), "spp": spp, "seed": seed, "out": str(case_dir(renderer, rig_name, t.name) / "render.exr")}
     if renderer == "cycles":
         j["material"] = cycles_material(t)
+        j["lights"] = [cycles_light(light) for light in j["lights"]]
     else:
         j["principled"] = principled_material(t)
     return j
