@@ -38,6 +38,7 @@ import numpy as np
 from PIL import Image
 
 from benchmarks import maps
+from benchmarks.independent import envmaps
 from benchmarks.independent.measure import block_rms, targets
 from benchmarks.independent.render import BPY_PYTHON, read_exr, write_exr, write_png
 
@@ -84,35 +85,12 @@ def camera_job(camera) -> dict:
             "fov_axis": camera.fov_axis, "width": camera.width, "height": camera.height}
 
 
-#: Mitsuba's envmap, which omats-fit draws, interpolates a W x H map with its rows at v = j / (H - 1), the first
-#: at the zenith and the last at the nadir, its columns at u = (i + 0.5) / W (fitted to its ``eval`` on a random
-#: map: exact to 1e-6); Blender's Environment Texture puts rows at the cell centres, v = (j + 0.5) / H. On the
-#: 64 x 32 studio map that moves the light by up to half a row (2.8 degrees) and leaves Cycles' uniform swatch
-#: 3.8 % darker. So Cycles gets the map resampled, this many times finer, at its own texel centres from
-#: Mitsuba's bilinear field (exact within each coarse cell).
-ENV_RESAMPLE = 8
-
-
-def environment_for_cycles(path: Path, out: Path) -> Path:
-    """``path``'s environment map as Blender must hold it to show what Mitsuba's envmap shows (see above)."""
-    texels = read_exr(path).astype(np.float64)
-    h, w = texels.shape[:2]
-    x = (np.arange(w * ENV_RESAMPLE) + 0.5) / (w * ENV_RESAMPLE) * w - 0.5  # Mitsuba's texel coordinates of Blender's centres
-    y = (np.arange(h * ENV_RESAMPLE) + 0.5) / (h * ENV_RESAMPLE) * (h - 1)
-    x0, y0 = np.floor(x).astype(int), np.minimum(np.floor(y).astype(int), h - 2)
-    fx, fy = (x - x0)[None, :, None], (y - y0)[:, None, None]
-    left, right = x0 % w, (x0 + 1) % w  # the map wraps in u
-    top, bottom = texels[y0], texels[y0 + 1]
-    fine = ((1 - fy) * ((1 - fx) * top[:, left] + fx * top[:, right]) + fy * ((1 - fx) * bottom[:, left] + fx * bottom[:, right]))
-    write_exr(fine.astype(np.float32), out)
-    return out
-
-
 def light_job(light, folder: Path, scene: Path) -> dict:
     if light.type == "point":
         return {"type": "point", "position": list(light.position), "intensity": list(light.intensity)}
     if light.type == "envmap":
-        file = environment_for_cycles((folder / light.file).resolve(), scene / f"cycles_{Path(light.file).stem}.exr")
+        # Mitsuba and Blender lay an equirectangular map's rows out differently: envmaps.py says how, and resamples it.
+        file = envmaps.for_cycles((folder / light.file).resolve(), scene)
         return {"type": "envmap", "file": str(file), "scale": light.scale,
                 "to_world": [list(row) for row in light.to_world] if light.to_world else None}
     raise ValueError(f"maps_cycles: light type {light.type!r} is not mapped to Cycles")

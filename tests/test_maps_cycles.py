@@ -103,27 +103,3 @@ def test_the_results_file_keeps_the_check_and_the_table_apart(tmp_path, monkeypa
     header, rule, line = mc.table([row])
     assert header.endswith("block RMS (median / max over photos) |") and rule.count("|") == header.count("|")
     assert line.endswith("| 0.25% / 0.70% |")
-
-
-def test_cycles_gets_the_environment_as_mitsuba_s_envmap_shows_it(tmp_path):
-    """Blender's texel centres of the resampled map hold what Mitsuba's envmap (omats-fit's renderer) returns there."""
-    import drjit as dr
-    import mitsuba as mi
-
-    from benchmarks.independent.render import read_exr, write_exr
-
-    h, w = 8, 16
-    coarse = np.random.default_rng(1).uniform(0.1, 2.0, (h, w, 3)).astype(np.float32)
-    write_exr(coarse, tmp_path / "env.exr")
-    fine = read_exr(mc.environment_for_cycles(tmp_path / "env.exr", tmp_path / "fine.exr"))
-    assert fine.shape == (h * mc.ENV_RESAMPLE, w * mc.ENV_RESAMPLE, 3)
-    envmap = mi.load_dict({"type": "envmap", "filename": str(tmp_path / "env.exr")})
-    rows, cols = np.array([0, 5, 37, 63, 31, 2, 40]), np.array([0, 17, 90, 127, 64, 120, 3])
-    u, v = (cols + 0.5) / fine.shape[1], (rows + 0.5) / fine.shape[0]  # Blender's texel centres
-    towards = np.stack([np.sin(np.pi * v) * np.sin(2 * np.pi * u), np.cos(np.pi * v), -np.sin(np.pi * v) * np.cos(2 * np.pi * u)])
-    si = dr.zeros(mi.SurfaceInteraction3f, len(rows))
-    si.wi = mi.Vector3f(*(mi.Float(-c) for c in towards))  # Mitsuba's local frame: u = atan2(x, -z) / 2 pi, v = acos(y) / pi
-    np.testing.assert_allclose(fine[rows, cols], np.array(envmap.eval(si)).T, rtol=1e-4)
-    # Columns keep their centres; rows do not (Mitsuba stretches them from the zenith to the nadir).
-    centres = fine[mc.ENV_RESAMPLE // 2 :: mc.ENV_RESAMPLE, mc.ENV_RESAMPLE // 2 :: mc.ENV_RESAMPLE]
-    assert np.abs(centres - coarse).max() > 0.3
