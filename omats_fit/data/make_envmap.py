@@ -43,8 +43,10 @@ BOXES = (
 
 
 def local_directions(width: int = WIDTH, height: int = HEIGHT) -> np.ndarray:
-    """Unit directions (height, width, 3) of the pixel centres, as Mitsuba's
-    ``envmap`` maps them: ``u -> phi``, ``v -> theta`` from local +Y."""
+    """Unit directions (height, width, 3) of the pixel centres, ``u -> phi``,
+    ``v -> theta`` from local +Y, rows at their centres ``(r + 0.5) / height``
+    (the usual convention; Mitsuba's ``envmap`` reads row ``r`` at
+    ``r / (height - 1)``, half a row apart: ``docs/capture.md``)."""
     u = (np.arange(width) + 0.5) / width
     v = (np.arange(height) + 0.5) / height
     phi, theta = np.meshgrid(u * 2 * np.pi, v * np.pi)
