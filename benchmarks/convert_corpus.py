@@ -394,7 +394,7 @@ def _throughput_lines(throughput: dict) -> list[str]:
     lines += ["", "The load is the 1-minute load average of the machine's 2 cores, which other sessions share: "
               "the runs' own workers add 1 or 2 to it; the CPU seconds (the batch's and its worker processes', start-up included; "
               "a Ray cluster's workers are not counted) depend less on it than the wall time. The quadrature cache: the environment "
-              "views' quadratures that earlier processes drew (`conversion/rig.py`, `$OMATS_FIT_QUADRATURE_CACHE`), empty as on a "
+              "views' quadratures that earlier processes drew (`conversion/quadrature_cache.py`, `$OMATS_FIT_QUADRATURE_CACHE`), empty as on a "
               "machine's first batch, or holding what the run before drew. Every worker pays Mitsuba's start-up and its first kernels once, "
               "so short batches understate what a long one reaches.", ""]
     return lines

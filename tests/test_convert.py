@@ -484,10 +484,11 @@ def test_drawn_quadratures_are_read_back_from_disk_bit_for_bit(rig, tmp_path, mo
 
 
 def test_the_quadrature_cache_can_be_turned_off_and_survives_a_bad_file(rig, tmp_path, monkeypatch):
-    from omats_fit.conversion.rig import RigRenderer, quadrature_cache_folder
+    from omats_fit.conversion.quadrature_cache import cache_folder
+    from omats_fit.conversion.rig import RigRenderer
 
     monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", "off")
-    assert quadrature_cache_folder() is None
+    assert cache_folder() is None
     values = {"base_color": (0.5, 0.2, 0.1), "metallic": 0.0, "roughness": 0.3}
     RigRenderer(rig, "omats2", values, n_light_samples=8)
     monkeypatch.setenv("OMATS_FIT_QUADRATURE_CACHE", str(tmp_path))
