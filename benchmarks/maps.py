@@ -202,6 +202,17 @@ def score(case: Case, folder: Path, out: Path, report: dict, wall: float, cpu: f
     return row
 
 
+def save_strip(panels: list, path: Path, height: int = 256, gap: int = 4) -> None:
+    """``panels`` (PIL images) side by side, each scaled to ``height`` px, ``gap`` px of white between."""
+    panels = [p.resize((round(p.width * height / p.height), height)) for p in panels]
+    sheet = Image.new("RGB", (sum(p.width for p in panels) + gap * (len(panels) - 1), height), "white")
+    x = 0
+    for p in panels:
+        sheet.paste(p, (x, 0))
+        x += p.width + gap
+    sheet.save(path)
+
+
 def picture(row: dict, path: Path) -> None:
     """The report's picture of the first photo (photo | fitted render with the maps | residual), then the base
     colour map | its uncertainty and, with a roughness map, the map | its uncertainty."""
@@ -210,14 +221,7 @@ def picture(row: dict, path: Path) -> None:
     for name in ("swatch_base_color.png", "swatch_base_color_sigma.png", "swatch_roughness.png", "swatch_roughness_sigma.png"):
         if (out / name).exists():
             panels.append(Image.open(out / name).convert("RGB"))
-    h = 256
-    panels = [p.resize((round(p.width * h / p.height), h)) for p in panels]
-    sheet = Image.new("RGB", (sum(p.width for p in panels) + 4 * (len(panels) - 1), h), "white")
-    x = 0
-    for p in panels:
-        sheet.paste(p, (x, 0))
-        x += p.width + 4
-    sheet.save(path)
+    save_strip(panels, path)
 
 
 def _table(rows: list[dict]) -> list[str]:

@@ -37,6 +37,8 @@ from typing import NamedTuple
 import numpy as np
 from PIL import Image
 
+from benchmarks.maps import save_strip
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 PANEL = ROOT / "tests" / "data" / "curved_panel.obj"
@@ -209,14 +211,7 @@ def picture(row: dict, path: Path) -> None:
     out = row["files"]
     panels = [Image.open(out / "fit_light_0.png").convert("RGB")]
     panels += [Image.open(out / name).convert("RGB") for name in ("fit_base_color.png", "fit_base_color_sigma.png", "fit_coverage.png")]
-    h = 256
-    panels = [p.resize((round(p.width * h / p.height), h)) for p in panels]
-    sheet = Image.new("RGB", (sum(p.width for p in panels) + 4 * (len(panels) - 1), h), "white")
-    x = 0
-    for p in panels:
-        sheet.paste(p, (x, 0))
-        x += p.width + 4
-    sheet.save(path)
+    save_strip(panels, path)
 
 
 TABLE_START, TABLE_END = "<!-- curved table: python -m benchmarks.maps_curved -->", "<!-- end of curved table -->"

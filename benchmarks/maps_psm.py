@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from benchmarks.maps import save_strip
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 CLI = [sys.executable, "-m", "omats_fit"]
@@ -189,14 +191,7 @@ def picture(photos: np.ndarray, work: Path, path: Path, shown: int = HELD_OUT[2]
     srgb = lambda a: Image.fromarray(np.round(np.clip(linear_to_srgb(np.clip(a, 0, 1)), 0, 1) * 255).astype(np.uint8), "RGB")  # noqa: E731
     panels = [srgb(photos[shown])] + [srgb(read_photo(work / f"render_{k}" / f"photo_{shown}.exr").rgb) for k in ("uni", "bas")]
     panels += [Image.open(work / "base_colour_map" / name).convert("RGB") for name in ("fit_base_color.png", "fit_coverage.png")]
-    h = 256
-    panels = [q.resize((round(q.width * h / q.height), h)) for q in panels]
-    sheet = Image.new("RGB", (sum(q.width for q in panels) + 4 * (len(panels) - 1), h), "white")
-    x = 0
-    for q in panels:
-        sheet.paste(q, (x, 0))
-        x += q.width + 4
-    sheet.save(path)
+    save_strip(panels, path)
 
 
 def main() -> None:
