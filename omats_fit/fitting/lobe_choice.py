@@ -30,6 +30,14 @@ from .uncertainty import MODEL_SHAPE_ERROR
 from .verdict import AT_BOUND, POOR_FIT_NOISE_FACTOR, POOR_FIT_RMS, PRECISION
 
 
+def _solve_to_decide(run: _Run, phase: str, start, free: Sequence[str], max_steps: int, loss: float) -> Solution:
+    """A solve of ``free`` from ``start`` (a Candidate or Solution), stopped
+    as soon as it is clear whether it fits alike with ``loss``
+    (:func:`alike_bound`): deciding needs no more precision than that."""
+    return solve_from(run, phase, start.values, start.gain, free, max_steps, DECISION_OFFSET,
+                      deciding(alike_bound(run, loss), below=False))
+
+
 def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult, known: Sequence[Solution],
                                max_steps: int) -> tuple[Solution, str] | None:
     """A metallic between 0 and 1 that the photos do not fix (its
@@ -150,8 +158,7 @@ def coat_over_rougher_base(run: _Run, solution: Solution, max_steps: int) -> Sol
     best = min(project_points(objective, points, solution.gain), key=lambda c: c.loss)
     start = as_start(best, [], ["clearcoat"], getattr(run.renderer, "alpha_floor", 0.0))
     free = tuple(n for n in solution.free if n != "metallic") + tuple(LOBES["clearcoat"])
-    coated = solve_from(run, "solve (coat over a rougher base)", start.values, start.gain, free, max_steps,
-                        DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
+    coated = _solve_to_decide(run, "solve (coat over a rougher base)", start, free, max_steps, solution.loss)
     if coated.values["clearcoat"] <= PRECISION["clearcoat"]:
         return None
     return replace(coated, free=tuple(solution.free) + tuple(LOBES["clearcoat"]))
@@ -171,8 +178,7 @@ def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solutio
     if "metallic" in coated.free and not run.out_of_time():
         rest = tuple(n for n in coated.free if n != "metallic")
         start = _projected(run, {**coated.values, "metallic": 1.0 - level}, coated.gain)
-        other = solve_from(run, "solve (other kind, with the coat)", start.values, start.gain, rest, max_steps,
-                           DECISION_OFFSET, deciding(alike_bound(run, coated.loss), below=False))
+        other = _solve_to_decide(run, "solve (other kind, with the coat)", start, rest, max_steps, coated.loss)
         other = replace(other, free=coated.free)
         if fit_alike(run, coated.loss, other.loss):  # the dielectric, as resolve_ambiguity writes it
             chosen = min((coated, other), key=lambda s: s.values["metallic"])
@@ -239,9 +245,8 @@ def coat_as_base(run: _Run, solution: Solution) -> Solution:
                        [], [], alpha_floor) for level in levels]
     start = min(points, key=lambda c: run.loss_at(Solution(c.values, c.gain, solution.free, c.loss)))
     rest = tuple(n for n in solution.free if n not in LOBES["clearcoat"] and n != "metallic")
-    plain = solve_from(run, "without clearcoat (the base's specular)", start.values, start.gain, rest,
-                       run.options.elimination_steps, DECISION_OFFSET,
-                       deciding(alike_bound(run, solution.loss), below=False))
+    plain = _solve_to_decide(run, "without clearcoat (the base's specular)", start, rest, run.options.elimination_steps,
+                             solution.loss)
     return replace(plain, free=tuple(n for n in solution.free if n not in LOBES["clearcoat"]))
 
 
@@ -290,8 +295,7 @@ def other_level(run: _Run, solution: Solution, result: FitResult) -> dict:
         return {}
     start = _projected(run, {**solution.values, "metallic": 1.0 - m}, solution.gain)
     rest = tuple(n for n in solution.free if n != "metallic")
-    held = solve_from(run, f"solve (metallic {1.0 - m:.0f})", start.values, start.gain, rest, run.options.elimination_steps,
-                      DECISION_OFFSET, deciding(alike_bound(run, solution.loss), below=False))
+    held = _solve_to_decide(run, f"solve (metallic {1.0 - m:.0f})", start, rest, run.options.elimination_steps, solution.loss)
     if not fit_alike(run, solution.loss, held.loss):
         return {}
     return moved_between(solution, replace(held, free=solution.free), f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
