@@ -60,7 +60,7 @@ def cycles_texels(texels: np.ndarray, factor: int) -> np.ndarray:
 def for_cycles(file: Path, out_dir: Path) -> Path:
     """The map Cycles is given for ``file``: the file itself when it is
     tall enough, else its resampled copy under ``out_dir`` (made once)."""
-    from .render import read_exr, write_exr
+    from .exr import read_exr, write_exr
 
     texels = read_exr(file)
     factor = math.ceil(UPSAMPLE_TO / texels.shape[0])

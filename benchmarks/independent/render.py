@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from . import jobs
+from .exr import read_exr, write_exr  # noqa: F401 (the other benchmarks read and write EXRs through here)
 from .materials import select, write_truth
 
 BPY_PYTHON = jobs.HERE / ".venv-bpy" / "bin" / "python"
@@ -44,26 +45,6 @@ def write_png(linear: np.ndarray, path: Path) -> None:
     out = oiio.ImageOutput.create(str(path))
     out.open(str(path), oiio.ImageSpec(encoded.shape[1], encoded.shape[0], 3, oiio.UINT8))
     out.write_image(encoded)
-    out.close()
-
-
-def read_exr(path: Path) -> np.ndarray:
-    import OpenImageIO as oiio
-
-    image = oiio.ImageInput.open(str(path))
-    pixels = image.read_image(format=oiio.FLOAT)[..., :3]
-    image.close()
-    return np.asarray(pixels, np.float32)
-
-
-def write_exr(linear: np.ndarray, path: Path) -> None:
-    import OpenImageIO as oiio
-
-    spec = oiio.ImageSpec(linear.shape[1], linear.shape[0], 3, oiio.FLOAT)
-    spec.attribute("compression", "zip")
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), spec)
-    out.write_image(np.ascontiguousarray(linear[..., :3], np.float32))
     out.close()
 
 
