@@ -33,11 +33,14 @@ def test_a_lobe_whose_weight_the_photos_do_not_fix_may_go():
 def test_a_lobe_whose_gain_a_model_error_explains_may_go_though_its_weight_is_fixed():
     result = _result({"clearcoat": "constrained", "sheen": "ambiguous"}, {"clearcoat": 0.01, "sheen": None})
     why = unneeded_lobes(result, SOLUTION, {"clearcoat": 0.5e-5, "sheen": 2e-5}, allowance=1e-5)
-    assert set(why) == {"clearcoat", "sheen"}
+    assert set(why) == {"clearcoat"}  # sheen's weight trades with its colour: judged by its gain alone
     assert "lowers the loss by 5.0%" in why["clearcoat"] and "1% model error" in why["clearcoat"]
-    assert "ambiguous" in why["sheen"]
+    why = unneeded_lobes(result, SOLUTION, {"sheen": 0.5e-5}, allowance=1e-5)
+    assert set(why) == {"sheen"} and "model error" in why["sheen"]
     kept = unneeded_lobes(result, SOLUTION, {"clearcoat": 2e-5}, allowance=1e-5)
     assert kept == {}  # fixed, and it pays beyond the model error: a coat the photos need
+    unfixed = _result({"clearcoat": "ambiguous"}, {"clearcoat": 0.3})
+    assert "ambiguous" in unneeded_lobes(unfixed, SOLUTION, {"clearcoat": 2e-5}, allowance=1e-5)["clearcoat"]
 
 
 def test_a_glossy_dielectric_by_another_renderer_gets_no_coat(tmp_path, variant):

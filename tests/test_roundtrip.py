@@ -30,6 +30,10 @@ def test_random_material_is_seeded_and_inside_the_box():
     kinds = [m["metallic"] for m in draws]
     assert 0.4 < np.mean([k == 0.0 for k in kinds]) < 0.7 and 0.2 < np.mean([k == 1.0 for k in kinds]) < 0.5
     assert 0.2 < np.mean(["clearcoat" in m for m in draws]) < 0.4 and 0.1 < np.mean(["sheen" in m for m in draws]) < 0.35
+    from omats_fit.common.color import srgb_to_linear
+    from omats_fit.fitting.lobe_choice import is_metal_color
+
+    assert all(is_metal_color(srgb_to_linear(m["base_color"])) for m in draws if m["metallic"] > 0.0)
     brightness = [max(m["base_color"]) for m in draws]
     assert min(brightness) < 0.1 and max(brightness) > 0.85  # dark to bright
     assert min(m["roughness"] for m in draws) < 0.06 and max(m["roughness"] for m in draws) > 0.95

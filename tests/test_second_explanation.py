@@ -82,8 +82,62 @@ def test_a_metallic_at_a_level_the_photos_do_not_fix_makes_what_the_other_level_
         return type("R", (), {"verdict": {"parameters": {"metallic": status}}})()
 
     monkeypatch.setattr(lobe_choice, "solve_from", solved(1.01e-3))
-    moved = other_level(run, metal, result("unconstrained"))
+    held, moved = other_level(run, metal, result("unconstrained"))
+    assert held.values["metallic"] == 0.0 and held.free == free
     assert set(moved) == {"base_color", "metallic"} and "as metallic 1" in moved["base_color"]
-    assert other_level(run, metal, result("at_bound")) == {}  # fixed at its level
+    assert other_level(run, metal, result("at_bound")) == (None, {})  # fixed at its level
     monkeypatch.setattr(lobe_choice, "solve_from", solved(1.5e-3))
-    assert other_level(run, metal, result("unconstrained")) == {}  # the other level fits clearly worse
+    assert other_level(run, metal, result("unconstrained")) == (None, {})  # the other level fits clearly worse
+
+
+def test_where_metal_and_dielectric_fit_alike_the_dielectric_is_written(monkeypatch):
+    """Alike, the two kinds leave the photos' choice open; the dielectric is
+    written (as where the grid's two kinds fit alike), its moved parameters
+    ambiguous, unless it alone does not explain the photos."""
+    import omats_fit.fitting.lobe_choice as lobe_choice
+    import omats_fit.fitting.phases as phases
+    from omats_fit.fitting.search import Candidate
+    from omats_fit.fitting.state import _Run
+    from omats_fit.fitting.types import FitOptions
+
+    run = _Run(None, [], FitOptions(), None)
+    free = ("base_color", "metallic", "roughness")
+    metal = Solution({"base_color": (0.7, 0.7, 0.7), "metallic": 1.0, "roughness": 1.0}, 1.0, free, 1e-3)
+    monkeypatch.setattr(lobe_choice, "_projected", lambda run, values, gain: Candidate(values, gain, 2e-3))
+    for module in (phases, lobe_choice):
+        monkeypatch.setattr(module, "model_error_loss", lambda run: 1e-4)
+    monkeypatch.setattr(lobe_choice, "solve_from", lambda run, phase, values, gain, free, *a, **k: Solution(
+        {**values, "base_color": (0.12, 0.12, 0.12), "metallic": 0.0}, gain, free, 1.01e-3))
+
+    def result(status, metallic="unconstrained"):
+        return type("R", (), {"verdict": {"status": status, "parameters": {"metallic": metallic}}, "left_out": {}})()
+
+    def refinish(status):
+        return lambda s, left_out, unshown: result(status, "ambiguous" if "metallic" in unshown else "constrained")
+
+    chosen, finished, unshown = lobe_choice.dielectric_where_alike(run, metal, result("ok"), refinish("underdetermined"), {})
+    assert chosen.values["metallic"] == 0.0 and set(unshown) == {"base_color", "metallic"}
+    assert finished.verdict["parameters"]["metallic"] == "ambiguous"
+    chosen, finished, unshown = lobe_choice.dielectric_where_alike(run, metal, result("ok"), refinish("poor_fit"), {})
+    assert chosen is metal and set(unshown) == {"base_color", "metallic"}  # kept, and its moved parameters flagged
+
+
+def test_a_metal_of_a_colour_no_metal_has_is_met_by_the_dielectric(tmp_path, variant):
+    """Cycles' blue satin (a dielectric of roughness 0.7 with a blue sheen),
+    8-bit, three points: the screen found no gain in a white sheen, and the
+    fit was a metal of base colour (0.29, 0.33, 0.68) sRGB under a coat,
+    ``poor_fit`` at 7.2 % RMS: a blue no metal reflects. The dielectric, with
+    sheen, is the truth and explains the photo."""
+    from omats_fit.common.color import srgb_to_linear
+    from omats_fit.fitting.lobe_choice import is_metal_color
+
+    assert not is_metal_color(srgb_to_linear((0.29, 0.33, 0.68)))
+    assert is_metal_color(srgb_to_linear((1.0, 0.86, 0.57)))  # gold
+    assert is_metal_color((0.0, 0.0, 0.001))  # black: no hue to judge
+    code, report = _fit(DATA / "cycles_blue_satin", tmp_path)
+    m, v = report["material"], report["verdict"]
+    assert code == 0 and v["status"] != "poor_fit", v
+    assert m["metallic"] == 0.0 and "clearcoat" not in m and m.get("sheen", 0.0) > 0.15, m
+    truth = srgb_to_linear((0.1, 0.15, 0.45))
+    assert max(abs(a - b) for a, b in zip(srgb_to_linear(m["base_color"]), truth)) < 0.05, m
+    assert m["roughness"] == pytest.approx(0.7, abs=0.07)

@@ -23,7 +23,7 @@ from .phases import (
     solve_from,
     start_without,
 )
-from .search import ROUGHNESS_LEVELS, Candidate, project_points
+from .search import ROUGHNESS_LEVELS, SHEEN_LEVELS, Candidate, project_points
 from .state import Solution, _Run
 from .types import FitResult
 from .uncertainty import MODEL_SHAPE_ERROR
@@ -62,9 +62,98 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
     return replace(held, free=solution.free), note
 
 
+#: The least channel of a metal's base colour (its reflectance at normal
+#: incidence, linear) over its greatest, below which no metal reflects: gold,
+#: the most coloured, reflects about a third as much blue as red (Real-Time
+#: Rendering, 4th ed., table 9.2: 1.00 0.78 0.34; brass 0.46 of its greatest,
+#: copper 0.56, the other metals near grey). A "metal" more saturated is a
+#: coloured dielectric whose reflection the metal's coloured specular mimics.
+METAL_SATURATION_FLOOR = 0.2
+
+#: Below this greatest channel (linear) a base colour is too dark to have a
+#: measurable hue: a black metal is not judged by its colour.
+METAL_HUE_MIN = 0.05
+
+
+def is_metal_color(base_color) -> bool:
+    """Whether some real metal could have ``base_color`` (linear) as its
+    reflectance at normal incidence (:data:`METAL_SATURATION_FLOOR`)."""
+    c = np.asarray(base_color, float)
+    top = float(np.max(c))
+    return top < METAL_HUE_MIN or float(np.min(c)) >= METAL_SATURATION_FLOOR * top
+
+
+def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate]) -> Solution:
+    """The dielectric explanation of a metal's answer: metallic held at 0,
+    with the answer's lobes and sheen (the screen may have left it out: a
+    fabric's rim under Cycles' sheen was a saturated metal's Fresnel rim,
+    and no grid point with sheen gained on it). It starts from the answer's
+    values or the best dielectric grid point's roughness, each bare and
+    under each of :data:`.search.SHEEN_LEVELS` (the base colour and gain
+    projected), whichever renders closest; solved to the fit's precision."""
+    sheen = () if "sheen" in solution.free or not set(LOBES["sheen"]) <= set(result.left_out) else tuple(LOBES["sheen"])
+    values = {**solution.values, "metallic": 0.0}
+    grid = next((c for c in candidates if c.values.get("metallic") == 0.0), None)
+    bases = [values] + ([{**values, "roughness": grid.values["roughness"]}] if grid is not None else [])
+    points = [{**base, **level} for base in bases for level in [{}] + [
+        {"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in (SHEEN_LEVELS if sheen else ())]]
+    projected = project_points(run.objective(["base_color"], values), points, solution.gain)
+    alpha_floor = getattr(run.renderer, "alpha_floor", 0.0)
+    solved = []
+    for with_sheen in dict.fromkeys([False, bool(sheen)]):  # the best bare start, and the best with sheen
+        best = min((c for c in projected if (c.values.get("sheen", 0.0) > 0.0 and "sheen" not in solution.free)
+                    == with_sheen), key=lambda c: c.loss)
+        free = tuple(n for n in solution.free if n != "metallic") + (sheen if with_sheen else ())
+        start = as_start(best, [], ["sheen"] if with_sheen else [], alpha_floor)
+        trial = _solve_to_decide(run, "solve (a dielectric: no metal has that colour)", start, free,
+                                 run.options.elimination_steps, solution.loss)
+        solved.append((trial, free))
+    trial, free = min(solved, key=lambda t: t[0].loss)
+    trial = solve_from(run, "solve (a dielectric: no metal has that colour)", trial.values, trial.gain, free,
+                       run.options.max_steps)
+    return replace(trial, free=tuple(solution.free) + tuple(n for n in free if n not in solution.free))
+
+
+def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
+                             refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
+                             ) -> tuple[Solution, FitResult, dict]:
+    """A metal whose base colour no metal has (:func:`is_metal_color`)
+    against the dielectric (:func:`as_dielectric`): the dielectric is
+    written where it explains the photos (its verdict not ``poor_fit``, or
+    both ``poor_fit`` and it fits better), with metallic and every parameter
+    the two put apart ``ambiguous``, both values in the notes. Cycles' red
+    velvet (a dielectric with sheen) came back a metal of base colour
+    (0.58, 0.07, 0.08) linear, its least channel 0.11 of its greatest; its
+    blue satin a metal under a coat, ``poor_fit`` at 7.2 % RMS, whose
+    dielectric with sheen has a fifth of its loss. Where the dielectric fits
+    better beyond :func:`fit_alike`, the photos chose it, and nothing is
+    flagged. Returns the answer, its result and ``unshown``."""
+    if ("metallic" not in solution.free or solution.values.get("metallic", 0.0) < 0.5
+            or is_metal_color(solution.values["base_color"]) or run.out_of_time()):
+        return solution, result, unshown
+    dielectric = as_dielectric(run, solution, result, candidates)
+    c = np.asarray(solution.values["base_color"], float)
+    increase = (dielectric.loss - solution.loss) / max(solution.loss, 1e-300)
+    reason = (f"a metal of base colour {' '.join(f'{v:.3g}' for v in linear_to_srgb(c))} (sRGB) fits better (the "
+              f"dielectric's loss is {increase:+.1%} higher), but no metal reflects so coloured a light (its least "
+              f"channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, about "
+              "0.34): the dielectric is written")
+    opened = unshown
+    if dielectric.loss > solution.loss or fit_alike(run, solution.loss, dielectric.loss):  # else the photos choose it
+        moved = moved_between(dielectric, replace(solution, free=dielectric.free), "as a dielectric", "as a metal")
+        opened = {**unshown, **moved, "metallic": reason}
+    added = [n for n in dielectric.free if n not in solution.free]
+    left_out = {k: v for k, v in result.left_out.items() if k not in added}
+    candidate = refinish(dielectric, left_out, opened)
+    poor = [r.verdict["status"] == "poor_fit" for r in (candidate, result)]
+    if poor[0] and not (poor[1] and dielectric.loss < solution.loss):
+        return solution, result, unshown
+    return dielectric, candidate, opened
+
+
 def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float], allowance: float) -> dict[str, str]:
     """The lobes of ``solution`` the photos may not need, with why: the
-    weight's flag (the photos do not fix it: ``unconstrained`` or
+    coat's weight's flag (the photos do not fix it: ``unconstrained`` or
     ``ambiguous``), or a gain in loss (``gains``, the refit without it
     against the fit with it) within ``allowance`` (:func:`model_error_loss`)."""
     parameters = result.verdict.get("parameters", {})
@@ -73,7 +162,9 @@ def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float
         status = parameters.get(lobe)
         sigma = result.uncertainty.get(lobe)
         given = f" +-{sigma:.2f}" if isinstance(sigma, float) else ""
-        if status in ("unconstrained", "ambiguous"):
+        # Sheen's weight and colour multiply: with the colour free the weight
+        # alone is never fixed (they trade at correlation 1), their product is.
+        if status in ("unconstrained", "ambiguous") and lobe != "sheen":
             why[lobe] = f"the photos do not fix its weight ({lobe} {solution.values[lobe]:.2f}{given}, {status})"
         elif gain <= allowance:
             why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}, less than a "
@@ -180,7 +271,9 @@ def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solutio
         start = _projected(run, {**coated.values, "metallic": 1.0 - level}, coated.gain)
         other = _solve_to_decide(run, "solve (other kind, with the coat)", start, rest, max_steps, coated.loss)
         other = replace(other, free=coated.free)
-        if fit_alike(run, coated.loss, other.loss):  # the dielectric, as resolve_ambiguity writes it
+        if other.values["metallic"] == 1.0 and not is_metal_color(other.values["base_color"]):
+            pass  # no metal has its colour (real_metal_or_dielectric)
+        elif fit_alike(run, coated.loss, other.loss):  # the dielectric, as resolve_ambiguity writes it
             chosen = min((coated, other), key=lambda s: s.values["metallic"])
             rejected = other if chosen is coated else coated
             moved = moved_between(chosen, rejected, f"as metallic {chosen.values['metallic']:.0f}",
@@ -195,7 +288,8 @@ def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solutio
 
 
 def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
-                            refinish: Callable[[Solution, dict, dict], FitResult]) -> tuple[Solution, FitResult, dict]:
+                            refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
+                            ) -> tuple[Solution, FitResult, dict]:
     """An answer without a coat (the screen or the lobe test left it out)
     against :func:`coat_over_rougher_base`. Where the coat fits better
     (beyond :func:`fit_alike`), it is the answer (:func:`kind_with_coat`);
@@ -207,25 +301,26 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
     two roughnesses show the same mix of a sharp and a broad highlight."""
     if ("clearcoat" not in result.left_out or "clearcoat" in solution.free or run.options.roughness_map
             or run.out_of_time()):
-        return solution, result, {}
+        return solution, result, unshown
     coated = coat_over_rougher_base(run, solution, run.options.elimination_steps)
     if coated is None or coated.loss > alike_bound(run, solution.loss):
-        return solution, result, {}
+        return solution, result, unshown
     coat = f"coat {coated.values['clearcoat']:.2f} of roughness {coated.values['clearcoat_roughness']:.2f}"
     if not fit_alike(run, solution.loss, coated.loss):  # the coat explains the photos better
         left_out = {k: v for k, v in result.left_out.items() if k not in LOBES["clearcoat"]}
-        coated, unshown = kind_with_coat(run, coated, run.options.elimination_steps)
+        coated, moved = kind_with_coat(run, coated, run.options.elimination_steps)
+        unshown = {**unshown, **moved}
         return coated, refinish(coated, left_out, unshown), unshown
     # Alike, the question is which base: where the coated answer's base is the
     # same within the stated accuracy (a coat at the base's own roughness, seen
     # faintly over a bright metal), the written one is fixed all the same.
     moved = moved_between(solution, replace(coated, free=solution.free), "without a coat", f"under a {coat}")
     if not moved:
-        return solution, result, {}
+        return solution, result, unshown
     increase = (coated.loss - solution.loss) / max(solution.loss, 1e-300)
     reason = (f"a {coat} over a base of roughness {coated.values['roughness']:.2f} fits as well as one lobe "
               f"(its loss {increase:+.1%}): the simpler answer is written")
-    unshown = {"clearcoat": reason, **moved}
+    unshown = {**unshown, "clearcoat": reason, **moved}
     left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
     return solution, refinish(solution, left_out, unshown), unshown
 
@@ -281,24 +376,49 @@ def coat_or_base_specular(run: _Run, solution: Solution, result: FitResult,
     return plain, candidate, {**unshown, **open_}
 
 
-def other_level(run: _Run, solution: Solution, result: FitResult) -> dict:
-    """A metallic at 0 or 1 that the photos do not fix (``unconstrained``):
-    the parameters that the fit held at the other level puts further apart
-    than their stated accuracy (:func:`moved_between`), where it fits alike
-    (:func:`fit_alike`), with both values; else nothing. Neither value is
-    fixed: Cycles' grey felt under three points fitted as a metal with its
-    metallic unconstrained, and its base colour 0.58 off was called
-    constrained."""
+def other_level(run: _Run, solution: Solution, result: FitResult) -> tuple[Solution | None, dict]:
+    """A metallic at 0 or 1 that the photos do not fix (``unconstrained``)
+    against the fit held at the other level: where the two fit alike
+    (:func:`fit_alike`), that fit and the parameters it puts further apart
+    than their stated accuracy (:func:`moved_between`), with both values;
+    else ``(None, {})``. Neither value is fixed: Cycles' grey felt under
+    three points fitted as a metal with its metallic unconstrained, and its
+    base colour 0.58 off was called constrained."""
     m = solution.values.get("metallic")
     status = result.verdict.get("parameters", {}).get("metallic")
     if "metallic" not in solution.free or m not in (0.0, 1.0) or status != "unconstrained" or run.out_of_time():
-        return {}
+        return None, {}
     start = _projected(run, {**solution.values, "metallic": 1.0 - m}, solution.gain)
     rest = tuple(n for n in solution.free if n != "metallic")
     held = _solve_to_decide(run, f"solve (metallic {1.0 - m:.0f})", start, rest, run.options.elimination_steps, solution.loss)
     if not fit_alike(run, solution.loss, held.loss):
-        return {}
-    return moved_between(solution, replace(held, free=solution.free), f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
+        return None, {}
+    held = replace(held, free=solution.free)
+    return held, moved_between(solution, held, f"as metallic {m:.0f}", f"as metallic {1.0 - m:.0f}")
+
+
+def dielectric_where_alike(run: _Run, solution: Solution, result: FitResult,
+                           refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
+                           ) -> tuple[Solution, FitResult, dict]:
+    """:func:`other_level`'s two kinds, where they fit alike: the dielectric
+    is written, as :func:`.phases.resolve_ambiguity` writes it (a metal has
+    to be shown by the photos: its coloured, grazing-flat reflection), unless
+    it alone is ``poor_fit``; the parameters the two put apart are
+    ``ambiguous``. Cycles' grey felt (a dielectric with sheen) fitted as a
+    grey metal of roughness 1 whose metallic the photos did not fix."""
+    other, moved = other_level(run, solution, result)
+    moved = {k: v for k, v in moved.items() if k not in unshown}
+    if not moved:
+        return solution, result, unshown
+    unshown = {**unshown, **moved}
+    if other.values["metallic"] == 0.0 and not run.out_of_time():
+        rest = tuple(n for n in other.free if n != "metallic")
+        dielectric = replace(solve_from(run, "solve (metallic 0)", other.values, other.gain, rest, run.options.max_steps),
+                             free=other.free)
+        candidate = refinish(dielectric, result.left_out, unshown)
+        if candidate.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
+            return dielectric, candidate, unshown
+    return solution, refinish(solution, result.left_out, unshown), unshown
 
 
 def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
@@ -322,9 +442,13 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     a coat, a coat over a rougher base (:func:`second_coat_explanation`);
     with one, the base's own specular at its width
     (:func:`coat_or_base_specular`). Last, a metallic at a level the photos
-    do not fix is compared with the other level (:func:`other_level`)."""
-    solution, result, unshown = second_coat_explanation(run, solution, result, refinish)
+    do not fix is compared with the other level, and the dielectric written
+    where they fit alike (:func:`dielectric_where_alike`).
+    Between, a metal of a colour no metal has meets the dielectric
+    (:func:`real_metal_or_dielectric`)."""
+    solution, result, unshown = second_coat_explanation(run, solution, result, refinish, {})
     solution, result, unshown = coat_or_base_specular(run, solution, result, refinish, unshown)
+    solution, result, unshown = real_metal_or_dielectric(run, solution, result, candidates, refinish, unshown)
     allowance = model_error_loss(run)
     for lobe in ("clearcoat", "sheen"):
         if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
@@ -350,10 +474,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
             continue
         unshown.update(open_)
         solution, result = without, candidate
-    moved = {k: v for k, v in other_level(run, solution, result).items() if k not in unshown}
-    if moved:
-        unshown.update(moved)
-        result = refinish(solution, result.left_out, unshown)
+    solution, result, unshown = dielectric_where_alike(run, solution, result, refinish, unshown)
     if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
         run.record("final", result.final_loss)
     return solution, result, unshown
