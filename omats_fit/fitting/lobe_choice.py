@@ -91,27 +91,26 @@ def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: 
     values or the best dielectric grid point's roughness, each bare and
     under each of :data:`.search.SHEEN_LEVELS` (the base colour and gain
     projected), whichever renders closest; solved to the fit's precision."""
-    sheen = () if "sheen" in solution.free or not set(LOBES["sheen"]) <= set(result.left_out) else tuple(LOBES["sheen"])
+    added = () if "sheen" in solution.free or not set(LOBES["sheen"]) <= set(result.left_out) else tuple(LOBES["sheen"])
     values = {**solution.values, "metallic": 0.0}
     grid = next((c for c in candidates if c.values.get("metallic") == 0.0), None)
     bases = [values] + ([{**values, "roughness": grid.values["roughness"]}] if grid is not None else [])
-    points = [{**base, **level} for base in bases for level in [{}] + [
-        {"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in (SHEEN_LEVELS if sheen else ())]]
-    projected = project_points(run.objective(["base_color"], values), points, solution.gain)
+    sheens = [{"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
+    groups = {(): bases, added: [{**b, **level} for b in bases for level in sheens]} if added else {(): bases}
+    objective = run.objective(["base_color"], values)
     alpha_floor = getattr(run.renderer, "alpha_floor", 0.0)
     solved = []
-    for with_sheen in dict.fromkeys([False, bool(sheen)]):  # the best bare start, and the best with sheen
-        best = min((c for c in projected if (c.values.get("sheen", 0.0) > 0.0 and "sheen" not in solution.free)
-                    == with_sheen), key=lambda c: c.loss)
-        free = tuple(n for n in solution.free if n != "metallic") + (sheen if with_sheen else ())
-        start = as_start(best, [], ["sheen"] if with_sheen else [], alpha_floor)
-        trial = _solve_to_decide(run, "solve (a dielectric: no metal has that colour)", start, free,
-                                 run.options.elimination_steps, solution.loss)
-        solved.append((trial, free))
-    trial, free = min(solved, key=lambda t: t[0].loss)
+    for extra, points in groups.items():  # the best start of each group, solved until it decides
+        best = min(project_points(objective, points, solution.gain), key=lambda c: c.loss)
+        free = tuple(n for n in solution.free if n != "metallic") + extra
+        start = as_start(best, [], ["sheen"] if extra else [], alpha_floor)
+        solved.append((_solve_to_decide(run, "solve (a dielectric: no metal has that colour)", start, free,
+                                        run.options.elimination_steps, solution.loss), extra))
+    trial, extra = min(solved, key=lambda t: t[0].loss)
+    free = tuple(n for n in solution.free if n != "metallic") + extra
     trial = solve_from(run, "solve (a dielectric: no metal has that colour)", trial.values, trial.gain, free,
                        run.options.max_steps)
-    return replace(trial, free=tuple(solution.free) + tuple(n for n in free if n not in solution.free))
+    return replace(trial, free=tuple(solution.free) + extra)
 
 
 def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
