@@ -9,7 +9,7 @@ its public API, but :func:`run_case`, which runs the program end to end
 
 * :func:`random_material` draws a Common material from the whole box of the
   spec (metals and dielectrics, dark to bright, roughness 0.02 to 1, with and
-  without coat and sheen; metals in real metals' colours, :data:`METAL_SATURATION`), or from a named corner of it (:data:`KINDS`), from
+  without coat and sheen; metals in real metals' colours, :data:`METAL_SATURATION`, :data:`METAL_VALUE`), or from a named corner of it (:data:`KINDS`), from
   a seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
   perceptual roughness.
 * :func:`write_captures` renders that truth with the project's path tracer
@@ -66,13 +66,15 @@ JPEG_QUALITY = 85
 FULL_WELL = 4000.0
 READ_NOISE = 0.002
 
-#: The most saturated sRGB colour (HSV saturation) a metal is drawn with:
-#: its linear channels then stay above 0.2 of its greatest, the least
-#: saturation any real metal reflects (gold's blue is a third of its red).
-#: omats-fit writes a "metal" more saturated than that as the dielectric
-#: where one explains the photos (``fitting/lobe_choice.py``,
-#: ``METAL_SATURATION_FLOOR``); ``tests/test_roundtrip.py`` checks the two agree.
+#: The most saturated sRGB colour (HSV saturation) and the darkest (HSV
+#: value) a metal is drawn with: its linear channels then stay above 0.2 of
+#: its greatest, and its greatest above 0.1, as every real metal's do (gold's
+#: blue is a third of its red; titanium, the darkest, reflects 0.54).
+#: omats-fit writes a "metal" out of that range as the dielectric where one
+#: explains the photos (``fitting/lobe_choice.py``, ``is_metal_color``);
+#: ``tests/test_roundtrip.py`` checks the two agree.
 METAL_SATURATION = 0.5
+METAL_VALUE = 0.36
 
 #: Named corners of the box, for the benchmark's solver comparison.
 KINDS = ("any", "lacquer", "rough_metal", "polished_metal", "sheen_fabric", "dark_dielectric", "plain")
@@ -114,7 +116,9 @@ def random_material(seed: int, kind: str = "any") -> dict:
         which = rng.uniform()
         metallic = 0.0 if which < 0.55 else 1.0 if which < 0.9 else u(0.1, 0.9)
         value = u(0.03, 0.95)
-        saturation = 0.9 if metallic == 0.0 else METAL_SATURATION  # real metals' colours (a half metal's too)
+        saturation = 0.9
+        if metallic > 0.0:  # real metals' colours (a half metal's too): the same draw, mapped into their range
+            value, saturation = METAL_VALUE + (value - 0.03) * (0.95 - METAL_VALUE) / 0.92, METAL_SATURATION
         m = {"base_color": _color(rng, (value, value), (0.0, saturation)), "metallic": metallic, "roughness": u(0.02, 1.0)}
         if rng.uniform() < 0.3:
             m.update(clearcoat=u(0.2, 1.0), clearcoat_roughness=u(0.02, 0.5))

@@ -133,7 +133,7 @@ def test_a_metal_of_a_colour_no_metal_has_is_met_by_the_dielectric(tmp_path, var
 
     assert not is_metal_color(srgb_to_linear((0.29, 0.33, 0.68)))
     assert is_metal_color(srgb_to_linear((1.0, 0.86, 0.57)))  # gold
-    assert is_metal_color((0.0, 0.0, 0.001))  # black: no hue to judge
+    assert not is_metal_color((0.04, 0.04, 0.04))  # a black dielectric's specular
     code, report = _fit(DATA / "cycles_blue_satin", tmp_path)
     m, v = report["material"], report["verdict"]
     assert code == 0 and v["status"] != "poor_fit", v

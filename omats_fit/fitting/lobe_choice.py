@@ -70,17 +70,20 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
 #: coloured dielectric whose reflection the metal's coloured specular mimics.
 METAL_SATURATION_FLOOR = 0.2
 
-#: Below this greatest channel (linear) a base colour is too dark to have a
-#: measurable hue: a black metal is not judged by its colour.
-METAL_HUE_MIN = 0.05
+#: The least reflectance of a metal at normal incidence (its base colour's
+#: greatest channel, linear): dielectrics reflect 0.02 to 0.08 there (F0 of
+#: IOR 1.33 to 1.8), the darkest metal, titanium, 0.54. A "metal" below it
+#: reflects in the dielectrics' range: a black dielectric's specular.
+METAL_DARKEST = 0.1
 
 
 def is_metal_color(base_color) -> bool:
     """Whether some real metal could have ``base_color`` (linear) as its
-    reflectance at normal incidence (:data:`METAL_SATURATION_FLOOR`)."""
+    reflectance at normal incidence: bright enough (:data:`METAL_DARKEST`)
+    and not too saturated (:data:`METAL_SATURATION_FLOOR`)."""
     c = np.asarray(base_color, float)
     top = float(np.max(c))
-    return top < METAL_HUE_MIN or float(np.min(c)) >= METAL_SATURATION_FLOOR * top
+    return top >= METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
 
 
 def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate]) -> Solution:
@@ -116,8 +119,8 @@ def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: 
 def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
                              refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
                              ) -> tuple[Solution, FitResult, dict]:
-    """A metal whose base colour no metal has (:func:`is_metal_color`)
-    against the dielectric (:func:`as_dielectric`): the dielectric is
+    """A metal whose base colour no metal has (:func:`is_metal_color`: too
+    dark, or too saturated) against the dielectric (:func:`as_dielectric`): the dielectric is
     written where it explains the photos (its verdict not ``poor_fit``, or
     both ``poor_fit`` and it fits better), with metallic and every parameter
     the two put apart ``ambiguous``, both values in the notes. Cycles' red
@@ -133,10 +136,13 @@ def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, c
     dielectric = as_dielectric(run, solution, result, candidates)
     c = np.asarray(solution.values["base_color"], float)
     increase = (dielectric.loss - solution.loss) / max(solution.loss, 1e-300)
+    why = (f"its greatest channel {c.max():.3f}, linear, is in the dielectrics' range, 0.02 to 0.08; the darkest "
+           "metal's, titanium's, about 0.54" if c.max() < METAL_DARKEST else
+           f"its least channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, "
+           "about 0.34")
     reason = (f"a metal of base colour {' '.join(f'{v:.3g}' for v in linear_to_srgb(c))} (sRGB) fits better (the "
-              f"dielectric's loss is {increase:+.1%} higher), but no metal reflects so coloured a light (its least "
-              f"channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, about "
-              "0.34): the dielectric is written")
+              f"dielectric's loss is {increase:+.1%} higher), but no metal reflects such a light ({why}): the "
+              "dielectric is written")
     opened = unshown
     if dielectric.loss > solution.loss or fit_alike(run, solution.loss, dielectric.loss):  # else the photos choose it
         moved = moved_between(dielectric, replace(solution, free=dielectric.free), "as a dielectric", "as a metal")
