@@ -1,8 +1,10 @@
 """Which lobes and which metallic level a Common fit writes, once it is solved:
 a lobe that only model error pays for is left out, a highlight gets its second
 explanation (a coat over a rougher base; the base's own specular at a coat's
-width), a metallic the photos do not fix is held at a level, and every
-parameter those choices move is ``ambiguous`` (``docs/method.md``)."""
+width), a metal of a colour no metal has meets the dielectric, a metallic
+the photos do not fix is held at a level (the dielectric where the two fit
+alike), and every parameter those choices move is ``ambiguous``
+(``docs/method.md``)."""
 
 from __future__ import annotations
 
