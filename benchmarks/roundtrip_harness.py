@@ -68,8 +68,9 @@ READ_NOISE = 0.002
 
 #: The most saturated sRGB colour (HSV saturation) and the darkest (HSV
 #: value) a metal is drawn with: its linear channels then stay above 0.2 of
-#: its greatest, and its greatest above 0.1, as every real metal's do (gold's
-#: blue is a third of its red; titanium, the darkest, reflects 0.54).
+#: its greatest, and its greatest above 0.1 (a plastic reflects 0.06 at
+#: most), as every real metal's do (gold's blue is a third of its red;
+#: titanium, the darkest, reflects 0.54).
 #: omats-fit writes a "metal" out of that range as the dielectric where one
 #: explains the photos (``fitting/lobe_choice.py``, ``is_metal_color``);
 #: ``tests/test_roundtrip.py`` checks the two agree.

@@ -72,11 +72,12 @@ def hold_undetermined_metallic(run: _Run, solution: Solution, result: FitResult,
 #: coloured dielectric whose reflection the metal's coloured specular mimics.
 METAL_SATURATION_FLOOR = 0.2
 
-#: The least reflectance of a metal at normal incidence (its base colour's
-#: greatest channel, linear): dielectrics reflect 0.02 to 0.08 there (F0 of
-#: IOR 1.33 to 1.8), the darkest metal, titanium, 0.54. A "metal" below it
-#: reflects in the dielectrics' range: a black dielectric's specular.
-METAL_DARKEST = 0.1
+#: The reflectance at normal incidence (a metal's base colour's greatest
+#: channel, linear) at or below which a "metal" reflects no more than a
+#: common dielectric: plastics and lacquers of IOR 1.4 to 1.65 reflect 0.03
+#: to 0.06 there (OMATS2's dielectric 0.04); the darkest metal, titanium,
+#: 0.54. Such a metal is a black dielectric's specular.
+METAL_DARKEST = 0.06
 
 
 def is_metal_color(base_color) -> bool:
@@ -85,7 +86,7 @@ def is_metal_color(base_color) -> bool:
     and not too saturated (:data:`METAL_SATURATION_FLOOR`)."""
     c = np.asarray(base_color, float)
     top = float(np.max(c))
-    return top >= METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
+    return top > METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
 
 
 def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate]) -> Solution:
@@ -138,8 +139,8 @@ def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, c
     dielectric = as_dielectric(run, solution, result, candidates)
     c = np.asarray(solution.values["base_color"], float)
     increase = (dielectric.loss - solution.loss) / max(solution.loss, 1e-300)
-    why = (f"its greatest channel {c.max():.3f}, linear, is in the dielectrics' range, 0.02 to 0.08; the darkest "
-           "metal's, titanium's, about 0.54" if c.max() < METAL_DARKEST else
+    why = (f"its greatest channel {c.max():.3f}, linear, is a plastic's or a lacquer's, 0.03 to 0.06; the darkest "
+           "metal's, titanium's, about 0.54" if c.max() <= METAL_DARKEST else
            f"its least channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, "
            "about 0.34")
     reason = (f"a metal of base colour {' '.join(f'{v:.3g}' for v in linear_to_srgb(c))} (sRGB) fits better (the "
