@@ -89,34 +89,42 @@ def is_metal_color(base_color) -> bool:
     return top > METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
 
 
+def refit_with_sheen(run: _Run, solution: Solution, result: FitResult, bases: Sequence[dict], free: tuple,
+                     phase: str) -> Solution:
+    """Another explanation of ``solution``'s photos: ``free`` solved from
+    the best of ``bases`` (values), each bare and, where the answer has no
+    sheen because the screen left it out, under each of
+    :data:`.search.SHEEN_LEVELS` with sheen freed too (the screen's white
+    grid levels can miss a coloured sheen); the base colour and gain
+    projected, the best start of each group solved until it decides
+    (:func:`_solve_to_decide`), the lower on to the fit's precision. Its
+    ``free`` is the answer's, with sheen where it was added."""
+    added = () if "sheen" in solution.free or not set(LOBES["sheen"]) <= set(result.left_out) else tuple(LOBES["sheen"])
+    sheens = [{"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
+    groups = {(): list(bases), added: [{**b, **level} for b in bases for level in sheens]} if added else {(): list(bases)}
+    objective = run.objective(["base_color"], bases[0])
+    alpha_floor = getattr(run.renderer, "alpha_floor", 0.0)
+    solved = []
+    for extra, points in groups.items():
+        best = min(project_points(objective, points, solution.gain), key=lambda c: c.loss)
+        start = as_start(best, [], ["sheen"] if extra else [], alpha_floor)
+        solved.append((_solve_to_decide(run, phase, start, free + extra, run.options.elimination_steps, solution.loss), extra))
+    trial, extra = min(solved, key=lambda t: t[0].loss)
+    trial = solve_from(run, phase, trial.values, trial.gain, free + extra, run.options.max_steps)
+    return replace(trial, free=tuple(solution.free) + extra)
+
+
 def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate]) -> Solution:
     """The dielectric explanation of a metal's answer: metallic held at 0,
-    with the answer's lobes and sheen (the screen may have left it out: a
-    fabric's rim under Cycles' sheen was a saturated metal's Fresnel rim,
-    and no grid point with sheen gained on it). It starts from the answer's
-    values or the best dielectric grid point's roughness, each bare and
-    under each of :data:`.search.SHEEN_LEVELS` (the base colour and gain
-    projected), whichever renders closest; solved to the fit's precision."""
-    added = () if "sheen" in solution.free or not set(LOBES["sheen"]) <= set(result.left_out) else tuple(LOBES["sheen"])
+    with the answer's lobes (and sheen: a fabric's rim under Cycles' sheen
+    was a saturated metal's Fresnel rim, and no grid point with sheen gained
+    on it), from the answer's values or the best dielectric grid point's
+    roughness (:func:`refit_with_sheen`)."""
     values = {**solution.values, "metallic": 0.0}
     grid = next((c for c in candidates if c.values.get("metallic") == 0.0), None)
     bases = [values] + ([{**values, "roughness": grid.values["roughness"]}] if grid is not None else [])
-    sheens = [{"sheen": w, "sheen_roughness": r, "sheen_color": (1.0, 1.0, 1.0)} for w, r in SHEEN_LEVELS]
-    groups = {(): bases, added: [{**b, **level} for b in bases for level in sheens]} if added else {(): bases}
-    objective = run.objective(["base_color"], values)
-    alpha_floor = getattr(run.renderer, "alpha_floor", 0.0)
-    solved = []
-    for extra, points in groups.items():  # the best start of each group, solved until it decides
-        best = min(project_points(objective, points, solution.gain), key=lambda c: c.loss)
-        free = tuple(n for n in solution.free if n != "metallic") + extra
-        start = as_start(best, [], ["sheen"] if extra else [], alpha_floor)
-        solved.append((_solve_to_decide(run, "solve (a dielectric: no metal has that colour)", start, free,
-                                        run.options.elimination_steps, solution.loss), extra))
-    trial, extra = min(solved, key=lambda t: t[0].loss)
-    free = tuple(n for n in solution.free if n != "metallic") + extra
-    trial = solve_from(run, "solve (a dielectric: no metal has that colour)", trial.values, trial.gain, free,
-                       run.options.max_steps)
-    return replace(trial, free=tuple(solution.free) + extra)
+    free = tuple(n for n in solution.free if n != "metallic")
+    return refit_with_sheen(run, solution, result, bases, free, "solve (a dielectric: no metal has that colour)")
 
 
 def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
@@ -384,6 +392,44 @@ def coat_or_base_specular(run: _Run, solution: Solution, result: FitResult,
     return plain, candidate, {**unshown, **open_}
 
 
+def coat_or_sheen(run: _Run, solution: Solution, result: FitResult,
+                  refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
+                  ) -> tuple[Solution, FitResult, dict]:
+    """A coat at least as rough as the base it covers draws no sharper
+    highlight, only a broad glow: what sheen draws, or the model's own
+    error. Such an answer meets the same without the coat, with sheen
+    (:func:`refit_with_sheen`); where that fits better or alike
+    (:func:`fit_alike`), it is written, the coat left out (and, alike,
+    ``ambiguous`` with what moved), unless it alone is ``poor_fit``. A
+    seeded round trip's rough metal with a faint sheen (0.33 of roughness
+    0.49), its sheen screened out, came back under a coat of 0.30 of
+    roughness 1.0; Cycles' red velvet under a studio map under a coat of
+    0.31 of roughness 0.96 over a base of 0.91. Returns the answer, its
+    result and ``unshown``."""
+    values = solution.values
+    if ("clearcoat" not in solution.free or values.get("clearcoat", 0.0) <= 0.0
+            or values["clearcoat_roughness"] < values["roughness"] or run.out_of_time()):
+        return solution, result, unshown
+    free = tuple(n for n in solution.free if n not in LOBES["clearcoat"])
+    bare = refit_with_sheen(run, solution, result, [{**values, "clearcoat": 0.0}], free,
+                            "without clearcoat (a coat rougher than its base)")
+    bare = replace(bare, free=tuple(n for n in bare.free if n not in LOBES["clearcoat"]))
+    alike = fit_alike(run, solution.loss, bare.loss)
+    if bare.loss > solution.loss and not alike:
+        return solution, result, unshown
+    increase = (bare.loss - solution.loss) / max(solution.loss, 1e-300)
+    reason = (f"a coat of roughness {values['clearcoat_roughness']:.2f} over a base of {values['roughness']:.2f} "
+              f"draws no sharper highlight, and the answer without it{' (with sheen)' if bare.values.get('sheen') else ''} "
+              f"fits {'as well' if alike else 'better'} (its loss {increase:+.1%})")
+    opened = {**unshown, "clearcoat": reason, **moved_without(solution, bare, "clearcoat")} if alike else unshown
+    added = [n for n in bare.free if n not in solution.free]
+    left_out = {**{k: v for k, v in result.left_out.items() if k not in added}, **{n: reason for n in LOBES["clearcoat"]}}
+    candidate = refinish(bare, left_out, opened)
+    if candidate.verdict["status"] == "poor_fit" and result.verdict["status"] != "poor_fit":
+        return solution, result, unshown
+    return bare, candidate, opened
+
+
 def other_level(run: _Run, solution: Solution, result: FitResult) -> tuple[Solution | None, dict]:
     """A metallic at 0 or 1 that the photos do not fix (``unconstrained``)
     against the fit held at the other level: where the two fit alike
@@ -456,6 +502,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     (:func:`real_metal_or_dielectric`)."""
     solution, result, unshown = second_coat_explanation(run, solution, result, refinish, {})
     solution, result, unshown = coat_or_base_specular(run, solution, result, refinish, unshown)
+    solution, result, unshown = coat_or_sheen(run, solution, result, refinish, unshown)
     solution, result, unshown = real_metal_or_dielectric(run, solution, result, candidates, refinish, unshown)
     allowance = model_error_loss(run)
     for lobe in ("clearcoat", "sheen"):
