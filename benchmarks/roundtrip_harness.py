@@ -67,7 +67,7 @@ FULL_WELL = 4000.0
 READ_NOISE = 0.002
 
 #: The most saturated sRGB colour (HSV saturation) and the darkest (HSV
-#: value) a metal is drawn with: its linear channels then stay above 0.2 of
+#: value) a metal is drawn with (its channels in falling order, red first): its linear channels then stay above 0.2 of
 #: its greatest, and its greatest above 0.1 (a plastic reflects 0.06 at
 #: most), as every real metal's do (gold's blue is a third of its red;
 #: titanium, the darkest, reflects 0.54).
@@ -125,6 +125,8 @@ def random_material(seed: int, kind: str = "any") -> dict:
             m.update(clearcoat=u(0.2, 1.0), clearcoat_roughness=u(0.02, 0.5))
         if rng.uniform() < (0.3 if metallic == 0.0 else 0.1):
             m.update(sheen=u(0.3, 1.0), sheen_color=_color(rng, (0.5, 1.0), (0.0, 0.6)), sheen_roughness=u(0.1, 1.0))
+    if m["metallic"] > 0.0:  # real metals reflect no more green or blue than red (zinc's 1.28 times at most)
+        m["base_color"] = tuple(sorted(m["base_color"], reverse=True))
     return {k: (round(float(v), 4) if not isinstance(v, tuple) else v) for k, v in m.items()}
 
 

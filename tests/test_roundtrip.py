@@ -177,15 +177,16 @@ def test_stiff_case_is_finite_and_right_or_explicit(case, tmp_path, variant):
 
 
 def test_a_faint_sheen_on_a_metal_is_not_written_as_a_coat_rougher_than_the_base(tmp_path, variant):
-    """Seed 5 (a metal of roughness 0.40 with a faint reddish sheen, 0.33 of
-    roughness 0.49), three points: the screen's white sheen levels gained
-    nothing, and the broad glow came back as a coat of 0.30 of roughness 1.0
+    """A metal of roughness 0.40 with a faint reddish sheen (0.33 of
+    roughness 0.49; the seeded round trips' seed 5 before their metals were
+    drawn red first), three points: the screen's white sheen levels gained
+    nothing, and the broad glow came back as a coat of 0.29 of roughness 1.0
     over the base of 0.40 (flagged, but written). Without the coat, with
     sheen, it fits as well, and that is written."""
     import omats_fit
 
-    truth = rt.random_material(5)
-    assert truth["metallic"] == 1.0 and truth.get("sheen", 0.0) > 0.3 and "clearcoat" not in truth
+    truth = {"base_color": (0.7171, 0.8257, 0.8367), "metallic": 1.0, "roughness": 0.3957, "sheen": 0.3341,
+             "sheen_color": (0.6173, 0.3756, 0.3768), "sheen_roughness": 0.4915}
     caps = rt.write_captures(tmp_path, truth, "three_points", ("exr",), spp=SPP, size=96, seed=5)  # sheen shows at 96 px
     result, _ = omats_fit.fit_capture(omats_fit.load_capture(caps["exr"]), omats_fit.FitOptions(), resolution=96)
     assert result.values.get("clearcoat", 0.0) == 0.0, result.values

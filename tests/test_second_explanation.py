@@ -134,6 +134,8 @@ def test_a_metal_of_a_colour_no_metal_has_is_met_by_the_dielectric(tmp_path, var
     assert not is_metal_color(srgb_to_linear((0.29, 0.33, 0.68)))
     assert is_metal_color(srgb_to_linear((1.0, 0.86, 0.57)))  # gold
     assert not is_metal_color((0.04, 0.04, 0.04))  # a black dielectric's specular
+    assert not is_metal_color(srgb_to_linear((0.55, 0.55, 0.92)))  # blue: no metal reflects more blue than red
+    assert is_metal_color(srgb_to_linear((0.86, 0.93, 0.94)))  # zinc, the bluest metal
     code, report = _fit(DATA / "cycles_blue_satin", tmp_path)
     m, v = report["material"], report["verdict"]
     assert code == 0 and v["status"] != "poor_fit", v

@@ -80,13 +80,22 @@ METAL_SATURATION_FLOOR = 0.2
 METAL_DARKEST = 0.06
 
 
+#: How much more green or blue than red a metal reflects at most: zinc, the
+#: bluest, 1.28 times (0.66 0.82 0.85, Real-Time Rendering's table); a
+#: metal's reflectance is flat or falls toward short wavelengths (gold,
+#: copper, brass). A bluer "metal" is a blue dielectric.
+METAL_BLUE_RATIO = 1.5
+
+
 def is_metal_color(base_color) -> bool:
     """Whether some real metal could have ``base_color`` (linear) as its
-    reflectance at normal incidence: bright enough (:data:`METAL_DARKEST`)
-    and not too saturated (:data:`METAL_SATURATION_FLOOR`)."""
+    reflectance at normal incidence: bright enough (:data:`METAL_DARKEST`),
+    not too saturated (:data:`METAL_SATURATION_FLOOR`) and not blue or green
+    (:data:`METAL_BLUE_RATIO`)."""
     c = np.asarray(base_color, float)
     top = float(np.max(c))
-    return top > METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
+    return (top > METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
+            and top <= METAL_BLUE_RATIO * float(c[0]))
 
 
 def refit_with_sheen(run: _Run, solution: Solution, result: FitResult, bases: Sequence[dict], free: tuple,
@@ -147,10 +156,15 @@ def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, c
     dielectric = as_dielectric(run, solution, result, candidates)
     c = np.asarray(solution.values["base_color"], float)
     increase = (dielectric.loss - solution.loss) / max(solution.loss, 1e-300)
-    why = (f"its greatest channel {c.max():.3f}, linear, is a plastic's or a lacquer's, 0.03 to 0.06; the darkest "
-           "metal's, titanium's, about 0.54" if c.max() <= METAL_DARKEST else
-           f"its least channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, "
-           "about 0.34")
+    if c.max() <= METAL_DARKEST:
+        why = (f"its greatest channel {c.max():.3f}, linear, is a plastic's or a lacquer's, 0.03 to 0.06; the darkest "
+               "metal's, titanium's, about 0.54")
+    elif c.min() < METAL_SATURATION_FLOOR * c.max():
+        why = (f"its least channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, "
+               "about 0.34")
+    else:
+        why = (f"it reflects {c.max() / max(c[0], 1e-6):.2f} times as much green or blue as red; zinc, the bluest "
+               "metal, 1.28 times")
     reason = (f"a metal of base colour {' '.join(f'{v:.3g}' for v in linear_to_srgb(c))} (sRGB) fits better (the "
               f"dielectric's loss is {increase:+.1%} higher), but no metal reflects such a light ({why}): the "
               "dielectric is written")
@@ -403,9 +417,11 @@ def coat_or_sheen(run: _Run, solution: Solution, result: FitResult,
     ``ambiguous`` with what moved), unless it alone is ``poor_fit``. A
     seeded round trip's rough metal with a faint sheen (0.33 of roughness
     0.49), its sheen screened out, came back under a coat of 0.30 of
-    roughness 1.0; Cycles' red velvet under a studio map under a coat of
-    0.31 of roughness 0.96 over a base of 0.91. Returns the answer, its
-    result and ``unshown``."""
+    roughness 1.0. Where the coat fits better, it is written ``ambiguous``:
+    Cycles' blue satin under a studio map kept a coat of 0.17 of roughness
+    1.0 over a base of 0.69, called constrained, where its truth has none
+    (its sheen is not OMATS2's). Returns the answer, its result and
+    ``unshown``."""
     values = solution.values
     if ("clearcoat" not in solution.free or values.get("clearcoat", 0.0) <= 0.0
             or values["clearcoat_roughness"] < values["roughness"] or run.out_of_time()):
@@ -415,8 +431,12 @@ def coat_or_sheen(run: _Run, solution: Solution, result: FitResult,
                             "without clearcoat (a coat rougher than its base)")
     bare = replace(bare, free=tuple(n for n in bare.free if n not in LOBES["clearcoat"]))
     alike = fit_alike(run, solution.loss, bare.loss)
-    if bare.loss > solution.loss and not alike:
-        return solution, result, unshown
+    if bare.loss > solution.loss and not alike:  # written, but what it is the photos do not show
+        why = (f"a coat of roughness {values['clearcoat_roughness']:.2f} over a base of {values['roughness']:.2f} "
+               f"draws no sharper highlight: it pays for a broad glow (the answer without it: loss "
+               f"{(bare.loss - solution.loss) / max(solution.loss, 1e-300):+.1%}), which may be the model's own error")
+        unshown = {**unshown, "clearcoat": why}
+        return solution, refinish(solution, result.left_out, unshown), unshown
     increase = (bare.loss - solution.loss) / max(solution.loss, 1e-300)
     reason = (f"a coat of roughness {values['clearcoat_roughness']:.2f} over a base of {values['roughness']:.2f} "
               f"draws no sharper highlight, and the answer without it{' (with sheen)' if bare.values.get('sheen') else ''} "
@@ -495,15 +515,16 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     First, each answer meets the other explanation of its highlight: without
     a coat, a coat over a rougher base (:func:`second_coat_explanation`);
     with one, the base's own specular at its width
-    (:func:`coat_or_base_specular`). Last, a metallic at a level the photos
-    do not fix is compared with the other level, and the dielectric written
-    where they fit alike (:func:`dielectric_where_alike`).
-    Between, a metal of a colour no metal has meets the dielectric
-    (:func:`real_metal_or_dielectric`)."""
+    (:func:`coat_or_base_specular`). Then a metal of a colour no metal has
+    meets the dielectric (:func:`real_metal_or_dielectric`), and a coat at
+    least as rough as its base meets sheen (:func:`coat_or_sheen`). Last, a
+    metallic at a level the photos do not fix is compared with the other
+    level, and the dielectric written where they fit alike
+    (:func:`dielectric_where_alike`)."""
     solution, result, unshown = second_coat_explanation(run, solution, result, refinish, {})
     solution, result, unshown = coat_or_base_specular(run, solution, result, refinish, unshown)
-    solution, result, unshown = coat_or_sheen(run, solution, result, refinish, unshown)
     solution, result, unshown = real_metal_or_dielectric(run, solution, result, candidates, refinish, unshown)
+    solution, result, unshown = coat_or_sheen(run, solution, result, refinish, unshown)
     allowance = model_error_loss(run)
     for lobe in ("clearcoat", "sheen"):
         if run.out_of_time() or lobe not in solution.free or solution.values.get(lobe, 0.0) <= 0.0:
