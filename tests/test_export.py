@@ -26,7 +26,7 @@ from omats_fit.common.color import luminance, srgb_to_linear
 ROOT = Path(__file__).resolve().parents[1]
 MATERIALS = ROOT / "examples" / "materials"
 LACQUER = ROOT / "examples" / "red_lacquer" / "truth.mat"
-BLENDER_PYTHON = Path("/work/wt-corpus/benchmarks/independent/.venv-bpy/bin/python")
+BLENDER_PYTHON = ROOT / "benchmarks" / "independent" / ".venv-bpy" / "bin" / "python"  # setup_blender.sh
 
 _COMPONENTS = {5120: ("b", 1), 5121: ("B", 1), 5122: ("h", 2), 5123: ("H", 2), 5125: ("I", 4), 5126: ("f", 4)}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
