@@ -143,3 +143,19 @@ def test_a_metal_of_a_colour_no_metal_has_is_met_by_the_dielectric(tmp_path, var
     truth = srgb_to_linear((0.1, 0.15, 0.45))
     assert max(abs(a - b) for a, b in zip(srgb_to_linear(m["base_color"]), truth)) < 0.05, m
     assert m["roughness"] == pytest.approx(0.7, abs=0.07)
+
+
+def test_a_coat_left_out_for_model_error_meets_a_coat_over_a_rougher_base(tmp_path, variant):
+    """Cycles' coated fabric (a coat of 0.5, roughness 0.1, over a blue
+    dielectric of roughness 0.8 with sheen), 8-bit, three points: the main
+    solve found a coat of 0.6 over a base as sharp (0.08), the lobe test
+    left that coat out for model error, and the sharp base was written and
+    called constrained (a silent miss of 0.72). Once the coat goes, the
+    coat over a rougher base is tried as for any answer without a coat."""
+    code, report = _fit(DATA / "cycles_coated_fabric", tmp_path)
+    m, v = report["material"], report["verdict"]
+    assert code == 0 and v["status"] != "poor_fit", v
+    if "clearcoat" in m:  # found: the truth's coat and base
+        assert m["clearcoat"] == pytest.approx(0.5, abs=0.15) and m["roughness"] == pytest.approx(0.8, abs=0.07), m
+    else:  # or written without, and then the base's roughness is not called fixed
+        assert v["parameters"]["roughness"] == "ambiguous", v

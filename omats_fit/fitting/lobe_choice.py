@@ -515,7 +515,10 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     First, each answer meets the other explanation of its highlight: without
     a coat, a coat over a rougher base (:func:`second_coat_explanation`);
     with one, the base's own specular at its width
-    (:func:`coat_or_base_specular`). Then a metal of a colour no metal has
+    (:func:`coat_or_base_specular`), and again once a coat goes for model
+    error below (Cycles' coated fabric, PNG: a coat of 0.6 over a base as
+    sharp, 0.08, went, and the sharp base was called constrained; the truth
+    is a coat of 0.5 over 0.8). Then a metal of a colour no metal has
     meets the dielectric (:func:`real_metal_or_dielectric`), and a coat at
     least as rough as its base meets sheen (:func:`coat_or_sheen`). Last, a
     metallic at a level the photos do not fix is compared with the other
@@ -550,6 +553,8 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
             continue
         unshown.update(open_)
         solution, result = without, candidate
+        if lobe == "clearcoat":  # a coat over a base as sharp went: its other reading is a coat over a rougher one
+            solution, result, unshown = second_coat_explanation(run, solution, result, refinish, unshown)
     solution, result, unshown = dielectric_where_alike(run, solution, result, refinish, unshown)
     if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
         run.record("final", result.final_loss)
