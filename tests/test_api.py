@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,17 @@ def test_fit_gives_the_commands_material_verdict_and_omats1_keys(tmp_path, varia
     for name in ("metallic", "roughness"):  # the same fit: deterministic
         assert fitted.result.values[name] == pytest.approx(by_command["material"][name], abs=1e-6)
     assert read_material(out).roughness == pytest.approx(fitted.material.roughness, abs=1e-3)
+
+
+def test_fit_capture_works_in_a_fresh_process():
+    """The lower-level ``fit_capture`` chooses the default Mitsuba variant
+    itself, as ``fit`` does (it failed with "Cannot access
+    'ScalarTransform4f' before setting a variant")."""
+    code = ("import omats_fit, sys; result, _ = omats_fit.fit_capture(omats_fit.load_capture(sys.argv[1]));"
+            "print(result.verdict['status'])")
+    run = subprocess.run([sys.executable, "-c", code, str(EXAMPLES / "red_lacquer")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split()[-1] in ("ok", "underdetermined")
 
 
 def test_fit_infers_an_illuminant_and_says_the_capture_may_be_wrong(tmp_path, variant):

@@ -180,6 +180,9 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
 
 def fit_capture(capture, options: FitOptions = FitOptions(), *, resolution: int = DEFAULT_RESOLUTION, progress=None):
     """Fit a Common material to a capture's photos. Returns ``(result, targets)``."""
+    from ..render.api import _use_variant
+
+    _use_variant()  # the default variant, unless the caller chose one (as fit and render_capture do)
     compiling = start_compiling_for(capture, options)  # while the photos are read
     targets = photo_targets(capture, resolution=resolution)
     compiling.join()  # not under way beside the fit, whose clock starts then
