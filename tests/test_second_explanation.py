@@ -6,6 +6,7 @@ specular at a coat's width for a coat)."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -37,7 +38,8 @@ def test_a_coat_over_a_rougher_base_is_not_called_one_lobe_in_between(tmp_path, 
     assert v["parameters"]["roughness"] == "ambiguous"
     assert v["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
     note = next(n for n in v["notes"] if n.startswith("roughness: "))
-    base_under_coat = float(note.split()[1])  # "roughness: 0.651 with the clearcoat, 0.405 without it, ..."
+    # "roughness: 0.651 with the clearcoat, 0.405 without it, ..." or "0.405 without a coat, 0.651 under a coat ..."
+    base_under_coat = float(re.search(r"(\d\.\d+) (?:with the clearcoat|under a coat)", note).group(1))
     assert base_under_coat == pytest.approx(0.7, abs=0.07), note
 
 
@@ -151,7 +153,9 @@ def test_a_coat_left_out_for_model_error_meets_a_coat_over_a_rougher_base(tmp_pa
     solve found a coat of 0.6 over a base as sharp (0.08), the lobe test
     left that coat out for model error, and the sharp base was written and
     called constrained (a silent miss of 0.72). Once the coat goes, the
-    coat over a rougher base is tried as for any answer without a coat."""
+    coat over a rougher base is tried; it fits better, but a coat that may
+    fit only model error is not written again: the base's roughness is
+    ``ambiguous``, with both values."""
     code, report = _fit(DATA / "cycles_coated_fabric", tmp_path)
     m, v = report["material"], report["verdict"]
     assert code == 0 and v["status"] != "poor_fit", v

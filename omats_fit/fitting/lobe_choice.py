@@ -318,15 +318,20 @@ def kind_with_coat(run: _Run, coated: Solution, max_steps: int) -> tuple[Solutio
 
 
 def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
-                            refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
-                            ) -> tuple[Solution, FitResult, dict]:
+                            refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict,
+                            may_write: bool = True) -> tuple[Solution, FitResult, dict]:
     """An answer without a coat (the screen or the lobe test left it out)
     against :func:`coat_over_rougher_base`. Where the coat fits better
     (beyond :func:`fit_alike`), it is the answer (:func:`kind_with_coat`);
     where the two fit alike and put some parameter further apart than its
     stated accuracy (:func:`moved_between`), the simpler answer stays, and
     the coat and those parameters are ``ambiguous``, with both values
-    (``unshown``, for the verdict). Returns the answer, its result, and
+    (``unshown``, for the verdict). With ``may_write`` False (a coat has
+    just gone as model error) a coat that fits better is not written either,
+    only reported the same way: Cycles' plain white plastic (one lobe of
+    roughness 0.34) is drawn 86 % closer by a coat of 0.86 over a base of
+    0.67, its layered dielectric's difference from OMATS2's, and its truth
+    is 3 % RMS off the photo. Returns the answer, its result, and
     ``unshown``. Not tried where a roughness map follows the fit: stripes of
     two roughnesses show the same mix of a sharp and a broad highlight."""
     if ("clearcoat" not in result.left_out or "clearcoat" in solution.free or run.options.roughness_map
@@ -336,7 +341,8 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
     if coated is None or coated.loss > alike_bound(run, solution.loss):
         return solution, result, unshown
     coat = f"coat {coated.values['clearcoat']:.2f} of roughness {coated.values['clearcoat_roughness']:.2f}"
-    if not fit_alike(run, solution.loss, coated.loss):  # the coat explains the photos better
+    better = not fit_alike(run, solution.loss, coated.loss)
+    if better and may_write:  # the coat explains the photos better
         left_out = {k: v for k, v in result.left_out.items() if k not in LOBES["clearcoat"]}
         coated, moved = kind_with_coat(run, coated, run.options.elimination_steps)
         unshown = {**unshown, **moved}
@@ -348,7 +354,9 @@ def second_coat_explanation(run: _Run, solution: Solution, result: FitResult,
     if not moved:
         return solution, result, unshown
     increase = (coated.loss - solution.loss) / max(solution.loss, 1e-300)
-    reason = (f"a {coat} over a base of roughness {coated.values['roughness']:.2f} fits as well as one lobe "
+    how = ("fits better than one lobe, but a coat here may fit only the model's own error" if better
+           else "fits as well as one lobe")
+    reason = (f"a {coat} over a base of roughness {coated.values['roughness']:.2f} {how} "
               f"(its loss {increase:+.1%}): the simpler answer is written")
     unshown = {**unshown, "clearcoat": reason, **moved}
     left_out = {**result.left_out, **{n: reason for n in LOBES["clearcoat"]}}
@@ -515,10 +523,11 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
     First, each answer meets the other explanation of its highlight: without
     a coat, a coat over a rougher base (:func:`second_coat_explanation`);
     with one, the base's own specular at its width
-    (:func:`coat_or_base_specular`), and again once a coat goes for model
-    error below (Cycles' coated fabric, PNG: a coat of 0.6 over a base as
-    sharp, 0.08, went, and the sharp base was called constrained; the truth
-    is a coat of 0.5 over 0.8). Then a metal of a colour no metal has
+    (:func:`coat_or_base_specular`); and once a coat goes for model error
+    below, the coat over a rougher base again, as a reason for ambiguity
+    only (Cycles' coated fabric, PNG: a coat of 0.6 over a base as sharp,
+    0.08, went, and the sharp base was called constrained; the truth is a
+    coat of 0.5 over 0.8). Then a metal of a colour no metal has
     meets the dielectric (:func:`real_metal_or_dielectric`), and a coat at
     least as rough as its base meets sheen (:func:`coat_or_sheen`). Last, a
     metallic at a level the photos do not fix is compared with the other
@@ -553,8 +562,9 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
             continue
         unshown.update(open_)
         solution, result = without, candidate
-        if lobe == "clearcoat":  # a coat over a base as sharp went: its other reading is a coat over a rougher one
-            solution, result, unshown = second_coat_explanation(run, solution, result, refinish, unshown)
+        if lobe == "clearcoat":  # a coat over a base as sharp went: does a coat over a rougher one say otherwise?
+            solution, result, unshown = second_coat_explanation(run, solution, result, refinish, unshown,
+                                                                may_write=False)
     solution, result, unshown = dielectric_where_alike(run, solution, result, refinish, unshown)
     if run.trace and run.trace[-1]["phase"] != "final":  # a lobe kept: the trace ends at the answer's final loss
         run.record("final", result.final_loss)
