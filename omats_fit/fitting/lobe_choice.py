@@ -562,7 +562,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
             continue
         unshown.update(open_)
         solution, result = without, candidate
-        if lobe == "clearcoat":  # a coat over a base as sharp went: does a coat over a rougher one say otherwise?
+        if lobe == "clearcoat":  # a coat went as model error: does a coat over a rougher base say otherwise?
             solution, result, unshown = second_coat_explanation(run, solution, result, refinish, unshown,
                                                                 may_write=False)
     solution, result, unshown = dielectric_where_alike(run, solution, result, refinish, unshown)
