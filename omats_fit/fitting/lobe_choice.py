@@ -87,15 +87,29 @@ METAL_DARKEST = 0.06
 METAL_BLUE_RATIO = 1.5
 
 
+def why_no_metal(base_color) -> str | None:
+    """Why no real metal has ``base_color`` (linear) as its reflectance at
+    normal incidence: too dark (:data:`METAL_DARKEST`), too saturated
+    (:data:`METAL_SATURATION_FLOOR`) or blue or green
+    (:data:`METAL_BLUE_RATIO`); None where some metal could."""
+    c = np.asarray(base_color, float)
+    top, least, red = float(np.max(c)), float(np.min(c)), float(c[0])
+    if top <= METAL_DARKEST:
+        return (f"its greatest channel {top:.3f}, linear, is a plastic's or a lacquer's, 0.03 to 0.06; the darkest "
+                "metal's, titanium's, about 0.54")
+    if least < METAL_SATURATION_FLOOR * top:
+        return (f"its least channel {least / top:.2f} of its greatest, linear; gold's, the most coloured metal's, "
+                "about 0.34")
+    if top > METAL_BLUE_RATIO * red:
+        return (f"it reflects {top / max(red, 1e-6):.2f} times as much green or blue as red; zinc, the bluest metal, "
+                "1.28 times")
+    return None
+
+
 def is_metal_color(base_color) -> bool:
     """Whether some real metal could have ``base_color`` (linear) as its
-    reflectance at normal incidence: bright enough (:data:`METAL_DARKEST`),
-    not too saturated (:data:`METAL_SATURATION_FLOOR`) and not blue or green
-    (:data:`METAL_BLUE_RATIO`)."""
-    c = np.asarray(base_color, float)
-    top = float(np.max(c))
-    return (top > METAL_DARKEST and float(np.min(c)) >= METAL_SATURATION_FLOOR * top
-            and top <= METAL_BLUE_RATIO * float(c[0]))
+    reflectance at normal incidence (:func:`why_no_metal`)."""
+    return why_no_metal(base_color) is None
 
 
 def refit_with_sheen(run: _Run, solution: Solution, result: FitResult, bases: Sequence[dict], free: tuple,
@@ -139,8 +153,8 @@ def as_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: 
 def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, candidates: Sequence[Candidate],
                              refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
                              ) -> tuple[Solution, FitResult, dict]:
-    """A metal whose base colour no metal has (:func:`is_metal_color`: too
-    dark, or too saturated) against the dielectric (:func:`as_dielectric`): the dielectric is
+    """A metal whose base colour no metal has (:func:`why_no_metal`: too
+    dark, too saturated, or blue) against the dielectric (:func:`as_dielectric`): the dielectric is
     written where it explains the photos (its verdict not ``poor_fit``, or
     both ``poor_fit`` and it fits better), with metallic and every parameter
     the two put apart ``ambiguous``, both values in the notes. Cycles' red
@@ -150,21 +164,12 @@ def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, c
     dielectric with sheen has a fifth of its loss. Where the dielectric fits
     better beyond :func:`fit_alike`, the photos chose it, and nothing is
     flagged. Returns the answer, its result and ``unshown``."""
-    if ("metallic" not in solution.free or solution.values.get("metallic", 0.0) < 0.5
-            or is_metal_color(solution.values["base_color"]) or run.out_of_time()):
+    why = why_no_metal(solution.values["base_color"])
+    if "metallic" not in solution.free or solution.values.get("metallic", 0.0) < 0.5 or why is None or run.out_of_time():
         return solution, result, unshown
     dielectric = as_dielectric(run, solution, result, candidates)
     c = np.asarray(solution.values["base_color"], float)
     increase = (dielectric.loss - solution.loss) / max(solution.loss, 1e-300)
-    if c.max() <= METAL_DARKEST:
-        why = (f"its greatest channel {c.max():.3f}, linear, is a plastic's or a lacquer's, 0.03 to 0.06; the darkest "
-               "metal's, titanium's, about 0.54")
-    elif c.min() < METAL_SATURATION_FLOOR * c.max():
-        why = (f"its least channel {c.min() / c.max():.2f} of its greatest, linear; gold's, the most coloured metal's, "
-               "about 0.34")
-    else:
-        why = (f"it reflects {c.max() / max(c[0], 1e-6):.2f} times as much green or blue as red; zinc, the bluest "
-               "metal, 1.28 times")
     reason = (f"a metal of base colour {' '.join(f'{v:.3g}' for v in linear_to_srgb(c))} (sRGB) fits better (the "
               f"dielectric's loss is {increase:+.1%} higher), but no metal reflects such a light ({why}): the "
               "dielectric is written")
