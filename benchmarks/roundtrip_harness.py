@@ -9,8 +9,8 @@ its public API, but :func:`run_case`, which runs the program end to end
 
 * :func:`random_material` draws a Common material from the whole box of the
   spec (metals and dielectrics, dark to bright, roughness 0.02 to 1, with and
-  without coat and sheen; metals in real metals' colours, :data:`METAL_SATURATION`, :data:`METAL_VALUE`), or from a named corner of it (:data:`KINDS`), from
-  a seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
+  without coat and sheen; metals in real metals' colours, :data:`METAL_SATURATION`,
+  :data:`METAL_VALUE`), or from a named corner of it (:data:`KINDS`), from a seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
   perceptual roughness.
 * :func:`write_captures` renders that truth with the project's path tracer
   (:func:`omats_fit.render_capture`) at high spp into a rig (``configs/rigs/*.toml``) and
@@ -67,9 +67,9 @@ FULL_WELL = 4000.0
 READ_NOISE = 0.002
 
 #: The most saturated sRGB colour (HSV saturation) and the darkest (HSV
-#: value) a metal is drawn with (its channels in falling order, red first): its linear channels then stay above 0.2 of
-#: its greatest, and its greatest above 0.1 (a plastic reflects 0.06 at
-#: most), as every real metal's do (gold's blue is a third of its red;
+#: value) a metal is drawn with (its channels in falling order, red first):
+#: its linear channels then stay above 0.2 of its greatest, and its greatest
+#: above 0.1 (a plastic reflects 0.06 at most), as every real metal's do (gold's blue is a third of its red;
 #: titanium, the darkest, reflects 0.54).
 #: omats-fit writes a "metal" out of that range as the dielectric where one
 #: explains the photos (``fitting/lobe_choice.py``, ``is_metal_color``);
