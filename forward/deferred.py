@@ -191,6 +191,8 @@ class DeferredRenderer(ViewRenderer):
         background. A fit shades only the pixels it compares (a pixel budget).
     """
 
+    stochastic = False
+
     def __init__(
         self,
         sample: Sample,

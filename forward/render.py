@@ -101,6 +101,10 @@ class ViewRenderer:
     #: :meth:`jacobian_passes` (same values; for debugging or comparison).
     fast_jacobian: bool = True
 
+    #: Its renders are Monte Carlo estimates: another seed draws other noise
+    #: (:class:`.deferred.DeferredRenderer`'s are not).
+    stochastic: bool = True
+
     def key(self, params: mi.SceneParameters, name: str) -> str:
         for key in (f"{MATERIAL_ID}.{name}.value", f"{MATERIAL_ID}.{name}"):
             if key in params:

@@ -53,3 +53,28 @@ def test_the_jacobian_matches_central_differences_of_the_residuals(variant, fit_
         central = (objective.residuals(theta + step) - objective.residuals(theta - step)) / (2 * h)
         np.testing.assert_allclose(jacobian[:, k], central, rtol=2e-3, atol=2e-3 * np.abs(central).max())
     assert np.abs(jacobian).max() > 0
+
+
+def test_a_path_tracers_residuals_and_jacobian_come_from_different_seeds(variant):
+    """From one render the solve's gradient holds the correlation of the
+    Jacobian's and the residual's noise and fits that seed's noise (Cycles'
+    white matte paint under a sky: roughness 0.016 for 0.95). The residuals
+    the solver gets with the Jacobian are those of :meth:`residuals`, another
+    seed's render than the Jacobian's."""
+    from omats_fit.fitting.objective import RESIDUAL_SEED_OFFSET, Objective, Packing
+    from omats_fit.forward.render import ViewRenderer, omats2_bsdf
+    from omats_fit.forward.rig import Sample
+
+    deferred, start = _objective(False, False)
+    renderer = ViewRenderer(Sample("sphere", radius=1.0), deferred.renderer.views, omats2_bsdf(start))
+    objective = Objective(renderer, deferred.targets, deferred.packing, {}, spp=4, seed=3, free=deferred.free)
+    assert RESIDUAL_SEED_OFFSET != 0 and objective.residual_seed == 3 + RESIDUAL_SEED_OFFSET
+    theta = objective.packing.pack(start, 1.0)
+    r, jacobian = objective.jacobian(theta)
+    np.testing.assert_array_equal(r, objective.residuals(theta))
+    images, _, _ = renderer.jacobian(objective.free, spp=4, seed=3)
+    own_seed = objective.pixel_residuals([img[p.mask] for img, p in zip(images, objective.terms)])
+    assert np.abs(r - own_seed).max() > 1e-3  # another seed's noise
+    assert np.abs(jacobian).max() > 0
+    # Deferred shading draws no noise: one render serves both.
+    assert deferred.residual_seed == deferred.seed

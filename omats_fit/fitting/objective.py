@@ -12,6 +12,10 @@ Clipped pixels are censored data: a channel at an 8-bit photo's clip level
 says "at least this bright", so it adds a residual only where the render falls
 below it; a channel at 0 in an integer photo says "at most one quantisation
 step", so it adds one only where the render rises above that step.
+
+A path tracer's residuals and Jacobian come from renders of different seeds
+(:data:`RESIDUAL_SEED_OFFSET`): with one seed, the solve fits that seed's
+noise.
 """
 
 from __future__ import annotations
@@ -34,6 +38,17 @@ from .transforms import (
 #: Values are packed this far inside [0, 1]: a start exactly on a bound would
 #: sit where the interval transform clips and has no derivative.
 MARGIN = 1e-4
+
+
+#: The seed of a path tracer's residuals, after its Jacobian's. From one render,
+#: the solve's gradient ``J^T r`` holds the correlation of the Jacobian's and the
+#: residual's noise, and the solve follows it into that seed's noise, toward
+#: parameters that render it: Cycles' white matte paint (roughness 0.95) under
+#: a sky with a sun, at 16 spp, fitted roughness 0.016, whose loss on that seed
+#: (0.00416) was below the truth's (0.00429), and five times the truth's at 256
+#: spp. From independent renders the gradient's expectation is the noiseless
+#: one's (the price: one more render per step).
+RESIDUAL_SEED_OFFSET = 1
 
 
 def loss_of(r: np.ndarray) -> float:
@@ -167,6 +182,7 @@ class Objective:
     ):
         self.renderer, self.targets, self.packing = renderer, list(targets), packing
         self.fixed, self.spp, self.seed = fixed, spp, seed
+        self.residual_seed = seed + RESIDUAL_SEED_OFFSET if getattr(renderer, "stochastic", False) else seed
         self.free = [n for n in packing.names if free is None or n in free]
         self.terms = [PhotoTerms(t) for t in self.targets]
         self._last = None
@@ -206,7 +222,7 @@ class Objective:
         """The render of every photo's masked pixels, (pixels, 3) each."""
         if self._compact:
             return self.renderer.render_pixels()
-        return [img[p.mask] for img, p in zip(self.renderer.render(spp=self.spp, seed=self.seed), self.terms)]
+        return [img[p.mask] for img, p in zip(self.renderer.render(spp=self.spp, seed=self.residual_seed), self.terms)]
 
     def pixels_at(self, points: Sequence[dict]) -> list[list[np.ndarray]]:
         """:meth:`pixels` at each of ``points`` (values dicts): shaded together
@@ -255,11 +271,15 @@ class Objective:
             return self._last[1]
         gain = self._set(theta)
         pixels, jacobians = self._pixel_jacobian(self.free)
+        # The residuals from another seed than the Jacobian (and its slope), if any.
+        residual_pixels = self.pixels() if self.residual_seed != self.seed else pixels
         d = self.packing.derivative(theta)
         columns = self.packing.columns(self.free)
         rs, blocks = [], []
-        for p, x, jac, g in zip(self.terms, pixels, jacobians, self._gains(gain)):
+        for p, x, x_r, jac, g in zip(self.terms, pixels, residual_pixels, jacobians, self._gains(gain)):
             r, slope = p.pixel_residual_and_slope(x, g)
+            if x_r is not x:
+                r = p.pixel_residual(x_r, g)
             rs.append(r.ravel())
             # d(residual)/d(theta): the residual's slope, times the gain, times
             # the render's derivative, times d(value)/d(theta); in one pass.
