@@ -302,7 +302,15 @@ class Score:
 
 def truth_value(truth: dict, name: str):
     """The truth's value of ``name``; None where it has no meaning (a lobe's
-    roughness or colour when the lobe is off)."""
+    roughness or colour when the lobe is off). Sheen as the fit writes it, as
+    its strength (:func:`omats_fit.fitting.phases.canonical_sheen`): a
+    render depends on the product of its weight and colour alone."""
+    if truth.get("sheen") and name in ("sheen", "sheen_color"):
+        from omats_fit.fitting.phases import canonical_sheen
+
+        color = srgb_to_linear(np.asarray(truth.get("sheen_color", (1.0, 1.0, 1.0)), float))
+        strength = canonical_sheen({"sheen": truth["sheen"], "sheen_color": color})
+        return strength["sheen"] if name == "sheen" else tuple(float(c) for c in linear_to_srgb(np.asarray(strength["sheen_color"])))
     if name in ("clearcoat", "sheen"):
         return truth.get(name, 0.0)
     lobe = _LOBE_OF.get(name)

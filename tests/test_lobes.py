@@ -134,3 +134,32 @@ def test_what_moves_beyond_its_stated_accuracy_without_a_lobe_depends_on_it():
     assert set(moved_without(with_coat, darker, "clearcoat")) == {"base_color", "roughness"}  # 0.046 in sRGB
     near = Solution({**without.values, "roughness": 0.68}, 1.0, free, 2e-3)
     assert moved_without(with_coat, near, "clearcoat") == {}  # 0.02 apart: within roughness's 0.03
+
+
+def test_the_sheen_is_written_as_its_strength_which_renders_the_same(variant):
+    """Sheen's weight and colour multiply in every render (the lobe, and the
+    base's albedo scaling by ``sheen * max(sheen_color)``): written as its
+    strength, the colour's largest channel 1 and the weight the product, the
+    material renders the same (Cycles' black gloss plastic: sheen 0.15 of
+    colour 0.056 is a sheen of 0.008)."""
+    import numpy as np
+
+    from omats_fit.fitting.phases import canonical_sheen
+    from omats_fit.forward.deferred import DeferredRenderer
+    from omats_fit.forward.render import View, omats2_bsdf
+    from omats_fit.forward.rig import Camera, Light, Sample
+
+    values = {"base_color": (0.3, 0.1, 0.05), "metallic": 0.0, "roughness": 0.6,
+              "sheen": 0.6, "sheen_color": (0.05, 0.4, 0.2), "sheen_roughness": 0.5}
+    written = canonical_sheen(values)
+    assert written["sheen"] == pytest.approx(0.24) and written["sheen_color"] == pytest.approx((0.125, 1.0, 0.5))
+    assert canonical_sheen({**values, "sheen": 0.0}) == {**values, "sheen": 0.0}  # no sheen: as it was
+    camera = Camera(type="perspective", position=(0.0, -4.0, 0.6), fov=34.0, width=24, height=24)
+    grazing = View(camera, (Light(type="point", position=(4.0, 0.5, 0.6), intensity=(40.0,) * 3),))  # the rim lit
+    front = View(camera, (Light(type="point", position=(3.0, -3.0, 3.0), intensity=(20.0,) * 3),))
+    halved = {**values, "sheen": 0.3}
+    images = [DeferredRenderer(Sample("sphere", radius=1.0), [grazing, front], omats2_bsdf(v), subpixels=1).render()
+              for v in (values, written, halved)]
+    for a, b, c in zip(*images):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7)
+        assert np.abs(c - a).max() > 0.05 * a.max()  # the sheen shows: half of it renders otherwise

@@ -19,6 +19,7 @@ from .phases import (
     DECISION_OFFSET,
     alike_bound,
     as_start,
+    canonical_sheen,
     deciding,
     fit_alike,
     model_error_loss,
@@ -230,8 +231,9 @@ def moved_between(first: Solution, second: Solution, first_as: str, second_as: s
     called constrained; a half metal held at metallic 0: roughness 0.69 for
     0.81)."""
     moved = {}
+    values = [canonical_sheen(s.values) for s in (first, second)]  # as they are written
     for name in second.free:
-        a, b = first.values.get(name), second.values.get(name)
+        a, b = values[0].get(name), values[1].get(name)
         if name not in PRECISION or a is None or b is None:
             continue
         if np.ndim(a):  # a colour: compared as the .mat writes it, sRGB-encoded, its largest channel

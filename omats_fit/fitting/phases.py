@@ -390,6 +390,22 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
     return replace(trial, free=solution.free), [note]
 
 
+def canonical_sheen(values: dict) -> dict:
+    """``values`` with the sheen written as its strength: the colour's largest
+    channel 1 (linear, so 1 in sRGB too) and the weight the product. A render
+    depends on ``sheen * sheen_color`` alone (the lobe, and the albedo scaling
+    by ``sheen * max(sheen_color)``), so the pair trades at correlation 1 and a
+    weight alone says nothing: Cycles' black gloss plastic came back with
+    sheen 0.15 of colour 0.056, a sheen of strength 0.008."""
+    color = values.get("sheen_color")
+    if color is None or not values.get("sheen"):
+        return values
+    top = float(np.max(color))
+    if top <= 0.0:
+        return {**values, "sheen": 0.0, "sheen_color": (1.0, 1.0, 1.0)}
+    return {**values, "sheen": float(values["sheen"]) * top, "sheen_color": tuple(float(c) / top for c in color)}
+
+
 def _srgb(color) -> list[float]:
     return [float(c) for c in linear_to_srgb(np.asarray(color, float))]
 
@@ -422,6 +438,7 @@ def finish(
         uncertainty, traded = _uncertainties(run, every_pixel, objective, final, solution, images, resampled)
 
     free = list(solution.free)
+    written = canonical_sheen(solution.values)
     reported = {}
     for name in FIT_NAMES:
         lobe = next(k for k, names in LOBES.items() if name in names)
@@ -430,7 +447,7 @@ def finish(
         # Fitted values; the rest of a fitted lobe (so the .mat renders as
         # fitted); held core values the spec has no default for.
         if name in free or lobe_fitted or held_without_default:
-            v = solution.values[name]
+            v = written[name]
             reported[name] = _srgb(v) if name in COLOR_NAMES else float(v)
     material = Material(material_type="common", **{n: (tuple(v) if isinstance(v, list) else v) for n, v in reported.items()})
     shown = [img * (solution.gain if t.fit_gain else 1.0) for img, t in zip(images, every_pixel.targets)]
