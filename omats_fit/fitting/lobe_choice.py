@@ -231,7 +231,7 @@ def moved_between(first: Solution, second: Solution, first_as: str, second_as: s
     called constrained; a half metal held at metallic 0: roughness 0.69 for
     0.81)."""
     moved = {}
-    values = [canonical_sheen(s.values) for s in (first, second)]  # as they are written
+    values = [canonical_sheen(s.values, s.free) for s in (first, second)]  # as they are written
     for name in second.free:
         a, b = values[0].get(name), values[1].get(name)
         if name not in PRECISION or a is None or b is None:

@@ -390,15 +390,16 @@ def snap_metallic(run: _Run, solution: Solution, held: Sequence[Solution], max_s
     return replace(trial, free=solution.free), [note]
 
 
-def canonical_sheen(values: dict) -> dict:
-    """``values`` with the sheen written as its strength: the colour's largest
-    channel 1 (linear, so 1 in sRGB too) and the weight the product. A render
+def canonical_sheen(values: dict, free: Sequence[str] = ("sheen", "sheen_color")) -> dict:
+    """``values`` with the sheen written as its strength, where the fit freed
+    both its weight and colour (held ones are written as given): the colour's
+    largest channel 1 (linear, so 1 in sRGB too) and the weight the product. A render
     depends on ``sheen * sheen_color`` alone (the lobe, and the albedo scaling
     by ``sheen * max(sheen_color)``), so the pair trades at correlation 1 and a
     weight alone says nothing: Cycles' black gloss plastic came back with
     sheen 0.15 of colour 0.056, a sheen of strength 0.008."""
     color = values.get("sheen_color")
-    if color is None or not values.get("sheen"):
+    if color is None or not values.get("sheen") or not {"sheen", "sheen_color"} <= set(free):
         return values
     top = float(np.max(color))
     if top <= 0.0:
@@ -438,7 +439,7 @@ def finish(
         uncertainty, traded = _uncertainties(run, every_pixel, objective, final, solution, images, resampled)
 
     free = list(solution.free)
-    written = canonical_sheen(solution.values)
+    written = canonical_sheen(solution.values, solution.free)
     reported = {}
     for name in FIT_NAMES:
         lobe = next(k for k, names in LOBES.items() if name in names)
