@@ -48,7 +48,8 @@ def test_a_glossy_dielectric_by_another_renderer_gets_no_coat(tmp_path, variant)
     three point lights, 8-bit: the fit with a full sharp coat over a sharper
     base explained it to 1.2 % RMS, without the coat to 2.8 %, both far
     inside the model's own error; the coat was written (1.0, flagged
-    ambiguous). It is left out now, and the verdict says why."""
+    ambiguous). It is left out now, and the verdict says why: a coat rougher
+    than its base is no layer a material has (lobe_choice.coat_or_sheen)."""
     report_path = tmp_path / "fit.json"
     code = main([str(DATA / "cycles_blue_glossy"), "--out", str(tmp_path / "fit.mat"), "--report", str(report_path),
                  "--quiet"])
@@ -57,7 +58,7 @@ def test_a_glossy_dielectric_by_another_renderer_gets_no_coat(tmp_path, variant)
     assert "clearcoat" not in report["material"] and "clearcoat" not in report["fitted"]
     assert report["material"]["roughness"] == pytest.approx(0.08, abs=0.02)
     assert report["material"]["metallic"] == 0.0
-    assert report["left_out"]["clearcoat"].startswith("the photos do not fix its weight")
+    assert "over a base of" in report["left_out"]["clearcoat"] and "is no layer a material has" in report["left_out"]["clearcoat"]
     assert report["verdict"]["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
     assert any(n.startswith("clearcoat left out: ") for n in report["verdict"]["notes"])
 

@@ -424,42 +424,53 @@ def coat_or_base_specular(run: _Run, solution: Solution, result: FitResult,
 def coat_or_sheen(run: _Run, solution: Solution, result: FitResult,
                   refinish: Callable[[Solution, dict, dict], FitResult], unshown: dict
                   ) -> tuple[Solution, FitResult, dict]:
-    """A coat at least as rough as the base it covers draws no sharper
-    highlight, only a broad glow: what sheen draws, or the model's own
-    error. Such an answer meets the same without the coat, with sheen
-    (:func:`refit_with_sheen`); where that fits better or alike
-    (:func:`fit_alike`), it is written, the coat left out (and, alike,
-    ``ambiguous`` with what moved), unless it alone is ``poor_fit``. A
-    seeded round trip's rough metal with a faint sheen (0.33 of roughness
-    0.49), its sheen screened out, came back under a coat of 0.30 of
-    roughness 1.0. Where the coat fits better, it is written ``ambiguous``:
-    Cycles' blue satin under a studio map kept a coat of 0.17 of roughness
-    1.0 over a base of 0.69, called constrained, where its truth has none
-    (its sheen is not OMATS2's). Returns the answer, its result and
-    ``unshown``."""
+    """A coat at least as rough as the base it covers is no layer a material
+    has: light through a rough coat is spread as the coat spreads it, so a
+    sharper highlight of the base beneath cannot show; in OMATS2's sum of
+    lobes it draws only a broad glow, which is what sheen draws, or the
+    model's own error. Such an answer meets the same without the coat, with
+    sheen (:func:`refit_with_sheen`), which is written where it fits better
+    or alike (:func:`fit_alike`), or where it fits worse but still explains
+    the photos (its verdict not ``poor_fit``), the coat then named in the
+    verdict's ``undetermined``, and every parameter the two put apart
+    ``ambiguous``. Only where the answer without it does not explain the
+    photos is the coat written, ``ambiguous``. A seeded round trip's rough
+    metal with a faint sheen (0.33 of roughness 0.49), its sheen screened
+    out, came back under a coat of 0.30 of roughness 1.0; Cycles' red velvet
+    and blue satin under a studio map (dielectrics with sheen, whose
+    microfibre sheen is not OMATS2's) under coats of 0.31 of roughness 0.96
+    over 0.91, and 0.17 of roughness 1.0 over 0.69. Returns the answer, its
+    result and ``unshown``."""
     values = solution.values
     if ("clearcoat" not in solution.free or values.get("clearcoat", 0.0) <= 0.0
             or values["clearcoat_roughness"] < values["roughness"] or run.out_of_time()):
         return solution, result, unshown
-    free = tuple(n for n in solution.free if n not in LOBES["clearcoat"])
+    # The kind held: it was chosen with the coat (drop_unneeded_lobes does the same).
+    free = tuple(n for n in solution.free if n not in LOBES["clearcoat"] and n != "metallic")
     bare = refit_with_sheen(run, solution, result, [{**values, "clearcoat": 0.0}], free,
                             "without clearcoat (a coat rougher than its base)")
     bare = replace(bare, free=tuple(n for n in bare.free if n not in LOBES["clearcoat"]))
     alike = fit_alike(run, solution.loss, bare.loss)
-    if bare.loss > solution.loss and not alike:  # written, but what it is the photos do not show
-        why = (f"a coat of roughness {values['clearcoat_roughness']:.2f} over a base of {values['roughness']:.2f} "
-               f"draws no sharper highlight: it pays for a broad glow (the answer without it: loss "
-               f"{(bare.loss - solution.loss) / max(solution.loss, 1e-300):+.1%}), which may be the model's own error")
-        unshown = {**unshown, "clearcoat": why}
-        return solution, refinish(solution, result.left_out, unshown), unshown
+    worse = bare.loss > solution.loss and not alike
     increase = (bare.loss - solution.loss) / max(solution.loss, 1e-300)
-    reason = (f"a coat of roughness {values['clearcoat_roughness']:.2f} over a base of {values['roughness']:.2f} "
-              f"draws no sharper highlight, and the answer without it{' (with sheen)' if bare.values.get('sheen') else ''} "
-              f"fits {'as well' if alike else 'better'} (its loss {increase:+.1%})")
-    opened = {**unshown, "clearcoat": reason, **moved_without(solution, bare, "clearcoat")} if alike else unshown
+    coat = f"a coat of roughness {values['clearcoat_roughness']:.2f} over a base of {values['roughness']:.2f}"
+    without = f"the answer without it{' (with sheen)' if bare.values.get('sheen') else ''}"
+    if worse:
+        reason = (f"{coat} is no layer a material has (light through a rough coat is spread as the coat spreads it): "
+                  f"it pays for a broad glow, which may be the model's own error, and {without} still explains the "
+                  f"photos (its loss {increase:+.1%})")
+    else:
+        reason = f"{coat} draws no sharper highlight, and {without} fits {'as well' if alike else 'better'} (its loss {increase:+.1%})"
+    opened = {**unshown, "clearcoat": reason, **moved_without(solution, bare, "clearcoat")} if alike or worse else unshown
     added = [n for n in bare.free if n not in solution.free]
     left_out = {**{k: v for k, v in result.left_out.items() if k not in added}, **{n: reason for n in LOBES["clearcoat"]}}
     candidate = refinish(bare, left_out, opened)
+    # Not explained_without's stricter test: that is for a lobe seen in a few highlight pixels, not a glow.
+    if worse and candidate.verdict["status"] == "poor_fit":  # written, but what it is the photos do not show
+        why = (f"{coat} draws no sharper highlight: it pays for a broad glow ({without}: loss {increase:+.1%}, and it "
+               "does not explain the photos), which may be the model's own error")
+        unshown = {**unshown, "clearcoat": why}
+        return solution, refinish(solution, result.left_out, unshown), unshown
     if candidate.verdict["status"] == "poor_fit" and result.verdict["status"] != "poor_fit":
         return solution, result, unshown
     return bare, candidate, opened
