@@ -164,3 +164,17 @@ def test_the_sheen_is_written_as_its_strength_which_renders_the_same(variant):
     for a, b, c in zip(*images):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-7)
         assert np.abs(c - a).max() > 0.05 * a.max()  # the sheen shows: half of it renders otherwise
+
+
+def test_a_lobe_weaker_than_the_stated_accuracy_may_go_whatever_it_gains():
+    """A written weight within omats-fit's stated accuracy of 0 says nothing
+    omats-fit can state: Cycles' black gloss plastic under a sky came back
+    with a sheen of strength 0.009 (0.15 of colour 0.06), gaining more than a
+    model error would. Sheen is judged as written, weight times colour."""
+    solution = Solution({"clearcoat": 0.76, "sheen": 0.15, "sheen_color": (0.06, 0.06, 0.05)}, 1.0,
+                        ("clearcoat", "sheen", "sheen_color"), loss=1e-4)
+    result = _result({"clearcoat": "constrained", "sheen": "constrained"}, {"clearcoat": 0.01, "sheen": 0.01})
+    why = unneeded_lobes(result, solution, {"clearcoat": 1.0, "sheen": 1.0}, allowance=1e-5)
+    assert set(why) == {"sheen"} and "0.009" in why["sheen"] and "stated accuracy" in why["sheen"]
+    strong = Solution({**solution.values, "sheen_color": (1.0, 0.9, 0.8)}, 1.0, solution.free, loss=1e-4)
+    assert unneeded_lobes(result, strong, {"clearcoat": 1.0, "sheen": 1.0}, allowance=1e-5) == {}

@@ -188,19 +188,26 @@ def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, c
 
 
 def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float], allowance: float) -> dict[str, str]:
-    """The lobes of ``solution`` the photos may not need, with why: the
-    coat's weight's flag (the photos do not fix it: ``unconstrained`` or
+    """The lobes of ``solution`` the photos may not need, with why: a
+    written weight within omats-fit's stated accuracy (``PRECISION``) of 0
+    (Cycles' black gloss plastic under the sky: a sheen of strength 0.009),
+    the coat's weight's flag (the photos do not fix it: ``unconstrained`` or
     ``ambiguous``), or a gain in loss (``gains``, the refit without it
     against the fit with it) within ``allowance`` (:func:`model_error_loss`)."""
     parameters = result.verdict.get("parameters", {})
+    written = canonical_sheen(solution.values, solution.free)
     why = {}
     for lobe, gain in gains.items():
         status = parameters.get(lobe)
         sigma = result.uncertainty.get(lobe)
         given = f" +-{sigma:.2f}" if isinstance(sigma, float) else ""
+        weight = written.get(lobe, 0.0)  # as written: sheen as its strength
+        if weight <= PRECISION[lobe]:
+            why[lobe] = (f"its weight, {weight:.3f}, is within omats-fit's stated accuracy of none "
+                         f"({PRECISION[lobe]:g})")
         # Sheen's weight and colour multiply: with the colour free the weight
         # alone is never fixed (they trade at correlation 1), their product is.
-        if status in ("unconstrained", "ambiguous") and lobe != "sheen":
+        elif status in ("unconstrained", "ambiguous") and lobe != "sheen":
             why[lobe] = f"the photos do not fix its weight ({lobe} {solution.values[lobe]:.2f}{given}, {status})"
         elif gain <= allowance:
             why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}, less than a "
