@@ -119,6 +119,11 @@ def test_a_fit_without_a_lobe_must_explain_its_highlights_within_the_overall_bou
     assert not explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.005))  # not poor, yet a lobe's region is off
     assert not explained_without(verdict("poor_fit", 0.02))
     assert explained_without(verdict("ok", POOR_FIT_RMS + 0.005, floor=POOR_FIT_RMS))  # within twice a high noise floor
+    # With the lobe the highlights were off already: the lobe must have explained a model error's worth of them.
+    with_it = verdict("underdetermined", POOR_FIT_RMS + 0.005)
+    assert explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.012), with_it)
+    assert not explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.02), with_it)
+    assert not explained_without(verdict("underdetermined", POOR_FIT_RMS + 0.005), verdict("ok", 0.03))
 
 
 def test_what_moves_beyond_its_stated_accuracy_without_a_lobe_depends_on_it():

@@ -215,15 +215,22 @@ def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float
     return why
 
 
-def explained_without(verdict: dict) -> bool:
+def explained_without(verdict: dict, with_lobe: dict | None = None) -> bool:
     """Whether a fit without a lobe still explains the photos: not
     ``poor_fit``, and its worst region (a photo's highlights or body) within
     the overall bound of the verdict's residual test, not the twice as wide
     one of a region. A lobe shows in a few highlight pixels, whose model
     error that wider bound allows for; taken away, it must not leave its
     highlights explained only that loosely (Cycles' red car paint, 8-bit,
-    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without)."""
+    lost its full sharp coat that way: 3.2 % RMS with it, 5.0 % without).
+    Where the answer with the lobe (``with_lobe``, its verdict) left its
+    worst region beyond that bound too, the lobe explains that region only
+    if taking it away costs more there than a model error of
+    :data:`MODEL_SHAPE_ERROR` (Cycles' black gloss plastic under a sky: a
+    sheen of strength 0.009 kept, its highlights at 6.5 % with it)."""
     bound = max(POOR_FIT_NOISE_FACTOR * verdict.get("noise_floor", 0.0), POOR_FIT_RMS)
+    if with_lobe is not None:
+        bound = max(bound, (with_lobe.get("worst") or {}).get("relative_rms", 0.0) + MODEL_SHAPE_ERROR)
     worst = (verdict.get("worst") or {}).get("relative_rms", 0.0)
     return verdict["status"] != "poor_fit" and worst <= bound
 
@@ -583,7 +590,7 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         left_out = {**result.left_out, **{n: reason for n in LOBES[lobe]}}
         open_ = {lobe: reason, **moved_without(solution, without, lobe)}
         candidate = refinish(without, left_out, {**unshown, **open_})
-        if not explained_without(candidate.verdict):
+        if not explained_without(candidate.verdict, result.verdict):
             continue
         unshown.update(open_)
         solution, result = without, candidate
