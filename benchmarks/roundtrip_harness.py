@@ -10,7 +10,8 @@ its public API, but :func:`run_case`, which runs the program end to end
 * :func:`random_material` draws a Common material from the whole box of the
   spec (metals and dielectrics, dark to bright, roughness 0.02 to 1, with and
   without coat and sheen; metals in real metals' colours, :data:`METAL_SATURATION`,
-  :data:`METAL_VALUE`), or from a named corner of it (:data:`KINDS`), from a seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
+  :data:`METAL_VALUE`), or from a named corner of it (:data:`KINDS`), from a
+  seed. Values are as a ``.mat`` file writes them: sRGB-encoded colours,
   perceptual roughness.
 * :func:`write_captures` renders that truth with the project's path tracer
   (:func:`omats_fit.render_capture`) at high spp into a rig (``configs/rigs/*.toml``) and
@@ -40,6 +41,7 @@ from omats_fit import Material, load_capture, render_capture, write_material
 from omats_fit.common.color import linear_to_srgb, srgb_to_linear
 from omats_fit.capture.photos import read_photo, write_image
 from omats_fit.render.scene_material import COLOR_NAMES
+from omats_fit.fitting.phases import canonical_sheen
 from omats_fit.fitting.verdict import PRECISION
 
 #: The standard rigs (``configs/rigs``), by name.
@@ -69,8 +71,8 @@ READ_NOISE = 0.002
 #: The most saturated sRGB colour (HSV saturation) and the darkest (HSV
 #: value) a metal is drawn with (its channels in falling order, red first):
 #: its linear channels then stay above 0.2 of its greatest, and its greatest
-#: above 0.1 (a plastic reflects 0.06 at most), as every real metal's do (gold's blue is a third of its red;
-#: titanium, the darkest, reflects 0.54).
+#: above 0.1 (a plastic reflects 0.06 at most), as every real metal's do
+#: (gold's blue is a third of its red; titanium, the darkest, reflects 0.54).
 #: omats-fit writes a "metal" out of that range as the dielectric where one
 #: explains the photos (``fitting/lobe_choice.py``, ``is_metal_color``);
 #: ``tests/test_roundtrip.py`` checks the two agree.
@@ -306,11 +308,11 @@ def truth_value(truth: dict, name: str):
     its strength (:func:`omats_fit.fitting.phases.canonical_sheen`): a
     render depends on the product of its weight and colour alone."""
     if truth.get("sheen") and name in ("sheen", "sheen_color"):
-        from omats_fit.fitting.phases import canonical_sheen
-
         color = srgb_to_linear(np.asarray(truth.get("sheen_color", (1.0, 1.0, 1.0)), float))
         strength = canonical_sheen({"sheen": truth["sheen"], "sheen_color": color})
-        return strength["sheen"] if name == "sheen" else tuple(float(c) for c in linear_to_srgb(np.asarray(strength["sheen_color"])))
+        if name == "sheen":
+            return strength["sheen"]
+        return tuple(float(c) for c in linear_to_srgb(np.asarray(strength["sheen_color"])))
     if name in ("clearcoat", "sheen"):
         return truth.get(name, 0.0)
     lobe = _LOBE_OF.get(name)

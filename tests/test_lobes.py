@@ -58,7 +58,8 @@ def test_a_glossy_dielectric_by_another_renderer_gets_no_coat(tmp_path, variant)
     assert "clearcoat" not in report["material"] and "clearcoat" not in report["fitted"]
     assert report["material"]["roughness"] == pytest.approx(0.08, abs=0.02)
     assert report["material"]["metallic"] == 0.0
-    assert "over a base of" in report["left_out"]["clearcoat"] and "is no layer a material has" in report["left_out"]["clearcoat"]
+    why = report["left_out"]["clearcoat"]
+    assert "over a base of" in why and "is no layer a material has" in why
     assert report["verdict"]["undetermined"]["clearcoat"] == ADVICE["clearcoat"]
     assert any(n.startswith("clearcoat left out: ") for n in report["verdict"]["notes"])
 

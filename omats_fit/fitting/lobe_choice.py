@@ -166,7 +166,8 @@ def real_metal_or_dielectric(run: _Run, solution: Solution, result: FitResult, c
     better beyond :func:`fit_alike`, the photos chose it, and nothing is
     flagged. Returns the answer, its result and ``unshown``."""
     why = why_no_metal(solution.values["base_color"])
-    if "metallic" not in solution.free or solution.values.get("metallic", 0.0) < 0.5 or why is None or run.out_of_time():
+    if ("metallic" not in solution.free or solution.values.get("metallic", 0.0) < 0.5 or why is None
+            or run.out_of_time()):
         return solution, result, unshown
     dielectric = as_dielectric(run, solution, result, candidates)
     c = np.asarray(solution.values["base_color"], float)
@@ -450,11 +451,12 @@ def coat_or_sheen(run: _Run, solution: Solution, result: FitResult,
     ``ambiguous``. Only where the answer without it does not explain the
     photos is the coat written, ``ambiguous``. A seeded round trip's rough
     metal with a faint sheen (0.33 of roughness 0.49), its sheen screened
-    out, came back under a coat of 0.30 of roughness 1.0; Cycles' red velvet
-    and blue satin under a studio map (dielectrics with sheen, whose
-    microfibre sheen is not OMATS2's) under coats of 0.31 of roughness 0.96
-    over 0.91, and 0.17 of roughness 1.0 over 0.69. Returns the answer, its
-    result and ``unshown``."""
+    out, came back under a coat of 0.30 of roughness 1.0; Cycles' blue satin
+    under a studio map (a dielectric with sheen, whose microfibre sheen is not
+    OMATS2's) under a coat of 0.17 of roughness 1.0 over 0.69, now left out.
+    Its red velvet keeps a coat of 0.31 of roughness 0.96 over 0.91, flagged:
+    without it the answer is ``poor_fit``. Returns the answer, its result and
+    ``unshown``."""
     values = solution.values
     if ("clearcoat" not in solution.free or values.get("clearcoat", 0.0) <= 0.0
             or values["clearcoat_roughness"] < values["roughness"] or run.out_of_time()):
@@ -474,8 +476,11 @@ def coat_or_sheen(run: _Run, solution: Solution, result: FitResult,
                   f"it pays for a broad glow, which may be the model's own error, and {without} still explains the "
                   f"photos (its loss {increase:+.1%})")
     else:
-        reason = f"{coat} draws no sharper highlight, and {without} fits {'as well' if alike else 'better'} (its loss {increase:+.1%})"
-    opened = {**unshown, "clearcoat": reason, **moved_without(solution, bare, "clearcoat")} if alike or worse else unshown
+        reason = (f"{coat} draws no sharper highlight, and {without} fits {'as well' if alike else 'better'} "
+                  f"(its loss {increase:+.1%})")
+    opened = unshown  # where the photos choose the answer without it, nothing is open
+    if alike or worse:
+        opened = {**unshown, "clearcoat": reason, **moved_without(solution, bare, "clearcoat")}
     added = [n for n in bare.free if n not in solution.free]
     left_out = {**{k: v for k, v in result.left_out.items() if k not in added}, **{n: reason for n in LOBES["clearcoat"]}}
     candidate = refinish(bare, left_out, opened)
