@@ -26,6 +26,7 @@ from .phases import (
     solve_from,
     start_without,
 )
+from .rim import rim_gain
 from .search import ROUGHNESS_LEVELS, SHEEN_LEVELS, Candidate, project_points
 from .state import Solution, _Run
 from .types import FitResult
@@ -211,9 +212,17 @@ def unneeded_lobes(result: FitResult, solution: Solution, gains: dict[str, float
         elif status in ("unconstrained", "ambiguous") and lobe != "sheen":
             why[lobe] = f"the photos do not fix its weight ({lobe} {solution.values[lobe]:.2f}{given}, {status})"
         elif gain <= allowance:
-            why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}, less than a "
+            beside = " beside a difference toward the rim such as renderers make" if lobe == "clearcoat" else ""
+            why[lobe] = (f"it lowers the loss by {gain / max(solution.loss, 1e-300):.1%}{beside}, less than a "
                          f"{MODEL_SHAPE_ERROR:.0%} model error explains")
     return why
+
+
+def _beside_rim(run: _Run, solution: Solution, free: tuple) -> float:
+    """``solution``'s loss once a rim-shaped model difference is allowed
+    beside ``free`` (:mod:`.rim`)."""
+    objective = run.objective([n for n in free if n in solution.values], solution.values)
+    return solution.loss - rim_gain(objective, objective.packing.pack(solution.values, solution.gain))
 
 
 def explained_without(verdict: dict, with_lobe: dict | None = None) -> bool:
@@ -587,7 +596,10 @@ def drop_unneeded_lobes(run: _Run, every_pixel: _Run, solution: Solution, result
         without = solve_from(run, f"without {lobe} (model error)", trial.values, trial.gain, rest,
                              run.options.elimination_steps)
         without = replace(without, free=tuple(n for n in solution.free if n not in LOBES[lobe]))
-        why = unneeded_lobes(result, solution, {lobe: without.loss - solution.loss}, allowance).get(lobe)
+        gain = without.loss - solution.loss
+        if lobe == "clearcoat":  # net of what renderers' difference toward the rim would give as well
+            gain = _beside_rim(run, without, rest) - _beside_rim(run, solution, rest + tuple(LOBES[lobe]))
+        why = unneeded_lobes(result, solution, {lobe: gain}, allowance).get(lobe)
         if why is None:
             continue
         increase = (without.loss - solution.loss) / max(solution.loss, 1e-300)
