@@ -184,3 +184,18 @@ def test_a_lobe_weaker_than_the_stated_accuracy_may_go_whatever_it_gains():
     assert set(why) == {"sheen"} and "0.009" in why["sheen"] and "stated accuracy" in why["sheen"]
     strong = Solution({**solution.values, "sheen_color": (1.0, 0.9, 0.8)}, 1.0, solution.free, loss=1e-4)
     assert unneeded_lobes(result, strong, {"clearcoat": 1.0, "sheen": 1.0}, allowance=1e-5) == {}
+
+
+def test_the_refit_without_a_coat_may_start_from_the_base_at_the_coats_width():
+    """A full sharp coat over a rough base, taken off, leaves a base whose
+    highlight is too wide and dim; the base at the coat's width draws it."""
+    from omats_fit.fitting.phases import start_without
+
+    coated = Solution({"base_color": (0.1, 0.2, 0.7), "metallic": 0.0, "roughness": 0.89, "clearcoat": 1.0,
+                       "clearcoat_roughness": 0.08}, 1.0, ("base_color", "roughness", "clearcoat", "clearcoat_roughness"),
+                      loss=1e-4)
+    run = SimpleNamespace(renderer=SimpleNamespace(alpha_floor=0.0), loss_at=lambda s: abs(s.values["roughness"] - 0.08))
+    start = start_without(run, coated, "clearcoat")
+    assert start.values["clearcoat"] == 0.0 and start.values["roughness"] == 0.08
+    far = SimpleNamespace(renderer=run.renderer, loss_at=lambda s: abs(s.values["roughness"] - 0.9))
+    assert start_without(far, coated, "clearcoat").values["roughness"] == 0.89  # where the base's own is closer

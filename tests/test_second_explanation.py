@@ -163,3 +163,33 @@ def test_a_coat_left_out_for_model_error_meets_a_coat_over_a_rougher_base(tmp_pa
         assert m["clearcoat"] == pytest.approx(0.5, abs=0.15) and m["roughness"] == pytest.approx(0.8, abs=0.07), m
     else:  # or written without, and then the base's roughness is not called fixed
         assert v["parameters"]["roughness"] == "ambiguous", v
+
+
+def test_a_coat_that_holding_metallic_shrank_meets_the_lobe_rules_again(tmp_path, variant):
+    """Cycles' blue glossy (a dielectric of roughness 0.08, no coat), 8-bit,
+    under the sky with a sun: the answer with metallic free was a full coat
+    of 0.08 over a half metal of roughness 0.89, whose refit without the coat
+    (from the base's 0.89) ended at 50 times the loss, so the coat stayed;
+    held at metallic 0 it became a coat of 0.10 over the dielectric's 0.08,
+    written unjudged. Judged again (and refitted without it from the base at
+    the coat's width), it goes: the truth."""
+    code, report = _fit(DATA / "cycles_blue_glossy_sky", tmp_path)
+    m, v = report["material"], report["verdict"]
+    assert code == 0 and v["status"] != "poor_fit", v
+    assert "clearcoat" not in m and m["metallic"] == 0.0, m
+    assert m["roughness"] == pytest.approx(0.08, abs=0.02)
+
+
+def test_a_coat_a_rim_shaped_model_difference_explains_is_not_written(tmp_path, variant):
+    """Cycles' blue satin (a dielectric of roughness 0.7 with a blue sheen),
+    8-bit, under the sky: a coat of 0.19 of roughness 0.58 over the base
+    lowered the loss beyond a 1 % model error, but no more than a
+    brightness change toward the rim of free size does (Cycles' microfibre
+    sheen is not OMATS2's Charlie: the truth is 18 % RMS off the photo). It
+    goes; the photos do not show it absent either."""
+    code, report = _fit(DATA / "cycles_blue_satin_sky", tmp_path)
+    m, v = report["material"], report["verdict"]
+    assert code == 0 and v["status"] == "underdetermined", v
+    assert "clearcoat" not in m and m["metallic"] == 0.0 and m.get("sheen", 0.0) > 0.15, m
+    assert m["roughness"] == pytest.approx(0.7, abs=0.07)
+    assert "clearcoat" in v["undetermined"]

@@ -68,6 +68,7 @@ from .phases import (
 )
 from .state import Solution, _Log, _pixels, _Run
 from .types import FitOptions, FitResult
+from .verdict import PRECISION
 
 # ---- Phases --------------------------------------------------------------
 
@@ -169,8 +170,18 @@ def fit_targets(sample, targets: Sequence[Target], options: FitOptions = FitOpti
         at_level, note = held
         level = f"with metallic held at {at_level.values['metallic']:.0f}"
         moved = moved_between(chosen, at_level, "with metallic free", level)  # metallic among them
-        result_at_level = finish(run, every_pixel, at_level, left_out, ambiguous_with, [*notes, note], resampled,
-                                 {**unshown, **moved})
+
+        def refinish(s, out, shown):
+            return finish(run, every_pixel, s, out, ambiguous_with, [*notes, note], resampled, {**shown, **moved})
+
+        result_at_level = refinish(at_level, left_out, unshown)
+        # Lobes that holding metallic changed beyond their stated accuracy meet again the rules that
+        # kept them (Cycles' blue glossy under the sky: a full coat over a rough half metal, kept,
+        # became a coat of 0.10 over the dielectric's roughness of 0.08).
+        if options.fit is None and any(abs(at_level.values.get(lobe, 0.0) - chosen.values.get(lobe, 0.0)) > PRECISION[lobe]
+                                       for lobe in ("clearcoat", "sheen")):
+            at_level, result_at_level, _ = drop_unneeded_lobes(run, every_pixel, at_level, result_at_level, candidates,
+                                                               refinish)
         if result_at_level.verdict["status"] != "poor_fit" or result.verdict["status"] == "poor_fit":
             result = result_at_level
     result.renderer, result.renderer_reason = kind, why

@@ -295,25 +295,32 @@ def select_lobes(run: _Run, solution: Solution, lobes: list[str], screen: _Run |
 
 
 def start_without(run: _Run, solution: Solution, lobe: str, candidates: Sequence[Candidate] = ()) -> Solution:
-    """Where the refit without ``lobe`` starts: ``solution`` with the lobe's
-    weight at 0, or, if it renders closer to the photos on ``run``'s pixels,
+    """Where the refit without ``lobe`` starts: of ``solution`` with the
+    lobe's weight at 0, that with a coat's roughness given to the base, and
     the core (base colour, metallic, roughness, gain) of the best grid point
-    without the lobe, beside ``solution``'s other lobes. A lobe reshapes the
+    without the lobe beside ``solution``'s other lobes, the one that renders
+    closest to the photos on ``run``'s pixels. A lobe reshapes the
     base it sits on: a sharp coat over a rough base, with the coat taken
     away, leaves a base whose highlight is far too wide and dim, in a basin
     the decision's short refit cannot leave (a glossy dielectric's coat
     "paid" 7000 % that way; from the grid's base without it, 2 %)."""
     zeroed = replace(solution, values={**solution.values, lobe: 0.0}, reason="not solved")
+    starts = [zeroed]
+    if lobe == "clearcoat" and "clearcoat_roughness" in solution.values:
+        # The coat's highlight drawn by the base's own specular (a dielectric's
+        # has the coat's Fresnel): Cycles' blue glossy (0.08) under the sky, a
+        # full coat of 0.08 over a base of 0.89 taken off, was refitted from
+        # the base's 0.89 to 50 times the loss in 15 steps.
+        starts.append(replace(zeroed, values={**zeroed.values, "roughness": solution.values["clearcoat_roughness"]}))
     # Of the same kind: under a sky, a half metal's sharp base passed for a dark blue paint's coat on the
     # search's pixels, and the coat went; on every pixel that fit missed by 15 %.
     kind = solution.values.get("metallic")
     plain = [c for c in candidates if c.values.get(lobe, 0.0) == 0.0 and c.values.get("metallic") == kind]
-    if not plain:
-        return zeroed
-    best = as_start(min(plain, key=lambda c: c.loss), [], [], getattr(run.renderer, "alpha_floor", 0.0))
-    core = {n: best.values[n] for n in LOBES["core"] if n in best.values}
-    grid = replace(zeroed, values={**zeroed.values, **core}, gain=best.gain)
-    return min((zeroed, grid), key=lambda s: run.loss_at(s))
+    if plain:
+        best = as_start(min(plain, key=lambda c: c.loss), [], [], getattr(run.renderer, "alpha_floor", 0.0))
+        core = {n: best.values[n] for n in LOBES["core"] if n in best.values}
+        starts.append(replace(zeroed, values={**zeroed.values, **core}, gain=best.gain))
+    return min(starts, key=lambda s: run.loss_at(s)) if len(starts) > 1 else zeroed
 
 
 def _increase_without(run: _Run, trial: Solution, loss: float, rest: tuple, phase: str) -> tuple[float, Solution]:
