@@ -99,3 +99,16 @@ def test_a_difference_of_another_shape_is_not_the_rims(variant):
     loss, left = _losses(objective, theta)
     assert left > 0.5 * loss
     assert rim_gain(objective, theta) < 0.05 * left
+
+
+def test_no_rim_is_allowed_where_the_views_do_not_match_the_photos():
+    """A renderer without per-photo scenes (or films of another size) gets
+    no rim term rather than an error in the middle of a fit."""
+    from types import SimpleNamespace
+
+    from omats_fit.fitting.rim import rim_gain
+
+    objective, theta = _setup(np.ones_like)
+    assert rim_gain(SimpleNamespace(renderer=SimpleNamespace(), terms=objective.terms), theta) == 0.0
+    other = SimpleNamespace(mask=np.ones((5, 7), bool))
+    assert rim_gain(SimpleNamespace(renderer=objective.renderer, terms=[other]), theta) == 0.0

@@ -8,8 +8,9 @@ radius), Disney's diffuse brightens there, glTF's weights it by
 ``1 - F(V.H)``. A clearcoat's own signature beside a specular lobe is of
 that shape too: ``1 - c Fc(N.V)`` darkens the base toward the rim. So a coat
 whose gain a rim-shaped difference of free size would give as well is no
-evidence of a coat (Cycles' mid-grey glossy under a studio map: the coat
-lowered the loss from 2.9e-4 to 1.5e-4; a rim difference alone, to 1.8e-4).
+evidence of a coat (Cycles' blue satin under a sky: a coat of 0.19 lowered
+the loss from 4.8e-4 to 2.3e-4, all but 7e-6 of which such a difference
+gives both answers as well).
 
 The difference is the render times ``1 + eta (1 - N.V)^RIM_POWER``, linearised
 in ``eta`` beside the fit's own parameters.
@@ -50,10 +51,12 @@ def view_cosines(scene: mi.Scene, shape: tuple[int, int]) -> np.ndarray:
 def rim_gain(objective: Objective, theta: np.ndarray) -> float:
     """How much lower ``objective``'s loss at ``theta`` gets once a rim-shaped
     difference of any size (either sign) is allowed beside its free
-    parameters, to first order; 0 where the renderer's views do not match
-    the photos one to one."""
+    parameters, to first order; 0 where the renderer's views and films do
+    not match the photos one to one."""
     scenes = getattr(objective.renderer, "scenes", None)
-    if scenes is None or len(scenes) != len(objective.terms):
+    if scenes is None or len(scenes) != len(objective.terms) or any(
+            tuple(int(v) for v in s.sensors()[0].film().crop_size())[::-1] != p.mask.shape
+            for s, p in zip(scenes, objective.terms)):
         return 0.0
     r, J = objective.jacobian(theta)
     gain = objective.packing.unpack(theta)[1]
