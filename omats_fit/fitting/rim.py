@@ -32,11 +32,17 @@ RIM_POWER = 3
 _STEP = 1e-3
 
 
+def _film_shape(scene: mi.Scene) -> tuple[int, int]:
+    """(height, width) of ``scene``'s cropped film."""
+    width, height = (int(v) for v in scene.sensors()[0].film().crop_size())
+    return height, width
+
+
 def view_cosines(scene: mi.Scene, shape: tuple[int, int]) -> np.ndarray:
     """``N.V`` at every pixel's centre of ``scene``'s (cropped) film, (height,
     width); 0 where the pixel's centre misses the sample."""
     sensor = scene.sensors()[0]
-    width, height = (int(v) for v in sensor.film().crop_size())
+    height, width = _film_shape(scene)
     if (height, width) != tuple(shape):
         raise ValueError(f"view_cosines(): a film of {height} x {width} for a mask of {shape}")
     with dr.suspend_grad():
@@ -55,8 +61,7 @@ def rim_gain(objective: Objective, theta: np.ndarray) -> float:
     not match the photos one to one."""
     scenes = getattr(objective.renderer, "scenes", None)
     if scenes is None or len(scenes) != len(objective.terms) or any(
-            tuple(int(v) for v in s.sensors()[0].film().crop_size())[::-1] != p.mask.shape
-            for s, p in zip(scenes, objective.terms)):
+            _film_shape(s) != p.mask.shape for s, p in zip(scenes, objective.terms)):
         return 0.0
     r, J = objective.jacobian(theta)
     gain = objective.packing.unpack(theta)[1]
